@@ -1,0 +1,255 @@
+"""Encode messages to bytes and decode bytes from the network without trusting them.
+
+Binary messages are safetensors: an 8-byte header length, a JSON header (tensor dtypes, shapes,
+offsets and a ``__metadata__`` string map holding ``schema``, ``version`` and scalar fields),
+then raw tensor data. Control messages are UTF-8 JSON objects with ``schema`` and ``version``.
+Nothing is pickled. :func:`decode` checks size, header, schema, version, keys, dtypes, shapes,
+index ranges and finiteness, and raises :class:`BusDecodeError` on the first problem.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+from collections.abc import Mapping
+
+import safetensors.torch
+from safetensors import SafetensorError
+from torch import Tensor
+
+from bus import validate as v
+from bus.messages import (BINARY_TYPES, MESSAGE_TYPES, Demand, Endpoints, Message, Metrics, PriorityUpdate,
+                          RunDims, SampleBatch, TransitionBatch, Weights)
+
+DEFAULT_MAX_BYTES = 64 << 20
+_ST_DTYPES = {"F64", "F32", "F16", "BF16", "I64", "I32", "I16", "I8", "U8", "BOOL"}
+
+
+class BusDecodeError(ValueError):
+    """Bytes that are not a valid message; the text says what was wrong and where they came from."""
+
+
+def _own(t: Tensor) -> Tensor:
+    """A CPU, contiguous tensor that owns its storage (safetensors refuses shared storage)."""
+    t = t.detach().cpu()
+    if not t.is_contiguous():
+        return t.contiguous()
+    if t.untyped_storage().nbytes() != t.numel() * t.element_size():
+        return t.clone()
+    return t
+
+
+def _meta(msg: Message) -> dict[str, str]:
+    return {"schema": msg.SCHEMA, "version": str(msg.VERSION)}
+
+
+def encode(msg: Message) -> bytes:
+    """Check and serialise a message; raises ``ValueError`` naming the problem if it is invalid."""
+    try:
+        _check(msg, None, None)
+    except v.Invalid as exc:
+        raise ValueError(f"cannot encode {type(msg).__name__}: {exc}") from None
+    if isinstance(msg, (Demand, Endpoints, Metrics)):
+        body = {"schema": msg.SCHEMA, "version": msg.VERSION, **dataclasses.asdict(msg)}
+        return json.dumps(body, allow_nan=False, separators=(",", ":")).encode()
+    meta = _meta(msg)
+    if isinstance(msg, TransitionBatch):
+        tensors = msg.tensors()
+        meta.update(actor_id=msg.actor_id, seq=str(msg.seq))
+    elif isinstance(msg, SampleBatch):
+        tensors = {**msg.batch.tensors(), "index": msg.index, "weight": msg.weight}
+        meta.update(learner_id=msg.learner_id, seq=str(msg.seq), actor_id=msg.batch.actor_id,
+                    batch_seq=str(msg.batch.seq))
+    elif isinstance(msg, PriorityUpdate):
+        tensors = {"index": msg.index, "priority": msg.priority}
+        meta.update(learner_id=msg.learner_id)
+    elif isinstance(msg, Weights):
+        tensors = dict(msg.state)
+        meta.update(weights_version=str(msg.version), learner_id=msg.learner_id)
+    else:
+        raise TypeError(f"not a bus message: {type(msg).__name__}")
+    return safetensors.torch.save({k: _own(t) for k, t in tensors.items()}, metadata=meta)
+
+
+def _check(msg: Message, dims: RunDims | None, reference: Mapping[str, Tensor] | None) -> None:
+    if isinstance(msg, TransitionBatch):
+        v.check_transitions(msg, dims)
+    elif isinstance(msg, SampleBatch):
+        v.check_sample(msg, dims)
+    elif isinstance(msg, PriorityUpdate):
+        v.check_priorities(msg)
+    elif isinstance(msg, Weights):
+        v.check_weights(msg, reference)
+    elif isinstance(msg, Demand):
+        v.check_demand(msg)
+    elif isinstance(msg, Endpoints):
+        v.check_endpoints(msg)
+    elif isinstance(msg, Metrics):
+        v.check_metrics(msg)
+    else:
+        raise TypeError(f"not a bus message: {type(msg).__name__}")
+
+
+def _st_header(data: bytes) -> dict[str, object] | None:
+    """The safetensors JSON header, None if ``data`` is not safetensors-shaped; raises Invalid if broken."""
+    if len(data) < 10:
+        return None
+    n = int.from_bytes(data[:8], "little")
+    if n > len(data) - 8 or data[8:9] != b"{":
+        return None
+    try:
+        header = json.loads(bytes(data[8:8 + n]))
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+        raise v.Invalid(f"unreadable safetensors header ({exc.__class__.__name__})") from None
+    if not isinstance(header, dict):
+        raise v.Invalid("safetensors header is not an object")
+    return header
+
+
+def _json_body(data: bytes) -> dict[str, object]:
+    def _no_constant(token: str) -> object:
+        raise v.Invalid(f"JSON holds {token}, which is not a finite number")
+    try:
+        body = json.loads(bytes(data).decode("utf-8"), parse_constant=_no_constant)
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+        raise v.Invalid(f"neither safetensors nor valid JSON ({exc.__class__.__name__})") from None
+    if not isinstance(body, dict):
+        raise v.Invalid(f"JSON message is a {type(body).__name__}, not an object")
+    return body
+
+
+def _peek(data: bytes) -> tuple[str, int, dict[str, object] | None, dict[str, object] | None]:
+    """(schema, version, safetensors header or None, JSON body or None)."""
+    header = _st_header(data)
+    if header is not None:
+        meta = header.get("__metadata__")
+        if not isinstance(meta, dict):
+            raise v.Invalid("safetensors header has no __metadata__ with schema and version")
+        schema, version, body = meta.get("schema"), meta.get("version"), None
+        try:
+            version = int(version)  # type: ignore[arg-type]
+        except (TypeError, ValueError):
+            raise v.Invalid(f"metadata version {version!r} is not an integer") from None
+    elif data[:1] == b"{":
+        body = _json_body(data)
+        schema, version = body.get("schema"), body.get("version")
+    else:
+        raise v.Invalid("neither safetensors nor JSON (corrupted or truncated)")
+    if not isinstance(schema, str) or schema not in MESSAGE_TYPES:
+        raise v.Invalid(f"unknown schema {schema!r}")
+    if isinstance(version, bool) or not isinstance(version, int):
+        raise v.Invalid(f"version {version!r} is not an integer")
+    return schema, version, header, body
+
+
+def schema_of(data: bytes, source: str = "") -> tuple[str, int]:
+    """Cheaply read a message's ``(schema name, version)`` without decoding its tensors."""
+    try:
+        schema, version, _, _ = _peek(data)
+    except v.Invalid as exc:
+        raise BusDecodeError(f"{source or '<bytes>'}: {exc}") from None
+    return schema, version
+
+
+def _check_header(header: dict[str, object], size: int) -> None:
+    for name, entry in header.items():
+        if name == "__metadata__":
+            continue
+        if not isinstance(entry, dict) or entry.get("dtype") not in _ST_DTYPES:
+            raise v.Invalid(f"tensor {name!r} has a missing or unsupported dtype")
+        shape, offsets = entry.get("shape"), entry.get("data_offsets")
+        if not isinstance(shape, list) or any(isinstance(d, bool) or not isinstance(d, int) or d < 0 for d in shape):
+            raise v.Invalid(f"tensor {name!r} has a bad shape {shape!r}")
+        if (not isinstance(offsets, list) or len(offsets) != 2
+                or not all(isinstance(o, int) and 0 <= o <= size for o in offsets) or offsets[0] > offsets[1]):
+            raise v.Invalid(f"tensor {name!r} has data offsets outside the message (truncated?)")
+
+
+def _str_meta(meta: dict[str, object], key: str) -> str:
+    value = meta.get(key)
+    if not isinstance(value, str):
+        raise v.Invalid(f"metadata {key!r} is missing")
+    return value
+
+
+def _int_meta(meta: dict[str, object], key: str) -> int:
+    try:
+        return int(_str_meta(meta, key))
+    except ValueError:
+        raise v.Invalid(f"metadata {key!r} is not an integer") from None
+
+
+def _tensors(data: bytes, header: dict[str, object], names: tuple[str, ...] | None) -> dict[str, Tensor]:
+    _check_header(header, len(data) - 8 - int.from_bytes(data[:8], "little"))
+    present = set(header) - {"__metadata__"}
+    if names is not None and present != set(names):
+        missing, extra = sorted(set(names) - present), sorted(present - set(names))
+        raise v.Invalid(f"tensors missing {missing}" + (f", unexpected {extra}" if extra else ""))
+    try:
+        return safetensors.torch.load(bytes(data))
+    except (SafetensorError, ValueError, RuntimeError, OverflowError) as exc:
+        raise v.Invalid(f"safetensors payload rejected: {str(exc).splitlines()[0][:200]}") from None
+
+
+def _build(schema: str, data: bytes, header: dict[str, object] | None, body: dict[str, object] | None) -> Message:
+    if body is not None:
+        cls = MESSAGE_TYPES[schema]
+        fields = {f.name for f in dataclasses.fields(cls)}
+        given = set(body) - {"schema", "version"}
+        if given != fields:
+            raise v.Invalid(f"fields missing {sorted(fields - given)}, unexpected {sorted(given - fields)}")
+        return cls(**{k: body[k] for k in fields})
+    assert header is not None
+    meta = header["__metadata__"]
+    assert isinstance(meta, dict)
+    if schema == TransitionBatch.SCHEMA:
+        t = _tensors(data, header, TransitionBatch.TENSORS)
+        return TransitionBatch(**t, actor_id=_str_meta(meta, "actor_id"), seq=_int_meta(meta, "seq"))
+    if schema == SampleBatch.SCHEMA:
+        t = _tensors(data, header, TransitionBatch.TENSORS + ("index", "weight"))
+        index, weight = t.pop("index"), t.pop("weight")
+        batch = TransitionBatch(**t, actor_id=_str_meta(meta, "actor_id"), seq=_int_meta(meta, "batch_seq"))
+        return SampleBatch(batch, index, weight, _str_meta(meta, "learner_id"), _int_meta(meta, "seq"))
+    if schema == PriorityUpdate.SCHEMA:
+        t = _tensors(data, header, ("index", "priority"))
+        return PriorityUpdate(t["index"], t["priority"], _str_meta(meta, "learner_id"))
+    t = _tensors(data, header, None)
+    return Weights(_int_meta(meta, "weights_version"), t, _str_meta(meta, "learner_id"))
+
+
+def decode(data: bytes, expected: type | None = None, dims: RunDims | None = None,
+           max_bytes: int = DEFAULT_MAX_BYTES, source: str = "",
+           reference: Mapping[str, Tensor] | None = None) -> Message:
+    """Validate and decode one message.
+
+    Args:
+        data: the bytes as received.
+        expected: the message class the key should carry; any other schema is rejected.
+        dims: the run's dimensions; without them shapes are only checked against each other.
+        max_bytes: messages larger than this are rejected before anything is parsed.
+        source: where the bytes came from (a key), quoted in errors.
+        reference: for ``Weights``, a state dict whose names, shapes and dtypes must match.
+
+    Raises:
+        BusDecodeError: on the first problem found, naming it and ``source``.
+    """
+    where = source or "<bytes>"
+    try:
+        if not isinstance(data, (bytes, bytearray, memoryview)):
+            raise v.Invalid(f"payload is {type(data).__name__}, not bytes")
+        if len(data) > max_bytes:
+            raise v.Invalid(f"message of {len(data)} bytes exceeds the limit of {max_bytes} bytes")
+        schema, version, header, body = _peek(data)
+        cls = MESSAGE_TYPES[schema]
+        if expected is not None and cls is not expected:
+            raise v.Invalid(f"schema {schema}, expected {expected.SCHEMA}")
+        if version != cls.VERSION:
+            raise v.Invalid(f"{schema} version {version} is not supported (this build reads {cls.VERSION})")
+        if (header is None) == (cls in BINARY_TYPES):
+            raise v.Invalid(f"{schema} arrived in the wrong encoding")
+        msg = _build(schema, data, header, body)
+        _check(msg, dims, reference)
+    except v.Invalid as exc:
+        raise BusDecodeError(f"{where}: {exc}") from None
+    except TypeError as exc:  # a JSON field of the wrong type reaching a dataclass
+        raise BusDecodeError(f"{where}: malformed message ({exc})") from None
+    return msg

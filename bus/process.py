@@ -1,0 +1,52 @@
+"""What every role process does first: threads, logging with its role and id, stop signals."""
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import threading
+import types
+
+import torch
+
+log = logging.getLogger(__name__)
+
+
+def setup_process(role: str, ident: str, threads: int = 1) -> threading.Event:
+    """Limit torch threads, log ``role/id`` on every line, and turn SIGINT/SIGTERM into an Event.
+
+    The first SIGINT or SIGTERM sets the returned event so the role can finish cleanly (close
+    files, undeclare, say goodbye); a second one exits at once with status 130.
+
+    Args:
+        role: the role name (``actor``, ``replay``, ...).
+        ident: this process's id within its role.
+        threads: torch intra-op threads (seven processes share two cores: keep it 1).
+
+    Returns:
+        The stop event.
+    """
+    torch.set_num_threads(max(1, threads))
+    try:
+        torch.set_num_interop_threads(max(1, threads))
+    except RuntimeError:  # only allowed once per process, before any inter-op work
+        pass
+    logging.basicConfig(
+        level=os.environ.get("RISNOMA_LOG", "INFO").upper(),
+        format=f"%(asctime)s {role}/{ident} %(levelname)s %(name)s: %(message)s",
+        force=True,
+    )
+    stop = threading.Event()
+
+    def _on_signal(signum: int, _frame: types.FrameType | None) -> None:
+        if stop.is_set():
+            os._exit(130)
+        stop.set()
+        log.info("%s received, stopping (send it again to exit at once)", signal.Signals(signum).name)
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, _on_signal)
+        signal.signal(signal.SIGTERM, _on_signal)
+    else:
+        log.warning("not on the main thread: SIGINT/SIGTERM handlers not installed")
+    return stop

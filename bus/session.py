@@ -1,0 +1,133 @@
+"""Zenoh sessions for every role: one config builder, one opener that fails loudly.
+
+``zenoh.open()`` happily returns a session that reached nobody, so :func:`open_session` waits
+until the router or peer it was told to reach is connected, and otherwise raises
+:class:`BusConnectError` naming the endpoints and the timeout.
+
+Publish time: every session has ``timestamping/enabled`` on, so each put carries the sender's
+HLC timestamp (``sample.timestamp``, Unix-epoch NTP64); the recorder stores it as MCAP
+``publish_time``. No attachment is needed.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import time
+
+import zenoh
+
+from bus.keys import Keys
+
+log = logging.getLogger(__name__)
+
+
+class BusConnectError(RuntimeError):
+    """The session could not reach the router or peers it was configured to connect to."""
+
+
+@dataclasses.dataclass
+class BusConfig:
+    """How a process joins the bus (the same for one machine or many: only endpoints differ)."""
+
+    mode: str = "client"
+    """Zenoh mode: client (connects to a router), peer, or router."""
+    connect: list[str] = dataclasses.field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+    """Endpoints to connect to, e.g. tcp/10.0.0.5:7447 or tls/host:7447."""
+    listen: list[str] = dataclasses.field(default_factory=list)
+    """Endpoints to listen on (a router: tcp/0.0.0.0:7447)."""
+    multicast_scouting: bool = False
+    """Discover peers by UDP multicast (off: explicit endpoints only)."""
+    shared_memory: bool = True
+    """Use shared memory for large payloads between processes of one host."""
+    root_ca: str | None = None
+    """TLS: root CA certificate file used to verify the other side."""
+    cert: str | None = None
+    """TLS: this process's certificate file (listen and, with mTLS, connect)."""
+    key: str | None = None
+    """TLS: this process's private key file."""
+    user: str | None = None
+    """User name for Zenoh user/password authentication."""
+    password: str | None = None
+    """Password for Zenoh user/password authentication."""
+    connect_timeout_s: float = 10.0
+    """Give up with a clear error if the router/peers are not reached within this time."""
+    run: str = "default"
+    """Run name: every key lives under risnoma/<run>/."""
+
+
+def _set(conf: zenoh.Config, key: str, value: object) -> None:
+    conf.insert_json5(key, json.dumps(value))
+
+
+def make_zenoh_config(cfg: BusConfig) -> zenoh.Config:
+    """Build the ``zenoh.Config`` for a :class:`BusConfig`."""
+    if cfg.mode not in ("client", "peer", "router"):
+        raise ValueError(f"bad zenoh mode {cfg.mode!r}: use client, peer or router")
+    conf = zenoh.Config()
+    _set(conf, "mode", cfg.mode)
+    _set(conf, "connect/endpoints", list(cfg.connect))
+    _set(conf, "listen/endpoints", list(cfg.listen))
+    _set(conf, "scouting/multicast/enabled", bool(cfg.multicast_scouting))
+    _set(conf, "transport/shared_memory/enabled", bool(cfg.shared_memory))
+    _set(conf, "timestamping/enabled", True)
+    if cfg.root_ca:
+        _set(conf, "transport/link/tls/root_ca_certificate", cfg.root_ca)
+    if cfg.cert and cfg.key:
+        for side in ("listen", "connect"):
+            _set(conf, f"transport/link/tls/{side}_certificate", cfg.cert)
+            _set(conf, f"transport/link/tls/{side}_private_key", cfg.key)
+    elif cfg.cert or cfg.key:
+        raise ValueError("TLS needs both cert and key")
+    if cfg.user or cfg.password:
+        if not (cfg.user and cfg.password):
+            raise ValueError("user/password authentication needs both user and password")
+        _set(conf, "transport/auth/usrpwd/user", cfg.user)
+        _set(conf, "transport/auth/usrpwd/password", cfg.password)
+    return conf
+
+
+def _reached(session: zenoh.Session) -> bool:
+    return bool(session.info.routers_zid() or session.info.peers_zid())
+
+
+def open_session(cfg: BusConfig) -> zenoh.Session:
+    """Open a session; for client/peer modes with connect endpoints, wait until one is reached.
+
+    Raises:
+        BusConnectError: nothing answered at ``cfg.connect`` within ``cfg.connect_timeout_s``.
+    """
+    conf_args = make_zenoh_config(cfg)
+    must_reach = cfg.mode in ("client", "peer") and bool(cfg.connect)
+    deadline = time.monotonic() + cfg.connect_timeout_s
+    where = ", ".join(cfg.connect)
+    last_error = ""
+    while True:
+        try:
+            session = zenoh.open(make_zenoh_config(cfg) if last_error else conf_args)
+        except zenoh.ZError as exc:  # client mode: no endpoint answered at all
+            last_error = str(exc).split(" at ")[0]
+            session = None
+        if session is not None:
+            while must_reach and not _reached(session) and time.monotonic() < deadline:
+                time.sleep(0.05)
+            if not must_reach or _reached(session):
+                log.debug("zenoh %s session %s connected to %s", cfg.mode, session.info.zid(), where or "-")
+                return session
+            session.close()
+            last_error = "connected to nothing"
+        if time.monotonic() >= deadline:
+            raise BusConnectError(f"could not reach a zenoh router or peer at {where} within "
+                                  f"{cfg.connect_timeout_s:g} s ({last_error}); is `risnoma router` running there?")
+        time.sleep(0.2)
+
+
+def declare_alive(session: zenoh.Session, keys: Keys, role: str, ident: str) -> zenoh.LivelinessToken:
+    """Declare the liveliness token ``alive/<role>/<id>``; keep it referenced while the process lives."""
+    return session.liveliness().declare_token(keys.alive(role, ident))
+
+
+def sample_times(sample: zenoh.Sample) -> int | None:
+    """The sender's timestamp of a sample in Unix nanoseconds, None if it carries none."""
+    ts = sample.timestamp
+    return None if ts is None else int(ts.get_time_as_ntp64().as_nanos())

@@ -1,0 +1,186 @@
+"""Checks applied to every message before it is trusted (on decode) or sent (on encode).
+
+Each check raises :class:`Invalid` with a one-line reason; ``bus.codec`` adds where the bytes
+came from and turns it into ``BusDecodeError``.
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+
+import torch
+from torch import Tensor
+
+from bus.messages import (TRANSITION_DTYPES, Demand, Endpoints, Metrics, PriorityUpdate, RunDims,
+                          SampleBatch, TransitionBatch, Weights)
+
+
+class Invalid(ValueError):
+    """A message that breaks its schema; the text says how."""
+
+
+def _dtype(name: str, t: Tensor, want: torch.dtype) -> None:
+    if not isinstance(t, Tensor):
+        raise Invalid(f"{name} is {type(t).__name__}, not a tensor")
+    if t.dtype != want:
+        raise Invalid(f"{name} has dtype {t.dtype}, expected {want}")
+
+
+def _shape(name: str, t: Tensor, want: tuple[int | None, ...]) -> None:
+    got = tuple(t.shape)
+    if len(got) != len(want) or any(w is not None and g != w for g, w in zip(got, want)):
+        shown = "x".join("?" if w is None else str(w) for w in want)
+        raise Invalid(f"{name} has shape {list(got)}, expected [{shown}]")
+
+
+def _finite(name: str, t: Tensor) -> None:
+    if t.numel() and not bool(torch.isfinite(t).all()):
+        raise Invalid(f"{name} holds NaN or infinite values")
+
+
+def _ident(name: str, value: object) -> None:
+    if not isinstance(value, str) or not value or len(value) > 200:
+        raise Invalid(f"{name} must be a non-empty string of at most 200 characters, got {value!r}")
+
+
+def _count(name: str, value: object) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+        raise Invalid(f"{name} must be an integer >= 0, got {value!r}")
+
+
+def check_transitions(tb: TransitionBatch, dims: RunDims | None, where: str = "") -> int:
+    """Check a TransitionBatch's tensors against each other and the run's dimensions; return B."""
+    for name, dtype in TRANSITION_DTYPES.items():
+        _dtype(where + name, getattr(tb, name), dtype)
+    batch = int(tb.obs.shape[0]) if tb.obs.dim() >= 1 else 0
+    if batch == 0:
+        raise Invalid(f"{where}obs is empty or not a batch (shape {list(tb.obs.shape)})")
+    obs_dim = dims.obs_dim if dims else (tb.obs.shape[1] if tb.obs.dim() == 2 else None)
+    n_branches = dims.n_branches if dims else (tb.action.shape[1] if tb.action.dim() == 2 else None)
+    mask_dim = dims.mask_dim if dims else (tb.next_mask.shape[1] if tb.next_mask.dim() == 2 else None)
+    _shape(where + "obs", tb.obs, (batch, obs_dim))
+    _shape(where + "next_obs", tb.next_obs, (batch, obs_dim))
+    _shape(where + "action", tb.action, (batch, n_branches))
+    _shape(where + "next_mask", tb.next_mask, (batch, mask_dim))
+    for name in ("reward", "done", "terminated", "priority", "weights_version"):
+        _shape(where + name, getattr(tb, name), (batch,))
+    for name in ("obs", "next_obs", "reward", "priority"):
+        _finite(where + name, getattr(tb, name))
+    if not bool((tb.priority > 0).all()):
+        raise Invalid(f"{where}priority must be > 0 (min {tb.priority.min().item():g})")
+    if bool((tb.terminated & ~tb.done).any()):
+        raise Invalid(f"{where}terminated is set where done is not")
+    if tb.action.numel():
+        low = int(tb.action.min())
+        if low < 0:
+            raise Invalid(f"{where}action holds a negative index ({low})")
+        if dims is not None:
+            over = tb.action >= torch.tensor(dims.nvec, dtype=torch.int64)
+            if bool(over.any()):
+                row, branch = (int(i) for i in over.nonzero()[0])
+                raise Invalid(f"{where}action[{row}, {branch}] = {int(tb.action[row, branch])} is out of range "
+                              f"for branch {branch} of size {dims.nvec[branch]}")
+    _ident(where + "actor_id", tb.actor_id)
+    _count(where + "seq", tb.seq)
+    return batch
+
+
+def check_sample(sb: SampleBatch, dims: RunDims | None) -> None:
+    """Check a SampleBatch: its transitions, indices and importance weights."""
+    batch = check_transitions(sb.batch, dims, "batch.")
+    _dtype("index", sb.index, torch.int64)
+    _dtype("weight", sb.weight, torch.float32)
+    _shape("index", sb.index, (batch,))
+    _shape("weight", sb.weight, (batch,))
+    if bool((sb.index < 0).any()):
+        raise Invalid("index holds a negative buffer index")
+    _finite("weight", sb.weight)
+    if bool((sb.weight < 0).any()):
+        raise Invalid("weight must be >= 0")
+    _ident("learner_id", sb.learner_id)
+    _count("seq", sb.seq)
+
+
+def check_priorities(pu: PriorityUpdate) -> None:
+    """Check a PriorityUpdate: matching [B] indices >= 0 and finite priorities > 0."""
+    _dtype("index", pu.index, torch.int64)
+    _dtype("priority", pu.priority, torch.float32)
+    _shape("index", pu.index, (None,))
+    _shape("priority", pu.priority, (pu.index.shape[0],))
+    if bool((pu.index < 0).any()):
+        raise Invalid("index holds a negative buffer index")
+    _finite("priority", pu.priority)
+    if bool((pu.priority <= 0).any()):
+        raise Invalid("priority must be > 0")
+    _ident("learner_id", pu.learner_id)
+
+
+def check_weights(w: Weights, reference: Mapping[str, Tensor] | None = None) -> None:
+    """Check a Weights message: finite floats; names, shapes and dtypes if a reference is given."""
+    _count("version", w.version)
+    _ident("learner_id", w.learner_id)
+    if not w.state:
+        raise Invalid("state is empty")
+    for name, t in w.state.items():
+        if not isinstance(name, str) or not name or name == "__metadata__":
+            raise Invalid(f"bad tensor name {name!r}")
+        if not isinstance(t, Tensor):
+            raise Invalid(f"state[{name!r}] is {type(t).__name__}, not a tensor")
+        if t.is_floating_point():
+            _finite(f"state[{name!r}]", t)
+    if reference is not None:
+        missing, extra = set(reference) - set(w.state), set(w.state) - set(reference)
+        if missing or extra:
+            raise Invalid(f"state names differ from the model: missing {sorted(missing)[:5]}, "
+                          f"unexpected {sorted(extra)[:5]}")
+        for name, ref in reference.items():
+            got = w.state[name]
+            if tuple(got.shape) != tuple(ref.shape) or got.dtype != ref.dtype:
+                raise Invalid(f"state[{name!r}] is {got.dtype}{list(got.shape)}, "
+                              f"the model has {ref.dtype}{list(ref.shape)}")
+
+
+def _number(name: str, value: object) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise Invalid(f"{name} must be a finite number, got {value!r}")
+    return float(value)
+
+
+def check_demand(d: Demand) -> None:
+    """Check a Demand: a learner id and credits >= 0."""
+    _ident("learner_id", d.learner_id)
+    _count("credits", d.credits)
+
+
+def check_endpoints(e: Endpoints) -> None:
+    """Check Endpoints: S >= 1 sets of the same X >= 1 robots, each [x0, y0, x1, y1] finite."""
+    if not isinstance(e.sets, list) or not e.sets:
+        raise Invalid("sets must be a non-empty list")
+    robots: int | None = None
+    for s, one in enumerate(e.sets):
+        if not isinstance(one, list) or not one:
+            raise Invalid(f"sets[{s}] must be a non-empty list of robots")
+        if robots is not None and len(one) != robots:
+            raise Invalid(f"sets[{s}] has {len(one)} robots, sets[0] has {robots}")
+        robots = len(one)
+        for r, coords in enumerate(one):
+            if not isinstance(coords, list) or len(coords) != 4:
+                raise Invalid(f"sets[{s}][{r}] must be [x0, y0, x1, y1]")
+            for c in coords:
+                _number(f"sets[{s}][{r}]", c)
+    if not isinstance(e.report, dict):
+        raise Invalid(f"report must be an object, got {type(e.report).__name__}")
+
+
+def check_metrics(m: Metrics) -> None:
+    """Check Metrics: role, id, a finite time and values that are finite numbers, bools or strings."""
+    _ident("role", m.role)
+    _ident("ident", m.ident)
+    _number("time", m.time)
+    if not isinstance(m.values, dict):
+        raise Invalid(f"values must be an object, got {type(m.values).__name__}")
+    for key, value in m.values.items():
+        if not isinstance(key, str) or not key:
+            raise Invalid(f"metric name {key!r} must be a non-empty string")
+        if not isinstance(value, (str, bool)):
+            _number(f"values[{key!r}]", value)
