@@ -14,6 +14,7 @@ import dataclasses
 import json
 import logging
 import time
+from typing import Literal
 
 import zenoh
 
@@ -30,7 +31,7 @@ class BusConnectError(RuntimeError):
 class BusConfig:
     """How a process joins the bus (the same for one machine or many: only endpoints differ)."""
 
-    mode: str = "client"
+    mode: Literal["client", "peer", "router"] = "client"
     """Zenoh mode: client (connects to a router), peer, or router."""
     connect: list[str] = dataclasses.field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
     """Endpoints to connect to, e.g. tcp/10.0.0.5:7447 or tls/host:7447."""
@@ -97,14 +98,14 @@ def open_session(cfg: BusConfig) -> zenoh.Session:
     Raises:
         BusConnectError: nothing answered at ``cfg.connect`` within ``cfg.connect_timeout_s``.
     """
-    conf_args = make_zenoh_config(cfg)
+    make_zenoh_config(cfg)  # bad options fail here, before any waiting
     must_reach = cfg.mode in ("client", "peer") and bool(cfg.connect)
     deadline = time.monotonic() + cfg.connect_timeout_s
     where = ", ".join(cfg.connect)
     last_error = ""
     while True:
         try:
-            session = zenoh.open(make_zenoh_config(cfg) if last_error else conf_args)
+            session = zenoh.open(make_zenoh_config(cfg))
         except zenoh.ZError as exc:  # client mode: no endpoint answered at all
             last_error = str(exc).split(" at ")[0]
             session = None

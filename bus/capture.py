@@ -1,0 +1,166 @@
+"""`risnoma record`: write every message of a run to an MCAP file, bytes exactly as they travelled.
+
+One channel per key, its schema registered once (from the key table, else from the first
+message), log time on arrival, publish time from the sender's Zenoh timestamp, zstd chunks.
+
+Bounded memory and a light callback: the Zenoh callback only copies the payload and puts it on a
+queue bounded in bytes (``max_queue_bytes``); a writer thread drains it into the file. If the
+writer falls behind that far, messages are dropped and counted (never blocking Zenoh).
+
+Crash safety: chunks close at ``chunk_bytes`` (256 KiB uncompressed by default) or after
+``chunk_age_s`` (1 s), and the file is flushed after every chunk, so a recorder killed outright
+loses at most its last open chunk: under 256 KiB or 1 s of traffic, whichever is less.
+"""
+from __future__ import annotations
+
+import collections
+import logging
+import threading
+import time
+from pathlib import Path
+
+import zenoh
+from mcap.writer import CompressionType, Writer
+
+from bus.codec import BusDecodeError, schema_of
+from bus.keys import KEY_SPECS, Keys, kind_of_key
+from bus.schemas import schema_record
+from bus.session import sample_times
+
+log = logging.getLogger(__name__)
+
+
+class Recorder:
+    """Capture ``keys.everything()`` of a session into ``path`` (start, then stop to finish the file)."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, path: str | Path, *, chunk_bytes: int = 256 << 10,
+                 chunk_age_s: float = 1.0, max_queue_bytes: int = 256 << 20) -> None:
+        self.session, self.keys, self.path = session, keys, Path(path)
+        self.chunk_bytes, self.chunk_age_s, self.max_queue_bytes = chunk_bytes, chunk_age_s, max_queue_bytes
+        self._queue: collections.deque[tuple[str, bytes, int | None, int]] = collections.deque()
+        self._queued_bytes = 0
+        self._lock = threading.Lock()
+        self._wake = threading.Event()
+        self._stopping = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._subscriber: zenoh.Subscriber | None = None
+        self._channels: dict[str, int] = {}
+        self._schemas: dict[str, int] = {}
+        self._sequence: dict[int, int] = {}
+        self.written = 0
+        self.written_bytes = 0
+        self.dropped = 0
+        self.untimed = 0
+
+    # Runs on a Zenoh thread: copy, enqueue, return. No Zenoh calls, no blocking.
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        arrival = time.time_ns()
+        data = sample.payload.to_bytes()
+        with self._lock:
+            if self._queued_bytes + len(data) > self.max_queue_bytes:
+                self.dropped += 1
+                return
+            self._queued_bytes += len(data)
+            self._queue.append((str(sample.key_expr), data, sample_times(sample), arrival))
+        self._wake.set()
+
+    def start(self) -> Recorder:
+        """Open the file, subscribe, and start the writer thread."""
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._file = open(self.path, "wb")
+        self._writer = Writer(self._file, chunk_size=self.chunk_bytes, compression=CompressionType.ZSTD)
+        self._writer.start(profile="risnoma", library="risnoma bus.capture")
+        self._thread = threading.Thread(target=self._run, name="recorder-writer", daemon=True)
+        self._thread.start()
+        self._subscriber = self.session.declare_subscriber(self.keys.everything(), self._on_sample)
+        log.info("recording %s to %s", self.keys.everything(), self.path)
+        return self
+
+    def stop(self) -> None:
+        """Unsubscribe, write what is queued, and finish the file (summary and index)."""
+        if self._subscriber is not None:
+            self._subscriber.undeclare()
+            self._subscriber = None
+        self._stopping.set()
+        self._wake.set()
+        if self._thread is not None:
+            self._thread.join()
+            self._thread = None
+            self._writer.add_metadata("recorder", {"dropped": str(self.dropped), "untimed": str(self.untimed)})
+            self._writer.finish()
+            self._file.close()
+            log.info("wrote %d messages (%.1f MB) to %s; dropped %d", self.written, self.written_bytes / 1e6,
+                     self.path, self.dropped)
+
+    def __enter__(self) -> Recorder:
+        return self.start()
+
+    def __exit__(self, *_exc: object) -> None:
+        self.stop()
+
+    def _channel(self, key: str, data: bytes) -> int:
+        channel = self._channels.get(key)
+        if channel is not None:
+            return channel
+        kind = kind_of_key(key)
+        name: str | None = KEY_SPECS[kind].message if kind and kind != "alive" else None
+        if name is None:
+            try:
+                name = schema_of(data, key)[0]
+            except BusDecodeError:
+                name = None
+        if name is None:
+            schema_id, encoding = 0, "application/octet-stream"
+        else:
+            schema_encoding, encoding, schema_data = schema_record(name)
+            if name not in self._schemas:
+                self._schemas[name] = self._writer.register_schema(name, schema_encoding, schema_data)
+            schema_id = self._schemas[name]
+        metadata = {"key_kind": kind or "", "qos": repr(KEY_SPECS[kind]) if kind else ""}
+        channel = self._writer.register_channel(key, encoding, schema_id, metadata)
+        self._channels[key] = channel
+        return channel
+
+    def _write(self, key: str, data: bytes, published: int | None, arrival: int) -> None:
+        channel = self._channel(key, data)
+        if published is None:
+            self.untimed += 1
+        seq = self._sequence.get(channel, 0)
+        self._sequence[channel] = seq + 1
+        self._writer.add_message(channel, log_time=arrival, data=data,
+                                 publish_time=arrival if published is None else published, sequence=seq)
+        self.written += 1
+        self.written_bytes += len(data)
+
+    def _close_chunk(self) -> None:
+        # mcap's Writer closes chunks by size only; close an old one early so a crash loses little.
+        finalize = getattr(self._writer, "_Writer__finalize_chunk", None)
+        if finalize is not None:
+            finalize()
+
+    def _run(self) -> None:
+        chunk_opened: float | None = None
+        while True:
+            self._wake.wait(timeout=self.chunk_age_s / 4)
+            self._wake.clear()
+            while True:
+                with self._lock:
+                    if not self._queue:
+                        break
+                    item = self._queue.popleft()
+                    self._queued_bytes -= len(item[1])
+                before = self._file.tell()
+                self._write(*item)
+                if chunk_opened is None:
+                    chunk_opened = time.monotonic()
+                if self._file.tell() != before:  # a chunk was closed by size
+                    chunk_opened = None
+                    self._file.flush()
+            if chunk_opened is not None and time.monotonic() - chunk_opened >= self.chunk_age_s:
+                self._close_chunk()
+                self._file.flush()
+                chunk_opened = None
+            if self._stopping.is_set():
+                with self._lock:
+                    if not self._queue:
+                        return

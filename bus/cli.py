@@ -1,0 +1,149 @@
+"""Command-line entry points of the bus: `risnoma router | record | inspect | play`."""
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import sys
+from pathlib import Path
+
+import tyro
+
+from bus.session import BusConfig, BusConnectError
+
+log = logging.getLogger("bus.cli")
+_FLAT = (tyro.conf.OmitArgPrefixes,)
+
+
+def router_main(argv: list[str]) -> int:
+    """`risnoma router [--listen tcp/0.0.0.0:7447] ...`: run a router until SIGINT/SIGTERM."""
+    from bus.process import setup_process
+    from bus.router import RouterConfig, run_router
+    cfg = tyro.cli(RouterConfig, args=argv, prog="risnoma router", config=_FLAT)
+    stop = setup_process("router", "0")
+    try:
+        return run_router(cfg, stop)
+    except BusConnectError as exc:
+        log.error("%s", exc)
+        return 1
+
+
+@dataclasses.dataclass
+class RecordArgs:
+    """Capture every message of a run to an MCAP file (SIGINT/SIGTERM finish the file)."""
+
+    out: Path = Path("run.mcap")
+    """MCAP file to write."""
+    bus: BusConfig = dataclasses.field(default_factory=BusConfig)
+    chunk_kib: int = 256
+    """Close a chunk at this many KiB (a killed recorder loses at most one chunk)."""
+    chunk_age_s: float = 1.0
+    """Close a chunk after this many seconds even if small."""
+    max_queue_mib: int = 256
+    """Messages waiting to be written beyond this many MiB are dropped (and counted)."""
+    duration_s: float = 0.0
+    """Stop after this many seconds (0: until a signal)."""
+
+
+def record_main(argv: list[str]) -> int:
+    """`risnoma record [--connect ...] [--run NAME] --out run.mcap`."""
+    from bus.capture import Recorder
+    from bus.keys import Keys
+    from bus.process import setup_process
+    from bus.session import open_session
+    args = tyro.cli(RecordArgs, args=argv, prog="risnoma record", config=_FLAT)
+    stop = setup_process("recorder", args.bus.run)
+    try:
+        session = open_session(args.bus)
+    except BusConnectError as exc:
+        log.error("%s", exc)
+        return 1
+    with session:
+        recorder = Recorder(session, Keys(args.bus.run), args.out, chunk_bytes=args.chunk_kib << 10,
+                            chunk_age_s=args.chunk_age_s, max_queue_bytes=args.max_queue_mib << 20).start()
+        stop.wait(args.duration_s if args.duration_s > 0 else None)
+        recorder.stop()
+    return 0
+
+
+@dataclasses.dataclass
+class InspectArgs:
+    """Summarise, decode or export an MCAP capture."""
+
+    path: tyro.conf.Positional[Path]
+    """The MCAP file."""
+    json: bool = False
+    """Print the summary as JSON."""
+    topic: str | None = None
+    """Decode messages of this key (or key expression) instead of summarising."""
+    show: int = 3
+    """With --topic: how many messages to decode."""
+    export: Path | None = None
+    """Write metrics to CSV, JSON messages to .jsonl and tensors to .npz in this folder."""
+    obs_dim: int | None = None
+    """Validate against this observation size (with --nvec); default: shapes checked for consistency only."""
+    nvec: tuple[int, ...] | None = None
+    """Branch sizes to validate actions against (with --obs-dim)."""
+
+
+def inspect_main(argv: list[str]) -> int:
+    """`risnoma inspect run.mcap [--json] [--topic KEY --show N] [--export DIR]`."""
+    from bus import inspect
+    from bus.messages import RunDims
+    args = tyro.cli(InspectArgs, args=argv, prog="risnoma inspect")
+    if not args.path.is_file():
+        print(f"risnoma inspect: no such file {args.path}", file=sys.stderr)
+        return 2
+    if args.topic:
+        print(inspect.show(args.path, args.topic, args.show))
+        return 0
+    if args.export:
+        files = inspect.export(args.path, args.export)
+        print(f"wrote {len(files)} files to {args.export}")
+        for file in files:
+            print(f"  {file}")
+        return 0
+    dims = RunDims(args.obs_dim, args.nvec) if args.obs_dim and args.nvec else None
+    summary = inspect.summarise(args.path, dims)
+    print(json.dumps(summary, indent=2) if args.json else inspect.format_summary(summary))
+    return 0
+
+
+@dataclasses.dataclass
+class PlayArgs:
+    """Publish an MCAP capture back onto Zenoh, like `ros2 bag play`."""
+
+    path: tyro.conf.Positional[Path]
+    """The MCAP file."""
+    bus: BusConfig = dataclasses.field(default_factory=BusConfig)
+    rate: float = 1.0
+    """Speed factor on the original timing."""
+    fast: bool = False
+    """Publish as fast as possible, ignoring the timing."""
+    topics: list[str] = dataclasses.field(default_factory=list)
+    """Only these keys or key expressions (default: all)."""
+    to_run: str | None = None
+    """Publish under risnoma/<to-run>/ instead of the captured run's prefix."""
+    wait_s: float = 2.0
+    """Wait up to this long for subscribers to match before publishing."""
+
+
+def play_main(argv: list[str]) -> int:
+    """`risnoma play run.mcap [--rate 1.0 | --fast] [--connect ...] [--topics ...]`."""
+    from bus.play import play
+    from bus.process import setup_process
+    from bus.session import open_session
+    args = tyro.cli(PlayArgs, args=argv, prog="risnoma play", config=_FLAT)
+    stop = setup_process("play", args.bus.run)
+    if not args.path.is_file():
+        log.error("no such file %s", args.path)
+        return 2
+    try:
+        session = open_session(args.bus)
+    except BusConnectError as exc:
+        log.error("%s", exc)
+        return 1
+    with session:
+        play(session, args.path, rate=args.rate, fast=args.fast, topics=args.topics, to_run=args.to_run,
+             wait_s=args.wait_s, stop=stop)
+    return 0

@@ -1,0 +1,58 @@
+"""A router-mode Zenoh session every other process connects to (no standalone zenohd needed)."""
+from __future__ import annotations
+
+import dataclasses
+import logging
+import threading
+
+from bus.session import BusConfig, open_session
+
+log = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass
+class RouterConfig:
+    """Options of `risnoma router`."""
+
+    listen: list[str] = dataclasses.field(default_factory=lambda: ["tcp/0.0.0.0:7447"])
+    """Endpoints to listen on (clients connect here)."""
+    connect: list[str] = dataclasses.field(default_factory=list)
+    """Other routers to connect to (a mesh across hosts); empty for one router."""
+    multicast_scouting: bool = False
+    """Answer UDP multicast scouting (off: clients use explicit endpoints)."""
+    shared_memory: bool = True
+    """Allow shared memory between processes of this host."""
+    root_ca: str | None = None
+    """TLS root CA certificate file."""
+    cert: str | None = None
+    """TLS certificate file for tls/ endpoints."""
+    key: str | None = None
+    """TLS private key file."""
+    user: str | None = None
+    """Require this user name (user/password authentication)."""
+    password: str | None = None
+    """Password for user/password authentication."""
+    status_every_s: float = 30.0
+    """Log the connected sessions this often (0: never)."""
+
+    def bus(self) -> BusConfig:
+        """The session configuration of the router itself."""
+        return BusConfig(mode="router", connect=list(self.connect), listen=list(self.listen),
+                         multicast_scouting=self.multicast_scouting, shared_memory=self.shared_memory,
+                         root_ca=self.root_ca, cert=self.cert, key=self.key, user=self.user,
+                         password=self.password)
+
+
+def run_router(cfg: RouterConfig, stop: threading.Event) -> int:
+    """Run a router session until ``stop`` is set; returns the exit status."""
+    session = open_session(cfg.bus())
+    try:
+        log.info("router %s listening on %s", session.info.zid(), ", ".join(cfg.listen))
+        while not stop.wait(cfg.status_every_s if cfg.status_every_s > 0 else 3600.0):
+            if cfg.status_every_s > 0:
+                log.info("connected: %d routers, %d peers, %d transports", len(session.info.routers_zid()),
+                         len(session.info.peers_zid()), len(session.info.transports()))
+    finally:
+        session.close()
+        log.info("router stopped")
+    return 0

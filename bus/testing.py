@@ -1,0 +1,65 @@
+"""Helpers for tests and benchmarks: one valid message of every type, free ports, equality."""
+from __future__ import annotations
+
+import dataclasses
+import socket
+
+import torch
+
+from bus.messages import (Demand, Endpoints, Message, Metrics, PriorityUpdate, RunDims, SampleBatch,
+                          TransitionBatch, Weights)
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on right now."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def transition_batch(batch: int = 8, dims: RunDims | None = None, seed: int = 0, actor_id: str = "a0",
+                     seq: int = 0) -> TransitionBatch:
+    """A valid random TransitionBatch."""
+    dims = dims or RunDims()
+    g = torch.Generator().manual_seed(seed)
+    action = torch.stack([torch.randint(0, n, (batch,), generator=g) for n in dims.nvec], dim=1)
+    done = torch.rand(batch, generator=g) < 0.2
+    return TransitionBatch(
+        obs=torch.randn(batch, dims.obs_dim, generator=g), action=action,
+        reward=torch.randn(batch, generator=g), next_obs=torch.randn(batch, dims.obs_dim, generator=g),
+        done=done, terminated=done & (torch.rand(batch, generator=g) < 0.5),
+        next_mask=torch.rand(batch, dims.mask_dim, generator=g) < 0.9,
+        priority=torch.rand(batch, generator=g) + 0.1, weights_version=torch.full((batch,), 3, dtype=torch.int64),
+        actor_id=actor_id, seq=seq)
+
+
+def sample_messages(dims: RunDims | None = None, batch: int = 8) -> list[Message]:
+    """One valid message of every type."""
+    tb = transition_batch(batch, dims)
+    net = torch.nn.Sequential(torch.nn.Linear(4, 3), torch.nn.BatchNorm1d(3))
+    return [
+        tb,
+        SampleBatch(transition_batch(batch, dims, seed=1, actor_id="replay"), torch.arange(batch) * 7,
+                    torch.rand(batch) + 0.01, "l0", 5),
+        PriorityUpdate(torch.arange(batch), torch.rand(batch) + 0.5, "l0"),
+        Weights(12, {k: v.clone() for k, v in net.state_dict().items()}, "l0"),
+        Demand("l0", 4),
+        Endpoints([[[0.5, 1.0, 4.5, 3.0], [1.0, 1.0, 2.0, 2.0]], [[0.1, 0.2, 0.3, 0.4], [1.5, 2.5, 3.5, 4.5]]],
+                  {"model": "lstm-arima", "rmse": 0.12}),
+        Metrics("actor", "0", 1797070191.25, {"steps": 1000, "rate": 512.5, "phase": "explore", "ok": True}),
+    ]
+
+
+def messages_equal(a: object, b: object) -> bool:
+    """Deep equality of messages, comparing tensors exactly (dtype, shape and values)."""
+    if type(a) is not type(b):
+        return False
+    if isinstance(a, torch.Tensor):
+        return a.dtype == b.dtype and a.shape == b.shape and bool(torch.equal(a, b))  # type: ignore[union-attr]
+    if dataclasses.is_dataclass(a):
+        return all(messages_equal(getattr(a, f.name), getattr(b, f.name)) for f in dataclasses.fields(a))
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(messages_equal(a[k], b[k]) for k in a)  # type: ignore[union-attr]
+    if isinstance(a, (list, tuple)):
+        return len(a) == len(b) and all(messages_equal(x, y) for x, y in zip(a, b))  # type: ignore[arg-type]
+    return a == b
