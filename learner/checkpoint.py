@@ -1,0 +1,127 @@
+"""Checkpoints: safetensors for every tensor, JSON for counters and configuration. No pickle.
+
+A checkpoint is a folder holding
+- `tensors.safetensors`: online and target network parameters and the flattened Adam state
+  (`online.*`, `target.*`, `optim.<param index>.<field>`), see `Learner.state_tensors`;
+- `state.json`: format version, network shape (obs_dim, nvec), the learner config, the room
+  config, run counters (frames, episodes, updates, ...) and the optimiser's param groups.
+It is written to a temporary sibling folder first and renamed, so a crash never leaves half a
+checkpoint behind.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import os
+import shutil
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors.torch import load_file, save_file
+
+from learner.config import LearnerConfig
+from learner.loss import Learner
+
+log = logging.getLogger("risnoma.learner")
+
+FORMAT = "risnoma.learner.checkpoint"
+VERSION = 1
+TENSORS = "tensors.safetensors"
+STATE = "state.json"
+
+
+def _jsonable(value: Any) -> Any:
+    """Dataclasses, tuples and paths to plain JSON values."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: _jsonable(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, Path):
+        return str(value)
+    if isinstance(value, (torch.Tensor,)):
+        return value.tolist()
+    return value
+
+
+def save_checkpoint(
+    path: str | Path,
+    learner: Learner,
+    counters: dict[str, int | float] | None = None,
+    room: Any = None,
+    extra: dict[str, Any] | None = None,
+) -> Path:
+    """Write `learner` (and `counters`, the room config) to the folder `path`; returns it."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    tensors = {k: v.detach().contiguous().cpu() for k, v in learner.state_tensors().items()}
+    save_file(tensors, str(tmp / TENSORS))
+    state = {
+        "format": FORMAT,
+        "version": VERSION,
+        "obs_dim": learner.obs_dim,
+        "nvec": list(learner.nvec),
+        "learner": _jsonable(learner.cfg),
+        "room": _jsonable(room),
+        "counters": dict(counters or {}),
+        "learner_state": _jsonable(learner.state_meta()),
+        "extra": _jsonable(extra or {}),
+    }
+    (tmp / STATE).write_text(json.dumps(state, indent=2))
+    if path.exists():
+        old = path.with_name(path.name + ".old")
+        if old.exists():
+            shutil.rmtree(old)
+        os.replace(path, old)
+        os.replace(tmp, path)
+        shutil.rmtree(old)
+    else:
+        os.replace(tmp, path)
+    log.info("checkpoint written to %s (%d updates)", path, learner.updates)
+    return path
+
+
+def read_state(path: str | Path) -> dict[str, Any]:
+    """The JSON half of a checkpoint, checked for format and version."""
+    path = Path(path)
+    file = path / STATE
+    if not file.is_file():
+        raise FileNotFoundError(f"{path} is not a checkpoint folder (no {STATE})")
+    state = json.loads(file.read_text())
+    if state.get("format") != FORMAT or state.get("version") != VERSION:
+        raise ValueError(
+            f"{file}: expected format {FORMAT!r} version {VERSION}, got "
+            f"{state.get('format')!r} version {state.get('version')!r}"
+        )
+    return state
+
+
+def learner_config_from_state(state: dict[str, Any]) -> LearnerConfig:
+    """Rebuild the `LearnerConfig` stored in a checkpoint's state."""
+    fields = {f.name for f in dataclasses.fields(LearnerConfig)}
+    values = {k: v for k, v in state["learner"].items() if k in fields}
+    if "hidden" in values:
+        values["hidden"] = tuple(values["hidden"])
+    return LearnerConfig(**values)
+
+
+def load_checkpoint(path: str | Path, cfg: LearnerConfig | None = None) -> tuple[Learner, dict[str, Any]]:
+    """Rebuild the `Learner` saved in `path`; returns it and the checkpoint's JSON state.
+
+    Args:
+        path: the checkpoint folder.
+        cfg: use this learner config instead of the stored one (it must give the same network).
+    """
+    path = Path(path)
+    state = read_state(path)
+    cfg = cfg if cfg is not None else learner_config_from_state(state)
+    learner = Learner(cfg, state["obs_dim"], tuple(state["nvec"]))
+    tensors = load_file(str(path / TENSORS))
+    learner.load_state(tensors, state["learner_state"])
+    return learner, state

@@ -1,0 +1,74 @@
+"""The learner's configuration: one typed dataclass, shared by the single-process trainer and the
+distributed learner role.
+
+The paper's four algorithms are switches of the same code (`algo`): `dqn` (plain heads, max
+target), `double` (double-DQN target), `dueling` (dueling heads), `d3qn` (both; the default).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+Algo = Literal["d3qn", "double", "dueling", "dqn"]
+
+# algo -> (dueling heads, double-DQN target)
+ALGOS: dict[str, tuple[bool, bool]] = {
+    "dqn": (False, False),
+    "double": (False, True),
+    "dueling": (True, False),
+    "d3qn": (True, True),
+}
+
+
+@dataclass
+class LearnerConfig:
+    """Network, loss, optimiser and replay settings of the D3QN learner."""
+
+    algo: Algo = "d3qn"
+    """which of the paper's algorithms: d3qn (dueling + double), double, dueling or dqn"""
+    hidden: tuple[int, ...] = (256, 256)
+    """widths of the shared MLP trunk"""
+    lr: float = 5e-4
+    """Adam learning rate"""
+    gamma: float = 0.9
+    """discount factor of the TD(0) target (the paper's 0.9)"""
+    loss_function: Literal["l2", "smooth_l1", "l1"] = "smooth_l1"
+    """distance between the chosen joint Q and its target"""
+    grad_clip: float = 10.0
+    """clip the gradient's global norm to this (0 disables)"""
+    batch_size: int = 128
+    """transitions per update"""
+    buffer_size: int = 100_000
+    """replay capacity (transitions)"""
+    alpha: float = 0.6
+    """prioritisation exponent of the replay buffer"""
+    beta_start: float = 0.4
+    """importance-sampling exponent at the first update (annealed linearly)"""
+    beta_end: float = 1.0
+    """importance-sampling exponent at the last planned update"""
+    target_update: Literal["soft", "hard"] = "soft"
+    """target network update: Polyak averaging (soft) or a periodic copy (hard)"""
+    tau: float = 0.01
+    """soft update rate: target <- (1 - tau) target + tau online, every update"""
+    hard_interval: int = 500
+    """hard update: copy the online network every this many updates"""
+
+    def __post_init__(self) -> None:
+        if self.algo not in ALGOS:
+            raise ValueError(f"unknown algo {self.algo!r}; choose one of {sorted(ALGOS)}")
+        if not 0.0 < self.gamma < 1.0:
+            raise ValueError(f"gamma must lie in (0, 1), got {self.gamma}")
+        if self.batch_size < 1 or self.buffer_size < self.batch_size:
+            raise ValueError("need 1 <= batch_size <= buffer_size")
+        if not self.hidden:
+            raise ValueError("hidden must name at least one trunk layer")
+
+    @property
+    def dueling(self) -> bool:
+        """Whether the network has a state-value head and per-branch advantage heads."""
+        return ALGOS[self.algo][0]
+
+    @property
+    def double(self) -> bool:
+        """Whether the target takes the online network's argmax (double DQN)."""
+        return ALGOS[self.algo][1]

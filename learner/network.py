@@ -1,0 +1,139 @@
+"""The branching (dueling) Q-network and the greedy / epsilon-greedy policies built on it.
+
+Network (after BDQ, Tavakoli et al. 2018): a shared MLP trunk, an optional state-value head V,
+and one head per action branch d with n_d outputs. All branch heads are one linear layer with
+sum(n_d) outputs: that is the same function as D separate heads, in one matmul.
+
+Output. torchrl's `DQNLoss` with `action_space="mult_one_hot"` computes the chosen joint value as
+`(action_value * one_hot_action).sum(-1)`, i.e. the sum over branches of each branch's chosen
+entry, and its double-DQN target as the target net's per-branch values at the online per-branch
+argmax, summed. So the network writes per-branch values q_d whose sum is the joint Q:
+
+    dueling:  q_d(s, a_d) = V(s) / D + A_d(s, a_d) - mean_a' A_d(s, a')
+              sum_d q_d(s, a_d) = V(s) + sum_d (A_d(s, a_d) - mean A_d)      (design.md)
+    plain:    q_d(s, a_d) = the head's output; sum_d q_d is the joint Q.
+
+Because the joint Q is a sum, the joint argmax is the per-branch argmax (what `QValueModule`'s
+mult_one_hot path takes). The centring `A - mean A` is one matmul with a fixed matrix.
+
+Masks. The network reads "action_mask" (per-branch masks concatenated in branch order) and sets
+masked entries to `MASKED_VALUE`, so greedy acting, the double-DQN target argmax (the loss runs
+the network on the "next" sub-tensordict, which carries ("next", "action_mask")) and the plain max
+target all honour them. A branch with no allowed entry (should never happen) is treated as fully
+allowed rather than producing a degenerate argmax.
+"""
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torch import nn
+from torchrl.data import MultiOneHot
+from torchrl.modules import EGreedyModule, QValueModule
+
+# Finite (not -inf / finfo.min) so that masked_value * 0 stays 0 and sums stay finite.
+MASKED_VALUE = -1.0e9
+
+
+def _block_matrices(nvec: Sequence[int]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Return (membership [N, D], centring [N, N]) for branch sizes `nvec`, N = sum(nvec)."""
+    n, d = sum(nvec), len(nvec)
+    member = torch.zeros(n, d)
+    start = 0
+    for b, size in enumerate(nvec):
+        member[start : start + size, b] = 1.0
+        start += size
+    mean = member @ (member / member.sum(0, keepdim=True)).T  # block-diagonal 1/n_d
+    return member, torch.eye(n) - mean
+
+
+class BranchingQNet(nn.Module):
+    """Branching Q-network: `forward(observation, action_mask) -> per-branch action values`.
+
+    Args:
+        obs_dim: length of the observation vector.
+        nvec: number of choices in each action branch, in branch order.
+        hidden: widths of the shared trunk layers.
+        dueling: with a V head and centred advantages (else plain per-branch Q heads).
+    """
+
+    def __init__(self, obs_dim: int, nvec: Sequence[int], hidden: Sequence[int] = (256, 256), dueling: bool = True) -> None:
+        super().__init__()
+        if obs_dim < 1 or not nvec or min(nvec) < 1:
+            raise ValueError(f"bad network shape: obs_dim={obs_dim}, nvec={tuple(nvec)}")
+        self.obs_dim, self.nvec, self.dueling = int(obs_dim), tuple(int(n) for n in nvec), bool(dueling)
+        layers: list[nn.Module] = []
+        width = self.obs_dim
+        for h in hidden:
+            layers += [nn.Linear(width, h), nn.ReLU()]
+            width = h
+        self.trunk = nn.Sequential(*layers)
+        self.heads = nn.Linear(width, sum(self.nvec))
+        self.value = nn.Linear(width, 1) if self.dueling else None
+        member, centre = _block_matrices(self.nvec)
+        self.register_buffer("_member", member, persistent=False)
+        self.register_buffer("_centre", centre, persistent=False)
+
+    def q_values(self, observation: torch.Tensor) -> torch.Tensor:
+        """Unmasked per-branch values [..., sum(nvec)]; their per-branch picks sum to the joint Q."""
+        z = self.trunk(observation)
+        out = self.heads(z)
+        if self.value is not None:
+            # V/D on every entry: summing one entry per branch gives V + sum_d (A_d - mean A_d).
+            out = out @ self._centre + self.value(z) / len(self.nvec)
+        return out
+
+    def forward(self, observation: torch.Tensor, action_mask: torch.Tensor) -> torch.Tensor:
+        """Per-branch values with masked entries set to `MASKED_VALUE`."""
+        q = self.q_values(observation)
+        mask = action_mask.to(torch.bool)
+        # A branch with nothing allowed would make every entry tie; allow it all instead.
+        empty = (mask.to(q.dtype) @ self._member) == 0
+        if empty.any():
+            mask = mask | (empty.to(q.dtype) @ self._member.T).to(torch.bool)
+        return torch.where(mask, q, torch.full_like(q, MASKED_VALUE))
+
+
+def make_q_policy(net: BranchingQNet, spec: MultiOneHot | None = None) -> TensorDictSequential:
+    """Greedy masked policy: reads "observation", "action_mask"; writes "action_value", "action"
+    (multi one-hot, long) and "chosen_action_value". This is the value network `DQNLoss` trains."""
+    spec = spec if spec is not None else MultiOneHot(net.nvec)
+    values = TensorDictModule(net, in_keys=["observation", "action_mask"], out_keys=["action_value"])
+    qvalue = QValueModule(action_space="mult_one_hot", var_nums=list(net.nvec), spec=spec)
+    return TensorDictSequential(values, qvalue)
+
+
+def make_explore_policy(
+    q_policy: TensorDictSequential,
+    spec: MultiOneHot,
+    eps_init: float = 1.0,
+    eps_end: float = 0.05,
+    annealing_num_steps: int = 10_000,
+) -> tuple[TensorDictSequential, EGreedyModule]:
+    """Epsilon-greedy on top of `q_policy`: with probability eps the whole joint action is replaced
+    by one drawn uniformly over the masked choices of every branch (torchrl's `EGreedyModule` with
+    `action_mask_key`, which calls `spec.update_mask` before `spec.rand()`).
+
+    Returns the policy and the exploration module (call `.step(frames)` to anneal eps).
+    """
+    egreedy = EGreedyModule(
+        spec=spec.clone(),
+        eps_init=eps_init,
+        eps_end=eps_end,
+        annealing_num_steps=max(1, int(annealing_num_steps)),
+        action_key="action",
+        action_mask_key="action_mask",
+    )
+    return TensorDictSequential(q_policy, egreedy), egreedy
+
+
+def branch_indices(action: torch.Tensor, nvec: Sequence[int]) -> torch.Tensor:
+    """Multi one-hot [..., sum(nvec)] -> branch indices [..., D] (long)."""
+    return torch.stack([part.to(torch.long).argmax(-1) for part in action.split(list(nvec), -1)], -1)
+
+
+def one_hot_from_indices(index: torch.Tensor, nvec: Sequence[int]) -> torch.Tensor:
+    """Branch indices [..., D] -> multi one-hot [..., sum(nvec)] (long)."""
+    parts = [nn.functional.one_hot(index[..., d].to(torch.long), n) for d, n in enumerate(nvec)]
+    return torch.cat(parts, -1)

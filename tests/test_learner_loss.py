@@ -1,0 +1,129 @@
+"""The D3QN loss equals its formula on a hand-computed batch; the network's sums are the joint Q."""
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from learner.config import LearnerConfig
+from learner.loss import Learner
+from learner.network import BranchingQNet
+
+NVEC = (3, 2)
+
+
+def _two_transitions() -> TensorDict:
+    """Two transitions by hand: the second is terminal; masks forbid some choices at s'."""
+    return TensorDict(
+        {
+            "observation": torch.tensor([[0.1, -0.2, 0.3, 0.0], [0.5, 0.4, -0.1, 0.2]]),
+            "action_mask": torch.ones(2, 5, dtype=torch.bool),
+            "action": torch.tensor([[0, 1, 0, 1, 0], [0, 0, 1, 0, 1]]),
+            "priority_weight": torch.tensor([1.0, 0.25]),
+            "next": {
+                "observation": torch.tensor([[0.2, 0.1, -0.3, 0.4], [-0.5, 0.0, 0.1, 0.3]]),
+                "action_mask": torch.tensor([[True, False, True, True, True], [True, True, False, True, True]]),
+                "reward": torch.tensor([[1.5], [-0.5]]),
+                "done": torch.tensor([[False], [True]]),
+                "terminated": torch.tensor([[False], [True]]),
+            },
+        },
+        batch_size=[2],
+    )
+
+
+def _perturb(learner: Learner, scale: float = 1.0) -> None:
+    """Move the online network away from the target (seeded), so double and plain targets differ."""
+    gen = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        for p in learner.net.parameters():
+            p.add_(scale * torch.randn(p.shape, generator=gen))
+
+
+def _q(net: BranchingQNet, params: dict[str, torch.Tensor], obs: torch.Tensor) -> torch.Tensor:
+    """Per-branch values from explicit parameters, written out layer by layer."""
+    z = torch.relu(obs @ params["trunk.0.weight"].T + params["trunk.0.bias"])
+    a = z @ params["heads.weight"].T + params["heads.bias"]
+    if not net.dueling:
+        return a
+    v = z @ params["value.weight"].T + params["value.bias"]
+    parts = [p - p.mean(-1, keepdim=True) + v / len(NVEC) for p in a.split(list(NVEC), -1)]
+    return torch.cat(parts, -1)
+
+
+def _pick(q: torch.Tensor, index: list[int]) -> float:
+    """Sum over branches of the entry chosen in each branch."""
+    parts = q.split(list(NVEC), -1)
+    return float(sum(part[i] for part, i in zip(parts, index)))
+
+
+def _masked_argmax(q: torch.Tensor, mask: torch.Tensor) -> list[int]:
+    return [int(torch.where(m, p, -torch.inf).argmax()) for p, m in zip(q.split(list(NVEC)), mask.split(list(NVEC)))]
+
+
+@pytest.mark.parametrize("algo", ["d3qn", "double", "dueling", "dqn"])
+def test_loss_matches_hand_computation(algo: str) -> None:
+    cfg = LearnerConfig(algo=algo, hidden=(6,), gamma=0.9, loss_function="l2", batch_size=2, buffer_size=2)
+    learner = Learner(cfg, obs_dim=4, nvec=NVEC, seed=3)
+    target = {k: v.clone() for k, v in learner.net.state_dict().items()}
+    _perturb(learner)
+    online = {k: v.clone() for k, v in learner.net.state_dict().items()}
+    batch = _two_transitions()
+    loss = float(learner.loss(batch.clone())["loss"].detach())
+
+    losses, weights = [], [1.0, 0.25]
+    for i in range(2):
+        taken = [int(p.argmax()) for p in batch["action"][i].split(list(NVEC))]
+        pred = _pick(_q(learner.net, online, batch["observation"][i]), taken)
+        nxt, mask = batch["next", "observation"][i], batch["next", "action_mask"][i]
+        q_target = _q(learner.net, target, nxt)
+        chooser = _q(learner.net, online, nxt) if cfg.double else q_target
+        bootstrap = _pick(q_target, _masked_argmax(chooser, mask))
+        done = bool(batch["next", "terminated"][i])
+        y = float(batch["next", "reward"][i]) + 0.9 * (0.0 if done else bootstrap)
+        losses.append((pred - y) ** 2)
+    expected = sum(w * l for w, l in zip(weights, losses)) / sum(weights)
+    assert loss == pytest.approx(expected, rel=1e-5)
+
+
+def test_double_and_plain_targets_differ() -> None:
+    """The hand batch distinguishes the two targets (else the test above could not fail)."""
+    values = {}
+    for algo in ("dqn", "double"):
+        learner = Learner(LearnerConfig(algo=algo, hidden=(6,), loss_function="l2", batch_size=2, buffer_size=2), 4, NVEC, seed=3)
+        _perturb(learner)
+        values[algo] = float(learner.loss(_two_transitions())["loss"].detach())
+    assert values["dqn"] != pytest.approx(values["double"], rel=1e-4)
+
+
+def test_dueling_branch_values_sum_to_joint_q() -> None:
+    net = BranchingQNet(4, NVEC, (8,), dueling=True)
+    obs = torch.randn(5, 4)
+    q = net.q_values(obs)
+    z = net.trunk(obs)
+    v, a = net.value(z).squeeze(-1), net.heads(z)
+    a0, a1 = a.split(list(NVEC), -1)
+    joint = v + (a0[:, 2] - a0.mean(-1)) + (a1[:, 0] - a1.mean(-1))
+    q0, q1 = q.split(list(NVEC), -1)
+    torch.testing.assert_close(q0[:, 2] + q1[:, 0], joint)
+
+
+def test_update_writes_priorities_and_counts() -> None:
+    learner = Learner(LearnerConfig(hidden=(6,), loss_function="l2", batch_size=2, buffer_size=2), 4, NVEC)
+    batch = _two_transitions()
+    metrics = learner.update(batch)
+    assert learner.updates == 1
+    assert set(metrics) >= {"loss", "td_abs", "grad_norm"}
+    torch.testing.assert_close(batch["priority"] ** 2, batch["td_error"].reshape(2))
+
+
+@pytest.mark.parametrize("interval", [1, 3])
+def test_hard_update_copies_every_interval(interval: int) -> None:
+    learner = Learner(LearnerConfig(target_update="hard", hard_interval=interval, hidden=(6,), batch_size=2, buffer_size=2), 4, NVEC)
+    target = learner.loss.target_value_network_params
+    copies = []
+    for _ in range(6):
+        before = target.clone()
+        learner.update(_two_transitions())
+        copies.append(not all(torch.equal(a, b) for a, b in zip(before.values(True, True), target.values(True, True))))
+    assert copies == [(k + 1) % interval == 0 for k in range(6)]
