@@ -1,0 +1,261 @@
+"""`RoomEnv`: B independent RIS-NOMA rooms as one batched torchrl environment (room.md 6-7).
+
+Every room's state lives in (B, ...) tensors and a step is a fixed sequence of vectorised torch
+operations; there is no Python loop over rooms or robots. Finished rooms are reset individually
+through torchrl's partial reset (`"_reset"`).
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Binary, Categorical, Composite, MultiOneHot, Unbounded
+from torchrl.envs import EnvBase
+
+from actors.room.config import RoomConfig
+from actors.room.geometry import MOVES, STAY
+from actors.room.model import RoomModel
+
+INFO_KEYS = ("sum_rate", "refused", "qos_violations")
+
+
+class RoomEnv(EnvBase):
+    """B rooms of `config`, stepped together.
+
+    Observation "observation" (B, 6X + M + 1), per-branch mask "action_mask" (B, sum(nvec)),
+    action "action" MultiOneHot(nvec), and per-step info "sum_rate", "refused", "qos_violations".
+    Endpoints are `config.endpoints` when given, else one of the candidate sets passed to
+    `set_endpoints`, else drawn uniformly in the bands with the separation rule.
+    """
+
+    batch_locked = True
+
+    def __init__(self, config: RoomConfig, batch_size: list[int] | torch.Size = (1,), seed: int = 0,
+                 model: RoomModel | None = None) -> None:
+        super().__init__(batch_size=torch.Size(batch_size), device="cpu")
+        if len(self.batch_size) != 1:
+            raise ValueError(f"RoomEnv takes a 1-d batch_size [B], got {list(self.batch_size)}")
+        self.config = config
+        self.model = model or RoomModel(config)
+        geo = self.model.geometry
+        self.geometry = geo
+        b, x, m = self.batch_size[0], config.robots, config.n_sub
+        self._neighbours = torch.as_tensor(geo.neighbours)
+        self._free = torch.as_tensor(geo.free.reshape(-1))
+        self._centres = torch.as_tensor(geo.xy.reshape(-1, 2), dtype=torch.float32)
+        self._scale = torch.tensor([config.room_x, config.room_y], dtype=torch.float32)
+        self._start_cells = torch.as_tensor(geo.start_cells)
+        self._goal_cells = torch.as_tensor(geo.goal_cells)
+        # Distance maps from every goal-band cell; a room's robots index them by goal-cell slot.
+        self._dist = torch.as_tensor(geo.all_geodesics().astype(np.int32))
+        self._slot_of = torch.full((geo.n_cells,), -1, dtype=torch.long)
+        self._slot_of[self._goal_cells] = torch.arange(len(self._goal_cells))
+        self._candidates: torch.Tensor | None = None  # (S, X, 2) start/goal cells
+        if config.endpoints is not None:
+            self.set_endpoints(torch.tensor([config.endpoints]))
+        self._rng = torch.Generator().manual_seed(seed)
+        # State.
+        self.pos = torch.zeros(b, x, dtype=torch.long)
+        self.start = torch.zeros(b, x, dtype=torch.long)
+        self.goal = torch.zeros(b, x, dtype=torch.long)
+        self.goal_slot = torch.zeros(b, x, dtype=torch.long)
+        self.t = torch.zeros(b, dtype=torch.long)
+        self.horizon = torch.ones(b, dtype=torch.long)
+        self.phases = torch.zeros(b, m, dtype=torch.long)
+        self.levels = torch.zeros(b, x, dtype=torch.long)
+        self.rates = torch.zeros(b, x, dtype=torch.float64)
+        self.order = torch.zeros(b, x, dtype=torch.long)
+        self._make_specs()
+
+    # ---- specs ------------------------------------------------------------------------
+    def _make_specs(self) -> None:
+        b = self.batch_size
+        c = self.config
+        n_mask = sum(c.nvec)
+        self.observation_spec = Composite(
+            observation=Unbounded(b + (c.obs_dim,), dtype=torch.float32),
+            action_mask=Binary(n=n_mask, shape=b + (n_mask,), dtype=torch.bool),
+            sum_rate=Unbounded(b + (1,), dtype=torch.float32),
+            refused=Unbounded(b + (1,), dtype=torch.int64),
+            qos_violations=Unbounded(b + (1,), dtype=torch.int64),
+            shape=b,
+        )
+        self.action_spec = MultiOneHot(nvec=list(c.nvec), shape=b + (n_mask,), dtype=torch.int64)
+        self.reward_spec = Unbounded(b + (1,), dtype=torch.float32)
+        self.done_spec = Composite(
+            done=Categorical(2, b + (1,), dtype=torch.bool),
+            terminated=Categorical(2, b + (1,), dtype=torch.bool),
+            truncated=Categorical(2, b + (1,), dtype=torch.bool),
+            shape=b,
+        )
+
+    # ---- endpoints --------------------------------------------------------------------
+    def set_endpoints(self, sets: torch.Tensor | np.ndarray | list) -> None:
+        """Candidate endpoint sets (S, X, 4) in metres (x0, y0, x1, y1), snapped to cells."""
+        arr = np.asarray(sets, dtype=np.float64)
+        x = self.config.robots
+        if arr.ndim != 3 or arr.shape[1:] != (x, 4):
+            raise ValueError(f"endpoint sets must have shape (S, {x}, 4), got {arr.shape}")
+        geo = self.geometry
+        cells = np.zeros((len(arr), x, 2), dtype=np.int64)
+        for s, rows in enumerate(arr):
+            for i, (x0, y0, x1, y1) in enumerate(rows):
+                cells[s, i] = geo.cell_of(x0, y0), geo.cell_of(x1, y1)
+                if self._slot_of[cells[s, i, 1]] < 0:
+                    raise ValueError(f"endpoint set {s}, robot {i}: goal ({x1}, {y1}) is not in the goal band")
+        self._candidates = torch.as_tensor(cells)
+
+    def _draw_endpoints(self, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Start and goal cells (n, X) for n rooms."""
+        if self._candidates is not None:
+            pick = torch.randint(len(self._candidates), (n,), generator=self._rng)
+            chosen = self._candidates[pick]
+            return chosen[..., 0], chosen[..., 1]
+        x = self.config.robots
+        starts = torch.zeros(n, x, dtype=torch.long)
+        goals = torch.zeros(n, x, dtype=torch.long)
+        todo = torch.ones(n, dtype=torch.bool)
+        while todo.any():  # rejection sampling; a few rounds at most for the default bands
+            k = int(todo.sum())
+            s = self._start_cells[torch.randint(len(self._start_cells), (k, x), generator=self._rng)]
+            g = self._goal_cells[torch.randint(len(self._goal_cells), (k, x), generator=self._rng)]
+            ok = self._separated(s) & self._separated(g)
+            idx = todo.nonzero().squeeze(1)[ok]
+            starts[idx], goals[idx] = s[ok], g[ok]
+            todo[idx] = False
+        return starts, goals
+
+    def _separated(self, cells: torch.Tensor) -> torch.Tensor:
+        """Every pair at least min_separation cells apart (Chebyshev): (n,) bool."""
+        ny = self.geometry.ny
+        ix, iy = cells // ny, cells % ny
+        cheb = torch.maximum((ix[:, :, None] - ix[:, None, :]).abs(), (iy[:, :, None] - iy[:, None, :]).abs())
+        cheb = cheb + torch.eye(cells.shape[1], dtype=torch.long) * 10**6
+        return (cheb >= self.config.min_separation).flatten(1).all(1)
+
+    # ---- torchrl hooks ----------------------------------------------------------------
+    def _set_seed(self, seed: int | None) -> None:
+        self._rng = torch.Generator().manual_seed(int(seed) if seed is not None else 0)
+
+    def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDictBase:
+        b = self.batch_size[0]
+        if tensordict is not None and "_reset" in tensordict.keys():
+            which = tensordict["_reset"].reshape(b)
+        else:
+            which = torch.ones(b, dtype=torch.bool)
+        n = int(which.sum())
+        if n:
+            starts, goals = self._draw_endpoints(n)
+            slots = self._slot_of[goals]
+            self.pos[which], self.start[which], self.goal[which] = starts, starts, goals
+            self.goal_slot[which] = slots
+            self.t[which] = 0
+            dist0 = self._dist[slots, starts].max(1).values.long()
+            self.horizon[which] = dist0 + torch.ceil(dist0.double() * self.config.horizon_slack).long()
+            self.phases[which] = 0
+            self.levels[which] = 0
+            _, rates, order = self.model.evaluate(self.pos[which], self.phases[which], self.levels[which],
+                                                  self.config.order, self._rng)
+            self.rates[which], self.order[which] = rates, order
+        zeros = torch.zeros(b, 1, dtype=torch.long)
+        false = torch.zeros(b, 1, dtype=torch.bool)
+        return TensorDict(
+            observation=self._observation(), action_mask=self._mask(),
+            sum_rate=self.rates.sum(1, keepdim=True).float(), refused=zeros, qos_violations=zeros.clone(),
+            done=false, terminated=false.clone(), truncated=false.clone(), batch_size=self.batch_size,
+        )
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        c = self.config
+        m, x = c.n_sub, c.robots
+        action = tensordict["action"]
+        choice = torch.stack([part.argmax(-1) for part in action.split(list(c.nvec), dim=-1)], dim=-1)
+        phases, moves, levels = choice[:, :m], choice[:, m : m + x], choice[:, m + x :]
+        if c.phase_mode == "random":
+            phases = torch.randint(c.n_phases, phases.shape, generator=self._rng)
+        elif c.phase_mode == "fixed":
+            phases = torch.zeros_like(phases)
+        target, refused = self._resolve_moves(moves)
+        all_stay = (moves == STAY).all(1)
+        self.pos = torch.where(refused, self.pos, target)
+        self.phases, self.levels = phases, levels
+        _, rates, order = self.model.evaluate(self.pos, phases, levels, c.order, self._rng)
+        previous = self.rates.sum(1)
+        self.rates, self.order = rates, order
+        self.t = self.t + 1
+        sum_rate = rates.sum(1)
+        shortfall = (c.qos - rates).clamp(min=0)
+        n_refused = refused.sum(1) + all_stay.long()
+        gain = sum_rate if c.reward == "sum_rate" else sum_rate - previous  # eq. (17) for "paper"
+        reward = gain - c.qos_penalty * shortfall.sum(1) - c.refused_penalty * n_refused
+        terminated = (self.pos == self.goal).all(1)
+        truncated = (self.t >= self.horizon) & ~terminated
+        return TensorDict(
+            observation=self._observation(), action_mask=self._mask(),
+            sum_rate=sum_rate.float().unsqueeze(1), refused=n_refused.unsqueeze(1),
+            qos_violations=(rates < c.qos).sum(1, keepdim=True),
+            reward=reward.float().unsqueeze(1), done=(terminated | truncated).unsqueeze(1),
+            terminated=terminated.unsqueeze(1), truncated=truncated.unsqueeze(1), batch_size=self.batch_size,
+        )
+
+    # ---- rules ------------------------------------------------------------------------
+    def _resolve_moves(self, moves: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Target cells (B, X) and which moves are refused (B, X) (room.md section 6).
+
+        A move is refused when it leaves the room or enters an obstacle, enters a cell another
+        robot holds (which covers swaps), or enters the cell a more urgent robot enters this step.
+        """
+        target = torch.gather(self._neighbours[self.pos], 2, moves.unsqueeze(-1)).squeeze(-1)
+        moving = moves != STAY
+        invalid = (target < 0) | ~self._free[target.clamp(min=0)]
+        x = moves.shape[1]
+        other = ~torch.eye(x, dtype=torch.bool)
+        into_held = ((target[:, :, None] == self.pos[:, None, :]) & other).any(2)
+        # Two robots entering one cell: the one with less slack goes (ties: lower index), the
+        # other is refused.
+        slack = (self.horizon - self.t)[:, None] - self.distance_to_goal()
+        rank = slack * (x + 1) + torch.arange(x)
+        beats = (rank[:, None, :] < rank[:, :, None]) & other  # [b, i, j]: j goes before i
+        same_target = ((target[:, :, None] == target[:, None, :]) & beats & moving[:, None, :]).any(2)
+        refused = moving & (invalid | into_held | same_target)
+        return target, refused
+
+    def _mask(self) -> torch.Tensor:
+        """Per-branch masks (B, sum(nvec)): phases and powers always allowed, moves by the rules."""
+        c = self.config
+        b = self.batch_size[0]
+        target = self._neighbours[self.pos]  # (B, X, 5)
+        valid = (target >= 0) & self._free[target.clamp(min=0)]
+        held = (target.unsqueeze(-1) == self.pos[:, None, None, :])  # (B, X, 5, X)
+        valid &= ~(held & ~torch.eye(c.robots, dtype=torch.bool)[:, None, :]).any(-1)
+        # margin: steps to spare after this move; a move needs margin >= 0 (arrival by step N).
+        left_after = (self.horizon - self.t - 1).clamp(min=0)
+        margin = left_after[:, None, None] - self._dist[self.goal_slot.unsqueeze(-1), target.clamp(min=0)]
+        # Keep `reserve_steps` of that slack while any move can: a refused move or a robot in
+        # the way then costs a reserve step, not the arrival.
+        best = torch.where(valid, margin, -(1 << 30)).max(-1, keepdim=True).values
+        need = torch.minimum(best, torch.full_like(best, c.reserve_steps)).clamp(min=0)
+        moves = valid & (margin >= need)
+        # A robot with nothing allowed (boxed in by others) may stay; the step may then be refused.
+        moves[..., STAY] |= ~moves.any(-1)
+        ones = lambda n: torch.ones(b, n, dtype=torch.bool)  # noqa: E731
+        return torch.cat([ones(c.n_sub * c.n_phases), moves.flatten(1), ones(c.robots * c.power_levels)], dim=1)
+
+    def _observation(self) -> torch.Tensor:
+        c = self.config
+        pos = (self._centres[self.pos] / self._scale).flatten(1)
+        goal = (self._centres[self.goal] / self._scale).flatten(1)
+        left = ((self.horizon - self.t).float() / self.horizon.float()).unsqueeze(1)
+        phases = self.phases.float() / max(c.n_phases - 1, 1)
+        levels = self.levels.float() / max(c.power_levels - 1, 1)
+        rates = self.rates.float() / 10.0
+        return torch.cat([pos, goal, left, phases, levels, rates], dim=1)
+
+    def distance_to_goal(self, cells: torch.Tensor | None = None) -> torch.Tensor:
+        """Geodesic distance (cells) of each robot (or of `cells`, (B, X, ...)) to its goal."""
+        cells = self.pos if cells is None else cells
+        slot = self.goal_slot.reshape(self.goal_slot.shape + (1,) * (cells.dim() - 2))
+        return self._dist[slot.expand_as(cells), cells]
+
+
+__all__ = ["RoomEnv", "INFO_KEYS", "MOVES"]

@@ -1,0 +1,144 @@
+"""Geometry of the room: cells, free cells, geodesic distances and link blockage (room.md 1-2)."""
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+
+from actors.room.config import RoomConfig, in_band
+
+# Moves in action order (room.md section 6): right, left, stay, up, down.
+MOVES = np.array([(1, 0), (-1, 0), (0, 0), (0, 1), (0, -1)], dtype=np.int64)
+STAY = 2
+UNREACHABLE = 1 << 20
+
+
+def segment_blocked(p: np.ndarray, q: np.ndarray, boxes: np.ndarray, eps: float = 1e-9) -> bool:
+    """True when the segment p-q passes through the inside of any box (3-D slab test).
+
+    Args:
+        p, q: end points, shape (3,).
+        boxes: shape (n, 6): x0, x1, y0, y1, z0, z1.
+    Touching a face, an edge or a corner does not block: the overlap must have positive length.
+    """
+    return bool(segments_blocked(p[None], q[None], boxes, eps)[0])
+
+
+def segments_blocked(p: np.ndarray, q: np.ndarray, boxes: np.ndarray, eps: float = 1e-9) -> np.ndarray:
+    """Vectorised `segment_blocked` over n segments: p, q of shape (n, 3); returns (n,) bool."""
+    if len(boxes) == 0:
+        return np.zeros(len(p), dtype=bool)
+    d = q - p  # (n, 3)
+    lo = boxes[:, 0::2]  # (b, 3)
+    hi = boxes[:, 1::2]
+    t_enter = np.zeros((len(p), len(boxes)))
+    t_exit = np.ones((len(p), len(boxes)))
+    for axis in range(3):
+        da = d[:, axis : axis + 1]
+        pa = p[:, axis : axis + 1]
+        parallel = np.abs(da) < 1e-12
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t0 = (lo[None, :, axis] - pa) / da
+            t1 = (hi[None, :, axis] - pa) / da
+        t_lo = np.where(parallel, -np.inf, np.minimum(t0, t1))
+        t_hi = np.where(parallel, np.inf, np.maximum(t0, t1))
+        # A segment parallel to a slab is inside it only strictly between its faces.
+        outside = parallel & ~((pa > lo[None, :, axis] + eps) & (pa < hi[None, :, axis] - eps))
+        t_enter = np.maximum(t_enter, t_lo)
+        t_exit = np.where(outside, -np.inf, np.minimum(t_exit, t_hi))
+    length = np.linalg.norm(d, axis=1, keepdims=True)
+    return ((t_exit - t_enter) * length > eps).any(axis=1)
+
+
+class Geometry:
+    """Cells of the room, which are free, and distances between them.
+
+    Cells are indexed [ix, iy] with centres ((ix + 0.5) cell, (iy + 0.5) cell); the flat index is
+    ix * ny + iy.
+    """
+
+    def __init__(self, config: RoomConfig) -> None:
+        self.config = config
+        self.nx, self.ny = config.grid
+        self.n_cells = self.nx * self.ny
+        ix, iy = np.meshgrid(np.arange(self.nx), np.arange(self.ny), indexing="ij")
+        self.xy = np.stack([(ix + 0.5) * config.cell, (iy + 0.5) * config.cell], axis=-1)  # (nx, ny, 2)
+        self.boxes = np.array([(b[0], b[1], b[2], b[3], 0.0, b[4]) for b in config.obstacles]).reshape(-1, 6)
+        self.free = np.ones((self.nx, self.ny), dtype=bool)
+        for x0, x1, y0, y1, _, _ in self.boxes:
+            # A cell whose centre lies inside or on the boundary of a box is not free.
+            inside = (self.xy[..., 0] >= x0 - 1e-9) & (self.xy[..., 0] <= x1 + 1e-9)
+            inside &= (self.xy[..., 1] >= y0 - 1e-9) & (self.xy[..., 1] <= y1 + 1e-9)
+            self.free &= ~inside
+        self.start_cells = self._band_cells(config.start_band, closed_top=False)
+        self.goal_cells = self._band_cells(config.goal_band, closed_top=True)
+        # Neighbour table: flat cell -> flat target cell per move, -1 when outside the room.
+        tx = ix[..., None] + MOVES[:, 0]
+        ty = iy[..., None] + MOVES[:, 1]
+        inside_room = (tx >= 0) & (tx < self.nx) & (ty >= 0) & (ty < self.ny)
+        self.neighbours = np.where(inside_room, tx * self.ny + ty, -1).reshape(self.n_cells, len(MOVES))
+        self._distance_cache: dict[int, np.ndarray] = {}
+
+    # ---- cells ------------------------------------------------------------------------
+    def _band_cells(self, band, closed_top: bool) -> np.ndarray:
+        flat = [
+            ix * self.ny + iy
+            for ix in range(self.nx)
+            for iy in range(self.ny)
+            if self.free[ix, iy] and in_band(band, *self.xy[ix, iy], closed_top=closed_top)
+        ]
+        return np.array(flat, dtype=np.int64)
+
+    def cell_of(self, x: float, y: float) -> int:
+        """Flat index of the cell containing (x, y); ValueError outside the room or in an obstacle."""
+        c = self.config
+        if not (0 <= x < c.room_x and 0 <= y < c.room_y):
+            raise ValueError(f"position ({x}, {y}) is outside the room [0, {c.room_x}) x [0, {c.room_y})")
+        ix, iy = int(x / c.cell), int(y / c.cell)
+        if not self.free[ix, iy]:
+            raise ValueError(f"position ({x}, {y}) is inside an obstacle")
+        return ix * self.ny + iy
+
+    def centre(self, flat: np.ndarray | int) -> np.ndarray:
+        """Cell centre(s) (x, y) of flat index(es)."""
+        flat = np.asarray(flat)
+        return self.xy.reshape(-1, 2)[flat]
+
+    # ---- distances --------------------------------------------------------------------
+    def geodesic(self, goal: int) -> np.ndarray:
+        """4-neighbour obstacle-aware distance, in cells, from every cell to `goal` (flat, int64).
+
+        Obstacle cells and unreachable cells get UNREACHABLE. Results are cached per goal.
+        """
+        if goal in self._distance_cache:
+            return self._distance_cache[goal]
+        free = self.free.reshape(-1)
+        dist = np.full(self.n_cells, UNREACHABLE, dtype=np.int64)
+        dist[goal] = 0
+        queue = deque([goal])
+        while queue:
+            c = queue.popleft()
+            for n in self.neighbours[c]:
+                if n >= 0 and free[n] and dist[n] == UNREACHABLE:
+                    dist[n] = dist[c] + 1
+                    queue.append(n)
+        self._distance_cache[goal] = dist
+        return dist
+
+    def all_geodesics(self) -> np.ndarray:
+        """Distance maps from every goal-band cell: (n_goal_cells, n_cells), row k for goal_cells[k]."""
+        return np.stack([self.geodesic(int(g)) for g in self.goal_cells])
+
+    # ---- blockage ---------------------------------------------------------------------
+    def robot_points(self) -> np.ndarray:
+        """3-D antenna positions of a robot at every cell centre: (n_cells, 3)."""
+        xy = self.xy.reshape(-1, 2)
+        return np.concatenate([xy, np.full((len(xy), 1), self.config.robot_height)], axis=1)
+
+    def blocked_from(self, point: tuple[float, float, float]) -> np.ndarray:
+        """Per cell: is the link between `point` and a robot at that cell blocked? (n_cells,) bool."""
+        robots = self.robot_points()
+        return segments_blocked(np.broadcast_to(np.asarray(point, float), robots.shape), robots, self.boxes)
+
+
+__all__ = ["Geometry", "MOVES", "STAY", "UNREACHABLE", "segment_blocked", "segments_blocked"]
