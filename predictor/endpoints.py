@@ -7,13 +7,15 @@ model's report. ``endpoints_to_tensordict`` is what an actor (or the evaluator) 
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
-from tensordict import TensorDict
 
 from bus.messages import Endpoints
+
+if TYPE_CHECKING:
+    from tensordict import TensorDict
 
 
 def _json_safe(value: Any) -> Any:
@@ -51,6 +53,8 @@ def endpoints_to_tensordict(msg: Endpoints, cell: float = 0.1) -> TensorDict:
         msg: a decoded message (``bus.codec.decode(..., expected=Endpoints)``).
         cell: side of the room's cells, m (``RoomConfig.cell``).
     """
+    from tensordict import TensorDict  # imported here: it costs seconds and the service does not need it
+
     sets = torch.as_tensor(msg.sets, dtype=torch.float64)
     if sets.ndim != 3 or sets.shape[-1] != 4:
         raise ValueError(f"Endpoints.sets must be S x X x 4, got shape {tuple(sets.shape)}")

@@ -1,0 +1,222 @@
+"""`risnoma predictor`: fit (or load) the model and serve its candidate endpoint sets over Zenoh.
+
+The service declares its liveliness token, fits the LSTM-ARIMA model in a worker thread (the
+main thread keeps answering queries and publishing metrics meanwhile), snaps the N predicted
+missions to the room, publishes one ``Endpoints`` message on ``keys.endpoints()`` and answers
+every ``get`` on that key with the latest one. A request it cannot parse (a payload, an unknown
+parameter, a bad ``sets=K``) gets an error reply naming the problem; so does a request that comes
+before the model is ready. It stops on SIGINT/SIGTERM.
+
+`risnoma up` runs it as ``risnoma predictor --connect <router> --run <run>`` (``main(argv)``),
+or in-process as ``serve(ServiceConfig(...), stop_event)``.
+"""
+from __future__ import annotations
+
+import logging
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import tyro
+import zenoh
+
+from bus.codec import encode
+from bus.keys import Keys, qos
+from bus.messages import Endpoints, Metrics
+from bus.session import BusConfig, BusConnectError, declare_alive, open_session
+from predictor.endpoints import make_endpoints
+from predictor.history import generate
+from predictor.model import ModelConfig, Predictor, fit
+from predictor.threads import limit_threads
+
+log = logging.getLogger("predictor.service")
+ROLE = "predictor"
+
+
+@dataclass
+class ServiceConfig:
+    """The LSTM-ARIMA endpoint predictor service."""
+
+    bus: BusConfig = field(default_factory=BusConfig)
+    generator: Literal["drift", "uniform"] = "drift"
+    """history generator the model is fitted on (ignored with --model)."""
+    n: int = 90
+    """unit N: 6N missions of history, N candidate endpoint sets (ignored with --model)."""
+    seed: int = 0
+    """seed of the history and of the first LSTM attempt (ignored with --model)."""
+    model: Path | None = None
+    """load a saved model (PATH.safetensors + PATH.json) instead of fitting one."""
+    save: Path | None = None
+    """save the fitted model to PATH.safetensors + PATH.json."""
+    room: Path | None = None
+    """room TOML whose free cells, bands, robots and separation the candidates snap to (default room)."""
+    ident: str = "0"
+    """this process's id within its role."""
+    metrics_every_s: float = 5.0
+    """publish metrics this often, s."""
+    predictor: ModelConfig = field(default_factory=ModelConfig)
+    """the model's settings."""
+
+
+class _State:
+    """What the main loop serves; written once by the fitting thread."""
+
+    def __init__(self) -> None:
+        self.payload: bytes | None = None
+        self.message: Endpoints | None = None
+        self.error: str | None = None
+        self.ready = threading.Event()
+
+
+def _room(path: Path | None):
+    from actors.room import RoomConfig
+
+    return RoomConfig.from_toml(path) if path is not None else RoomConfig()
+
+
+def build_endpoints(model: Predictor, room_cfg) -> Endpoints:
+    """Snap a model's candidates to a room and pack them with the model's report."""
+    from predictor.snap import snap_for_room
+
+    if model.robots != room_cfg.robots:
+        raise ValueError(f"the model predicts {model.robots} robots, the room has {room_cfg.robots}")
+    sets = snap_for_room(model.candidates(), room_cfg)
+    report = {**model.report(), "snapped": True, "cell": room_cfg.cell, "sets": len(sets)}
+    return make_endpoints(sets, report)
+
+
+def _prepare(cfg: ServiceConfig, state: _State) -> None:
+    """Fit or load, snap, encode; runs in a worker thread."""
+    try:
+        room_cfg = _room(cfg.room)
+        if cfg.model is not None:
+            from predictor.store import load
+
+            model = load(cfg.model)
+            log.info("loaded model %s (generator %s, N %d)", cfg.model, model.info.get("generator"), model.n)
+        else:
+            log.info("fitting on %s history, N=%d, seed %d", cfg.generator, cfg.n, cfg.seed)
+            history = generate(cfg.generator, cfg.n, robots=room_cfg.robots, seed=cfg.seed,
+                               start_band=room_cfg.start_band, goal_band=room_cfg.goal_band)
+            model = fit(history, cfg.predictor, seed=cfg.seed, generator=cfg.generator, progress=log.info)
+        if cfg.save is not None:
+            from predictor.store import save
+
+            paths = save(model, cfg.save)
+            log.info("model saved to %s", ", ".join(map(str, paths)))
+        msg = build_endpoints(model, room_cfg)
+        state.message, state.payload = msg, encode(msg)
+        m = msg.report["metrics"]
+        log.info("ready: %d sets; test RMSE lstm %.4f arima %.4f fusion %.4f (I %.3f, accepted %s) in %.1f s",
+                 len(msg.sets), m["lstm"]["rmse"], m["arima"]["rmse"], m["fusion_critic"]["rmse"],
+                 msg.report["indicator"], msg.report["accepted"], msg.report.get("train_s", 0.0))
+    except Exception as exc:  # noqa: BLE001  (any failure of the fit is reported, not raised in a thread)
+        state.error = f"{type(exc).__name__}: {exc}"
+        log.error("predictor failed: %s", state.error)
+    finally:
+        state.ready.set()
+
+
+def parse_request(query: zenoh.Query, total: int) -> int:
+    """How many sets a ``get`` asks for (``sets=K``, default all); ValueError naming what is wrong."""
+    payload = query.payload
+    if payload is not None and len(payload.to_bytes()) > 0:
+        raise ValueError("the endpoints queryable takes no payload")
+    params = dict(query.parameters)
+    unknown = sorted(set(params) - {"sets"})
+    if unknown:
+        raise ValueError(f"unknown parameter(s) {', '.join(unknown)} (only sets=K)")
+    if "sets" not in params:
+        return total
+    raw = params["sets"]
+    if not raw.isdigit() or int(raw) < 1:
+        raise ValueError(f"sets={raw!r} must be a positive integer")
+    return min(int(raw), total)
+
+
+def _answer(query: zenoh.Query, state: _State, key: str, counters: dict[str, int]) -> None:
+    counters["queries"] += 1
+    try:
+        if not state.ready.is_set():
+            raise RuntimeError("the predictor is still fitting; ask again shortly")
+        if state.payload is None or state.message is None:
+            raise RuntimeError(f"the predictor failed: {state.error}")
+        k = parse_request(query, len(state.message.sets))
+    except (ValueError, RuntimeError) as exc:
+        counters["errors"] += 1
+        log.warning("get %s: %s", query.selector, exc)
+        query.reply_err(str(exc))
+        return
+    payload = state.payload
+    if k < len(state.message.sets):
+        payload = encode(Endpoints(sets=state.message.sets[:k], report=state.message.report))
+    query.reply(key, payload)
+
+
+def _metrics(state: _State, counters: dict[str, int], started: float) -> dict[str, Any]:
+    values: dict[str, Any] = {"ready": state.payload is not None, "failed": state.error is not None,
+                              "uptime_s": time.time() - started, **counters}
+    if state.message is not None:
+        rep = state.message.report
+        values.update(sets=len(state.message.sets), train_s=float(rep.get("train_s") or 0.0),
+                      indicator=float(rep["indicator"]), accepted=bool(rep["accepted"]),
+                      rmse_fusion=float(rep["metrics"][f"fusion_{rep['weighting']}"]["rmse"]))
+    return values
+
+
+def serve(cfg: ServiceConfig, stop: threading.Event) -> int:
+    """Run the service until ``stop`` is set; returns the exit status (1: cannot reach the bus)."""
+    keys = Keys(cfg.bus.run)
+    try:
+        session = open_session(cfg.bus)
+    except BusConnectError as exc:
+        log.error("%s", exc)
+        return 1
+    started, state = time.time(), _State()
+    counters = {"queries": 0, "errors": 0, "published": 0}
+    with session:
+        token = declare_alive(session, keys, ROLE, cfg.ident)
+        queryable = session.declare_queryable(keys.endpoints())  # channel handler: served below
+        publisher = session.declare_publisher(keys.endpoints(), **qos("endpoints"))
+        worker = threading.Thread(target=_prepare, args=(cfg, state), name="predictor-fit", daemon=True)
+        worker.start()
+        next_metrics = 0.0
+        while not stop.is_set():
+            query = queryable.try_recv()
+            if query is not None:
+                _answer(query, state, keys.endpoints(), counters)
+                continue
+            if state.ready.is_set() and state.payload is not None and counters["published"] == 0:
+                publisher.put(state.payload)
+                counters["published"] += 1
+                log.info("published %d endpoint sets on %s", len(state.message.sets), keys.endpoints())
+            if time.monotonic() >= next_metrics:
+                metrics = Metrics(ROLE, cfg.ident, time.time(), _metrics(state, counters, started))
+                session.put(keys.metrics(ROLE, cfg.ident), encode(metrics), **qos("metrics", for_put=True))
+                next_metrics = time.monotonic() + cfg.metrics_every_s
+            stop.wait(0.01)
+        queryable.undeclare()
+        publisher.undeclare()
+        token.undeclare()
+    log.info("stopped after %d queries (%d errors)", counters["queries"], counters["errors"])
+    return 0 if state.error is None else 1
+
+
+def main(argv: list[str]) -> int:
+    """`risnoma predictor [flags]` runs the service; `risnoma predictor report [flags]` the report."""
+    if argv and argv[0] == "report":
+        from predictor.report import main as report_main
+
+        return report_main(argv[1:])
+    from bus.process import setup_process
+
+    cfg = tyro.cli(ServiceConfig, args=argv, prog="risnoma predictor", config=(tyro.conf.OmitArgPrefixes,))
+    if cfg.n < 10:
+        print(f"risnoma predictor: --n must be >= 10, got {cfg.n}", file=sys.stderr)
+        return 2
+    stop = setup_process(ROLE, cfg.ident)
+    limit_threads(1)
+    return serve(cfg, stop)
