@@ -20,7 +20,7 @@ def router_main(argv: list[str]) -> int:
     from bus.process import setup_process
     from bus.router import RouterConfig, run_router
     cfg = tyro.cli(RouterConfig, args=argv, prog="risnoma router", config=_FLAT)
-    stop = setup_process("router", "0")
+    stop = setup_process("router", "0", threads=0)
     try:
         return run_router(cfg, stop)
     except BusConnectError as exc:

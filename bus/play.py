@@ -27,7 +27,7 @@ def _retarget(topic: str, to_run: str | None) -> str:
 
 def play(session: zenoh.Session, path: str | Path, *, rate: float = 1.0, fast: bool = False,
          topics: list[str] | None = None, to_run: str | None = None, wait_s: float = 2.0,
-         stop: threading.Event | None = None) -> int:
+         stop: threading.Event | None = None, linger_s: float = 0.5) -> int:
     """Publish the messages of ``path``; returns how many were put.
 
     Args:
@@ -38,6 +38,7 @@ def play(session: zenoh.Session, path: str | Path, *, rate: float = 1.0, fast: b
         to_run: publish under ``risnoma/<to_run>/`` instead of the captured run.
         wait_s: wait up to this long for subscribers to match every topic before starting.
         stop: set to end early.
+        linger_s: pause after the last put so queued messages leave before the session closes.
     """
     if rate <= 0:
         raise ValueError(f"rate must be > 0, got {rate}")
@@ -51,9 +52,9 @@ def play(session: zenoh.Session, path: str | Path, *, rate: float = 1.0, fast: b
             _retarget(topic, to_run), congestion_control=zenoh.CongestionControl.BLOCK,
             reliability=zenoh.Reliability.RELIABLE)
     deadline = time.monotonic() + wait_s
-    while time.monotonic() < deadline and not all(p.matching_status for p in publishers.values()):
+    while time.monotonic() < deadline and not all(p.matching_status.matching for p in publishers.values()):
         time.sleep(0.02)
-    unmatched = [t for t, p in publishers.items() if not p.matching_status]
+    unmatched = [t for t, p in publishers.items() if not p.matching_status.matching]
     if unmatched:
         log.info("no subscriber yet for %d of %d topics (e.g. %s)", len(unmatched), len(publishers), unmatched[0])
     sent, start_wall, start_log = 0, time.monotonic(), None
@@ -69,6 +70,8 @@ def play(session: zenoh.Session, path: str | Path, *, rate: float = 1.0, fast: b
             publishers[rec.topic].put(rec.data)
             sent += 1
     finally:
+        # Closing a session drops what is still queued for the network; give the last puts time to leave.
+        time.sleep(linger_s)
         for publisher in publishers.values():
             publisher.undeclare()
     if capture.truncated:

@@ -7,8 +7,6 @@ import signal
 import threading
 import types
 
-import torch
-
 log = logging.getLogger(__name__)
 
 
@@ -21,16 +19,20 @@ def setup_process(role: str, ident: str, threads: int = 1) -> threading.Event:
     Args:
         role: the role name (``actor``, ``replay``, ...).
         ident: this process's id within its role.
-        threads: torch intra-op threads (seven processes share two cores: keep it 1).
+        threads: torch intra-op and inter-op threads (seven processes share two cores: keep it 1);
+            0 leaves torch alone and unimported (the router needs none).
 
     Returns:
         The stop event.
     """
-    torch.set_num_threads(max(1, threads))
-    try:
-        torch.set_num_interop_threads(max(1, threads))
-    except RuntimeError:  # only allowed once per process, before any inter-op work
-        pass
+    if threads > 0:
+        import torch
+
+        torch.set_num_threads(threads)
+        try:
+            torch.set_num_interop_threads(threads)
+        except RuntimeError:  # only allowed once per process, before any inter-op work
+            pass
     logging.basicConfig(
         level=os.environ.get("RISNOMA_LOG", "INFO").upper(),
         format=f"%(asctime)s {role}/{ident} %(levelname)s %(name)s: %(message)s",

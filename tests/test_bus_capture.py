@@ -1,0 +1,225 @@
+"""Capture: record a known stream, read it back byte-identical; a killed recorder; inspect; play."""
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from collections import defaultdict
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+from mcap.reader import make_reader
+
+from bus.capture import Recorder
+from bus.cli import inspect_main
+from bus.codec import encode
+from bus.keys import Keys, kind_of_key, qos
+from bus.messages import Demand, Metrics
+from bus.reading import Capture
+from bus.session import BusConfig, open_session
+from bus.testing import free_port, sample_messages, transition_batch
+
+CLI = [sys.executable, "-m", "deploy.cli"]
+KIND_KEY = {"risnoma.TransitionBatch": "transitions", "risnoma.SampleBatch": "batches",
+            "risnoma.PriorityUpdate": "priorities", "risnoma.Weights": "weights", "risnoma.Demand": "demand",
+            "risnoma.Endpoints": "endpoints", "risnoma.Metrics": "metrics"}
+
+
+def _key(keys: Keys, schema: str, i: int = 0) -> str:
+    return {"transitions": keys.transitions(f"a{i % 2}"), "batches": keys.batches("l0"),
+            "priorities": keys.priorities(), "weights": keys.weights(), "demand": keys.demand("l0"),
+            "endpoints": keys.endpoints(), "metrics": keys.metrics("actor", str(i % 2))}[KIND_KEY[schema]]
+
+
+def _stop(proc: subprocess.Popen[bytes]) -> None:
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+@pytest.fixture(scope="module")
+def endpoint() -> Iterator[str]:
+    """A `risnoma router` subprocess on a free port."""
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    proc = subprocess.Popen(CLI + ["router", "--listen", ep], stderr=subprocess.DEVNULL)
+    try:
+        open_session(BusConfig(connect=[ep], connect_timeout_s=30)).close()
+        yield ep
+    finally:
+        _stop(proc)
+
+
+def _session(ep: str, run: str) -> zenoh.Session:
+    return open_session(BusConfig(connect=[ep], connect_timeout_s=10, run=run))
+
+
+def _wait(pred: object, timeout: float = 20.0) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if pred():  # type: ignore[operator]
+            return True
+        time.sleep(0.02)
+    return False
+
+
+def _publish(session: zenoh.Session, stream: list[tuple[str, bytes]]) -> None:
+    pubs = {k: session.declare_publisher(k, **qos(kind_of_key(k) or "transitions")) for k in dict(stream)}
+    assert _wait(lambda: all(p.matching_status.matching for p in pubs.values())), "recorder never subscribed"
+    for key, data in stream:
+        pubs[key].put(data)
+    for p in pubs.values():
+        p.undeclare()
+
+
+def _stream(keys: Keys, rounds: int) -> list[tuple[str, bytes]]:
+    out = []
+    for i in range(rounds):
+        for m in sample_messages():
+            if isinstance(m, Metrics):
+                m = Metrics("actor", str(i % 2), 1.7e9 + i, {"step": i, "loss": 0.5 / (i + 1)})
+            out.append((_key(keys, m.SCHEMA, i), encode(m)))
+    return out
+
+
+@pytest.fixture
+def recorded(endpoint: str, tmp_path: Path) -> tuple[str, Path, list[tuple[str, bytes]]]:
+    keys = Keys("rt")
+    path = tmp_path / "run.mcap"
+    stream = _stream(keys, 12)
+    with _session(endpoint, "rt") as rec_session, _session(endpoint, "rt") as pub_session:
+        recorder = Recorder(rec_session, keys, path).start()
+        try:
+            _publish(pub_session, stream)
+            assert _wait(lambda: recorder.written >= len(stream))
+        finally:
+            recorder.stop()
+    return endpoint, path, stream
+
+
+def test_round_trip_with_plain_mcap_reader(recorded: tuple[str, Path, list[tuple[str, bytes]]]) -> None:
+    _, path, stream = recorded
+    sent: dict[str, list[bytes]] = defaultdict(list)
+    for key, data in stream:
+        sent[key].append(data)
+    got: dict[str, list[bytes]] = defaultdict(list)
+    with open(path, "rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics.message_count == len(stream)
+        assert len(summary.schemas) == 7 and len(summary.channels) == len(sent)
+        for schema, channel, message in reader.iter_messages(log_time_order=False):
+            got[channel.topic].append(message.data)
+            assert schema is not None and schema.name == {
+                "transitions": "risnoma.TransitionBatch", "metrics": "risnoma.Metrics"}.get(
+                    kind_of_key(channel.topic) or "", schema.name)
+            assert message.publish_time > 0 and message.log_time >= message.publish_time - 10**9
+            if schema.name == "risnoma.Metrics":
+                assert channel.message_encoding == "json" and schema.encoding == "jsonschema"
+                assert json.loads(schema.data)["title"] == "risnoma.Metrics"
+    assert got == sent  # byte-identical, on the right channel, in order
+
+
+def test_inspect_summary_show_export(recorded: tuple[str, Path, list[tuple[str, bytes]]], tmp_path: Path,
+                                     capsys: pytest.CaptureFixture[str]) -> None:
+    _, path, stream = recorded
+    assert inspect_main([str(path)]) == 0
+    text = capsys.readouterr().out
+    assert "complete" in text and f"{len(stream)} messages" in text and "risnoma/rt/transitions/a0" in text
+    assert inspect_main([str(path), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["messages"] == len(stream) and summary["invalid"] == 0 and summary["complete"]
+    assert inspect_main([str(path), "--topic", "risnoma/rt/transitions/*", "--show", "2"]) == 0
+    shown = capsys.readouterr().out
+    assert shown.count("--- risnoma/rt/transitions/") == 2 and "obs" in shown and "float32" in shown
+    assert "[8, 23]" in shown and "mean" in shown
+    assert inspect_main([str(path), "--topic", Keys("rt").demand("l0"), "--show", "1"]) == 0
+    assert '"credits": 4' in capsys.readouterr().out
+    out = tmp_path / "export"
+    assert inspect_main([str(path), "--export", str(out)]) == 0
+    csv_text = (out / "risnoma__rt__metrics__actor__0.csv").read_text().splitlines()
+    assert csv_text[0].split(",")[:5] == ["log_time_ns", "publish_time_ns", "time", "role", "ident"]
+    assert len(csv_text) == 1 + 6
+    arrays = np.load(out / "risnoma__rt__transitions__a0.npz")
+    assert arrays["obs"].shape == (6 * 8, 23) and arrays["action"].dtype == np.int64
+    assert (out / "risnoma__rt__weights__v12.npz").exists()
+
+
+def test_inspect_counts_invalid_messages(endpoint: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    keys, path = Keys("bad"), tmp_path / "bad.mcap"
+    with _session(endpoint, "bad") as rs, _session(endpoint, "bad") as ps:
+        recorder = Recorder(rs, keys, path).start()
+        _publish(ps, [(keys.demand("l0"), encode(Demand("l0", 1))), (keys.demand("l0"), b"garbage")])
+        assert _wait(lambda: recorder.written >= 2)
+        recorder.stop()
+    assert inspect_main([str(path)]) == 0
+    text = capsys.readouterr().out
+    assert "invalid: 1" in text and "neither safetensors nor JSON" in text
+
+
+def test_killed_recorder_leaves_readable_prefix_then_play(endpoint: str, tmp_path: Path,
+                                                          capsys: pytest.CaptureFixture[str]) -> None:
+    keys, path = Keys("kill"), tmp_path / "killed.mcap"
+    stream = [(keys.transitions(f"a{i % 2}"), encode(transition_batch(8, seed=i, seq=i))) for i in range(300)]
+    rec = subprocess.Popen(CLI + ["record", "--connect", endpoint, "--run", "kill", "--out", str(path),
+                                  "--chunk-kib", "16"], stderr=subprocess.DEVNULL)
+    try:
+        with _session(endpoint, "kill") as ps:
+            _publish(ps, stream)
+            assert _wait(lambda: path.exists() and path.stat().st_size > 200_000)
+        time.sleep(0.5)
+        rec.send_signal(signal.SIGKILL)
+        rec.wait(timeout=10)
+    finally:
+        _stop(rec)
+    capture = Capture(path)
+    prefix = [(r.topic, r.data) for r in capture.records()]
+    assert capture.truncated and len(prefix) >= 100
+    assert prefix == stream[: len(prefix)]
+    assert inspect_main([str(path)]) == 0
+    assert "CUT SHORT" in capsys.readouterr().out
+
+    # play --fast into a fresh subscriber delivers every message of the capture
+    with _session(endpoint, "kill") as sub_session:
+        received: list[tuple[str, bytes]] = []
+        sub = sub_session.declare_subscriber(keys.everything())
+        play = subprocess.run(CLI + ["play", str(path), "--fast", "--connect", endpoint, "--run", "kill"],
+                              capture_output=True, text=True, timeout=60)
+        assert play.returncode == 0, play.stderr
+        assert f"played {len(prefix)} messages" in play.stderr
+
+        def drain() -> bool:
+            while (s := sub.try_recv()) is not None:
+                received.append((str(s.key_expr), s.payload.to_bytes()))
+            return len(received) >= len(prefix)
+        assert _wait(drain), f"received {len(received)} of {len(prefix)}"
+        sub.undeclare()
+    assert received == prefix
+
+
+def test_play_with_timing_and_topic_filter(recorded: tuple[str, Path, list[tuple[str, bytes]]]) -> None:
+    endpoint, path, stream = recorded
+    keys = Keys("rt")
+    want = [(k, d) for k, d in stream if k == keys.demand("l0")]
+    with _session(endpoint, "rt") as s:
+        sub = s.declare_subscriber(keys.everything())
+        play = subprocess.run(CLI + ["play", str(path), "--rate", "50", "--connect", endpoint, "--topics",
+                                     keys.demand_all(), "--to-run", "rt"], capture_output=True, text=True, timeout=60)
+        assert play.returncode == 0, play.stderr
+        got: list[tuple[str, bytes]] = []
+
+        def drain() -> bool:
+            while (smp := sub.try_recv()) is not None:
+                got.append((str(smp.key_expr), smp.payload.to_bytes()))
+            return len(got) >= len(want)
+        assert _wait(drain)
+        sub.undeclare()
+    assert got == want
