@@ -50,7 +50,7 @@ def record_main(argv: list[str]) -> int:
     from bus.capture import Recorder
     from bus.keys import Keys
     from bus.process import setup_process
-    from bus.session import open_session
+    from bus.session import declare_alive, open_session
     args = tyro.cli(RecordArgs, args=argv, prog="risnoma record", config=_FLAT)
     stop = setup_process("recorder", args.bus.run)
     try:
@@ -61,7 +61,9 @@ def record_main(argv: list[str]) -> int:
     with session:
         recorder = Recorder(session, Keys(args.bus.run), args.out, chunk_bytes=args.chunk_kib << 10,
                             chunk_age_s=args.chunk_age_s, max_queue_bytes=args.max_queue_mib << 20).start()
+        token = declare_alive(session, Keys(args.bus.run), "recorder", "0")  # after subscribing: "ready"
         stop.wait(args.duration_s if args.duration_s > 0 else None)
+        token.undeclare()
         recorder.stop()
     return 0
 

@@ -13,6 +13,7 @@ import json
 from collections.abc import Mapping
 
 import safetensors.torch
+import torch
 from safetensors import SafetensorError
 from torch import Tensor
 
@@ -28,26 +29,49 @@ class BusDecodeError(ValueError):
     """Bytes that are not a valid message; the text says what was wrong and where they came from."""
 
 
-def _own(t: Tensor) -> Tensor:
-    """A CPU, contiguous tensor that owns its storage (safetensors refuses shared storage)."""
-    t = t.detach().cpu()
-    if not t.is_contiguous():
-        return t.contiguous()
-    if t.untyped_storage().nbytes() != t.numel() * t.element_size():
-        return t.clone()
-    return t
+_TORCH_TO_ST = {torch.float64: "F64", torch.float32: "F32", torch.float16: "F16", torch.bfloat16: "BF16",
+                torch.int64: "I64", torch.int32: "I32", torch.int16: "I16", torch.int8: "I8", torch.uint8: "U8",
+                torch.bool: "BOOL"}
+
+
+def _st_save(tensors: dict[str, Tensor], metadata: dict[str, str]) -> bytes:
+    """Write the safetensors format directly (one copy; ``safetensors.torch.save`` is 4x slower here).
+
+    Views that share storage are fine: each tensor's bytes are copied out.
+    """
+    header: dict[str, object] = {"__metadata__": metadata}
+    chunks: list[memoryview] = []
+    offset = 0
+    for name, t in tensors.items():
+        if t.dtype not in _TORCH_TO_ST:
+            raise ValueError(f"cannot encode tensor {name!r} of dtype {t.dtype}")
+        flat = t.detach().cpu().contiguous().reshape(-1).view(torch.uint8)
+        header[name] = {"dtype": _TORCH_TO_ST[t.dtype], "shape": list(t.shape),
+                        "data_offsets": [offset, offset + flat.numel()]}
+        offset += flat.numel()
+        chunks.append(memoryview(flat.numpy()))
+    text = json.dumps(header, separators=(",", ":")).encode()
+    text += b" " * (-len(text) % 8)  # safetensors pads the header to 8-byte alignment
+    return b"".join([len(text).to_bytes(8, "little"), text, *chunks])
 
 
 def _meta(msg: Message) -> dict[str, str]:
     return {"schema": msg.SCHEMA, "version": str(msg.VERSION)}
 
 
-def encode(msg: Message) -> bytes:
-    """Check and serialise a message; raises ``ValueError`` naming the problem if it is invalid."""
-    try:
-        _check(msg, None, None)
-    except v.Invalid as exc:
-        raise ValueError(f"cannot encode {type(msg).__name__}: {exc}") from None
+def encode(msg: Message, validate: bool = False) -> bytes:
+    """Serialise a message.
+
+    Args:
+        msg: any bus message.
+        validate: run the receiver's checks first (a ``ValueError`` names the problem). Off by
+            default because every receiver validates; JSON messages always refuse NaN/inf.
+    """
+    if validate:
+        try:
+            _check(msg, None, None)
+        except v.Invalid as exc:
+            raise ValueError(f"cannot encode {type(msg).__name__}: {exc}") from None
     if isinstance(msg, (Demand, Endpoints, Metrics)):
         body = {"schema": msg.SCHEMA, "version": msg.VERSION, **dataclasses.asdict(msg)}
         return json.dumps(body, allow_nan=False, separators=(",", ":")).encode()
@@ -67,7 +91,7 @@ def encode(msg: Message) -> bytes:
         meta.update(weights_version=str(msg.version), learner_id=msg.learner_id)
     else:
         raise TypeError(f"not a bus message: {type(msg).__name__}")
-    return safetensors.torch.save({k: _own(t) for k, t in tensors.items()}, metadata=meta)
+    return _st_save(tensors, meta)
 
 
 def _check(msg: Message, dims: RunDims | None, reference: Mapping[str, Tensor] | None) -> None:

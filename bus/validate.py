@@ -5,9 +5,11 @@ came from and turns it into ``BusDecodeError``.
 """
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Mapping
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -33,9 +35,23 @@ def _shape(name: str, t: Tensor, want: tuple[int | None, ...]) -> None:
         raise Invalid(f"{name} has shape {list(got)}, expected [{shown}]")
 
 
+# numpy on the tensors' memory (zero-copy) costs a few us per check; small torch ops cost ~10 us.
+def _np(t: Tensor) -> np.ndarray:
+    return t.detach().cpu().numpy()
+
+
 def _finite(name: str, t: Tensor) -> None:
-    if t.numel() and not bool(torch.isfinite(t).all()):
+    if t.dtype in (torch.bfloat16, torch.float16):
+        ok = bool(torch.isfinite(t).all())
+    else:
+        ok = bool(np.isfinite(_np(t)).all())
+    if not ok:
         raise Invalid(f"{name} holds NaN or infinite values")
+
+
+@functools.lru_cache(maxsize=16)
+def _nvec(nvec: tuple[int, ...]) -> np.ndarray:
+    return np.asarray(nvec, dtype=np.int64)
 
 
 def _ident(name: str, value: object) -> None:
@@ -66,18 +82,20 @@ def check_transitions(tb: TransitionBatch, dims: RunDims | None, where: str = ""
         _shape(where + name, getattr(tb, name), (batch,))
     for name in ("obs", "next_obs", "reward", "priority"):
         _finite(where + name, getattr(tb, name))
-    if not bool((tb.priority > 0).all()):
-        raise Invalid(f"{where}priority must be > 0 (min {tb.priority.min().item():g})")
-    if bool((tb.terminated & ~tb.done).any()):
+    priority = _np(tb.priority)
+    if not (priority > 0).all():
+        raise Invalid(f"{where}priority must be > 0 (min {priority.min():g})")
+    if (_np(tb.terminated) > _np(tb.done)).any():
         raise Invalid(f"{where}terminated is set where done is not")
-    if tb.action.numel():
-        low = int(tb.action.min())
+    action = _np(tb.action)
+    if action.size:
+        low = int(action.min())
         if low < 0:
             raise Invalid(f"{where}action holds a negative index ({low})")
         if dims is not None:
-            over = tb.action >= torch.tensor(dims.nvec, dtype=torch.int64)
-            if bool(over.any()):
-                row, branch = (int(i) for i in over.nonzero()[0])
+            over = action >= _nvec(dims.nvec)
+            if over.any():
+                row, branch = (int(i) for i in np.argwhere(over)[0])
                 raise Invalid(f"{where}action[{row}, {branch}] = {int(tb.action[row, branch])} is out of range "
                               f"for branch {branch} of size {dims.nvec[branch]}")
     _ident(where + "actor_id", tb.actor_id)
@@ -92,10 +110,10 @@ def check_sample(sb: SampleBatch, dims: RunDims | None) -> None:
     _dtype("weight", sb.weight, torch.float32)
     _shape("index", sb.index, (batch,))
     _shape("weight", sb.weight, (batch,))
-    if bool((sb.index < 0).any()):
+    if (_np(sb.index) < 0).any():
         raise Invalid("index holds a negative buffer index")
     _finite("weight", sb.weight)
-    if bool((sb.weight < 0).any()):
+    if (_np(sb.weight) < 0).any():
         raise Invalid("weight must be >= 0")
     _ident("learner_id", sb.learner_id)
     _count("seq", sb.seq)

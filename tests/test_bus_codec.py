@@ -28,6 +28,13 @@ def test_round_trip(msg: object) -> None:
     assert b"pickle" not in data and not data.startswith(b"\x80")  # no pickle protocol header
 
 
+def test_encoding_is_standard_safetensors() -> None:
+    w = MESSAGES[3]
+    assert all(torch.equal(t, w.state[k]) for k, t in safetensors.torch.load(encode(w)).items())
+    bf = Weights(1, {"x": torch.randn(3, 2).to(torch.bfloat16)}, "l0")
+    assert messages_equal(decode(encode(bf)), bf)
+
+
 def test_round_trip_of_views_sharing_storage() -> None:
     x = torch.randn(9, DIMS.obs_dim)
     tb = dataclasses.replace(transition_batch(8), obs=x[:-1], next_obs=x[1:])
@@ -133,11 +140,13 @@ def test_weights_checked_against_reference() -> None:
 
 def test_encode_refuses_invalid_messages() -> None:
     with pytest.raises(ValueError, match="priority must be > 0"):
-        encode(dataclasses.replace(MESSAGES[0], priority=torch.zeros(B)))
+        encode(dataclasses.replace(MESSAGES[0], priority=torch.zeros(B)), validate=True)
     with pytest.raises(ValueError, match="finite number"):
+        encode(Metrics("a", "0", 1.0, {"loss": float("nan")}), validate=True)
+    with pytest.raises(ValueError, match="not JSON compliant"):
         encode(Metrics("a", "0", 1.0, {"loss": float("nan")}))
     with pytest.raises(ValueError, match="credits"):
-        encode(Demand("l0", -2))
+        encode(Demand("l0", -2), validate=True)
 
 
 def test_keys_and_table() -> None:
