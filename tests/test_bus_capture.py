@@ -190,17 +190,15 @@ def test_killed_recorder_leaves_readable_prefix_then_play(endpoint: str, tmp_pat
     # play --fast into a fresh subscriber delivers every message of the capture
     with _session(endpoint, "kill") as sub_session:
         received: list[tuple[str, bytes]] = []
-        sub = sub_session.declare_subscriber(keys.everything())
+        # A trivial callback keeps up with a fast replay (a bounded channel left undrained would not).
+        sub = sub_session.declare_subscriber(
+            keys.everything(), lambda s: received.append((str(s.key_expr), s.payload.to_bytes())))
         play = subprocess.run(CLI + ["play", str(path), "--fast", "--connect", endpoint, "--run", "kill"],
                               capture_output=True, text=True, timeout=60)
         assert play.returncode == 0, play.stderr
         assert f"played {len(prefix)} messages" in play.stderr
 
-        def drain() -> bool:
-            while (s := sub.try_recv()) is not None:
-                received.append((str(s.key_expr), s.payload.to_bytes()))
-            return len(received) >= len(prefix)
-        assert _wait(drain), f"received {len(received)} of {len(prefix)}"
+        assert _wait(lambda: len(received) >= len(prefix)), f"received {len(received)} of {len(prefix)}"
         sub.undeclare()
     assert received == prefix
 
@@ -210,16 +208,11 @@ def test_play_with_timing_and_topic_filter(recorded: tuple[str, Path, list[tuple
     keys = Keys("rt")
     want = [(k, d) for k, d in stream if k == keys.demand("l0")]
     with _session(endpoint, "rt") as s:
-        sub = s.declare_subscriber(keys.everything())
+        got: list[tuple[str, bytes]] = []
+        sub = s.declare_subscriber(keys.everything(), lambda smp: got.append((str(smp.key_expr), smp.payload.to_bytes())))
         play = subprocess.run(CLI + ["play", str(path), "--rate", "50", "--connect", endpoint, "--topics",
                                      keys.demand_all(), "--to-run", "rt"], capture_output=True, text=True, timeout=60)
         assert play.returncode == 0, play.stderr
-        got: list[tuple[str, bytes]] = []
-
-        def drain() -> bool:
-            while (smp := sub.try_recv()) is not None:
-                got.append((str(smp.key_expr), smp.payload.to_bytes()))
-            return len(got) >= len(want)
-        assert _wait(drain)
+        assert _wait(lambda: len(got) >= len(want))
         sub.undeclare()
     assert got == want
