@@ -156,6 +156,17 @@ def _answer(query: zenoh.Query, state: _State, key: str, counters: dict[str, int
     query.reply(key, payload)
 
 
+def _serve_queries(queryable: zenoh.Queryable, state: _State, key: str, counters: dict[str, int]) -> None:
+    """Channel-style loop: answer each query as it arrives, until the queryable is undeclared."""
+    for query in queryable:
+        try:
+            _answer(query, state, key, counters)
+        except zenoh.ZError as exc:  # the querier went away before the reply: nothing to do
+            log.warning("cannot reply to %s: %s", query.selector, exc)
+        finally:
+            query.drop()  # finalises the query now, so the querier is not left waiting for its timeout
+
+
 def _metrics(state: _State, counters: dict[str, int], started: float) -> dict[str, Any]:
     values: dict[str, Any] = {"ready": state.payload is not None, "failed": state.error is not None,
                               "uptime_s": time.time() - started, **counters}
@@ -183,12 +194,11 @@ def serve(cfg: ServiceConfig, stop: threading.Event) -> int:
         publisher = session.declare_publisher(keys.endpoints(), **qos("endpoints"))
         worker = threading.Thread(target=_prepare, args=(cfg, state), name="predictor-fit", daemon=True)
         worker.start()
+        answering = threading.Thread(target=_serve_queries, args=(queryable, state, keys.endpoints(), counters),
+                                     name="predictor-queries", daemon=True)
+        answering.start()
         next_metrics = 0.0
         while not stop.is_set():
-            query = queryable.try_recv()
-            if query is not None:
-                _answer(query, state, keys.endpoints(), counters)
-                continue
             if state.ready.is_set() and state.payload is not None and counters["published"] == 0:
                 publisher.put(state.payload)
                 counters["published"] += 1
@@ -197,8 +207,9 @@ def serve(cfg: ServiceConfig, stop: threading.Event) -> int:
                 metrics = Metrics(ROLE, cfg.ident, time.time(), _metrics(state, counters, started))
                 session.put(keys.metrics(ROLE, cfg.ident), encode(metrics), **qos("metrics", for_put=True))
                 next_metrics = time.monotonic() + cfg.metrics_every_s
-            stop.wait(0.01)
-        queryable.undeclare()
+            stop.wait(0.05)
+        queryable.undeclare()  # ends the channel, and with it the answering loop
+        answering.join(timeout=5.0)
         publisher.undeclare()
         token.undeclare()
     log.info("stopped after %d queries (%d errors)", counters["queries"], counters["errors"])
