@@ -1,0 +1,137 @@
+"""Updates per second of the D3QN learner, side by side with a plain torch double-DQN step.
+
+Three measurements on the same network shape (the default room: obs 23, nvec 8x4, 5x3, 4x3,
+trunk 256-256) and the same batch, one thread:
+- plain:  hand-written double-DQN step (3 forwards, Huber, weighted mean, backward, clip, Adam,
+          Polyak update with foreach ops) on a fixed batch;
+- loss:   `Learner.update` (torchrl DQNLoss + Adam + SoftUpdate) on the same fixed batch;
+- full:   the whole D3QN update as training runs it: sample from the prioritized buffer,
+          `Learner.update`, priorities written back.
+Prints ms per update and the ratios plain/loss and plain/full (1.0 = as fast as plain torch).
+`--profile` prints the top of a cProfile of the full update.
+
+    .venv/bin/python bench/learner_step.py [--iters 300] [--profile]
+"""
+from __future__ import annotations
+
+import argparse
+import cProfile
+import copy
+import pstats
+import time
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDict
+
+from learner.config import LearnerConfig
+from learner.loss import Learner
+from learner.network import BranchingQNet
+from learner.replay import make_replay_buffer
+from learner.synthetic import NVEC_DEFAULT, OBS_DIM_DEFAULT, random_batch
+
+
+class PlainDoubleDQN:
+    """The reference: double DQN on a `BranchingQNet` in plain torch, no TensorDict."""
+
+    def __init__(self, net: BranchingQNet, cfg: LearnerConfig) -> None:
+        self.net, self.cfg = net, cfg
+        self.target = copy.deepcopy(net).requires_grad_(False)
+        self.params = list(net.parameters())
+        self.target_params = list(self.target.parameters())
+        self.optimizer = torch.optim.Adam(self.params, lr=cfg.lr)
+        self.nvec = list(net.nvec)
+
+    def _pick(self, values: torch.Tensor, choice: torch.Tensor) -> torch.Tensor:
+        return (values * choice).sum(-1)
+
+    def _greedy(self, values: torch.Tensor) -> torch.Tensor:
+        return torch.cat([F.one_hot(v.argmax(-1), v.shape[-1]) for v in values.split(self.nvec, -1)], -1).to(values.dtype)
+
+    def step(self, b: dict[str, torch.Tensor]) -> torch.Tensor:
+        pred = self._pick(self.net(b["obs"], b["mask"]), b["action"])
+        with torch.no_grad():
+            best = self._greedy(self.net(b["next_obs"], b["next_mask"]))
+            boot = self._pick(self.target(b["next_obs"], b["next_mask"]), best)
+            y = b["reward"] + self.cfg.gamma * (1.0 - b["terminated"]) * boot
+        loss = F.smooth_l1_loss(pred, y, reduction="none")
+        loss = (loss * b["weight"]).sum() / b["weight"].sum()
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.params, self.cfg.grad_clip)
+        self.optimizer.step()
+        with torch.no_grad():
+            torch._foreach_lerp_(self.target_params, self.params, self.cfg.tau)
+        return (pred - y).abs().detach()
+
+
+def _plain_batch(td: TensorDict) -> dict[str, torch.Tensor]:
+    return {
+        "obs": td["observation"], "mask": td["action_mask"], "action": td["action"].float(),
+        "next_obs": td["next", "observation"], "next_mask": td["next", "action_mask"],
+        "reward": td["next", "reward"].squeeze(-1), "terminated": td["next", "terminated"].squeeze(-1).float(),
+        "weight": td["priority_weight"],
+    }
+
+
+def _time(fn, iters: int, repeats: int = 5) -> float:
+    """Best of `repeats` runs of iters/repeats calls, in ms per call (the least disturbed run:
+    other processes share these cores)."""
+    for _ in range(max(5, iters // 10)):
+        fn()
+    n = max(1, iters // repeats)
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        for _ in range(n):
+            fn()
+        best = min(best, (time.perf_counter() - start) / n)
+    return best * 1e3
+
+
+def bench(batch_size: int, iters: int, profile: bool) -> dict[str, float]:
+    cfg = LearnerConfig(batch_size=batch_size)
+    learner = Learner(cfg, OBS_DIM_DEFAULT, NVEC_DEFAULT, seed=0)
+    buffer = make_replay_buffer(cfg, seed=0)
+    gen = torch.Generator().manual_seed(0)
+    buffer.extend(random_batch(20_000, generator=gen))
+    fixed = buffer.sample()
+    plain = PlainDoubleDQN(BranchingQNet(OBS_DIM_DEFAULT, NVEC_DEFAULT, cfg.hidden, dueling=True), cfg)
+    plain_batch = _plain_batch(fixed)
+
+    def full() -> None:
+        sample = buffer.sample()
+        learner.update(sample)
+        buffer.update_priority(sample["index"], sample["priority"])
+
+    result = {
+        "plain": _time(lambda: plain.step(plain_batch), iters),
+        "loss": _time(lambda: learner.update(fixed.clone(False)), iters),
+        "full": _time(full, iters),
+    }
+    if profile:
+        prof = cProfile.Profile()
+        prof.runcall(lambda: [full() for _ in range(iters)])
+        print(f"--- profile of the full update, batch {batch_size}, {iters} iterations (tottime) ---")
+        pstats.Stats(prof).sort_stats("tottime").print_stats(25)
+    return result
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--iters", type=int, default=300, help="timed updates per measurement")
+    parser.add_argument("--batches", type=int, nargs="+", default=[64, 256], help="batch sizes")
+    parser.add_argument("--profile", action="store_true", help="print a cProfile of the full update")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    print(f"learner step, one thread, torch {torch.__version__}; ms per update (lower is better)")
+    print(f"{'batch':>6} {'plain':>8} {'loss':>8} {'full':>8} {'plain/loss':>11} {'plain/full':>11}")
+    for batch_size in args.batches:
+        r = bench(batch_size, args.iters, args.profile)
+        print(f"{batch_size:>6} {r['plain']:>8.2f} {r['loss']:>8.2f} {r['full']:>8.2f} "
+              f"{r['plain'] / r['loss']:>11.2f} {r['plain'] / r['full']:>11.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,220 @@
+"""`risnoma evaluate`: roll out the learned policy or a baseline on fixed endpoint sets and report
+room.md section 8 per episode and on average; optionally the figures.
+
+Python entry points: `learned_policy(learner)` (greedy masked policy over a trained network),
+`evaluate_policy(room, name, ...)` (one policy, one list of `EpisodeReport`) and `evaluate_run(...)`
+(the learned policy against every baseline on the same endpoints, what `risnoma train` and
+`risnoma run` call after training).
+"""
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+import tyro
+from rich.console import Console
+from rich.table import Table
+from tensordict import TensorDictBase
+
+from learner.checkpoint import load_checkpoint, read_state
+from learner.loss import Learner
+
+log = logging.getLogger("risnoma.learner")
+
+POLICY_NAMES = ("learned", "shortest", "greedy", "random")
+_COLUMNS = ("sum_rate", "episode_return", "steps", "path_length", "qos_violations", "refused", "arrived")
+
+
+def learned_policy(learner: Learner) -> Any:
+    """The trained network as a greedy masked policy `td -> td` writing "action"."""
+
+    @torch.no_grad()
+    def policy(td: TensorDictBase) -> TensorDictBase:
+        return learner.policy(td)
+
+    return policy
+
+
+def room_of_checkpoint(checkpoint: str | Path) -> Any:
+    """The `RoomConfig` a checkpoint was trained on."""
+    from actors.room import RoomConfig
+
+    state = read_state(checkpoint)
+    if not state.get("room"):
+        raise ValueError(f"{checkpoint}: the checkpoint holds no room configuration; pass --config")
+    return RoomConfig.from_dict(state["room"])
+
+
+def load_endpoint_file(path: str | Path) -> np.ndarray:
+    """Endpoint sets from JSON: a list [S][X][4] (metres), or an object with "sets"/"endpoint_sets"."""
+    data = json.loads(Path(path).read_text())
+    if isinstance(data, dict):
+        data = data.get("sets", data.get("endpoint_sets"))
+    arr = np.asarray(data, dtype=np.float64)
+    if arr.ndim != 3 or arr.shape[-1] != 4:
+        raise ValueError(f"{path}: expected endpoint sets of shape [S, X, 4], got {arr.shape}")
+    return arr
+
+
+def evaluate_policy(room: Any, name: str, sets: np.ndarray, learner: Learner | None = None, seed: int = 0,
+                    env: Any = None) -> list[Any]:
+    """Roll out the policy `name` once on each endpoint set; returns one `EpisodeReport` each.
+
+    `env`: a `RoomEnv` of batch len(sets) to reuse (building one computes the room's geodesics)."""
+    from actors.room import greedy_policy, random_policy, run_episodes, shortest_policy
+
+    if name == "learned":
+        if learner is None:
+            raise ValueError("the learned policy needs a checkpoint")
+        if learner.nvec != tuple(room.nvec) or learner.obs_dim != room.obs_dim:
+            raise ValueError(f"the checkpoint's network (nvec {learner.nvec}) does not fit the room (nvec {room.nvec})")
+        policy = learned_policy(learner)
+    elif name == "shortest":
+        policy = shortest_policy(room)
+    elif name == "greedy":
+        policy = greedy_policy(room)
+    elif name == "random":
+        policy = random_policy(room, seed=seed)
+    else:
+        raise ValueError(f"unknown policy {name!r}; choose one of {', '.join(POLICY_NAMES)}")
+    return run_episodes(room, policy, sets, seed=seed, env=env)
+
+
+def _fmt(value: Any) -> str:
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    if isinstance(value, list):
+        return "/".join(f"{v:.1f}" for v in value)
+    if isinstance(value, float):
+        return f"{value:.2f}"
+    return str(value)
+
+
+def print_table(title: str, rows: dict[str, dict[str, Any]], console: Console | None = None) -> None:
+    """A rich table of one row per episode (or per policy) over the section 8 scalars."""
+    table = Table(title=title)
+    table.add_column("")
+    for column in _COLUMNS:
+        table.add_column(column.replace("_", " "), justify="right")
+    for label, row in rows.items():
+        table.add_row(label, *[_fmt(row.get(c, "")) for c in _COLUMNS])
+    (console or Console()).print(table)
+
+
+def summarise(reports: list[Any]) -> dict[str, Any]:
+    """Per-episode scalars and their means (arrival as a fraction)."""
+    from actors.room import mean_report
+
+    return {"episodes": [r.summary() for r in reports], "mean": mean_report(reports)}
+
+
+def write_figures(room: Any, reports: dict[str, list[Any]], out: Path, episode: int = 0) -> list[Path]:
+    """Trajectory figure per policy and one per-step rate plot, for episode `episode`."""
+    from learner.plots import rates_figure, trajectory_figure
+
+    out.mkdir(parents=True, exist_ok=True)
+    paths = [trajectory_figure(room, reps[episode], out / f"trajectory_{name}.png",
+                               f"{name}: sum-rate {reps[episode].sum_rate:.1f} bit/s/Hz, {reps[episode].steps} steps")
+             for name, reps in reports.items()]
+    paths.append(rates_figure({n: r[episode] for n, r in reports.items()}, out / "rates.png", room.robots))
+    return paths
+
+
+def evaluate_run(checkpoint: str | Path | None, room: Any, episodes: int = 10, seed: int = 1234,
+                 out: str | Path | None = None, policies: tuple[str, ...] = POLICY_NAMES,
+                 sets: np.ndarray | None = None, console: Console | None = None,
+                 per_episode: bool = False) -> dict[str, dict[str, Any]]:
+    """Every policy in `policies` on the same endpoint sets; prints the mean table (and with
+    `per_episode` one table per policy), writes `report.json` and the figures under `out`.
+    Returns {policy: {"episodes": [...], "mean": {...}}}."""
+    from actors.room import RoomEnv
+
+    if sets is None:
+        env = RoomEnv(room, batch_size=[episodes], seed=seed)
+        sets = env.draw_endpoint_sets(episodes)
+    else:
+        env = RoomEnv(room, batch_size=[len(sets)], seed=seed)
+    learner = load_checkpoint(checkpoint)[0] if checkpoint is not None and "learned" in policies else None
+    reports = {}
+    for name in policies:
+        if name == "learned" and learner is None:
+            continue
+        reports[name] = evaluate_policy(room, name, sets, learner, seed=seed, env=env)
+        log.info("evaluated %s on %d endpoint sets", name, len(sets))
+    summary = {name: summarise(reps) for name, reps in reports.items()}
+    if per_episode:
+        for name, s in summary.items():
+            print_table(f"{name}: per episode", {f"episode {i}": e for i, e in enumerate(s["episodes"])}, console)
+    print_table(f"mean over {len(sets)} episodes (same endpoints)", {n: s["mean"] for n, s in summary.items()}, console)
+    if out is not None:
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "report.json").write_text(json.dumps({"endpoints": sets.tolist(), "policies": summary}, indent=2))
+        write_figures(room, reports, out)
+        log.info("evaluation written to %s", out)
+    return summary
+
+
+@dataclass
+class EvaluateConfig:
+    """Flags of `risnoma evaluate`."""
+
+    checkpoint: Path | None = None
+    """checkpoint folder of a trained network (needed by --policy learned; gives the room too)"""
+    policy: Literal["learned", "shortest", "greedy", "random", "all"] = "learned"
+    """which policy to roll out (all: the four side by side)"""
+    endpoints: Path | None = None
+    """JSON file of endpoint sets [S][X][4] in metres (x0, y0, x1, y1); else --episodes random sets"""
+    episodes: int = 10
+    """number of random endpoint sets when --endpoints is not given"""
+    seed: int = 1234
+    """seed of the random endpoint sets and of the random policy"""
+    config: Path | None = None
+    """TOML room configuration (default: the checkpoint's room, else the defaults)"""
+    scheme: str | None = None
+    """override the room's scheme"""
+    json: bool = False
+    """print the report as JSON instead of tables"""
+    out: Path | None = None
+    """folder for report.json and the trajectory and rate figures (PNG)"""
+
+
+def main(argv: list[str]) -> int:
+    """Entry point of `risnoma evaluate`."""
+    from actors.room import RoomConfig
+
+    from bus.process import setup_process
+
+    cfg = tyro.cli(EvaluateConfig, args=argv, prog="risnoma evaluate")
+    setup_process("evaluate", "0", 1)
+    policies = POLICY_NAMES if cfg.policy == "all" else (cfg.policy,)
+    if "learned" in policies and cfg.checkpoint is None:
+        if cfg.policy == "all":
+            policies = POLICY_NAMES[1:]
+        else:
+            log.error("--policy learned needs --checkpoint PATH")
+            return 2
+    try:
+        if cfg.config is not None:
+            room = RoomConfig.from_toml(cfg.config)
+        elif cfg.checkpoint is not None:
+            room = room_of_checkpoint(cfg.checkpoint)
+        else:
+            room = RoomConfig()
+        if cfg.scheme is not None:
+            room = room.replace(scheme=cfg.scheme)
+        sets = load_endpoint_file(cfg.endpoints) if cfg.endpoints else None
+    except (OSError, ValueError) as exc:
+        log.error("%s", exc)
+        return 2
+    console = Console(quiet=True) if cfg.json else Console()
+    summary = evaluate_run(cfg.checkpoint, room, episodes=cfg.episodes, seed=cfg.seed, out=cfg.out, policies=policies, sets=sets,
+                           console=console, per_episode=True)
+    if cfg.json:
+        print(json.dumps(summary, indent=2))
+    return 0

@@ -1,0 +1,249 @@
+"""`risnoma train --single-process`: collector, prioritized replay and the D3QN learner in one
+process. The single-machine reference the distributed system is measured against.
+
+Loop: the torchrl collector steps `envs` rooms `steps_per_batch` times with epsilon-greedy over
+the masked network; the transitions go into the prioritized buffer; after `warmup_frames`,
+`updates_per_batch` updates follow each batch (sample, `Learner.update`, priorities written
+back, beta annealed). Metrics go to `<out>/metrics.csv` and `<out>/episodes.csv`; a checkpoint to
+`<out>/checkpoint` every `checkpoint_minutes` and at the end; then the learned policy is
+evaluated against the baselines on fixed endpoints.
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+import threading
+import time
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated, Any
+
+import torch
+import tyro
+
+from learner.checkpoint import load_checkpoint, save_checkpoint
+from learner.config import LearnerConfig
+from learner.loss import Learner
+from learner.metrics import CsvLog, EpisodeTracker
+from learner.network import make_explore_policy
+from learner.progress import TrainProgress
+from learner.replay import beta_at, make_replay_buffer, set_beta
+
+log = logging.getLogger("risnoma.learner")
+
+DEFAULT_FRAMES = 100_000
+# Only what an update reads crosses into the buffer (the collector also carries values, ids...).
+_KEEP = ("observation", "action_mask", "action", ("next", "observation"), ("next", "action_mask"),
+         ("next", "reward"), ("next", "done"), ("next", "terminated"))
+METRIC_FIELDS = ["time_s", "frames", "episodes", "updates", "eps", "beta", "loss", "td_abs", "grad_norm",
+                 "recent_return", "recent_sum_rate", "frames_per_s", "updates_per_s"]
+EPISODE_FIELDS = ["episode", "frames", "return", "sum_rate", "steps", "refused", "qos_violations", "arrived"]
+
+
+@dataclass
+class TrainConfig:
+    """Flags of `risnoma train`."""
+
+    single_process: bool = False
+    """run rooms, replay and learner in this one process (the reference mode)"""
+    learner: Annotated[LearnerConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=LearnerConfig)
+    scheme: str | None = None
+    """room scheme (RIS-NOMA, RIS-OMA, Without-RIS-NOMA, ...); default: the config file's"""
+    frames: int | None = None
+    """stop after this many room steps in total (default 100000 when --episodes is not given)"""
+    episodes: int | None = None
+    """stop after this many finished episodes"""
+    envs: int = 16
+    """rooms stepped together by the collector"""
+    seed: int = 0
+    """seed of the network, the rooms and the buffer"""
+    out: Path = Path("runs/single")
+    """run folder: metrics CSVs, checkpoint, evaluation"""
+    resume: Path | None = None
+    """continue from this checkpoint folder (network, optimiser, counters; the buffer starts empty)"""
+    config: Path | None = None
+    """TOML file: a [room] table (or room fields at top level) and an optional [learner] table"""
+    threads: int = 1
+    """torch threads of this process"""
+    steps_per_batch: int = 4
+    """collector steps per room between update rounds"""
+    updates_per_batch: int = 8
+    """gradient updates after each collector batch"""
+    warmup_frames: int = 2_000
+    """room steps collected before the first update"""
+    eps_start: float = 1.0
+    """exploration rate at the start"""
+    eps_end: float = 0.05
+    """exploration rate after the annealing"""
+    explore_fraction: float = 0.4
+    """share of the planned frames over which eps anneals (beta anneals over all of them)"""
+    checkpoint_minutes: float = 3.0
+    """minutes between checkpoints (one is always written at the end)"""
+    eval_episodes: int = 10
+    """episodes per policy of the final evaluation (0 skips it)"""
+    eval_seed: int = 1234
+    """seed of the final evaluation's endpoint sets"""
+    progress: bool = True
+    """show a progress bar"""
+
+
+@dataclass
+class TrainResult:
+    """What a finished run leaves: the learner, the counters, the run folder."""
+
+    learner: Learner
+    counters: dict[str, int]
+    out: Path
+    recent_return: float
+    recent_sum_rate: float
+
+
+def planned_frames(cfg: TrainConfig, room: Any) -> int:
+    """Frames the schedules anneal over: --frames, else an estimate from --episodes."""
+    if cfg.frames is not None:
+        return cfg.frames
+    if cfg.episodes is not None:
+        return cfg.episodes * 60  # about the default room's horizon
+    return DEFAULT_FRAMES
+
+
+def train(cfg: TrainConfig, room: Any, stop: threading.Event | None = None) -> TrainResult:
+    """Run the single-process training loop on rooms of `room` (a `RoomConfig`)."""
+    from actors.room import RoomEnv
+    from torchrl.collectors import Collector
+
+    stop = stop or threading.Event()
+    torch.set_num_threads(max(1, cfg.threads))
+    frames_goal = cfg.frames if (cfg.frames is not None or cfg.episodes is not None) else DEFAULT_FRAMES
+    planned = planned_frames(cfg, room)
+    anneal = max(1, int(cfg.explore_fraction * planned))
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    counters = {"frames": 0, "episodes": 0, "updates": 0, "batches": 0}
+    if cfg.resume is not None:
+        learner, state = load_checkpoint(cfg.resume, cfg.learner)
+        counters.update({k: int(v) for k, v in state["counters"].items() if k in counters})
+        log.info("resumed from %s at %s", cfg.resume, counters)
+    else:
+        learner = Learner(cfg.learner, room.obs_dim, room.nvec, seed=cfg.seed)
+    if learner.nvec != tuple(room.nvec) or learner.obs_dim != room.obs_dim:
+        raise ValueError(f"network (obs {learner.obs_dim}, nvec {learner.nvec}) does not fit the room "
+                         f"(obs {room.obs_dim}, nvec {tuple(room.nvec)})")
+    torch.manual_seed(cfg.seed + counters["frames"])
+    env = RoomEnv(room, batch_size=[cfg.envs], seed=cfg.seed + counters["episodes"])
+    explore, egreedy = make_explore_policy(learner.policy, env.action_spec, cfg.eps_start, cfg.eps_end, anneal)
+    buffer = make_replay_buffer(cfg.learner, seed=cfg.seed + counters["updates"])
+    collector = Collector(env, explore, frames_per_batch=cfg.envs * cfg.steps_per_batch, total_frames=-1,
+                          auto_register_policy_transforms=False)
+    tracker = EpisodeTracker(cfg.envs)
+    metrics_csv, episodes_csv = CsvLog(out / "metrics.csv", METRIC_FIELDS), CsvLog(out / "episodes.csv", EPISODE_FIELDS)
+    last_ckpt = t0 = time.monotonic()
+    frames0, updates0 = counters["frames"], counters["updates"]
+    metrics: dict[str, float] = {}
+
+    def done() -> bool:
+        if stop.is_set():
+            return True
+        if cfg.episodes is not None and counters["episodes"] >= cfg.episodes:
+            return True
+        return frames_goal is not None and counters["frames"] >= frames_goal
+
+    def checkpoint() -> None:
+        save_checkpoint(out / "checkpoint", learner, counters, room=room, extra={"seed": cfg.seed})
+
+    progress = TrainProgress(enabled=cfg.progress, frames=frames_goal, episodes=cfg.episodes)
+    try:
+        with progress:
+            for batch in collector:
+                for ep in tracker.update(batch):
+                    counters["episodes"] += 1
+                    episodes_csv.write({"episode": counters["episodes"], "frames": counters["frames"], **ep})
+                batch = batch.select(*_KEEP).reshape(-1)
+                buffer.extend(batch)
+                counters["frames"] += batch.numel()
+                counters["batches"] += 1
+                egreedy.eps.fill_(cfg.eps_end + (cfg.eps_start - cfg.eps_end) * max(0.0, 1 - counters["frames"] / anneal))
+                if len(buffer) >= max(cfg.warmup_frames, cfg.learner.batch_size):
+                    set_beta(buffer, beta_at(counters["frames"], planned, cfg.learner.beta_start, cfg.learner.beta_end))
+                    for _ in range(cfg.updates_per_batch):
+                        sample = buffer.sample()
+                        metrics = learner.update(sample)
+                        buffer.update_priority(sample["index"], sample["priority"])
+                    counters["updates"] = learner.updates
+                elapsed = max(time.monotonic() - t0, 1e-9)
+                row = {"time_s": elapsed, **counters, "eps": float(egreedy.eps), "beta": buffer.sampler.beta, **metrics,
+                       "recent_return": tracker.recent_mean("return"), "recent_sum_rate": tracker.recent_mean("sum_rate"),
+                       "frames_per_s": (counters["frames"] - frames0) / elapsed,
+                       "updates_per_s": (counters["updates"] - updates0) / elapsed}
+                if counters["batches"] % 10 == 0:
+                    metrics_csv.write(row)
+                progress.update(row)
+                if time.monotonic() - last_ckpt > 60 * cfg.checkpoint_minutes:
+                    checkpoint()
+                    last_ckpt = time.monotonic()
+                if done():
+                    metrics_csv.write(row)
+                    break
+    finally:
+        collector.shutdown()
+        metrics_csv.close()
+        episodes_csv.close()
+    checkpoint()
+    result = TrainResult(learner, dict(counters), out, tracker.recent_mean("return"), tracker.recent_mean("sum_rate"))
+    log.info("trained: %d frames, %d episodes, %d updates in %.0f s; recent return %.2f, sum-rate %.2f",
+             counters["frames"], counters["episodes"], counters["updates"], time.monotonic() - t0,
+             result.recent_return, result.recent_sum_rate)
+    return result
+
+
+def _defaults_from_file(argv: list[str]) -> TrainConfig:
+    """Defaults taken from the --config file's [learner] table, so that flags still override it."""
+    defaults = TrainConfig()
+    for i, arg in enumerate(argv):
+        path = arg.split("=", 1)[1] if arg.startswith("--config=") else (argv[i + 1] if arg == "--config" and i + 1 < len(argv) else None)
+        if path:
+            data = tomllib.loads(Path(path).read_text()).get("learner", {})
+            unknown = sorted(set(data) - {f.name for f in dataclasses.fields(LearnerConfig)})
+            if unknown:
+                raise ValueError(f"{path}: unknown [learner] field(s): {', '.join(unknown)}")
+            if "hidden" in data:
+                data["hidden"] = tuple(data["hidden"])
+            defaults = dataclasses.replace(defaults, learner=LearnerConfig(**data))
+    return defaults
+
+
+def load_room(config: Path | None, scheme: str | None) -> Any:
+    """The room of a run: the config file's (or the defaults), with --scheme applied."""
+    from actors.room import RoomConfig
+
+    room = RoomConfig.from_toml(config) if config is not None else RoomConfig()
+    return room.replace(scheme=scheme) if scheme is not None else room
+
+
+def main(argv: list[str]) -> int:
+    """Entry point of `risnoma train`."""
+    from bus.process import setup_process
+
+    try:
+        defaults = _defaults_from_file(argv)
+    except (OSError, ValueError, tomllib.TOMLDecodeError) as exc:
+        print(f"risnoma train: {exc}")
+        return 2
+    cfg = tyro.cli(TrainConfig, args=argv, default=defaults, prog="risnoma train")
+    if not cfg.single_process:
+        print("risnoma train: the distributed learner is started by `risnoma up` (or `risnoma learner`); "
+              "pass --single-process for the one-process reference")
+        return 2
+    stop = setup_process("train", "single", cfg.threads)
+    try:
+        room = load_room(cfg.config, cfg.scheme)
+    except ValueError as exc:
+        log.error("bad room configuration: %s", exc)
+        return 2
+    result = train(cfg, room, stop)
+    if cfg.eval_episodes > 0:
+        from learner.evaluate import evaluate_run
+
+        evaluate_run(result.out / "checkpoint", room, episodes=cfg.eval_episodes, seed=cfg.eval_seed, out=result.out / "eval")
+    return 0
