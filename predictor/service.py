@@ -199,6 +199,8 @@ def serve(cfg: ServiceConfig, stop: threading.Event) -> int:
         answering.start()
         next_metrics = 0.0
         while not stop.is_set():
+            if state.ready.is_set() and state.error is not None:
+                break  # a bad model file or room: exit non-zero rather than serve nothing
             if state.ready.is_set() and state.payload is not None and counters["published"] == 0:
                 publisher.put(state.payload)
                 counters["published"] += 1
