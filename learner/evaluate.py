@@ -98,7 +98,7 @@ def _fmt(value: Any) -> str:
 def print_table(title: str, rows: dict[str, dict[str, Any]], console: Console | None = None) -> None:
     """A rich table of one row per episode (or per policy) over the section 8 scalars."""
     table = Table(title=title)
-    table.add_column("")
+    table.add_column("", no_wrap=True)
     for column in _COLUMNS:
         table.add_column(column.replace("_", " "), justify="right")
     for label, row in rows.items():

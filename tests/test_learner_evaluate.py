@@ -1,0 +1,91 @@
+"""Evaluation: every policy reports arrival for every episode; the CLIs of train and evaluate."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from actors.room import RoomConfig
+from learner import evaluate as ev
+from learner import train as tr
+
+ROOM_TOML = """
+[room]
+elements = 10
+start_band = [[1.0, 3.5], [1.0, 1.4]]
+goal_band = [[1.0, 3.5], [0.0, 0.5]]
+
+[learner]
+hidden = [64, 64]
+batch_size = 32
+"""
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """`risnoma train --single-process` on the small room from a config file (no final evaluation)."""
+    folder = tmp_path_factory.mktemp("cli")
+    (folder / "room.toml").write_text(ROOM_TOML)
+    code = tr.main(["--single-process", "--config", str(folder / "room.toml"), "--frames", "600", "--envs", "4",
+                    "--warmup-frames", "200", "--out", str(folder / "run"), "--no-progress", "--eval-episodes", "0",
+                    "--lr", "0.002"])
+    assert code == 0
+    return folder
+
+
+def test_train_cli_applies_file_and_flags(run: Path) -> None:
+    state = json.loads((run / "run" / "checkpoint" / "state.json").read_text())
+    assert state["learner"]["hidden"] == [64, 64] and state["learner"]["batch_size"] == 32  # from the file
+    assert state["learner"]["lr"] == pytest.approx(0.002)  # from the flag
+    assert state["room"]["elements"] == 10 and state["nvec"] == [8, 8, 5, 5, 5, 4, 4, 4]
+    assert state["counters"]["frames"] >= 600 and state["counters"]["updates"] > 0
+
+
+def test_train_needs_single_process(capsys: pytest.CaptureFixture[str]) -> None:
+    assert tr.main(["--frames", "10"]) == 2
+    assert "--single-process" in capsys.readouterr().out
+
+
+def test_every_policy_reports_arrival_for_every_episode(run: Path, tmp_path: Path) -> None:
+    room = ev.room_of_checkpoint(run / "run" / "checkpoint")
+    summary = ev.evaluate_run(run / "run" / "checkpoint", room, episodes=3, seed=7, out=tmp_path)
+    assert set(summary) == set(ev.POLICY_NAMES)
+    for name, s in summary.items():
+        assert len(s["episodes"]) == 3, name
+        for episode in s["episodes"]:
+            assert isinstance(episode["arrived"], bool), name
+            assert len(episode["path_length"]) == room.robots and 0 < episode["steps"] <= episode["horizon"]
+        assert s["mean"]["arrived"] == pytest.approx(np.mean([e["arrived"] for e in s["episodes"]]))
+    report = json.loads((tmp_path / "report.json").read_text())
+    assert np.asarray(report["endpoints"]).shape == (3, room.robots, 4)
+    for name in ev.POLICY_NAMES:
+        assert (tmp_path / f"trajectory_{name}.png").stat().st_size > 10_000
+    assert (tmp_path / "rates.png").stat().st_size > 10_000
+
+
+def test_evaluate_cli_json_and_endpoint_file(run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    sets = [[[1.25, 1.35, 1.45, 0.35], [2.25, 1.25, 2.05, 0.45], [3.05, 1.15, 3.45, 0.25]]]
+    (tmp_path / "sets.json").write_text(json.dumps({"sets": sets}))
+    code = ev.main(["--checkpoint", str(run / "run" / "checkpoint"), "--policy", "shortest",
+                    "--endpoints", str(tmp_path / "sets.json"), "--json"])
+    assert code == 0
+    out = json.loads(capsys.readouterr().out)
+    assert list(out) == ["shortest"] and isinstance(out["shortest"]["episodes"][0]["arrived"], bool)
+
+
+def test_evaluate_cli_rejects_learned_without_checkpoint() -> None:
+    assert ev.main(["--policy", "learned"]) == 2
+
+
+def test_bad_endpoint_file(tmp_path: Path) -> None:
+    (tmp_path / "bad.json").write_text("[[1, 2, 3]]")
+    with pytest.raises(ValueError, match="shape"):
+        ev.load_endpoint_file(tmp_path / "bad.json")
+
+
+def test_learned_policy_checks_the_room(run: Path) -> None:
+    learner = ev.load_checkpoint(run / "run" / "checkpoint")[0]
+    with pytest.raises(ValueError, match="does not fit"):
+        ev.evaluate_policy(RoomConfig(), "learned", np.zeros((1, 3, 4)), learner)
