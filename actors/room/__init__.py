@@ -9,3 +9,8 @@ from actors.room.rates import RateResult, RoomReference, evaluate
 
 __all__ = ["RoomConfig", "ConfigError", "SCHEMES", "RoomEnv", "Geometry", "MOVES", "RoomModel",
            "RateResult", "RoomReference", "evaluate"]
+from actors.room.episodes import EpisodeReport, endpoint_sets, mean_report, run_episodes  # noqa: E402
+from actors.room.policies import POLICIES, greedy_policy, random_policy, shortest_policy  # noqa: E402
+
+__all__ += ["EpisodeReport", "endpoint_sets", "mean_report", "run_episodes", "POLICIES", "greedy_policy",
+            "random_policy", "shortest_policy"]

@@ -51,6 +51,7 @@ class RoomEnv(EnvBase):
         self._slot_of = torch.full((geo.n_cells,), -1, dtype=torch.long)
         self._slot_of[self._goal_cells] = torch.arange(len(self._goal_cells))
         self._candidates: torch.Tensor | None = None  # (S, X, 2) start/goal cells
+        self._assigned: torch.Tensor | None = None  # (B, X, 2): room b always gets set b
         if config.endpoints is not None:
             self.set_endpoints(torch.tensor([config.endpoints]))
         self._rng = torch.Generator().manual_seed(seed)
@@ -105,8 +106,19 @@ class RoomEnv(EnvBase):
                     raise ValueError(f"endpoint set {s}, robot {i}: goal ({x1}, {y1}) is not in the goal band")
         self._candidates = torch.as_tensor(cells)
 
-    def _draw_endpoints(self, n: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """Start and goal cells (n, X) for n rooms."""
+    def assign_endpoints(self, sets: torch.Tensor | np.ndarray | list) -> None:
+        """Give room b the endpoint set b (B sets, (B, X, 4) metres) at every reset (evaluation)."""
+        if len(sets) != self.batch_size[0]:
+            raise ValueError(f"assign_endpoints needs {self.batch_size[0]} sets, got {len(sets)}")
+        self.set_endpoints(sets)
+        self._assigned, self._candidates = self._candidates, None
+
+    def _draw_endpoints(self, which: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Start and goal cells (n, X) for the rooms selected by the bool mask `which`."""
+        n = int(which.sum())
+        if self._assigned is not None:
+            chosen = self._assigned[which]
+            return chosen[..., 0], chosen[..., 1]
         if self._candidates is not None:
             pick = torch.randint(len(self._candidates), (n,), generator=self._rng)
             chosen = self._candidates[pick]
@@ -145,7 +157,7 @@ class RoomEnv(EnvBase):
             which = torch.ones(b, dtype=torch.bool)
         n = int(which.sum())
         if n:
-            starts, goals = self._draw_endpoints(n)
+            starts, goals = self._draw_endpoints(which)
             slots = self._slot_of[goals]
             self.pos[which], self.start[which], self.goal[which] = starts, starts, goals
             self.goal_slot[which] = slots
@@ -250,6 +262,15 @@ class RoomEnv(EnvBase):
         levels = self.levels.float() / max(c.power_levels - 1, 1)
         rates = self.rates.float() / 10.0
         return torch.cat([pos, goal, left, phases, levels, rates], dim=1)
+
+    def neighbour_cells(self) -> torch.Tensor:
+        """Target cell of every move of every robot (B, X, 5); -1 where it leaves the room."""
+        return self._neighbours[self.pos]
+
+    def draw_endpoint_sets(self, n: int) -> np.ndarray:
+        """n endpoint sets (n, X, 4) in metres, drawn as a reset would (uniform, separated)."""
+        starts, goals = self._draw_endpoints(torch.ones(n, dtype=torch.bool))
+        return np.concatenate([self.geometry.centre(starts.numpy()), self.geometry.centre(goals.numpy())], -1)
 
     def distance_to_goal(self, cells: torch.Tensor | None = None) -> torch.Tensor:
         """Geodesic distance (cells) of each robot (or of `cells`, (B, X, ...)) to its goal."""

@@ -50,6 +50,32 @@ def segments_blocked(p: np.ndarray, q: np.ndarray, boxes: np.ndarray, eps: float
     return ((t_exit - t_enter) * length > eps).any(axis=1)
 
 
+_GEODESIC_CACHE: dict[tuple, np.ndarray] = {}
+
+
+def _wavefront(free: np.ndarray, goals: np.ndarray, ny: int) -> np.ndarray:
+    """4-neighbour BFS distances from each goal (flat index) over the free cells: (G, nx * ny)."""
+    g = len(goals)
+    nx = free.shape[0]
+    dist = np.full((g, nx, ny), UNREACHABLE, dtype=np.int64)
+    frontier = np.zeros((g, nx, ny), dtype=bool)
+    frontier[np.arange(g), goals // ny, goals % ny] = True
+    visited = frontier.copy()
+    dist[frontier] = 0
+    level = 0
+    while frontier.any():
+        level += 1
+        grown = np.zeros_like(frontier)
+        grown[:, 1:, :] |= frontier[:, :-1, :]
+        grown[:, :-1, :] |= frontier[:, 1:, :]
+        grown[:, :, 1:] |= frontier[:, :, :-1]
+        grown[:, :, :-1] |= frontier[:, :, 1:]
+        frontier = grown & free[None] & ~visited
+        visited |= frontier
+        dist[frontier] = level
+    return dist.reshape(g, nx * ny)
+
+
 class Geometry:
     """Cells of the room, which are free, and distances between them.
 
@@ -126,8 +152,15 @@ class Geometry:
         return dist
 
     def all_geodesics(self) -> np.ndarray:
-        """Distance maps from every goal-band cell: (n_goal_cells, n_cells), row k for goal_cells[k]."""
-        return np.stack([self.geodesic(int(g)) for g in self.goal_cells])
+        """Distance maps from every goal-band cell: (n_goal_cells, n_cells), row k for goal_cells[k].
+
+        One wavefront for all goals at once (a multi-source BFS on the grid, vectorised over
+        goals); cached per room layout, since every env of a process needs the same maps.
+        """
+        key = (self.nx, self.ny, self.boxes.tobytes(), self.goal_cells.tobytes())
+        if key not in _GEODESIC_CACHE:
+            _GEODESIC_CACHE[key] = _wavefront(self.free, self.goal_cells, self.ny)
+        return _GEODESIC_CACHE[key]
 
     # ---- blockage ---------------------------------------------------------------------
     def robot_points(self) -> np.ndarray:

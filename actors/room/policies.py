@@ -1,0 +1,206 @@
+"""Policies that need no learning: `random`, `shortest` and `greedy` (the learner issue's baselines).
+
+Each is a callable `policy(td) -> td` writing "action" (MultiOneHot) from the "action_mask" in
+`td`; the two planners also read the room's state, so `run_episodes` binds them to its env first
+(`policy.bind(env)`). Phases and powers come from `best_allocation`: exhaustive search of the
+codebook where it is small (M <= 4 and B0 <= 3), else coordinate ascent over sub-surfaces.
+"""
+from __future__ import annotations
+
+import itertools
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDictBase
+
+from actors.room.config import RoomConfig
+from actors.room.geometry import STAY
+from actors.room.model import RoomModel
+
+
+def one_hot_action(choice: torch.Tensor, nvec: tuple[int, ...]) -> torch.Tensor:
+    """Branch indices (B, D) -> the MultiOneHot action (B, sum(nvec))."""
+    return torch.cat([F.one_hot(choice[:, d], n) for d, n in enumerate(nvec)], dim=-1)
+
+
+def masked_uniform(mask: torch.Tensor, nvec: tuple[int, ...], generator: torch.Generator | None = None,
+                   ) -> torch.Tensor:
+    """Branch indices (B, D), uniform over each branch's allowed choices.
+
+    The argmax of uniform noise over the allowed entries (masked ones score -1) is uniform
+    among them; one random draw serves every branch.
+    """
+    noise = torch.rand(mask.shape, generator=generator).masked_fill_(~mask, -1.0)
+    return torch.stack([part.argmax(-1) for part in noise.split(list(nvec), -1)], dim=-1)
+
+
+class RandomPolicy:
+    """Uniform over the masked choices of every branch."""
+
+    def __init__(self, config: RoomConfig, seed: int = 0) -> None:
+        self.nvec = config.nvec
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def __call__(self, td: TensorDictBase) -> TensorDictBase:
+        td["action"] = one_hot_action(masked_uniform(td["action_mask"], self.nvec, self.generator), self.nvec)
+        return td
+
+
+def _codebook(n_phases: int, m: int) -> torch.Tensor:
+    return torch.tensor(list(itertools.product(range(n_phases), repeat=m)), dtype=torch.long)
+
+
+class Allocator:
+    """Best phases and power levels for robots at given cells (the step's sum-rate)."""
+
+    def __init__(self, model: RoomModel) -> None:
+        c = model.config
+        self.model = model
+        self.exhaustive = c.n_sub <= 4 and c.bits <= 3
+        self.phase_book = _codebook(c.n_phases, c.n_sub) if self.exhaustive else None
+        self.power_book = _codebook(c.power_levels, c.robots)
+        self.learned_phases = c.ris_enabled and c.phase_mode == "learned"
+
+    def _sum(self, cells: torch.Tensor, phases: torch.Tensor, levels: torch.Tensor) -> torch.Tensor:
+        _, rates, _ = self.model.evaluate(cells, phases, levels, self.model.config.order)
+        return rates.sum(-1)
+
+    def best(self, cells: torch.Tensor, rounds: int = 2, quick: bool = False, powers: bool = True,
+             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """For C candidate position sets (C, X): phases (C, M), levels (C, X), sum-rate (C,).
+
+        Alternates phases and powers `rounds` times; `quick` uses coordinate ascent over
+        sub-surfaces even where the codebook is small, and `powers=False` keeps equal powers
+        (both to screen many candidates).
+        """
+        c = self.model.config
+        n = cells.shape[0]
+        phases = torch.zeros(n, c.n_sub, dtype=torch.long)
+        levels = torch.zeros(n, c.robots, dtype=torch.long)
+        for _ in range(rounds):
+            if self.learned_phases:
+                phases = self._best_phases(cells, phases, levels, quick)
+            if c.access == "noma" and powers:
+                levels = self._search(cells, phases, levels, self.power_book, which="levels")
+        return phases, levels, self._sum(cells, phases, levels)
+
+    def _best_phases(self, cells, phases, levels, quick: bool = False) -> torch.Tensor:
+        if self.exhaustive and not quick:
+            return self._search(cells, phases, levels, self.phase_book, which="phases")
+        c = self.model.config
+        single = torch.arange(c.n_phases)
+        for m in range(c.n_sub):  # coordinate ascent over sub-surfaces
+            book = phases.unsqueeze(1).repeat(1, c.n_phases, 1)
+            book[:, :, m] = single
+            scores = self._sum(cells.repeat_interleave(c.n_phases, 0), book.flatten(0, 1),
+                               levels.repeat_interleave(c.n_phases, 0)).view(-1, c.n_phases)
+            phases = book[torch.arange(len(cells)), scores.argmax(1)]
+        return phases
+
+    def _search(self, cells, phases, levels, book: torch.Tensor, which: str) -> torch.Tensor:
+        """Try every row of `book` for `which` in every candidate; return the best per candidate."""
+        n, k = cells.shape[0], book.shape[0]
+        rep = lambda t: t.repeat_interleave(k, 0)  # noqa: E731
+        tiled = book.repeat(n, 1)
+        if which == "phases":
+            scores = self._sum(rep(cells), tiled, rep(levels))
+        else:
+            scores = self._sum(rep(cells), rep(phases), tiled)
+        return book[scores.view(n, k).argmax(1)]
+
+
+class _Planner:
+    """Shared parts of the two planners: binding to an env and assembling the action."""
+
+    def __init__(self, config: RoomConfig) -> None:
+        self.config = config
+        self.env = None
+        self.allocator: Allocator | None = None
+
+    def bind(self, env) -> _Planner:
+        self.env = env
+        self.allocator = Allocator(env.model)
+        return self
+
+    def _action(self, phases, moves, levels) -> torch.Tensor:
+        return one_hot_action(torch.cat([phases, moves, levels], dim=1), self.config.nvec)
+
+    def _move_mask(self, td: TensorDictBase) -> torch.Tensor:
+        c = self.config
+        start = c.n_sub * c.n_phases
+        return td["action_mask"][:, start : start + 5 * c.robots].view(-1, c.robots, 5)
+
+    def _targets(self) -> torch.Tensor:
+        return self.env.neighbour_cells().clamp(min=0)  # (B, X, 5)
+
+
+class ShortestPolicy(_Planner):
+    """Geodesic shortest paths, waiting in place to avoid conflicts; best phases and powers."""
+
+    def __call__(self, td: TensorDictBase) -> TensorDictBase:
+        env, c = self.env, self.config
+        allowed = self._move_mask(td)
+        targets = self._targets()
+        dist = env.distance_to_goal(targets).float()
+        dist = torch.where(allowed, dist, torch.inf)
+        dist[..., STAY] += 0.5  # wait only when no allowed move gets closer
+        moves = dist.argmin(-1)
+        chosen = torch.gather(targets, 2, moves.unsqueeze(-1)).squeeze(-1)
+        # Two robots entering one cell: the later one waits (if waiting is allowed).
+        for i in range(1, c.robots):
+            clash = (chosen[:, i : i + 1] == chosen[:, :i]).any(1) & allowed[:, i, STAY]
+            moves[clash, i] = STAY
+            chosen[clash, i] = env.pos[clash, i]
+        assert self.allocator is not None
+        phases, levels, _ = self.allocator.best(chosen)
+        td["action"] = self._action(phases, moves, levels)
+        return td
+
+
+class GreedyPolicy(_Planner):
+    """The allowed joint move, phases and powers that maximise the next step's sum-rate.
+
+    Every allowed joint move of every room (at most 5^X) is screened with quick phases at equal
+    powers; the best one per room then gets the full phase and power search.
+    """
+
+    def __call__(self, td: TensorDictBase) -> TensorDictBase:
+        c = self.config
+        allowed = self._move_mask(td)  # (B, X, 5)
+        targets = self._targets()
+        b, x = allowed.shape[:2]
+        joint = torch.tensor(list(itertools.product(range(5), repeat=x)), dtype=torch.long)  # (J, X)
+        robot = torch.arange(x)
+        ok = allowed[:, robot, joint].all(-1)  # (B, J)
+        cells = targets[:, robot, joint]  # (B, J, X)
+        distinct = (cells[..., :, None] != cells[..., None, :]).sum((-1, -2)) == x * (x - 1)
+        ok &= distinct & ~(joint == STAY).all(1)
+        ok[~ok.any(1), 0] = allowed[~ok.any(1)][:, robot, joint[0]].all(-1)  # nothing valid: take any
+        assert self.allocator is not None
+        flat = cells[ok]
+        _, _, score = self.allocator.best(flat, rounds=1, quick=True, powers=False)
+        scores = torch.full(ok.shape, -torch.inf, dtype=score.dtype)
+        scores[ok] = score
+        pick = scores.argmax(1)
+        moves = joint[pick]
+        phases, levels, _ = self.allocator.best(cells[torch.arange(b), pick])
+        td["action"] = self._action(phases, moves, levels)
+        return td
+
+
+def random_policy(config: RoomConfig, seed: int = 0) -> RandomPolicy:
+    return RandomPolicy(config, seed)
+
+
+def shortest_policy(config: RoomConfig) -> ShortestPolicy:
+    return ShortestPolicy(config)
+
+
+def greedy_policy(config: RoomConfig) -> GreedyPolicy:
+    return GreedyPolicy(config)
+
+
+POLICIES = {"random": random_policy, "shortest": shortest_policy, "greedy": greedy_policy}
+
+__all__ = ["RandomPolicy", "ShortestPolicy", "GreedyPolicy", "Allocator", "random_policy", "shortest_policy",
+           "greedy_policy", "POLICIES", "one_hot_action", "masked_uniform"]

@@ -1,0 +1,171 @@
+"""The batched env: specs, masks as properties over many rooms, resets, schemes, configuration."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from torchrl.envs.utils import check_env_specs
+
+from actors.room import ConfigError, RoomConfig, RoomEnv, endpoint_sets, run_episodes
+from actors.room.policies import RandomPolicy, masked_uniform, one_hot_action, shortest_policy
+
+
+def _random_rollout(config: RoomConfig, b: int, seed: int):
+    """Masked random actions until every room has finished once; per-room arrival and checks."""
+    env = RoomEnv(config, batch_size=[b], seed=seed)
+    gen = torch.Generator().manual_seed(seed)
+    td = env.reset()
+    finished = torch.zeros(b, dtype=torch.bool)
+    arrived = torch.zeros(b, dtype=torch.bool)
+    free = torch.as_tensor(env.geometry.free.reshape(-1))
+    while not finished.all():
+        mask = td["action_mask"]
+        choice = masked_uniform(mask, config.nvec, gen)
+        td["action"] = one_hot_action(choice, config.nvec)
+        out = env.step(td)["next"]
+        live = ~finished
+        pos = env.pos[live]
+        assert free[pos].all(), "a robot entered an obstacle"
+        assert (pos[:, :, None] != pos[:, None, :]).sum((1, 2)).eq(pos.shape[1] * (pos.shape[1] - 1)).all(), \
+            "two robots share a cell"
+        done = out["done"].squeeze(1)
+        arrived |= done & out["terminated"].squeeze(1) & live
+        assert (env.t[live] <= env.horizon[live]).all()
+        finished |= done
+        td = out
+    return arrived
+
+
+def test_check_env_specs():
+    check_env_specs(RoomEnv(RoomConfig(), batch_size=[4], seed=0))
+    check_env_specs(RoomEnv(RoomConfig(elements=30, scheme="RIS-NOMA-2bit"), batch_size=[2], seed=1))
+
+
+def test_shapes_follow_the_config():
+    env = RoomEnv(RoomConfig(), batch_size=[3])
+    td = env.reset()
+    assert td["observation"].shape == (3, 23)
+    assert td["action_mask"].shape == (3, 4 * 8 + 3 * 5 + 3 * 4)
+    assert env.action_spec.shape == (3, 59)
+    assert RoomConfig(elements=30).obs_dim == 25
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_single_robot_always_arrives(seed):
+    # Without other robots the reachability mask alone decides: arrival holds by construction.
+    assert _random_rollout(RoomConfig(robots=1), 128, seed).all()
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_masked_random_three_robots(seed):
+    arrived = _random_rollout(RoomConfig(), 256, seed)
+    # Obstacles and shared cells are excluded in every step (asserted inside). Arrival is all but
+    # guaranteed: two robots boxed in against each other can still run out of time (see env.py).
+    assert arrived.float().mean() >= 0.95
+
+
+def test_partial_reset_only_resets_finished_rooms():
+    config = RoomConfig()
+    env = RoomEnv(config, batch_size=[8], seed=0)
+    td = env.reset()
+    td["action"] = env.action_spec.rand()
+    td = env.step(td)
+    t_before = env.t.clone()
+    reset = torch.zeros(8, 1, dtype=torch.bool)
+    reset[2] = True
+    env.reset(td.set("_reset", reset).select("_reset"))
+    assert env.t[2] == 0 and (env.t[torch.arange(8) != 2] == t_before[torch.arange(8) != 2]).all()
+
+
+def test_seeded_and_reproducible():
+    config = RoomConfig()
+
+    def run(seed: int) -> torch.Tensor:
+        env = RoomEnv(config, batch_size=[4], seed=seed)
+        env.set_seed(seed)
+        policy = RandomPolicy(config, seed)
+        return env.rollout(20, policy, break_when_any_done=False)["next", "reward"]
+
+    assert torch.equal(run(5), run(5))
+    assert not torch.equal(run(5), run(6))
+
+
+def test_fixed_phase_scheme_ignores_phase_branches():
+    config = RoomConfig(scheme="RIS-Fix-NOMA", endpoints=((1.05, 5.45, 2.05, 0.55), (4.05, 5.45, 4.05, 0.55),
+                                                           (6.95, 5.45, 6.05, 0.55)))
+    rewards = []
+    for phase in (0, 5):
+        env = RoomEnv(config, batch_size=[1], seed=0)
+        td = env.reset()
+        choice = torch.tensor([[phase] * config.n_sub + [4, 4, 4] + [1, 2, 3]])
+        td["action"] = one_hot_action(choice, config.nvec)
+        rewards.append(env.step(td)["next", "reward"])
+    assert torch.equal(rewards[0], rewards[1])
+
+
+def test_all_stay_step_is_refused():
+    env = RoomEnv(RoomConfig(), batch_size=[2], seed=0)
+    td = env.reset()
+    c = env.config
+    choice = torch.tensor([[0] * c.n_sub + [2] * c.robots + [0] * c.robots] * 2)  # every robot stays
+    td["action"] = one_hot_action(choice, c.nvec)
+    out = env.step(td)["next"]
+    assert (out["refused"] == 1).all()
+
+
+def test_conflicting_moves_are_refused_not_shared():
+    # Two robots two cells apart both step into the cell between them: one goes, one is refused.
+    config = RoomConfig(endpoints=((3.05, 5.45, 2.05, 0.55), (3.25, 5.45, 4.05, 0.55), (6.05, 5.45, 6.05, 0.55)))
+    env = RoomEnv(config, batch_size=[1], seed=0)
+    td = env.reset()
+    choice = torch.tensor([[0] * config.n_sub + [0, 1, 4] + [0, 0, 0]])  # right, left, down
+    td["action"] = one_hot_action(choice, config.nvec)
+    out = env.step(td)["next"]
+    assert int(out["refused"]) == 1
+    assert len(set(env.pos[0].tolist())) == 3
+    assert float(out["reward"]) < float(out["sum_rate"]) - 9.0
+
+
+def test_evaluation_reports_arrival_and_path():
+    config = RoomConfig()
+    sets = endpoint_sets(config, 3, seed=4)
+    reports = run_episodes(config, shortest_policy(config), sets)
+    for r in reports:
+        assert r.arrived and r.steps <= r.horizon and r.refused == 0
+        assert len(r.positions) == r.steps + 1 and len(r.path_length) == 3
+        assert r.sum_rate == pytest.approx(sum(sum(step) for step in r.rates), rel=1e-5)
+
+
+@pytest.mark.parametrize(("field", "change"), [
+    ("elements", dict(elements=22)),
+    ("room_x", dict(room_x=-1.0)),
+    ("robots", dict(robots=0)),
+    ("endpoints", dict(endpoints=((1.05, 2.45, 2.05, 0.55),) * 3)),
+    ("scheme", dict(scheme="RIS-QUANTUM")),
+])
+def test_bad_configuration_names_the_field(field, change):
+    with pytest.raises(ConfigError, match=field):
+        RoomConfig(**change)
+
+
+def test_toml_round_trip_and_unknown_key(tmp_path):
+    path = tmp_path / "room.toml"
+    path.write_text("[room]\nelements = 30\nscheme = 'RIS-OMA'\n")
+    config = RoomConfig.from_toml(path)
+    assert config.n_sub == 6 and config.access == "oma"
+    path.write_text("[room]\nelemnts = 30\n")
+    with pytest.raises(ConfigError, match="elemnts"):
+        RoomConfig.from_toml(path)
+
+
+def test_endpoint_sets_respect_bands_and_separation():
+    config = RoomConfig()
+    sets = endpoint_sets(config, 64, seed=9)
+    env = RoomEnv(config, batch_size=[64])
+    env.assign_endpoints(sets)  # raises if a goal is outside the band or a cell is not free
+    cells = np.array([[[int(v / config.cell) for v in row] for row in s] for s in sets])
+    for s in cells:
+        for a in range(3):
+            for b in range(a + 1, 3):
+                assert max(abs(s[a, 0] - s[b, 0]), abs(s[a, 1] - s[b, 1])) >= 2
+                assert max(abs(s[a, 2] - s[b, 2]), abs(s[a, 3] - s[b, 3])) >= 2
