@@ -112,9 +112,34 @@ def bench(batch_size: int, iters: int, profile: bool) -> dict[str, float]:
     if profile:
         prof = cProfile.Profile()
         prof.runcall(lambda: [full() for _ in range(iters)])
-        print(f"--- profile of the full update, batch {batch_size}, {iters} iterations (tottime) ---")
-        pstats.Stats(prof).sort_stats("tottime").print_stats(25)
+        _print_profile(prof, batch_size, iters)
     return result
+
+
+def _where(filename: str, name: str) -> str:
+    """Which layer a profiled function belongs to."""
+    if filename == "~":
+        return "torch kernels (C)" if name.startswith("<method") or "torch" in name else "python builtins"
+    for part in ("learner", "tensordict", "torchrl"):
+        if f"/{part}/" in filename:
+            return part if part != "learner" else "learner (ours)"
+    if "/torch/" in filename:
+        return "torch python (optim, autograd, nn)"
+    return "other python"
+
+
+def _print_profile(prof: cProfile.Profile, batch_size: int, iters: int) -> None:
+    """Own time of the full update, grouped by layer, then the top functions."""
+    stats = pstats.Stats(prof)
+    groups: dict[str, float] = {}
+    for (filename, _line, name), (_cc, _nc, tottime, _ct, _callers) in stats.stats.items():  # type: ignore[attr-defined]
+        key = _where(filename, name)
+        groups[key] = groups.get(key, 0.0) + tottime
+    total = sum(groups.values())
+    print(f"--- full update, batch {batch_size}: own time by layer (under cProfile, {total / iters * 1e3:.2f} ms/update) ---")
+    for key, value in sorted(groups.items(), key=lambda kv: -kv[1]):
+        print(f"  {key:<36} {value / iters * 1e3:7.3f} ms  {100 * value / total:5.1f}%")
+    stats.sort_stats("tottime").print_stats(12)
 
 
 def main() -> int:

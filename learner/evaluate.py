@@ -28,6 +28,7 @@ log = logging.getLogger("risnoma.learner")
 
 POLICY_NAMES = ("learned", "shortest", "greedy", "random")
 _COLUMNS = ("sum_rate", "episode_return", "steps", "path_length", "qos_violations", "refused", "arrived")
+_HEADERS = ("sum-rate", "return", "steps", "path m", "QoS viol.", "refused", "arrived")
 
 
 def learned_policy(learner: Learner) -> Any:
@@ -99,8 +100,8 @@ def print_table(title: str, rows: dict[str, dict[str, Any]], console: Console | 
     """A rich table of one row per episode (or per policy) over the section 8 scalars."""
     table = Table(title=title)
     table.add_column("", no_wrap=True)
-    for column in _COLUMNS:
-        table.add_column(column.replace("_", " "), justify="right")
+    for header in _HEADERS:
+        table.add_column(header, justify="right", no_wrap=True)
     for label, row in rows.items():
         table.add_row(label, *[_fmt(row.get(c, "")) for c in _COLUMNS])
     (console or Console()).print(table)

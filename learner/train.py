@@ -104,7 +104,7 @@ def planned_frames(cfg: TrainConfig, room: Any) -> int:
     if cfg.frames is not None:
         return cfg.frames
     if cfg.episodes is not None:
-        return cfg.episodes * 60  # about the default room's horizon
+        return cfg.episodes * 100  # about the default room's episode length
     return DEFAULT_FRAMES
 
 
