@@ -22,7 +22,7 @@ from typing import Annotated, Any
 import torch
 import tyro
 
-from learner.checkpoint import load_checkpoint, save_checkpoint
+from learner.checkpoint import learner_config_from_state, load_checkpoint, read_state, save_checkpoint
 from learner.config import LearnerConfig
 from learner.loss import Learner
 from learner.metrics import CsvLog, EpisodeTracker
@@ -197,20 +197,32 @@ def train(cfg: TrainConfig, room: Any, stop: threading.Event | None = None) -> T
     return result
 
 
-def _defaults_from_file(argv: list[str]) -> TrainConfig:
-    """Defaults taken from the --config file's [learner] table, so that flags still override it."""
-    defaults = TrainConfig()
+def _flag_value(argv: list[str], flag: str) -> str | None:
+    """The value of `--flag VALUE` or `--flag=VALUE` in argv (the last one), else None."""
+    value = None
     for i, arg in enumerate(argv):
-        path = arg.split("=", 1)[1] if arg.startswith("--config=") else (argv[i + 1] if arg == "--config" and i + 1 < len(argv) else None)
-        if path:
-            data = tomllib.loads(Path(path).read_text()).get("learner", {})
-            unknown = sorted(set(data) - {f.name for f in dataclasses.fields(LearnerConfig)})
-            if unknown:
-                raise ValueError(f"{path}: unknown [learner] field(s): {', '.join(unknown)}")
-            if "hidden" in data:
-                data["hidden"] = tuple(data["hidden"])
-            defaults = dataclasses.replace(defaults, learner=LearnerConfig(**data))
-    return defaults
+        if arg.startswith(flag + "="):
+            value = arg.split("=", 1)[1]
+        elif arg == flag and i + 1 < len(argv):
+            value = argv[i + 1]
+    return value
+
+
+def _defaults_from_file(argv: list[str]) -> TrainConfig:
+    """Learner defaults from the checkpoint of --resume, else from the [learner] table of --config,
+    so that flags given on the command line still override them."""
+    resume, config = _flag_value(argv, "--resume"), _flag_value(argv, "--config")
+    if resume is not None:
+        return dataclasses.replace(TrainConfig(), learner=learner_config_from_state(read_state(resume)))
+    if config is None:
+        return TrainConfig()
+    data = tomllib.loads(Path(config).read_text()).get("learner", {})
+    unknown = sorted(set(data) - {f.name for f in dataclasses.fields(LearnerConfig)})
+    if unknown:
+        raise ValueError(f"{config}: unknown [learner] field(s): {', '.join(unknown)}")
+    if "hidden" in data:
+        data["hidden"] = tuple(data["hidden"])
+    return dataclasses.replace(TrainConfig(), learner=LearnerConfig(**data))
 
 
 def load_room(config: Path | None, scheme: str | None) -> Any:
@@ -242,7 +254,7 @@ def main(argv: list[str]) -> int:
         log.error("bad room configuration: %s", exc)
         return 2
     result = train(cfg, room, stop)
-    if cfg.eval_episodes > 0:
+    if cfg.eval_episodes > 0 and not stop.is_set():
         from learner.evaluate import evaluate_run
 
         evaluate_run(result.out / "checkpoint", room, episodes=cfg.eval_episodes, seed=cfg.eval_seed, out=result.out / "eval")

@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import json
+import signal
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -23,8 +25,17 @@ batch_size = 32
 """
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _restore_signals() -> Iterator[None]:
+    """The CLIs install SIGINT/SIGTERM handlers (bus.process); give pytest its own back."""
+    saved = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    yield
+    for sig, handler in saved.items():
+        signal.signal(sig, handler)
+
+
 @pytest.fixture(scope="module")
-def run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def run(_restore_signals: None, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """`risnoma train --single-process` on the small room from a config file (no final evaluation)."""
     folder = tmp_path_factory.mktemp("cli")
     (folder / "room.toml").write_text(ROOM_TOML)
@@ -89,3 +100,15 @@ def test_learned_policy_checks_the_room(run: Path) -> None:
     learner = ev.load_checkpoint(run / "run" / "checkpoint")[0]
     with pytest.raises(ValueError, match="does not fit"):
         ev.evaluate_policy(RoomConfig(), "learned", np.zeros((1, 3, 4)), learner)
+
+
+def test_train_cli_resume_keeps_the_checkpoint_network(run: Path, tmp_path: Path) -> None:
+    before = json.loads((run / "run" / "checkpoint" / "state.json").read_text())
+    code = tr.main(["--single-process", "--resume", str(run / "run" / "checkpoint"), "--config", str(run / "room.toml"),
+                    "--frames", str(before["counters"]["frames"] + 300), "--envs", "4", "--warmup-frames", "100",
+                    "--out", str(tmp_path), "--no-progress", "--eval-episodes", "0"])
+    assert code == 0
+    after = json.loads((tmp_path / "checkpoint" / "state.json").read_text())
+    assert after["learner"]["hidden"] == [64, 64]  # taken from the checkpoint, no flag needed
+    assert after["counters"]["frames"] >= before["counters"]["frames"] + 300
+    assert after["counters"]["updates"] > before["counters"]["updates"]
