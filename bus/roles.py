@@ -92,13 +92,13 @@ def _config_path(argv: list[str]) -> Path | None:
     return None
 
 
-def parse_role_args(cls: type[T], argv: list[str], prog: str, section: str) -> T:
+def parse_role_args(cls: type[T], argv: list[str], prog: str, section: str | tuple[str, ...]) -> T:
     """Parse a role's flags over the defaults its `--config` file gives.
 
     Args:
         cls: the role's Args dataclass (a RoleOptions subclass).
-        section: the role's table in the file (`[actor]`, `[replay]`, ...), which fills the
-            field of `cls` named `section`; `[bus]` fills `bus`.
+        section: the role's table(s) in the file (`[actor]`, `[replay]`, ...), each filling the
+            field of `cls` of the same name; `[bus]` fills `bus`.
     Exits with status 2 and a one-line message when the file is bad.
     """
     path = _config_path(argv)
@@ -107,7 +107,8 @@ def parse_role_args(cls: type[T], argv: list[str], prog: str, section: str) -> T
         changes: dict[str, Any] = {}
         fields = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
         hints = typing.get_type_hints(cls)
-        for name in ("bus", section):
+        sections = (section,) if isinstance(section, str) else tuple(section)
+        for name in ("bus", *sections):
             if name in data and name in fields:
                 changes[name] = from_table(hints[name], data[name], name)
         default = cls(**changes)  # type: ignore[call-arg]

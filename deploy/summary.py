@@ -1,0 +1,89 @@
+"""The end of a `risnoma up` run: `summary.json` and the readable summary printed after it."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from rich.console import Console
+from rich.table import Table
+
+if TYPE_CHECKING:
+    from deploy.up import Up
+
+
+def build_summary(up: Up) -> dict[str, Any]:
+    """Counters of every role, summed over restarts, and whether they add up."""
+    st = up.statuses()
+    actors: dict[str, Any] = {}
+    for child in up.sup.by_role("actor"):
+        docs = st.get(child.name, [])
+        versions = sorted({v for d in docs for v in d["counters"].get("weights_versions", [])})
+        actors[child.ident] = {
+            "sent": sum(d["counters"].get("sent_transitions", 0) for d in docs),
+            "env_steps": sum(d["counters"].get("env_steps", 0) for d in docs),
+            "episodes": sum(d["counters"].get("episodes", 0) for d in docs),
+            "weights_versions": versions,
+            "restarts": child.restarts,
+            "endpoints_source": docs[-1]["counters"].get("endpoints_source") if docs else None,
+        }
+    replay_docs = st.get("replay-0") or [{"counters": {}}]
+    rc = replay_docs[-1]["counters"]
+    accepted = rc.get("accepted_by_actor", {})
+    for ident, a in actors.items():
+        a["received"] = accepted.get(ident, 0)
+    learner_docs = st.get("learner-0") or [{"counters": {}}]
+    lc = learner_docs[-1]["counters"]
+    eval_path = up.out / "eval.json"
+    evaluation = json.loads(eval_path.read_text()) if eval_path.exists() else None
+    sent = sum(a["sent"] for a in actors.values())
+    summary = {
+        "run": up.run,
+        "out": str(up.out),
+        "capture": str(up.cfg.capture) if up.cfg.capture else None,
+        "actors": actors,
+        "transitions": {
+            "sent": sent,
+            "received": rc.get("inserts", 0),
+            "rejected_messages": rc.get("rejected", 0),
+            "rejected_by_source": rc.get("rejected_by_source", {}),
+            "stored": rc.get("size", 0),
+            "sampled": rc.get("samples", 0),
+            "adds_up": all(a["sent"] == a["received"] for a in actors.values()),
+        },
+        "learner": {"updates": lc.get("updates", 0), "weights_version": lc.get("weights_version", 0),
+                    "updates_per_s": lc.get("updates_per_s"), "loss": lc.get("loss")},
+        "restarts": {c.name: c.restarts for c in up.sup.children},
+        "final_evaluation": evaluation["mean"] if evaluation else None,
+        "trajectory_figure": str(up.out / "trajectory.png") if (up.out / "trajectory.png").exists() else None,
+    }
+    return summary
+
+
+def print_summary(summary: dict[str, Any], out: Path) -> None:
+    console = Console()
+    table = Table(title=f"run {summary['run']}: per actor")
+    for col in ("actor", "sent", "received", "env steps", "episodes", "weights versions", "restarts"):
+        table.add_column(col, justify="right")
+    for ident, a in summary["actors"].items():
+        v = a["weights_versions"]
+        versions = f"{len(v)} ({v[0]}..{v[-1]})" if v else "0"
+        table.add_row(ident, str(a["sent"]), str(a["received"]), str(a["env_steps"]), str(a["episodes"]), versions,
+                      str(a["restarts"]))
+    console.print(table)
+    t = summary["transitions"]
+    ok = "[green]add up[/green]" if t["adds_up"] else "[red]do NOT add up[/red]"
+    console.print(f"transitions: sent {t['sent']}, received {t['received']} ({ok}), rejected messages "
+                  f"{t['rejected_messages']}, stored {t['stored']}, sampled {t['sampled']}")
+    lr = summary["learner"]
+    console.print(f"learner: {lr['updates']} updates, weights version {lr['weights_version']}")
+    ev = summary["final_evaluation"]
+    if ev:
+        console.print(f"final greedy evaluation: sum-rate {ev['sum_rate']:.2f} bit/s/Hz, return "
+                      f"{ev['episode_return']:.2f}, arrived {ev['arrived']:.0%}, steps {ev['steps']:.1f}")
+    restarts = {k: v for k, v in summary["restarts"].items() if v}
+    if restarts:
+        console.print(f"restarts: {restarts}")
+    if summary["trajectory_figure"]:
+        console.print(f"trajectory figure: {summary['trajectory_figure']}")
+    console.print(f"summary: {out / 'summary.json'}")

@@ -1,0 +1,202 @@
+"""`risnoma up`: the whole system on this machine, watched, and summarised at the end.
+
+Starts router, recorder (with `--capture`), replay, learner, predictor and N actors as separate
+processes, in the order that loses nothing (each waits for the liveliness token of what it
+sends to), shows one live view, restarts a crashed role with back-off, stops everything in order
+at the end of the budget or on Ctrl-C, and writes `summary.json` in the run folder.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import tyro
+
+from bus.keys import Keys
+from bus.process import setup_process
+from bus.roles import read_status, read_toml
+from bus.session import BusConfig, BusConnectError, open_session
+from deploy.summary import build_summary, print_summary
+from deploy.supervisor import Child, Supervisor
+from deploy.view import LiveView
+
+log = logging.getLogger("risnoma.up")
+DEFAULT_CONFIG = Path(__file__).with_name("local.toml")
+
+
+@dataclass
+class UpConfig:
+    """Start the whole system on this machine (router, replay, learner, predictor, actors, recorder)."""
+
+    config: Path = DEFAULT_CONFIG
+    """System configuration TOML given to every role ([bus], [room], [actor], [replay], [learner], ...)."""
+    actors: int = 2
+    """Number of actor processes."""
+    updates: int = 0
+    """Budget in learner updates (0: use --minutes)."""
+    minutes: float = 3.0
+    """Budget in wall-clock minutes (when --updates is 0)."""
+    capture: Path | None = None
+    """Record every message of the run to this MCAP file."""
+    out: Path | None = None
+    """Run folder (default runs/<run name>)."""
+    run: str = ""
+    """Run name: the key prefix risnoma/<run>/ (default: up-<date>-<time>)."""
+    port: int = 7447
+    """TCP port of the router on 127.0.0.1 (0: any free port)."""
+    predictor: bool = True
+    """Start the LSTM-ARIMA predictor (actors draw endpoints uniformly until it publishes)."""
+    envs: int = 0
+    """Rooms per actor (0: the [actor] table's value)."""
+    startup_timeout_s: float = 120.0
+    """How long each role may take to come up (torch imports are slow on a busy machine)."""
+    view: bool = True
+    """Show the live view (a line every few seconds when the output is not a terminal)."""
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Up:
+    """One run of the system."""
+
+    def __init__(self, cfg: UpConfig) -> None:
+        self.cfg = cfg
+        read_toml(cfg.config)  # a bad file fails here, before anything starts
+        self.run = cfg.run or time.strftime("up-%Y%m%d-%H%M%S")
+        self.out = cfg.out or Path("runs") / self.run
+        self.port = cfg.port or _free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.keys = Keys(self.run)
+        self.status_dir = self.out / "status"
+        self.sup = Supervisor(self.status_dir)
+        self.started = time.monotonic()
+
+    # ---- starting -----------------------------------------------------------------------
+    def _common(self, ident: str) -> list[str]:
+        return ["--config", str(self.cfg.config), "--connect", self.endpoint, "--run", self.run, "--id", ident]
+
+    def _wait_alive(self, session, role: str, ident: str, child: Child) -> None:
+        deadline = time.monotonic() + self.cfg.startup_timeout_s
+        while time.monotonic() < deadline:
+            if not child.alive():
+                raise RuntimeError(f"{child.name} exited with {child.proc.returncode if child.proc else '?'} "
+                                   f"while starting; see {self.out / 'logs' / (child.name + '.log')}")
+            replies = list(session.liveliness().get(self.keys.alive(role, ident), timeout=1.0))
+            if any(r.ok is not None for r in replies):
+                return
+            time.sleep(0.2)
+        raise RuntimeError(f"{child.name} did not come up within {self.cfg.startup_timeout_s:.0f} s")
+
+    def start(self, session) -> None:
+        logs = self.out / "logs"
+        cfg = self.cfg
+        if cfg.capture:
+            rec = self.sup.add(Child("recorder", "0", ["--connect", self.endpoint, "--run", self.run, "--out",
+                                                       str(cfg.capture)], logs, status=False))
+            self._wait_alive(session, "recorder", "0", rec)
+        replay = self.sup.add(Child("replay", "0", [*self._common("0"), "--checkpoint-dir",
+                                                    str(self.out / "replay")], logs))
+        self._wait_alive(session, "replay", "0", replay)
+        learner_argv = [*self._common("0"), "--out", str(self.out), "--updates", str(cfg.updates)]
+        learner = self.sup.add(Child("learner", "0", learner_argv, logs))
+        self._wait_alive(session, "learner", "0", learner)
+        if cfg.predictor:
+            self.sup.add(Child("predictor", "0", ["--connect", self.endpoint, "--run", self.run,
+                                                  "--room", str(cfg.config)], logs, status=False))
+        for i in range(cfg.actors):
+            argv = [*self._common(str(i)), "--n-actors", str(cfg.actors)]
+            if cfg.envs:
+                argv += ["--envs", str(cfg.envs)]
+            self.sup.add(Child("actor", str(i), argv, logs))
+
+    # ---- running ------------------------------------------------------------------------
+    def statuses(self) -> dict[str, list[dict]]:
+        """Every status file, by child name, oldest incarnation first."""
+        out: dict[str, list[dict]] = {}
+        for c in self.sup.children:
+            docs = [read_status(self.status_dir / f"{c.name}.{k}.json") for k in range(1, c.incarnation + 1)]
+            out[c.name] = [d for d in docs if d]
+        return out
+
+    def budget_reached(self) -> bool:
+        learner = self.sup.by_role("learner")[0]
+        if self.cfg.updates:
+            return learner.proc is not None and learner.proc.poll() == 0
+        return time.monotonic() - self.started >= self.cfg.minutes * 60
+
+    def wait_for_replay_to_drain(self, timeout_s: float = 20.0) -> None:
+        """After the actors stop: wait until the replay has taken in everything they sent."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            st = self.statuses()
+            sent = sum(doc["counters"].get("sent_transitions", 0) for n, docs in st.items()
+                       if n.startswith("actor-") for doc in docs)
+            replay = st.get("replay-0") or [{}]
+            if replay[-1].get("counters", {}).get("inserts", 0) >= sent:
+                return
+            time.sleep(0.25)
+        log.warning("the replay did not take in every sent transition within %.0f s", timeout_s)
+
+    def stop(self) -> None:
+        self.sup.stop(["actor"], timeout_s=30)
+        self.wait_for_replay_to_drain()
+        self.sup.stop(["learner"], timeout_s=180)
+        self.sup.stop(["predictor", "replay"], timeout_s=60)
+        self.sup.stop(["recorder"], timeout_s=30)
+
+    def main(self, stop) -> int:
+        logging.getLogger().setLevel(logging.WARNING)
+        self.out.mkdir(parents=True, exist_ok=True)
+        router = self.sup.add(Child("router", "0", ["--listen", self.endpoint], self.out / "logs", threads=0,
+                                    status=False))
+        view = LiveView(self, enabled=self.cfg.view)
+        try:
+            session = open_session(BusConfig(connect=[self.endpoint], run=self.run,
+                                             connect_timeout_s=self.cfg.startup_timeout_s))
+        except BusConnectError as exc:
+            print(f"risnoma up: the router did not start: {exc}", file=sys.stderr)
+            router.stop(10)
+            return 1
+        code = 0
+        try:
+            with session:
+                with view.starting():
+                    self.start(session)
+                with view.live():
+                    while not stop.is_set() and not self.budget_reached():
+                        self.sup.poll()
+                        view.refresh()
+                        stop.wait(0.5)
+                with view.stopping():
+                    self.stop()
+        except RuntimeError as exc:
+            print(f"risnoma up: {exc}", file=sys.stderr)
+            code = 1
+        finally:
+            self.sup.stop([c.role for c in self.sup.children if c.role != "router"], timeout_s=30)
+            self.sup.stop(["router"], timeout_s=10)
+        summary = build_summary(self)
+        (self.out / "summary.json").write_text(json.dumps(summary, indent=2))
+        print_summary(summary, self.out)
+        return code
+
+
+def main(argv: list[str]) -> int:
+    """`risnoma up [--config deploy/local.toml] [--actors N] [--updates U | --minutes T] ...`."""
+    cfg = tyro.cli(UpConfig, args=argv, prog="risnoma up")
+    stop = setup_process("up", "0", threads=0)
+    try:
+        return Up(cfg).main(stop)
+    except ValueError as exc:
+        print(f"risnoma up: {exc}", file=sys.stderr)
+        return 2

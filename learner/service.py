@@ -1,0 +1,273 @@
+"""`risnoma learner`: the distributed learner role.
+
+It trains the same `Learner` as the single-process trainer, on `SampleBatch`es that the replay
+service pushes as the learner's `Demand` credits allow, keeping `inflight` batches on the way so
+that it never waits on the network. After every update it returns the new priorities; every
+`weights_every` updates it publishes versioned `Weights` (and answers a `get` on the weights key
+for late joiners); it checkpoints, and now and then evaluates the greedy policy on fixed
+endpoint sets and publishes the result.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+import zenoh
+from tensordict import TensorDict
+
+from bus.codec import BusDecodeError, decode, encode
+from bus.keys import Keys, qos
+from bus.messages import Demand, PriorityUpdate, RunDims, SampleBatch, Weights
+from bus.process import setup_process
+from bus.roles import MetricsPublisher, RoleOptions, StatusFile, parse_role_args, room_table
+from bus.session import BusConnectError, declare_alive, open_session
+from learner.checkpoint import load_checkpoint, save_checkpoint
+from learner.config import LearnerConfig
+from learner.loss import Learner
+from learner.network import one_hot_from_indices
+
+log = logging.getLogger("risnoma.learner.service")
+
+
+@dataclass
+class LearnerServiceConfig:
+    """How the learner role runs (the network and loss settings are `[learner]`)."""
+
+    inflight: int = 4
+    """Sample batches requested ahead (credits), so updates never wait on the network."""
+    weights_every: int = 25
+    """Publish weights every this many updates."""
+    updates: int = 0
+    """Stop after this many updates (0: until stopped)."""
+    eval_every_s: float = 60.0
+    """Greedy evaluation on fixed endpoint sets this often (0: only at the end)."""
+    eval_episodes: int = 4
+    """Endpoint sets of each evaluation."""
+    eval_seed: int = 1234
+    """Seed of the evaluation endpoint sets (the same sets every time)."""
+    checkpoint_every_s: float = 180.0
+    """Checkpoint this often (and at the end)."""
+    out: Path | None = None
+    """Run folder: checkpoint/, eval.json and the final trajectory figure go here."""
+    resume: Path | None = None
+    """Resume from this checkpoint folder."""
+    metrics_every_s: float = 1.0
+    """Publish metrics this often."""
+    seed: int = 0
+    """Seeds the network's initial weights."""
+
+
+@dataclass
+class Args(RoleOptions):
+    """The distributed learner: trains on replay batches, publishes priorities and weights."""
+
+    learner: LearnerConfig = field(default_factory=LearnerConfig)
+    learner_service: LearnerServiceConfig = field(default_factory=LearnerServiceConfig)
+
+
+def to_loss_batch(msg: SampleBatch, nvec: tuple[int, ...]) -> TensorDict:
+    """A SampleBatch as the TensorDict `Learner.update` takes (see learner.loss)."""
+    b = msg.batch
+    n = len(b)
+    return TensorDict({
+        "observation": b.obs,
+        # The taken action was allowed; with every entry allowed its chosen value is unchanged.
+        "action_mask": torch.ones(n, sum(nvec), dtype=torch.bool),
+        "action": one_hot_from_indices(b.action, nvec),
+        "priority_weight": msg.weight,
+        "next": {"observation": b.next_obs, "action_mask": b.next_mask, "reward": b.reward.unsqueeze(-1),
+                 "done": b.done.unsqueeze(-1), "terminated": b.terminated.unsqueeze(-1)},
+    }, batch_size=[n])
+
+
+class _Evaluator:
+    """Greedy rollouts of the current network on the same endpoint sets every time."""
+
+    def __init__(self, room, episodes: int, seed: int) -> None:
+        from actors.room import RoomEnv
+
+        self.room = room
+        self.env = RoomEnv(room, batch_size=[episodes], seed=seed)
+        self.sets = self.env.draw_endpoint_sets(episodes)
+        self.seed = seed
+
+    def run(self, learner: Learner):
+        from learner.evaluate import evaluate_policy, summarise
+
+        reports = evaluate_policy(self.room, "learned", self.sets, learner, seed=self.seed, env=self.env)
+        return reports, summarise(reports)["mean"]
+
+
+class LearnerRole:
+    """State and loop of one learner process."""
+
+    def __init__(self, args: Args, session: zenoh.Session) -> None:
+        from actors.room import RoomConfig
+
+        self.args, self.cfg = args, args.learner_service
+        self.session = session
+        self.ident = args.id
+        self.room = RoomConfig.from_dict(room_table(args.config))
+        self.nvec = tuple(self.room.nvec)
+        self.dims = RunDims(self.room.obs_dim, self.nvec)
+        if self.cfg.resume:
+            self.learner, _ = load_checkpoint(self.cfg.resume, args.learner)
+            log.info("resumed from %s at %d updates", self.cfg.resume, self.learner.updates)
+        else:
+            self.learner = Learner(args.learner, self.room.obs_dim, self.nvec, seed=self.cfg.seed)
+        self.keys = Keys(args.bus.run)
+        self.version = 0
+        self.counters = {"updates": self.learner.updates, "batches_received": 0, "batches_rejected": 0,
+                         "weights_version": 0, "loss": 0.0, "updates_per_s": 0.0, "eval_sum_rate": None,
+                         "eval_arrived": None, "evaluations": 0}
+        self.status = StatusFile(args.status_file, "learner", self.ident)
+        self.metrics = MetricsPublisher(session, self.keys, "learner", self.ident)
+        self._latest_weights: bytes = b""
+        self._batches = session.declare_subscriber(self.keys.batches(self.ident), zenoh.handlers.FifoChannel(64))
+        self._demand = session.declare_publisher(self.keys.demand(self.ident), **qos("demand"))
+        self._priorities = session.declare_publisher(self.keys.priorities(), **qos("priorities"))
+        self._weights = session.declare_publisher(self.keys.weights(), **qos("weights"))
+        self._queries: queue.Queue = queue.Queue()
+        self._queryable = session.declare_queryable(self.keys.weights(), self._queries.put)
+        self._recent: deque[tuple[float, int]] = deque(maxlen=64)
+        self.evaluator = _Evaluator(self.room, self.cfg.eval_episodes, self.cfg.eval_seed)
+
+    # ---- publishing ---------------------------------------------------------------------
+    def publish_weights(self) -> None:
+        self.version += 1
+        state = {k: v.detach().contiguous() for k, v in self.learner.net.state_dict().items()}
+        self._latest_weights = encode(Weights(self.version, state, self.ident))
+        self._weights.put(self._latest_weights)
+        self.counters["weights_version"] = self.version
+
+    def _answer_queries(self) -> None:
+        while True:
+            try:
+                query = self._queries.get_nowait()
+            except queue.Empty:
+                return
+            with query:
+                if query.payload is not None and len(query.payload.to_bytes()):
+                    query.reply_err("the weights key takes no request payload")
+                elif self._latest_weights:
+                    query.reply(self.keys.weights(), self._latest_weights)
+                else:
+                    query.reply_err("no weights published yet")
+
+    def ask(self, credits: int) -> None:
+        self._demand.put(encode(Demand(self.ident, credits)))
+
+    # ---- the loop -----------------------------------------------------------------------
+    def train_on(self, raw: zenoh.Sample) -> None:
+        try:
+            msg = decode(raw.payload.to_bytes(), expected=SampleBatch, dims=self.dims, source=str(raw.key_expr))
+        except BusDecodeError as exc:
+            self.counters["batches_rejected"] += 1
+            log.warning("rejected a sample batch: %s", exc)
+            return
+        self.counters["batches_received"] += 1
+        batch = to_loss_batch(msg, self.nvec)
+        out = self.learner.update(batch)
+        priority = batch["priority"].detach().float().clamp_min(1e-6)
+        self._priorities.put(encode(PriorityUpdate(msg.index, priority, self.ident)))
+        self.counters["updates"] = self.learner.updates
+        self.counters["loss"] = out["loss"]
+        self._recent.append((time.monotonic(), self.learner.updates))
+        if self.learner.updates % self.cfg.weights_every == 0:
+            self.publish_weights()
+
+    def evaluate(self, final: bool = False) -> None:
+        started = time.monotonic()
+        reports, mean = self.evaluator.run(self.learner)
+        self.counters["eval_sum_rate"] = mean["sum_rate"]
+        self.counters["eval_arrived"] = mean["arrived"]
+        self.counters["evaluations"] += 1
+        log.info("evaluation at %d updates: sum-rate %.2f, arrived %.0f%% (%.1f s)", self.learner.updates,
+                 mean["sum_rate"], 100 * mean["arrived"], time.monotonic() - started)
+        if self.cfg.out:
+            out = Path(self.cfg.out)
+            out.mkdir(parents=True, exist_ok=True)
+            doc = {"updates": self.learner.updates, "weights_version": self.version, "mean": mean,
+                   "endpoints": self.evaluator.sets.tolist(), "episodes": [r.summary() for r in reports]}
+            (out / "eval.json").write_text(json.dumps(doc, indent=2))
+            if final:
+                from learner.plots import trajectory_figure
+
+                trajectory_figure(self.room, reports[0], out / "trajectory.png",
+                                  title=f"learned policy after {self.learner.updates} updates")
+
+    def checkpoint(self) -> None:
+        if self.cfg.out:
+            save_checkpoint(Path(self.cfg.out) / "checkpoint", self.learner,
+                            counters={"updates": self.learner.updates, "weights_version": self.version},
+                            room=self.room)
+
+    def _rates(self) -> None:
+        if len(self._recent) >= 2:
+            (t0, u0), (t1, u1) = self._recent[0], self._recent[-1]
+            self.counters["updates_per_s"] = (u1 - u0) / max(t1 - t0, 1e-9)
+
+    def run(self, stop) -> int:
+        self.publish_weights()  # version 1: actors start acting with the initial network
+        self.ask(self.cfg.inflight)
+        last_metrics = last_eval = last_ckpt = time.monotonic()
+        while not stop.is_set():
+            self._answer_queries()
+            raw = self._batches.try_recv()
+            if raw is None:
+                time.sleep(0.002)
+            else:
+                self.train_on(raw)
+                self.ask(1)  # one credit back for the batch just consumed
+            now = time.monotonic()
+            if now - last_metrics >= self.cfg.metrics_every_s:
+                self._rates()
+                self.metrics.publish(self.counters)
+                self.status.write(self.counters)
+                last_metrics = now
+            if self.cfg.eval_every_s > 0 and now - last_eval >= self.cfg.eval_every_s:
+                self.evaluate()
+                last_eval = time.monotonic()
+            if now - last_ckpt >= self.cfg.checkpoint_every_s:
+                self.checkpoint()
+                last_ckpt = now
+            if self.cfg.updates and self.learner.updates >= self.cfg.updates:
+                log.info("reached %d updates", self.learner.updates)
+                break
+        self._finish()
+        return 0
+
+    def _finish(self) -> None:
+        self.publish_weights()
+        self.evaluate(final=True)
+        self.checkpoint()
+        self._rates()
+        self.metrics.publish(self.counters)
+        self.status.write(self.counters, final=True)
+        time.sleep(0.3)  # let the last puts leave before the session closes
+        for entity in (self._queryable, self._batches, self._demand, self._priorities, self._weights):
+            entity.undeclare()
+        self.metrics.close()
+
+
+def main(argv: list[str]) -> int:
+    """`risnoma learner [--config FILE] [--connect ...] [--updates U] [--out DIR] ...`."""
+    args = parse_role_args(Args, argv, "risnoma learner", section=("learner", "learner_service"))
+    stop = setup_process("learner", args.id, args.threads)
+    try:
+        session = open_session(args.bus)
+    except BusConnectError as exc:
+        log.error("%s", exc)
+        return 1
+    with session:
+        token = declare_alive(session, Keys(args.bus.run), "learner", args.id)
+        try:
+            return LearnerRole(args, session).run(stop)
+        finally:
+            token.undeclare()
