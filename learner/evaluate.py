@@ -90,7 +90,7 @@ def _fmt(value: Any) -> str:
     if isinstance(value, bool):
         return "yes" if value else "no"
     if isinstance(value, list):
-        return "/".join(f"{v:.1f}" for v in value)
+        return " ".join(f"{v:.1f}" for v in value)
     if isinstance(value, float):
         return f"{value:.2f}"
     return str(value)
@@ -101,7 +101,7 @@ def print_table(title: str, rows: dict[str, dict[str, Any]], console: Console | 
     table = Table(title=title)
     table.add_column("", no_wrap=True)
     for header in _HEADERS:
-        table.add_column(header, justify="right", no_wrap=True)
+        table.add_column(header, justify="right", no_wrap=True, min_width=len(header))
     for label, row in rows.items():
         table.add_row(label, *[_fmt(row.get(c, "")) for c in _COLUMNS])
     (console or Console()).print(table)

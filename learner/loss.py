@@ -70,6 +70,13 @@ class Learner:
         """Greedy masked action for the states in `td` (writes "action")."""
         return self.policy(td)
 
+    @torch.no_grad()
+    def priorities(self, batch: TensorDictBase) -> torch.Tensor:
+        """|TD error| [B] of `batch` under the current networks, without a gradient step (what an
+        actor sends as the initial priority of its transitions)."""
+        self.loss(batch)
+        return batch["td_error"].clamp_min(0).sqrt().reshape(batch.shape)
+
     def update(self, batch: TensorDictBase) -> dict[str, float]:
         """One gradient step on `batch`; writes "td_error" and "priority" into it.
 

@@ -5,7 +5,7 @@ import math
 from types import TracebackType
 from typing import Any
 
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 
 class TrainProgress:
@@ -20,8 +20,7 @@ class TrainProgress:
         if enabled:
             self._progress = Progress(
                 TextColumn("[bold]train"),
-                BarColumn(),
-                MofNCompleteColumn(),
+                BarColumn(bar_width=20),
                 TextColumn("{task.fields[info]}"),
                 TimeElapsedColumn(),
                 TimeRemainingColumn(),

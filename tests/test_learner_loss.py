@@ -111,7 +111,9 @@ def test_dueling_branch_values_sum_to_joint_q() -> None:
 def test_update_writes_priorities_and_counts() -> None:
     learner = Learner(LearnerConfig(hidden=(6,), loss_function="l2", batch_size=2, buffer_size=2), 4, NVEC)
     batch = _two_transitions()
+    initial = learner.priorities(batch.clone())
     metrics = learner.update(batch)
+    torch.testing.assert_close(batch["priority"], initial)  # computed before the step
     assert learner.updates == 1
     assert set(metrics) >= {"loss", "td_abs", "grad_norm"}
     torch.testing.assert_close(batch["priority"] ** 2, batch["td_error"].reshape(2))
