@@ -1,0 +1,299 @@
+"""The actor role (`risnoma actor`): steps a batch of rooms with its own copy of the Q-network and
+publishes transitions with Ape-X initial priorities.
+
+One process, one loop:
+- weights: fetched with a `get` on the weights key at start (the learner answers it), then
+  followed through a subscription with a one-slot ring (latest wins), polled every
+  `sync_every_steps` steps. A message that fails validation or does not fit the network is counted
+  (`weights_rejected`) and logged; the actor keeps acting with the weights it had.
+- endpoints: the predictor's candidate sets (a `get` at start, then a subscription) go to
+  `RoomEnv.set_endpoints`; until some arrive, rooms draw endpoints uniformly (logged once).
+- acting: epsilon-greedy over the masked branches (torchrl `EGreedyModule`) with the Ape-X
+  per-actor epsilon; each transition's initial priority is |TD error| under the acting network.
+- output: `TransitionBatch`es of exactly `batch` transitions on `transitions/<id>`; every
+  transition carries the weights version that chose it (-1 = random initial weights). Metrics go
+  to `metrics/actor/<id>`, counters to the status file after every publish.
+- stop (SIGINT/SIGTERM or `max_steps`): an unfinished batch is dropped (never counted as sent),
+  final metrics and status are written, everything is undeclared, and the session lingers briefly
+  so queued messages leave before it closes.
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+import threading
+import time
+
+import torch
+import zenoh
+
+from actors.actor_core import EpisodeStats, TransitionAccumulator, apex_epsilon, initial_priorities
+from actors.room import ConfigError, RoomConfig, RoomEnv
+from bus.codec import BusDecodeError, decode, encode
+from bus.keys import Keys, qos
+from bus.messages import Endpoints, TransitionBatch, Weights
+from bus.process import setup_process
+from bus.roles import (ConfigFileError, MetricsPublisher, RoleOptions, StatusFile, from_table, parse_role_args,
+                       read_toml)
+from bus.session import BusConnectError, declare_alive, open_session
+from learner.config import LearnerConfig
+from learner.network import BranchingQNet, branch_indices, make_explore_policy, make_q_policy
+
+log = logging.getLogger("risnoma.actor")
+_LOUD_REJECTS = 5  # log the first few rejected messages, then every 100th
+
+
+@dataclasses.dataclass
+class ActorConfig:
+    """Settings of one actor process (the `[actor]` table of the system config)."""
+
+    envs: int = 16
+    """rooms stepped together by this actor (one batched RoomEnv)"""
+    n_actors: int = 1
+    """number of actors in the run, for the Ape-X epsilon schedule"""
+    epsilon: float = 0.4
+    """Ape-X base exploration rate: actor i explores with epsilon ** (1 + alpha_eps * i / (n_actors - 1))"""
+    alpha_eps: float = 7.0
+    """Ape-X epsilon exponent spread (alpha)"""
+    batch: int = 256
+    """transitions per published TransitionBatch"""
+    gamma: float = 0.9
+    """discount used for the initial priorities (match the learner's gamma)"""
+    weights_timeout_s: float = 30.0
+    """how long to wait for the first weights before acting (0: start with random weights at once)"""
+    endpoints_timeout_s: float = 1.0
+    """how long the start-up query for the predictor's endpoints waits"""
+    metrics_every_s: float = 1.0
+    """seconds between metrics messages"""
+    seed: int = 0
+    """random seed (the actor's id is added, so actors differ)"""
+    max_steps: int = 0
+    """stop after this many steps of the batched env (each yields `envs` transitions); 0: until stopped"""
+    sync_every_steps: int = 10
+    """poll the weights and endpoints subscriptions every this many env steps"""
+    linger_s: float = 0.5
+    """wait this long after the last publish before closing the session (closing drops queued messages)"""
+
+    def __post_init__(self) -> None:
+        if self.envs < 1 or self.batch < 1 or self.n_actors < 1 or self.sync_every_steps < 1:
+            raise ValueError("envs, batch, n_actors and sync_every_steps must be >= 1")
+        if self.max_steps < 0 or self.weights_timeout_s < 0 or self.metrics_every_s <= 0:
+            raise ValueError("need max_steps >= 0, weights_timeout_s >= 0, metrics_every_s > 0")
+
+
+@dataclasses.dataclass
+class Args(RoleOptions):
+    """`risnoma actor`: the common role flags plus the actor's own settings."""
+
+    actor: ActorConfig = dataclasses.field(default_factory=ActorConfig)
+
+
+class Actor:
+    """One actor's state and loop; `run()` returns the process exit status."""
+
+    def __init__(self, args: Args, room: RoomConfig, lcfg: LearnerConfig, index: int,
+                 session: zenoh.Session, stop: threading.Event) -> None:
+        self.args, self.cfg, self.room, self.session, self.stop = args, args.actor, room, session, stop
+        self.ident = args.id
+        self.keys = Keys(args.bus.run)
+        self.nvec = tuple(room.nvec)
+        torch.manual_seed(self.cfg.seed + index)
+        self.net = BranchingQNet(room.obs_dim, self.nvec, lcfg.hidden, dueling=lcfg.dueling)
+        self.reference = {k: v.detach().clone() for k, v in self.net.state_dict().items()}
+        self.env = RoomEnv(room, batch_size=[self.cfg.envs], seed=self.cfg.seed + index)
+        self.epsilon = apex_epsilon(self.cfg.epsilon, index, self.cfg.n_actors, self.cfg.alpha_eps)
+        self.policy, _ = make_explore_policy(make_q_policy(self.net), self.env.action_spec,
+                                             self.epsilon, self.epsilon, 1)
+        self.version = -1
+        self.versions: set[int] = set()
+        self.acc = TransitionAccumulator(self.cfg.batch)
+        self.episodes = EpisodeStats(self.cfg.envs)
+        self.counts = {"sent_transitions": 0, "sent_batches": 0, "env_steps": 0, "weights_rejected": 0,
+                       "weights_stale": 0, "endpoints_rejected": 0, "dropped_transitions": 0}
+        self.endpoints_source = "uniform"
+        self.steps_per_s = 0.0
+        self.status = StatusFile(args.status_file, "actor", self.ident)
+
+    # ---- weights and endpoints ---------------------------------------------------------
+    def _reject(self, what: str, exc: Exception) -> None:
+        self.counts[what] += 1
+        n = self.counts[what]
+        if n <= _LOUD_REJECTS or n % 100 == 0:
+            log.warning("%s #%d: %s", what.replace("_", " "), n, exc)
+
+    def _take_weights(self, payload: bytes, source: str) -> None:
+        try:
+            msg = decode(payload, expected=Weights, reference=self.reference, source=source)
+            if msg.version <= self.version:
+                self.counts["weights_stale"] += 1
+                return
+            self.net.load_state_dict(msg.state, strict=True)
+        except (BusDecodeError, RuntimeError) as exc:
+            self._reject("weights_rejected", exc)
+            return
+        if self.version < 0:
+            log.info("acting with weights version %d from %s", msg.version, msg.learner_id)
+        else:
+            log.debug("weights version %d -> %d", self.version, msg.version)
+        self.version = msg.version
+
+    def _take_endpoints(self, payload: bytes, source: str) -> None:
+        from predictor.endpoints import endpoints_to_tensordict
+
+        try:
+            msg = decode(payload, expected=Endpoints, source=source)
+            td = endpoints_to_tensordict(msg, cell=self.room.cell)
+            self.env.set_endpoints(torch.cat([td["start"], td["goal"]], -1).double().numpy())
+        except (BusDecodeError, ValueError) as exc:
+            self._reject("endpoints_rejected", exc)
+            return
+        if self.endpoints_source != "predictor":
+            log.info("endpoints: %d candidate sets from the predictor", len(msg.sets))
+        self.endpoints_source = "predictor"
+
+    def _query(self, key: str, timeout: float, take) -> None:  # type: ignore[no-untyped-def]
+        for reply in self.session.get(key, timeout=timeout):
+            if reply.ok is not None:
+                take(reply.ok.payload.to_bytes(), f"get {key}")
+            else:
+                log.warning("get %s: error reply: %s", key, reply.err.payload.to_string()[:200])
+
+    def _poll(self) -> None:
+        sample = self.weights_sub.try_recv()
+        if sample is not None:
+            self._take_weights(sample.payload.to_bytes(), str(sample.key_expr))
+        sample = self.endpoints_sub.try_recv()
+        if sample is not None:
+            self._take_endpoints(sample.payload.to_bytes(), str(sample.key_expr))
+
+    def _first_weights(self) -> None:
+        timeout = self.cfg.weights_timeout_s
+        if timeout == 0:
+            log.info("weights_timeout_s = 0: acting with random initial weights (version -1) until weights arrive")
+            return
+        deadline = time.monotonic() + timeout
+        while not self.stop.is_set() and self.version < 0 and (left := deadline - time.monotonic()) > 0:
+            self._query(self.keys.weights(), min(2.0, left), self._take_weights)
+            self._poll()
+            if self.version < 0:
+                self.stop.wait(min(0.2, max(0.0, deadline - time.monotonic())))
+        if self.version < 0:
+            log.warning("no weights within %g s: acting with random initial weights (version -1) "
+                        "until the learner publishes some", timeout)
+
+    # ---- output ----------------------------------------------------------------------------
+    def counters(self) -> dict[str, object]:
+        """Everything the status file holds."""
+        return {**self.counts, "episodes": self.episodes.episodes, "weights_version": self.version,
+                "weights_versions": sorted(self.versions), "recent_sum_rate": self.episodes.recent_mean(),
+                "steps_per_s": self.steps_per_s, "epsilon": self.epsilon, "endpoints_source": self.endpoints_source}
+
+    def _metrics(self) -> None:
+        values = self.counters()
+        values["weights_versions"] = ",".join(str(v) for v in values["weights_versions"])  # type: ignore[union-attr]
+        self.metrics.publish(values)
+
+    def _publish(self, fields: dict[str, torch.Tensor]) -> None:
+        seq = self.counts["sent_batches"]
+        self.publisher.put(encode(TransitionBatch(**fields, actor_id=self.ident, seq=seq)))
+        self.counts["sent_batches"] += 1
+        self.counts["sent_transitions"] += int(fields["obs"].shape[0])
+        self.status.write(self.counters(), force=True)
+
+    # ---- the loop --------------------------------------------------------------------------
+    @torch.no_grad()
+    def _step(self, td):  # type: ignore[no-untyped-def]
+        td = self.policy(td)
+        out, td = self.env.step_and_maybe_reset(td)
+        nxt = out["next"]
+        next_values = self.net(nxt["observation"], nxt["action_mask"])
+        b = self.cfg.envs
+        self.acc.add(
+            obs=out["observation"], action=branch_indices(out["action"], self.nvec),
+            reward=nxt["reward"].reshape(b).float(), next_obs=nxt["observation"],
+            done=nxt["done"].reshape(b), terminated=nxt["terminated"].reshape(b),
+            next_mask=nxt["action_mask"].to(torch.bool),
+            priority=initial_priorities(out["action_value"], out["action"], nxt["reward"], nxt["terminated"],
+                                        next_values, self.nvec, self.cfg.gamma),
+            weights_version=torch.full((b,), self.version, dtype=torch.int64))
+        self.versions.add(self.version)
+        self.counts["env_steps"] += b
+        self.episodes.update(nxt["sum_rate"], nxt["done"])
+        for fields in self.acc.pop_ready():
+            self._publish(fields)
+        return td
+
+    def run(self) -> int:
+        """Declare everything, act until stopped or `max_steps`, shut down cleanly; returns 0."""
+        cfg, keys = self.cfg, self.keys
+        token = declare_alive(self.session, keys, "actor", self.ident)
+        self.weights_sub = self.session.declare_subscriber(keys.weights(), zenoh.handlers.RingChannel(1))
+        self.endpoints_sub = self.session.declare_subscriber(keys.endpoints(), zenoh.handlers.RingChannel(1))
+        self.publisher = self.session.declare_publisher(keys.transitions(self.ident), **qos("transitions"))
+        self.metrics = MetricsPublisher(self.session, keys, "actor", self.ident)
+        log.info("actor %s: %d rooms, epsilon %.4g, batch %d, network %s (%s)", self.ident, cfg.envs,
+                 self.epsilon, cfg.batch, list(self.net.nvec), "dueling" if self.net.dueling else "plain")
+        self._query(keys.endpoints(), cfg.endpoints_timeout_s, self._take_endpoints)
+        if self.endpoints_source == "uniform":
+            log.info("no endpoints from the predictor: drawing endpoints uniformly in the bands")
+        self._first_weights()
+        td = self.env.reset()
+        steps = 0
+        last_t, last_steps = time.monotonic(), 0
+        self.status.write(self.counters(), force=True)
+        while not self.stop.is_set() and not (cfg.max_steps and steps >= cfg.max_steps):
+            if steps % cfg.sync_every_steps == 0:
+                self._poll()
+            td = self._step(td)
+            steps += 1
+            now = time.monotonic()
+            if now - last_t >= cfg.metrics_every_s:
+                self.steps_per_s = (self.counts["env_steps"] - last_steps) / (now - last_t)
+                last_t, last_steps = now, self.counts["env_steps"]
+                self._metrics()
+                self.status.write(self.counters())
+        self.counts["dropped_transitions"] = self.acc.pending
+        why = "stop signal" if self.stop.is_set() else f"max_steps={cfg.max_steps}"
+        log.info("stopping (%s): sent %d transitions in %d batches, dropped %d unfinished, %d episodes, "
+                 "weights versions %s, recent sum-rate %.4g", why, self.counts["sent_transitions"],
+                 self.counts["sent_batches"], self.acc.pending, self.episodes.episodes, sorted(self.versions),
+                 self.episodes.recent_mean())
+        self._metrics()
+        self.status.write(self.counters(), final=True)
+        time.sleep(cfg.linger_s)
+        for thing in (self.weights_sub, self.endpoints_sub, self.publisher, token):
+            thing.undeclare()
+        self.metrics.close()
+        return 0
+
+
+def main(argv: list[str]) -> int:
+    """`risnoma actor [flags]`: run one actor until stopped; 0 on a clean stop, 1 if the bus is
+    unreachable, 2 on a bad configuration."""
+    args = parse_role_args(Args, argv, prog="risnoma actor", section="actor")
+    stop = setup_process("actor", args.id, args.threads)
+    try:
+        index = int(args.id)
+        if index < 0:
+            raise ValueError
+    except ValueError:
+        log.error("actor id %r must be a non-negative integer (it sets the Ape-X epsilon)", args.id)
+        return 2
+    if index >= args.actor.n_actors:
+        log.warning("actor id %d >= n_actors %d: epsilon below the Ape-X range", index, args.actor.n_actors)
+    try:
+        data = read_toml(args.config)
+        room = RoomConfig.from_dict(data.get("room", {}))
+        lcfg = from_table(LearnerConfig, data.get("learner", {}), "learner")
+    except (ConfigError, ConfigFileError, ValueError, TypeError) as exc:
+        log.error("bad configuration: %s", exc)
+        return 2
+    try:
+        session = open_session(args.bus)
+    except BusConnectError as exc:
+        log.error("%s", exc)
+        return 1
+    try:
+        return Actor(args, room, lcfg, index, session, stop).run()
+    finally:
+        session.close()
