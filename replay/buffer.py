@@ -1,0 +1,246 @@
+"""The replay's prioritized buffer: torchrl's `TensorDictPrioritizedReplayBuffer`, fed and read
+in bus messages, with a pickle-free checkpoint.
+
+Stored keys are the ones the learner's loss reads: "observation", "action" (branch indices,
+int64 [N, n_branches]), ("next", "observation" | "reward" | "done" | "terminated" |
+"action_mask"), plus "priority" (the actor's initial priority) and "weights_version".
+
+Priorities: `extend` reads the "priority" key of the added TensorDict and writes
+(p + eps) ** alpha into the sampler's sum and min trees, so the actors' initial priorities are the
+ones sampled with (checked in tests/test_replay_buffer.py). `sample` returns torchrl's "index" and
+"priority_weight" = (p_i / p_min) ** -beta, whose maximum over the buffer is 1 (PER eq. (2),
+normalised by max w).
+
+Checkpoint (`save` / `load`): a folder with `transitions.safetensors` (the first `len` entries
+and the sum-tree values, i.e. exact sampling priorities) and `state.json` (format, counters,
+cursor, alpha, the data file's sha256). It is written to a temporary folder and renamed into
+place; torchrl's own `dumps` is not used because it writes the whole capacity and a pickle.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import shutil
+from pathlib import Path
+from typing import Any
+
+import safetensors.torch
+import torch
+from tensordict import TensorDict
+from torchrl.data import LazyTensorStorage, TensorDictPrioritizedReplayBuffer
+
+from bus.messages import PriorityUpdate, RunDims, SampleBatch, TransitionBatch
+from replay.config import ReplayConfig
+
+log = logging.getLogger("risnoma.replay")
+
+FORMAT = "risnoma.ReplayCheckpoint"
+FORMAT_VERSION = 1
+_DATA = "transitions.safetensors"
+_STATE = "state.json"
+_TREE = "_sum_tree"
+# stored key -> (TransitionBatch field, dtype)
+_FIELDS: dict[str, tuple[str, torch.dtype]] = {
+    "observation": ("obs", torch.float32),
+    "action": ("action", torch.int64),
+    "next.observation": ("next_obs", torch.float32),
+    "next.reward": ("reward", torch.float32),
+    "next.done": ("done", torch.bool),
+    "next.terminated": ("terminated", torch.bool),
+    "next.action_mask": ("next_mask", torch.bool),
+    "priority": ("priority", torch.float32),
+    "weights_version": ("weights_version", torch.int64),
+}
+
+
+class CheckpointError(RuntimeError):
+    """A replay checkpoint that cannot be read or does not fit this buffer; the text says why."""
+
+
+def _key(flat: str) -> str | tuple[str, ...]:
+    parts = tuple(flat.split("."))
+    return parts if len(parts) > 1 else parts[0]
+
+
+class PrioritizedReplay:
+    """Transitions in, `SampleBatch`es out, priorities updated by index.
+
+    Args:
+        cfg: capacity, alpha, beta schedule, seed.
+        dims: the run's dimensions (checked again when a checkpoint is loaded).
+    """
+
+    def __init__(self, cfg: ReplayConfig, dims: RunDims) -> None:
+        self.cfg, self.dims = cfg, dims
+        self.rb = self._make()
+        self.sampled_batches = 0
+        self.ignored_indices = 0
+
+    def _make(self) -> TensorDictPrioritizedReplayBuffer:
+        rb = TensorDictPrioritizedReplayBuffer(alpha=self.cfg.alpha, beta=self.cfg.beta_start,
+                                               storage=LazyTensorStorage(self.cfg.capacity),
+                                               priority_key="priority")
+        if self.cfg.seed is not None:
+            rb.set_rng(torch.Generator().manual_seed(self.cfg.seed))
+        return rb
+
+    def __len__(self) -> int:
+        return len(self.rb)
+
+    @property
+    def beta(self) -> float:
+        """The importance-sampling exponent for the next batch (linear in sampled batches)."""
+        if self.cfg.beta_samples <= 0:
+            return self.cfg.beta_end
+        frac = min(1.0, self.sampled_batches / self.cfg.beta_samples)
+        return self.cfg.beta_start + (self.cfg.beta_end - self.cfg.beta_start) * frac
+
+    # ---- in and out ------------------------------------------------------------------
+    def add(self, tb: TransitionBatch) -> int:
+        """Store a (validated) batch with its initial priorities; returns how many were stored."""
+        n = len(tb)
+        if n == 0:
+            return 0
+        td = TensorDict({key: getattr(tb, name).to(dtype) for key, (name, dtype) in _FIELDS.items()}, [n])
+        self.rb.extend(td.unflatten_keys("."))
+        return n
+
+    def sample(self, n: int, learner_id: str, seq: int) -> SampleBatch:
+        """Sample `n` transitions by priority; the batch carries their current priorities."""
+        self.rb.sampler.beta = self.beta
+        td = self.rb.sample(batch_size=n)
+        self.sampled_batches += 1
+        index = td["index"].to(torch.int64).reshape(n)
+        weight = td["priority_weight"].to(torch.float32).reshape(n)
+        flat = td.flatten_keys(".")
+        fields = {name: flat[key].to(dtype) for key, (name, dtype) in _FIELDS.items()}
+        fields["priority"] = self.priorities(index).clamp_min(torch.finfo(torch.float32).tiny)
+        return SampleBatch(TransitionBatch(**fields, actor_id="replay", seq=seq), index, weight, learner_id, seq)
+
+    def priorities(self, index: torch.Tensor) -> torch.Tensor:
+        """Current raw priorities p (not p ** alpha) of buffer entries, from the sum tree."""
+        sampler = self.rb.sampler
+        tree = torch.as_tensor(sampler._sum_tree[index], dtype=torch.float64)
+        if self.cfg.alpha == 0:
+            return torch.ones(index.shape, dtype=torch.float32)
+        return (tree ** (1.0 / self.cfg.alpha) - sampler._eps).clamp_min(0).to(torch.float32)
+
+    def update(self, msg: PriorityUpdate) -> int:
+        """Apply new priorities; indices outside [0, len) are dropped and counted. Returns how many applied."""
+        index, priority = msg.index.to(torch.int64).reshape(-1), msg.priority.to(torch.float32).reshape(-1)
+        ok = (index >= 0) & (index < len(self)) & torch.isfinite(priority) & (priority > 0)
+        bad = int((~ok).sum())
+        if bad:
+            self.ignored_indices += bad
+            log.warning("ignored %d priority update(s) from %s with an index outside [0, %d) or a bad priority "
+                        "(%d so far)", bad, msg.learner_id, len(self), self.ignored_indices)
+        if ok.any():
+            self.rb.update_priority(index[ok], priority[ok])
+        return int(ok.sum())
+
+    # ---- checkpoint ------------------------------------------------------------------
+    def save(self, path: Path, extra: dict[str, Any] | None = None) -> Path:
+        """Write the buffer to folder `path` (atomically replaced); `extra` goes into state.json."""
+        path = Path(path)
+        n = len(self)
+        tensors: dict[str, torch.Tensor] = {}
+        if n:
+            index = torch.arange(n)
+            flat = self.rb.storage[index].flatten_keys(".")
+            tensors = {key: flat[key].contiguous() for key in _FIELDS}
+            tensors[_TREE] = torch.as_tensor(self.rb.sampler._sum_tree[index], dtype=torch.float32).contiguous()
+        tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+        data = safetensors.torch.save(tensors, metadata={"format": FORMAT})
+        (tmp / _DATA).write_bytes(data)
+        state = {"format": FORMAT, "version": FORMAT_VERSION, "size": n, "capacity": self.cfg.capacity,
+                 "cursor": int(self.rb._writer._cursor), "alpha": self.cfg.alpha,
+                 "obs_dim": self.dims.obs_dim, "nvec": list(self.dims.nvec),
+                 "sampled_batches": self.sampled_batches, "sha256": hashlib.sha256(data).hexdigest(),
+                 "extra": extra or {}}
+        (tmp / _STATE).write_text(json.dumps(state, indent=1))
+        old = path.with_name(f".{path.name}.old-{os.getpid()}")
+        if path.exists():
+            os.replace(path, old)
+        os.replace(tmp, path)
+        shutil.rmtree(old, ignore_errors=True)
+        return path
+
+    def load(self, path: Path) -> dict[str, Any]:
+        """Replace the contents with checkpoint `path`; returns its state.json.
+
+        Raises:
+            CheckpointError: unreadable, corrupt or incompatible; the buffer is then left as it was.
+        """
+        path = Path(path)
+        try:
+            state = json.loads((path / _STATE).read_text())
+            data = (path / _DATA).read_bytes()
+        except (OSError, ValueError) as exc:
+            raise CheckpointError(f"{path}: cannot read the checkpoint ({exc})") from None
+        if not isinstance(state, dict) or state.get("format") != FORMAT or state.get("version") != FORMAT_VERSION:
+            raise CheckpointError(f"{path}: not a {FORMAT} version {FORMAT_VERSION} checkpoint")
+        if hashlib.sha256(data).hexdigest() != state.get("sha256"):
+            raise CheckpointError(f"{path}: {_DATA} does not match its checksum (corrupt or truncated)")
+        try:
+            tensors = safetensors.torch.load(data)
+        except Exception as exc:  # safetensors raises its own error types on malformed data
+            raise CheckpointError(f"{path}: {_DATA} is not valid safetensors ({exc})") from None
+        n = int(state.get("size", -1))
+        if [state.get("obs_dim"), state.get("nvec")] != [self.dims.obs_dim, list(self.dims.nvec)]:
+            raise CheckpointError(f"{path}: written for obs_dim={state.get('obs_dim')} nvec={state.get('nvec')}, "
+                                  f"this run has obs_dim={self.dims.obs_dim} nvec={list(self.dims.nvec)}")
+        if not 0 <= n <= self.cfg.capacity:
+            raise CheckpointError(f"{path}: holds {n} transitions, capacity is {self.cfg.capacity}")
+        self._check_tensors(path, tensors, n)
+        rb = self._make()
+        if n:
+            td = TensorDict({key: tensors[key] for key in _FIELDS}, [n]).unflatten_keys(".")
+            rb.extend(td)
+            tree = tensors[_TREE]
+            if state.get("alpha") == self.cfg.alpha:  # exact: write the trees as they were
+                index = torch.arange(n)
+                rb.sampler._sum_tree[index] = tree
+                rb.sampler._min_tree[index] = tree
+                rb.sampler._recompute_max_priority_from_tree()
+            else:  # another alpha: recover p and let the sampler apply the new one
+                old_alpha = float(state["alpha"])
+                raw = tree.double() ** (1.0 / old_alpha) if old_alpha else torch.ones(n, dtype=torch.float64)
+                rb.update_priority(torch.arange(n), raw.float().clamp_min(1e-8))
+            cursor = int(state.get("cursor", n))
+            if n == self.cfg.capacity and 0 <= cursor < n:
+                rb._writer._cursor = cursor  # keep the FIFO overwrite order of a full buffer
+        self.rb = rb
+        self.sampled_batches = int(state.get("sampled_batches", 0))
+        return state
+
+    def _check_tensors(self, path: Path, tensors: dict[str, torch.Tensor], n: int) -> None:
+        if n == 0:
+            return
+        shapes = {"observation": (n, self.dims.obs_dim), "next.observation": (n, self.dims.obs_dim),
+                  "action": (n, self.dims.n_branches), "next.action_mask": (n, self.dims.mask_dim)}
+        for key, (_, dtype) in {**_FIELDS, _TREE: ("", torch.float32)}.items():
+            t = tensors.get(key)
+            if t is None:
+                raise CheckpointError(f"{path}: {_DATA} lacks {key!r}")
+            if t.dtype != dtype or tuple(t.shape) != shapes.get(key, (n,)):
+                raise CheckpointError(f"{path}: {key!r} is {t.dtype}{list(t.shape)}, expected "
+                                      f"{dtype}{list(shapes.get(key, (n,)))}")
+        tree = tensors[_TREE]
+        if not bool(torch.isfinite(tree).all() and (tree > 0).all()):
+            raise CheckpointError(f"{path}: priorities must be finite and > 0")
+        action = tensors["action"]
+        if bool(((action < 0) | (action >= torch.tensor(self.dims.nvec))).any()):
+            raise CheckpointError(f"{path}: an action index is out of its branch's range")
+
+
+def find_checkpoint(path: Path) -> Path | None:
+    """`path` if it holds a checkpoint, else a leftover of an interrupted swap (`.name.old-PID`), else None."""
+    path = Path(path)
+    if (path / _STATE).exists():
+        return path
+    olds = sorted(path.parent.glob(f".{path.name}.old-*"), key=lambda p: p.stat().st_mtime, reverse=True)
+    return next((p for p in olds if (p / _STATE).exists()), None)

@@ -1,0 +1,302 @@
+"""`risnoma replay`: the prioritized replay role.
+
+Receives `TransitionBatch`es from every actor, validates each one (a bad message is counted per
+source key and logged at a limited rate, never fatal), stores them with the actors' initial
+priorities, pushes `SampleBatch`es to each learner as far as its `Demand` credits (additive: each
+Demand grants that many more batches) and the rate limiter allow, and applies `PriorityUpdate`s.
+
+Zenoh callbacks only hand the received bytes to one queue; a single loop thread does all the work,
+so the receive path is never blocked (inserts are never refused: see `replay.limiter`).
+"""
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Any
+
+import zenoh
+
+from bus.codec import BusDecodeError, decode, encode
+from bus.keys import Keys, qos
+from bus.messages import Demand, PriorityUpdate, RunDims, TransitionBatch
+from bus.process import setup_process
+from bus.roles import MetricsPublisher, RoleOptions, StatusFile, parse_role_args, room_table
+from bus.session import BusConnectError, declare_alive, open_session
+from replay.buffer import CheckpointError, PrioritizedReplay, find_checkpoint
+from replay.config import ReplayConfig
+from replay.limiter import RateLimiter
+
+log = logging.getLogger("risnoma.replay")
+
+_DRAIN = 256  # messages handled per pass before serving learners again
+_BATCHES_PER_PASS = 16  # sample batches sent per pass before reading the inbox again
+_LOG_EVERY_S = 10.0
+
+
+@dataclass
+class Args(RoleOptions):
+    """Flags of `risnoma replay` (over the `[bus]` and `[replay]` tables of `--config`)."""
+
+    replay: ReplayConfig = field(default_factory=ReplayConfig)
+
+
+class _RejectLog:
+    """Logs the first few rejections of each source, then at most one summary line every few seconds."""
+
+    def __init__(self, first: int = 3) -> None:
+        self.first, self._last, self._quiet = first, 0.0, 0
+
+    def __call__(self, count: int, exc: Exception) -> None:
+        now = time.monotonic()
+        if count <= self.first or now - self._last >= _LOG_EVERY_S:
+            extra = f" ({self._quiet} more not logged)" if self._quiet else ""
+            log.warning("rejected message #%d: %s%s", count, exc, extra)
+            self._last, self._quiet = now, 0
+        else:
+            self._quiet += 1
+
+
+class ReplayService:
+    """The replay role's state and loop (one thread; Zenoh callbacks only enqueue)."""
+
+    def __init__(self, args: Args, session: zenoh.Session, dims: RunDims) -> None:
+        self.args, self.cfg, self.session, self.dims = args, args.replay, session, dims
+        self.ident = args.id
+        self.keys = Keys(args.bus.run)
+        self.buffer = PrioritizedReplay(self.cfg, dims)
+        self.limiter = RateLimiter(self.cfg.min_size, self.cfg.samples_per_insert, self.cfg.error_buffer)
+        self.credits: dict[str, int] = {}
+        self.seq: Counter[str] = Counter()
+        self.accepted_by_actor: Counter[str] = Counter()
+        self.rejected_by_source: Counter[str] = Counter()
+        self.counters: Counter[str] = Counter()
+        self.restored = 0
+        self._reject_log = _RejectLog()
+        self._inbox: queue.SimpleQueue[tuple[str, str, bytes]] = queue.SimpleQueue()
+        self._batch_pubs: dict[str, zenoh.Publisher] = {}
+        self._rate_mark = (time.monotonic(), 0, 0)
+        self._rates = {"inserts_per_s": 0.0, "samples_per_s": 0.0}
+        self._subs: list[zenoh.Subscriber] = []
+        self._samples_at_start = 0
+
+    # ---- start ---------------------------------------------------------------------
+    def restore(self) -> None:
+        """Load the checkpoint in checkpoint_dir, if there is one (a bad one is logged and skipped)."""
+        if self.cfg.checkpoint_dir is None:
+            return
+        found = find_checkpoint(self.cfg.checkpoint_dir)
+        if found is None:
+            log.info("no checkpoint in %s: starting empty", self.cfg.checkpoint_dir)
+            return
+        try:
+            state = self.buffer.load(found)
+        except CheckpointError as exc:
+            log.error("not restoring: %s; starting empty", exc)
+            return
+        limiter = state.get("extra", {}).get("limiter")
+        if limiter:
+            self.limiter.load_state(limiter)
+        self.restored = len(self.buffer)
+        log.info("restored %d transitions from %s (limiter: %d inserted, %d sampled; %d batches sampled)",
+                 self.restored, found, self.limiter.inserts, self.limiter.samples, self.buffer.sampled_batches)
+
+    def subscribe(self) -> None:
+        """Declare the three subscribers; their callbacks only enqueue the bytes."""
+        def handler(kind: str):
+            def enqueue(sample: zenoh.Sample) -> None:
+                self._inbox.put((kind, str(sample.key_expr), sample.payload.to_bytes()))
+            return enqueue
+
+        for kind, key in (("transitions", self.keys.transitions_all()), ("demand", self.keys.demand_all()),
+                          ("priorities", self.keys.priorities())):
+            self._subs.append(self.session.declare_subscriber(key, handler(kind)))
+
+    # ---- handling ------------------------------------------------------------------
+    def _reject(self, source: str, exc: Exception, control: bool) -> None:
+        self.rejected_by_source[source] += 1
+        self.counters["rejected_control" if control else "rejected"] += 1
+        self._reject_log(self.counters["rejected"] + self.counters["rejected_control"], exc)
+
+    def handle(self, kind: str, source: str, data: bytes) -> None:
+        """Validate and apply one received message."""
+        try:
+            if kind == "transitions":
+                msg = decode(data, expected=TransitionBatch, dims=self.dims, max_bytes=self.cfg.max_message_bytes,
+                             source=source)
+                n = self.buffer.add(msg)
+                self.limiter.insert(n)
+                self.accepted_by_actor[msg.actor_id] += n
+                self.counters["inserts"] += n
+                self.counters["messages"] += 1
+            elif kind == "demand":
+                msg = decode(data, expected=Demand, max_bytes=self.cfg.max_message_bytes, source=source)
+                self.keys.batches(msg.learner_id)  # a learner id that cannot be a key chunk is rejected here
+                credits = self.credits.get(msg.learner_id, 0) + int(msg.credits)
+                self.credits[msg.learner_id] = min(credits, self.cfg.max_credits)
+            else:
+                msg = decode(data, expected=PriorityUpdate, max_bytes=self.cfg.max_message_bytes, source=source)
+                self.counters["priority_updates"] += self.buffer.update(msg)
+                self.counters["priority_messages"] += 1
+        except (BusDecodeError, ValueError) as exc:
+            self._reject(source, exc, control=kind != "transitions")
+
+    def drain(self, timeout: float) -> int:
+        """Handle what is queued (waiting up to `timeout` s for the first message); returns how many."""
+        handled = 0
+        try:
+            item = self._inbox.get(timeout=timeout) if timeout > 0 else self._inbox.get_nowait()
+            while True:
+                self.handle(*item)
+                handled += 1
+                if handled >= _DRAIN:
+                    break
+                item = self._inbox.get_nowait()
+        except queue.Empty:
+            pass
+        return handled
+
+    def serve(self) -> int:
+        """Send batches to learners with credits while the limiter allows; returns how many were sent."""
+        sent = 0
+        n = self.cfg.batch_size
+        for learner_id in list(self.credits):
+            while self.credits[learner_id] > 0 and sent < _BATCHES_PER_PASS:
+                if not self.limiter.can_sample(n, len(self.buffer)):
+                    return sent
+                batch = self.buffer.sample(n, learner_id, self.seq[learner_id])
+                pub = self._batch_pubs.get(learner_id)
+                if pub is None:
+                    pub = self._batch_pubs[learner_id] = self.session.declare_publisher(
+                        self.keys.batches(learner_id), **qos("batches"))
+                pub.put(encode(batch))
+                self.seq[learner_id] += 1
+                self.credits[learner_id] -= 1
+                self.limiter.sampled(n)
+                self.counters["batches_sent"] += 1
+                sent += 1
+        return sent
+
+    # ---- reporting -----------------------------------------------------------------
+    def _update_rates(self) -> None:
+        now = time.monotonic()
+        t0, i0, s0 = self._rate_mark
+        if now - t0 >= 0.5:
+            self._rates = {"inserts_per_s": (self.counters["inserts"] - i0) / (now - t0),
+                           "samples_per_s": (self.limiter.samples - s0) / (now - t0)}
+            self._rate_mark = (now, self.counters["inserts"], self.limiter.samples)
+
+    def snapshot(self) -> dict[str, Any]:
+        """The flat counters (metrics and status share them)."""
+        self._update_rates()
+        c = self.counters
+        return {"size": len(self.buffer), "stored": len(self.buffer), "capacity": self.cfg.capacity,
+                "inserts": c["inserts"], "messages": c["messages"], **self._rates,
+                "samples": self.limiter.samples - self._samples_at_start, "batches_sent": c["batches_sent"],
+                "rejected": c["rejected"], "rejected_control": c["rejected_control"],
+                "ratio": self.limiter.ratio, "ratio_ok": self.limiter.ratio_ok,
+                "limiter_inserts": self.limiter.inserts, "limiter_samples": self.limiter.samples,
+                "priority_updates": c["priority_updates"], "priority_ignored": self.buffer.ignored_indices,
+                "credits": sum(self.credits.values()), "beta": self.buffer.beta, "restored": self.restored,
+                "checkpoints": c["checkpoints"]}
+
+    def status(self) -> dict[str, Any]:
+        """Counters for the status file: the snapshot plus per-actor and per-source tables."""
+        return {**self.snapshot(), "accepted_by_actor": dict(self.accepted_by_actor),
+                "rejected_by_source": dict(self.rejected_by_source), "credits_by_learner": dict(self.credits)}
+
+    def metrics(self) -> dict[str, Any]:
+        """Flat metrics: the snapshot plus `accepted.<actor_id>`."""
+        return {**self.snapshot(), **{f"accepted.{a}": n for a, n in self.accepted_by_actor.items()}}
+
+    def checkpoint(self) -> None:
+        """Write the checkpoint (a failure is logged, not fatal)."""
+        if self.cfg.checkpoint_dir is None:
+            return
+        started = time.monotonic()
+        try:
+            self.buffer.save(self.cfg.checkpoint_dir, extra={"limiter": self.limiter.state()})
+        except OSError as exc:
+            log.error("checkpoint to %s failed: %s", self.cfg.checkpoint_dir, exc)
+            return
+        self.counters["checkpoints"] += 1
+        log.info("checkpointed %d transitions to %s (%.2f s)", len(self.buffer), self.cfg.checkpoint_dir,
+                 time.monotonic() - started)
+
+    # ---- loop ----------------------------------------------------------------------
+    def run(self, stop: threading.Event, status: StatusFile, metrics: MetricsPublisher) -> None:
+        """Ingest, serve and report until `stop`; then drain, checkpoint and write the final status."""
+        self._samples_at_start = self.limiter.samples
+        now = time.monotonic()
+        last_metrics = last_ckpt = now
+        while not stop.is_set():
+            self.drain(timeout=0.02)
+            self.serve()
+            now = time.monotonic()
+            status.write(self.status())
+            if now - last_metrics >= self.cfg.metrics_every_s:
+                metrics.publish(self.metrics())
+                last_metrics = now
+            if now - last_ckpt >= self.cfg.checkpoint_every_s:
+                self.checkpoint()
+                last_ckpt = time.monotonic()
+        for sub in self._subs:  # nothing new arrives; what is queued is still applied
+            sub.undeclare()
+        while self.drain(timeout=0):
+            pass
+        self.checkpoint()
+        final = self.status()
+        status.write(final, final=True)
+        metrics.publish(self.metrics())
+        log.info("stopped: %d stored, %d inserted from %d actor(s), %d rejected, %d batches sent, ratio %.2f",
+                 final["stored"], final["inserts"], len(self.accepted_by_actor), final["rejected"],
+                 final["batches_sent"], final["ratio"])
+
+    def close(self) -> None:
+        """Undeclare the batch publishers."""
+        for pub in self._batch_pubs.values():
+            pub.undeclare()
+
+
+def run_dims(args: Args) -> RunDims:
+    """The run's dimensions, from the `[room]` table of the config file."""
+    from actors.room import RoomConfig
+
+    room = RoomConfig.from_dict(room_table(args.config))
+    return RunDims(room.obs_dim, room.nvec)
+
+
+def main(argv: list[str]) -> int:
+    """`risnoma replay [--config F] [--connect E] [--run R] [--capacity N] ...`; returns the exit status."""
+    args = parse_role_args(Args, argv, prog="risnoma replay", section="replay")
+    stop = setup_process("replay", args.id, args.threads)
+    try:
+        dims = run_dims(args)
+    except ValueError as exc:
+        log.error("bad [room] configuration: %s", exc)
+        return 2
+    try:
+        session = open_session(args.bus)
+    except BusConnectError as exc:
+        log.error("%s", exc)
+        return 1
+    with session:
+        service = ReplayService(args, session, dims)
+        service.restore()
+        service.subscribe()
+        token = declare_alive(session, service.keys, "replay", args.id)  # after subscribing: "ready"
+        metrics = MetricsPublisher(session, service.keys, "replay", args.id)
+        status = StatusFile(args.status_file, "replay", args.id)
+        log.info("replay up: capacity %d, min size %d, %g samples per insert, batch %d, run %s",
+                 args.replay.capacity, args.replay.min_size, args.replay.samples_per_insert,
+                 args.replay.batch_size, args.bus.run)
+        try:
+            service.run(stop, status, metrics)
+        finally:
+            service.close()
+            metrics.close()
+            token.undeclare()
+    return 0
