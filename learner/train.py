@@ -138,7 +138,7 @@ def train(cfg: TrainConfig, room: Any, stop: threading.Event | None = None) -> T
                           auto_register_policy_transforms=False)
     tracker = EpisodeTracker(cfg.envs)
     metrics_csv, episodes_csv = CsvLog(out / "metrics.csv", METRIC_FIELDS), CsvLog(out / "episodes.csv", EPISODE_FIELDS)
-    last_ckpt = t0 = time.monotonic()
+    last_ckpt = last_log = t0 = time.monotonic()
     frames0, updates0 = counters["frames"], counters["updates"]
     metrics: dict[str, float] = {}
 
@@ -179,6 +179,11 @@ def train(cfg: TrainConfig, room: Any, stop: threading.Event | None = None) -> T
                 if counters["batches"] % 10 == 0:
                     metrics_csv.write(row)
                 progress.update(row)
+                if time.monotonic() - last_log > 30:
+                    last_log = time.monotonic()
+                    log.info("%d frames, %d episodes, %d updates (%.0f upd/s), eps %.2f, recent sum-rate %.1f",
+                             counters["frames"], counters["episodes"], counters["updates"], row["updates_per_s"],
+                             row["eps"], row["recent_sum_rate"])
                 if time.monotonic() - last_ckpt > 60 * cfg.checkpoint_minutes:
                     checkpoint()
                     last_ckpt = time.monotonic()
