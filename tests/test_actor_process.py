@@ -1,0 +1,164 @@
+"""The actor as a real process on a router-mode session: weights by get and by put, garbage weights
+rejected, every batch decodes, and the count received equals the status file's sent_transitions."""
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import pytest
+import torch
+import zenoh
+
+from bus.codec import decode, encode
+from bus.keys import Keys, qos
+from bus.messages import Endpoints, RunDims, TransitionBatch, Weights
+from bus.roles import read_status
+from bus.session import BusConfig, open_session
+from bus.testing import free_port
+from learner.config import LearnerConfig
+from learner.network import BranchingQNet
+
+DIMS = RunDims(23, (8, 8, 8, 8, 5, 5, 5, 4, 4, 4))
+RUN = "actortest"
+KEYS = Keys(RUN)
+
+
+class Bus:
+    """A router-mode session for the test, collecting every transitions sample with a trivial callback."""
+
+    def __init__(self) -> None:
+        self.port = free_port()
+        self.session = open_session(BusConfig(mode="router", connect=[], listen=[f"tcp/127.0.0.1:{self.port}"]))
+        self.samples: list[zenoh.Sample] = []
+        self.procs: list[subprocess.Popen[bytes]] = []
+        self.sub = self.session.declare_subscriber(KEYS.transitions_all(), self.samples.append)
+
+    def actor(self, tmp: Path, *flags: str) -> tuple[subprocess.Popen[bytes], Path]:
+        status = tmp / "actor.json"
+        cmd = [sys.executable, "-m", "deploy.cli", "actor", "--connect", f"tcp/127.0.0.1:{self.port}", "--run", RUN,
+               "--status-file", str(status), "--envs", "4", "--batch", "32", "--connect-timeout-s", "10", *flags]
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+        self.procs.append(proc)
+        return proc, status
+
+
+@pytest.fixture
+def bus() -> Iterator[Bus]:
+    b = Bus()
+    yield b
+    for proc in b.procs:
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait(timeout=10)
+    b.sub.undeclare()
+    b.session.close()
+
+
+def _wait(pred: Callable[[], bool], timeout: float, proc: subprocess.Popen[bytes] | None = None) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        if proc is not None and proc.poll() is not None:
+            return pred()
+        time.sleep(0.05)
+    return False
+
+
+def _counters(status: Path) -> dict:
+    doc = read_status(status)
+    return doc["counters"] if doc else {}
+
+
+def _weights(version: int, seed: int) -> bytes:
+    cfg = LearnerConfig()
+    torch.manual_seed(seed)
+    net = BranchingQNet(DIMS.obs_dim, DIMS.nvec, cfg.hidden, cfg.dueling)
+    return encode(Weights(version, {k: v.clone() for k, v in net.state_dict().items()}, "testlearner"))
+
+
+def _decoded(samples: list[zenoh.Sample]) -> list[TransitionBatch]:
+    return [decode(s.payload.to_bytes(), expected=TransitionBatch, dims=DIMS, source=str(s.key_expr))
+            for s in list(samples)]
+
+
+def _serve(session: zenoh.Session, key: str, payload: bytes, stop: threading.Event) -> zenoh.Queryable:
+    """A queryable answering every get on `key` with `payload`, served from a thread (not a callback)."""
+    queryable = session.declare_queryable(key)
+
+    def loop() -> None:
+        while not stop.is_set():
+            query = queryable.try_recv()
+            if query is None:
+                time.sleep(0.01)
+                continue
+            query.reply(key, payload)
+            query.drop()
+    threading.Thread(target=loop, daemon=True).start()
+    return queryable
+
+
+def test_actor_follows_weights_rejects_garbage_and_counts_exactly(bus: Bus, tmp_path: Path) -> None:
+    stop = threading.Event()
+    from actors.room import RoomConfig, RoomEnv
+    sets = RoomEnv(RoomConfig.from_dict({}), batch_size=[1]).draw_endpoint_sets(3).tolist()
+    queryables = [_serve(bus.session, KEYS.weights(), _weights(1, 1), stop),
+                  _serve(bus.session, KEYS.endpoints(), encode(Endpoints(sets, {"model": "test"})), stop)]
+    try:
+        proc, status = bus.actor(tmp_path, "--max-steps", "1000000", "--weights-timeout-s", "20")
+        assert _wait(lambda: _counters(status).get("weights_version") == 1 and _counters(status).get("sent_batches", 0) >= 2,
+                     40, proc), f"actor never acted with version 1: {_counters(status)}"
+        put = dict(**qos("weights", for_put=True))
+        bad_shape = encode(Weights(5, {"heads.weight": torch.zeros(3, 3)}, "testlearner"))
+        for garbage in (b"not a weights message", bad_shape):
+            n = _counters(status).get("weights_rejected", 0)
+            assert _wait(lambda: (bus.session.put(KEYS.weights(), garbage, **put), time.sleep(0.3),
+                                  _counters(status)["weights_rejected"] > n)[-1], 20, proc), "garbage not rejected"
+        after_garbage = _counters(status)
+        assert after_garbage["weights_version"] == 1
+        assert _wait(lambda: _counters(status)["sent_batches"] > after_garbage["sent_batches"] + 2, 20, proc)
+        assert _wait(lambda: (bus.session.put(KEYS.weights(), _weights(2, 2), **put), time.sleep(0.3),
+                              _counters(status)["weights_version"] == 2)[-1], 20, proc), "version 2 not taken"
+        assert _wait(lambda: 2 in {int(v) for b in _decoded(bus.samples) for v in b.weights_version}, 20, proc)
+        proc.send_signal(signal.SIGINT)
+        out = proc.communicate(timeout=30)[0].decode()
+    finally:
+        stop.set()
+        for q in queryables:
+            q.undeclare()
+    assert proc.returncode == 0, out
+    final = read_status(status)
+    assert final is not None and final["final"], out
+    c = final["counters"]
+    assert _wait(lambda: sum(len(b) for b in _decoded(bus.samples)) >= c["sent_transitions"], 10)
+    batches = _decoded(bus.samples)
+    assert sum(len(b) for b in batches) == c["sent_transitions"] and len(batches) == c["sent_batches"]
+    assert all(len(b) == 32 and b.actor_id == "0" for b in batches)
+    assert [b.seq for b in batches] == list(range(len(batches)))
+    assert c["weights_rejected"] >= 2 and c["weights_version"] == 2
+    assert {1, 2} <= set(c["weights_versions"])
+    assert {int(v) for b in batches for v in b.weights_version} == set(c["weights_versions"])
+    assert all(bool((b.priority > 0).all()) for b in batches)
+    assert c["endpoints_rejected"] == 0 and c["endpoints_source"] == "predictor" and c["epsilon"] == pytest.approx(0.4)
+    assert "stop signal" in out
+
+
+def test_actor_without_learner_or_predictor_runs_to_max_steps(bus: Bus, tmp_path: Path) -> None:
+    proc, status = bus.actor(tmp_path, "--max-steps", "50", "--weights-timeout-s", "0", "--id", "2",
+                             "--n-actors", "3", "--endpoints-timeout-s", "0.2")
+    out = proc.communicate(timeout=60)[0].decode()
+    assert proc.returncode == 0, out
+    c = read_status(status)["counters"]  # type: ignore[index]
+    assert c["env_steps"] == 200 and c["sent_transitions"] == 192 and c["dropped_transitions"] == 8
+    assert _wait(lambda: len(bus.samples) >= c["sent_batches"], 10)
+    batches = _decoded(bus.samples)
+    assert sum(len(b) for b in batches) == 192
+    assert all(bool((b.weights_version == -1).all()) for b in batches)
+    assert c["weights_versions"] == [-1] and c["endpoints_source"] == "uniform"
+    assert c["epsilon"] == pytest.approx(0.4 ** 8)
+    assert out.count("drawing endpoints uniformly") == 1 and "random initial weights" in out
