@@ -231,12 +231,14 @@ class ReplayService:
         """Ingest, serve and report until `stop`; then drain, checkpoint and write the final status."""
         self._samples_at_start = self.limiter.samples
         now = time.monotonic()
-        last_metrics = last_ckpt = now
+        last_metrics = last_ckpt = last_status = now
         while not stop.is_set():
             self.drain(timeout=0.02)
             self.serve()
             now = time.monotonic()
-            status.write(self.status())
+            if now - last_status >= status.min_interval_s:
+                status.write(self.status())
+                last_status = now
             if now - last_metrics >= self.cfg.metrics_every_s:
                 metrics.publish(self.metrics())
                 last_metrics = now

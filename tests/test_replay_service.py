@@ -1,0 +1,161 @@
+"""`risnoma replay` as a real process behind a router-mode session: ingest, reject, demand, priorities,
+shutdown checkpoint and restore."""
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+import torch
+import zenoh
+
+from bus.codec import decode, encode
+from bus.keys import Keys, qos
+from bus.messages import Demand, PriorityUpdate, RunDims, SampleBatch
+from bus.roles import read_status
+from bus.session import BusConfig, open_session
+from bus.testing import free_port, transition_batch
+
+ROOT = Path(__file__).resolve().parents[1]
+RUN = "rt"
+KEYS = Keys(RUN)
+DIMS = RunDims()  # the default room's dimensions (no --config)
+
+
+def _wait(pred: Callable[[], object], timeout: float = 30.0, what: str = "condition") -> Any:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = pred()
+        if value:
+            return value
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+@pytest.fixture
+def bus() -> Iterator[tuple[str, zenoh.Session]]:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = open_session(BusConfig(mode="router", connect=[], listen=[endpoint]))
+    client = open_session(BusConfig(connect=[endpoint], connect_timeout_s=5.0, run=RUN))
+    yield endpoint, client
+    client.close()
+    router.close()
+
+
+class Replay:
+    """Starts and always stops `risnoma replay` subprocesses."""
+
+    def __init__(self, endpoint: str, tmp: Path) -> None:
+        self.endpoint, self.tmp = endpoint, tmp
+        self.procs: list[subprocess.Popen[str]] = []
+        self.status_file = tmp / "replay.json"
+        self.ckpt = tmp / "ckpt"
+
+    def start(self, session: zenoh.Session) -> subprocess.Popen[str]:
+        self.status_file.unlink(missing_ok=True)
+        cmd = [sys.executable, "-m", "deploy.cli", "replay", "--connect", self.endpoint, "--run", RUN,
+               "--status-file", str(self.status_file), "--checkpoint-dir", str(self.ckpt),
+               "--min-size", "32", "--batch-size", "16", "--samples-per-insert", "4", "--error-buffer", "64",
+               "--capacity", "1000", "--seed", "0"]
+        log = open(self.tmp / f"replay-{len(self.procs)}.log", "w")
+        proc = subprocess.Popen(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, text=True)
+        self.procs.append(proc)
+
+        def alive() -> bool:
+            assert proc.poll() is None, f"replay exited early: {self.log(proc)}"
+            return any(r.ok for r in session.liveliness().get(KEYS.alive("replay", "0"), timeout=1.0))
+        _wait(alive, what="the replay's liveliness token")
+        return proc
+
+    def log(self, proc: subprocess.Popen[str]) -> str:
+        return (self.tmp / f"replay-{self.procs.index(proc)}.log").read_text()
+
+    def status(self) -> dict[str, Any]:
+        doc = read_status(self.status_file)
+        return doc["counters"] if doc else {}
+
+    def stop(self, proc: subprocess.Popen[str]) -> int:
+        proc.send_signal(signal.SIGTERM)
+        return proc.wait(timeout=60)
+
+    def kill_all(self) -> None:
+        for proc in self.procs:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait(timeout=30)
+
+
+@pytest.fixture
+def replay(bus: tuple[str, zenoh.Session], tmp_path: Path) -> Iterator[Replay]:
+    r = Replay(bus[0], tmp_path)
+    try:
+        yield r
+    finally:
+        r.kill_all()
+
+
+def test_replay_process(bus: tuple[str, zenoh.Session], replay: Replay) -> None:
+    _, client = bus
+    proc = replay.start(client)
+    pubs = {a: client.declare_publisher(KEYS.transitions(a), **qos("transitions")) for a in ("a0", "a1", "x")}
+    demand = client.declare_publisher(KEYS.demand("l0"), **qos("demand"))
+    prios = client.declare_publisher(KEYS.priorities(), **qos("priorities"))
+    batches = client.declare_subscriber(KEYS.batches("l0"))
+    _wait(lambda: all(p.matching_status.matching for p in (*pubs.values(), demand, prios)), what="matching")
+
+    sent = {"a0": 0, "a1": 0}
+    for seq in range(5):
+        for actor, n in (("a0", 16), ("a1", 8)):
+            pubs[actor].put(encode(transition_batch(n, DIMS, seed=seq * 7 + n, actor_id=actor, seq=seq)))
+            sent[actor] += n
+    bad_dims = transition_batch(4, RunDims(obs_dim=5), actor_id="x")
+    garbage = [b"\x00garbage", b'{"schema": "risnoma.TransitionBatch", "version": 1}', encode(bad_dims)]
+    for data in garbage:
+        pubs["x"].put(data)
+    status = _wait(lambda: (s := replay.status()).get("rejected") == len(garbage)
+                   and s.get("inserts") == sum(sent.values()) and s, what="all transitions counted")
+    assert status["accepted_by_actor"] == sent
+    assert status["rejected_by_source"] == {KEYS.transitions("x"): len(garbage)}
+    assert status["stored"] == status["size"] == 120 and status["batches_sent"] == 0
+
+    demand.put(b"not a demand")  # bad control messages are counted apart from transitions
+    demand.put(encode(Demand("l0", 3)))
+    got = [_wait(batches.try_recv, what=f"batch {i}") for i in range(3)]
+    decoded = [decode(s.payload.to_bytes(), expected=SampleBatch, dims=DIMS, source=str(s.key_expr)) for s in got]
+    assert [b.seq for b in decoded] == [0, 1, 2] and all(len(b) == 16 and b.learner_id == "l0" for b in decoded)
+    assert all(((b.weight > 0) & (b.weight <= 1)).all() and (b.index < 120).all() for b in decoded)
+    status = _wait(lambda: (s := replay.status()).get("batches_sent") == 3 and s, what="batches_sent == 3")
+    assert status["credits"] == 0 and status["samples"] == 48
+    assert status["rejected_control"] == 1 and status["rejected"] == len(garbage)
+    assert status["rejected_by_source"][KEYS.demand("l0")] == 1
+
+    index = decoded[0].index
+    prios.put(encode(PriorityUpdate(index, torch.full(index.shape, 5.0), "l0")))
+    _wait(lambda: replay.status().get("priority_updates") == len(index), what="priority updates applied")
+
+    # the rate limiter: 4 samples per insert + 64 -> at most (4 * 120 + 64) / 16 = 34 batches in all
+    demand.put(encode(Demand("l0", 100)))
+    status = _wait(lambda: (s := replay.status()).get("batches_sent") == 34 and s, what="the limiter's bound")
+    assert status["credits"] == 69 and status["ratio_ok"]
+
+    assert replay.stop(proc) == 0
+    final = read_status(replay.status_file)
+    assert final is not None and final["final"] and final["counters"]["stored"] == 120
+    assert (replay.ckpt / "state.json").exists()
+    for p in (*pubs.values(), demand, prios):
+        p.undeclare()
+    batches.undeclare()
+
+    proc2 = replay.start(client)
+    status = _wait(lambda: (s := replay.status()).get("restored") is not None and s, what="restarted status")
+    assert status["restored"] == status["size"] == 120
+    assert status["limiter_inserts"] == 120 and status["limiter_samples"] == 34 * 16
+    assert "restored 120 transitions" in replay.log(proc2)
+    assert replay.stop(proc2) == 0
+    assert json.loads((replay.ckpt / "state.json").read_text())["size"] == 120
