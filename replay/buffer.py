@@ -11,6 +11,12 @@ ones sampled with (checked in tests/test_replay_buffer.py). `sample` returns tor
 "priority_weight" = (p_i / p_min) ** -beta, whose maximum over the buffer is 1 (PER eq. (2),
 normalised by max w).
 
+Indices on the wire are item keys, as in Reverb: the insertion number of a transition (0, 1,
+2, ... over the buffer's life), not its storage slot. Slot = key % capacity, and a
+`PriorityUpdate` is applied only where that slot still holds that key, so an update that arrives
+after its transition was overwritten (FIFO) is dropped and counted as stale instead of landing on
+a newer transition.
+
 Checkpoint (`save` / `load`): a folder with `transitions.safetensors` (the first `len` entries
 and the sum-tree values, i.e. exact sampling priorities) and `state.json` (format, counters,
 cursor, alpha, the data file's sha256). It is written to a temporary folder and renamed into
@@ -41,6 +47,7 @@ FORMAT_VERSION = 1
 _DATA = "transitions.safetensors"
 _STATE = "state.json"
 _TREE = "_sum_tree"
+_KEYS = "_item_key"
 # stored key -> (TransitionBatch field, dtype)
 _FIELDS: dict[str, tuple[str, torch.dtype]] = {
     "observation": ("obs", torch.float32),
@@ -77,6 +84,9 @@ class PrioritizedReplay:
         self.rb = self._make()
         self.sampled_batches = 0
         self.ignored_indices = 0
+        self.stale_updates = 0
+        self.inserted = 0  # item keys handed out so far
+        self._item_keys = torch.full((cfg.capacity,), -1, dtype=torch.int64)
 
     def _make(self) -> TensorDictPrioritizedReplayBuffer:
         rb = TensorDictPrioritizedReplayBuffer(alpha=self.cfg.alpha, beta=self.cfg.beta_start,
@@ -104,7 +114,9 @@ class PrioritizedReplay:
         if n == 0:
             return 0
         td = TensorDict({key: getattr(tb, name).to(dtype) for key, (name, dtype) in _FIELDS.items()}, [n])
-        self.rb.extend(td.unflatten_keys("."))
+        slots = self.rb.extend(td.unflatten_keys(".")).reshape(-1)
+        self._item_keys[slots] = torch.arange(self.inserted, self.inserted + n)
+        self.inserted += n
         return n
 
     def sample(self, n: int, learner_id: str, seq: int) -> SampleBatch:
@@ -112,32 +124,49 @@ class PrioritizedReplay:
         self.rb.sampler.beta = self.beta
         td = self.rb.sample(batch_size=n)
         self.sampled_batches += 1
-        index = td["index"].to(torch.int64).reshape(n)
+        slots = td["index"].to(torch.int64).reshape(n)
         weight = td["priority_weight"].to(torch.float32).reshape(n)
         flat = td.flatten_keys(".")
         fields = {name: flat[key].to(dtype) for key, (name, dtype) in _FIELDS.items()}
-        fields["priority"] = self.priorities(index).clamp_min(torch.finfo(torch.float32).tiny)
-        return SampleBatch(TransitionBatch(**fields, actor_id="replay", seq=seq), index, weight, learner_id, seq)
+        fields["priority"] = self.priorities(slots).clamp_min(torch.finfo(torch.float32).tiny)
+        keys = self._item_keys[slots].clone()
+        return SampleBatch(TransitionBatch(**fields, actor_id="replay", seq=seq), keys, weight, learner_id, seq)
+
+    def slots_of(self, keys: torch.Tensor) -> torch.Tensor:
+        """Storage slots of item keys, -1 where the key is not (or no longer) in the buffer."""
+        keys = keys.to(torch.int64).reshape(-1)
+        slots = torch.where(keys >= 0, keys % self.cfg.capacity, torch.zeros_like(keys))
+        present = (keys >= 0) & (slots < len(self)) & (self._item_keys[slots] == keys)
+        return torch.where(present, slots, torch.full_like(slots, -1))
 
     def priorities(self, index: torch.Tensor) -> torch.Tensor:
-        """Current raw priorities p (not p ** alpha) of buffer entries, from the sum tree."""
+        """Current raw priorities p (not p ** alpha) of storage slots `index`, from the sum tree."""
         sampler = self.rb.sampler
-        tree = torch.as_tensor(sampler._sum_tree[index], dtype=torch.float64)
+        tree = torch.as_tensor(sampler._sum_tree[index], dtype=torch.float64).reshape(index.shape)
         if self.cfg.alpha == 0:
             return torch.ones(index.shape, dtype=torch.float32)
         return (tree ** (1.0 / self.cfg.alpha) - sampler._eps).clamp_min(0).to(torch.float32)
 
     def update(self, msg: PriorityUpdate) -> int:
-        """Apply new priorities; indices outside [0, len) are dropped and counted. Returns how many applied."""
-        index, priority = msg.index.to(torch.int64).reshape(-1), msg.priority.to(torch.float32).reshape(-1)
-        ok = (index >= 0) & (index < len(self)) & torch.isfinite(priority) & (priority > 0)
-        bad = int((~ok).sum())
+        """Apply new priorities by item key; returns how many were applied.
+
+        Keys never handed out, or with a bad priority, are dropped and counted in `ignored_indices`
+        (with a warning); keys whose transition has been overwritten since are dropped and counted
+        in `stale_updates` (normal under load, not logged).
+        """
+        keys, priority = msg.index.to(torch.int64).reshape(-1), msg.priority.to(torch.float32).reshape(-1)
+        slots = self.slots_of(keys)
+        good = torch.isfinite(priority) & (priority > 0)
+        known = (keys >= 0) & (keys < self.inserted)
+        ok = good & (slots >= 0)
+        bad = int((~(good & known)).sum())
+        self.stale_updates += int((good & known & (slots < 0)).sum())
         if bad:
             self.ignored_indices += bad
-            log.warning("ignored %d priority update(s) from %s with an index outside [0, %d) or a bad priority "
-                        "(%d so far)", bad, msg.learner_id, len(self), self.ignored_indices)
+            log.warning("ignored %d priority update(s) from %s naming an item key never handed out (< %d) or "
+                        "with a bad priority (%d so far)", bad, msg.learner_id, self.inserted, self.ignored_indices)
         if ok.any():
-            self.rb.update_priority(index[ok], priority[ok])
+            self.rb.update_priority(slots[ok], priority[ok])
         return int(ok.sum())
 
     # ---- checkpoint ------------------------------------------------------------------
@@ -150,7 +179,8 @@ class PrioritizedReplay:
             index = torch.arange(n)
             flat = self.rb.storage[index].flatten_keys(".")
             tensors = {key: flat[key].contiguous() for key in _FIELDS}
-            tensors[_TREE] = torch.as_tensor(self.rb.sampler._sum_tree[index], dtype=torch.float32).contiguous()
+            tensors[_TREE] = torch.as_tensor(self.rb.sampler._sum_tree[index], dtype=torch.float32).reshape(n)
+            tensors[_KEYS] = self._item_keys[:n].clone()
         tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.mkdir(parents=True)
@@ -159,7 +189,7 @@ class PrioritizedReplay:
         state = {"format": FORMAT, "version": FORMAT_VERSION, "size": n, "capacity": self.cfg.capacity,
                  "cursor": int(self.rb._writer._cursor), "alpha": self.cfg.alpha,
                  "obs_dim": self.dims.obs_dim, "nvec": list(self.dims.nvec),
-                 "sampled_batches": self.sampled_batches, "sha256": hashlib.sha256(data).hexdigest(),
+                 "sampled_batches": self.sampled_batches, "inserted": self.inserted, "sha256": hashlib.sha256(data).hexdigest(),
                  "extra": extra or {}}
         (tmp / _STATE).write_text(json.dumps(state, indent=1))
         old = path.with_name(f".{path.name}.old-{os.getpid()}")
@@ -193,6 +223,9 @@ class PrioritizedReplay:
         if [state.get("obs_dim"), state.get("nvec")] != [self.dims.obs_dim, list(self.dims.nvec)]:
             raise CheckpointError(f"{path}: written for obs_dim={state.get('obs_dim')} nvec={state.get('nvec')}, "
                                   f"this run has obs_dim={self.dims.obs_dim} nvec={list(self.dims.nvec)}")
+        if state.get("capacity") != self.cfg.capacity:
+            raise CheckpointError(f"{path}: written with capacity {state.get('capacity')}, this replay has "
+                                  f"{self.cfg.capacity} (item keys map to slots by capacity)")
         if not 0 <= n <= self.cfg.capacity:
             raise CheckpointError(f"{path}: holds {n} transitions, capacity is {self.cfg.capacity}")
         self._check_tensors(path, tensors, n)
@@ -213,7 +246,11 @@ class PrioritizedReplay:
             cursor = int(state.get("cursor", n))
             if n == self.cfg.capacity and 0 <= cursor < n:
                 rb._writer._cursor = cursor  # keep the FIFO overwrite order of a full buffer
-        self.rb = rb
+        item_keys = torch.full((self.cfg.capacity,), -1, dtype=torch.int64)
+        if n:
+            item_keys[:n] = tensors[_KEYS]
+        self.rb, self._item_keys = rb, item_keys
+        self.inserted = int(state.get("inserted", n))
         self.sampled_batches = int(state.get("sampled_batches", 0))
         return state
 
@@ -222,7 +259,7 @@ class PrioritizedReplay:
             return
         shapes = {"observation": (n, self.dims.obs_dim), "next.observation": (n, self.dims.obs_dim),
                   "action": (n, self.dims.n_branches), "next.action_mask": (n, self.dims.mask_dim)}
-        for key, (_, dtype) in {**_FIELDS, _TREE: ("", torch.float32)}.items():
+        for key, (_, dtype) in {**_FIELDS, _TREE: ("", torch.float32), _KEYS: ("", torch.int64)}.items():
             t = tensors.get(key)
             if t is None:
                 raise CheckpointError(f"{path}: {_DATA} lacks {key!r}")
@@ -235,6 +272,9 @@ class PrioritizedReplay:
         action = tensors["action"]
         if bool(((action < 0) | (action >= torch.tensor(self.dims.nvec))).any()):
             raise CheckpointError(f"{path}: an action index is out of its branch's range")
+        keys = tensors[_KEYS]
+        if bool(((keys < 0) | (keys % self.cfg.capacity != torch.arange(n))).any()):
+            raise CheckpointError(f"{path}: item keys do not match their slots (capacity {self.cfg.capacity})")
 
 
 def find_checkpoint(path: Path) -> Path | None:

@@ -200,6 +200,7 @@ class ReplayService:
                 "ratio": self.limiter.ratio, "ratio_ok": self.limiter.ratio_ok,
                 "limiter_inserts": self.limiter.inserts, "limiter_samples": self.limiter.samples,
                 "priority_updates": c["priority_updates"], "priority_ignored": self.buffer.ignored_indices,
+                "priority_stale": self.buffer.stale_updates,
                 "credits": sum(self.credits.values()), "beta": self.buffer.beta, "restored": self.restored,
                 "checkpoints": c["checkpoints"]}
 

@@ -59,6 +59,18 @@ def test_priority_updates_apply_and_bad_indices_are_counted() -> None:
     assert counts[3] == counts.max()
 
 
+def test_updates_for_overwritten_transitions_are_stale() -> None:
+    buf = _filled(n_batches=1, batch=16, capacity=40)
+    keys = buf.sample(8, "l0", 0).index
+    for i in range(3):  # 48 more: slots 0..23 now hold keys 40..63
+        buf.add(transition_batch(16, DIMS, seed=10 + i))
+    assert buf.inserted == 64 and len(buf) == 40
+    applied = buf.update(PriorityUpdate(torch.cat([keys, torch.tensor([63])]), torch.full((9,), 9.0), "l0"))
+    assert applied == 1 and buf.stale_updates == 8 and buf.ignored_indices == 0
+    assert buf.priorities(torch.tensor([63 % 40])).tolist() == pytest.approx([9.0], rel=1e-4)
+    assert set(buf.sample(64, "l0", 1).index.tolist()) <= set(range(24, 64))
+
+
 def test_importance_weights_in_unit_interval_with_max_one() -> None:
     buf = _filled(beta_start=0.5)
     buf.update(PriorityUpdate(torch.arange(64), torch.rand(64, generator=torch.Generator().manual_seed(1)) * 10 + 0.01,
@@ -110,7 +122,8 @@ def test_checkpoint_round_trip(tmp_path: Path, capacity: int) -> None:
     for key in ("observation", "action", ("next", "observation"), ("next", "action_mask"), ("next", "reward"),
                 ("next", "done"), ("next", "terminated"), "weights_version"):
         assert torch.equal(a[key], b[key]), key
-    assert back.rb._writer._cursor == buf.rb._writer._cursor
+    assert back.rb._writer._cursor == buf.rb._writer._cursor and back.inserted == buf.inserted == 48
+    assert torch.equal(back._item_keys, buf._item_keys)
     # the next insert overwrites the same slot in both
     tb = transition_batch(4, DIMS, seed=99)
     buf.add(tb)
