@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import threading
 import time
 
@@ -57,8 +58,8 @@ class ActorConfig:
     """Ape-X epsilon exponent spread (alpha)"""
     batch: int = 256
     """transitions per published TransitionBatch"""
-    gamma: float = 0.9
-    """discount used for the initial priorities (match the learner's gamma)"""
+    gamma: float | None = None
+    """discount for the initial priorities (None: the [learner] table's gamma, 0.9 by default)"""
     weights_timeout_s: float = 30.0
     """how long to wait for the first weights before acting (0: start with random weights at once)"""
     endpoints_timeout_s: float = 1.0
@@ -77,6 +78,8 @@ class ActorConfig:
     def __post_init__(self) -> None:
         if self.envs < 1 or self.batch < 1 or self.n_actors < 1 or self.sync_every_steps < 1:
             raise ValueError("envs, batch, n_actors and sync_every_steps must be >= 1")
+        if self.gamma is not None and not 0.0 <= self.gamma < 1.0:
+            raise ValueError(f"gamma must lie in [0, 1), got {self.gamma}")
         if self.max_steps < 0 or self.weights_timeout_s < 0 or self.metrics_every_s <= 0:
             raise ValueError("need max_steps >= 0, weights_timeout_s >= 0, metrics_every_s > 0")
 
@@ -97,6 +100,7 @@ class Actor:
         self.ident = args.id
         self.keys = Keys(args.bus.run)
         self.nvec = tuple(room.nvec)
+        self.gamma = lcfg.gamma if self.cfg.gamma is None else self.cfg.gamma
         torch.manual_seed(self.cfg.seed + index)
         self.net = BranchingQNet(room.obs_dim, self.nvec, lcfg.hidden, dueling=lcfg.dueling)
         self.reference = {k: v.detach().clone() for k, v in self.net.state_dict().items()}
@@ -184,8 +188,9 @@ class Actor:
     # ---- output ----------------------------------------------------------------------------
     def counters(self) -> dict[str, object]:
         """Everything the status file holds."""
+        rate = self.episodes.recent_mean()
         return {**self.counts, "episodes": self.episodes.episodes, "weights_version": self.version,
-                "weights_versions": sorted(self.versions), "recent_sum_rate": self.episodes.recent_mean(),
+                "weights_versions": sorted(self.versions), "recent_sum_rate": None if math.isnan(rate) else rate,
                 "steps_per_s": self.steps_per_s, "epsilon": self.epsilon, "endpoints_source": self.endpoints_source}
 
     def _metrics(self) -> None:
@@ -214,7 +219,7 @@ class Actor:
             done=nxt["done"].reshape(b), terminated=nxt["terminated"].reshape(b),
             next_mask=nxt["action_mask"].to(torch.bool),
             priority=initial_priorities(out["action_value"], out["action"], nxt["reward"], nxt["terminated"],
-                                        next_values, self.nvec, self.cfg.gamma),
+                                        next_values, self.nvec, self.gamma),
             weights_version=torch.full((b,), self.version, dtype=torch.int64))
         self.versions.add(self.version)
         self.counts["env_steps"] += b
@@ -231,8 +236,8 @@ class Actor:
         self.endpoints_sub = self.session.declare_subscriber(keys.endpoints(), zenoh.handlers.RingChannel(1))
         self.publisher = self.session.declare_publisher(keys.transitions(self.ident), **qos("transitions"))
         self.metrics = MetricsPublisher(self.session, keys, "actor", self.ident)
-        log.info("actor %s: %d rooms, epsilon %.4g, batch %d, network %s (%s)", self.ident, cfg.envs,
-                 self.epsilon, cfg.batch, list(self.net.nvec), "dueling" if self.net.dueling else "plain")
+        log.info("actor %s: %d rooms, epsilon %.4g, gamma %g, batch %d, network %s (%s)", self.ident, cfg.envs,
+                 self.epsilon, self.gamma, cfg.batch, list(self.net.nvec), "dueling" if self.net.dueling else "plain")
         self._query(keys.endpoints(), cfg.endpoints_timeout_s, self._take_endpoints)
         if self.endpoints_source == "uniform":
             log.info("no endpoints from the predictor: drawing endpoints uniformly in the bands")

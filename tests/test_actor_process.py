@@ -162,3 +162,34 @@ def test_actor_without_learner_or_predictor_runs_to_max_steps(bus: Bus, tmp_path
     assert c["weights_versions"] == [-1] and c["endpoints_source"] == "uniform"
     assert c["epsilon"] == pytest.approx(0.4 ** 8)
     assert out.count("drawing endpoints uniformly") == 1 and "random initial weights" in out
+
+
+def test_actor_builds_the_network_of_the_learner_table(bus: Bus, tmp_path: Path) -> None:
+    config = tmp_path / "system.toml"
+    config.write_text('[actor]\nenvs = 2\nbatch = 8\nmax_steps = 20\nweights_timeout_s = 20.0\n'
+                      '[learner]\nalgo = "dqn"\nhidden = [32]\n')
+    torch.manual_seed(3)
+    net = BranchingQNet(DIMS.obs_dim, DIMS.nvec, (32,), dueling=False)
+    stop = threading.Event()
+    queryable = _serve(bus.session, KEYS.weights(),
+                       encode(Weights(7, {k: v.clone() for k, v in net.state_dict().items()}, "l0")), stop)
+    try:
+        proc, status = bus.actor(tmp_path, "--config", str(config), "--envs", "2", "--batch", "8")
+        out = proc.communicate(timeout=60)[0].decode()
+    finally:
+        stop.set()
+        queryable.undeclare()
+    assert proc.returncode == 0, out
+    c = read_status(status)["counters"]  # type: ignore[index]
+    assert c["weights_versions"] == [7] and c["weights_rejected"] == 0, out
+    assert c["sent_transitions"] == 40 and c["sent_batches"] == 5 and c["dropped_transitions"] == 0
+    assert _wait(lambda: len(bus.samples) >= 5, 10)
+    assert all(bool((b.weights_version == 7).all()) for b in _decoded(bus.samples))
+
+
+def test_actor_exits_1_when_the_bus_is_unreachable(tmp_path: Path) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    proc = subprocess.run([sys.executable, "-m", "deploy.cli", "actor", "--connect", endpoint,
+                           "--connect-timeout-s", "0.5", "--id", "1"], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 1
+    assert f"could not reach a zenoh router or peer at {endpoint}" in proc.stderr and "actor/1" in proc.stderr
