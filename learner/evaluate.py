@@ -28,7 +28,7 @@ log = logging.getLogger("risnoma.learner")
 
 POLICY_NAMES = ("learned", "shortest", "greedy", "random")
 _COLUMNS = ("sum_rate", "episode_return", "steps", "path_length", "qos_violations", "refused", "arrived")
-_HEADERS = ("sum-rate", "return", "steps", "path m", "QoS viol.", "refused", "arrived")
+_HEADERS = ("sum-rate", "return", "steps", "path m", "QoS", "refused", "arrived")
 
 
 def learned_policy(learner: Learner) -> Any:
@@ -90,18 +90,18 @@ def _fmt(value: Any) -> str:
     if isinstance(value, bool):
         return "yes" if value else "no"
     if isinstance(value, list):
-        return " ".join(f"{v:.1f}" for v in value)
+        return f"{sum(value) / max(len(value), 1):.1f}"  # mean over robots (JSON keeps each)
     if isinstance(value, float):
-        return f"{value:.2f}"
+        return f"{value:.1f}"
     return str(value)
 
 
 def print_table(title: str, rows: dict[str, dict[str, Any]], console: Console | None = None) -> None:
     """A rich table of one row per episode (or per policy) over the section 8 scalars."""
-    table = Table(title=title)
-    table.add_column("", no_wrap=True)
+    table = Table(title=title, caption="path m: mean per robot; QoS: robot-steps below R_bar")
+    table.add_column("", no_wrap=True, min_width=10)
     for header in _HEADERS:
-        table.add_column(header, justify="right", no_wrap=True, min_width=len(header))
+        table.add_column(header, justify="right", no_wrap=True)
     for label, row in rows.items():
         table.add_row(label, *[_fmt(row.get(c, "")) for c in _COLUMNS])
     (console or Console()).print(table)
