@@ -201,7 +201,7 @@ class ReplayService:
                 "limiter_inserts": self.limiter.inserts, "limiter_samples": self.limiter.samples,
                 "priority_updates": c["priority_updates"], "priority_ignored": self.buffer.ignored_indices,
                 "priority_stale": self.buffer.stale_updates,
-                "credits": sum(self.credits.values()), "beta": self.buffer.beta, "restored": self.restored,
+                "credits": sum(self.credits.values()), "backlog": self._inbox.qsize(), "beta": self.buffer.beta, "restored": self.restored,
                 "checkpoints": c["checkpoints"]}
 
     def status(self) -> dict[str, Any]:
@@ -274,7 +274,7 @@ def run_dims(args: Args) -> RunDims:
 
 def main(argv: list[str]) -> int:
     """`risnoma replay [--config F] [--connect E] [--run R] [--capacity N] ...`; returns the exit status."""
-    args = parse_role_args(Args, argv, prog="risnoma replay", section="replay")
+    args = parse_role_args(Args, argv, prog="risnoma replay", section="replay")  # bad values: exit 2
     stop = setup_process("replay", args.id, args.threads)
     try:
         dims = run_dims(args)

@@ -159,3 +159,12 @@ def test_replay_process(bus: tuple[str, zenoh.Session], replay: Replay) -> None:
     assert "restored 120 transitions" in replay.log(proc2)
     assert replay.stop(proc2) == 0
     assert json.loads((replay.ckpt / "state.json").read_text())["size"] == 120
+
+
+def test_bad_flag_value_exits_2(capsys: pytest.CaptureFixture[str]) -> None:
+    from replay.service import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["--capacity", "0"])
+    assert exc.value.code == 2
+    assert "capacity (0) and batch_size (128) must be > 0" in capsys.readouterr().err
