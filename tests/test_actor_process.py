@@ -111,8 +111,10 @@ def test_actor_follows_weights_rejects_garbage_and_counts_exactly(bus: Bus, tmp_
                   _serve(bus.session, KEYS.endpoints(), encode(Endpoints(sets, {"model": "test"})), stop)]
     try:
         proc, status = bus.actor(tmp_path, "--max-steps", "1000000", "--weights-timeout-s", "20")
-        assert _wait(lambda: _counters(status).get("weights_version") == 1 and _counters(status).get("sent_batches", 0) >= 2,
-                     40, proc), f"actor never acted with version 1: {_counters(status)}"
+        def acting_with_v1() -> bool:
+            c = _counters(status)
+            return c.get("weights_version") == 1 and c.get("sent_batches", 0) >= 2
+        assert _wait(acting_with_v1, 40, proc), f"actor never acted with version 1: {_counters(status)}"
         put = dict(**qos("weights", for_put=True))
         bad_shape = encode(Weights(5, {"heads.weight": torch.zeros(3, 3)}, "testlearner"))
         for garbage in (b"not a weights message", bad_shape):
