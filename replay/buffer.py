@@ -189,7 +189,8 @@ class PrioritizedReplay:
         state = {"format": FORMAT, "version": FORMAT_VERSION, "size": n, "capacity": self.cfg.capacity,
                  "cursor": int(self.rb._writer._cursor), "alpha": self.cfg.alpha,
                  "obs_dim": self.dims.obs_dim, "nvec": list(self.dims.nvec),
-                 "sampled_batches": self.sampled_batches, "inserted": self.inserted, "sha256": hashlib.sha256(data).hexdigest(),
+                 "sampled_batches": self.sampled_batches, "inserted": self.inserted,
+                 "sha256": hashlib.sha256(data).hexdigest(),
                  "extra": extra or {}}
         (tmp / _STATE).write_text(json.dumps(state, indent=1))
         old = path.with_name(f".{path.name}.old-{os.getpid()}")

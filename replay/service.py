@@ -201,7 +201,8 @@ class ReplayService:
                 "limiter_inserts": self.limiter.inserts, "limiter_samples": self.limiter.samples,
                 "priority_updates": c["priority_updates"], "priority_ignored": self.buffer.ignored_indices,
                 "priority_stale": self.buffer.stale_updates,
-                "credits": sum(self.credits.values()), "backlog": self._inbox.qsize(), "beta": self.buffer.beta, "restored": self.restored,
+                "credits": sum(self.credits.values()), "backlog": self._inbox.qsize(), "beta": self.buffer.beta,
+                "restored": self.restored,
                 "checkpoints": c["checkpoints"]}
 
     def status(self) -> dict[str, Any]:
