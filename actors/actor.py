@@ -142,12 +142,9 @@ class Actor:
         self.version = msg.version
 
     def _take_endpoints(self, payload: bytes, source: str) -> None:
-        from predictor.endpoints import endpoints_to_tensordict
-
         try:
             msg = decode(payload, expected=Endpoints, source=source)
-            td = endpoints_to_tensordict(msg, cell=self.room.cell)
-            self.env.set_endpoints(torch.cat([td["start"], td["goal"]], -1).double().numpy())
+            self.env.set_endpoints(msg.sets)  # (S, X, 4) metres; checked against the room here
         except (BusDecodeError, ValueError) as exc:
             self._reject("endpoints_rejected", exc)
             return

@@ -50,6 +50,7 @@ def build_summary(up: Up) -> dict[str, Any]:
             "stored": rc.get("size", 0),
             "sampled": rc.get("samples", 0),
             "adds_up": all(a["sent"] == a["received"] for a in actors.values()),
+            "backlog_at_stop": getattr(up, "backlog_at_stop", 0),
         },
         "learner": {"updates": lc.get("updates", 0), "weights_version": lc.get("weights_version", 0),
                     "updates_per_s": lc.get("updates_per_s"), "loss": lc.get("loss")},

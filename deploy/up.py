@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import logging
+import shlex
 import sys
 import time
 from dataclasses import dataclass
@@ -50,6 +51,8 @@ class UpConfig:
     """TCP port of the router on 127.0.0.1 (0: any free port)."""
     predictor: bool = True
     """Start the LSTM-ARIMA predictor (actors draw endpoints uniformly until it publishes)."""
+    predictor_flags: str = ""
+    """Extra flags for `risnoma predictor`, e.g. "--n 30 --epochs 20" (a quicker fit)."""
     envs: int = 0
     """Rooms per actor (0: the [actor] table's value)."""
     startup_timeout_s: float = 120.0
@@ -80,6 +83,7 @@ class Up:
         self.status_dir = self.out / "status"
         self.sup = Supervisor(self.status_dir)
         self.started = time.monotonic()
+        self.backlog_at_stop = 0
 
     # ---- starting -----------------------------------------------------------------------
     def _common(self, ident: str) -> list[str]:
@@ -112,7 +116,8 @@ class Up:
         self._wait_alive(session, "learner", "0", learner)
         if cfg.predictor:
             self.sup.add(Child("predictor", "0", ["--connect", self.endpoint, "--run", self.run,
-                                                  "--room", str(cfg.config)], logs, status=False))
+                                                  "--room", str(cfg.config), *shlex.split(cfg.predictor_flags)],
+                                    logs, status=False))
         for i in range(cfg.actors):
             argv = [*self._common(str(i)), "--n-actors", str(cfg.actors)]
             if cfg.envs:
@@ -138,16 +143,22 @@ class Up:
         """After the actors stop: wait until the replay has taken in everything they sent."""
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
-            st = self.statuses()
-            sent = sum(doc["counters"].get("sent_transitions", 0) for n, docs in st.items()
-                       if n.startswith("actor-") for doc in docs)
-            replay = st.get("replay-0") or [{}]
-            if replay[-1].get("counters", {}).get("inserts", 0) >= sent:
+            sent, received = self._sent_and_received()
+            if received >= sent:
                 return
             time.sleep(0.25)
         log.warning("the replay did not take in every sent transition within %.0f s", timeout_s)
 
+    def _sent_and_received(self) -> tuple[int, int]:
+        st = self.statuses()
+        sent = sum(doc["counters"].get("sent_transitions", 0) for n, docs in st.items()
+                   if n.startswith("actor-") for doc in docs)
+        replay = st.get("replay-0") or [{}]
+        return sent, replay[-1].get("counters", {}).get("inserts", 0)
+
     def stop(self) -> None:
+        sent, received = self._sent_and_received()
+        self.backlog_at_stop = max(0, sent - received)  # status files lag by up to a second
         self.sup.stop(["actor"], timeout_s=30)
         self.wait_for_replay_to_drain()
         self.sup.stop(["learner"], timeout_s=180)
@@ -172,6 +183,7 @@ class Up:
             with session:
                 with view.starting():
                     self.start(session)
+                self.started = time.monotonic()  # the budget counts from when everything is up
                 with view.live():
                     while not stop.is_set() and not self.budget_reached():
                         self.sup.poll()

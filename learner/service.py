@@ -135,6 +135,9 @@ class LearnerRole:
         self._weights = session.declare_publisher(self.keys.weights(), **qos("weights"))
         self._queries: queue.Queue = queue.Queue()
         self._queryable = session.declare_queryable(self.keys.weights(), self._queries.put)
+        # A replay that (re)starts has no credits of ours: ask again when its token appears.
+        self._replay_up = session.liveliness().declare_subscriber(self.keys.alive("replay", "*"),
+                                                                  zenoh.handlers.FifoChannel(16))
         self._recent: deque[tuple[float, int]] = deque(maxlen=64)
         self.evaluator = _Evaluator(self.room, self.cfg.eval_episodes, self.cfg.eval_seed)
 
@@ -219,6 +222,10 @@ class LearnerRole:
         last_metrics = last_eval = last_ckpt = time.monotonic()
         while not stop.is_set():
             self._answer_queries()
+            while (token := self._replay_up.try_recv()) is not None:
+                if token.kind == zenoh.SampleKind.PUT:
+                    log.info("replay %s is up: asking for %d batches", token.key_expr, self.cfg.inflight)
+                    self.ask(self.cfg.inflight)
             raw = self._batches.try_recv()
             if raw is None:
                 time.sleep(0.002)
@@ -251,7 +258,7 @@ class LearnerRole:
         self.metrics.publish(self.counters)
         self.status.write(self.counters, final=True)
         time.sleep(0.3)  # let the last puts leave before the session closes
-        for entity in (self._queryable, self._batches, self._demand, self._priorities, self._weights):
+        for entity in (self._queryable, self._replay_up, self._batches, self._demand, self._priorities, self._weights):
             entity.undeclare()
         self.metrics.close()
 

@@ -1,0 +1,147 @@
+"""`risnoma up` as a user runs it: real processes on two cores, real Zenoh, no mocks.
+
+Two runs: one that must account for every transition (with capture and the predictor), and one
+that is attacked (an actor SIGKILLed, a stranger publishing garbage) and must still complete.
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from bus.codec import encode
+from bus.messages import RunDims
+from bus.testing import free_port, transition_batch
+
+pytestmark = pytest.mark.timeout(600)
+
+TEST_CONFIG = """
+[bus]
+connect_timeout_s = 90.0
+[room]
+elements = 20
+[actor]
+envs = 8
+batch = 64
+[replay]
+capacity = 20000
+batch_size = 64
+min_size = 256
+samples_per_insert = 16.0
+error_buffer = 4000.0
+[learner]
+hidden = [64, 64]
+[learner_service]
+inflight = 2
+weights_every = 10
+eval_every_s = 0.0
+eval_episodes = 2
+"""
+
+
+def _processes_with(marker: str) -> list[int]:
+    pids = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit() and int(entry.name) != os.getpid():
+            try:
+                if marker.encode() in (entry / "cmdline").read_bytes():
+                    pids.append(int(entry.name))
+            except OSError:
+                pass
+    return pids
+
+
+def _up(tmp_path: Path, run: str, *flags: str) -> subprocess.Popen:
+    config = tmp_path / "system.toml"
+    config.write_text(TEST_CONFIG)
+    cmd = [sys.executable, "-m", "deploy.cli", "up", "--config", str(config), "--run", run,
+           "--out", str(tmp_path / run), "--port", str(free_port()), *flags]
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def _finish(proc: subprocess.Popen, run: str, timeout: float = 540) -> str:
+    try:
+        out, _ = proc.communicate(timeout=timeout)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+        for pid in _processes_with(run):
+            os.kill(pid, signal.SIGKILL)
+    return out
+
+
+def test_up_accounts_for_every_transition(tmp_path):
+    run = f"sys{os.getpid()}"
+    capture = tmp_path / "run.mcap"
+    proc = _up(tmp_path, run, "--actors", "2", "--updates", "60", "--capture", str(capture),
+               "--predictor-flags", "--n 20 --p 1 --d 0 --q 0 --epochs 10", "--no-view")
+    out = _finish(proc, run)
+    assert proc.returncode == 0, out
+    summary = json.loads((tmp_path / run / "summary.json").read_text())
+    t = summary["transitions"]
+    assert t["adds_up"], summary
+    for ident, actor in summary["actors"].items():
+        assert actor["sent"] > 0 and actor["sent"] == actor["received"], (ident, actor)
+        assert len(actor["weights_versions"]) >= 2, (ident, actor)
+    assert t["received"] == sum(a["sent"] for a in summary["actors"].values())
+    assert t["rejected_messages"] == 0
+    assert summary["learner"]["updates"] >= 60
+    assert summary["final_evaluation"] is not None and summary["trajectory_figure"]
+    # The capture holds every kind of key.
+    from mcap.reader import make_reader
+
+    with open(capture, "rb") as f:
+        topics = {ch.topic for ch in make_reader(f).get_summary().channels.values()}
+    prefix = f"risnoma/{run}/"
+    kinds = {t[len(prefix):].split("/")[0] + ("/" + t[len(prefix):].split("/")[1]
+                                             if t[len(prefix):].startswith("replay/") else "") for t in topics}
+    for kind in ("transitions", "replay/demand", "replay/batches", "replay/priorities", "weights", "predictor",
+                 "metrics"):
+        assert kind in kinds, (kind, sorted(topics))
+    assert not _processes_with(run), "processes left behind"
+
+
+def test_up_survives_a_killed_actor_and_a_stranger(tmp_path):
+    import zenoh
+
+    run = f"chaos{os.getpid()}"
+    proc = _up(tmp_path, run, "--actors", "2", "--updates", "80", "--no-predictor", "--no-view")
+    status = tmp_path / run / "status"
+    try:
+        deadline = time.monotonic() + 240
+        first = status / "actor-1.1.json"
+        while time.monotonic() < deadline and not (first.exists() and
+                                                   json.loads(first.read_text())["counters"].get("sent_batches")):
+            assert proc.poll() is None, proc.communicate()[0]
+            time.sleep(0.5)
+        pid = json.loads(first.read_text())["pid"]
+        os.kill(pid, signal.SIGKILL)
+        # A stranger on the bus publishes garbage and a wrongly shaped batch on a transitions key.
+        port = [a for a in proc.args if a.isdigit()][-1]
+        conf = zenoh.Config()
+        conf.insert_json5("mode", '"client"')
+        conf.insert_json5("connect/endpoints", f'["tcp/127.0.0.1:{port}"]')
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        with zenoh.open(conf) as session:
+            key = f"risnoma/{run}/transitions/stranger"
+            session.put(key, b"\x00garbage\xff" * 10)
+            session.put(key, encode(transition_batch(8, RunDims(obs_dim=5, nvec=(8, 5)))))
+            time.sleep(1.0)
+    except BaseException:
+        proc.kill()
+        raise
+    out = _finish(proc, run)
+    assert proc.returncode == 0, out
+    summary = json.loads((tmp_path / run / "summary.json").read_text())
+    assert summary["actors"]["1"]["restarts"] >= 1
+    assert summary["transitions"]["rejected_messages"] >= 2
+    assert summary["learner"]["updates"] >= 80  # the replay kept serving
+    assert summary["transitions"]["stored"] == min(summary["transitions"]["received"], 20000)
+    assert not _processes_with(run), "processes left behind"
