@@ -12,7 +12,7 @@ import json
 import logging
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import torch
@@ -23,6 +23,9 @@ from tensordict import TensorDictBase
 
 from learner.checkpoint import load_checkpoint, read_state
 from learner.loss import Learner
+
+if TYPE_CHECKING:  # the simulator is imported lazily: `risnoma train --help` stays fast
+    from actors.room import RoomConfig
 
 log = logging.getLogger("risnoma.learner")
 
@@ -41,7 +44,7 @@ def learned_policy(learner: Learner) -> Any:
     return policy
 
 
-def room_of_checkpoint(checkpoint: str | Path) -> Any:
+def room_of_checkpoint(checkpoint: str | Path) -> RoomConfig:
     """The `RoomConfig` a checkpoint was trained on."""
     from actors.room import RoomConfig
 
@@ -62,7 +65,7 @@ def load_endpoint_file(path: str | Path) -> np.ndarray:
     return arr
 
 
-def evaluate_policy(room: Any, name: str, sets: np.ndarray, learner: Learner | None = None, seed: int = 0,
+def evaluate_policy(room: RoomConfig, name: str, sets: np.ndarray, learner: Learner | None = None, seed: int = 0,
                     env: Any = None) -> list[Any]:
     """Roll out the policy `name` once on each endpoint set; returns one `EpisodeReport` each.
 
@@ -114,7 +117,7 @@ def summarise(reports: list[Any]) -> dict[str, Any]:
     return {"episodes": [r.summary() for r in reports], "mean": mean_report(reports)}
 
 
-def write_figures(room: Any, reports: dict[str, list[Any]], out: Path, episode: int = 0) -> list[Path]:
+def write_figures(room: RoomConfig, reports: dict[str, list[Any]], out: Path, episode: int = 0) -> list[Path]:
     """Trajectory figure per policy and one per-step rate plot, for episode `episode`."""
     from learner.plots import rates_figure, trajectory_figure
 
@@ -126,7 +129,7 @@ def write_figures(room: Any, reports: dict[str, list[Any]], out: Path, episode: 
     return paths
 
 
-def evaluate_run(checkpoint: str | Path | None, room: Any, episodes: int = 10, seed: int = 1234,
+def evaluate_run(checkpoint: str | Path | None, room: RoomConfig, episodes: int = 10, seed: int = 1234,
                  out: str | Path | None = None, policies: tuple[str, ...] = POLICY_NAMES,
                  sets: np.ndarray | None = None, console: Console | None = None,
                  per_episode: bool = False) -> dict[str, dict[str, Any]]:

@@ -17,7 +17,7 @@ import time
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated
 
 import torch
 import tyro
@@ -29,6 +29,9 @@ from learner.metrics import CsvLog, EpisodeTracker
 from learner.network import make_explore_policy
 from learner.progress import TrainProgress
 from learner.replay import beta_at, make_replay_buffer, set_beta
+
+if TYPE_CHECKING:  # the simulator is imported lazily: `risnoma train --help` stays fast
+    from actors.room import RoomConfig
 
 log = logging.getLogger("risnoma.learner")
 
@@ -99,7 +102,7 @@ class TrainResult:
     recent_sum_rate: float
 
 
-def planned_frames(cfg: TrainConfig, room: Any) -> int:
+def planned_frames(cfg: TrainConfig, room: RoomConfig) -> int:
     """Frames the schedules anneal over: --frames, else an estimate from --episodes."""
     if cfg.frames is not None:
         return cfg.frames
@@ -108,7 +111,7 @@ def planned_frames(cfg: TrainConfig, room: Any) -> int:
     return DEFAULT_FRAMES
 
 
-def train(cfg: TrainConfig, room: Any, stop: threading.Event | None = None) -> TrainResult:
+def train(cfg: TrainConfig, room: RoomConfig, stop: threading.Event | None = None) -> TrainResult:
     """Run the single-process training loop on rooms of `room` (a `RoomConfig`)."""
     from actors.room import RoomEnv
     from torchrl.collectors import Collector
@@ -230,7 +233,7 @@ def _defaults_from_file(argv: list[str]) -> TrainConfig:
     return dataclasses.replace(TrainConfig(), learner=LearnerConfig(**data))
 
 
-def load_room(config: Path | None, scheme: str | None) -> Any:
+def load_room(config: Path | None, scheme: str | None) -> RoomConfig:
     """The room of a run: the config file's (or the defaults), with --scheme applied."""
     from actors.room import RoomConfig
 
