@@ -146,6 +146,10 @@ class Keys:
         """One process's liveliness token."""
         return self._k("alive", _chunk(role, "role"), _chunk(ident, "id"))
 
+    def alive_role(self, role: str) -> str:
+        """Liveliness tokens of every process of one role (wildcard)."""
+        return self._k("alive", _chunk(role, "role"), "*")
+
     def alive_all(self) -> str:
         """Liveliness tokens of every process (wildcard)."""
         return self._k("alive", "**")

@@ -153,7 +153,7 @@ class Weights:
 
 @dataclasses.dataclass
 class Demand:
-    """How many more batches a learner can take right now (credits, >= 0)."""
+    """How many more batches a learner can take right now (credits, >= 0; 0 withdraws what is left)."""
 
     SCHEMA: ClassVar[str] = "risnoma.Demand"
     VERSION: ClassVar[int] = 1

@@ -38,6 +38,7 @@ class Child:
     threads: int = 1
     restart: bool = True
     status: bool = True  # the role takes --status-file
+    command: str = ""  # the `risnoma` sub-command, when it is not the role's name
     proc: subprocess.Popen | None = None
     incarnation: int = 0
     restarts: int = 0
@@ -62,9 +63,10 @@ class Child:
                    OPENBLAS_NUM_THREADS=str(self.threads), PYTHONUNBUFFERED="1")
         self.log_dir.mkdir(parents=True, exist_ok=True)
         out = open(self.log_dir / f"{self.name}.log", "ab")
-        out.write(f"\n=== start {self.incarnation}: risnoma {self.role} {' '.join(argv)}\n".encode())
+        command = self.command or self.role
+        out.write(f"\n=== start {self.incarnation}: risnoma {command} {' '.join(argv)}\n".encode())
         out.flush()
-        self.proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", self.role, *argv], stdout=out,
+        self.proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", command, *argv], stdout=out,
                                      stderr=subprocess.STDOUT, env=env, preexec_fn=_die_with_parent)
         out.close()
         log.info("started %s (pid %d)", self.name, self.proc.pid)

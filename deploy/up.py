@@ -106,7 +106,7 @@ class Up:
         cfg = self.cfg
         if cfg.capture:
             rec = self.sup.add(Child("recorder", "0", ["--connect", self.endpoint, "--run", self.run, "--out",
-                                                       str(cfg.capture)], logs, status=False))
+                                                       str(cfg.capture)], logs, status=False, command="record"))
             self._wait_alive(session, "recorder", "0", rec)
         replay = self.sup.add(Child("replay", "0", [*self._common("0"), "--checkpoint-dir",
                                                     str(self.out / "replay")], logs))

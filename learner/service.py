@@ -136,7 +136,7 @@ class LearnerRole:
         self._queries: queue.Queue = queue.Queue()
         self._queryable = session.declare_queryable(self.keys.weights(), self._queries.put)
         # A replay that (re)starts has no credits of ours: ask again when its token appears.
-        self._replay_up = session.liveliness().declare_subscriber(self.keys.alive("replay", "*"),
+        self._replay_up = session.liveliness().declare_subscriber(self.keys.alive_role("replay"),
                                                                   zenoh.handlers.FifoChannel(16))
         self._recent: deque[tuple[float, int]] = deque(maxlen=64)
         self.evaluator = _Evaluator(self.room, self.cfg.eval_episodes, self.cfg.eval_seed)
@@ -251,6 +251,7 @@ class LearnerRole:
         return 0
 
     def _finish(self) -> None:
+        self.ask(0)  # withdraw the credits left: the replay sends nothing more to a learner that leaves
         self.publish_weights()
         self.evaluate(final=True)
         self.checkpoint()
@@ -273,8 +274,9 @@ def main(argv: list[str]) -> int:
         log.error("%s", exc)
         return 1
     with session:
-        token = declare_alive(session, Keys(args.bus.run), "learner", args.id)
+        role = LearnerRole(args, session)
+        token = declare_alive(session, Keys(args.bus.run), "learner", args.id)  # ready: weights can be fetched
         try:
-            return LearnerRole(args, session).run(stop)
+            return role.run(stop)
         finally:
             token.undeclare()

@@ -135,8 +135,11 @@ class ReplayService:
             elif kind == "demand":
                 msg = decode(data, expected=Demand, max_bytes=self.cfg.max_message_bytes, source=source)
                 self.keys.batches(msg.learner_id)  # a learner id that cannot be a key chunk is rejected here
-                credits = self.credits.get(msg.learner_id, 0) + int(msg.credits)
-                self.credits[msg.learner_id] = min(credits, self.cfg.max_credits)
+                if msg.credits == 0:  # the learner is leaving: send it nothing more
+                    self.credits.pop(msg.learner_id, None)
+                else:
+                    credits = self.credits.get(msg.learner_id, 0) + int(msg.credits)
+                    self.credits[msg.learner_id] = min(credits, self.cfg.max_credits)
             else:
                 msg = decode(data, expected=PriorityUpdate, max_bytes=self.cfg.max_message_bytes, source=source)
                 self.counters["priority_updates"] += self.buffer.update(msg)

@@ -57,11 +57,11 @@ def _processes_with(marker: str) -> list[int]:
     return pids
 
 
-def _up(tmp_path: Path, run: str, *flags: str) -> subprocess.Popen:
+def _up(tmp_path: Path, run: str, *flags: str, port: int = 0) -> subprocess.Popen:
     config = tmp_path / "system.toml"
     config.write_text(TEST_CONFIG)
     cmd = [sys.executable, "-m", "deploy.cli", "up", "--config", str(config), "--run", run,
-           "--out", str(tmp_path / run), "--port", str(free_port()), *flags]
+           "--out", str(tmp_path / run), "--port", str(port or free_port()), *flags]
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
@@ -81,7 +81,7 @@ def test_up_accounts_for_every_transition(tmp_path):
     run = f"sys{os.getpid()}"
     capture = tmp_path / "run.mcap"
     proc = _up(tmp_path, run, "--actors", "2", "--updates", "60", "--capture", str(capture),
-               "--predictor-flags", "--n 20 --p 1 --d 0 --q 0 --epochs 10", "--no-view")
+               "--predictor-flags=--n 20 --p 1 --d 0 --q 0 --epochs 10", "--no-view")
     out = _finish(proc, run)
     assert proc.returncode == 0, out
     summary = json.loads((tmp_path / run / "summary.json").read_text())
@@ -112,7 +112,8 @@ def test_up_survives_a_killed_actor_and_a_stranger(tmp_path):
     import zenoh
 
     run = f"chaos{os.getpid()}"
-    proc = _up(tmp_path, run, "--actors", "2", "--updates", "80", "--no-predictor", "--no-view")
+    port = free_port()
+    proc = _up(tmp_path, run, "--actors", "2", "--updates", "80", "--no-predictor", "--no-view", port=port)
     status = tmp_path / run / "status"
     try:
         deadline = time.monotonic() + 240
@@ -124,7 +125,6 @@ def test_up_survives_a_killed_actor_and_a_stranger(tmp_path):
         pid = json.loads(first.read_text())["pid"]
         os.kill(pid, signal.SIGKILL)
         # A stranger on the bus publishes garbage and a wrongly shaped batch on a transitions key.
-        port = [a for a in proc.args if a.isdigit()][-1]
         conf = zenoh.Config()
         conf.insert_json5("mode", '"client"')
         conf.insert_json5("connect/endpoints", f'["tcp/127.0.0.1:{port}"]')
