@@ -12,7 +12,7 @@ import dataclasses
 import json
 from collections.abc import Mapping
 
-import safetensors.torch
+from safetensors.torch import load as load_safetensors  # bytes -> tensors; never a pickle
 import torch
 from safetensors import SafetensorError
 from torch import Tensor
@@ -209,7 +209,7 @@ def _tensors(data: bytes, header: dict[str, object], names: tuple[str, ...] | No
         missing, extra = sorted(set(names) - present), sorted(present - set(names))
         raise v.Invalid(f"tensors missing {missing}" + (f", unexpected {extra}" if extra else ""))
     try:
-        return safetensors.torch.load(bytes(data))
+        return load_safetensors(bytes(data))
     except (SafetensorError, ValueError, RuntimeError, OverflowError) as exc:
         raise v.Invalid(f"safetensors payload rejected: {str(exc).splitlines()[0][:200]}") from None
 

@@ -33,6 +33,7 @@ from pathlib import Path
 from typing import Any
 
 import safetensors.torch
+from safetensors.torch import load as load_safetensors  # bytes -> tensors; never a pickle
 import torch
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, TensorDictPrioritizedReplayBuffer
@@ -217,7 +218,7 @@ class PrioritizedReplay:
         if hashlib.sha256(data).hexdigest() != state.get("sha256"):
             raise CheckpointError(f"{path}: {_DATA} does not match its checksum (corrupt or truncated)")
         try:
-            tensors = safetensors.torch.load(data)
+            tensors = load_safetensors(data)
         except Exception as exc:  # safetensors raises its own error types on malformed data
             raise CheckpointError(f"{path}: {_DATA} is not valid safetensors ({exc})") from None
         n = int(state.get("size", -1))
