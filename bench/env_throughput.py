@@ -78,16 +78,23 @@ def per_room_loop(config: RoomConfig, b: int, seconds: float) -> float:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--seconds", type=float, default=3.0, help="wall time per measurement")
+    p.add_argument("--seconds", type=float, default=2.0, help="wall time per measurement")
     p.add_argument("--batches", type=int, nargs="+", default=[1, 64, 1024], help="rooms per env")
+    p.add_argument("--rounds", type=int, default=3, help="alternating rounds; the median of each is reported")
     args = p.parse_args()
     torch.set_num_threads(1)
     config = RoomConfig()
-    loop = per_room_loop(config, 64, args.seconds)
-    print(f"per-room numpy loop: {loop:,.0f} room-steps/s\n")
+    loops: list[float] = []
+    rates: dict[int, list[float]] = {b: [] for b in args.batches}
+    for _ in range(args.rounds):  # interleaved, so that load from other processes hits both alike
+        loops.append(per_room_loop(config, 64, args.seconds))
+        for b in args.batches:
+            rates[b].append(batched(config, b, args.seconds))
+    loop = float(np.median(loops))
+    print(f"per-room numpy loop: {loop:,.0f} room-steps/s (median of {args.rounds})\n")
     print(f"{'B':>6} {'batched room-steps/s':>22} {'x loop':>8}")
     for b in args.batches:
-        rate = batched(config, b, args.seconds)
+        rate = float(np.median(rates[b]))
         print(f"{b:>6} {rate:>22,.0f} {rate / loop:>8.1f}")
 
 

@@ -19,12 +19,16 @@ from pathlib import Path
 log = logging.getLogger("risnoma.up")
 
 
-def _die_with_parent() -> None:  # runs in the child between fork and exec
-    try:
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except OSError:
-        pass
-    os.setpgrp()
+def _child_setup(nice: int):
+    def setup() -> None:  # runs in the child between fork and exec
+        try:
+            ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+        except OSError:
+            pass
+        os.setpgrp()
+        if nice:
+            os.nice(nice)
+    return setup
 
 
 @dataclass
@@ -39,6 +43,7 @@ class Child:
     restart: bool = True
     status: bool = True  # the role takes --status-file
     command: str = ""  # the `risnoma` sub-command, when it is not the role's name
+    nice: int = 0  # CPU niceness: actors yield the cores to the learner and the replay
     proc: subprocess.Popen | None = None
     incarnation: int = 0
     restarts: int = 0
@@ -67,7 +72,7 @@ class Child:
         out.write(f"\n=== start {self.incarnation}: risnoma {command} {' '.join(argv)}\n".encode())
         out.flush()
         self.proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", command, *argv], stdout=out,
-                                     stderr=subprocess.STDOUT, env=env, preexec_fn=_die_with_parent)
+                                     stderr=subprocess.STDOUT, env=env, preexec_fn=_child_setup(self.nice))
         out.close()
         log.info("started %s (pid %d)", self.name, self.proc.pid)
 

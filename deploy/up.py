@@ -55,6 +55,8 @@ class UpConfig:
     """Extra flags for `risnoma predictor`, e.g. "--n 30 --epochs 20" (a quicker fit)."""
     envs: int = 0
     """Rooms per actor (0: the [actor] table's value)."""
+    actor_nice: int = 10
+    """CPU niceness of actors: the learner and replay get the cores first, actors use the rest."""
     startup_timeout_s: float = 120.0
     """How long each role may take to come up (torch imports are slow on a busy machine)."""
     view: bool = True
@@ -122,7 +124,7 @@ class Up:
             argv = [*self._common(str(i)), "--n-actors", str(cfg.actors)]
             if cfg.envs:
                 argv += ["--envs", str(cfg.envs)]
-            self.sup.add(Child("actor", str(i), argv, logs))
+            self.sup.add(Child("actor", str(i), argv, logs, nice=self.cfg.actor_nice))
 
     # ---- running ------------------------------------------------------------------------
     def statuses(self) -> dict[str, list[dict]]:

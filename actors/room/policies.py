@@ -144,13 +144,17 @@ class ShortestPolicy(_Planner):
         dist = env.distance_to_goal(targets).float()
         dist = torch.where(allowed, dist, torch.inf)
         dist[..., STAY] += 0.5  # wait only when no allowed move gets closer
-        moves = dist.argmin(-1)
-        chosen = torch.gather(targets, 2, moves.unsqueeze(-1)).squeeze(-1)
-        # Two robots entering one cell: the later one waits (if waiting is allowed).
-        for i in range(1, c.robots):
-            clash = (chosen[:, i : i + 1] == chosen[:, :i]).any(1) & allowed[:, i, STAY]
-            moves[clash, i] = STAY
-            chosen[clash, i] = env.pos[clash, i]
+        # Robots in index order; a robot does not enter a cell an earlier one enters this step
+        # (it waits or takes its next best move instead).
+        b = dist.shape[0]
+        moves = torch.zeros(b, c.robots, dtype=torch.long)
+        chosen = torch.zeros(b, c.robots, dtype=torch.long)
+        for i in range(c.robots):
+            d = dist[:, i].clone()
+            for j in range(i):
+                d[targets[:, i] == chosen[:, j : j + 1]] = torch.inf
+            moves[:, i] = torch.where(torch.isinf(d).all(1), dist[:, i].argmin(1), d.argmin(1))
+            chosen[:, i] = targets[torch.arange(b), i, moves[:, i]]
         assert self.allocator is not None
         phases, levels, _ = self.allocator.best(chosen)
         td["action"] = self._action(phases, moves, levels)
