@@ -51,12 +51,12 @@ class LearnerServiceConfig:
     """Endpoint sets of each evaluation."""
     eval_seed: int = 1234
     """Seed of the evaluation endpoint sets (the same sets every time)."""
-    checkpoint_every_s: float = 180.0
-    """Checkpoint this often (and at the end)."""
+    checkpoint_every_s: float = 30.0
+    """Checkpoint this often (and at the end); a restarted learner resumes from the latest."""
     out: Path | None = None
     """Run folder: checkpoint/, eval.json and the final trajectory figure go here."""
     resume: Path | None = None
-    """Resume from this checkpoint folder."""
+    """Resume from this checkpoint folder (default: <out>/checkpoint when it exists, e.g. after a crash)."""
     metrics_every_s: float = 1.0
     """Publish metrics this often."""
     seed: int = 0
@@ -116,15 +116,20 @@ class LearnerRole:
         self.room = RoomConfig.from_dict(room_table(args.config))
         self.nvec = tuple(self.room.nvec)
         self.dims = RunDims(self.room.obs_dim, self.nvec)
-        if self.cfg.resume:
-            self.learner, _ = load_checkpoint(self.cfg.resume, args.learner)
-            log.info("resumed from %s at %d updates", self.cfg.resume, self.learner.updates)
+        resume = self.cfg.resume
+        if resume is None and self.cfg.out and (Path(self.cfg.out) / "checkpoint").is_dir():
+            resume = Path(self.cfg.out) / "checkpoint"  # a restarted learner goes on where it stopped
+        self.version = 0
+        if resume:
+            self.learner, state = load_checkpoint(resume, args.learner)
+            # Versions keep growing across restarts: actors ignore weights older than theirs.
+            self.version = int(state.get("counters", {}).get("weights_version", 0))
+            log.info("resumed from %s at %d updates, weights version %d", resume, self.learner.updates, self.version)
         else:
             self.learner = Learner(args.learner, self.room.obs_dim, self.nvec, seed=self.cfg.seed)
         self.keys = Keys(args.bus.run)
-        self.version = 0
         self.counters = {"updates": self.learner.updates, "batches_received": 0, "batches_rejected": 0,
-                         "weights_version": 0, "loss": 0.0, "updates_per_s": 0.0, "eval_sum_rate": None,
+                         "weights_version": self.version, "loss": 0.0, "updates_per_s": 0.0, "eval_sum_rate": None,
                          "eval_arrived": None, "evaluations": 0}
         self.status = StatusFile(args.status_file, "learner", self.ident)
         self.metrics = MetricsPublisher(session, self.keys, "learner", self.ident)

@@ -73,8 +73,24 @@ def test_partial_reset_only_resets_finished_rooms():
     t_before = env.t.clone()
     reset = torch.zeros(8, 1, dtype=torch.bool)
     reset[2] = True
-    env.reset(td.set("_reset", reset).select("_reset"))
+    out = env.reset(td.set("_reset", reset).select("_reset"))
     assert env.t[2] == 0 and (env.t[torch.arange(8) != 2] == t_before[torch.arange(8) != 2]).all()
+    assert torch.equal(out["observation"][2], env._observation()[2])
+
+
+def test_auto_reset_observations_match_the_state():
+    # Through step_and_maybe_reset (what collectors and actors use), every room's observation and
+    # mask, reset or not, are those of its current state.
+    config = RoomConfig()
+    env = RoomEnv(config, batch_size=[16], seed=3)
+    policy = RandomPolicy(config, 3)
+    td = env.reset()
+    resets = 0
+    for _ in range(300):
+        out, td = env.step_and_maybe_reset(policy(td))
+        resets += int(out["next", "done"].sum())
+        assert torch.equal(td["observation"], env._observation()) and torch.equal(td["action_mask"], env._mask())
+    assert resets > 0
 
 
 def test_seeded_and_reproducible():

@@ -48,6 +48,14 @@ class RoomEnv(EnvBase):
         self._goal_cells = torch.as_tensor(geo.goal_cells)
         # Distance maps from every goal-band cell; a room's robots index them by goal-cell slot.
         self._dist = torch.as_tensor(geo.all_geodesics().astype(np.int32))
+        # Entry j of the action belongs to branch d(j) with index i(j): W[j, d(j)] = i(j).
+        self._index_within = torch.zeros(sum(config.nvec), len(config.nvec))
+        offset = 0
+        for d, n in enumerate(config.nvec):
+            self._index_within[offset : offset + n, d] = torch.arange(n, dtype=torch.float32)
+            offset += n
+        self._dist_flat = self._dist.reshape(-1)
+        self._others = ~torch.eye(config.robots, dtype=torch.bool)
         self._slot_of = torch.full((geo.n_cells,), -1, dtype=torch.long)
         self._slot_of[self._goal_cells] = torch.arange(len(self._goal_cells))
         self._candidates: torch.Tensor | None = None  # (S, X, 2) start/goal cells
@@ -66,6 +74,8 @@ class RoomEnv(EnvBase):
         self.levels = torch.zeros(b, x, dtype=torch.long)
         self.rates = torch.zeros(b, x, dtype=torch.float64)
         self.order = torch.zeros(b, x, dtype=torch.long)
+        n_phase = config.n_sub * config.n_phases
+        self._move_slice = slice(n_phase, n_phase + 5 * x)
         self._make_specs()
 
     # ---- specs ------------------------------------------------------------------------
@@ -169,10 +179,18 @@ class RoomEnv(EnvBase):
             _, rates, order = self.model.evaluate(self.pos[which], self.phases[which], self.levels[which],
                                                   self.config.order, self._rng)
             self.rates[which], self.order[which] = rates, order
+        if n == b:
+            obs, mask = self._observation(), self._mask()
+        else:  # partial reset: torchrl keeps the other rooms' entries from its input, so only
+            # the rooms being reset are computed (the rest are placeholders it discards)
+            obs = torch.zeros(b, self.config.obs_dim)
+            mask = torch.ones(b, sum(self.config.nvec), dtype=torch.bool)
+            if n:
+                obs[which], mask[which] = self._observation(which), self._mask(which)
         zeros = torch.zeros(b, 1, dtype=torch.long)
         false = torch.zeros(b, 1, dtype=torch.bool)
         return TensorDict(
-            observation=self._observation(), action_mask=self._mask(),
+            observation=obs, action_mask=mask,
             sum_rate=self.rates.sum(1, keepdim=True).float(), refused=zeros, qos_violations=zeros.clone(),
             done=false, terminated=false.clone(), truncated=false.clone(), batch_size=self.batch_size,
         )
@@ -181,7 +199,8 @@ class RoomEnv(EnvBase):
         c = self.config
         m, x = c.n_sub, c.robots
         action = tensordict["action"]
-        choice = torch.stack([part.argmax(-1) for part in action.split(list(c.nvec), dim=-1)], dim=-1)
+        # One-hot branches -> branch indices in one matmul (index within its branch per entry).
+        choice = (action.to(self._index_within.dtype) @ self._index_within).round().long()
         phases, moves, levels = choice[:, :m], choice[:, m : m + x], choice[:, m + x :]
         if c.phase_mode == "random":
             phases = torch.randint(c.n_phases, phases.shape, generator=self._rng)
@@ -232,35 +251,40 @@ class RoomEnv(EnvBase):
         refused = moving & (invalid | into_held | same_target)
         return target, refused
 
-    def _mask(self) -> torch.Tensor:
-        """Per-branch masks (B, sum(nvec)): phases and powers always allowed, moves by the rules."""
+    def _mask(self, rows: torch.Tensor | None = None) -> torch.Tensor:
+        """Per-branch masks (B, sum(nvec)) of every room (or of `rows`): phases and powers always
+        allowed, moves by the rules of room.md section 6."""
         c = self.config
-        b = self.batch_size[0]
-        target = self._neighbours[self.pos]  # (B, X, 5)
+        pick = (lambda v: v) if rows is None else (lambda v: v[rows])  # noqa: E731
+        pos, t, horizon, slot = pick(self.pos), pick(self.t), pick(self.horizon), pick(self.goal_slot)
+        target = self._neighbours[pos]  # (B, X, 5)
         valid = (target >= 0) & self._free[target.clamp(min=0)]
-        held = (target.unsqueeze(-1) == self.pos[:, None, None, :])  # (B, X, 5, X)
-        valid &= ~(held & ~torch.eye(c.robots, dtype=torch.bool)[:, None, :]).any(-1)
+        held = (target.unsqueeze(-1) == pos[:, None, None, :])  # (B, X, 5, X)
+        valid &= ~(held & self._others[:, None, :]).any(-1)
         # margin: steps to spare after this move; a move needs margin >= 0 (arrival by step N).
-        left_after = (self.horizon - self.t - 1).clamp(min=0)
-        margin = left_after[:, None, None] - self._dist[self.goal_slot.unsqueeze(-1), target.clamp(min=0)]
+        left_after = (horizon - t - 1).clamp(min=0)
+        margin = left_after[:, None, None] - self._dist_flat[slot.unsqueeze(-1) * self.geometry.n_cells
+                                                             + target.clamp(min=0)]
         # Keep `reserve_steps` of that slack while any move can: a refused move or a robot in
         # the way then costs a reserve step, not the arrival.
-        best = torch.where(valid, margin, -(1 << 30)).max(-1, keepdim=True).values
-        need = torch.minimum(best, torch.full_like(best, c.reserve_steps)).clamp(min=0)
-        moves = valid & (margin >= need)
+        best = torch.where(valid, margin, -(1 << 30)).amax(-1, keepdim=True)
+        moves = valid & (margin >= best.clamp(0, c.reserve_steps))
         # A robot with nothing allowed (boxed in by others) may stay; the step may then be refused.
         moves[..., STAY] |= ~moves.any(-1)
-        ones = lambda n: torch.ones(b, n, dtype=torch.bool)  # noqa: E731
-        return torch.cat([ones(c.n_sub * c.n_phases), moves.flatten(1), ones(c.robots * c.power_levels)], dim=1)
+        mask = torch.ones(len(pos), sum(c.nvec), dtype=torch.bool)
+        mask[:, self._move_slice] = moves.flatten(1)
+        return mask
 
-    def _observation(self) -> torch.Tensor:
+    def _observation(self, rows: torch.Tensor | None = None) -> torch.Tensor:
         c = self.config
-        pos = (self._centres[self.pos] / self._scale).flatten(1)
-        goal = (self._centres[self.goal] / self._scale).flatten(1)
-        left = ((self.horizon - self.t).float() / self.horizon.float()).unsqueeze(1)
-        phases = self.phases.float() / max(c.n_phases - 1, 1)
-        levels = self.levels.float() / max(c.power_levels - 1, 1)
-        rates = self.rates.float() / 10.0
+        pick = (lambda v: v) if rows is None else (lambda v: v[rows])  # noqa: E731
+        horizon = pick(self.horizon).float()
+        pos = (self._centres[pick(self.pos)] / self._scale).flatten(1)
+        goal = (self._centres[pick(self.goal)] / self._scale).flatten(1)
+        left = ((horizon - pick(self.t).float()) / horizon).unsqueeze(1)
+        phases = pick(self.phases).float() / max(c.n_phases - 1, 1)
+        levels = pick(self.levels).float() / max(c.power_levels - 1, 1)
+        rates = pick(self.rates).float() / 10.0
         return torch.cat([pos, goal, left, phases, levels, rates], dim=1)
 
     def neighbour_cells(self) -> torch.Tensor:
@@ -276,7 +300,7 @@ class RoomEnv(EnvBase):
         """Geodesic distance (cells) of each robot (or of `cells`, (B, X, ...)) to its goal."""
         cells = self.pos if cells is None else cells
         slot = self.goal_slot.reshape(self.goal_slot.shape + (1,) * (cells.dim() - 2))
-        return self._dist[slot.expand_as(cells), cells]
+        return self._dist_flat[slot * self.geometry.n_cells + cells]
 
 
 __all__ = ["RoomEnv", "INFO_KEYS", "MOVES"]
