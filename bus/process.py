@@ -33,6 +33,9 @@ def setup_process(role: str, ident: str, threads: int = 1) -> threading.Event:
             torch.set_num_interop_threads(threads)
         except RuntimeError:  # only allowed once per process, before any inter-op work
             pass
+        from threadpoolctl import threadpool_limits
+
+        threadpool_limits(limits=threads)  # numpy's and scipy's BLAS pools too
     logging.basicConfig(
         level=os.environ.get("RISNOMA_LOG", "INFO").upper(),
         format=f"%(asctime)s {role}/{ident} %(levelname)s %(name)s: %(message)s",

@@ -16,7 +16,6 @@ from actors.room.config import RoomConfig
 from actors.room.geometry import MOVES, STAY
 from actors.room.model import RoomModel
 
-INFO_KEYS = ("sum_rate", "refused", "qos_violations")
 
 
 class RoomEnv(EnvBase):
@@ -303,4 +302,4 @@ class RoomEnv(EnvBase):
         return self._dist_flat[slot * self.geometry.n_cells + cells]
 
 
-__all__ = ["RoomEnv", "INFO_KEYS", "MOVES"]
+__all__ = ["RoomEnv", "MOVES"]

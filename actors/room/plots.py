@@ -14,7 +14,7 @@ from matplotlib.patches import Rectangle  # noqa: E402
 
 from actors.room.config import RoomConfig  # noqa: E402
 from actors.room.model import RoomModel  # noqa: E402
-from actors.room.policies import _codebook  # noqa: E402
+from actors.room.policies import codebook  # noqa: E402
 
 
 def draw_room(ax, config: RoomConfig, bands: bool = True) -> None:
@@ -52,7 +52,7 @@ def best_single_rates(config: RoomConfig, chunk: int = 400) -> np.ndarray:
     model = RoomModel(config, dtype=torch.float32)
     n = model.geometry.n_cells
     if config.ris_enabled and config.phase_mode == "learned" and config.n_sub <= 4 and config.bits <= 3:
-        book = model.phasors[_codebook(config.n_phases, config.n_sub)]  # (P, M)
+        book = model.phasors[codebook(config.n_phases, config.n_sub)]  # (P, M)
         gains = torch.empty(n)
         for s in range(0, n, chunk):
             h = model.cascade[s : s + chunk] @ book.T + model.direct[s : s + chunk, None]

@@ -46,7 +46,8 @@ class RandomPolicy:
         return td
 
 
-def _codebook(n_phases: int, m: int) -> torch.Tensor:
+def codebook(n_phases: int, m: int) -> torch.Tensor:
+    """Every combination of m choices among n_phases, (n_phases^m, m), lexicographic."""
     return torch.tensor(list(itertools.product(range(n_phases), repeat=m)), dtype=torch.long)
 
 
@@ -57,8 +58,8 @@ class Allocator:
         c = model.config
         self.model = model
         self.exhaustive = c.n_sub <= 4 and c.bits <= 3
-        self.phase_book = _codebook(c.n_phases, c.n_sub) if self.exhaustive else None
-        self.power_book = _codebook(c.power_levels, c.robots)
+        self.phase_book = codebook(c.n_phases, c.n_sub) if self.exhaustive else None
+        self.power_book = codebook(c.power_levels, c.robots)
         self.learned_phases = c.ris_enabled and c.phase_mode == "learned"
 
     def _sum(self, cells: torch.Tensor, phases: torch.Tensor, levels: torch.Tensor) -> torch.Tensor:
