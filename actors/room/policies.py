@@ -170,7 +170,6 @@ class GreedyPolicy(_Planner):
     """
 
     def __call__(self, td: TensorDictBase) -> TensorDictBase:
-        c = self.config
         allowed = self._move_mask(td)  # (B, X, 5)
         targets = self._targets()
         b, x = allowed.shape[:2]
