@@ -36,7 +36,7 @@ from bus.messages import Endpoints, TransitionBatch, Weights
 from bus.process import setup_process
 from bus.roles import (ConfigFileError, MetricsPublisher, RoleOptions, StatusFile, from_table, parse_role_args,
                        read_toml)
-from bus.session import BusConnectError, declare_alive, open_session
+from bus.session import declare_alive, open_session_or_log
 from learner.config import LearnerConfig
 from learner.network import BranchingQNet, branch_indices, make_explore_policy, make_q_policy
 
@@ -290,10 +290,8 @@ def main(argv: list[str]) -> int:
     except (ConfigError, ConfigFileError, ValueError, TypeError) as exc:
         log.error("bad configuration: %s", exc)
         return 2
-    try:
-        session = open_session(args.bus)
-    except BusConnectError as exc:
-        log.error("%s", exc)
+    session = open_session_or_log(args.bus, log)
+    if session is None:
         return 1
     try:
         return Actor(args, room, lcfg, index, session, stop).run()

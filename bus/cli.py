@@ -50,13 +50,11 @@ def record_main(argv: list[str]) -> int:
     from bus.capture import Recorder
     from bus.keys import Keys
     from bus.process import setup_process
-    from bus.session import declare_alive, open_session
+    from bus.session import declare_alive, open_session_or_log
     args = tyro.cli(RecordArgs, args=argv, prog="risnoma record", config=_FLAT)
     stop = setup_process("recorder", args.bus.run)
-    try:
-        session = open_session(args.bus)
-    except BusConnectError as exc:
-        log.error("%s", exc)
+    session = open_session_or_log(args.bus, log)
+    if session is None:
         return 1
     with session:
         recorder = Recorder(session, Keys(args.bus.run), args.out, chunk_bytes=args.chunk_kib << 10,
@@ -134,16 +132,14 @@ def play_main(argv: list[str]) -> int:
     """`risnoma play run.mcap [--rate 1.0 | --fast] [--connect ...] [--topics ...]`."""
     from bus.play import play
     from bus.process import setup_process
-    from bus.session import open_session
+    from bus.session import open_session_or_log
     args = tyro.cli(PlayArgs, args=argv, prog="risnoma play", config=_FLAT)
     stop = setup_process("play", args.bus.run)
     if not args.path.is_file():
         log.error("no such file %s", args.path)
         return 2
-    try:
-        session = open_session(args.bus)
-    except BusConnectError as exc:
-        log.error("%s", exc)
+    session = open_session_or_log(args.bus, log)
+    if session is None:
         return 1
     with session:
         play(session, args.path, rate=args.rate, fast=args.fast, topics=args.topics, to_run=args.to_run,

@@ -123,6 +123,15 @@ def open_session(cfg: BusConfig) -> zenoh.Session:
         time.sleep(0.2)
 
 
+def open_session_or_log(cfg: BusConfig, logger: logging.Logger) -> zenoh.Session | None:
+    """`open_session`, or None after logging the one-line reason (a role then exits with 1)."""
+    try:
+        return open_session(cfg)
+    except BusConnectError as exc:
+        logger.error("%s", exc)
+        return None
+
+
 def declare_alive(session: zenoh.Session, keys: Keys, role: str, ident: str) -> zenoh.LivelinessToken:
     """Declare the liveliness token ``alive/<role>/<id>``; keep it referenced while the process lives."""
     return session.liveliness().declare_token(keys.alive(role, ident))

@@ -26,7 +26,7 @@ from bus.keys import Keys, qos
 from bus.messages import Demand, PriorityUpdate, RunDims, SampleBatch, Weights
 from bus.process import setup_process
 from bus.roles import MetricsPublisher, RoleOptions, StatusFile, parse_role_args, room_table
-from bus.session import BusConnectError, declare_alive, open_session
+from bus.session import declare_alive, open_session_or_log
 from learner.checkpoint import load_checkpoint, save_checkpoint
 from learner.config import LearnerConfig
 from learner.loss import Learner
@@ -273,10 +273,8 @@ def main(argv: list[str]) -> int:
     """`risnoma learner [--config FILE] [--connect ...] [--updates U] [--out DIR] ...`."""
     args = parse_role_args(Args, argv, "risnoma learner", section=("learner", "learner_service"))
     stop = setup_process("learner", args.id, args.threads)
-    try:
-        session = open_session(args.bus)
-    except BusConnectError as exc:
-        log.error("%s", exc)
+    session = open_session_or_log(args.bus, log)
+    if session is None:
         return 1
     with session:
         role = LearnerRole(args, session)

@@ -26,7 +26,7 @@ import zenoh
 from bus.codec import encode
 from bus.keys import Keys, qos
 from bus.messages import Endpoints, Metrics
-from bus.session import BusConfig, BusConnectError, declare_alive, open_session
+from bus.session import BusConfig, declare_alive, open_session_or_log
 from predictor.endpoints import make_endpoints
 from predictor.history import generate
 from predictor.model import ModelConfig, Predictor, fit
@@ -181,10 +181,8 @@ def _metrics(state: _State, counters: dict[str, int], started: float) -> dict[st
 def serve(cfg: ServiceConfig, stop: threading.Event) -> int:
     """Run the service until ``stop`` is set; returns the exit status (1: cannot reach the bus)."""
     keys = Keys(cfg.bus.run)
-    try:
-        session = open_session(cfg.bus)
-    except BusConnectError as exc:
-        log.error("%s", exc)
+    session = open_session_or_log(cfg.bus, log)
+    if session is None:
         return 1
     started, state = time.time(), _State()
     counters = {"queries": 0, "errors": 0, "published": 0}

@@ -25,7 +25,7 @@ from bus.keys import Keys, qos
 from bus.messages import Demand, PriorityUpdate, RunDims, TransitionBatch
 from bus.process import setup_process
 from bus.roles import MetricsPublisher, RoleOptions, StatusFile, parse_role_args, room_table
-from bus.session import BusConnectError, declare_alive, open_session
+from bus.session import declare_alive, open_session_or_log
 from replay.buffer import CheckpointError, PrioritizedReplay, find_checkpoint
 from replay.config import ReplayConfig
 from replay.limiter import RateLimiter
@@ -285,10 +285,8 @@ def main(argv: list[str]) -> int:
     except ValueError as exc:
         log.error("bad [room] configuration: %s", exc)
         return 2
-    try:
-        session = open_session(args.bus)
-    except BusConnectError as exc:
-        log.error("%s", exc)
+    session = open_session_or_log(args.bus, log)
+    if session is None:
         return 1
     with session:
         service = ReplayService(args, session, dims)
