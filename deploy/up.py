@@ -2,8 +2,10 @@
 
 Starts router, recorder (with `--capture`), replay, learner, predictor and N actors as separate
 processes, in the order that loses nothing (each waits for the liveliness token of what it
-sends to), shows one live view, restarts a crashed role with back-off, stops everything in order
-at the end of the budget or on Ctrl-C, and writes `summary.json` in the run folder.
+sends to), counts the budget from when every actor is producing (so `--updates U` means U
+updates with every actor contributing, however slowly a busy machine starts them), shows one
+live view, restarts a crashed role with back-off, stops everything in order at the end of the
+budget or on Ctrl-C, and writes `summary.json` in the run folder.
 """
 from __future__ import annotations
 
@@ -38,9 +40,9 @@ class UpConfig:
     actors: int = 2
     """Number of actor processes."""
     updates: int = 0
-    """Budget in learner updates (0: use --minutes)."""
+    """Budget in learner updates, counted from when every actor is producing (0: use --minutes)."""
     minutes: float = 3.0
-    """Budget in wall-clock minutes (when --updates is 0)."""
+    """Budget in wall-clock minutes from when every actor is producing (when --updates is 0)."""
     capture: Path | None = None
     """Record every message of the run to this MCAP file."""
     out: Path | None = None
@@ -85,6 +87,7 @@ class Up:
         self.status_dir = self.out / "status"
         self.sup = Supervisor(self.status_dir)
         self.started = time.monotonic()
+        self.updates_at_start = 0
         self.backlog_at_stop = 0
 
     # ---- starting -----------------------------------------------------------------------
@@ -113,8 +116,7 @@ class Up:
         replay = self.sup.add(Child("replay", "0", [*self._common("0"), "--checkpoint-dir",
                                                     str(self.out / "replay")], logs))
         self._wait_alive(session, "replay", "0", replay)
-        learner_argv = [*self._common("0"), "--out", str(self.out), "--updates", str(cfg.updates)]
-        learner = self.sup.add(Child("learner", "0", learner_argv, logs))
+        learner = self.sup.add(Child("learner", "0", [*self._common("0"), "--out", str(self.out)], logs))
         self._wait_alive(session, "learner", "0", learner)
         if cfg.predictor:
             self.sup.add(Child("predictor", "0", ["--connect", self.endpoint, "--run", self.run,
@@ -125,6 +127,24 @@ class Up:
             if cfg.envs:
                 argv += ["--envs", str(cfg.envs)]
             self.sup.add(Child("actor", str(i), argv, logs, nice=self.cfg.actor_nice))
+        self._wait_producing(self.sup.by_role("actor"))
+
+    def _wait_producing(self, actors: list[Child]) -> None:
+        """Wait until every actor has published its first transition batch."""
+        deadline = time.monotonic() + self.cfg.startup_timeout_s
+        waiting = list(actors)
+        while waiting:
+            for child in list(waiting):
+                doc = read_status(self.status_dir / f"{child.name}.{child.incarnation}.json") or {}
+                if doc.get("counters", {}).get("sent_batches", 0) > 0:
+                    waiting.remove(child)  # producing: what happens to it later is the supervisor's
+                elif not child.alive():
+                    raise RuntimeError(f"{child.name} exited with {child.proc.returncode if child.proc else '?'} "
+                                       f"while starting; see {self.out / 'logs' / (child.name + '.log')}")
+            if waiting and time.monotonic() > deadline:
+                raise RuntimeError(f"{', '.join(c.name for c in waiting)} sent nothing within "
+                                   f"{self.cfg.startup_timeout_s:.0f} s; see {self.out / 'logs'}")
+            time.sleep(0.2)
 
     # ---- running ------------------------------------------------------------------------
     def statuses(self) -> dict[str, list[dict]]:
@@ -135,10 +155,14 @@ class Up:
             out[c.name] = [d for d in docs if d]
         return out
 
+    def learner_updates(self) -> int:
+        """The learner's update count as its newest status file says (up to half a second old)."""
+        docs = self.statuses().get("learner-0") or [{}]
+        return int(docs[-1].get("counters", {}).get("updates", 0))
+
     def budget_reached(self) -> bool:
-        learner = self.sup.by_role("learner")[0]
         if self.cfg.updates:
-            return learner.proc is not None and learner.proc.poll() == 0
+            return self.learner_updates() - self.updates_at_start >= self.cfg.updates
         return time.monotonic() - self.started >= self.cfg.minutes * 60
 
     def wait_for_replay_to_drain(self, timeout_s: float = 20.0) -> None:
@@ -186,6 +210,7 @@ class Up:
                 with view.starting():
                     self.start(session)
                 self.started = time.monotonic()  # the budget counts from when everything is up
+                self.updates_at_start = self.learner_updates()
                 with view.live():
                     while not stop.is_set() and not self.budget_reached():
                         self.sup.poll()

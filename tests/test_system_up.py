@@ -1,7 +1,8 @@
 """`risnoma up` as a user runs it: real processes on two cores, real Zenoh, no mocks.
 
 Two runs: one that must account for every transition (with capture and the predictor), and one
-that is attacked (an actor SIGKILLed, a stranger publishing garbage) and must still complete.
+that is attacked (an actor SIGKILLed, a stranger publishing garbage), goes on, and stops
+cleanly on Ctrl-C.
 """
 from __future__ import annotations
 
@@ -17,6 +18,7 @@ import pytest
 
 from bus.codec import encode
 from bus.messages import RunDims
+from bus.roles import read_status
 from bus.testing import free_port, transition_batch
 
 pytestmark = pytest.mark.timeout(600)
@@ -80,7 +82,7 @@ def _finish(proc: subprocess.Popen, run: str, timeout: float = 540) -> str:
 def test_up_accounts_for_every_transition(tmp_path):
     run = f"sys{os.getpid()}"
     capture = tmp_path / "run.mcap"
-    proc = _up(tmp_path, run, "--actors", "2", "--updates", "60", "--capture", str(capture),
+    proc = _up(tmp_path, run, "--actors", "2", "--updates", "150", "--capture", str(capture),
                "--predictor-flags=--n 20 --p 1 --d 0 --q 0 --epochs 10", "--no-view")
     out = _finish(proc, run)
     assert proc.returncode == 0, out
@@ -92,7 +94,7 @@ def test_up_accounts_for_every_transition(tmp_path):
         assert len(actor["weights_versions"]) >= 2, (ident, actor)
     assert t["received"] == sum(a["sent"] for a in summary["actors"].values())
     assert t["rejected_messages"] == 0
-    assert summary["learner"]["updates"] >= 60
+    assert summary["learner"]["updates"] >= 150
     assert summary["final_evaluation"] is not None and summary["trajectory_figure"]
     # The capture holds every kind of key.
     from mcap.reader import make_reader
@@ -108,22 +110,31 @@ def test_up_accounts_for_every_transition(tmp_path):
     assert not _processes_with(run), "processes left behind"
 
 
+def _counter(status: Path, name: str, counter: str) -> int:
+    doc = read_status(status / f"{name}.json") or {}
+    return int(doc.get("counters", {}).get(counter, 0))
+
+
+def _wait_for(proc: subprocess.Popen, what: str, cond, timeout: float = 240) -> None:  # type: ignore[no-untyped-def]
+    deadline = time.monotonic() + timeout
+    while not cond():
+        assert proc.poll() is None, f"`risnoma up` ended while waiting for {what}:\n{proc.communicate()[0]}"
+        assert time.monotonic() < deadline, f"no {what} within {timeout:.0f} s"
+        time.sleep(0.5)
+
+
 def test_up_survives_a_killed_actor_and_a_stranger(tmp_path):
+    """An actor SIGKILLed and a stranger's garbage: the run goes on, then stops cleanly on Ctrl-C."""
     import zenoh
 
     run = f"chaos{os.getpid()}"
     port = free_port()
-    proc = _up(tmp_path, run, "--actors", "2", "--updates", "80", "--no-predictor", "--no-view", port=port)
+    proc = _up(tmp_path, run, "--actors", "2", "--minutes", "8", "--no-predictor", "--no-view", port=port)
     status = tmp_path / run / "status"
     try:
-        deadline = time.monotonic() + 240
-        first = status / "actor-1.1.json"
-        while time.monotonic() < deadline and not (first.exists() and
-                                                   json.loads(first.read_text())["counters"].get("sent_batches")):
-            assert proc.poll() is None, proc.communicate()[0]
-            time.sleep(0.5)
-        pid = json.loads(first.read_text())["pid"]
-        os.kill(pid, signal.SIGKILL)
+        _wait_for(proc, "batch from actor 1", lambda: _counter(status, "actor-1.1", "sent_batches") > 0)
+        os.kill(read_status(status / "actor-1.1.json")["pid"], signal.SIGKILL)
+        updates_at_kill = _counter(status, "learner-0.1", "updates")
         # A stranger on the bus publishes garbage and a wrongly shaped batch on a transitions key.
         conf = zenoh.Config()
         conf.insert_json5("mode", '"client"')
@@ -133,7 +144,12 @@ def test_up_survives_a_killed_actor_and_a_stranger(tmp_path):
             key = f"risnoma/{run}/transitions/stranger"
             session.put(key, b"\x00garbage\xff" * 10)
             session.put(key, encode(transition_batch(8, RunDims(obs_dim=5, nvec=(8, 5)))))
-            time.sleep(1.0)
+            _wait_for(proc, "rejection of the stranger's messages",
+                      lambda: _counter(status, "replay-0.1", "rejected") >= 2)
+        _wait_for(proc, "batch from the restarted actor 1", lambda: _counter(status, "actor-1.2", "sent_batches") > 0)
+        _wait_for(proc, "updates after the kill",
+                  lambda: _counter(status, "learner-0.1", "updates") >= updates_at_kill + 50)
+        proc.send_signal(signal.SIGINT)  # Ctrl-C
     except BaseException:
         proc.kill()
         raise
@@ -142,6 +158,7 @@ def test_up_survives_a_killed_actor_and_a_stranger(tmp_path):
     summary = json.loads((tmp_path / run / "summary.json").read_text())
     assert summary["actors"]["1"]["restarts"] >= 1
     assert summary["transitions"]["rejected_messages"] >= 2
-    assert summary["learner"]["updates"] >= 80  # the replay kept serving
+    assert summary["learner"]["updates"] >= updates_at_kill + 50  # the replay kept serving
     assert summary["transitions"]["stored"] == min(summary["transitions"]["received"], 20000)
+    assert summary["final_evaluation"] is not None
     assert not _processes_with(run), "processes left behind"
