@@ -26,6 +26,9 @@ def router_main(argv: list[str]) -> int:
     except BusConnectError as exc:
         log.error("%s", exc)
         return 1
+    except ValueError as exc:
+        log.error("bad router options: %s", exc)
+        return 2
 
 
 @dataclasses.dataclass

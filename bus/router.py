@@ -5,7 +5,7 @@ import dataclasses
 import logging
 import threading
 
-from bus.session import BusConfig, open_session
+from bus.session import BusConfig, BusSecurity, open_session
 
 log = logging.getLogger(__name__)
 
@@ -22,16 +22,7 @@ class RouterConfig:
     """Answer UDP multicast scouting (off: clients use explicit endpoints)."""
     shared_memory: bool = True
     """Allow shared memory between processes of this host."""
-    root_ca: str | None = None
-    """TLS root CA certificate file."""
-    cert: str | None = None
-    """TLS certificate file for tls/ endpoints."""
-    key: str | None = None
-    """TLS private key file."""
-    user: str | None = None
-    """Require this user name (user/password authentication)."""
-    password: str | None = None
-    """Password for user/password authentication."""
+    security: BusSecurity = dataclasses.field(default_factory=BusSecurity)
     status_every_s: float = 30.0
     """Log the connected sessions this often (0: never)."""
 
@@ -39,8 +30,7 @@ class RouterConfig:
         """The session configuration of the router itself."""
         return BusConfig(mode="router", connect=list(self.connect), listen=list(self.listen),
                          multicast_scouting=self.multicast_scouting, shared_memory=self.shared_memory,
-                         root_ca=self.root_ca, cert=self.cert, key=self.key, user=self.user,
-                         password=self.password)
+                         security=self.security)
 
 
 def run_router(cfg: RouterConfig, stop: threading.Event) -> int:

@@ -14,6 +14,7 @@ import dataclasses
 import json
 import logging
 import time
+from pathlib import Path
 from typing import Literal
 
 import zenoh
@@ -25,6 +26,67 @@ log = logging.getLogger(__name__)
 
 class BusConnectError(RuntimeError):
     """The session could not reach the router or peers it was configured to connect to."""
+
+
+@dataclasses.dataclass
+class BusSecurity:
+    """Zenoh's own TLS (for tls/ endpoints) and user/password authentication; `[bus.security]`."""
+
+    root_ca: str | None = None
+    """TLS: root CA certificate file used to verify the other side."""
+    cert: str | None = None
+    """TLS: this process's certificate file (listen and, with mTLS, connect)."""
+    key: str | None = None
+    """TLS: this process's private key file."""
+    user: str | None = None
+    """User name this session presents (user/password authentication)."""
+    password: str | None = None
+    """Password this session presents."""
+    users_file: str | None = None
+    """A router or listening peer: file of `user:password` lines it accepts (zenoh's dictionary
+    file). Without it, sessions are not asked for credentials."""
+
+    def check(self, mode: str) -> None:
+        """Raise ValueError naming the option when the combination cannot work or a file is missing."""
+        for name in ("root_ca", "cert", "key", "users_file"):
+            path = getattr(self, name)
+            if path is not None and not Path(path).is_file():
+                raise ValueError(f"security.{name}: {path}: no such file")
+        if bool(self.cert) != bool(self.key):
+            raise ValueError("TLS needs both cert and key")
+        if bool(self.user) != bool(self.password):
+            raise ValueError("user/password authentication needs both user and password")
+        if self.users_file:
+            if mode == "client":
+                raise ValueError("security.users_file is for a router or a listening peer, not a client")
+            try:
+                lines = Path(self.users_file).read_text().splitlines()
+            except (OSError, UnicodeDecodeError) as exc:
+                raise ValueError(f"security.users_file: {self.users_file}: {exc}") from None
+            for n, line in enumerate(lines, 1):
+                if line.strip() and (":" not in line or not line.split(":", 1)[0] or not line.split(":", 1)[1]):
+                    raise ValueError(f"security.users_file: {self.users_file}:{n}: expected user:password")
+        elif mode == "router" and self.user:
+            raise ValueError("a router with user/password but no security.users_file refuses every session "
+                             "(zenoh checks what others present against the users file)")
+
+    def apply(self, conf: zenoh.Config) -> None:
+        """Write these options into a zenoh.Config."""
+        if self.root_ca:
+            _set(conf, "transport/link/tls/root_ca_certificate", self.root_ca)
+        if self.cert and self.key:
+            for side in ("listen", "connect"):
+                _set(conf, f"transport/link/tls/{side}_certificate", self.cert)
+                _set(conf, f"transport/link/tls/{side}_private_key", self.key)
+        if self.user:
+            _set(conf, "transport/auth/usrpwd/user", self.user)
+            _set(conf, "transport/auth/usrpwd/password", self.password)
+        if self.users_file:
+            _set(conf, "transport/auth/usrpwd/dictionary_file", self.users_file)
+
+    @property
+    def enabled(self) -> bool:
+        return any(dataclasses.astuple(self))
 
 
 @dataclasses.dataclass
@@ -41,16 +103,7 @@ class BusConfig:
     """Discover peers by UDP multicast (off: explicit endpoints only)."""
     shared_memory: bool = True
     """Use shared memory for large payloads between processes of one host."""
-    root_ca: str | None = None
-    """TLS: root CA certificate file used to verify the other side."""
-    cert: str | None = None
-    """TLS: this process's certificate file (listen and, with mTLS, connect)."""
-    key: str | None = None
-    """TLS: this process's private key file."""
-    user: str | None = None
-    """User name for Zenoh user/password authentication."""
-    password: str | None = None
-    """Password for Zenoh user/password authentication."""
+    security: BusSecurity = dataclasses.field(default_factory=BusSecurity)
     connect_timeout_s: float = 10.0
     """Give up with a clear error if the router/peers are not reached within this time."""
     run: str = "default"
@@ -72,19 +125,8 @@ def make_zenoh_config(cfg: BusConfig) -> zenoh.Config:
     _set(conf, "scouting/multicast/enabled", bool(cfg.multicast_scouting))
     _set(conf, "transport/shared_memory/enabled", bool(cfg.shared_memory))
     _set(conf, "timestamping/enabled", True)
-    if cfg.root_ca:
-        _set(conf, "transport/link/tls/root_ca_certificate", cfg.root_ca)
-    if cfg.cert and cfg.key:
-        for side in ("listen", "connect"):
-            _set(conf, f"transport/link/tls/{side}_certificate", cfg.cert)
-            _set(conf, f"transport/link/tls/{side}_private_key", cfg.key)
-    elif cfg.cert or cfg.key:
-        raise ValueError("TLS needs both cert and key")
-    if cfg.user or cfg.password:
-        if not (cfg.user and cfg.password):
-            raise ValueError("user/password authentication needs both user and password")
-        _set(conf, "transport/auth/usrpwd/user", cfg.user)
-        _set(conf, "transport/auth/usrpwd/password", cfg.password)
+    cfg.security.check(cfg.mode)
+    cfg.security.apply(conf)
     return conf
 
 
@@ -118,18 +160,28 @@ def open_session(cfg: BusConfig) -> zenoh.Session:
             session.close()
             last_error = "connected to nothing"
         if time.monotonic() >= deadline:
+            hint = (" (or did it refuse this session's TLS certificate or credentials?)"
+                    if cfg.security.enabled or where.startswith("tls/") else "")
             raise BusConnectError(f"could not reach a zenoh router or peer at {where} within "
-                                  f"{cfg.connect_timeout_s:g} s ({last_error}); is `risnoma router` running there?")
+                                  f"{cfg.connect_timeout_s:g} s ({last_error}); is `risnoma router` running "
+                                  f"there?{hint}")
         time.sleep(0.2)
 
 
 def open_session_or_log(cfg: BusConfig, logger: logging.Logger) -> zenoh.Session | None:
-    """`open_session`, or None after logging the one-line reason (a role then exits with 1)."""
+    """`open_session`, or None after logging the one-line reason (a role then exits with 1).
+
+    A bad [bus] option (a missing certificate file, half a user/password pair) is logged and
+    exits with status 2, like every other bad configuration.
+    """
     try:
         return open_session(cfg)
     except BusConnectError as exc:
         logger.error("%s", exc)
         return None
+    except ValueError as exc:
+        logger.error("bad [bus] configuration: %s", exc)
+        raise SystemExit(2) from None
 
 
 def declare_alive(session: zenoh.Session, keys: Keys, role: str, ident: str) -> zenoh.LivelinessToken:

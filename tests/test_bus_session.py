@@ -12,7 +12,8 @@ import zenoh
 from bus.codec import decode, encode
 from bus.keys import Keys, qos
 from bus.messages import Demand, Endpoints, Metrics, PriorityUpdate, SampleBatch, TransitionBatch, Weights
-from bus.session import BusConfig, BusConnectError, declare_alive, make_zenoh_config, open_session, sample_times
+from bus.session import (BusConfig, BusConnectError, BusSecurity, declare_alive, make_zenoh_config, open_session,
+                         sample_times)
 from bus.testing import free_port, messages_equal, sample_messages
 
 KEYS = Keys("t")
@@ -101,16 +102,19 @@ def test_dead_endpoint_cli_exits_with_message(tmp_path: object) -> None:
     assert "recorder/default" in proc.stderr
 
 
-def test_config_options() -> None:
-    conf = make_zenoh_config(BusConfig(mode="peer", listen=["tcp/127.0.0.1:0"], shared_memory=False,
-                                       user="u", password="p", root_ca="/ca.pem", cert="/c.pem", key="/k.pem"))
+def test_config_options(tmp_path) -> None:
+    for name in ("ca.pem", "c.pem", "k.pem"):
+        (tmp_path / name).write_text("-")
+    sec = BusSecurity(user="u", password="p", root_ca=str(tmp_path / "ca.pem"), cert=str(tmp_path / "c.pem"),
+                      key=str(tmp_path / "k.pem"))
+    conf = make_zenoh_config(BusConfig(mode="peer", listen=["tcp/127.0.0.1:0"], shared_memory=False, security=sec))
     assert '"peer"' in conf.get_json("mode")
     assert "false" in conf.get_json("transport/shared_memory/enabled")
     assert '"u"' in conf.get_json("transport/auth/usrpwd/user")
-    assert "/c.pem" in conf.get_json("transport/link/tls/connect_certificate")
+    assert "c.pem" in conf.get_json("transport/link/tls/connect_certificate")
     assert "false" in conf.get_json("scouting/multicast/enabled")
     with pytest.raises(ValueError, match="both user and password"):
-        make_zenoh_config(BusConfig(user="u"))
+        make_zenoh_config(BusConfig(security=BusSecurity(user="u")))
     with pytest.raises(ValueError, match="bad zenoh mode"):
         make_zenoh_config(BusConfig(mode="hub"))  # type: ignore[arg-type]
 
