@@ -8,38 +8,28 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
-from matplotlib.patches import Rectangle  # noqa: E402
+
+from actors.room.plots import draw_room  # noqa: E402
 
 _COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown")
 
 
 def trajectory_figure(room: Any, report: Any, path: Path, title: str = "") -> Path:
-    """The room, its obstacles (pillars dark, low boxes light), AP and RIS, and each robot's path
+    """The room (obstacles, AP, RIS, bands: `actors.room.plots.draw_room`) and each robot's path
     from its start (circle) to its goal (star)."""
-    fig, ax = plt.subplots(figsize=(8, 6.4))
-    ax.add_patch(Rectangle((0, 0), room.room_x, room.room_y, fill=False, lw=1.5))
-    for x0, x1, y0, y1, height in room.obstacles:
-        shade = "0.35" if height >= room.ceiling else "0.75"
-        ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, color=shade, alpha=0.8))
-    ax.plot(room.ap[0], room.ap[1], "k^", ms=12, label="AP")
-    if room.ris_enabled:
-        ax.plot(room.ris[0], room.ris[1], "ks", ms=10, mfc="none", mew=2, label="RIS (ceiling)")
+    fig, ax = plt.subplots(figsize=(10, 6.4))
+    draw_room(ax, room)
     positions = report.positions  # per step: X x (x, y)
     for i in range(room.robots):
         xs = [step[i][0] for step in positions]
         ys = [step[i][1] for step in positions]
         colour = _COLOURS[i % len(_COLOURS)]
-        ax.plot(xs, ys, "-", color=colour, lw=2, label=f"robot {i}")
-        ax.plot(xs[0], ys[0], "o", color=colour, ms=9)
+        ax.plot(xs, ys, "-", color=colour, lw=2, label=f"robot {i}", zorder=7)
+        ax.plot(xs[0], ys[0], "o", color=colour, ms=9, zorder=8, clip_on=False)
         goal = report.endpoints[i]
-        ax.plot(goal[2], goal[3], "*", color=colour, ms=16, mec="k")
-    ax.set_xlim(-0.2, room.room_x + 0.2)
-    ax.set_ylim(-0.2, room.room_y + 0.2)
-    ax.set_aspect("equal")
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("y (m)")
+        ax.plot(goal[2], goal[3], "*", color=colour, ms=16, mec="k", zorder=8, clip_on=False)
     ax.set_title(title or f"trajectory: sum-rate {report.sum_rate:.1f} bit/s/Hz, {report.steps} steps")
-    ax.legend(loc="upper right", fontsize=8, ncols=2)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
