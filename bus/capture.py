@@ -30,12 +30,26 @@ from bus.session import sample_times
 log = logging.getLogger(__name__)
 
 
+def _pattern(keys: Keys, pattern: str) -> zenoh.KeyExpr:
+    """A key expression under the run's prefix, or ValueError naming the bad pattern."""
+    try:
+        return zenoh.KeyExpr(f"{keys.prefix}/{pattern.strip('/')}")
+    except zenoh.ZError as exc:
+        raise ValueError(f"exclude pattern {pattern!r} is not a key expression: {str(exc).split(' at ')[0]}") from None
+
+
 class Recorder:
     """Capture ``keys.everything()`` of a session into ``path`` (start, then stop to finish the file)."""
 
     def __init__(self, session: zenoh.Session, keys: Keys, path: str | Path, *, chunk_bytes: int = 256 << 10,
-                 chunk_age_s: float = 1.0, max_queue_bytes: int = 256 << 20) -> None:
+                 chunk_age_s: float = 1.0, max_queue_bytes: int = 256 << 20, exclude: tuple[str, ...] = ()) -> None:
+        """`exclude`: key expressions under the run's prefix (e.g. ``replay/batches/**``) to leave out.
+
+        Raises:
+            ValueError: an exclude pattern is not a valid key expression.
+        """
         self.session, self.keys, self.path = session, keys, Path(path)
+        self.exclude = [_pattern(keys, p) for p in exclude]
         self.chunk_bytes, self.chunk_age_s, self.max_queue_bytes = chunk_bytes, chunk_age_s, max_queue_bytes
         self._queue: collections.deque[tuple[str, bytes, int | None, int]] = collections.deque()
         self._queued_bytes = 0
@@ -50,11 +64,15 @@ class Recorder:
         self.written = 0
         self.written_bytes = 0
         self.dropped = 0
+        self.excluded = 0
         self.untimed = 0
 
     # Runs on a Zenoh thread: copy, enqueue, return. No Zenoh calls, no blocking.
     def _on_sample(self, sample: zenoh.Sample) -> None:
         arrival = time.time_ns()
+        if self.exclude and any(p.intersects(sample.key_expr) for p in self.exclude):
+            self.excluded += 1
+            return
         data = sample.payload.to_bytes()
         with self._lock:
             if self._queued_bytes + len(data) > self.max_queue_bytes:
@@ -86,11 +104,13 @@ class Recorder:
         if self._thread is not None:
             self._thread.join()
             self._thread = None
-            self._writer.add_metadata("recorder", {"dropped": str(self.dropped), "untimed": str(self.untimed)})
+            self._writer.add_metadata("recorder", {"dropped": str(self.dropped), "untimed": str(self.untimed),
+                                                   "excluded": str(self.excluded),
+                                                   "exclude": " ".join(str(p) for p in self.exclude)})
             self._writer.finish()
             self._file.close()
-            log.info("wrote %d messages (%.1f MB) to %s; dropped %d", self.written, self.written_bytes / 1e6,
-                     self.path, self.dropped)
+            log.info("wrote %d messages (%.1f MB) to %s; dropped %d, excluded %d", self.written,
+                     self.written_bytes / 1e6, self.path, self.dropped, self.excluded)
 
     def __enter__(self) -> Recorder:
         return self.start()

@@ -46,6 +46,9 @@ class RecordArgs:
     """Messages waiting to be written beyond this many MiB are dropped (and counted)."""
     duration_s: float = 0.0
     """Stop after this many seconds (0: until a signal)."""
+    exclude: list[str] = dataclasses.field(default_factory=list)
+    """Key expressions under the run's prefix to leave out, e.g. replay/batches/** (the replay's
+    sample batches: two thirds of a capture's bytes)."""
 
 
 def record_main(argv: list[str]) -> int:
@@ -60,8 +63,13 @@ def record_main(argv: list[str]) -> int:
     if session is None:
         return 1
     with session:
-        recorder = Recorder(session, Keys(args.bus.run), args.out, chunk_bytes=args.chunk_kib << 10,
-                            chunk_age_s=args.chunk_age_s, max_queue_bytes=args.max_queue_mib << 20).start()
+        try:
+            recorder = Recorder(session, Keys(args.bus.run), args.out, chunk_bytes=args.chunk_kib << 10,
+                                chunk_age_s=args.chunk_age_s, max_queue_bytes=args.max_queue_mib << 20,
+                                exclude=tuple(args.exclude)).start()
+        except ValueError as exc:
+            log.error("%s", exc)
+            return 2
         token = declare_alive(session, Keys(args.bus.run), "recorder", "0")  # after subscribing: "ready"
         stop.wait(args.duration_s if args.duration_s > 0 else None)
         token.undeclare()

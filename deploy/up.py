@@ -14,7 +14,7 @@ import logging
 import shlex
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import tyro
@@ -45,6 +45,9 @@ class UpConfig:
     """Budget in wall-clock minutes from when every actor is producing (when --updates is 0)."""
     capture: Path | None = None
     """Record every message of the run to this MCAP file."""
+    capture_exclude: list[str] = field(default_factory=list)
+    """Keys the capture leaves out, under the run's prefix: e.g. replay/batches/** (the replay's
+    sample batches, two thirds of a capture's bytes; weights are another fifth)."""
     out: Path | None = None
     """Run folder (default runs/<run name>)."""
     run: str = ""
@@ -110,8 +113,10 @@ class Up:
         logs = self.out / "logs"
         cfg = self.cfg
         if cfg.capture:
-            rec = self.sup.add(Child("recorder", "0", ["--connect", self.endpoint, "--run", self.run, "--out",
-                                                       str(cfg.capture)], logs, status=False, command="record"))
+            argv = ["--connect", self.endpoint, "--run", self.run, "--out", str(cfg.capture)]
+            if cfg.capture_exclude:
+                argv += ["--exclude", *cfg.capture_exclude]
+            rec = self.sup.add(Child("recorder", "0", argv, logs, status=False, command="record"))
             self._wait_alive(session, "recorder", "0", rec)
         replay = self.sup.add(Child("replay", "0", [*self._common("0"), "--checkpoint-dir",
                                                     str(self.out / "replay")], logs))

@@ -216,3 +216,26 @@ def test_play_with_timing_and_topic_filter(recorded: tuple[str, Path, list[tuple
         assert _wait(lambda: len(got) >= len(want))
         sub.undeclare()
     assert got == want
+
+
+def test_exclude_leaves_out_matching_keys(endpoint: str, tmp_path: Path) -> None:
+    keys, path = Keys("ex"), tmp_path / "ex.mcap"
+    stream = _stream(keys, 3)
+    batches = [k for k, _ in stream if k.startswith(f"{keys.prefix}/replay/batches/")]
+    assert batches, "the stream has sample batches to leave out"
+    with _session(endpoint, "ex") as rs, _session(endpoint, "ex") as ps:
+        recorder = Recorder(rs, keys, path, exclude=("replay/batches/**",)).start()
+        try:
+            _publish(ps, stream)
+            assert _wait(lambda: recorder.written + recorder.excluded >= len(stream))
+        finally:
+            recorder.stop()
+    assert recorder.excluded == len(batches) and recorder.written == len(stream) - len(batches)
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+        topics = {ch.topic for ch in summary.channels.values()}
+        assert summary.metadata_indexes  # the recorder's counters, "excluded" among them
+    assert topics == {k for k, _ in stream} - set(batches)
+    with pytest.raises(ValueError, match="exclude pattern 'replay//x'"):
+        Recorder(None, keys, tmp_path / "never.mcap", exclude=("replay//x",))  # type: ignore[arg-type]
+    assert not (tmp_path / "never.mcap").exists()
