@@ -92,10 +92,11 @@ def main() -> None:
         with warnings.catch_warnings():  # grid points before any seed's first episode stay NaN
             warnings.simplefilter("ignore", RuntimeWarning)
             curves[algo] = np.nanmean(np.stack(per_seed), axis=0)
+        last = float(curves[algo][-1])
         results[algo] = {**mean_report(evals), "train_s": round(time.monotonic() - t0, 1),
-                         "final_smoothed_return": float(curves[algo][-1])}
+                         "final_smoothed_return": last if np.isfinite(last) else None}
     results["shortest"] = {**mean_report(evaluate_policy(room, "shortest", sets)), "train_s": 0.0,
-                           "final_smoothed_return": float("nan")}
+                           "final_smoothed_return": None}
 
     with open(args.out / "algorithms.csv", "w", newline="") as f:
         w = csv.writer(f)
@@ -104,7 +105,7 @@ def main() -> None:
             w.writerow([int(fr), *[f"{curves[a][i]:.4f}" for a in args.algos]])
     meta = {"frames": args.frames, "seeds": args.seeds, "envs": args.envs, "eval_episodes": args.eval_episodes,
             "eval_seed": args.eval_seed, "reward": room.reward, "scheme": room.scheme, "results": results}
-    (args.out / "algorithms.json").write_text(json.dumps(meta, indent=2, default=float))
+    (args.out / "algorithms.json").write_text(json.dumps(meta, indent=2))
 
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(12, 4.5), gridspec_kw={"width_ratios": [2, 1]})
     for algo in args.algos:
