@@ -5,7 +5,9 @@
 Runs, each for the same wall time once everything is up: the single-process trainer
 (`learner.train.train`, rooms + buffer + learner in one process), then `risnoma up` with one and
 with two actors. Reports env steps/s, transitions/s into the replay, learner updates/s, and the
-replay's backlog (sent - received when the budget ends, before the drain), with ratios to the reference.
+replay's backlog (sent - received when the budget ends, before the drain) and the most messages
+queued in the replay unhandled, with ratios to the reference. Rates of `risnoma up` are measured
+over its budget's window only (from when every actor is producing), from its summary.json.
 """
 from __future__ import annotations
 
@@ -39,7 +41,7 @@ def single_process(seconds: float, out: Path) -> dict[str, float]:
     timer.cancel()
     c = result.counters
     return {"env_steps_per_s": c["frames"] / elapsed, "transitions_per_s": c["frames"] / elapsed,
-            "updates_per_s": c["updates"] / elapsed, "backlog": 0}
+            "updates_per_s": c["updates"] / elapsed, "backlog": 0, "queue_max": 0}
 
 
 def distributed(actors: int, seconds: float, out: Path) -> dict[str, float]:
@@ -48,11 +50,15 @@ def distributed(actors: int, seconds: float, out: Path) -> dict[str, float]:
            "--minutes", str(seconds / 60), "--no-predictor", "--no-view", "--port", "0", "--run", run,
            "--out", str(out / run)]
     subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
-    s = json.loads((out / run / "summary.json").read_text())
-    env_steps = sum(a["env_steps"] for a in s["actors"].values())
-    return {"env_steps_per_s": env_steps / seconds, "transitions_per_s": s["transitions"]["received"] / seconds,
-            "updates_per_s": s["learner"]["updates"] / seconds,
-            "backlog": s["transitions"]["backlog_at_stop"]}
+    b = json.loads((out / run / "summary.json").read_text())["budget"]
+    start, end, t = b["at_start"], b["at_end"], max(b["seconds"], 1e-9)  # the budget's window only
+
+    def rate(key: str) -> float:
+        return (end[key] - start[key]) / t
+
+    return {"env_steps_per_s": rate("env_steps"), "transitions_per_s": rate("received"),
+            "updates_per_s": rate("updates"), "backlog": end["sent"] - end["received"],
+            "queue_max": b["replay_queue_max"]}
 
 
 def main() -> None:
@@ -66,10 +72,14 @@ def main() -> None:
             rows[f"up, {n} actor{'s' * (n > 1)}"] = distributed(n, args.seconds, out)
     ref = rows["single process"]
     print(f"\n{'configuration':<16} {'env steps/s':>12} {'transitions/s':>14} {'updates/s':>10} "
-          f"{'x ref upd':>9} {'backlog':>8}")
+          f"{'x ref upd':>9} {'backlog':>8} {'queue max':>9}")
     for name, r in rows.items():
         print(f"{name:<16} {r['env_steps_per_s']:>12.0f} {r['transitions_per_s']:>14.0f} {r['updates_per_s']:>10.1f} "
-              f"{r['updates_per_s'] / max(ref['updates_per_s'], 1e-9):>9.2f} {r['backlog']:>8.0f}")
+              f"{r['updates_per_s'] / max(ref['updates_per_s'], 1e-9):>9.2f} {r['backlog']:>8.0f} "
+              f"{r['queue_max']:>9.0f}")
+    print("backlog: transitions sent - received when the budget ends, as the status files say (they lag by up to\n"
+          "half a second); queue max: the most messages the replay had received but not yet handled, sampled\n"
+          "every half second over the run (0-1: it keeps up).")
 
 
 if __name__ == "__main__":

@@ -50,10 +50,12 @@ def build_summary(up: Up) -> dict[str, Any]:
             "stored": rc.get("size", 0),
             "sampled": rc.get("samples", 0),
             "adds_up": all(a["sent"] == a["received"] for a in actors.values()),
-            "backlog_at_stop": getattr(up, "backlog_at_stop", 0),
+            "backlog_at_stop": up.backlog_at_stop,
         },
-        "learner": {"updates": lc.get("updates", 0), "updates_before_budget": getattr(up, "updates_at_start", 0),
-                    "weights_version": lc.get("weights_version", 0),
+        # the budget's window: counters when every actor was producing and when the budget ended
+        "budget": {"seconds": round(up.budget_s, 2), "at_start": up.at_budget_start, "at_end": up.at_budget_end,
+                   "replay_queue_max": up.replay_queue_max},
+        "learner": {"updates": lc.get("updates", 0), "weights_version": lc.get("weights_version", 0),
                     "updates_per_s": lc.get("updates_per_s"), "loss": lc.get("loss")},
         "restarts": {c.name: c.restarts for c in up.sup.children},
         "final_evaluation": evaluation["mean"] if evaluation else None,
@@ -77,8 +79,14 @@ def print_summary(summary: dict[str, Any], out: Path) -> None:
     ok = "[green]add up[/green]" if t["adds_up"] else "[red]do NOT add up[/red]"
     console.print(f"transitions: sent {t['sent']}, received {t['received']} ({ok}), rejected messages "
                   f"{t['rejected_messages']}, stored {t['stored']}, sampled {t['sampled']}")
-    lr = summary["learner"]
+    lr, b = summary["learner"], summary["budget"]
     console.print(f"learner: {lr['updates']} updates, weights version {lr['weights_version']}")
+    if b["at_end"]:
+        t_b = max(b["seconds"], 1e-9)
+        console.print(f"budget window ({b['seconds']:.0f} s from when every actor was producing): "
+                      f"{(b['at_end']['updates'] - b['at_start']['updates']) / t_b:.1f} updates/s, "
+                      f"{(b['at_end']['received'] - b['at_start']['received']) / t_b:.0f} transitions/s into the "
+                      f"replay, replay queue at most {b['replay_queue_max']} messages")
     ev = summary["final_evaluation"]
     if ev:
         console.print(f"final greedy evaluation: sum-rate {ev['sum_rate']:.2f} bit/s/Hz, return "

@@ -90,7 +90,10 @@ class Up:
         self.status_dir = self.out / "status"
         self.sup = Supervisor(self.status_dir)
         self.started = time.monotonic()
-        self.updates_at_start = 0
+        self.at_budget_start: dict[str, int] = {}
+        self.at_budget_end: dict[str, int] = {}
+        self.budget_s = 0.0
+        self.replay_queue_max = 0
         self.backlog_at_stop = 0
 
     # ---- starting -----------------------------------------------------------------------
@@ -160,36 +163,43 @@ class Up:
             out[c.name] = [d for d in docs if d]
         return out
 
-    def learner_updates(self) -> int:
-        """The learner's update count as its newest status file says (up to half a second old)."""
-        docs = self.statuses().get("learner-0") or [{}]
-        return int(docs[-1].get("counters", {}).get("updates", 0))
+    def progress(self) -> dict[str, int]:
+        """What the status files say now (up to half a second old): learner updates, transitions
+        sent (every actor incarnation) and received, env steps, and the replay's queue of
+        received but unhandled messages."""
+        st = self.statuses()
+        actor_docs = [doc["counters"] for n, docs in st.items() if n.startswith("actor-") for doc in docs]
 
-    def budget_reached(self) -> bool:
+        def newest(name: str) -> dict:
+            return (st.get(name) or [{}])[-1].get("counters", {})
+
+        replay = newest("replay-0")
+        return {"updates": int(newest("learner-0").get("updates", 0)),
+                "sent": sum(c.get("sent_transitions", 0) for c in actor_docs),
+                "received": int(replay.get("inserts", 0)),
+                "env_steps": sum(c.get("env_steps", 0) for c in actor_docs),
+                "replay_queue": int(replay.get("backlog", 0))}
+
+    def budget_reached(self, now: dict[str, int]) -> bool:
         if self.cfg.updates:
-            return self.learner_updates() - self.updates_at_start >= self.cfg.updates
+            return now["updates"] - self.at_budget_start["updates"] >= self.cfg.updates
         return time.monotonic() - self.started >= self.cfg.minutes * 60
 
     def wait_for_replay_to_drain(self, timeout_s: float = 20.0) -> None:
         """After the actors stop: wait until the replay has taken in everything they sent."""
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
-            sent, received = self._sent_and_received()
-            if received >= sent:
+            now = self.progress()
+            if now["received"] >= now["sent"]:
                 return
             time.sleep(0.25)
         log.warning("the replay did not take in every sent transition within %.0f s", timeout_s)
 
-    def _sent_and_received(self) -> tuple[int, int]:
-        st = self.statuses()
-        sent = sum(doc["counters"].get("sent_transitions", 0) for n, docs in st.items()
-                   if n.startswith("actor-") for doc in docs)
-        replay = st.get("replay-0") or [{}]
-        return sent, replay[-1].get("counters", {}).get("inserts", 0)
-
     def stop(self) -> None:
-        sent, received = self._sent_and_received()
-        self.backlog_at_stop = max(0, sent - received)  # status files lag by up to a second
+        self.at_budget_end = self.progress()
+        self.budget_s = time.monotonic() - self.started
+        # sent - received by the status files, which lag by up to half a second
+        self.backlog_at_stop = max(0, self.at_budget_end["sent"] - self.at_budget_end["received"])
         self.sup.stop(["actor"], timeout_s=30)
         self.wait_for_replay_to_drain()
         self.sup.stop(["learner"], timeout_s=180)
@@ -215,9 +225,13 @@ class Up:
                 with view.starting():
                     self.start(session)
                 self.started = time.monotonic()  # the budget counts from when everything is up
-                self.updates_at_start = self.learner_updates()
+                self.at_budget_start = self.progress()
                 with view.live():
-                    while not stop.is_set() and not self.budget_reached():
+                    while not stop.is_set():
+                        now = self.progress()
+                        self.replay_queue_max = max(self.replay_queue_max, now["replay_queue"])
+                        if self.budget_reached(now):
+                            break
                         self.sup.poll()
                         view.refresh()
                         stop.wait(0.5)

@@ -94,7 +94,8 @@ def test_up_accounts_for_every_transition(tmp_path):
         assert len(actor["weights_versions"]) >= 2, (ident, actor)
     assert t["received"] == sum(a["sent"] for a in summary["actors"].values())
     assert t["rejected_messages"] == 0
-    assert summary["learner"]["updates"] >= 150
+    budget = summary["budget"]  # counted from when both actors were producing
+    assert budget["at_start"]["sent"] > 0 and budget["at_end"]["updates"] - budget["at_start"]["updates"] >= 150
     assert summary["final_evaluation"] is not None and summary["trajectory_figure"]
     # The capture holds every kind of key.
     from mcap.reader import make_reader
