@@ -10,6 +10,11 @@ writer falls behind that far, messages are dropped and counted (never blocking Z
 Crash safety: chunks close at ``chunk_bytes`` (256 KiB uncompressed by default) or after
 ``chunk_age_s`` (1 s), and the file is flushed after every chunk, so a recorder killed outright
 loses at most its last open chunk: under 256 KiB or 1 s of traffic, whichever is less.
+
+Long runs: mcap's Writer keeps one chunk index per chunk in memory until the file is finished
+(about 1 KB each, some 20 chunks a second at the default system's traffic), so a capture is split
+into parts of at most ``split_bytes`` (1 GiB by default): ``run.mcap``, ``run.2.mcap``, ... Each
+part is a complete MCAP file with its own channels and schemas; ``parts`` lists them.
 """
 from __future__ import annotations
 
@@ -42,14 +47,19 @@ class Recorder:
     """Capture ``keys.everything()`` of a session into ``path`` (start, then stop to finish the file)."""
 
     def __init__(self, session: zenoh.Session, keys: Keys, path: str | Path, *, chunk_bytes: int = 256 << 10,
-                 chunk_age_s: float = 1.0, max_queue_bytes: int = 256 << 20, exclude: tuple[str, ...] = ()) -> None:
+                 chunk_age_s: float = 1.0, max_queue_bytes: int = 256 << 20, exclude: tuple[str, ...] = (),
+                 split_bytes: int = 1 << 30) -> None:
         """`exclude`: key expressions under the run's prefix (e.g. ``replay/batches/**``) to leave out.
 
         Raises:
             ValueError: an exclude pattern is not a valid key expression.
         """
+        if split_bytes <= 0:
+            raise ValueError(f"split size must be positive, got {split_bytes} bytes")
         self.session, self.keys, self.path = session, keys, Path(path)
         self.exclude = [_pattern(keys, p) for p in exclude]
+        self.split_bytes = split_bytes
+        self.parts: list[Path] = []
         self.chunk_bytes, self.chunk_age_s, self.max_queue_bytes = chunk_bytes, chunk_age_s, max_queue_bytes
         self._queue: collections.deque[tuple[str, bytes, int | None, int]] = collections.deque()
         self._queued_bytes = 0
@@ -60,7 +70,7 @@ class Recorder:
         self._subscriber: zenoh.Subscriber | None = None
         self._channels: dict[str, int] = {}
         self._schemas: dict[str, int] = {}
-        self._sequence: dict[int, int] = {}
+        self._sequence: dict[str, int] = {}
         self.written = 0
         self.written_bytes = 0
         self.dropped = 0
@@ -85,9 +95,7 @@ class Recorder:
     def start(self) -> Recorder:
         """Open the file, subscribe, and start the writer thread."""
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file = open(self.path, "wb")
-        self._writer = Writer(self._file, chunk_size=self.chunk_bytes, compression=CompressionType.ZSTD)
-        self._writer.start(profile="risnoma", library="risnoma bus.capture")
+        self._open_part()
         self._thread = threading.Thread(target=self._run, name="recorder-writer", daemon=True)
         self._thread.start()
         self._subscriber = self.session.declare_subscriber(self.keys.everything(), self._on_sample)
@@ -104,13 +112,28 @@ class Recorder:
         if self._thread is not None:
             self._thread.join()
             self._thread = None
-            self._writer.add_metadata("recorder", {"dropped": str(self.dropped), "untimed": str(self.untimed),
-                                                   "excluded": str(self.excluded),
-                                                   "exclude": " ".join(str(p) for p in self.exclude)})
-            self._writer.finish()
-            self._file.close()
+            self._finish_part()
             log.info("wrote %d messages (%.1f MB) to %s; dropped %d, excluded %d", self.written,
-                     self.written_bytes / 1e6, self.path, self.dropped, self.excluded)
+                     self.written_bytes / 1e6, ", ".join(str(p) for p in self.parts), self.dropped, self.excluded)
+
+    # ---- parts ----------------------------------------------------------------------
+    def _open_part(self) -> None:
+        n = len(self.parts) + 1
+        path = self.path if n == 1 else self.path.with_name(f"{self.path.stem}.{n}{self.path.suffix}")
+        self._file = open(path, "wb")
+        self._writer = Writer(self._file, chunk_size=self.chunk_bytes, compression=CompressionType.ZSTD)
+        self._writer.start(profile="risnoma", library="risnoma bus.capture")
+        self._channels.clear()
+        self._schemas.clear()
+        self.parts.append(path)
+
+    def _finish_part(self) -> None:
+        self._writer.add_metadata("recorder", {"dropped": str(self.dropped), "untimed": str(self.untimed),
+                                               "excluded": str(self.excluded),
+                                               "exclude": " ".join(str(p) for p in self.exclude),
+                                               "part": str(len(self.parts))})
+        self._writer.finish()
+        self._file.close()
 
     def __enter__(self) -> Recorder:
         return self.start()
@@ -145,18 +168,19 @@ class Recorder:
         channel = self._channel(key, data)
         if published is None:
             self.untimed += 1
-        seq = self._sequence.get(channel, 0)
-        self._sequence[channel] = seq + 1
+        seq = self._sequence.get(key, 0)  # per key, continued across parts
+        self._sequence[key] = seq + 1
         self._writer.add_message(channel, log_time=arrival, data=data,
                                  publish_time=arrival if published is None else published, sequence=seq)
         self.written += 1
         self.written_bytes += len(data)
 
-    def _close_chunk(self) -> None:
-        # mcap's Writer closes chunks by size only; close an old one early so a crash loses little.
-        finalize = getattr(self._writer, "_Writer__finalize_chunk", None)
-        if finalize is not None:
-            finalize()
+    def _chunk_closed(self) -> None:
+        """After a chunk went to disk: start the next part when this one is big enough."""
+        if self._file.tell() >= self.split_bytes:
+            self._finish_part()
+            self._open_part()
+            log.info("capture continues in %s", self.parts[-1])
 
     def _run(self) -> None:
         chunk_opened: float | None = None
@@ -173,13 +197,14 @@ class Recorder:
                 self._write(*item)
                 if chunk_opened is None:
                     chunk_opened = time.monotonic()
-                if self._file.tell() != before:  # a chunk was closed by size
+                if self._file.tell() != before:  # the writer closed a chunk by size
                     chunk_opened = None
                     self._file.flush()
+                    self._chunk_closed()
             if chunk_opened is not None and time.monotonic() - chunk_opened >= self.chunk_age_s:
-                self._close_chunk()
-                self._file.flush()
+                self._writer.flush()  # closes the open chunk early, so a crash loses little
                 chunk_opened = None
+                self._chunk_closed()
             if self._stopping.is_set():
                 with self._lock:
                     if not self._queue:

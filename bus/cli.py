@@ -46,6 +46,9 @@ class RecordArgs:
     """Messages waiting to be written beyond this many MiB are dropped (and counted)."""
     duration_s: float = 0.0
     """Stop after this many seconds (0: until a signal)."""
+    split_mib: int = 1024
+    """Continue in run.2.mcap, run.3.mcap, ... once a part reaches this many MiB (bounds the
+    writer's memory: it keeps an index entry per chunk until a part is finished)."""
     exclude: list[str] = dataclasses.field(default_factory=list)
     """Key expressions under the run's prefix to leave out, e.g. replay/batches/** (the replay's
     sample batches: two thirds of a capture's bytes)."""
@@ -66,7 +69,7 @@ def record_main(argv: list[str]) -> int:
         try:
             recorder = Recorder(session, Keys(args.bus.run), args.out, chunk_bytes=args.chunk_kib << 10,
                                 chunk_age_s=args.chunk_age_s, max_queue_bytes=args.max_queue_mib << 20,
-                                exclude=tuple(args.exclude)).start()
+                                exclude=tuple(args.exclude), split_bytes=args.split_mib << 20).start()
         except ValueError as exc:
             log.error("%s", exc)
             return 2
@@ -101,9 +104,19 @@ def inspect_main(argv: list[str]) -> int:
     """`risnoma inspect run.mcap [--json] [--topic KEY --show N] [--export DIR]`."""
     from bus import inspect
     from bus.messages import RunDims
+    from bus.reading import check_patterns
     args = tyro.cli(InspectArgs, args=argv, prog="risnoma inspect")
     if not args.path.is_file():
         print(f"risnoma inspect: no such file {args.path}", file=sys.stderr)
+        return 2
+    if (args.obs_dim is None) != (args.nvec is None):
+        print("risnoma inspect: --obs-dim and --nvec go together (the run's observation size and branch sizes)",
+              file=sys.stderr)
+        return 2
+    try:
+        check_patterns([args.topic] if args.topic else [])
+    except ValueError as exc:
+        print(f"risnoma inspect: --topic {exc}", file=sys.stderr)
         return 2
     if args.topic:
         print(inspect.show(args.path, args.topic, args.show))
@@ -114,7 +127,7 @@ def inspect_main(argv: list[str]) -> int:
         for file in files:
             print(f"  {file}")
         return 0
-    dims = RunDims(args.obs_dim, args.nvec) if args.obs_dim and args.nvec else None
+    dims = RunDims(args.obs_dim, args.nvec) if args.obs_dim is not None and args.nvec is not None else None
     summary = inspect.summarise(args.path, dims)
     print(json.dumps(summary, indent=2) if args.json else inspect.format_summary(summary))
     return 0
@@ -143,11 +156,17 @@ def play_main(argv: list[str]) -> int:
     """`risnoma play run.mcap [--rate 1.0 | --fast] [--connect ...] [--topics ...]`."""
     from bus.play import play
     from bus.process import setup_process
+    from bus.reading import check_patterns
     from bus.session import open_session_or_log
     args = tyro.cli(PlayArgs, args=argv, prog="risnoma play", config=_FLAT)
     stop = setup_process("play", args.bus.run)
     if not args.path.is_file():
         log.error("no such file %s", args.path)
+        return 2
+    try:
+        check_patterns(args.topics)
+    except ValueError as exc:
+        log.error("--topics: %s", exc)
         return 2
     session = open_session_or_log(args.bus, log)
     if session is None:

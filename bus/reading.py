@@ -29,6 +29,15 @@ class Record:
     data: bytes
 
 
+def check_patterns(patterns: Iterable[str]) -> None:
+    """Raise ValueError naming the first pattern that is not a Zenoh key expression."""
+    for p in patterns:
+        try:
+            zenoh.KeyExpr(p)
+        except zenoh.ZError as exc:
+            raise ValueError(f"{p!r} is not a key expression: {str(exc).split(' at ')[0]}") from None
+
+
 def topic_matches(topic: str, patterns: Iterable[str]) -> bool:
     """True if ``topic`` equals or is included by one of the key expressions in ``patterns``."""
     patterns = list(patterns)

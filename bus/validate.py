@@ -188,6 +188,21 @@ def check_endpoints(e: Endpoints) -> None:
                 _number(f"sets[{s}][{r}]", c)
     if not isinstance(e.report, dict):
         raise Invalid(f"report must be an object, got {type(e.report).__name__}")
+    _finite_json("report", e.report)
+
+
+def _finite_json(where: str, value: object, depth: int = 0) -> None:
+    """Every number inside a JSON value is finite (json reads 1e400 as inf); nesting is bounded."""
+    if depth > 32:
+        raise Invalid(f"{where}: nested more than 32 levels")
+    if isinstance(value, dict):
+        for key, item in value.items():
+            _finite_json(f"{where}.{key}", item, depth + 1)
+    elif isinstance(value, list):
+        for i, item in enumerate(value):
+            _finite_json(f"{where}[{i}]", item, depth + 1)
+    elif isinstance(value, float) and not math.isfinite(value):
+        raise Invalid(f"{where} is {value}, not a finite number")
 
 
 def check_metrics(m: Metrics) -> None:

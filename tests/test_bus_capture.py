@@ -151,6 +151,11 @@ def test_inspect_summary_show_export(recorded: tuple[str, Path, list[tuple[str, 
     arrays = np.load(out / "risnoma__rt__transitions__a0.npz")
     assert arrays["obs"].shape == (6 * 8, 23) and arrays["action"].dtype == np.int64
     assert (out / "risnoma__rt__weights__v12.npz").exists()
+    # bad flags: one line naming what is wrong, exit 2
+    assert inspect_main([str(path), "--topic", "risnoma//rt"]) == 2
+    assert "is not a key expression" in capsys.readouterr().err
+    assert inspect_main([str(path), "--obs-dim", "23"]) == 2
+    assert "--obs-dim and --nvec go together" in capsys.readouterr().err
 
 
 def test_inspect_counts_invalid_messages(endpoint: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -239,3 +244,30 @@ def test_exclude_leaves_out_matching_keys(endpoint: str, tmp_path: Path) -> None
     with pytest.raises(ValueError, match="exclude pattern 'replay//x'"):
         Recorder(None, keys, tmp_path / "never.mcap", exclude=("replay//x",))  # type: ignore[arg-type]
     assert not (tmp_path / "never.mcap").exists()
+
+
+def test_long_capture_is_split_into_complete_parts(endpoint: str, tmp_path: Path) -> None:
+    keys, path = Keys("split"), tmp_path / "long.mcap"
+    stream = _stream(keys, 12)
+    with _session(endpoint, "split") as rs, _session(endpoint, "split") as ps:
+        recorder = Recorder(rs, keys, path, chunk_bytes=8 << 10, split_bytes=16 << 10).start()
+        try:
+            _publish(ps, stream)
+            assert _wait(lambda: recorder.written >= len(stream))
+        finally:
+            recorder.stop()
+    assert len(recorder.parts) >= 2 and recorder.parts[0] == path
+    assert recorder.parts[1] == tmp_path / "long.2.mcap"
+    got: dict[str, list[tuple[int, bytes]]] = defaultdict(list)
+    for part in recorder.parts:
+        with open(part, "rb") as f:
+            reader = make_reader(f, validate_crcs=True)
+            assert reader.get_summary().statistics.message_count > 0
+            for schema, channel, message in reader.iter_messages(log_time_order=False):
+                assert schema is not None or channel.message_encoding == "application/octet-stream"
+                got[channel.topic].append((message.sequence, message.data))
+    sent: dict[str, list[bytes]] = defaultdict(list)
+    for key, data in stream:
+        sent[key].append(data)
+    assert {k: [d for _, d in v] for k, v in got.items()} == sent  # nothing lost or repeated across parts
+    assert all([s for s, _ in v] == list(range(len(v))) for v in got.values())  # sequences continue

@@ -222,3 +222,11 @@ def test_priority_update_type() -> None:
     pu = PriorityUpdate(torch.arange(3), torch.ones(3), "l1")
     assert messages_equal(decode(encode(pu), PriorityUpdate), pu)
     assert isinstance(decode(encode(MESSAGES[0]), TransitionBatch, DIMS), TransitionBatch)
+
+
+def test_endpoints_report_must_hold_finite_numbers() -> None:
+    base = b'{"schema":"risnoma.Endpoints","version":1,"sets":[[[1.0,5.5,1.0,0.5]]],"report":'
+    assert decode(base + b'{"rmse":{"lstm":0.1},"ok":true,"n":[1,2]}}').report["rmse"]["lstm"] == 0.1
+    for bad, where in ((b'{"rmse":{"lstm":1e400}}}', "report.rmse.lstm"), (b'{"w":[0.5,NaN]}}', "NaN")):
+        with pytest.raises(BusDecodeError, match=where):
+            decode(base + bad, source="test")
