@@ -91,7 +91,8 @@ def main() -> None:
         for b in args.batches:
             rates[b].append(batched(config, b, args.seconds))
     loop = float(np.median(loops))
-    print(f"per-room numpy loop: {loop:,.0f} room-steps/s (median of {args.rounds})\n")
+    print(f"per-room numpy loop: {loop:,.0f} room-steps/s (median of {args.rounds}; walked over 64 rooms: a "
+          f"loop's cost per room-step does not depend on how many rooms it walks, so it is the baseline for every B)\n")
     print(f"{'B':>6} {'batched room-steps/s':>22} {'x loop':>8}")
     for b in args.batches:
         rate = float(np.median(rates[b]))

@@ -149,12 +149,16 @@ def main() -> int:
     parser.add_argument("--profile", action="store_true", help="print a cProfile of the full update")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    print(f"learner step, one thread, torch {torch.__version__}; ms per update (lower is better)")
-    print(f"{'batch':>6} {'plain':>8} {'loss':>8} {'full':>8} {'plain/loss':>11} {'plain/full':>11}")
+    print(f"learner step, one thread, torch {torch.__version__}; ms per update and updates/s")
+    print(f"{'batch':>6} {'plain ms':>9} {'loss ms':>8} {'full ms':>8} {'plain/s':>8} {'loss/s':>7} {'full/s':>7} "
+          f"{'plain/loss':>11} {'plain/full':>11}")
     for batch_size in args.batches:
         r = bench(batch_size, args.iters, args.profile)
-        print(f"{batch_size:>6} {r['plain']:>8.2f} {r['loss']:>8.2f} {r['full']:>8.2f} "
+        print(f"{batch_size:>6} {r['plain']:>9.2f} {r['loss']:>8.2f} {r['full']:>8.2f} {1e3 / r['plain']:>8.0f} "
+              f"{1e3 / r['loss']:>7.0f} {1e3 / r['full']:>7.0f} "
               f"{r['plain'] / r['loss']:>11.2f} {r['plain'] / r['full']:>11.2f}")
+    print("full/plain ratio = updates/s of the D3QN update as training runs it over a hand-written torch step "
+          "(goal >= 0.8)")
     return 0
 
 
