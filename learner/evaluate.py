@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import logging
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
@@ -217,8 +218,12 @@ def main(argv: list[str]) -> int:
         log.error("%s", exc)
         return 2
     console = Console(quiet=True) if cfg.json else Console()
-    summary = evaluate_run(cfg.checkpoint, room, episodes=cfg.episodes, seed=cfg.seed, out=cfg.out, policies=policies, sets=sets,
-                           console=console, per_episode=True)
+    try:
+        summary = evaluate_run(cfg.checkpoint, room, episodes=cfg.episodes, seed=cfg.seed, out=cfg.out,
+                               policies=policies, sets=sets, console=console, per_episode=True)
+    except ValueError as exc:  # endpoint sets that break the room's rules, a network that does not fit
+        print(f"risnoma evaluate: {exc}", file=sys.stderr)
+        return 2
     if cfg.json:
         print(json.dumps(summary, indent=2))
     return 0

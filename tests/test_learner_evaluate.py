@@ -96,6 +96,29 @@ def test_bad_endpoint_file(tmp_path: Path) -> None:
         ev.load_endpoint_file(tmp_path / "bad.json")
 
 
+GOOD_SET = [[1.05, 5.45, 2.05, 0.55], [4.05, 5.45, 4.05, 0.55], [6.05, 5.45, 6.05, 0.55]]
+
+
+@pytest.mark.parametrize(("robot", "row", "message"), [
+    (1, [1.05, 5.45, 4.05, 0.55], "endpoint set 1: the starts of robots 0 and 1 are 0 cell(s) apart"),
+    (2, [6.05, 4.95, 6.05, 0.55], "endpoint set 1, robot 2: start (6.05, 4.95) is not in the start band"),
+    (0, [1.5, 2.0, 2.05, 0.55], "endpoint set 1, robot 0: start position (1.5, 2.0) is inside an obstacle"),
+    (1, [4.05, 5.45, 4.05, 1.25], "endpoint set 1, robot 1: goal (4.05, 1.25) is not in the goal band"),
+    (2, [6.05, 5.45, 4.15, 0.55], "endpoint set 1: the goals of robots 1 and 2 are 1 cell(s) apart"),
+])
+def test_evaluate_cli_rejects_bad_endpoint_sets(tmp_path: Path, capsys: pytest.CaptureFixture[str], robot: int,
+                                                row: list[float], message: str) -> None:
+    bad = [list(r) for r in GOOD_SET]
+    bad[robot] = row
+    (tmp_path / "sets.json").write_text(json.dumps([GOOD_SET, bad]))
+    assert ev.main(["--policy", "shortest", "--endpoints", str(tmp_path / "sets.json"), "--json"]) == 2
+    captured = capsys.readouterr()
+    assert f"risnoma evaluate: {message}" in captured.err
+    assert "Traceback" not in captured.err and captured.out == ""
+    (tmp_path / "sets.json").write_text(json.dumps([GOOD_SET]))
+    assert ev.main(["--policy", "shortest", "--endpoints", str(tmp_path / "sets.json"), "--json"]) == 0
+
+
 def test_learned_policy_checks_the_room(run: Path) -> None:
     learner = ev.load_checkpoint(run / "run" / "checkpoint")[0]
     with pytest.raises(ValueError, match="does not fit"):

@@ -49,3 +49,35 @@ def test_rates_table(capsys):
 def test_map_writes_a_png(tmp_path):
     assert cli.main(["room", "map", "--out", str(tmp_path / "room.png")]) == 0
     assert (tmp_path / "room.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+ROOM_TOML = "[room]\nelements = 30\nscheme = \"RIS-OMA\"\nphase_bits = 2\n"
+
+
+@pytest.mark.parametrize(("flags", "phases", "title"), [
+    ([], "0,1,2,3,0,1", "RIS-OMA, K = 30, B0 = 2"),  # the file, untouched by flag defaults
+    (["--scheme", "RIS-NOMA"], "0,1,2,3,0,1", "RIS-NOMA, K = 30, B0 = 2"),
+    (["--phase-bits", "3"], "0,1,2,7,0,1", "RIS-OMA, K = 30, B0 = 3"),
+    (["--elements", "20"], "0,1,2,3", "RIS-OMA, K = 20, B0 = 2"),
+])
+def test_rates_config_file_is_honoured_and_flags_override_it(tmp_path, capsys, flags, phases, title):
+    (tmp_path / "room.toml").write_text(ROOM_TOML)
+    args = ["--positions", EXAMPLE[1], "--phases", phases, "--powers", "3,2,0", "--config", str(tmp_path / "room.toml")]
+    assert cli.main(["room", "rates", *args, *flags]) == 0, capsys.readouterr().err
+    assert title in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(("flags", "scheme", "elements"), [
+    ([], "RIS-OMA", 30),
+    (["--scheme", "Without-RIS-NOMA"], "Without-RIS-NOMA", 30),
+    (["--elements", "10"], "RIS-OMA", 10),
+])
+def test_map_config_file_is_honoured_and_flags_override_it(tmp_path, monkeypatch, flags, scheme, elements):
+    from actors.room import plots
+
+    seen = {}
+    monkeypatch.setattr(plots, "room_map", lambda config, out: seen.update(config=config))
+    (tmp_path / "room.toml").write_text(ROOM_TOML)
+    assert cli.main(["room", "map", "--config", str(tmp_path / "room.toml"), "--out", str(tmp_path / "m.png"),
+                     *flags]) == 0
+    assert (seen["config"].scheme, seen["config"].elements, seen["config"].phase_bits) == (scheme, elements, 2)

@@ -7,7 +7,8 @@ import torch
 from torchrl.envs.utils import check_env_specs
 
 from actors.room import ConfigError, RoomConfig, RoomEnv, endpoint_sets, run_episodes
-from actors.room.policies import RandomPolicy, masked_uniform, one_hot_action, shortest_policy
+from actors.room.geometry import STAY
+from actors.room.policies import RandomPolicy, greedy_policy, masked_uniform, one_hot_action, shortest_policy
 
 
 def _random_rollout(config: RoomConfig, b: int, seed: int):
@@ -185,3 +186,50 @@ def test_endpoint_sets_respect_bands_and_separation():
             for b in range(a + 1, 3):
                 assert max(abs(s[a, 0] - s[b, 0]), abs(s[a, 1] - s[b, 1])) >= 2
                 assert max(abs(s[a, 2] - s[b, 2]), abs(s[a, 3] - s[b, 3])) >= 2
+
+
+GOOD = [[1.05, 5.45, 2.05, 0.55], [4.05, 5.45, 4.05, 0.55], [6.05, 5.45, 6.05, 0.55]]
+
+
+def _with(robot: int, row: list[float]) -> list[list[float]]:
+    out = [list(r) for r in GOOD]
+    out[robot] = row
+    return out
+
+
+@pytest.mark.parametrize(("robot", "row", "message"), [
+    (1, [1.05, 5.45, 4.05, 0.55], "the starts of robots 0 and 1 are 0 cell(s) apart"),  # same start cell
+    (1, [1.15, 5.45, 4.05, 0.55], "the starts of robots 0 and 1 are 1 cell(s) apart"),  # neighbours
+    (2, [6.05, 5.45, 4.15, 0.65], "the goals of robots 1 and 2 are 1 cell(s) apart"),
+    (1, [4.05, 4.95, 4.05, 0.55], "robot 1: start (4.05, 4.95) is not in the start band"),
+    (2, [6.05, 4.45, 6.05, 0.55], "robot 2: start position (6.05, 4.45) is inside an obstacle"),
+    (0, [1.05, 5.45, 1.05, 0.55], "robot 0: goal (1.05, 0.55) is not in the goal band"),
+    (2, [6.05, 5.45, 6.05, 1.05], "robot 2: goal (6.05, 1.05) is not in the goal band"),
+    (2, [6.05, 5.45, 6.05, 1.55], "robot 2: goal position (6.05, 1.55) is inside an obstacle"),
+    (0, [8.5, 5.45, 2.05, 0.55], "robot 0: start position (8.5, 5.45) is outside the room"),
+])
+def test_set_endpoints_rejects_bad_sets(robot, row, message):
+    env = RoomEnv(RoomConfig(), batch_size=[2])
+    with pytest.raises(ValueError, match="^endpoint set 1") as info:
+        env.assign_endpoints([GOOD, _with(robot, row)])
+    assert message in str(info.value)
+    assert env._assigned is None and env._candidates is None  # nothing half-taken
+    env.assign_endpoints([GOOD, GOOD])  # the good set alone passes
+
+
+def test_greedy_falls_back_to_an_allowed_move_when_only_all_stay_is_left():
+    config = RoomConfig()
+    env = RoomEnv(config, batch_size=[2])
+    env.assign_endpoints([GOOD, GOOD])
+    policy = greedy_policy(config).bind(env)
+    td = env.reset()
+    n_phase = config.n_sub * config.n_phases
+    moves = td["action_mask"][:, n_phase : n_phase + 5 * config.robots].view(2, config.robots, 5)
+    moves[0] = False
+    moves[0, :, STAY] = True  # room 0: every robot may only stay (the all-stay step is then the only one)
+    td["action_mask"][:, n_phase : n_phase + 5 * config.robots] = moves.flatten(1)
+    action = policy(td)["action"]
+    assert (action.bool() & ~td["action_mask"]).sum() == 0, "greedy took a masked choice"
+    chosen = action[:, n_phase : n_phase + 5 * config.robots].view(2, config.robots, 5).argmax(-1)
+    assert chosen[0].eq(STAY).all()
+    assert not chosen[1].eq(STAY).all()  # room 1 is unconstrained: greedy still moves

@@ -24,12 +24,12 @@ class RatesArgs:
     """Power level per robot, 'n,n,n' (0 .. a - 1)."""
     order: str = "optimal"
     """Decoding order: optimal, fixed, random, or an explicit permutation 'i,j,k' (first decoded first)."""
-    scheme: str = "RIS-NOMA"
-    """Scheme: one of RIS-NOMA, RIS-NOMA-2bit, RIS-NOMA-1bit, RIS-Random-NOMA, RIS-Fix-NOMA, RIS-OMA, Without-RIS-NOMA, Without-RIS-OMA."""
-    elements: int = 20
-    """K: RIS elements."""
-    phase_bits: int = 3
-    """B0: phase bits."""
+    scheme: str | None = None
+    """Scheme: one of RIS-NOMA, RIS-NOMA-2bit, RIS-NOMA-1bit, RIS-Random-NOMA, RIS-Fix-NOMA, RIS-OMA, Without-RIS-NOMA, Without-RIS-OMA (default: the config's, else RIS-NOMA)."""
+    elements: int | None = None
+    """K: RIS elements (default: the config's, else 20)."""
+    phase_bits: int | None = None
+    """B0: phase bits (default: the config's, else 3)."""
     config: Path | None = None
     """A TOML room configuration to start from (flags above override it)."""
     json: bool = False
@@ -42,12 +42,12 @@ class MapArgs:
 
     out: Path = Path("room.png")
     """Output PNG."""
-    scheme: str = "RIS-NOMA"
-    """Scheme (see `room rates --help`)."""
-    elements: int = 20
-    """K: RIS elements."""
+    scheme: str | None = None
+    """Scheme (see `room rates --help`; default: the config's, else RIS-NOMA)."""
+    elements: int | None = None
+    """K: RIS elements (default: the config's, else 20)."""
     config: Path | None = None
-    """A TOML room configuration."""
+    """A TOML room configuration to start from (flags above override it)."""
 
 
 @dataclass
@@ -64,8 +64,13 @@ class DemoArgs:
     """A TOML room configuration."""
 
 
-def _load(config: Path | None, **overrides: object) -> RoomConfig:
+def _load(config: Path | None, **flags: object) -> RoomConfig:
+    """The room of `config` (else the defaults) with the flags the user gave (not None) on top."""
+    scheme = flags.get("scheme")
+    if scheme is not None and scheme not in SCHEMES:
+        raise ConfigError(f"--scheme {scheme!r} is not one of {', '.join(SCHEMES)}")
     base = RoomConfig.from_toml(config) if config else RoomConfig()
+    overrides = {k: v for k, v in flags.items() if v is not None}
     return base.replace(**overrides) if overrides else base
 
 
@@ -97,8 +102,6 @@ def rates_main(argv: list[str]) -> int:
 
     args = tyro.cli(RatesArgs, args=argv, prog="risnoma room rates")
     try:
-        if args.scheme not in SCHEMES:
-            raise ConfigError(f"--scheme {args.scheme!r} is not one of {', '.join(SCHEMES)}")
         config = _load(args.config, scheme=args.scheme, elements=args.elements, phase_bits=args.phase_bits)
         positions = _positions(args.positions)
         order: str | list[int] = args.order if args.order in ("optimal", "fixed", "random") else _ints(args.order, "order")

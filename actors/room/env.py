@@ -101,19 +101,49 @@ class RoomEnv(EnvBase):
 
     # ---- endpoints --------------------------------------------------------------------
     def set_endpoints(self, sets: torch.Tensor | np.ndarray | list) -> None:
-        """Candidate endpoint sets (S, X, 4) in metres (x0, y0, x1, y1), snapped to cells."""
+        """Candidate endpoint sets (S, X, 4) in metres (x0, y0, x1, y1), snapped to cells.
+
+        Every set must obey the rules endpoints are drawn by (room.md section 6): each start on a
+        free cell of the start band, each goal on a free cell of the goal band, and the robots
+        at least `min_separation` cells apart (Chebyshev) at both ends.
+
+        Raises:
+            ValueError: naming the set, the robot(s) and the broken rule; no set is taken then.
+        """
         arr = np.asarray(sets, dtype=np.float64)
         x = self.config.robots
         if arr.ndim != 3 or arr.shape[1:] != (x, 4):
             raise ValueError(f"endpoint sets must have shape (S, {x}, 4), got {arr.shape}")
-        geo = self.geometry
+        if len(arr) == 0:
+            raise ValueError("no endpoint sets given")
+        geo, c = self.geometry, self.config
+        in_start = np.zeros(geo.n_cells, dtype=bool)
+        in_start[geo.start_cells] = True
+        ends = (("start", 0, in_start, c.start_band), ("goal", 1, (self._slot_of >= 0).numpy(), c.goal_band))
         cells = np.zeros((len(arr), x, 2), dtype=np.int64)
         for s, rows in enumerate(arr):
-            for i, (x0, y0, x1, y1) in enumerate(rows):
-                cells[s, i] = geo.cell_of(x0, y0), geo.cell_of(x1, y1)
-                if self._slot_of[cells[s, i, 1]] < 0:
-                    raise ValueError(f"endpoint set {s}, robot {i}: goal ({x1}, {y1}) is not in the goal band")
-        self._candidates = torch.as_tensor(cells)
+            for i, row in enumerate(rows):
+                for end, col, allowed, band in ends:
+                    px, py = row[2 * col : 2 * col + 2]
+                    where = f"endpoint set {s}, robot {i}: {end}"
+                    try:
+                        cells[s, i, col] = geo.cell_of(px, py)
+                    except ValueError as exc:  # "position (x, y) is outside the room / inside an obstacle"
+                        raise ValueError(f"{where} {exc}") from None
+                    if not allowed[cells[s, i, col]]:
+                        cx, cy = geo.centre(cells[s, i, col])
+                        raise ValueError(f"{where} ({px}, {py}) is not in the {end} band {band} "
+                                         f"(cell centre ({cx:.2f}, {cy:.2f}))")
+        flat = torch.as_tensor(cells)
+        # The separation rule of the draw (`_chebyshev`); the first offending set is reported.
+        close = torch.stack([self._chebyshev(flat[..., 0]), self._chebyshev(flat[..., 1])], 1)  # (S, 2, X, X)
+        bad = (close < c.min_separation).nonzero()
+        if len(bad):
+            s, col, i, j = bad[0].tolist()
+            raise ValueError(f"endpoint set {s}: the {('starts', 'goals')[col]} of robots {i} and {j} are "
+                             f"{int(close[s, col, i, j])} cell(s) apart (Chebyshev), need >= "
+                             f"{c.min_separation}")
+        self._candidates = flat
 
     def assign_endpoints(self, sets: torch.Tensor | np.ndarray | list) -> None:
         """Give room b the endpoint set b (B sets, (B, X, 4) metres) at every reset (evaluation)."""
@@ -146,13 +176,18 @@ class RoomEnv(EnvBase):
             todo[idx] = False
         return starts, goals
 
-    def _separated(self, cells: torch.Tensor) -> torch.Tensor:
-        """Every pair at least min_separation cells apart (Chebyshev): (n,) bool."""
+    def _chebyshev(self, cells: torch.Tensor) -> torch.Tensor:
+        """Chebyshev distances (n, X, X), in cells, between the robots of each row of flat `cells`
+        (n, X), entry [., i, j] for i < j; the diagonal and i > j hold 10^6 (each pair once)."""
         ny = self.geometry.ny
         ix, iy = cells // ny, cells % ny
         cheb = torch.maximum((ix[:, :, None] - ix[:, None, :]).abs(), (iy[:, :, None] - iy[:, None, :]).abs())
-        cheb = cheb + torch.eye(cells.shape[1], dtype=torch.long) * 10**6
-        return (cheb >= self.config.min_separation).flatten(1).all(1)
+        upper = torch.ones(cells.shape[1], cells.shape[1], dtype=torch.bool).triu(1)
+        return torch.where(upper, cheb, 10**6)
+
+    def _separated(self, cells: torch.Tensor) -> torch.Tensor:
+        """Every pair at least min_separation cells apart (Chebyshev): (n,) bool."""
+        return (self._chebyshev(cells) >= self.config.min_separation).flatten(1).all(1)
 
     # ---- torchrl hooks ----------------------------------------------------------------
     def _set_seed(self, seed: int | None) -> None:

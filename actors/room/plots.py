@@ -10,7 +10,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from matplotlib.colors import LogNorm  # noqa: E402
-from matplotlib.patches import Rectangle  # noqa: E402
+from matplotlib.patches import Patch, Rectangle  # noqa: E402
 
 from actors.room.config import RoomConfig  # noqa: E402
 from actors.room.model import RoomModel  # noqa: E402
@@ -23,8 +23,10 @@ def draw_room(ax, config: RoomConfig, bands: bool = True) -> None:
         tall = h >= config.ceiling - 1e-9
         ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, facecolor="0.25" if tall else "0.55",
                                edgecolor="black", lw=0.8, zorder=3))
-        ax.text((x0 + x1) / 2, (y0 + y1) / 2, f"{h:g} m", ha="center", va="center", fontsize=7,
-                color="white", zorder=4)
+        # The RIS bar is drawn over the box it hangs above: its label then goes to the bottom edge.
+        under_ris = x0 <= config.ris[0] <= x1 and y0 <= config.ris[1] <= y1
+        ax.text((x0 + x1) / 2, y0 + 0.08 if under_ris else (y0 + y1) / 2, f"{h:g} m", ha="center",
+                va="bottom" if under_ris else "center", fontsize=7, color="white", zorder=4)
     if bands:
         for band, colour, label in ((config.start_band, "tab:green", "start band"),
                                     (config.goal_band, "tab:red", "goal band")):
@@ -75,7 +77,7 @@ def room_map(config: RoomConfig, out: str | Path) -> Path:
     model = RoomModel(config)
     geo = model.geometry
     rates = best_single_rates(config)
-    fig, ax = plt.subplots(figsize=(10, 7.2), constrained_layout=True)
+    fig, ax = plt.subplots(figsize=(10, 7.8), constrained_layout=True)
     extent = (0, config.room_x, 0, config.room_y)
     finite = rates[np.isfinite(rates)]
     norm = LogNorm(vmin=max(float(finite.min()), 1e-4), vmax=float(finite.max()))
@@ -87,11 +89,14 @@ def room_map(config: RoomConfig, out: str | Path) -> Path:
     ax.contour(geo.xy[..., 0], geo.xy[..., 1], blind.astype(float), levels=[0.5], colors="white",
                linewidths=0.7, zorder=2)
     draw_room(ax, config)
-    ax.plot([], [], color="white", lw=0.7, label="AP blind zone (hatched: AP-robot link blocked)")
     fig.colorbar(im, ax=ax, shrink=0.85, label="best single-robot rate (bit/s/Hz, log scale): all power, best phases")
     ax.set_title(f"{config.scheme}: K = {config.elements} elements, B0 = {config.bits} bits, "
                  f"P = {config.power_dbm:g} dBm; blind zone {blind.sum() / geo.free.sum():.0%} of free cells")
-    ax.legend(loc="upper left", fontsize=8, framealpha=0.9)
+    # Outside the axes, so it hides none of the room (the start band reaches its top-left corner).
+    handles, labels = ax.get_legend_handles_labels()
+    handles.append(Patch(facecolor="0.75", edgecolor="black", hatch="////", lw=0.7))
+    labels.append("AP blind zone (hatched, white edge): AP-robot link blocked")
+    fig.legend(handles, labels, loc="outside lower center", ncol=3, fontsize=8)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=130)

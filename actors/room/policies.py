@@ -175,11 +175,16 @@ class GreedyPolicy(_Planner):
         b, x = allowed.shape[:2]
         joint = torch.tensor(list(itertools.product(range(5), repeat=x)), dtype=torch.long)  # (J, X)
         robot = torch.arange(x)
-        ok = allowed[:, robot, joint].all(-1)  # (B, J)
+        permitted = allowed[:, robot, joint].all(-1)  # (B, J): every robot's move is in its mask
         cells = targets[:, robot, joint]  # (B, J, X)
         distinct = (cells[..., :, None] != cells[..., None, :]).sum((-1, -2)) == x * (x - 1)
-        ok &= distinct & ~(joint == STAY).all(1)
-        ok[~ok.any(1), 0] = allowed[~ok.any(1)][:, robot, joint[0]].all(-1)  # nothing valid: take any
+        ok = permitted & distinct & ~(joint == STAY).all(1)
+        # Nothing but all-stay (or only colliding moves) left: fall back to the permitted moves,
+        # all-stay included, so the pick never leaves the masks (every robot has a permitted move).
+        stuck = ~ok.any(1)
+        ok[stuck] = permitted[stuck] & distinct[stuck]
+        stuck = ~ok.any(1)
+        ok[stuck] = permitted[stuck]
         assert self.allocator is not None
         flat = cells[ok]
         _, _, score = self.allocator.best(flat, rounds=1, quick=True, powers=False)
