@@ -127,8 +127,7 @@ class Up:
         learner = self.sup.add(Child("learner", "0", [*self._common("0"), "--out", str(self.out)], logs))
         self._wait_alive(session, "learner", "0", learner)
         if cfg.predictor:
-            self.sup.add(Child("predictor", "0", ["--connect", self.endpoint, "--run", self.run,
-                                                  "--room", str(cfg.config), *shlex.split(cfg.predictor_flags)],
+            self.sup.add(Child("predictor", "0", [*self._common("0"), *shlex.split(cfg.predictor_flags)],
                                     logs, status=False))
         for i in range(cfg.actors):
             argv = [*self._common(str(i)), "--n-actors", str(cfg.actors)]

@@ -2,7 +2,7 @@
 
 For each generator and N it fits the model with the acceptance loop on K seeded histories and
 prints the test-part RMSE (normalised, eq. (9)) of the LSTM, ARIMA, both fusions and the naive
-baselines, averaged over the seeds, with the fusion's indicator I and how many fits were accepted.
+baselines, averaged over the seeds, each with its indicator I, and how many fits were accepted.
 """
 from __future__ import annotations
 
@@ -79,16 +79,23 @@ def run_report(cfg: ReportConfig, console: Console | None = None) -> list[dict[s
 
 
 def render(rows: list[dict[str, Any]], console: Console) -> None:
-    """Print the rows as a rich table; the best RMSE of each row is bold."""
-    table = Table(title="test-part RMSE (normalised, mean over seeds); I = indicator of the CRITIC fusion")
-    for col in ("gen", "N", *(SHORT[m] for m in MODELS), "I", "acc", "fit s"):
+    """Print the rows as a rich table: each model's cell holds its RMSE and, below it, its
+    indicator I; the best RMSE of each row is bold (fits in 100 columns)."""
+    table = Table(title="test-part RMSE (normalised, mean over seeds) and below it the indicator I",
+                  show_lines=True)
+    for col in ("gen", "N", *(SHORT[m] for m in MODELS), "acc", "fit s"):
         table.add_column(col, justify="right")
     for row in rows:
         best = min(MODELS, key=lambda m: row[m]["rmse"])
-        cells = [f"[bold]{row[m]['rmse']:.4f}[/bold]" if m == best else f"{row[m]['rmse']:.4f}" for m in MODELS]
-        table.add_row(row["generator"], str(row["n"]), *cells, f"{row['fusion_critic']['indicator']:.3f}",
-                      f"{row['accepted']}/{row['seeds']}", f"{row['train_s']:.1f}")
+        cells = []
+        for m in MODELS:
+            rmse = f"[bold]{row[m]['rmse']:.4f}[/bold]" if m == best else f"{row[m]['rmse']:.4f}"
+            cells.append(f"{rmse}\n[dim]I[/dim] {row[m]['indicator']:.3f}")
+        table.add_row(row["generator"], str(row["n"]), *cells, f"{row['accepted']}/{row['seeds']}",
+                      f"{row['train_s']:.1f}")
     console.print(table)
+    console.print("I = sqrt(mean |prediction - truth|) on the test part, normalised; "
+                  "acc = fits whose fusion passed I <= threshold", style="dim")
 
 
 def plot(rows: list[dict[str, Any]], path: Path) -> None:

@@ -7,26 +7,31 @@ every ``get`` on that key with the latest one. A request it cannot parse (a payl
 parameter, a bad ``sets=K``) gets an error reply naming the problem; so does a request that comes
 before the model is ready. It stops on SIGINT/SIGTERM.
 
-`risnoma up` runs it as ``risnoma predictor --connect <router> --run <run>`` (``main(argv)``),
-or in-process as ``serve(ServiceConfig(...), stop_event)``.
+Like every role it takes ``--config FILE`` (the system TOML: ``[bus]`` and ``[bus.security]``
+fill the bus settings, ``[predictor]`` (with ``[predictor.lstm]``, ``[predictor.arima]``) the
+predictor's, ``[room]`` the room the candidates snap to), ``--id`` and the other common role
+flags; flags override the file, and ``--room FILE`` overrides the ``[room]`` table. Exit status:
+0 on a clean stop, 1 when the bus is unreachable or the fit fails, 2 on a bad configuration.
+
+`risnoma up` runs it as ``risnoma predictor --config <file> --connect <router> --run <run> --id 0``
+(``main(argv)``), or in-process as ``serve(Args(...), stop_event)``.
 """
 from __future__ import annotations
 
 import logging
-import sys
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Literal
 
-import tyro
 import zenoh
 
 from bus.codec import encode
 from bus.keys import Keys, qos
 from bus.messages import Endpoints, Metrics
-from bus.session import BusConfig, declare_alive, open_session_or_log
+from bus.roles import RoleOptions, StatusFile, parse_role_args, room_table
+from bus.session import declare_alive, open_session_or_log
 from predictor.endpoints import make_endpoints
 from predictor.history import generate
 from predictor.model import ModelConfig, Predictor, fit
@@ -37,10 +42,10 @@ ROLE = "predictor"
 
 
 @dataclass
-class ServiceConfig:
-    """The LSTM-ARIMA endpoint predictor service."""
+class PredictorConfig(ModelConfig):
+    """The predictor's settings (the `[predictor]` table; the model's own under it, e.g.
+    `[predictor.lstm]`)."""
 
-    bus: BusConfig = field(default_factory=BusConfig)
     generator: Literal["drift", "uniform"] = "drift"
     """history generator the model is fitted on (ignored with --model)."""
     n: int = 90
@@ -51,14 +56,34 @@ class ServiceConfig:
     """load a saved model (PATH.safetensors + PATH.json) instead of fitting one."""
     save: Path | None = None
     """save the fitted model to PATH.safetensors + PATH.json."""
-    room: Path | None = None
-    """room TOML whose free cells, bands, robots and separation the candidates snap to (default room)."""
-    ident: str = "0"
-    """this process's id within its role."""
     metrics_every_s: float = 5.0
     """publish metrics this often, s."""
-    predictor: ModelConfig = field(default_factory=ModelConfig)
-    """the model's settings."""
+
+    def __post_init__(self) -> None:
+        if self.n < 10:
+            raise ValueError(f"n must be >= 10, got {self.n}")
+        if not self.metrics_every_s > 0:
+            raise ValueError(f"metrics_every_s must be > 0, got {self.metrics_every_s}")
+        if self.model is not None:
+            self.model = Path(self.model)
+        if self.save is not None:
+            self.save = Path(self.save)
+
+    def model_config(self) -> ModelConfig:
+        """The model's settings alone (what `fit` takes and a saved model records)."""
+        return ModelConfig(**{f.name: getattr(self, f.name) for f in fields(ModelConfig)})
+
+
+@dataclass
+class Args(RoleOptions):
+    """`risnoma predictor`: the LSTM-ARIMA endpoint predictor service (common role flags plus its own)."""
+
+    room: Path | None = None
+    """room TOML whose free cells, bands, robots and separation the candidates snap to (its [room]
+    table or top-level fields); overrides the [room] table of --config (default: that table, or
+    the default room)."""
+    predictor: PredictorConfig = field(default_factory=PredictorConfig)
+    """the predictor's settings (the [predictor] table)."""
 
 
 class _State:
@@ -71,10 +96,14 @@ class _State:
         self.ready = threading.Event()
 
 
-def _room(path: Path | None):
+def resolve_room(args: Args):
+    """The room the candidates snap to: ``--room FILE``, else the ``[room]`` table of ``--config``
+    (the default room without either); ValueError naming what is wrong."""
     from actors.room import RoomConfig
 
-    return RoomConfig.from_toml(path) if path is not None else RoomConfig()
+    if args.room is not None:
+        return RoomConfig.from_toml(args.room)
+    return RoomConfig.from_dict(room_table(args.config))
 
 
 def build_endpoints(model: Predictor, room_cfg) -> Endpoints:
@@ -88,10 +117,9 @@ def build_endpoints(model: Predictor, room_cfg) -> Endpoints:
     return make_endpoints(sets, report)
 
 
-def _prepare(cfg: ServiceConfig, state: _State) -> None:
+def _prepare(cfg: PredictorConfig, room_cfg, state: _State) -> None:
     """Fit or load, snap, encode; runs in a worker thread."""
     try:
-        room_cfg = _room(cfg.room)
         if cfg.model is not None:
             from predictor.store import load
 
@@ -101,7 +129,7 @@ def _prepare(cfg: ServiceConfig, state: _State) -> None:
             log.info("fitting on %s history, N=%d, seed %d", cfg.generator, cfg.n, cfg.seed)
             history = generate(cfg.generator, cfg.n, robots=room_cfg.robots, seed=cfg.seed,
                                start_band=room_cfg.start_band, goal_band=room_cfg.goal_band)
-            model = fit(history, cfg.predictor, seed=cfg.seed, generator=cfg.generator, progress=log.info)
+            model = fit(history, cfg.model_config(), seed=cfg.seed, generator=cfg.generator, progress=log.info)
         if cfg.save is not None:
             from predictor.store import save
 
@@ -178,19 +206,23 @@ def _metrics(state: _State, counters: dict[str, int], started: float) -> dict[st
     return values
 
 
-def serve(cfg: ServiceConfig, stop: threading.Event) -> int:
-    """Run the service until ``stop`` is set; returns the exit status (1: cannot reach the bus)."""
-    keys = Keys(cfg.bus.run)
-    session = open_session_or_log(cfg.bus, log)
+def serve(args: Args, stop: threading.Event, room_cfg=None) -> int:
+    """Run the service until ``stop`` is set; returns the exit status (1: cannot reach the bus, or
+    the fit failed). ``room_cfg`` defaults to ``resolve_room(args)``."""
+    cfg = args.predictor
+    room_cfg = resolve_room(args) if room_cfg is None else room_cfg
+    keys = Keys(args.bus.run)
+    session = open_session_or_log(args.bus, log)
     if session is None:
         return 1
     started, state = time.time(), _State()
     counters = {"queries": 0, "errors": 0, "published": 0}
+    status = StatusFile(args.status_file, ROLE, args.id)
     with session:
-        token = declare_alive(session, keys, ROLE, cfg.ident)
+        token = declare_alive(session, keys, ROLE, args.id)
         queryable = session.declare_queryable(keys.endpoints())  # channel handler: served below
         publisher = session.declare_publisher(keys.endpoints(), **qos("endpoints"))
-        worker = threading.Thread(target=_prepare, args=(cfg, state), name="predictor-fit", daemon=True)
+        worker = threading.Thread(target=_prepare, args=(cfg, room_cfg, state), name="predictor-fit", daemon=True)
         worker.start()
         answering = threading.Thread(target=_serve_queries, args=(queryable, state, keys.endpoints(), counters),
                                      name="predictor-queries", daemon=True)
@@ -203,31 +235,38 @@ def serve(cfg: ServiceConfig, stop: threading.Event) -> int:
                 publisher.put(state.payload)
                 counters["published"] += 1
                 log.info("published %d endpoint sets on %s", len(state.message.sets), keys.endpoints())
+                status.write(_metrics(state, counters, started), force=True)
             if time.monotonic() >= next_metrics:
-                metrics = Metrics(ROLE, cfg.ident, time.time(), _metrics(state, counters, started))
-                session.put(keys.metrics(ROLE, cfg.ident), encode(metrics), **qos("metrics", for_put=True))
+                values = _metrics(state, counters, started)
+                metrics = Metrics(ROLE, args.id, time.time(), values)
+                session.put(keys.metrics(ROLE, args.id), encode(metrics), **qos("metrics", for_put=True))
+                status.write(values)
                 next_metrics = time.monotonic() + cfg.metrics_every_s
             stop.wait(0.05)
         queryable.undeclare()  # ends the channel, and with it the answering loop
         answering.join(timeout=5.0)
         publisher.undeclare()
         token.undeclare()
+    status.write(_metrics(state, counters, started), final=True)
     log.info("stopped after %d queries (%d errors)", counters["queries"], counters["errors"])
     return 0 if state.error is None else 1
 
 
 def main(argv: list[str]) -> int:
-    """`risnoma predictor [flags]` runs the service; `risnoma predictor report [flags]` the report."""
+    """`risnoma predictor [--config F] [flags]` runs the service; `risnoma predictor report [flags]`
+    the report. Exit status: 0 clean stop, 1 bus unreachable or fit failed, 2 bad configuration."""
     if argv and argv[0] == "report":
         from predictor.report import main as report_main
 
         return report_main(argv[1:])
     from bus.process import setup_process
 
-    cfg = tyro.cli(ServiceConfig, args=argv, prog="risnoma predictor", config=(tyro.conf.OmitArgPrefixes,))
-    if cfg.n < 10:
-        print(f"risnoma predictor: --n must be >= 10, got {cfg.n}", file=sys.stderr)
+    args = parse_role_args(Args, argv, prog="risnoma predictor", section=ROLE)  # bad file or values: exit 2
+    stop = setup_process(ROLE, args.id, args.threads)
+    try:
+        room_cfg = resolve_room(args)
+    except (ValueError, TypeError) as exc:  # ConfigError and ConfigFileError are ValueErrors
+        log.error("bad room configuration: %s", exc)
         return 2
-    stop = setup_process(ROLE, cfg.ident)
-    limit_threads(1)
-    return serve(cfg, stop)
+    limit_threads(args.threads)
+    return serve(args, stop, room_cfg)

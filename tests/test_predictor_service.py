@@ -2,13 +2,16 @@
 
 The service runs as a real subprocess (`python -m deploy.cli predictor ...`) with a tiny model;
 it must publish its Endpoints, answer a `get`, answer malformed requests with an error reply and
-keep running, declare its liveliness token and publish metrics.
+keep running, declare its liveliness token and publish metrics. Like every role it reads the
+system configuration file (`--config`: [bus], [predictor], [room]) with flags overriding it, and
+exits 2 on a bad configuration, 1 when the bus is unreachable.
 """
 from __future__ import annotations
 
 import signal
 import subprocess
 import sys
+import textwrap
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -57,10 +60,11 @@ def start_service(router: str, tmp_path: Path) -> Iterator[Callable[[], subproce
     procs: list[subprocess.Popen] = []
     log = open(tmp_path / "predictor.log", "w")  # a file, not a pipe: a full pipe would block the service
 
-    def start() -> subprocess.Popen:
-        procs.append(subprocess.Popen(
-            [sys.executable, "-m", "deploy.cli", "predictor", "--connect", router, "--run", RUN, *FAST_FLAGS],
-            cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, text=True))
+    def start(*argv: str) -> subprocess.Popen:
+        """The service with `argv` (default: the router, the run and FAST_FLAGS)."""
+        argv = argv or ("--connect", router, "--run", RUN, *FAST_FLAGS)
+        procs.append(subprocess.Popen([sys.executable, "-m", "deploy.cli", "predictor", *argv],
+                                      cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, text=True))
         return procs[-1]
 
     yield start
@@ -94,7 +98,7 @@ def _get_ok(session: zenoh.Session, proc: subprocess.Popen, deadline_s: float = 
 
 
 def test_service_answers_get_and_survives_malformed_requests(
-        client: zenoh.Session, start_service: Callable[[], subprocess.Popen]) -> None:
+        client: zenoh.Session, start_service: Callable[..., subprocess.Popen]) -> None:
     published: list[bytes] = []
     metrics: list[bytes] = []
     # Callbacks stay trivial: append the bytes, decode later.
@@ -130,8 +134,13 @@ def test_service_answers_get_and_survives_malformed_requests(
     alive = [str(r.ok.key_expr) for r in client.liveliness().get(KEYS.alive_all(), timeout=2.0) if r.ok]
     assert KEYS.alive("predictor", "0") in alive
 
+    # The three malformed requests were counted before their replies: a later metrics message has them.
+    def counted(m: bytes) -> bool:
+        values = decode(m, expected=Metrics).values
+        return bool(values.get("ready")) and values.get("errors", 0) >= 3
+
     deadline = time.monotonic() + 5.0
-    while time.monotonic() < deadline and not any(decode(m, expected=Metrics).values.get("ready") for m in metrics):
+    while time.monotonic() < deadline and not (metrics and counted(metrics[-1])):
         time.sleep(0.1)
     last = decode(metrics[-1], expected=Metrics)
     assert last.role == "predictor" and last.values["ready"] is True and last.values["errors"] >= 3
@@ -141,3 +150,152 @@ def test_service_answers_get_and_survives_malformed_requests(
 
     service.send_signal(signal.SIGTERM)
     assert service.wait(timeout=15) == 0
+
+
+def _write_config(path: Path, text: str) -> Path:
+    path.write_text(textwrap.dedent(text))
+    return path
+
+
+def test_service_reads_the_system_config_and_flags_override_it(
+        router: str, client: zenoh.Session, start_service: Callable[..., subprocess.Popen],
+        tmp_path: Path) -> None:
+    """[bus] (endpoints, run), [predictor] (n, seed, ...), [predictor.lstm] and [predictor.arima]
+    come from --config; --hidden on the command line beats the file's; --id names the process."""
+    n = 16
+    config = _write_config(tmp_path / "system.toml", f"""
+        [bus]
+        mode = "client"
+        connect = ["{router}"]
+        run = "{RUN}"
+
+        [room]
+        elements = 20
+
+        [predictor]
+        n = {n}
+        seed = 1
+        retries = 0
+        metrics_every_s = 0.3
+
+        [predictor.lstm]
+        epochs = 15
+        window = 10
+        hidden = 64
+
+        [predictor.arima]
+        p = [1]
+        d = [0]
+        q = [0]
+        """)
+    service = start_service("--config", str(config), "--hidden", "8", "--id", "7")
+    msg = _get_ok(client, service)
+    assert np.array(msg.sets).shape == (n, 3, 4)
+    assert msg.report["n"] == n
+    assert msg.report["lstm"] == {"window": 10, "hidden": 8, "layers": 1}  # file's window, flag's hidden
+    alive = [str(r.ok.key_expr) for r in client.liveliness().get(KEYS.alive_all(), timeout=2.0) if r.ok]
+    assert KEYS.alive("predictor", "7") in alive
+    service.send_signal(signal.SIGTERM)
+    assert service.wait(timeout=15) == 0
+
+
+def test_config_file_fills_bus_security_and_predictor_tables(tmp_path: Path) -> None:
+    from bus.roles import parse_role_args
+    from predictor.model import ModelConfig
+    from predictor.service import Args, resolve_room
+
+    config = _write_config(tmp_path / "system.toml", """
+        [bus]
+        connect = ["tls/10.0.0.5:7447"]
+        connect_timeout_s = 3.0
+        [bus.security]
+        root_ca = "ca.pem"
+        user = "alice"
+        password = "secret"
+        [room]
+        elements = 40
+        [predictor]
+        n = 30
+        generator = "uniform"
+        threshold = 0.5
+        [predictor.arima]
+        p = [1, 2]
+        """)
+    args = parse_role_args(Args, ["--config", str(config), "--n", "40", "--id", "2"], "risnoma predictor",
+                           "predictor")
+    assert args.id == "2" and args.bus.connect == ["tls/10.0.0.5:7447"] and args.bus.connect_timeout_s == 3.0
+    assert (args.bus.security.root_ca, args.bus.security.user, args.bus.security.password) == \
+        ("ca.pem", "alice", "secret")
+    assert args.predictor.n == 40 and args.predictor.generator == "uniform"  # the flag beats the file
+    model = args.predictor.model_config()
+    assert type(model) is ModelConfig and model.threshold == 0.5 and model.arima.p == (1, 2)
+    assert resolve_room(args).elements == 40  # the [room] table of --config
+    other = _write_config(tmp_path / "room.toml", "[room]\nelements = 10\n")
+    args = parse_role_args(Args, ["--config", str(config), "--room", str(other)], "p", "predictor")
+    assert resolve_room(args).elements == 10  # --room overrides the [room] table
+
+
+@pytest.mark.parametrize(("table", "words"), [
+    ("[predictor]\nbogus = 1\n", "[predictor]: unknown field(s) bogus"),
+    ("[predictor.lstm]\nepoch = 5\n", "[predictor.lstm]: unknown field(s) epoch"),
+    ("[predictor]\nn = 5\n", "n must be >= 10"),
+])
+def test_bad_predictor_table_exits_2_naming_it(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                               table: str, words: str) -> None:
+    from predictor.service import main
+
+    config = _write_config(tmp_path / "bad.toml", table)
+    with pytest.raises(SystemExit) as exc:
+        main(["--config", str(config)])
+    assert exc.value.code == 2
+    assert words in capsys.readouterr().err
+
+
+def test_cli_exit_codes_bad_key_bad_room_and_unreachable_bus(tmp_path: Path) -> None:
+    """Through `risnoma predictor`: 2 on a bad [predictor] key or [room] table (the message names
+    it), 1 when no router answers."""
+    def run(config: Path) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "-m", "deploy.cli", "predictor", "--config", str(config)],
+                              cwd=ROOT, capture_output=True, text=True, timeout=120, check=False)
+
+    bad_key = run(_write_config(tmp_path / "key.toml", "[predictor]\nnn = 30\n"))
+    assert bad_key.returncode == 2 and "unknown field(s) nn" in bad_key.stderr
+    bad_room = run(_write_config(tmp_path / "room.toml", "[room]\nbogus = 5\n"))
+    assert bad_room.returncode == 2 and "bogus" in bad_room.stderr
+    nobody = run(_write_config(tmp_path / "bus.toml", f"""
+        [bus]
+        connect = ["tcp/127.0.0.1:{free_port()}"]
+        connect_timeout_s = 1.0
+        """))
+    assert nobody.returncode == 1 and "could not reach" in nobody.stderr
+
+
+def test_report_subcommand_still_dispatches(capsys: pytest.CaptureFixture[str]) -> None:
+    from predictor.service import main
+
+    assert main(["report", "--n", "5"]) == 2  # rejected by the report's own check, before any fit
+    assert "risnoma predictor report" in capsys.readouterr().err
+
+
+def test_report_table_shows_rmse_and_indicator_of_every_model() -> None:
+    from rich.console import Console
+
+    from predictor.model import MODELS
+    from predictor.report import SHORT, render
+
+    rows = []
+    for k, (g, n) in enumerate((("drift", 50), ("uniform", 100))):
+        row = {"generator": g, "n": n, "seeds": 3, "accepted": 2 - k, "train_s": 1.5}
+        for j, m in enumerate(MODELS):
+            row[m] = {"rmse": 0.1 + 0.01 * j + 0.1 * k, "rmse_std": 0.0, "rmse_m": 0.0,
+                      "indicator": 0.3 + 0.01 * j + 0.1 * k}
+        rows.append(row)
+    console = Console(width=100, record=True, force_terminal=False)
+    render(rows, console)
+    text = console.export_text()
+    assert max(len(line) for line in text.splitlines()) <= 100
+    for m in MODELS:
+        assert SHORT[m] in text
+    for row in rows:
+        for m in MODELS:
+            assert f"{row[m]['rmse']:.4f}" in text and f"I {row[m]['indicator']:.3f}" in text
