@@ -79,7 +79,7 @@ def main() -> None:
               f"{r['queue_max']:>9.0f}")
     print("backlog: transitions sent - received when the budget ends, as the status files say (they lag by up to\n"
           "half a second); queue max: the most messages the replay had received but not yet handled, sampled\n"
-          "every half second over the run (0-1: it keeps up).")
+          "every half second over the run (a few: it keeps up; it grows when the replay falls behind).")
 
 
 if __name__ == "__main__":
