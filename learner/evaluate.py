@@ -130,12 +130,17 @@ def write_figures(room: RoomConfig, reports: dict[str, list[Any]], out: Path, ep
     return paths
 
 
+STEP_FIELDS = ("positions", "phases", "powers", "order", "rates")
+
+
 def evaluate_run(checkpoint: str | Path | None, room: RoomConfig, episodes: int = 10, seed: int = 1234,
                  out: str | Path | None = None, policies: tuple[str, ...] = POLICY_NAMES,
                  sets: np.ndarray | None = None, console: Console | None = None,
                  per_episode: bool = False) -> dict[str, dict[str, Any]]:
     """Every policy in `policies` on the same endpoint sets; prints the mean table (and with
-    `per_episode` one table per policy), writes `report.json` and the figures under `out`.
+    `per_episode` one table per policy), writes `report.json` (per-episode scalars and means),
+    `trajectories.json` (every step's positions, phases, powers, order, rates) and the figures
+    under `out`.
     Returns {policy: {"episodes": [...], "mean": {...}}}."""
     from actors.room import RoomEnv
 
@@ -160,6 +165,9 @@ def evaluate_run(checkpoint: str | Path | None, room: RoomConfig, episodes: int 
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
         (out / "report.json").write_text(json.dumps({"endpoints": sets.tolist(), "policies": summary}, indent=2))
+        # room.md section 8 per step: positions (incl. start), phases, power levels, decoding order, rates
+        steps = {name: [{k: getattr(r, k) for k in STEP_FIELDS} for r in reps] for name, reps in reports.items()}
+        (out / "trajectories.json").write_text(json.dumps({"endpoints": sets.tolist(), "policies": steps}))
         write_figures(room, reports, out)
         log.info("evaluation written to %s", out)
     return summary
@@ -186,7 +194,7 @@ class EvaluateConfig:
     json: bool = False
     """print the report as JSON instead of tables"""
     out: Path | None = None
-    """folder for report.json and the trajectory and rate figures (PNG)"""
+    """folder for report.json, trajectories.json (every step) and the trajectory and rate figures (PNG)"""
 
 
 def main(argv: list[str]) -> int:

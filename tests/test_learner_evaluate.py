@@ -71,6 +71,14 @@ def test_every_policy_reports_arrival_for_every_episode(run: Path, tmp_path: Pat
         assert s["mean"]["arrived"] == pytest.approx(np.mean([e["arrived"] for e in s["episodes"]]))
     report = json.loads((tmp_path / "report.json").read_text())
     assert np.asarray(report["endpoints"]).shape == (3, room.robots, 4)
+    steps = json.loads((tmp_path / "trajectories.json").read_text())["policies"]
+    for name in ev.POLICY_NAMES:
+        for episode, trace in zip(summary[name]["episodes"], steps[name]):
+            n = episode["steps"]
+            assert len(trace["positions"]) == n + 1 and np.asarray(trace["positions"]).shape[1:] == (room.robots, 2)
+            assert len(trace["phases"]) == len(trace["powers"]) == len(trace["order"]) == len(trace["rates"]) == n
+            assert sorted(trace["order"][0]) == list(range(room.robots))
+            assert sum(map(sum, trace["rates"])) == pytest.approx(episode["sum_rate"], rel=1e-4)
     for name in ev.POLICY_NAMES:
         assert (tmp_path / f"trajectory_{name}.png").stat().st_size > 10_000
     assert (tmp_path / "rates.png").stat().st_size > 10_000
