@@ -273,7 +273,7 @@ def main(argv: list[str]) -> int:
     """`risnoma actor [flags]`: run one actor until stopped; 0 on a clean stop, 1 if the bus is
     unreachable, 2 on a bad configuration."""
     args = parse_role_args(Args, argv, prog="risnoma actor", section="actor")
-    stop = setup_process("actor", args.id, args.threads)
+    stop = setup_process("actor", args.id, args.threads, stop_deadline_s=25)
     try:
         index = int(args.id)
         if index < 0:

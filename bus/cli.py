@@ -20,7 +20,7 @@ def router_main(argv: list[str]) -> int:
     from bus.process import setup_process
     from bus.router import RouterConfig, run_router
     cfg = tyro.cli(RouterConfig, args=argv, prog="risnoma router", config=_FLAT)
-    stop = setup_process("router", "0", threads=0)
+    stop = setup_process("router", "0", threads=0, stop_deadline_s=10)
     try:
         return run_router(cfg, stop)
     except BusConnectError as exc:
@@ -61,7 +61,7 @@ def record_main(argv: list[str]) -> int:
     from bus.process import setup_process
     from bus.session import declare_alive, open_session_or_log
     args = tyro.cli(RecordArgs, args=argv, prog="risnoma record", config=_FLAT)
-    stop = setup_process("recorder", args.bus.run)
+    stop = setup_process("recorder", args.bus.run, stop_deadline_s=25)
     session = open_session_or_log(args.bus, log)
     if session is None:
         return 1

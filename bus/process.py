@@ -1,6 +1,7 @@
 """What every role process does first: threads, logging with its role and id, stop signals."""
 from __future__ import annotations
 
+import faulthandler
 import logging
 import os
 import signal
@@ -10,17 +11,21 @@ import types
 log = logging.getLogger(__name__)
 
 
-def setup_process(role: str, ident: str, threads: int = 1) -> threading.Event:
+def setup_process(role: str, ident: str, threads: int = 1, stop_deadline_s: float | None = None) -> threading.Event:
     """Limit torch threads, log ``role/id`` on every line, and turn SIGINT/SIGTERM into an Event.
 
     The first SIGINT or SIGTERM sets the returned event so the role can finish cleanly (close
-    files, undeclare, say goodbye); a second one exits at once with status 130.
+    files, undeclare, say goodbye); a second one exits at once with status 130. SIGUSR1 prints
+    every thread's Python stack to stderr (for a process that seems stuck).
 
     Args:
         role: the role name (``actor``, ``replay``, ...).
         ident: this process's id within its role.
         threads: torch intra-op and inter-op threads (seven processes share two cores: keep it 1);
             0 leaves torch alone and unimported (the router needs none).
+        stop_deadline_s: a service's promise to stop: if it is still running this long after the
+            first SIGINT/SIGTERM, every thread's stack goes to stderr (its log) and it exits
+            with status 1 (faulthandler.dump_traceback_later). None: no deadline.
 
     Returns:
         The stop event.
@@ -48,8 +53,11 @@ def setup_process(role: str, ident: str, threads: int = 1) -> threading.Event:
             os._exit(130)
         stop.set()
         log.info("%s received, stopping (send it again to exit at once)", signal.Signals(signum).name)
+        if stop_deadline_s is not None:
+            faulthandler.dump_traceback_later(stop_deadline_s, exit=True)
 
     if threading.current_thread() is threading.main_thread():
+        faulthandler.register(signal.SIGUSR1, all_threads=True)  # `kill -USR1 PID`: every thread's stack
         signal.signal(signal.SIGINT, _on_signal)
         signal.signal(signal.SIGTERM, _on_signal)
     else:

@@ -272,7 +272,7 @@ class LearnerRole:
 def main(argv: list[str]) -> int:
     """`risnoma learner [--config FILE] [--connect ...] [--updates U] [--out DIR] ...`."""
     args = parse_role_args(Args, argv, "risnoma learner", section=("learner", "learner_service"))
-    stop = setup_process("learner", args.id, args.threads)
+    stop = setup_process("learner", args.id, args.threads, stop_deadline_s=150)
     session = open_session_or_log(args.bus, log)
     if session is None:
         return 1

@@ -262,7 +262,7 @@ def main(argv: list[str]) -> int:
     from bus.process import setup_process
 
     args = parse_role_args(Args, argv, prog="risnoma predictor", section=ROLE)  # bad file or values: exit 2
-    stop = setup_process(ROLE, args.id, args.threads)
+    stop = setup_process(ROLE, args.id, args.threads, stop_deadline_s=45)
     try:
         room_cfg = resolve_room(args)
     except (ValueError, TypeError) as exc:  # ConfigError and ConfigFileError are ValueErrors

@@ -250,11 +250,18 @@ class ReplayService:
             if now - last_ckpt >= self.cfg.checkpoint_every_s:
                 self.checkpoint()
                 last_ckpt = time.monotonic()
-        for sub in self._subs:  # nothing new arrives; what is queued is still applied
-            sub.undeclare()
+        # What has arrived is applied and checkpointed before anything of Zenoh is torn down, so a
+        # slow teardown (or the stop deadline firing) cannot cost stored transitions.
         while self.drain(timeout=0):
             pass
         self.checkpoint()
+        for sub in self._subs:  # nothing new arrives after this; what came meanwhile is applied too
+            sub.undeclare()
+        late = 0
+        while handled := self.drain(timeout=0):
+            late += handled
+        if late:
+            self.checkpoint()
         final = self.status()
         status.write(final, final=True)
         metrics.publish(self.metrics())
@@ -279,7 +286,7 @@ def run_dims(args: Args) -> RunDims:
 def main(argv: list[str]) -> int:
     """`risnoma replay [--config F] [--connect E] [--run R] [--capacity N] ...`; returns the exit status."""
     args = parse_role_args(Args, argv, prog="risnoma replay", section="replay")  # bad values: exit 2
-    stop = setup_process("replay", args.id, args.threads)
+    stop = setup_process("replay", args.id, args.threads, stop_deadline_s=45)
     try:
         dims = run_dims(args)
     except ValueError as exc:

@@ -136,3 +136,25 @@ def test_setup_process_signals_and_log_format() -> None:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+def test_stop_deadline_dumps_stacks_and_exits() -> None:
+    """A service stuck after SIGTERM does not hang on: past its deadline it shows where it is and exits."""
+    code = ("import sys, time; from bus.process import setup_process\n"
+            "stop = setup_process('replay', '0', threads=0, stop_deadline_s=1.0)\n"
+            "print('ready', flush=True)\n"
+            "stop.wait(30)\n"
+            "def stuck_in_teardown():\n"
+            "    time.sleep(60)\n"
+            "stuck_in_teardown()\n")
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "ready"  # type: ignore[union-attr]
+        proc.terminate()
+        _, err = proc.communicate(timeout=30)
+        assert proc.returncode == 1
+        assert "SIGTERM received" in err and "stuck_in_teardown" in err  # the stack says where it hung
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()

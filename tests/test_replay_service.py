@@ -82,7 +82,14 @@ class Replay:
 
     def stop(self, proc: subprocess.Popen[str]) -> int:
         proc.send_signal(signal.SIGTERM)
-        return proc.wait(timeout=60)
+        try:
+            code = proc.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            proc.send_signal(signal.SIGUSR1)  # every thread's stack into the log, then fail with it
+            time.sleep(2)
+            raise AssertionError(f"replay did not stop within 60 s of SIGTERM:\n{self.log(proc)}") from None
+        assert code == 0, f"replay exited with {code} (past its stop deadline: stacks below):\n{self.log(proc)}"
+        return code
 
     def kill_all(self) -> None:
         for proc in self.procs:
