@@ -5,6 +5,7 @@ import faulthandler
 import logging
 import os
 import signal
+import sys
 import threading
 import types
 
@@ -53,11 +54,17 @@ def setup_process(role: str, ident: str, threads: int = 1, stop_deadline_s: floa
             os._exit(130)
         stop.set()
         log.info("%s received, stopping (send it again to exit at once)", signal.Signals(signum).name)
-        if stop_deadline_s is not None:
+        if stop_deadline_s is not None and stderr_is_a_file:
             faulthandler.dump_traceback_later(stop_deadline_s, exit=True)
 
+    try:  # faulthandler writes to a real file descriptor (not to pytest's captured stderr)
+        sys.stderr.fileno()
+        stderr_is_a_file = True
+    except (AttributeError, OSError, ValueError):  # io.UnsupportedOperation is an OSError
+        stderr_is_a_file = False
     if threading.current_thread() is threading.main_thread():
-        faulthandler.register(signal.SIGUSR1, all_threads=True)  # `kill -USR1 PID`: every thread's stack
+        if stderr_is_a_file:
+            faulthandler.register(signal.SIGUSR1, all_threads=True)  # `kill -USR1 PID`: every thread's stack
         signal.signal(signal.SIGINT, _on_signal)
         signal.signal(signal.SIGTERM, _on_signal)
     else:
