@@ -13,6 +13,7 @@ import json
 import logging
 import shlex
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -95,6 +96,7 @@ class Up:
         self.budget_s = 0.0
         self.replay_queue_max = 0
         self.backlog_at_stop = 0
+        self.interrupted = threading.Event()  # the stop signal, so that start-up waits give way to Ctrl-C
 
     # ---- starting -----------------------------------------------------------------------
     def _common(self, ident: str) -> list[str]:
@@ -103,6 +105,7 @@ class Up:
     def _wait_alive(self, session, role: str, ident: str, child: Child) -> None:
         deadline = time.monotonic() + self.cfg.startup_timeout_s
         while time.monotonic() < deadline:
+            self._check_interrupted()
             if not child.alive():
                 raise RuntimeError(f"{child.name} exited with {child.proc.returncode if child.proc else '?'} "
                                    f"while starting; see {self.out / 'logs' / (child.name + '.log')}")
@@ -136,11 +139,16 @@ class Up:
             self.sup.add(Child("actor", str(i), argv, logs, nice=self.cfg.actor_nice))
         self._wait_producing(self.sup.by_role("actor"))
 
+    def _check_interrupted(self) -> None:
+        if self.interrupted.is_set():
+            raise RuntimeError("interrupted while starting; stopping what was started")
+
     def _wait_producing(self, actors: list[Child]) -> None:
         """Wait until every actor has published its first transition batch."""
         deadline = time.monotonic() + self.cfg.startup_timeout_s
         waiting = list(actors)
         while waiting:
+            self._check_interrupted()
             for child in list(waiting):
                 doc = read_status(self.status_dir / f"{child.name}.{child.incarnation}.json") or {}
                 if doc.get("counters", {}).get("sent_batches", 0) > 0:
@@ -206,6 +214,7 @@ class Up:
         self.sup.stop(["recorder"], timeout_s=30)
 
     def main(self, stop) -> int:
+        self.interrupted = stop
         logging.getLogger().setLevel(logging.WARNING)
         self.out.mkdir(parents=True, exist_ok=True)
         router = self.sup.add(Child("router", "0", ["--listen", self.endpoint], self.out / "logs", threads=0,
