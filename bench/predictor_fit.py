@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import statistics
 import subprocess
 import sys
@@ -33,7 +32,7 @@ from bus.codec import decode  # noqa: E402
 from bus.keys import Keys  # noqa: E402
 from bus.messages import Endpoints  # noqa: E402
 from bus.session import BusConfig, open_session  # noqa: E402
-from bus.testing import free_port  # noqa: E402
+from bus.testing import free_port, stop_process  # noqa: E402
 from predictor import arima, lstm  # noqa: E402
 from predictor.history import MinMax, generate, split  # noqa: E402
 from predictor.model import ModelConfig, fit  # noqa: E402
@@ -106,12 +105,7 @@ def get_latency(model) -> dict[str, float]:
                 assert len(msg.sets) == N
         finally:
             client.close()
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+            stop_process(proc)
             router.close()
     times.sort()
     return {"get_median_ms": statistics.median(times), "get_p90_ms": times[int(0.9 * len(times))],

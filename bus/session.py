@@ -64,7 +64,8 @@ class BusSecurity:
             except (OSError, UnicodeDecodeError) as exc:
                 raise ValueError(f"security.users_file: {self.users_file}: {exc}") from None
             for n, line in enumerate(lines, 1):
-                if line.strip() and (":" not in line or not line.split(":", 1)[0] or not line.split(":", 1)[1]):
+                user, _, password = line.strip().partition(":")
+                if line.strip() and not (user and password):
                     raise ValueError(f"security.users_file: {self.users_file}:{n}: expected user:password")
         elif mode == "router" and self.user:
             raise ValueError("a router with user/password but no security.users_file refuses every session "

@@ -3,11 +3,24 @@ from __future__ import annotations
 
 import dataclasses
 import socket
+import subprocess
 
 import torch
 
 from bus.messages import (Demand, Endpoints, Message, Metrics, PriorityUpdate, RunDims, SampleBatch,
                           TransitionBatch, Weights)
+
+
+def stop_process(proc: subprocess.Popen, timeout: float = 15.0) -> None:
+    """SIGTERM a child process (if it still runs), wait up to `timeout` s, then SIGKILL it."""
+    if proc.poll() is not None:
+        return
+    proc.terminate()
+    try:
+        proc.wait(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
 
 
 def free_port() -> int:

@@ -22,7 +22,7 @@ from bus.keys import Keys, kind_of_key, qos
 from bus.messages import Demand, Metrics
 from bus.reading import Capture
 from bus.session import BusConfig, open_session
-from bus.testing import free_port, sample_messages, transition_batch
+from bus.testing import free_port, sample_messages, stop_process, transition_batch
 
 CLI = [sys.executable, "-m", "deploy.cli"]
 KIND_KEY = {"risnoma.TransitionBatch": "transitions", "risnoma.SampleBatch": "batches",
@@ -37,13 +37,7 @@ def _key(keys: Keys, schema: str, i: int = 0) -> str:
 
 
 def _stop(proc: subprocess.Popen[bytes]) -> None:
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+    stop_process(proc, timeout=10)
 
 
 @pytest.fixture(scope="module")

@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 from bus.session import BusConfig, BusConnectError, BusSecurity, open_session
-from bus.testing import free_port
+from bus.testing import free_port, stop_process
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -62,12 +62,7 @@ def tls_router(tmp_path):  # type: ignore[no-untyped-def]
                              "--root-ca", files["root_ca"], "--cert", files["cert"], "--key", files["key"],
                              "--users-file", str(users)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     yield endpoint, files["root_ca"]
-    proc.terminate()
-    try:
-        proc.wait(timeout=20)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
+    stop_process(proc, timeout=20)
 
 
 def _client(endpoint: str, timeout: float = 3.0, **security: str) -> BusConfig:

@@ -24,7 +24,7 @@ from bus.codec import decode
 from bus.keys import Keys
 from bus.messages import Endpoints, Metrics
 from bus.session import BusConfig, open_session
-from bus.testing import free_port
+from bus.testing import free_port, stop_process
 from predictor.endpoints import endpoints_to_tensordict
 from predictor.snap import check
 
@@ -69,13 +69,7 @@ def start_service(router: str, tmp_path: Path) -> Iterator[Callable[[], subproce
 
     yield start
     for proc in procs:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        stop_process(proc)
     log.close()
 
 

@@ -16,6 +16,8 @@ from pathlib import Path
 
 import pytest
 
+from bus.testing import stop_process
+
 pytestmark = pytest.mark.timeout(300)
 
 ROUTER_IP, ACTOR_IP = "10.231.0.1", "10.231.0.2"
@@ -87,10 +89,4 @@ def test_actor_on_another_host_fills_the_replay(two_hosts, tmp_path):
         assert replay["rejected"] == 0
     finally:
         for p in reversed(procs):
-            if p.poll() is None:
-                p.terminate()
-                try:
-                    p.wait(30)
-                except subprocess.TimeoutExpired:
-                    p.kill()
-                    p.wait()
+            stop_process(p, timeout=30)
