@@ -33,7 +33,7 @@ from actors.room import ConfigError, RoomConfig, RoomEnv
 from bus.codec import BusDecodeError, decode, encode
 from bus.keys import Keys, qos
 from bus.messages import Endpoints, TransitionBatch, Weights
-from bus.process import setup_process
+from bus.process import STOP_DEADLINE_S, setup_process
 from bus.roles import (ConfigFileError, MetricsPublisher, RoleOptions, StatusFile, from_table, parse_role_args,
                        read_toml)
 from bus.session import declare_alive, open_session_or_log
@@ -273,7 +273,7 @@ def main(argv: list[str]) -> int:
     """`risnoma actor [flags]`: run one actor until stopped; 0 on a clean stop, 1 if the bus is
     unreachable, 2 on a bad configuration."""
     args = parse_role_args(Args, argv, prog="risnoma actor", section="actor")
-    stop = setup_process("actor", args.id, args.threads, stop_deadline_s=25)
+    stop = setup_process("actor", args.id, args.threads, stop_deadline_s=STOP_DEADLINE_S["actor"])
     try:
         index = int(args.id)
         if index < 0:

@@ -17,10 +17,10 @@ _FLAT = (tyro.conf.OmitArgPrefixes,)
 
 def router_main(argv: list[str]) -> int:
     """`risnoma router [--listen tcp/0.0.0.0:7447] ...`: run a router until SIGINT/SIGTERM."""
-    from bus.process import setup_process
+    from bus.process import STOP_DEADLINE_S, setup_process
     from bus.router import RouterConfig, run_router
     cfg = tyro.cli(RouterConfig, args=argv, prog="risnoma router", config=_FLAT)
-    stop = setup_process("router", "0", threads=0, stop_deadline_s=10)
+    stop = setup_process("router", "0", threads=0, stop_deadline_s=STOP_DEADLINE_S["router"])
     try:
         return run_router(cfg, stop)
     except BusConnectError as exc:
@@ -58,10 +58,10 @@ def record_main(argv: list[str]) -> int:
     """`risnoma record [--connect ...] [--run NAME] --out run.mcap`."""
     from bus.capture import Recorder
     from bus.keys import Keys
-    from bus.process import setup_process
+    from bus.process import STOP_DEADLINE_S, setup_process
     from bus.session import declare_alive, open_session_or_log
     args = tyro.cli(RecordArgs, args=argv, prog="risnoma record", config=_FLAT)
-    stop = setup_process("recorder", args.bus.run, stop_deadline_s=25)
+    stop = setup_process("recorder", args.bus.run, stop_deadline_s=STOP_DEADLINE_S["recorder"])
     session = open_session_or_log(args.bus, log)
     if session is None:
         return 1

@@ -11,6 +11,13 @@ import types
 
 log = logging.getLogger(__name__)
 
+# Each role's promise to stop: seconds from its first SIGINT/SIGTERM until, still running, it
+# writes every thread's stack to its log and exits 1. `risnoma up` waits this long plus
+# STOP_GRACE_S before it SIGKILLs a child (the learner's includes its final evaluation).
+STOP_DEADLINE_S: dict[str, float] = {"router": 10.0, "recorder": 25.0, "actor": 25.0, "predictor": 45.0,
+                                     "replay": 45.0, "learner": 150.0}
+STOP_GRACE_S = 15.0
+
 
 def setup_process(role: str, ident: str, threads: int = 1, stop_deadline_s: float | None = None) -> threading.Event:
     """Limit torch threads, log ``role/id`` on every line, and turn SIGINT/SIGTERM into an Event.

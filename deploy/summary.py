@@ -12,8 +12,9 @@ if TYPE_CHECKING:
     from deploy.up import Up
 
 
-def build_summary(up: Up) -> dict[str, Any]:
-    """Counters of every role, summed over restarts, and whether they add up."""
+def build_summary(up: Up, failed_start: bool = False) -> dict[str, Any]:
+    """Counters of every role, summed over restarts, and whether they add up; how every child
+    stopped, and what (restarts, unclean stops) makes the run a failed one."""
     st = up.statuses()
     actors: dict[str, Any] = {}
     for child in up.sup.by_role("actor"):
@@ -37,7 +38,12 @@ def build_summary(up: Up) -> dict[str, Any]:
     eval_path = up.out / "eval.json"
     evaluation = json.loads(eval_path.read_text()) if eval_path.exists() else None
     sent = sum(a["sent"] for a in actors.values())
+    problems = up.sup.problems()
+    if failed_start:
+        problems.insert(0, "the run did not start or was interrupted while starting")
     summary = {
+        "ok": not problems,
+        "problems": problems,
         "run": up.run,
         "out": str(up.out),
         "capture": str(up.cfg.capture) if up.cfg.capture else None,
@@ -58,6 +64,8 @@ def build_summary(up: Up) -> dict[str, Any]:
         "learner": {"updates": lc.get("updates", 0), "weights_version": lc.get("weights_version", 0),
                     "updates_per_s": lc.get("updates_per_s"), "loss": lc.get("loss")},
         "restarts": {c.name: c.restarts for c in up.sup.children},
+        # every child's last exit: {"exit": code, "clean": bool, "why": text}
+        "stops": up.sup.stops(),
         "final_evaluation": evaluation["mean"] if evaluation else None,
         "trajectory_figure": str(up.out / "trajectory.png") if (up.out / "trajectory.png").exists() else None,
     }
@@ -93,7 +101,13 @@ def print_summary(summary: dict[str, Any], out: Path) -> None:
                       f"{ev['episode_return']:.2f}, arrived {ev['arrived']:.0%}, steps {ev['steps']:.1f}")
     restarts = {k: v for k, v in summary["restarts"].items() if v}
     if restarts:
-        console.print(f"restarts: {restarts}")
+        console.print(f"[red]restarts: {restarts}[/red]")
     if summary["trajectory_figure"]:
         console.print(f"trajectory figure: {summary['trajectory_figure']}")
+    if summary["ok"]:
+        console.print("[green]run OK[/green]: no role restarted, every role stopped cleanly")
+    else:
+        console.print(f"[bold red]FAILED RUN[/bold red] ({len(summary['problems'])} problem(s)):")
+        for problem in summary["problems"]:
+            console.print(f"  [red]- {problem}[/red]", highlight=False)
     console.print(f"summary: {out / 'summary.json'}")

@@ -52,6 +52,9 @@ class Child:
     backoff_s: float = 1.0
     exit_codes: list[int] = field(default_factory=list)
     stopping: bool = False
+    term_sent: bool = False  # this incarnation has had its one SIGTERM
+    stop_record: dict | None = None  # how the last incarnation stopped (Child.wait)
+    crashes: list[str] = field(default_factory=list)  # why each unasked exit happened
 
     @property
     def name(self) -> str:
@@ -60,19 +63,29 @@ class Child:
     def status_path(self, status_dir: Path) -> Path:
         return status_dir / f"{self.name}.{self.incarnation}.json"
 
+    @property
+    def log_path(self) -> Path:
+        return self.log_dir / f"{self.name}.log"
+
+    def cmdline(self, argv: list[str]) -> list[str]:
+        """The process's command line (`python -m deploy.cli <command> ...`)."""
+        return [sys.executable, "-m", "deploy.cli", self.command or self.role, *argv]
+
     def start(self, status_dir: Path) -> None:
         self.incarnation += 1
         self.up_since = time.monotonic()
+        self.term_sent = False
+        self.stop_record = None
         argv = [*self.argv, "--status-file", str(self.status_path(status_dir))] if self.status else list(self.argv)
         env = dict(os.environ, OMP_NUM_THREADS=str(self.threads), MKL_NUM_THREADS=str(self.threads),
                    OPENBLAS_NUM_THREADS=str(self.threads), PYTHONUNBUFFERED="1")
         self.log_dir.mkdir(parents=True, exist_ok=True)
-        out = open(self.log_dir / f"{self.name}.log", "ab")
-        command = self.command or self.role
-        out.write(f"\n=== start {self.incarnation}: risnoma {command} {' '.join(argv)}\n".encode())
+        out = open(self.log_path, "ab")
+        cmd = self.cmdline(argv)
+        out.write(f"\n=== start {self.incarnation}: {' '.join(cmd[2:] if cmd[1:2] == ['-m'] else cmd)}\n".encode())
         out.flush()
-        self.proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", command, *argv], stdout=out,
-                                     stderr=subprocess.STDOUT, env=env, preexec_fn=_child_setup(self.nice))
+        self.proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env,
+                                     preexec_fn=_child_setup(self.nice))
         out.close()
         log.info("started %s (pid %d)", self.name, self.proc.pid)
 
@@ -87,18 +100,64 @@ class Child:
             except ProcessLookupError:
                 pass
 
-    def stop(self, timeout_s: float) -> int | None:
-        """SIGTERM, wait up to timeout_s, then SIGKILL. Returns the exit code."""
-        self.stopping = True
-        if self.proc is None:
-            return None
-        self.signal(signal.SIGTERM)
+    def last_error(self) -> str:
+        """The last line of this child's log that says what went wrong (or its last line)."""
         try:
-            return self.proc.wait(timeout_s)
+            with open(self.log_path, "rb") as f:
+                f.seek(max(0, f.seek(0, 2) - 16384))
+                lines = [ln.strip() for ln in f.read().decode(errors="replace").splitlines() if ln.strip()]
+        except OSError:
+            return ""
+        lines = [ln for ln in lines if not ln.startswith("=== start")]
+        for ln in reversed(lines):
+            if "Error" in ln or "Exception" in ln or " ERROR " in ln or "Fatal" in ln:
+                return ln[:300]
+        return lines[-1][:300] if lines else ""
+
+    def terminate(self) -> None:
+        """Ask the child to stop: exactly one SIGTERM per incarnation (a second one would make the
+        role exit at once, without its cleanup; `setup_process`)."""
+        self.stopping = True
+        if self.term_sent or not self.alive():
+            return
+        self.term_sent = True
+        self.signal(signal.SIGTERM)
+
+    def wait(self, timeout_s: float) -> dict:
+        """Wait for the child after `terminate`, SIGKILL it after `timeout_s`, and record how it
+        stopped: {"exit": code, "clean": bool, "why": text} (kept from the first stop)."""
+        if self.stop_record is not None:
+            return self.stop_record
+        if self.proc is None:
+            self.stop_record = {"exit": None, "clean": True, "why": "never started"}
+            return self.stop_record
+        asked = self.term_sent
+        killed = False
+        try:
+            code = self.proc.wait(timeout_s)
         except subprocess.TimeoutExpired:
             log.warning("%s did not stop within %.0f s: killing it", self.name, timeout_s)
             self.signal(signal.SIGKILL)
-            return self.proc.wait()
+            code, killed = self.proc.wait(), True
+        if killed:
+            why = f"did not stop within {timeout_s:.0f} s of SIGTERM: killed (see {self.log_path})"
+        elif not asked:
+            why = "had finished before the stop" if code == 0 else f"had exited with {code} before the stop"
+        elif code == 0:
+            why = "stopped cleanly"
+        elif code == 130:
+            why = f"exited at once on a second stop signal, without its cleanup (see {self.log_path})"
+        elif code < 0:
+            why = f"killed by {signal.Signals(-code).name} while stopping (see {self.log_path})"
+        else:
+            why = f"exited with {code} while stopping (a stop deadline passed or cleanup failed: see {self.log_path})"
+        self.stop_record = {"exit": code, "clean": code == 0 and not killed, "why": why}
+        return self.stop_record
+
+    def stop(self, timeout_s: float) -> int | None:
+        """SIGTERM once, wait up to timeout_s, then SIGKILL. Returns the exit code."""
+        self.terminate()
+        return self.wait(timeout_s)["exit"]
 
 
 class Supervisor:
@@ -110,10 +169,9 @@ class Supervisor:
         self.max_backoff_s = max_backoff_s
         self.events: list[str] = []
 
-    def add(self, child: Child, start: bool = True) -> Child:
+    def add(self, child: Child) -> Child:
         self.children.append(child)
-        if start:
-            child.start(self.status_dir)
+        child.start(self.status_dir)
         return child
 
     def poll(self) -> None:
@@ -132,8 +190,12 @@ class Supervisor:
             if c.restart_at is None:
                 c.exit_codes.append(code)
                 c.restart_at = now + c.backoff_s
-                self.events.append(f"{c.name} exited with {code}; restart in {c.backoff_s:.0f} s")
-                log.warning("%s exited with %s; restarting in %.0f s", c.name, code, c.backoff_s)
+                how = f"killed by {signal.Signals(-code).name}" if code < 0 else f"exited with {code}"
+                error = c.last_error() if code > 0 else ""
+                c.crashes.append(f"{how}{': ' + error if error else ''}")
+                self.events.append(f"{c.name} {how}{' (' + error + ')' if error else ''}; log {c.log_path}; "
+                                   f"restart in {c.backoff_s:.0f} s")
+                log.warning("%s %s; restarting in %.0f s", c.name, how, c.backoff_s)
             elif now >= c.restart_at:
                 c.restarts += 1
                 c.backoff_s = min(self.max_backoff_s, c.backoff_s * 2)
@@ -145,18 +207,28 @@ class Supervisor:
         return [c for c in self.children if c.role == role]
 
     def stop(self, roles: list[str], timeout_s: float = 20.0) -> None:
-        """Stop every child of `roles`, all signalled first, then each waited for."""
+        """Stop every child of `roles`: each sent one SIGTERM first, then each waited for (and
+        SIGKILLed after `timeout_s`). Children already stopped keep their first record."""
         group = [c for c in self.children if c.role in roles]
         for c in group:
-            c.stopping = True
-            c.signal(signal.SIGTERM)
+            c.terminate()
         for c in group:
-            code = c.stop(timeout_s)
-            log.info("%s stopped (%s)", c.name, code)
+            record = c.wait(timeout_s)
+            log.info("%s: %s (%s)", c.name, record["why"], record["exit"])
 
-    def kill_all(self) -> None:
+    def stops(self) -> dict[str, dict]:
+        """How every child stopped (after `stop`), by name."""
+        return {c.name: (c.stop_record or {"exit": None, "clean": False, "why": "not stopped"}) for c in self.children}
+
+    def problems(self) -> list[str]:
+        """What makes the run a failed one: every restart (with why) and every unclean stop."""
+        out = []
         for c in self.children:
-            c.stopping = True
-            c.signal(signal.SIGKILL)
-            if c.proc is not None:
-                c.proc.wait()
+            for k, crash in enumerate(c.crashes, 1):
+                out.append(f"{c.name} crashed ({crash}); " + ("restarted" if k <= c.restarts else "not restarted")
+                           + f"; log {c.log_path}")
+            record = c.stop_record
+            crash_listed = c.restart_at is not None  # it crashed and waited for its restart: listed above
+            if record is not None and not record["clean"] and not crash_listed:
+                out.append(f"{c.name} {record['why']}")
+        return out

@@ -21,7 +21,7 @@ from pathlib import Path
 import tyro
 
 from bus.keys import Keys
-from bus.process import setup_process
+from bus.process import STOP_DEADLINE_S, STOP_GRACE_S, setup_process
 from bus.roles import read_status, read_toml
 from bus.session import BusConfig, BusConnectError, open_session
 from deploy.summary import build_summary, print_summary
@@ -207,11 +207,15 @@ class Up:
         self.budget_s = time.monotonic() - self.started
         # sent - received by the status files, which lag by up to half a second
         self.backlog_at_stop = max(0, self.at_budget_end["sent"] - self.at_budget_end["received"])
-        self.sup.stop(["actor"], timeout_s=30)
+        self._stop(["actor"])
         self.wait_for_replay_to_drain()
-        self.sup.stop(["learner"], timeout_s=180)
-        self.sup.stop(["predictor", "replay"], timeout_s=60)
-        self.sup.stop(["recorder"], timeout_s=30)
+        self._stop(["learner"])
+        self._stop(["predictor", "replay"])
+        self._stop(["recorder"])
+
+    def _stop(self, roles: list[str]) -> None:
+        """One SIGTERM to each child of `roles`; SIGKILL only past its stop deadline and a grace."""
+        self.sup.stop(roles, timeout_s=max(STOP_DEADLINE_S[r] for r in roles) + STOP_GRACE_S)
 
     def main(self, stop) -> int:
         self.interrupted = stop
@@ -225,7 +229,7 @@ class Up:
                                              connect_timeout_s=self.cfg.startup_timeout_s))
         except BusConnectError as exc:
             print(f"risnoma up: the router did not start: {exc}", file=sys.stderr)
-            router.stop(10)
+            router.stop(STOP_DEADLINE_S["router"] + STOP_GRACE_S)
             return 1
         code = 0
         try:
@@ -248,12 +252,16 @@ class Up:
         except RuntimeError as exc:
             print(f"risnoma up: {exc}", file=sys.stderr)
             code = 1
-        finally:
-            self.sup.stop([c.role for c in self.sup.children if c.role != "router"], timeout_s=30)
-            self.sup.stop(["router"], timeout_s=10)
-        summary = build_summary(self)
+        finally:  # whatever is still running (after an error): every role, then the router
+            others = sorted({c.role for c in self.sup.children} - {"router"})
+            if others:
+                self._stop(others)
+            self._stop(["router"])
+        summary = build_summary(self, failed_start=code != 0)
         (self.out / "summary.json").write_text(json.dumps(summary, indent=2))
         print_summary(summary, self.out)
+        if code == 0 and not summary["ok"]:
+            code = 1  # a restarted role or an unclean stop makes a failed run
         return code
 
 

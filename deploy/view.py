@@ -51,6 +51,16 @@ class LiveView:
         self.enabled = enabled
         self._live: Live | None = None
         self._last_line = 0.0
+        self._events_shown = 0
+
+    def crashed(self) -> list[Text]:
+        """One red line per role that crashed: how often, why the last time, where its log is."""
+        lines = []
+        for child in self.up.sup.children:
+            if child.crashes:
+                lines.append(Text(f"RESTARTED {child.name} x{len(child.crashes)}: last {child.crashes[-1]}; "
+                                  f"log {child.log_path}", style="bold red"))
+        return lines
 
     def table(self) -> Group:
         up = self.up
@@ -72,14 +82,19 @@ class LiveView:
             counters = docs[-1]["counters"] if docs else {}
             table.add_row(child.name, state, str(child.restarts), describe(child.role, counters))
         events = up.sup.events[-4:]
-        return Group(table, *(Text(e, style="yellow") for e in events))
+        return Group(*self.crashed(), table, *(Text(e, style="yellow") for e in events))
 
     def refresh(self) -> None:
         if not self.enabled:
             return
         if self._live is not None:
             self._live.update(self.table())
-        elif time.monotonic() - self._last_line >= 10:
+            return
+        for event in self.up.sup.events[self._events_shown:]:  # at once, not at the next tick
+            self.console.print(f"[{time.monotonic() - self.up.started:5.0f} s] {event}", style="bold red",
+                               highlight=False)
+        self._events_shown = len(self.up.sup.events)
+        if time.monotonic() - self._last_line >= 10:
             self._last_line = time.monotonic()
             st = self.up.statuses()
             parts = []

@@ -21,6 +21,10 @@ masked entries to `MASKED_VALUE`, so greedy acting, the double-DQN target argmax
 the network on the "next" sub-tensordict, which carries ("next", "action_mask")) and the plain max
 target all honour them. A branch with no allowed entry (should never happen) is treated as fully
 allowed rather than producing a degenerate argmax.
+
+Ties. `BranchGreedy` (the policy's argmax) takes exactly one entry per branch, the lowest of
+tied ones; the explore policy draws under the same "allowed" mask, so every action is one valid
+choice per branch.
 """
 from __future__ import annotations
 
@@ -31,6 +35,8 @@ from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 from torchrl.data import MultiOneHot
 from torchrl.modules import EGreedyModule, QValueModule
+
+from actors.room.actions import allowed, indices_from_one_hot, one_hot_from_indices
 
 # Finite (not -inf / finfo.min) so that masked_value * 0 stays 0 and sums stay finite.
 MASKED_VALUE = -1.0e9
@@ -71,8 +77,7 @@ class BranchingQNet(nn.Module):
         self.trunk = nn.Sequential(*layers)
         self.heads = nn.Linear(width, sum(self.nvec))
         self.value = nn.Linear(width, 1) if self.dueling else None
-        member, centre = _block_matrices(self.nvec)
-        self.register_buffer("_member", member, persistent=False)
+        _, centre = _block_matrices(self.nvec)
         self.register_buffer("_centre", centre, persistent=False)
 
     def q_values(self, observation: torch.Tensor) -> torch.Tensor:
@@ -85,14 +90,27 @@ class BranchingQNet(nn.Module):
         return out
 
     def forward(self, observation: torch.Tensor, action_mask: torch.Tensor) -> torch.Tensor:
-        """Per-branch values with masked entries set to `MASKED_VALUE`."""
+        """Per-branch values with masked entries set to `MASKED_VALUE`, below every allowed one."""
         q = self.q_values(observation)
-        mask = action_mask.to(torch.bool)
         # A branch with nothing allowed would make every entry tie; allow it all instead.
-        empty = (mask.to(q.dtype) @ self._member) == 0
-        if empty.any():
-            mask = mask | (empty.to(q.dtype) @ self._member.T).to(torch.bool)
-        return torch.where(mask, q, torch.full_like(q, MASKED_VALUE))
+        mask = allowed(action_mask, self.nvec)
+        # Allowed values are kept above MASKED_VALUE (a network of huge weights could go below it
+        # and make a masked entry the argmax); no trained network comes near -5e8.
+        return torch.where(mask, q.clamp(min=MASKED_VALUE / 2), torch.full_like(q, MASKED_VALUE))
+
+
+class BranchGreedy(QValueModule):
+    """torchrl's `QValueModule` on a multi one-hot space, with exactly one choice per branch.
+
+    torchrl 0.14's `QValueModule._one_hot` marks every maximum (`value == value.max(...)`), so
+    tied values (an all-zero network ties everything) give several ones in a branch, which the
+    env cannot execute and `DQNLoss`'s double-DQN target sums. Here a tie goes to the lowest
+    index (`torch.argmax` returns the first maximum), deterministically; nothing else changes.
+    """
+
+    @staticmethod
+    def _one_hot(value: torch.Tensor) -> torch.Tensor:
+        return nn.functional.one_hot(value.argmax(-1), value.shape[-1]).to(torch.long)
 
 
 def make_q_policy(net: BranchingQNet, spec: MultiOneHot | None = None) -> TensorDictSequential:
@@ -100,7 +118,7 @@ def make_q_policy(net: BranchingQNet, spec: MultiOneHot | None = None) -> Tensor
     (multi one-hot, long) and "chosen_action_value". This is the value network `DQNLoss` trains."""
     spec = spec if spec is not None else MultiOneHot(net.nvec)
     values = TensorDictModule(net, in_keys=["observation", "action_mask"], out_keys=["action_value"])
-    qvalue = QValueModule(action_space="mult_one_hot", var_nums=list(net.nvec), spec=spec)
+    qvalue = BranchGreedy(action_space="mult_one_hot", var_nums=list(net.nvec), spec=spec)
     return TensorDictSequential(values, qvalue)
 
 
@@ -113,7 +131,9 @@ def make_explore_policy(
 ) -> tuple[TensorDictSequential, EGreedyModule]:
     """Epsilon-greedy on top of `q_policy`: with probability eps the whole joint action is replaced
     by one drawn uniformly over the masked choices of every branch (torchrl's `EGreedyModule` with
-    `action_mask_key`, which calls `spec.update_mask` before `spec.rand()`).
+    `action_mask_key`, which calls `spec.update_mask` before `spec.rand()`). It draws under
+    "explore_mask", the mask with a fully masked branch opened (as the network treats it):
+    `spec.rand()` cannot draw from a branch with nothing allowed.
 
     Returns the policy and the exploration module (call `.step(frames)` to anneal eps).
     """
@@ -123,17 +143,14 @@ def make_explore_policy(
         eps_end=eps_end,
         annealing_num_steps=max(1, int(annealing_num_steps)),
         action_key="action",
-        action_mask_key="action_mask",
+        action_mask_key="explore_mask",
     )
-    return TensorDictSequential(q_policy, egreedy), egreedy
+    nvec = list(spec.nvec)
+    opened = TensorDictModule(lambda mask: allowed(mask, nvec), in_keys=["action_mask"], out_keys=["explore_mask"])
+    return TensorDictSequential(q_policy, opened, egreedy), egreedy
 
 
 def branch_indices(action: torch.Tensor, nvec: Sequence[int]) -> torch.Tensor:
-    """Multi one-hot [..., sum(nvec)] -> branch indices [..., D] (long)."""
-    return torch.stack([part.to(torch.long).argmax(-1) for part in action.split(list(nvec), -1)], -1)
-
-
-def one_hot_from_indices(index: torch.Tensor, nvec: Sequence[int]) -> torch.Tensor:
-    """Branch indices [..., D] -> multi one-hot [..., sum(nvec)] (long)."""
-    parts = [nn.functional.one_hot(index[..., d].to(torch.long), n) for d, n in enumerate(nvec)]
-    return torch.cat(parts, -1)
+    """Multi one-hot [..., sum(nvec)] -> branch indices [..., D] (long); an `ActionError` unless
+    every branch holds exactly one choice."""
+    return indices_from_one_hot(action, nvec)

@@ -24,7 +24,7 @@ from tensordict import TensorDict
 from bus.codec import BusDecodeError, decode, encode
 from bus.keys import Keys, qos
 from bus.messages import Demand, PriorityUpdate, RunDims, SampleBatch, Weights
-from bus.process import setup_process
+from bus.process import STOP_DEADLINE_S, setup_process
 from bus.roles import MetricsPublisher, RoleOptions, StatusFile, parse_role_args, room_table
 from bus.session import declare_alive, open_session_or_log
 from learner.checkpoint import load_checkpoint, save_checkpoint
@@ -272,7 +272,7 @@ class LearnerRole:
 def main(argv: list[str]) -> int:
     """`risnoma learner [--config FILE] [--connect ...] [--updates U] [--out DIR] ...`."""
     args = parse_role_args(Args, argv, "risnoma learner", section=("learner", "learner_service"))
-    stop = setup_process("learner", args.id, args.threads, stop_deadline_s=150)
+    stop = setup_process("learner", args.id, args.threads, stop_deadline_s=STOP_DEADLINE_S["learner"])
     session = open_session_or_log(args.bus, log)
     if session is None:
         return 1

@@ -259,10 +259,10 @@ def main(argv: list[str]) -> int:
         from predictor.report import main as report_main
 
         return report_main(argv[1:])
-    from bus.process import setup_process
+    from bus.process import STOP_DEADLINE_S, setup_process
 
     args = parse_role_args(Args, argv, prog="risnoma predictor", section=ROLE)  # bad file or values: exit 2
-    stop = setup_process(ROLE, args.id, args.threads, stop_deadline_s=45)
+    stop = setup_process(ROLE, args.id, args.threads, stop_deadline_s=STOP_DEADLINE_S[ROLE])
     try:
         room_cfg = resolve_room(args)
     except (ValueError, TypeError) as exc:  # ConfigError and ConfigFileError are ValueErrors

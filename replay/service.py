@@ -23,7 +23,7 @@ import zenoh
 from bus.codec import BusDecodeError, decode, encode
 from bus.keys import Keys, qos
 from bus.messages import Demand, PriorityUpdate, RunDims, TransitionBatch
-from bus.process import setup_process
+from bus.process import STOP_DEADLINE_S, setup_process
 from bus.roles import MetricsPublisher, RoleOptions, StatusFile, parse_role_args, room_table
 from bus.session import declare_alive, open_session_or_log
 from replay.buffer import CheckpointError, PrioritizedReplay, find_checkpoint
@@ -286,7 +286,7 @@ def run_dims(args: Args) -> RunDims:
 def main(argv: list[str]) -> int:
     """`risnoma replay [--config F] [--connect E] [--run R] [--capacity N] ...`; returns the exit status."""
     args = parse_role_args(Args, argv, prog="risnoma replay", section="replay")  # bad values: exit 2
-    stop = setup_process("replay", args.id, args.threads, stop_deadline_s=45)
+    stop = setup_process("replay", args.id, args.threads, stop_deadline_s=STOP_DEADLINE_S["replay"])
     try:
         dims = run_dims(args)
     except ValueError as exc:

@@ -79,6 +79,21 @@ def _finish(proc: subprocess.Popen, run: str, timeout: float = 540) -> str:
     return out
 
 
+def _assert_capture_sound(capture: Path) -> set[str]:
+    """The seeking reader loads the capture's summary (a cut file raises here); its topics."""
+    from mcap.reader import make_reader
+
+    with open(capture, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None, f"{capture} has no summary"
+    return {ch.topic for ch in summary.channels.values()}
+
+
+def _assert_stopped_cleanly(summary: dict) -> None:
+    for name, record in summary["stops"].items():
+        assert record["clean"] and record["exit"] == 0, (name, record)
+
+
 def test_up_accounts_for_every_transition(tmp_path):
     run = f"sys{os.getpid()}"
     capture = tmp_path / "run.mcap"
@@ -97,11 +112,21 @@ def test_up_accounts_for_every_transition(tmp_path):
     budget = summary["budget"]  # counted from when both actors were producing
     assert budget["at_start"]["sent"] > 0 and budget["at_end"]["updates"] - budget["at_start"]["updates"] >= 150
     assert summary["final_evaluation"] is not None and summary["trajectory_figure"]
-    # The capture holds every kind of key.
-    from mcap.reader import make_reader
+    # No fault injected: nothing restarted, every role stopped cleanly, the run is OK.
+    assert summary["ok"] and summary["problems"] == [], summary["problems"]
+    assert not any(summary["restarts"].values()), summary["restarts"]
+    _assert_stopped_cleanly(summary)
+    # The replay's checkpoint at stop is there and loads, holding what the replay stored.
+    from actors.room import RoomConfig
+    from replay.buffer import PrioritizedReplay
+    from replay.config import ReplayConfig
 
-    with open(capture, "rb") as f:
-        topics = {ch.topic for ch in make_reader(f).get_summary().channels.values()}
+    room = RoomConfig(elements=20)
+    replay = PrioritizedReplay(ReplayConfig(capacity=20000), RunDims(room.obs_dim, room.nvec))
+    replay.load(tmp_path / run / "replay")
+    assert len(replay) == t["stored"] > 0
+    # The capture is a finished MCAP file and holds every kind of key.
+    topics = _assert_capture_sound(capture)
     prefix = f"risnoma/{run}/"
     kinds = {t[len(prefix):].split("/")[0] + ("/" + t[len(prefix):].split("/")[1]
                                              if t[len(prefix):].startswith("replay/") else "") for t in topics}
@@ -125,12 +150,15 @@ def _wait_for(proc: subprocess.Popen, what: str, cond, timeout: float = 240) -> 
 
 
 def test_up_survives_a_killed_actor_and_a_stranger(tmp_path):
-    """An actor SIGKILLed and a stranger's garbage: the run goes on, then stops cleanly on Ctrl-C."""
+    """An actor SIGKILLed and a stranger's garbage: the run goes on, then stops cleanly on Ctrl-C,
+    leaving a sound capture; the restart makes it a failed run (exit 1, named in the summary)."""
     import zenoh
 
     run = f"chaos{os.getpid()}"
     port = free_port()
-    proc = _up(tmp_path, run, "--actors", "2", "--minutes", "8", "--no-predictor", "--no-view", port=port)
+    capture = tmp_path / "chaos.mcap"
+    proc = _up(tmp_path, run, "--actors", "2", "--minutes", "8", "--no-predictor", "--no-view", "--capture",
+               str(capture), "--capture-exclude", "replay/batches/**", port=port)
     status = tmp_path / run / "status"
     try:
         _wait_for(proc, "batch from actor 1", lambda: _counter(status, "actor-1.1", "sent_batches") > 0)
@@ -155,8 +183,15 @@ def test_up_survives_a_killed_actor_and_a_stranger(tmp_path):
         proc.kill()
         raise
     out = _finish(proc, run)
-    assert proc.returncode == 0, out
+    # A restarted role makes a failed run: exit 1, and the summary says which and why.
+    assert proc.returncode == 1, out
+    assert "FAILED RUN" in out and "actor-1 crashed (killed by SIGKILL)" in out, out
     summary = json.loads((tmp_path / run / "summary.json").read_text())
+    assert not summary["ok"]
+    assert summary["problems"] and all(p.startswith("actor-1 crashed (killed by SIGKILL)")
+                                       for p in summary["problems"]), summary["problems"]
+    _assert_stopped_cleanly(summary)  # Ctrl-C stopped every role cleanly
+    _assert_capture_sound(capture)
     assert summary["actors"]["1"]["restarts"] >= 1
     assert summary["transitions"]["rejected_messages"] >= 2
     assert summary["learner"]["updates"] >= updates_at_kill + 50  # the replay kept serving

@@ -12,6 +12,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Binary, Categorical, Composite, MultiOneHot, Unbounded
 from torchrl.envs import EnvBase
 
+from actors.room.actions import branch_names, indices_from_one_hot
 from actors.room.config import RoomConfig
 from actors.room.geometry import MOVES, STAY
 from actors.room.model import RoomModel
@@ -47,12 +48,7 @@ class RoomEnv(EnvBase):
         self._goal_cells = torch.as_tensor(geo.goal_cells)
         # Distance maps from every goal-band cell; a room's robots index them by goal-cell slot.
         self._dist = torch.as_tensor(geo.all_geodesics().astype(np.int32))
-        # Entry j of the action belongs to branch d(j) with index i(j): W[j, d(j)] = i(j).
-        self._index_within = torch.zeros(sum(config.nvec), len(config.nvec))
-        offset = 0
-        for d, n in enumerate(config.nvec):
-            self._index_within[offset : offset + n, d] = torch.arange(n, dtype=torch.float32)
-            offset += n
+        self._branch_names = branch_names(config.n_sub, config.robots)
         self._dist_flat = self._dist.reshape(-1)
         self._others = ~torch.eye(config.robots, dtype=torch.bool)
         self._slot_of = torch.full((geo.n_cells,), -1, dtype=torch.long)
@@ -233,8 +229,8 @@ class RoomEnv(EnvBase):
         c = self.config
         m, x = c.n_sub, c.robots
         action = tensordict["action"]
-        # One-hot branches -> branch indices in one matmul (index within its branch per entry).
-        choice = (action.to(self._index_within.dtype) @ self._index_within).round().long()
+        # Exactly one choice per branch, or an ActionError naming the branch (never a gather's IndexError).
+        choice = indices_from_one_hot(action, c.nvec, self._branch_names)
         phases, moves, levels = choice[:, :m], choice[:, m : m + x], choice[:, m + x :]
         if c.phase_mode == "random":
             phases = torch.randint(c.n_phases, phases.shape, generator=self._rng)

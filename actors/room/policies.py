@@ -10,17 +10,17 @@ from __future__ import annotations
 import itertools
 
 import torch
-import torch.nn.functional as F
 from tensordict import TensorDictBase
 
+from actors.room.actions import allowed, one_hot_from_indices
 from actors.room.config import RoomConfig
 from actors.room.geometry import STAY
 from actors.room.model import RoomModel
 
 
 def one_hot_action(choice: torch.Tensor, nvec: tuple[int, ...]) -> torch.Tensor:
-    """Branch indices (B, D) -> the MultiOneHot action (B, sum(nvec))."""
-    return torch.cat([F.one_hot(choice[:, d], n) for d, n in enumerate(nvec)], dim=-1)
+    """Branch indices (B, D) -> the MultiOneHot action (B, sum(nvec)), range-checked."""
+    return one_hot_from_indices(choice, nvec)
 
 
 def masked_uniform(mask: torch.Tensor, nvec: tuple[int, ...], generator: torch.Generator | None = None,
@@ -30,7 +30,7 @@ def masked_uniform(mask: torch.Tensor, nvec: tuple[int, ...], generator: torch.G
     The argmax of uniform noise over the allowed entries (masked ones score -1) is uniform
     among them; one random draw serves every branch.
     """
-    noise = torch.rand(mask.shape, generator=generator).masked_fill_(~mask, -1.0)
+    noise = torch.rand(mask.shape, generator=generator).masked_fill_(~allowed(mask, nvec), -1.0)
     return torch.stack([part.argmax(-1) for part in noise.split(list(nvec), -1)], dim=-1)
 
 
