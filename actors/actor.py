@@ -37,8 +37,9 @@ from bus.process import STOP_DEADLINE_S, setup_process
 from bus.roles import (ConfigFileError, MetricsPublisher, RoleOptions, StatusFile, from_table, parse_role_args,
                        read_toml)
 from bus.session import declare_alive, open_session_or_log
+from bus.transition import STEP_FIELDS, as_transitions
 from learner.config import LearnerConfig
-from learner.network import BranchingQNet, branch_indices, make_explore_policy, make_q_policy
+from learner.network import BranchingQNet, make_explore_policy, make_q_policy
 
 log = logging.getLogger("risnoma.actor")
 _LOUD_REJECTS = 5  # log the first few rejected messages, then every 100th
@@ -195,11 +196,11 @@ class Actor:
         values["weights_versions"] = ",".join(str(v) for v in values["weights_versions"])  # type: ignore[union-attr]
         self.metrics.publish(values)
 
-    def _publish(self, fields: dict[str, torch.Tensor]) -> None:
+    def _publish(self, data) -> None:  # type: ignore[no-untyped-def]
         seq = self.counts["sent_batches"]
-        self.publisher.put(encode(TransitionBatch(**fields, actor_id=self.ident, seq=seq)))
+        self.publisher.put(encode(TransitionBatch(data, actor_id=self.ident, seq=seq)))
         self.counts["sent_batches"] += 1
-        self.counts["sent_transitions"] += int(fields["obs"].shape[0])
+        self.counts["sent_transitions"] += int(data.batch_size[0])
         self.status.write(self.counters(), force=True)
 
     # ---- the loop --------------------------------------------------------------------------
@@ -210,14 +211,12 @@ class Actor:
         nxt = out["next"]
         next_values = self.net(nxt["observation"], nxt["action_mask"])
         b = self.cfg.envs
-        self.acc.add(
-            obs=out["observation"], action=branch_indices(out["action"], self.nvec),
-            reward=nxt["reward"].reshape(b).float(), next_obs=nxt["observation"],
-            done=nxt["done"].reshape(b), terminated=nxt["terminated"].reshape(b),
-            next_mask=nxt["action_mask"].to(torch.bool),
-            priority=initial_priorities(out["action_value"], out["action"], nxt["reward"], nxt["terminated"],
-                                        next_values, self.nvec, self.gamma),
-            weights_version=torch.full((b,), self.version, dtype=torch.int64))
+        # The step's TensorDict, cut to a transition's keys (bus.transition), is what travels.
+        step = as_transitions(out, STEP_FIELDS)
+        step.set("priority", initial_priorities(out["action_value"], out["action"], nxt["reward"],
+                                                nxt["terminated"], next_values, self.nvec, self.gamma))
+        step.set("weights_version", torch.full((b,), self.version, dtype=torch.int64))
+        self.acc.add(step)
         self.versions.add(self.version)
         self.counts["env_steps"] += b
         self.episodes.update(nxt["sum_rate"], nxt["done"])

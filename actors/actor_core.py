@@ -7,9 +7,9 @@ from collections import deque
 from collections.abc import Sequence
 
 import torch
+from tensordict import TensorDictBase
 from torch import Tensor
 
-from bus.messages import TransitionBatch
 
 MIN_PRIORITY = 1e-6
 
@@ -58,37 +58,34 @@ def initial_priorities(action_value: Tensor, action: Tensor, reward: Tensor, ter
 
 
 class TransitionAccumulator:
-    """Collects per-step transitions of B rooms and cuts them into batches of exactly `size`."""
-
-    FIELDS = TransitionBatch.TENSORS
+    """Collects per-step transitions of B rooms (TensorDicts [B] with a transition's keys) and
+    cuts them into batches of exactly `size`."""
 
     def __init__(self, size: int) -> None:
         if size < 1:
             raise ValueError(f"batch size must be >= 1, got {size}")
         self.size = size
-        self._parts: dict[str, list[Tensor]] = {name: [] for name in self.FIELDS}
+        self._parts: list[TensorDictBase] = []
         self.pending = 0
 
-    def add(self, **tensors: Tensor) -> None:
-        """Append one step's transitions (every field of TransitionBatch, same leading size)."""
-        n = {int(t.shape[0]) for t in tensors.values()}
-        if set(tensors) != set(self.FIELDS) or len(n) != 1:
-            raise ValueError("add() needs every TransitionBatch field with one leading size")
-        for name, t in tensors.items():
-            self._parts[name].append(t)
-        self.pending += n.pop()
+    def add(self, step: TensorDictBase) -> None:
+        """Append one step's transitions (a TensorDict [B])."""
+        if step.batch_dims != 1:
+            raise ValueError(f"add() takes a TensorDict [B], got batch size {list(step.batch_size)}")
+        self._parts.append(step)
+        self.pending += int(step.batch_size[0])
 
-    def pop_ready(self) -> list[dict[str, Tensor]]:
-        """Every full batch available now (field -> tensor with `size` rows); the rest stays."""
-        ready: list[dict[str, Tensor]] = []
+    def pop_ready(self) -> list[TensorDictBase]:
+        """Every full batch available now (TensorDicts of `size` rows); the rest stays."""
+        ready: list[TensorDictBase] = []
         if self.pending < self.size:
             return ready
-        whole = {name: torch.cat(parts) for name, parts in self._parts.items()}
+        whole = torch.cat(self._parts) if len(self._parts) > 1 else self._parts[0]
         start = 0
         while self.pending - start >= self.size:
-            ready.append({name: t[start:start + self.size].contiguous() for name, t in whole.items()})
+            ready.append(whole[start:start + self.size].contiguous())
             start += self.size
-        self._parts = {name: ([t[start:].clone()] if start < self.pending else []) for name, t in whole.items()}
+        self._parts = [whole[start:].clone()] if start < self.pending else []
         self.pending -= start
         return ready
 

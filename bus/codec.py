@@ -20,8 +20,10 @@ from torch import Tensor
 from bus import validate as v
 from bus.messages import (BINARY_TYPES, MESSAGE_TYPES, Demand, Endpoints, Message, Metrics, PriorityUpdate,
                           RunDims, SampleBatch, TransitionBatch, Weights)
+from bus.transition import FIELDS_BY_NAME, from_flat, to_flat
 
 DEFAULT_MAX_BYTES = 64 << 20
+_TRANSITION_NAMES = tuple(FIELDS_BY_NAME)
 _ST_DTYPES = {"F64", "F32", "F16", "BF16", "I64", "I32", "I16", "I8", "U8", "BOOL"}
 
 
@@ -77,10 +79,10 @@ def encode(msg: Message, validate: bool = False) -> bytes:
         return json.dumps(body, allow_nan=False, separators=(",", ":")).encode()
     meta = _meta(msg)
     if isinstance(msg, TransitionBatch):
-        tensors = msg.tensors()
+        tensors = to_flat(msg.data)
         meta.update(actor_id=msg.actor_id, seq=str(msg.seq))
     elif isinstance(msg, SampleBatch):
-        tensors = {**msg.batch.tensors(), "index": msg.index, "weight": msg.weight}
+        tensors = {**to_flat(msg.batch.data), "index": msg.index, "priority_weight": msg.priority_weight}
         meta.update(learner_id=msg.learner_id, seq=str(msg.seq), actor_id=msg.batch.actor_id,
                     batch_seq=str(msg.batch.seq))
     elif isinstance(msg, PriorityUpdate):
@@ -226,12 +228,12 @@ def _build(schema: str, data: bytes, header: dict[str, object] | None, body: dic
     meta = header["__metadata__"]
     assert isinstance(meta, dict)
     if schema == TransitionBatch.SCHEMA:
-        t = _tensors(data, header, TransitionBatch.TENSORS)
-        return TransitionBatch(**t, actor_id=_str_meta(meta, "actor_id"), seq=_int_meta(meta, "seq"))
+        t = _tensors(data, header, _TRANSITION_NAMES)
+        return TransitionBatch(from_flat(t), actor_id=_str_meta(meta, "actor_id"), seq=_int_meta(meta, "seq"))
     if schema == SampleBatch.SCHEMA:
-        t = _tensors(data, header, TransitionBatch.TENSORS + ("index", "weight"))
-        index, weight = t.pop("index"), t.pop("weight")
-        batch = TransitionBatch(**t, actor_id=_str_meta(meta, "actor_id"), seq=_int_meta(meta, "batch_seq"))
+        t = _tensors(data, header, _TRANSITION_NAMES + ("index", "priority_weight"))
+        index, weight = t.pop("index"), t.pop("priority_weight")
+        batch = TransitionBatch(from_flat(t), actor_id=_str_meta(meta, "actor_id"), seq=_int_meta(meta, "batch_seq"))
         return SampleBatch(batch, index, weight, _str_meta(meta, "learner_id"), _int_meta(meta, "seq"))
     if schema == PriorityUpdate.SCHEMA:
         t = _tensors(data, header, ("index", "priority"))

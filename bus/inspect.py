@@ -15,6 +15,7 @@ from bus.codec import BusDecodeError, decode
 from bus.messages import (MESSAGE_TYPES, Demand, Endpoints, Message, Metrics, PriorityUpdate, RunDims,
                           SampleBatch, TransitionBatch, Weights)
 from bus.reading import Capture
+from bus.transition import to_flat
 
 
 @dataclasses.dataclass
@@ -97,9 +98,9 @@ def format_summary(s: dict[str, object]) -> str:
 def tensors_of(msg: Message) -> dict[str, torch.Tensor]:
     """The tensors of a binary message by name (empty for JSON messages)."""
     if isinstance(msg, TransitionBatch):
-        return msg.tensors()
+        return to_flat(msg.data)
     if isinstance(msg, SampleBatch):
-        return {**msg.batch.tensors(), "index": msg.index, "weight": msg.weight}
+        return {**to_flat(msg.batch.data), "index": msg.index, "priority_weight": msg.priority_weight}
     if isinstance(msg, PriorityUpdate):
         return {"index": msg.index, "priority": msg.priority}
     if isinstance(msg, Weights):

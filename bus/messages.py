@@ -10,7 +10,7 @@ from __future__ import annotations
 import dataclasses
 from typing import ClassVar, Union
 
-import torch
+from tensordict import TensorDictBase
 from torch import Tensor
 
 MetricValue = Union[float, int, str, bool]
@@ -52,42 +52,21 @@ class TransitionBatch:
     """B transitions from one actor, with their initial priorities.
 
     Attributes:
-        obs: [B, obs_dim] float32 observations.
-        action: [B, n_branches] int64 chosen index of each branch.
-        reward: [B] float32.
-        next_obs: [B, obs_dim] float32.
-        done: [B] bool, the episode ended (terminated or truncated).
-        terminated: [B] bool, a true terminal state: no bootstrapping. Implies ``done``.
-        next_mask: [B, mask_dim] bool, valid choices in ``next_obs`` (branches concatenated).
-        priority: [B] float32 initial priorities, > 0.
-        weights_version: [B] int64 version of the weights that chose each action.
+        data: TensorDict [B] with exactly the keys of `bus.transition.TRANSITION_FIELDS`
+            (torchrl's names: "observation", "action", ("next", "reward"), ..., "priority").
         actor_id: the actor that produced them.
         seq: the actor's batch counter (gaps show losses).
     """
 
     SCHEMA: ClassVar[str] = "risnoma.TransitionBatch"
-    VERSION: ClassVar[int] = 1
-    TENSORS: ClassVar[tuple[str, ...]] = (
-        "obs", "action", "reward", "next_obs", "done", "terminated", "next_mask", "priority", "weights_version")
+    VERSION: ClassVar[int] = 2
 
-    obs: Tensor
-    action: Tensor
-    reward: Tensor
-    next_obs: Tensor
-    done: Tensor
-    terminated: Tensor
-    next_mask: Tensor
-    priority: Tensor
-    weights_version: Tensor
+    data: TensorDictBase
     actor_id: str
     seq: int
 
     def __len__(self) -> int:
-        return int(self.obs.shape[0])
-
-    def tensors(self) -> dict[str, Tensor]:
-        """The tensor fields by name."""
-        return {name: getattr(self, name) for name in self.TENSORS}
+        return int(self.data.batch_size[0]) if self.data.batch_dims else 0
 
 
 @dataclasses.dataclass
@@ -95,19 +74,21 @@ class SampleBatch:
     """A batch sampled by the replay for one learner.
 
     Attributes:
-        batch: the transitions (its ``actor_id`` is the replay's id, ``seq`` its counter).
-        index: [B] int64 buffer indices, >= 0, to send back with new priorities.
-        weight: [B] float32 importance-sampling weights, finite and >= 0.
+        batch: the transitions (its ``actor_id`` is the replay's id, ``seq`` its counter), with
+            their current priorities under "priority".
+        index: [B] int64 item keys (insertion numbers, >= 0), to send back with new priorities.
+        priority_weight: [B] float32 importance-sampling weights, finite and >= 0 (the key
+            `DQNLoss` reads them under).
         learner_id: the learner it is for.
         seq: the replay's batch counter for that learner.
     """
 
     SCHEMA: ClassVar[str] = "risnoma.SampleBatch"
-    VERSION: ClassVar[int] = 1
+    VERSION: ClassVar[int] = 2
 
     batch: TransitionBatch
     index: Tensor
-    weight: Tensor
+    priority_weight: Tensor
     learner_id: str
     seq: int
 
@@ -195,10 +176,3 @@ BINARY_TYPES: tuple[type, ...] = (TransitionBatch, SampleBatch, PriorityUpdate, 
 JSON_TYPES: tuple[type, ...] = (Demand, Endpoints, Metrics)
 MESSAGE_TYPES: dict[str, type] = {cls.SCHEMA: cls for cls in BINARY_TYPES + JSON_TYPES}
 Message = Union[TransitionBatch, SampleBatch, PriorityUpdate, Weights, Demand, Endpoints, Metrics]
-
-# Tensor dtypes of a TransitionBatch (and of the same fields inside a SampleBatch).
-TRANSITION_DTYPES: dict[str, torch.dtype] = {
-    "obs": torch.float32, "action": torch.int64, "reward": torch.float32, "next_obs": torch.float32,
-    "done": torch.bool, "terminated": torch.bool, "next_mask": torch.bool, "priority": torch.float32,
-    "weights_version": torch.int64,
-}

@@ -7,8 +7,9 @@ from __future__ import annotations
 
 import json
 
-from bus.messages import (TRANSITION_DTYPES, Demand, Endpoints, Metrics, PriorityUpdate, SampleBatch,
+from bus.messages import (Demand, Endpoints, Metrics, PriorityUpdate, SampleBatch,
                           TransitionBatch, Weights)
+from bus.transition import TRANSITION_FIELDS
 
 BINARY_ENCODING = "safetensors"
 BINARY_SCHEMA_ENCODING = "x-risnoma-safetensors"  # schema data: a JSON description of the tensors
@@ -52,9 +53,8 @@ JSON_SCHEMAS: dict[str, dict[str, object]] = {
     },
 }
 
-_TRANSITION_FIELDS = {name: {"dtype": str(dtype).removeprefix("torch."), "shape": shape} for (name, dtype), shape in zip(
-    TRANSITION_DTYPES.items(),
-    (["B", "obs_dim"], ["B", "n_branches"], ["B"], ["B", "obs_dim"], ["B"], ["B"], ["B", "mask_dim"], ["B"], ["B"]))}
+_TRANSITION_FIELDS = {f.name: {"dtype": str(f.dtype).removeprefix("torch."), "shape": ["B", *f.shape]}
+                      for f in TRANSITION_FIELDS}
 
 BINARY_DESCRIPTIONS: dict[str, dict[str, object]] = {
     TransitionBatch.SCHEMA: {
@@ -64,7 +64,7 @@ BINARY_DESCRIPTIONS: dict[str, dict[str, object]] = {
     SampleBatch.SCHEMA: {
         "doc": SampleBatch.__doc__,
         "tensors": {**_TRANSITION_FIELDS, "index": {"dtype": "int64", "shape": ["B"]},
-                    "weight": {"dtype": "float32", "shape": ["B"]}},
+                    "priority_weight": {"dtype": "float32", "shape": ["B"]}},
         "metadata": {"schema": "name", "version": "int", "learner_id": "str", "seq": "int",
                      "actor_id": "str (of the batch)", "batch_seq": "int"},
     },

@@ -6,6 +6,7 @@ import socket
 import subprocess
 
 import torch
+from tensordict import TensorDict, TensorDictBase
 
 from bus.messages import (Demand, Endpoints, Message, Metrics, PriorityUpdate, RunDims, SampleBatch,
                           TransitionBatch, Weights)
@@ -32,18 +33,28 @@ def free_port() -> int:
 
 def transition_batch(batch: int = 8, dims: RunDims | None = None, seed: int = 0, actor_id: str = "a0",
                      seq: int = 0) -> TransitionBatch:
-    """A valid random TransitionBatch."""
+    """A valid random TransitionBatch (actions allowed by their masks, one choice per branch)."""
     dims = dims or RunDims()
     g = torch.Generator().manual_seed(seed)
-    action = torch.stack([torch.randint(0, n, (batch,), generator=g) for n in dims.nvec], dim=1)
-    done = torch.rand(batch, generator=g) < 0.2
-    return TransitionBatch(
-        obs=torch.randn(batch, dims.obs_dim, generator=g), action=action,
-        reward=torch.randn(batch, generator=g), next_obs=torch.randn(batch, dims.obs_dim, generator=g),
-        done=done, terminated=done & (torch.rand(batch, generator=g) < 0.5),
-        next_mask=torch.rand(batch, dims.mask_dim, generator=g) < 0.9,
-        priority=torch.rand(batch, generator=g) + 0.1, weights_version=torch.full((batch,), 3, dtype=torch.int64),
-        actor_id=actor_id, seq=seq)
+    mask = torch.rand(batch, dims.mask_dim, generator=g) < 0.7
+    choice, parts = [], []
+    for part in mask.split(list(dims.nvec), -1):
+        part |= ~part.any(-1, keepdim=True)  # at least one allowed choice per branch
+        parts.append(part)
+        choice.append(torch.multinomial(part.float(), 1, generator=g).squeeze(-1))
+    mask = torch.cat(parts, -1)
+    action = torch.cat([torch.nn.functional.one_hot(c, n) for c, n in zip(choice, dims.nvec)], -1).bool()
+    done = torch.rand(batch, 1, generator=g) < 0.2
+    data = TensorDict({
+        "observation": torch.randn(batch, dims.obs_dim, generator=g), "action_mask": mask, "action": action,
+        "next": {"observation": torch.randn(batch, dims.obs_dim, generator=g),
+                 "action_mask": torch.rand(batch, dims.mask_dim, generator=g) < 0.9,
+                 "reward": torch.randn(batch, 1, generator=g), "done": done,
+                 "terminated": done & (torch.rand(batch, 1, generator=g) < 0.5)},
+        "priority": torch.rand(batch, generator=g) + 0.1,
+        "weights_version": torch.full((batch,), 3, dtype=torch.int64),
+    }, batch_size=[batch])
+    return TransitionBatch(data, actor_id=actor_id, seq=seq)
 
 
 def sample_messages(dims: RunDims | None = None, batch: int = 8) -> list[Message]:
@@ -69,6 +80,9 @@ def messages_equal(a: object, b: object) -> bool:
         return False
     if isinstance(a, torch.Tensor):
         return a.dtype == b.dtype and a.shape == b.shape and bool(torch.equal(a, b))  # type: ignore[union-attr]
+    if isinstance(a, TensorDictBase):
+        fa, fb = a.flatten_keys("."), b.flatten_keys(".")  # type: ignore[union-attr]
+        return a.batch_size == b.batch_size and messages_equal(dict(fa.items()), dict(fb.items()))
     if dataclasses.is_dataclass(a):
         return all(messages_equal(getattr(a, f.name), getattr(b, f.name)) for f in dataclasses.fields(a))
     if isinstance(a, dict):

@@ -13,8 +13,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from bus.messages import (TRANSITION_DTYPES, Demand, Endpoints, Metrics, PriorityUpdate, RunDims,
-                          SampleBatch, TransitionBatch, Weights)
+from tensordict import TensorDictBase
+
+from bus.messages import Demand, Endpoints, Metrics, PriorityUpdate, RunDims, SampleBatch, TransitionBatch, Weights
+from bus.transition import TRANSITION_FIELDS, TRANSITION_KEYS
 
 
 class Invalid(ValueError):
@@ -50,8 +52,13 @@ def _finite(name: str, t: Tensor) -> None:
 
 
 @functools.lru_cache(maxsize=16)
-def _nvec(nvec: tuple[int, ...]) -> np.ndarray:
-    return np.asarray(nvec, dtype=np.int64)
+def _offsets(nvec: tuple[int, ...]) -> np.ndarray:
+    """Where each branch starts in the flat action."""
+    return np.concatenate([[0], np.cumsum(nvec)[:-1]]).astype(np.int64)
+
+
+def _wire_name(key: object) -> str:
+    return ".".join(key) if isinstance(key, tuple) else str(key)
 
 
 def _ident(name: str, value: object) -> None:
@@ -65,39 +72,44 @@ def _count(name: str, value: object) -> None:
 
 
 def check_transitions(tb: TransitionBatch, dims: RunDims | None, where: str = "") -> int:
-    """Check a TransitionBatch's tensors against each other and the run's dimensions; return B."""
-    for name, dtype in TRANSITION_DTYPES.items():
-        _dtype(where + name, getattr(tb, name), dtype)
-    batch = int(tb.obs.shape[0]) if tb.obs.dim() >= 1 else 0
+    """Check a TransitionBatch against the one declaration of a transition (`bus.transition`):
+    exactly its keys, their dtypes, shapes (against each other and the run's dimensions) and
+    finiteness; priorities > 0, terminated only where done, and exactly one choice per action
+    branch. Returns B."""
+    td = tb.data
+    if not isinstance(td, TensorDictBase):
+        raise Invalid(f"{where}data is {type(td).__name__}, not a TensorDict")
+    present = set(td.keys(include_nested=True, leaves_only=True))
+    declared = set(TRANSITION_KEYS)
+    if present != declared:
+        missing = sorted(_wire_name(k) for k in declared - present)
+        extra = sorted(_wire_name(k) for k in present - declared)
+        raise Invalid(f"{where}transition keys missing {missing}" + (f", unexpected {extra}" if extra else ""))
+    obs = td.get("observation")
+    batch = int(obs.shape[0]) if obs.dim() >= 1 else 0
     if batch == 0:
-        raise Invalid(f"{where}obs is empty or not a batch (shape {list(tb.obs.shape)})")
-    obs_dim = dims.obs_dim if dims else (tb.obs.shape[1] if tb.obs.dim() == 2 else None)
-    n_branches = dims.n_branches if dims else (tb.action.shape[1] if tb.action.dim() == 2 else None)
-    mask_dim = dims.mask_dim if dims else (tb.next_mask.shape[1] if tb.next_mask.dim() == 2 else None)
-    _shape(where + "obs", tb.obs, (batch, obs_dim))
-    _shape(where + "next_obs", tb.next_obs, (batch, obs_dim))
-    _shape(where + "action", tb.action, (batch, n_branches))
-    _shape(where + "next_mask", tb.next_mask, (batch, mask_dim))
-    for name in ("reward", "done", "terminated", "priority", "weights_version"):
-        _shape(where + name, getattr(tb, name), (batch,))
-    for name in ("obs", "next_obs", "reward", "priority"):
-        _finite(where + name, getattr(tb, name))
-    priority = _np(tb.priority)
+        raise Invalid(f"{where}observation is empty or not a batch (shape {list(obs.shape)})")
+    known = {"obs_dim": dims.obs_dim if dims else (int(obs.shape[1]) if obs.dim() == 2 else None)}
+    mask = td.get("action_mask")
+    known["mask_dim"] = dims.mask_dim if dims else (int(mask.shape[1]) if mask.dim() == 2 else None)
+    for f in TRANSITION_FIELDS:
+        t = td.get(f.key)
+        _dtype(where + f.name, t, f.dtype)
+        _shape(where + f.name, t, (batch, *(d if isinstance(d, int) else known[d] for d in f.shape)))
+        if f.finite:
+            _finite(where + f.name, t)
+    priority = _np(td.get("priority"))
     if not (priority > 0).all():
         raise Invalid(f"{where}priority must be > 0 (min {priority.min():g})")
-    if (_np(tb.terminated) > _np(tb.done)).any():
-        raise Invalid(f"{where}terminated is set where done is not")
-    action = _np(tb.action)
-    if action.size:
-        low = int(action.min())
-        if low < 0:
-            raise Invalid(f"{where}action holds a negative index ({low})")
-        if dims is not None:
-            over = action >= _nvec(dims.nvec)
-            if over.any():
-                row, branch = (int(i) for i in np.argwhere(over)[0])
-                raise Invalid(f"{where}action[{row}, {branch}] = {int(tb.action[row, branch])} is out of range "
-                              f"for branch {branch} of size {dims.nvec[branch]}")
+    if (_np(td.get(("next", "terminated"))) > _np(td.get(("next", "done")))).any():
+        raise Invalid(f"{where}next.terminated is set where next.done is not")
+    if dims is not None:
+        counts = np.add.reduceat(_np(td.get("action")).astype(np.int64), _offsets(dims.nvec), axis=1)
+        bad = counts != 1
+        if bad.any():
+            row, branch = (int(i) for i in np.argwhere(bad)[0])
+            raise Invalid(f"{where}action[{row}] has {int(counts[row, branch])} choices in branch {branch} "
+                          f"(of size {dims.nvec[branch]}); exactly one per branch")
     _ident(where + "actor_id", tb.actor_id)
     _count(where + "seq", tb.seq)
     return batch
@@ -107,14 +119,14 @@ def check_sample(sb: SampleBatch, dims: RunDims | None) -> None:
     """Check a SampleBatch: its transitions, indices and importance weights."""
     batch = check_transitions(sb.batch, dims, "batch.")
     _dtype("index", sb.index, torch.int64)
-    _dtype("weight", sb.weight, torch.float32)
+    _dtype("priority_weight", sb.priority_weight, torch.float32)
     _shape("index", sb.index, (batch,))
-    _shape("weight", sb.weight, (batch,))
+    _shape("priority_weight", sb.priority_weight, (batch,))
     if (_np(sb.index) < 0).any():
         raise Invalid("index holds a negative buffer index")
-    _finite("weight", sb.weight)
-    if (_np(sb.weight) < 0).any():
-        raise Invalid("weight must be >= 0")
+    _finite("priority_weight", sb.priority_weight)
+    if (_np(sb.priority_weight) < 0).any():
+        raise Invalid("priority_weight must be >= 0")
     _ident("learner_id", sb.learner_id)
     _count("seq", sb.seq)
 

@@ -17,9 +17,8 @@ from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import torch
 import zenoh
-from tensordict import TensorDict
+from tensordict import TensorDictBase
 
 from bus.codec import BusDecodeError, decode, encode
 from bus.keys import Keys, qos
@@ -30,7 +29,6 @@ from bus.session import declare_alive, open_session_or_log
 from learner.checkpoint import load_checkpoint, save_checkpoint
 from learner.config import LearnerConfig
 from learner.loss import Learner
-from learner.network import one_hot_from_indices
 
 log = logging.getLogger("risnoma.learner.service")
 
@@ -71,19 +69,12 @@ class Args(RoleOptions):
     learner_service: LearnerServiceConfig = field(default_factory=LearnerServiceConfig)
 
 
-def to_loss_batch(msg: SampleBatch, nvec: tuple[int, ...]) -> TensorDict:
-    """A SampleBatch as the TensorDict `Learner.update` takes (see learner.loss)."""
-    b = msg.batch
-    n = len(b)
-    return TensorDict({
-        "observation": b.obs,
-        # The taken action was allowed; with every entry allowed its chosen value is unchanged.
-        "action_mask": torch.ones(n, sum(nvec), dtype=torch.bool),
-        "action": one_hot_from_indices(b.action, nvec),
-        "priority_weight": msg.weight,
-        "next": {"observation": b.next_obs, "action_mask": b.next_mask, "reward": b.reward.unsqueeze(-1),
-                 "done": b.done.unsqueeze(-1), "terminated": b.terminated.unsqueeze(-1)},
-    }, batch_size=[n])
+def to_loss_batch(msg: SampleBatch) -> TensorDictBase:
+    """A SampleBatch as the TensorDict `Learner.update` takes: its transitions as they travelled
+    (the keys `DQNLoss` reads, `bus.transition`) and the importance weights."""
+    batch = msg.batch.data
+    batch.set("priority_weight", msg.priority_weight)
+    return batch
 
 
 class _Evaluator:
@@ -180,7 +171,7 @@ class LearnerRole:
             log.warning("rejected a sample batch: %s", exc)
             return
         self.counters["batches_received"] += 1
-        batch = to_loss_batch(msg, self.nvec)
+        batch = to_loss_batch(msg)
         out = self.learner.update(batch)
         priority = batch["priority"].detach().float().clamp_min(1e-6)
         self._priorities.put(encode(PriorityUpdate(msg.index, priority, self.ident)))

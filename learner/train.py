@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING, Annotated
 import torch
 import tyro
 
+from bus.transition import STEP_FIELDS, as_transitions
 from learner.checkpoint import learner_config_from_state, load_checkpoint, read_state, save_checkpoint
 from learner.config import LearnerConfig
 from learner.loss import Learner
@@ -36,9 +37,6 @@ if TYPE_CHECKING:  # the simulator is imported lazily: `risnoma train --help` st
 log = logging.getLogger("risnoma.learner")
 
 DEFAULT_FRAMES = 100_000
-# Only what an update reads crosses into the buffer (the collector also carries values, ids...).
-_KEEP = ("observation", "action_mask", "action", ("next", "observation"), ("next", "action_mask"),
-         ("next", "reward"), ("next", "done"), ("next", "terminated"))
 METRIC_FIELDS = ["time_s", "frames", "episodes", "updates", "eps", "beta", "loss", "td_abs", "grad_norm",
                  "recent_return", "recent_sum_rate", "frames_per_s", "updates_per_s"]
 EPISODE_FIELDS = ["episode", "frames", "return", "sum_rate", "steps", "refused", "qos_violations", "arrived"]
@@ -162,7 +160,9 @@ def train(cfg: TrainConfig, room: RoomConfig, stop: threading.Event | None = Non
                 for ep in tracker.update(batch):
                     counters["episodes"] += 1
                     episodes_csv.write({"episode": counters["episodes"], "frames": counters["frames"], **ep})
-                batch = batch.select(*_KEEP).reshape(-1)
+                # Only a transition's keys cross into the buffer (the collector also carries values,
+                # ids...), in the dtypes the distributed replay stores them in (bus.transition).
+                batch = as_transitions(batch.reshape(-1), STEP_FIELDS)
                 buffer.extend(batch)
                 counters["frames"] += batch.numel()
                 counters["batches"] += 1

@@ -1,9 +1,9 @@
 """The replay's prioritized buffer: torchrl's `TensorDictPrioritizedReplayBuffer`, fed and read
 in bus messages, with a pickle-free checkpoint.
 
-Stored keys are the ones the learner's loss reads: "observation", "action" (branch indices,
-int64 [N, n_branches]), ("next", "observation" | "reward" | "done" | "terminated" |
-"action_mask"), plus "priority" (the actor's initial priority) and "weights_version".
+Stored keys are a transition's, as `bus.transition` declares them once (torchrl's names, which the
+learner's loss reads): a `TransitionBatch`'s TensorDict goes into the storage as it arrived, and a
+sample's TensorDict goes out with the same keys.
 
 Priorities: `extend` reads the "priority" key of the added TensorDict and writes
 (p + eps) ** alpha into the sampler's sum and min trees, so the actors' initial priorities are the
@@ -18,7 +18,8 @@ after its transition was overwritten (FIFO) is dropped and counted as stale inst
 a newer transition.
 
 Checkpoint (`save` / `load`): a folder with `transitions.safetensors` (the first `len` entries
-and the sum-tree values, i.e. exact sampling priorities) and `state.json` (format, counters,
+under their wire names, checked on load by the bus's own validation, and the sum-tree values,
+i.e. exact sampling priorities) and `state.json` (format, counters,
 cursor, alpha, the data file's sha256). It is written to a temporary folder and renamed into
 place; torchrl's own `dumps` is not used because it writes the whole capacity and a pickle.
 """
@@ -35,41 +36,24 @@ from typing import Any
 import safetensors.torch
 from safetensors.torch import load as load_safetensors  # bytes -> tensors; never a pickle
 import torch
-from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, TensorDictPrioritizedReplayBuffer
 
 from bus.messages import PriorityUpdate, RunDims, SampleBatch, TransitionBatch
+from bus.transition import FIELDS_BY_NAME, as_transitions, from_flat, to_flat
+from bus.validate import Invalid, check_transitions
 from replay.config import ReplayConfig
+from replay.torchrl_state import priority_eps, set_tree_values, set_writer_cursor, tree_values, writer_cursor
 
 log = logging.getLogger("risnoma.replay")
 
 FORMAT = "risnoma.ReplayCheckpoint"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: one-hot bool actions and the current action_mask (bus.transition)
 _DATA = "transitions.safetensors"
 _STATE = "state.json"
 _TREE = "_sum_tree"
 _KEYS = "_item_key"
-# stored key -> (TransitionBatch field, dtype)
-_FIELDS: dict[str, tuple[str, torch.dtype]] = {
-    "observation": ("obs", torch.float32),
-    "action": ("action", torch.int64),
-    "next.observation": ("next_obs", torch.float32),
-    "next.reward": ("reward", torch.float32),
-    "next.done": ("done", torch.bool),
-    "next.terminated": ("terminated", torch.bool),
-    "next.action_mask": ("next_mask", torch.bool),
-    "priority": ("priority", torch.float32),
-    "weights_version": ("weights_version", torch.int64),
-}
-
-
 class CheckpointError(RuntimeError):
     """A replay checkpoint that cannot be read or does not fit this buffer; the text says why."""
-
-
-def _key(flat: str) -> str | tuple[str, ...]:
-    parts = tuple(flat.split("."))
-    return parts if len(parts) > 1 else parts[0]
 
 
 class PrioritizedReplay:
@@ -114,8 +98,7 @@ class PrioritizedReplay:
         n = len(tb)
         if n == 0:
             return 0
-        td = TensorDict({key: getattr(tb, name).to(dtype) for key, (name, dtype) in _FIELDS.items()}, [n])
-        slots = self.rb.extend(td.unflatten_keys(".")).reshape(-1)
+        slots = self.rb.extend(tb.data).reshape(-1)
         self._item_keys[slots] = torch.arange(self.inserted, self.inserted + n)
         self.inserted += n
         return n
@@ -127,11 +110,10 @@ class PrioritizedReplay:
         self.sampled_batches += 1
         slots = td["index"].to(torch.int64).reshape(n)
         weight = td["priority_weight"].to(torch.float32).reshape(n)
-        flat = td.flatten_keys(".")
-        fields = {name: flat[key].to(dtype) for key, (name, dtype) in _FIELDS.items()}
-        fields["priority"] = self.priorities(slots).clamp_min(torch.finfo(torch.float32).tiny)
+        data = as_transitions(td)
+        data.set("priority", self.priorities(slots).clamp_min(torch.finfo(torch.float32).tiny))
         keys = self._item_keys[slots].clone()
-        return SampleBatch(TransitionBatch(**fields, actor_id="replay", seq=seq), keys, weight, learner_id, seq)
+        return SampleBatch(TransitionBatch(data, actor_id="replay", seq=seq), keys, weight, learner_id, seq)
 
     def slots_of(self, keys: torch.Tensor) -> torch.Tensor:
         """Storage slots of item keys, -1 where the key is not (or no longer) in the buffer."""
@@ -142,11 +124,10 @@ class PrioritizedReplay:
 
     def priorities(self, index: torch.Tensor) -> torch.Tensor:
         """Current raw priorities p (not p ** alpha) of storage slots `index`, from the sum tree."""
-        sampler = self.rb.sampler
-        tree = torch.as_tensor(sampler._sum_tree[index], dtype=torch.float64).reshape(index.shape)
+        tree = tree_values(self.rb, index).to(torch.float64).reshape(index.shape)
         if self.cfg.alpha == 0:
             return torch.ones(index.shape, dtype=torch.float32)
-        return (tree ** (1.0 / self.cfg.alpha) - sampler._eps).clamp_min(0).to(torch.float32)
+        return (tree ** (1.0 / self.cfg.alpha) - priority_eps(self.rb)).clamp_min(0).to(torch.float32)
 
     def update(self, msg: PriorityUpdate) -> int:
         """Apply new priorities by item key; returns how many were applied.
@@ -178,9 +159,8 @@ class PrioritizedReplay:
         tensors: dict[str, torch.Tensor] = {}
         if n:
             index = torch.arange(n)
-            flat = self.rb.storage[index].flatten_keys(".")
-            tensors = {key: flat[key].contiguous() for key in _FIELDS}
-            tensors[_TREE] = torch.as_tensor(self.rb.sampler._sum_tree[index], dtype=torch.float32).reshape(n)
+            tensors = {name: t.contiguous() for name, t in to_flat(self.rb.storage[index]).items()}
+            tensors[_TREE] = tree_values(self.rb, index).to(torch.float32).reshape(n)
             tensors[_KEYS] = self._item_keys[:n].clone()
         tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
         shutil.rmtree(tmp, ignore_errors=True)
@@ -188,7 +168,7 @@ class PrioritizedReplay:
         data = safetensors.torch.save(tensors, metadata={"format": FORMAT})
         (tmp / _DATA).write_bytes(data)
         state = {"format": FORMAT, "version": FORMAT_VERSION, "size": n, "capacity": self.cfg.capacity,
-                 "cursor": int(self.rb._writer._cursor), "alpha": self.cfg.alpha,
+                 "cursor": writer_cursor(self.rb), "alpha": self.cfg.alpha,
                  "obs_dim": self.dims.obs_dim, "nvec": list(self.dims.nvec),
                  "sampled_batches": self.sampled_batches, "inserted": self.inserted,
                  "sha256": hashlib.sha256(data).hexdigest(),
@@ -233,21 +213,17 @@ class PrioritizedReplay:
         self._check_tensors(path, tensors, n)
         rb = self._make()
         if n:
-            td = TensorDict({key: tensors[key] for key in _FIELDS}, [n]).unflatten_keys(".")
-            rb.extend(td)
+            rb.extend(from_flat({name: tensors[name] for name in FIELDS_BY_NAME}))
             tree = tensors[_TREE]
             if state.get("alpha") == self.cfg.alpha:  # exact: write the trees as they were
-                index = torch.arange(n)
-                rb.sampler._sum_tree[index] = tree
-                rb.sampler._min_tree[index] = tree
-                rb.sampler._recompute_max_priority_from_tree()
+                set_tree_values(rb, torch.arange(n), tree)
             else:  # another alpha: recover p and let the sampler apply the new one
                 old_alpha = float(state["alpha"])
                 raw = tree.double() ** (1.0 / old_alpha) if old_alpha else torch.ones(n, dtype=torch.float64)
                 rb.update_priority(torch.arange(n), raw.float().clamp_min(1e-8))
             cursor = int(state.get("cursor", n))
             if n == self.cfg.capacity and 0 <= cursor < n:
-                rb._writer._cursor = cursor  # keep the FIFO overwrite order of a full buffer
+                set_writer_cursor(rb, cursor)  # keep the FIFO overwrite order of a full buffer
         item_keys = torch.full((self.cfg.capacity,), -1, dtype=torch.int64)
         if n:
             item_keys[:n] = tensors[_KEYS]
@@ -257,23 +233,25 @@ class PrioritizedReplay:
         return state
 
     def _check_tensors(self, path: Path, tensors: dict[str, torch.Tensor], n: int) -> None:
+        """The stored transitions pass the bus's validation (one declaration); tree and keys fit."""
         if n == 0:
             return
-        shapes = {"observation": (n, self.dims.obs_dim), "next.observation": (n, self.dims.obs_dim),
-                  "action": (n, self.dims.n_branches), "next.action_mask": (n, self.dims.mask_dim)}
-        for key, (_, dtype) in {**_FIELDS, _TREE: ("", torch.float32), _KEYS: ("", torch.int64)}.items():
+        for key, dtype in ((_TREE, torch.float32), (_KEYS, torch.int64)):
             t = tensors.get(key)
-            if t is None:
-                raise CheckpointError(f"{path}: {_DATA} lacks {key!r}")
-            if t.dtype != dtype or tuple(t.shape) != shapes.get(key, (n,)):
-                raise CheckpointError(f"{path}: {key!r} is {t.dtype}{list(t.shape)}, expected "
-                                      f"{dtype}{list(shapes.get(key, (n,)))}")
+            if t is None or t.dtype != dtype or tuple(t.shape) != (n,):
+                raise CheckpointError(f"{path}: {key!r} is missing or not {dtype}[{n}]")
+        missing = sorted(set(FIELDS_BY_NAME) - set(tensors))
+        if missing:
+            raise CheckpointError(f"{path}: {_DATA} lacks {missing}")
+        stored = TransitionBatch(from_flat({name: tensors[name] for name in FIELDS_BY_NAME}), "checkpoint", 0)
+        try:
+            if check_transitions(stored, self.dims) != n:
+                raise Invalid(f"holds {len(stored)} transitions, state.json says {n}")
+        except Invalid as exc:
+            raise CheckpointError(f"{path}: {exc}") from None
         tree = tensors[_TREE]
         if not bool(torch.isfinite(tree).all() and (tree > 0).all()):
             raise CheckpointError(f"{path}: priorities must be finite and > 0")
-        action = tensors["action"]
-        if bool(((action < 0) | (action >= torch.tensor(self.dims.nvec))).any()):
-            raise CheckpointError(f"{path}: an action index is out of its branch's range")
         keys = tensors[_KEYS]
         if bool(((keys < 0) | (keys % self.cfg.capacity != torch.arange(n))).any()):
             raise CheckpointError(f"{path}: item keys do not match their slots (capacity {self.cfg.capacity})")

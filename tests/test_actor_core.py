@@ -3,10 +3,11 @@ from __future__ import annotations
 
 import pytest
 import torch
+from tensordict import TensorDict
 
 from actors.actor_core import (MIN_PRIORITY, EpisodeStats, TransitionAccumulator, apex_epsilon,
                                initial_priorities)
-from bus.messages import TransitionBatch
+
 
 
 @pytest.mark.parametrize("index, n, expected", [
@@ -52,27 +53,26 @@ def test_initial_priorities_are_clamped_positive() -> None:
     assert got.item() == pytest.approx(MIN_PRIORITY)
 
 
-def _step(n: int, start: int) -> dict[str, torch.Tensor]:
+def _step(n: int, start: int) -> TensorDict:
     idx = torch.arange(start, start + n)
-    return {"obs": idx[:, None].float().expand(n, 3), "action": idx[:, None].expand(n, 2), "reward": idx.float(),
-            "next_obs": idx[:, None].float().expand(n, 3), "done": idx % 2 == 0, "terminated": idx % 4 == 0,
-            "next_mask": torch.ones(n, 5, dtype=torch.bool), "priority": idx.float() + 1,
-            "weights_version": torch.full((n,), 7)}
+    return TensorDict({"observation": idx[:, None].float().expand(n, 3), "priority": idx.float() + 1,
+                       "next": {"reward": idx[:, None].float(), "done": (idx % 2 == 0)[:, None]}}, [n])
 
 
 @pytest.mark.parametrize("rooms, size", [(4, 32), (3, 5), (16, 256), (7, 2)])
 def test_accumulator_cuts_exact_batches_in_order(rooms: int, size: int) -> None:
     acc = TransitionAccumulator(size)
-    got: list[dict[str, torch.Tensor]] = []
+    got: list[TensorDict] = []
     steps = 20
     for s in range(steps):
-        acc.add(**_step(rooms, s * rooms))
+        acc.add(_step(rooms, s * rooms))
         got += acc.pop_ready()
-    assert all(len(b["obs"]) == size for b in got)
+    assert all(b.batch_size == (size,) for b in got)
     assert len(got) == rooms * steps // size and acc.pending == rooms * steps - len(got) * size
     if got:
-        assert torch.equal(torch.cat([b["reward"] for b in got]), torch.arange(len(got) * size).float())
-        assert set(got[0]) == set(TransitionBatch.TENSORS)
+        assert torch.equal(torch.cat([b["next", "reward"] for b in got]).reshape(-1),
+                           torch.arange(len(got) * size).float())
+        assert torch.equal(torch.cat([b["priority"] for b in got]), torch.arange(len(got) * size).float() + 1)
 
 
 def test_episode_stats_sum_rate_per_trajectory() -> None:

@@ -126,7 +126,7 @@ def test_actor_follows_weights_rejects_garbage_and_counts_exactly(bus: Bus, tmp_
         assert _wait(lambda: _counters(status)["sent_batches"] > after_garbage["sent_batches"] + 2, 20, proc)
         assert _wait(lambda: (bus.session.put(KEYS.weights(), _weights(2, 2), **put), time.sleep(0.3),
                               _counters(status)["weights_version"] == 2)[-1], 20, proc), "version 2 not taken"
-        assert _wait(lambda: 2 in {int(v) for b in _decoded(bus.samples) for v in b.weights_version}, 20, proc)
+        assert _wait(lambda: 2 in {int(v) for b in _decoded(bus.samples) for v in b.data["weights_version"]}, 20, proc)
         proc.send_signal(signal.SIGINT)
         out = proc.communicate(timeout=30)[0].decode()
     finally:
@@ -144,8 +144,8 @@ def test_actor_follows_weights_rejects_garbage_and_counts_exactly(bus: Bus, tmp_
     assert [b.seq for b in batches] == list(range(len(batches)))
     assert c["weights_rejected"] >= 2 and c["weights_version"] == 2
     assert {1, 2} <= set(c["weights_versions"])
-    assert {int(v) for b in batches for v in b.weights_version} == set(c["weights_versions"])
-    assert all(bool((b.priority > 0).all()) for b in batches)
+    assert {int(v) for b in batches for v in b.data["weights_version"]} == set(c["weights_versions"])
+    assert all(bool((b.data["priority"] > 0).all()) for b in batches)
     assert c["endpoints_rejected"] == 0 and c["endpoints_source"] == "predictor" and c["epsilon"] == pytest.approx(0.4)
     assert "stop signal" in out
 
@@ -160,7 +160,7 @@ def test_actor_without_learner_or_predictor_runs_to_max_steps(bus: Bus, tmp_path
     assert _wait(lambda: len(bus.samples) >= c["sent_batches"], 10)
     batches = _decoded(bus.samples)
     assert sum(len(b) for b in batches) == 192
-    assert all(bool((b.weights_version == -1).all()) for b in batches)
+    assert all(bool((b.data["weights_version"] == -1).all()) for b in batches)
     assert c["weights_versions"] == [-1] and c["endpoints_source"] == "uniform"
     assert c["epsilon"] == pytest.approx(0.4 ** 8)
     assert out.count("drawing endpoints uniformly") == 1 and "random initial weights" in out
@@ -186,7 +186,7 @@ def test_actor_builds_the_network_of_the_learner_table(bus: Bus, tmp_path: Path)
     assert c["weights_versions"] == [7] and c["weights_rejected"] == 0, out
     assert c["sent_transitions"] == 40 and c["sent_batches"] == 5 and c["dropped_transitions"] == 0
     assert _wait(lambda: len(bus.samples) >= 5, 10)
-    assert all(bool((b.weights_version == 7).all()) for b in _decoded(bus.samples))
+    assert all(bool((b.data["weights_version"] == 7).all()) for b in _decoded(bus.samples))
 
 
 def test_actor_exits_1_when_the_bus_is_unreachable(tmp_path: Path) -> None:

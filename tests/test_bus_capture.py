@@ -133,7 +133,7 @@ def test_inspect_summary_show_export(recorded: tuple[str, Path, list[tuple[str, 
     assert summary["messages"] == len(stream) and summary["invalid"] == 0 and summary["complete"]
     assert inspect_main([str(path), "--topic", "risnoma/rt/transitions/*", "--show", "2"]) == 0
     shown = capsys.readouterr().out
-    assert shown.count("--- risnoma/rt/transitions/") == 2 and "obs" in shown and "float32" in shown
+    assert shown.count("--- risnoma/rt/transitions/") == 2 and "next.observation" in shown and "float32" in shown
     assert "[8, 23]" in shown and "mean" in shown
     assert inspect_main([str(path), "--topic", Keys("rt").demand("l0"), "--show", "1"]) == 0
     assert '"credits": 4' in capsys.readouterr().out
@@ -143,7 +143,7 @@ def test_inspect_summary_show_export(recorded: tuple[str, Path, list[tuple[str, 
     assert csv_text[0].split(",")[:5] == ["log_time_ns", "publish_time_ns", "time", "role", "ident"]
     assert len(csv_text) == 1 + 6
     arrays = np.load(out / "risnoma__rt__transitions__a0.npz")
-    assert arrays["obs"].shape == (6 * 8, 23) and arrays["action"].dtype == np.int64
+    assert arrays["observation"].shape == (6 * 8, 23) and arrays["action"].dtype == np.bool_
     assert (out / "risnoma__rt__weights__v12.npz").exists()
     # bad flags: one line naming what is wrong, exit 2
     assert inspect_main([str(path), "--topic", "risnoma//rt"]) == 2

@@ -37,11 +37,13 @@ def test_encoding_is_standard_safetensors() -> None:
 
 def test_round_trip_of_views_sharing_storage() -> None:
     x = torch.randn(9, DIMS.obs_dim)
-    tb = dataclasses.replace(transition_batch(8), obs=x[:-1], next_obs=x[1:])
-    assert torch.equal(decode(encode(tb)).next_obs, x[1:])
+    tb = transition_batch(8)
+    tb.data.set("observation", x[:-1])
+    tb.data.set(("next", "observation"), x[1:])
+    assert torch.equal(decode(encode(tb)).data["next", "observation"], x[1:])
 
 
-def _retensor(data: bytes, **changes: torch.Tensor | None) -> bytes:
+def _retensor(data: bytes, changes: dict[str, torch.Tensor | None]) -> bytes:
     """Re-pack a safetensors message with some tensors replaced or (None) removed."""
     n = int.from_bytes(data[:8], "little")
     meta = json.loads(data[8:8 + n])["__metadata__"]
@@ -62,8 +64,11 @@ def _remeta(data: bytes, **meta: str) -> bytes:
 
 TB = encode(MESSAGES[0])
 B = len(MESSAGES[0])
-BAD_ACTION = MESSAGES[0].action.clone()
-BAD_ACTION[2, 4] = 5  # branch 4 has 5 choices: 0..4
+ACTION = MESSAGES[0].data["action"]
+TWO_CHOICES = ACTION.clone()
+TWO_CHOICES[2, sum(DIMS.nvec[:4]):sum(DIMS.nvec[:5])] = True  # branch 4: every choice at once (a tie)
+NO_CHOICE = ACTION.clone()
+NO_CHOICE[2, sum(DIMS.nvec[:4]):sum(DIMS.nvec[:5])] = False
 
 INVALID = {
     "corrupted": (b"\x13" * 40 + TB[40:], "neither safetensors nor JSON"),
@@ -71,18 +76,23 @@ INVALID = {
     "truncated_header": (TB[:30], "neither safetensors nor JSON"),
     "empty": (b"", "neither safetensors nor JSON"),
     "wrong_schema": (_remeta(TB, schema="risnoma.Nope"), "unknown schema 'risnoma.Nope'"),
-    "wrong_version": (_remeta(TB, version="2"), "version 2 is not supported"),
-    "missing_key": (_retensor(TB, reward=None), "tensors missing ['reward']"),
+    "wrong_version": (_remeta(TB, version="1"), "version 1 is not supported"),
+    "missing_key": (_retensor(TB, {"next.reward": None}), "tensors missing ['next.reward']"),
+    "renamed_key": (_retensor(TB, {"next.reward": None, "reward": torch.zeros(B, 1)}),
+                    "tensors missing ['next.reward'], unexpected ['reward']"),
     "missing_meta": (_remeta(TB, seq="x"), "metadata 'seq' is not an integer"),
-    "wrong_dtype": (_retensor(TB, action=MESSAGES[0].action.int()), "action has dtype torch.int32"),
-    "inconsistent_shapes": (_retensor(TB, reward=torch.zeros(B + 1)), "reward has shape [9]"),
-    "wrong_obs_dim": (_retensor(TB, obs=torch.zeros(B, 5), next_obs=torch.zeros(B, 5)), "obs has shape [8, 5]"),
-    "nan": (_retensor(TB, reward=torch.full((B,), float("nan"))), "reward holds NaN"),
-    "action_out_of_range": (_retensor(TB, action=BAD_ACTION), "action[2, 4] = 5 is out of range for branch 4"),
-    "negative_action": (_retensor(TB, action=-BAD_ACTION), "negative index"),
-    "zero_priority": (_retensor(TB, priority=torch.zeros(B)), "priority must be > 0"),
-    "terminated_not_done": (_retensor(TB, terminated=torch.ones(B, dtype=torch.bool),
-                                      done=torch.zeros(B, dtype=torch.bool)), "terminated is set where done is not"),
+    "wrong_dtype": (_retensor(TB, {"action": ACTION.int()}), "action has dtype torch.int32"),
+    "inconsistent_shapes": (_retensor(TB, {"next.reward": torch.zeros(B + 1, 1)}), "next.reward has shape [9, 1]"),
+    "wrong_obs_dim": (_retensor(TB, {"observation": torch.zeros(B, 5), "next.observation": torch.zeros(B, 5)}),
+                      "observation has shape [8, 5]"),
+    "nan": (_retensor(TB, {"next.reward": torch.full((B, 1), float("nan"))}), "next.reward holds NaN"),
+    "two_choices_in_a_branch": (_retensor(TB, {"action": TWO_CHOICES}),
+                                "action[2] has 5 choices in branch 4 (of size 5); exactly one per branch"),
+    "no_choice_in_a_branch": (_retensor(TB, {"action": NO_CHOICE}), "action[2] has 0 choices in branch 4"),
+    "zero_priority": (_retensor(TB, {"priority": torch.zeros(B)}), "priority must be > 0"),
+    "terminated_not_done": (_retensor(TB, {"next.terminated": torch.ones(B, 1, dtype=torch.bool),
+                                           "next.done": torch.zeros(B, 1, dtype=torch.bool)}),
+                            "next.terminated is set where next.done is not"),
     "json_nan": (b'{"schema":"risnoma.Metrics","version":1,"role":"a","ident":"0","time":NaN,"values":{}}',
                  "NaN, which is not a finite number"),
     "json_missing": (b'{"schema":"risnoma.Demand","version":1,"learner_id":"l0"}', "fields missing ['credits']"),
@@ -116,12 +126,12 @@ def test_expected_type_enforced() -> None:
 def test_sample_and_priority_specific_checks() -> None:
     sb = encode(MESSAGES[1])
     with pytest.raises(BusDecodeError, match="index holds a negative"):
-        decode(_retensor(sb, index=-torch.ones(B, dtype=torch.int64)))
-    with pytest.raises(BusDecodeError, match="weight holds NaN"):
-        decode(_retensor(sb, weight=torch.full((B,), float("inf"))))
+        decode(_retensor(sb, {"index": -torch.ones(B, dtype=torch.int64)}))
+    with pytest.raises(BusDecodeError, match="priority_weight holds NaN"):
+        decode(_retensor(sb, {"priority_weight": torch.full((B,), float("inf"))}))
     pu = encode(MESSAGES[2])
     with pytest.raises(BusDecodeError, match=r"priority has shape \[3\]"):
-        decode(_retensor(pu, priority=torch.ones(3)))
+        decode(_retensor(pu, {"priority": torch.ones(3)}))
 
 
 def test_weights_checked_against_reference() -> None:
@@ -135,12 +145,13 @@ def test_weights_checked_against_reference() -> None:
         decode(data, reference={**ref, "extra": torch.zeros(1)})
     bad = dict(w.state, **{"0.bias": torch.tensor([1.0, float("nan"), 0.0])})
     with pytest.raises(BusDecodeError, match="NaN"):
-        decode(_retensor(data, **{"0.bias": bad["0.bias"]}))
+        decode(_retensor(data, {"0.bias": bad["0.bias"]}))
 
 
 def test_encode_refuses_invalid_messages() -> None:
     with pytest.raises(ValueError, match="priority must be > 0"):
-        encode(dataclasses.replace(MESSAGES[0], priority=torch.zeros(B)), validate=True)
+        zero = MESSAGES[0].data.clone().set("priority", torch.zeros(B))
+        encode(dataclasses.replace(MESSAGES[0], data=zero), validate=True)
     with pytest.raises(ValueError, match="finite number"):
         encode(Metrics("a", "0", 1.0, {"loss": float("nan")}), validate=True)
     with pytest.raises(ValueError, match="not JSON compliant"):

@@ -9,6 +9,7 @@ import torch
 
 from bus.messages import PriorityUpdate, RunDims
 from bus.testing import transition_batch
+from bus.transition import TRANSITION_KEYS
 from replay.buffer import CheckpointError, PrioritizedReplay, find_checkpoint
 from replay.config import ReplayConfig
 
@@ -19,7 +20,7 @@ def _filled(n_batches: int = 4, batch: int = 16, capacity: int = 1000, **kw: obj
     buf = PrioritizedReplay(ReplayConfig(capacity=capacity, seed=0, **kw), DIMS)  # type: ignore[arg-type]
     for i in range(n_batches):
         tb = transition_batch(batch, DIMS, seed=i)
-        tb.priority = torch.ones(batch)
+        tb.data.set("priority", torch.ones(batch))
         buf.add(tb)
     return buf
 
@@ -27,8 +28,8 @@ def _filled(n_batches: int = 4, batch: int = 16, capacity: int = 1000, **kw: obj
 def test_initial_priorities_are_honoured() -> None:
     buf = PrioritizedReplay(ReplayConfig(capacity=100, seed=0), DIMS)
     tb = transition_batch(64, DIMS)
-    tb.priority = torch.ones(64)
-    tb.priority[5] = 1e4  # (1e4)^0.6 = 251 against 63 others of 1: about 80% of the mass
+    tb.data.set("priority", torch.ones(64))
+    tb.data["priority"][5] = 1e4  # (1e4)^0.6 = 251 against 63 others of 1: about 80% of the mass
     buf.add(tb)
     counts = torch.bincount(torch.cat([buf.sample(64, "l0", i).index for i in range(20)]), minlength=64)
     assert counts[5] > 0.6 * counts.sum()
@@ -41,13 +42,17 @@ def test_sample_batch_fields() -> None:
     sb = buf.sample(32, "l7", 3)
     assert sb.learner_id == "l7" and sb.seq == 3 and len(sb) == 32
     tb = sb.batch
-    assert tb.obs.shape == (32, DIMS.obs_dim) and tb.action.shape == (32, DIMS.n_branches)
-    assert tb.action.dtype == torch.int64 and tb.next_mask.dtype == torch.bool and tb.done.dtype == torch.bool
+    td = tb.data  # the transition's keys as declared once (bus.transition), no renaming
+    assert set(td.keys(include_nested=True, leaves_only=True)) == set(TRANSITION_KEYS)
+    assert td["observation"].shape == (32, DIMS.obs_dim) and td["action"].shape == (32, DIMS.mask_dim)
+    assert td["action"].dtype == torch.bool and td["next", "action_mask"].dtype == torch.bool
+    assert td["next", "done"].shape == (32, 1) and td["next", "done"].dtype == torch.bool
     assert (sb.index >= 0).all() and (sb.index < len(buf)).all()
     # the stored rows are the ones the index names
     row = int(sb.index[0])
     source = transition_batch(16, DIMS, seed=row // 16)
-    assert torch.equal(tb.obs[0], source.obs[row % 16]) and torch.equal(tb.action[0], source.action[row % 16])
+    assert torch.equal(td["observation"][0], source.data["observation"][row % 16])
+    assert torch.equal(td["action"][0], source.data["action"][row % 16])
 
 
 def test_priority_updates_apply_and_bad_indices_are_counted() -> None:
@@ -75,16 +80,16 @@ def test_importance_weights_in_unit_interval_with_max_one() -> None:
     buf = _filled(beta_start=0.5)
     buf.update(PriorityUpdate(torch.arange(64), torch.rand(64, generator=torch.Generator().manual_seed(1)) * 10 + 0.01,
                               "l0"))
-    weights = torch.cat([buf.sample(64, "l0", i).weight for i in range(30)])
+    weights = torch.cat([buf.sample(64, "l0", i).priority_weight for i in range(30)])
     assert (weights > 0).all() and (weights <= 1.0 + 1e-6).all()
     # (p_i / p_min) ** -beta: the lowest-priority entry has weight exactly 1
     only = PrioritizedReplay(ReplayConfig(capacity=10, seed=0), DIMS)
     tb = transition_batch(2, DIMS)
-    tb.priority = torch.tensor([1.0, 4.0])
+    tb.data.set("priority", torch.tensor([1.0, 4.0]))
     only.add(tb)
     sb = only.sample(256, "l0", 0)
-    assert sb.weight[sb.index == 0].allclose(torch.tensor(1.0))
-    assert sb.weight[sb.index == 1].allclose(torch.tensor(4.0 ** 0.6) ** -0.4)
+    assert sb.priority_weight[sb.index == 0].allclose(torch.tensor(1.0))
+    assert sb.priority_weight[sb.index == 1].allclose(torch.tensor(4.0 ** 0.6) ** -0.4)
 
 
 def test_beta_anneals_linearly() -> None:
@@ -119,8 +124,9 @@ def test_checkpoint_round_trip(tmp_path: Path, capacity: int) -> None:
     assert torch.equal(back.rb.sampler._sum_tree[index], buf.rb.sampler._sum_tree[index])
     assert back.rb.sampler._min_tree.query(0, n) == buf.rb.sampler._min_tree.query(0, n)
     a, b = buf.rb.storage[index], back.rb.storage[index]
-    for key in ("observation", "action", ("next", "observation"), ("next", "action_mask"), ("next", "reward"),
-                ("next", "done"), ("next", "terminated"), "weights_version"):
+    for key in TRANSITION_KEYS:
+        if key == "priority":
+            continue  # the sampling priority lives in the trees (compared above)
         assert torch.equal(a[key], b[key]), key
     assert back.rb._writer._cursor == buf.rb._writer._cursor and back.inserted == buf.inserted == 48
     assert torch.equal(back._item_keys, buf._item_keys)

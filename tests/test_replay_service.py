@@ -136,7 +136,7 @@ def test_replay_process(bus: tuple[str, zenoh.Session], replay: Replay) -> None:
     got = [_wait(batches.try_recv, what=f"batch {i}") for i in range(3)]
     decoded = [decode(s.payload.to_bytes(), expected=SampleBatch, dims=DIMS, source=str(s.key_expr)) for s in got]
     assert [b.seq for b in decoded] == [0, 1, 2] and all(len(b) == 16 and b.learner_id == "l0" for b in decoded)
-    assert all(((b.weight > 0) & (b.weight <= 1)).all() and (b.index < 120).all() for b in decoded)
+    assert all(((b.priority_weight > 0) & (b.priority_weight <= 1)).all() and (b.index < 120).all() for b in decoded)
     status = _wait(lambda: (s := replay.status()).get("batches_sent") == 3 and s, what="batches_sent == 3")
     assert status["credits"] == 0 and status["samples"] == 48
     assert status["rejected_control"] == 1 and status["rejected"] == len(garbage)

@@ -1,0 +1,108 @@
+"""One transition, declared once: its torchrl keys, dtypes and shapes, from the env to `DQNLoss`.
+
+A transition is a TensorDict row with exactly the keys the room env and the policy write and
+torchrl's `DQNLoss` reads, under the same names everywhere: in the actor's TensorDict, on the wire
+(safetensors, nested keys joined with "."), in the replay's storage, in the sample batch and in
+the loss. Nothing renames a field on the way, and every reader (validation, the replay's
+checkpoint, the MCAP schema description, the single-process trainer's buffer) reads this table.
+
+    key                       dtype    shape (after the batch dim)   written by
+    observation               float32  [obs_dim]                     env
+    action_mask               bool     [mask_dim]                    env (allowed choices at s)
+    action                    bool     [mask_dim]                    policy: multi one-hot, one per branch
+    next.observation          float32  [obs_dim]                     env
+    next.action_mask          bool     [mask_dim]                    env
+    next.reward               float32  [1]                           env
+    next.done                 bool     [1]                           env
+    next.terminated           bool     [1]                           env (no bootstrap)
+    priority                  float32  []                            actor: initial priority (> 0)
+    weights_version           int64    []                            actor: weights that chose the action
+
+`STEP_KEYS` are the first eight (what one env step gives, the single-process trainer's buffer);
+`TRANSITION_KEYS` add the two the actor computes. The action travels as bool: the env's
+`MultiOneHot` spec is int64, eight times the bytes for the same bits (`DQNLoss` casts it to float).
+A test holds this table against `RoomEnv`'s specs.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Union
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+
+if TYPE_CHECKING:
+    from bus.messages import RunDims
+
+NestedKey = Union[str, tuple[str, ...]]
+
+
+@dataclass(frozen=True)
+class Field:
+    """One key of a transition: its dtype, its shape after the batch dimension (names of run
+    dimensions or numbers), and whether its values must be finite."""
+
+    key: NestedKey
+    dtype: torch.dtype
+    shape: tuple[str | int, ...]
+    finite: bool = False
+
+    @property
+    def name(self) -> str:
+        """The key as one string ("next.reward"): its name on the wire and in checkpoints."""
+        return ".".join(self.key) if isinstance(self.key, tuple) else self.key
+
+    def trailing(self, dims: RunDims | None) -> tuple[int | None, ...]:
+        """The shape after the batch dimension for `dims` (None where dims are not known)."""
+        sizes = {"obs_dim": dims.obs_dim, "mask_dim": dims.mask_dim} if dims is not None else {}
+        return tuple(d if isinstance(d, int) else sizes.get(d) for d in self.shape)
+
+
+STEP_FIELDS: tuple[Field, ...] = (
+    Field("observation", torch.float32, ("obs_dim",), finite=True),
+    Field("action_mask", torch.bool, ("mask_dim",)),
+    Field("action", torch.bool, ("mask_dim",)),
+    Field(("next", "observation"), torch.float32, ("obs_dim",), finite=True),
+    Field(("next", "action_mask"), torch.bool, ("mask_dim",)),
+    Field(("next", "reward"), torch.float32, (1,), finite=True),
+    Field(("next", "done"), torch.bool, (1,)),
+    Field(("next", "terminated"), torch.bool, (1,)),
+)
+TRANSITION_FIELDS: tuple[Field, ...] = STEP_FIELDS + (
+    Field("priority", torch.float32, (), finite=True),
+    Field("weights_version", torch.int64, ()),
+)
+STEP_KEYS: tuple[NestedKey, ...] = tuple(f.key for f in STEP_FIELDS)
+TRANSITION_KEYS: tuple[NestedKey, ...] = tuple(f.key for f in TRANSITION_FIELDS)
+FIELDS_BY_NAME: dict[str, Field] = {f.name: f for f in TRANSITION_FIELDS}
+
+
+def as_transitions(td: TensorDictBase, fields: tuple[Field, ...] = TRANSITION_FIELDS) -> TensorDict:
+    """`td`'s transition keys only, each in its declared dtype, as a flat batch [B] (a KeyError
+    names a missing key)."""
+    out = TensorDict({}, batch_size=td.batch_size)
+    for f in fields:
+        out.set(f.key, td.get(f.key).to(f.dtype))
+    return out
+
+
+def to_flat(td: TensorDictBase) -> dict[str, torch.Tensor]:
+    """Tensors by wire name ("next.reward"), in declaration order."""
+    return {f.name: td.get(f.key) for f in TRANSITION_FIELDS}
+
+
+def from_flat(tensors: dict[str, torch.Tensor]) -> TensorDict:
+    """The inverse of `to_flat`: a TensorDict whose batch size is the leading dim of "observation"
+    (shapes and dtypes are validation's to check; this only nests the keys)."""
+    obs = tensors.get("observation")
+    batch = [int(obs.shape[0])] if obs is not None and obs.dim() >= 1 else []
+    out = TensorDict({}, batch_size=[])
+    for name, t in tensors.items():
+        key = FIELDS_BY_NAME[name].key if name in FIELDS_BY_NAME else name
+        out.set(key, t)
+    out.batch_size = batch if all(t.dim() >= 1 and t.shape[0] == batch[0] for t in tensors.values()) and batch else []
+    return out
+
+
+__all__ = ["Field", "STEP_FIELDS", "TRANSITION_FIELDS", "STEP_KEYS", "TRANSITION_KEYS", "FIELDS_BY_NAME",
+           "as_transitions", "to_flat", "from_flat"]

@@ -1,0 +1,59 @@
+"""One transition, declared once (`bus.transition`): the env's specs agree with it, and a
+transition walks from `RoomEnv.step` through the wire, the replay and the sample batch into
+`DQNLoss` under the same keys, with no renaming."""
+from __future__ import annotations
+
+import torch
+
+from actors.room import RoomConfig, RoomEnv, random_policy
+from bus.codec import decode, encode
+from bus.messages import RunDims, SampleBatch, TransitionBatch
+from bus.transition import STEP_FIELDS, TRANSITION_FIELDS, TRANSITION_KEYS, as_transitions
+from learner.config import LearnerConfig
+from learner.loss import Learner
+from learner.service import to_loss_batch
+from replay.buffer import PrioritizedReplay
+from replay.config import ReplayConfig
+
+ROOM = RoomConfig(elements=20)
+DIMS = RunDims(ROOM.obs_dim, ROOM.nvec)
+
+
+def test_the_env_specs_agree_with_the_declaration() -> None:
+    env = RoomEnv(ROOM, batch_size=[3])
+    specs = {"observation": env.observation_spec["observation"], "action_mask": env.observation_spec["action_mask"],
+             "action": env.action_spec, ("next", "observation"): env.observation_spec["observation"],
+             ("next", "action_mask"): env.observation_spec["action_mask"], ("next", "reward"): env.reward_spec,
+             ("next", "done"): env.done_spec["done"], ("next", "terminated"): env.done_spec["terminated"]}
+    assert set(specs) == {f.key for f in STEP_FIELDS}
+    for f in STEP_FIELDS:
+        spec = specs[f.key]
+        assert tuple(spec.shape[1:]) == f.trailing(DIMS), f.name
+        # the action is the env's MultiOneHot (int64) sent as bool: the same bits, an eighth of the bytes
+        assert spec.dtype == (torch.int64 if f.name == "action" else f.dtype), f.name
+
+
+def test_a_transition_walks_from_the_env_to_the_loss_under_one_set_of_keys() -> None:
+    env = RoomEnv(ROOM, batch_size=[16], seed=1)
+    policy = random_policy(ROOM, seed=2)
+    td = env.reset()
+    replay = PrioritizedReplay(ReplayConfig(capacity=1000, seed=0), DIMS)
+    sent = []
+    for seq in range(4):
+        out, td = env.step_and_maybe_reset(policy(td))
+        step = as_transitions(out, STEP_FIELDS)  # the actor: the step's own TensorDict, cut to the keys
+        step.set("priority", torch.rand(16) + 0.1)
+        step.set("weights_version", torch.full((16,), 5, dtype=torch.int64))
+        sent.append(step)
+        wire = encode(TransitionBatch(step, "a0", seq))
+        replay.add(decode(wire, TransitionBatch, DIMS))  # validated against the same declaration
+    sample = decode(encode(replay.sample(32, "l0", 0)), SampleBatch, DIMS)
+    assert set(sample.batch.data.keys(include_nested=True, leaves_only=True)) == set(TRANSITION_KEYS)
+    stored = torch.cat(sent)
+    row = int(sample.index[0])  # item key = insertion number: the row of what was sent
+    for f in TRANSITION_FIELDS:
+        if f.name != "priority":  # a sample carries the current priority
+            assert torch.equal(sample.batch.data[f.key][0], stored[f.key][row]), f.name
+    learner = Learner(LearnerConfig(hidden=(16,)), ROOM.obs_dim, ROOM.nvec)
+    metrics = learner.update(to_loss_batch(sample))  # DQNLoss reads the keys as they travelled
+    assert torch.isfinite(torch.tensor(metrics["loss"]))
