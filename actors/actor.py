@@ -28,18 +28,20 @@ import time
 import torch
 import zenoh
 
-from actors.actor_core import EpisodeStats, TransitionAccumulator, apex_epsilon, initial_priorities
+from actors.actor_core import EpisodeStats, TransitionAccumulator
+from policy.priorities import apex_epsilon, initial_priorities
 from actors.room import ConfigError, RoomConfig, RoomEnv
 from bus.codec import BusDecodeError, decode, encode
-from bus.keys import Keys, qos
+from bus.keys import Keys
 from bus.messages import Endpoints, TransitionBatch, Weights
 from bus.process import STOP_DEADLINE_S, setup_process
-from bus.roles import (ConfigFileError, MetricsPublisher, RoleOptions, StatusFile, from_table, parse_role_args,
+from bus.role import Every, Rejects, Role
+from bus.roles import (ConfigFileError, RoleOptions, from_table, parse_role_args,
                        read_toml)
-from bus.session import declare_alive, open_session_or_log
+from bus.session import open_session_or_log
 from bus.transition import STEP_FIELDS, as_transitions
 from learner.config import LearnerConfig
-from learner.network import BranchingQNet, make_explore_policy, make_q_policy
+from policy.network import BranchingQNet, make_explore_policy, make_q_policy
 
 log = logging.getLogger("risnoma.actor")
 _LOUD_REJECTS = 5  # log the first few rejected messages, then every 100th
@@ -117,14 +119,13 @@ class Actor:
                        "weights_stale": 0, "endpoints_rejected": 0, "dropped_transitions": 0}
         self.endpoints_source = "uniform"
         self.steps_per_s = 0.0
-        self.status = StatusFile(args.status_file, "actor", self.ident)
+        self.rejects = Rejects(log, loud=_LOUD_REJECTS, every_s=10.0)
+        self.role = Role("actor", self.ident, session, self.keys, args.status_file)
 
     # ---- weights and endpoints ---------------------------------------------------------
-    def _reject(self, what: str, exc: Exception) -> None:
-        self.counts[what] += 1
-        n = self.counts[what]
-        if n <= _LOUD_REJECTS or n % 100 == 0:
-            log.warning("%s #%d: %s", what.replace("_", " "), n, exc)
+    def _reject(self, what: str, source: str, exc: Exception) -> None:
+        self.counts[f"{what}_rejected"] += 1
+        self.rejects(what, source, exc)
 
     def _take_weights(self, payload: bytes, source: str) -> None:
         try:
@@ -134,7 +135,7 @@ class Actor:
                 return
             self.net.load_state_dict(msg.state, strict=True)
         except (BusDecodeError, RuntimeError) as exc:
-            self._reject("weights_rejected", exc)
+            self._reject("weights", source, exc)
             return
         if self.version < 0:
             log.info("acting with weights version %d from %s", msg.version, msg.learner_id)
@@ -147,14 +148,14 @@ class Actor:
             msg = decode(payload, expected=Endpoints, source=source)
             self.env.set_endpoints(msg.sets)  # (S, X, 4) metres; checked against the room here
         except (BusDecodeError, ValueError) as exc:
-            self._reject("endpoints_rejected", exc)
+            self._reject("endpoints", source, exc)
             return
         if self.endpoints_source != "predictor":
             log.info("endpoints: %d candidate sets from the predictor", len(msg.sets))
         self.endpoints_source = "predictor"
 
-    def _query(self, key: str, timeout: float, take) -> None:  # type: ignore[no-untyped-def]
-        for reply in self.session.get(key, timeout=timeout):
+    def _query(self, kind: str, key: str, timeout: float, take) -> None:  # type: ignore[no-untyped-def]
+        for reply in self.role.get(kind, key, timeout):
             if reply.ok is not None:
                 take(reply.ok.payload.to_bytes(), f"get {key}")
             else:
@@ -175,7 +176,7 @@ class Actor:
             return
         deadline = time.monotonic() + timeout
         while not self.stop.is_set() and self.version < 0 and (left := deadline - time.monotonic()) > 0:
-            self._query(self.keys.weights(), min(2.0, left), self._take_weights)
+            self._query("weights", self.keys.weights(), min(2.0, left), self._take_weights)
             self._poll()
             if self.version < 0:
                 self.stop.wait(min(0.2, max(0.0, deadline - time.monotonic())))
@@ -194,14 +195,14 @@ class Actor:
     def _metrics(self) -> None:
         values = self.counters()
         values["weights_versions"] = ",".join(str(v) for v in values["weights_versions"])  # type: ignore[union-attr]
-        self.metrics.publish(values)
+        self.role.publish_metrics(values)
 
     def _publish(self, data) -> None:  # type: ignore[no-untyped-def]
         seq = self.counts["sent_batches"]
         self.publisher.put(encode(TransitionBatch(data, actor_id=self.ident, seq=seq)))
         self.counts["sent_batches"] += 1
         self.counts["sent_transitions"] += int(data.batch_size[0])
-        self.status.write(self.counters(), force=True)
+        self.role.write_status(self.counters(), force=True)
 
     # ---- the loop --------------------------------------------------------------------------
     @torch.no_grad()
@@ -226,45 +227,43 @@ class Actor:
 
     def run(self) -> int:
         """Declare everything, act until stopped or `max_steps`, shut down cleanly; returns 0."""
-        cfg, keys = self.cfg, self.keys
-        token = declare_alive(self.session, keys, "actor", self.ident)
-        self.weights_sub = self.session.declare_subscriber(keys.weights(), zenoh.handlers.RingChannel(1))
-        self.endpoints_sub = self.session.declare_subscriber(keys.endpoints(), zenoh.handlers.RingChannel(1))
-        self.publisher = self.session.declare_publisher(keys.transitions(self.ident), **qos("transitions"))
-        self.metrics = MetricsPublisher(self.session, keys, "actor", self.ident)
-        log.info("actor %s: %d rooms, epsilon %.4g, gamma %g, batch %d, network %s (%s)", self.ident, cfg.envs,
-                 self.epsilon, self.gamma, cfg.batch, list(self.net.nvec), "dueling" if self.net.dueling else "plain")
-        self._query(keys.endpoints(), cfg.endpoints_timeout_s, self._take_endpoints)
-        if self.endpoints_source == "uniform":
-            log.info("no endpoints from the predictor: drawing endpoints uniformly in the bands")
-        self._first_weights()
-        td = self.env.reset()
-        steps = 0
-        last_t, last_steps = time.monotonic(), 0
-        self.status.write(self.counters(), force=True)
-        while not self.stop.is_set() and not (cfg.max_steps and steps >= cfg.max_steps):
-            if steps % cfg.sync_every_steps == 0:
-                self._poll()
-            td = self._step(td)
-            steps += 1
-            now = time.monotonic()
-            if now - last_t >= cfg.metrics_every_s:
-                self.steps_per_s = (self.counts["env_steps"] - last_steps) / (now - last_t)
-                last_t, last_steps = now, self.counts["env_steps"]
-                self._metrics()
-                self.status.write(self.counters())
-        self.counts["dropped_transitions"] = self.acc.pending
-        why = "stop signal" if self.stop.is_set() else f"max_steps={cfg.max_steps}"
-        log.info("stopping (%s): sent %d transitions in %d batches, dropped %d unfinished, %d episodes, "
-                 "weights versions %s, recent sum-rate %.4g", why, self.counts["sent_transitions"],
-                 self.counts["sent_batches"], self.acc.pending, self.episodes.episodes, sorted(self.versions),
-                 self.episodes.recent_mean())
-        self._metrics()
-        self.status.write(self.counters(), final=True)
-        time.sleep(cfg.linger_s)
-        for thing in (self.weights_sub, self.endpoints_sub, self.publisher, token):
-            thing.undeclare()
-        self.metrics.close()
+        cfg, keys, role = self.cfg, self.keys, self.role
+        with role:
+            role.alive()
+            self.weights_sub = role.subscriber("weights", keys.weights(), zenoh.handlers.RingChannel(1))
+            self.endpoints_sub = role.subscriber("endpoints", keys.endpoints(), zenoh.handlers.RingChannel(1))
+            self.publisher = role.publisher("transitions", keys.transitions(self.ident))
+            log.info("actor %s: %d rooms, epsilon %.4g, gamma %g, batch %d, network %s (%s)", self.ident, cfg.envs,
+                     self.epsilon, self.gamma, cfg.batch, list(self.net.nvec),
+                     "dueling" if self.net.dueling else "plain")
+            self._query("endpoints", keys.endpoints(), cfg.endpoints_timeout_s, self._take_endpoints)
+            if self.endpoints_source == "uniform":
+                log.info("no endpoints from the predictor: drawing endpoints uniformly in the bands")
+            self._first_weights()
+            td = self.env.reset()
+            steps = 0
+            metrics, last_steps = Every(cfg.metrics_every_s), 0
+            role.write_status(self.counters(), force=True)
+            while not self.stop.is_set() and not (cfg.max_steps and steps >= cfg.max_steps):
+                if steps % cfg.sync_every_steps == 0:
+                    self._poll()
+                td = self._step(td)
+                steps += 1
+                then = metrics.last
+                if metrics.due():
+                    self.steps_per_s = (self.counts["env_steps"] - last_steps) / (metrics.last - then)
+                    last_steps = self.counts["env_steps"]
+                    self._metrics()
+                    role.write_status(self.counters())
+            self.counts["dropped_transitions"] = self.acc.pending
+            why = "stop signal" if self.stop.is_set() else f"max_steps={cfg.max_steps}"
+            log.info("stopping (%s): sent %d transitions in %d batches, dropped %d unfinished, %d episodes, "
+                     "weights versions %s, recent sum-rate %.4g", why, self.counts["sent_transitions"],
+                     self.counts["sent_batches"], self.acc.pending, self.episodes.episodes, sorted(self.versions),
+                     self.episodes.recent_mean())
+            self._metrics()
+            role.write_status(self.counters(), final=True)
+            time.sleep(cfg.linger_s)
         return 0
 
 

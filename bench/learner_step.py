@@ -26,9 +26,10 @@ from tensordict import TensorDict
 
 from learner.config import LearnerConfig
 from learner.loss import Learner
-from learner.network import BranchingQNet
-from learner.replay import make_replay_buffer
 from learner.synthetic import NVEC_DEFAULT, OBS_DIM_DEFAULT, random_batch
+from policy.network import BranchingQNet
+from replay.buffer import make_buffer
+from replay.config import ReplayConfig
 
 
 class PlainDoubleDQN:
@@ -90,9 +91,9 @@ def _time(fn, iters: int, repeats: int = 5) -> float:
 
 
 def bench(batch_size: int, iters: int, profile: bool) -> dict[str, float]:
-    cfg = LearnerConfig(batch_size=batch_size)
+    cfg = LearnerConfig()
     learner = Learner(cfg, OBS_DIM_DEFAULT, NVEC_DEFAULT, seed=0)
-    buffer = make_replay_buffer(cfg, seed=0)
+    buffer = make_buffer(ReplayConfig(batch_size=batch_size), seed=0)
     gen = torch.Generator().manual_seed(0)
     buffer.extend(random_batch(20_000, generator=gen))
     fixed = buffer.sample()

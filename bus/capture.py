@@ -92,20 +92,30 @@ class Recorder:
             self._queue.append((str(sample.key_expr), data, sample_times(sample), arrival))
         self._wake.set()
 
-    def start(self) -> Recorder:
-        """Open the file, subscribe, and start the writer thread."""
+    def start(self, subscribe=None, unsubscribe=None) -> Recorder:  # type: ignore[no-untyped-def]
+        """Open the file, subscribe, and start the writer thread.
+
+        Args:
+            subscribe: declares the subscriber on every key given a handler (the recorder role's
+                `Role.subscribe_everything`); default: on the session directly.
+            unsubscribe: undoes it (`Role.undeclare`); default: the subscriber's own `undeclare`.
+        """
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._open_part()
         self._thread = threading.Thread(target=self._run, name="recorder-writer", daemon=True)
         self._thread.start()
-        self._subscriber = self.session.declare_subscriber(self.keys.everything(), self._on_sample)
+        self._unsubscribe = unsubscribe or (lambda sub: sub.undeclare())
+        if subscribe is None:
+            self._subscriber = self.session.declare_subscriber(self.keys.everything(), self._on_sample)
+        else:
+            self._subscriber = subscribe(self._on_sample)
         log.info("recording %s to %s", self.keys.everything(), self.path)
         return self
 
     def stop(self) -> None:
         """Unsubscribe, write what is queued, and finish the file (summary and index)."""
         if self._subscriber is not None:
-            self._subscriber.undeclare()
+            self._unsubscribe(self._subscriber)
             self._subscriber = None
         self._stopping.set()
         self._wake.set()

@@ -59,24 +59,26 @@ def record_main(argv: list[str]) -> int:
     from bus.capture import Recorder
     from bus.keys import Keys
     from bus.process import STOP_DEADLINE_S, setup_process
-    from bus.session import declare_alive, open_session_or_log
+    from bus.role import Role
+    from bus.session import open_session_or_log
     args = tyro.cli(RecordArgs, args=argv, prog="risnoma record", config=_FLAT)
     stop = setup_process("recorder", args.bus.run, stop_deadline_s=STOP_DEADLINE_S["recorder"])
     session = open_session_or_log(args.bus, log)
     if session is None:
         return 1
-    with session:
+    keys = Keys(args.bus.run)
+    with session, Role("recorder", "0", session, keys, metrics=False) as role:
         try:
-            recorder = Recorder(session, Keys(args.bus.run), args.out, chunk_bytes=args.chunk_kib << 10,
+            recorder = Recorder(session, keys, args.out, chunk_bytes=args.chunk_kib << 10,
                                 chunk_age_s=args.chunk_age_s, max_queue_bytes=args.max_queue_mib << 20,
-                                exclude=tuple(args.exclude), split_bytes=args.split_mib << 20).start()
+                                exclude=tuple(args.exclude), split_bytes=args.split_mib << 20)
+            recorder.start(subscribe=role.subscribe_everything, unsubscribe=role.undeclare)
         except ValueError as exc:
             log.error("%s", exc)
             return 2
-        token = declare_alive(session, Keys(args.bus.run), "recorder", "0")  # after subscribing: "ready"
+        role.alive()  # after subscribing: "ready"
         stop.wait(args.duration_s if args.duration_s > 0 else None)
-        token.undeclare()
-        recorder.stop()
+        recorder.stop()  # unsubscribes, writes what is queued, finishes the file
     return 0
 
 

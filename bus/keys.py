@@ -29,44 +29,98 @@ class KeySpec:
     Attributes:
         kind: short name used by :func:`qos` and the recorder (``"transitions"``, ...).
         pattern: the key under the run prefix; ``<x>`` marks one chunk filled per process.
-        publisher: which role puts on it.
-        subscribers: which roles listen.
+        publishers: the roles that put on it (``"*"``: every role); `bus.role.Role` refuses others.
+        subscribers: the roles that listen (``"*"``: every role).
         message: the schema name carried (``bus.messages`` class ``SCHEMA``), or a note.
         reliable: RELIABLE (True) or BEST_EFFORT (False) reliability.
         block: congestion control BLOCK (True: never drop) or DROP (latest wins under load).
         express: send without batching (small, latency-sensitive messages).
+        order: what `start_order` makes of it: ``"subscribers first"`` (a stream nothing may miss:
+            its subscribers are up before its publishers start), ``"publishers first"`` (a latest
+            value late joiners fetch by query: its publishers are up before its subscribers
+            start), or ``""`` (no order: sent on request, or best effort).
     """
 
     kind: str
     pattern: str
-    publisher: str
+    publishers: tuple[str, ...]
     subscribers: tuple[str, ...]
     message: str
     reliable: bool
     block: bool
     express: bool
+    order: str = ""
 
 
 KEY_TABLE: tuple[KeySpec, ...] = (
-    KeySpec("transitions", "transitions/<actor>", "actor", ("replay", "recorder"),
-            "risnoma.TransitionBatch", reliable=True, block=True, express=False),
-    KeySpec("demand", "replay/demand/<learner>", "learner", ("replay", "recorder"),
-            "risnoma.Demand", reliable=True, block=True, express=True),
-    KeySpec("batches", "replay/batches/<learner>", "replay", ("learner", "recorder"),
+    KeySpec("transitions", "transitions/<actor>", ("actor",), ("replay", "recorder"),
+            "risnoma.TransitionBatch", reliable=True, block=True, express=False, order="subscribers first"),
+    KeySpec("demand", "replay/demand/<learner>", ("learner",), ("replay", "recorder"),
+            "risnoma.Demand", reliable=True, block=True, express=True, order="subscribers first"),
+    # Batches go out only against a learner's demand: no start order needed.
+    KeySpec("batches", "replay/batches/<learner>", ("replay",), ("learner", "recorder"),
             "risnoma.SampleBatch", reliable=True, block=True, express=False),
-    KeySpec("priorities", "replay/priorities", "learner", ("replay", "recorder"),
-            "risnoma.PriorityUpdate", reliable=True, block=True, express=False),
+    KeySpec("priorities", "replay/priorities", ("learner",), ("replay", "recorder"),
+            "risnoma.PriorityUpdate", reliable=True, block=True, express=False, order="subscribers first"),
     # Weights: latest wins. Under congestion an old version is dropped, never queued.
-    KeySpec("weights", "weights", "learner", ("actor", "evaluator", "recorder"),
-            "risnoma.Weights", reliable=True, block=False, express=False),
-    KeySpec("endpoints", "predictor/endpoints", "predictor", ("actor", "evaluator", "recorder"),
+    KeySpec("weights", "weights", ("learner",), ("actor", "recorder"),
+            "risnoma.Weights", reliable=True, block=False, express=False, order="publishers first"),
+    # Endpoints: actors draw uniformly until the predictor (minutes of fitting) publishes.
+    KeySpec("endpoints", "predictor/endpoints", ("predictor",), ("actor", "learner", "recorder"),
             "risnoma.Endpoints", reliable=True, block=True, express=False),
-    KeySpec("metrics", "metrics/<role>/<id>", "every process", ("recorder", "up"),
+    KeySpec("metrics", "metrics/<role>/<id>", ("*",), ("recorder",),
             "risnoma.Metrics", reliable=False, block=False, express=False),
-    KeySpec("alive", "alive/<role>/<id>", "every process (liveliness token)", ("every process",),
+    KeySpec("alive", "alive/<role>/<id>", ("*",), ("*",),
             "liveliness token (no payload)", reliable=True, block=True, express=False),
 )
 KEY_SPECS: dict[str, KeySpec] = {spec.kind: spec for spec in KEY_TABLE}
+ORDERS = ("subscribers first", "publishers first", "")
+
+
+def _before(roles: set[str]) -> dict[str, set[str]]:
+    """role -> the roles (of `roles`) that must be up before it starts, by the table's orders; a
+    role that subscribes to every kind (the recorder) starts before every other."""
+    before: dict[str, set[str]] = {r: set() for r in roles}
+    everywhere = {r for r in roles if all(r in spec.subscribers for spec in KEY_TABLE if spec.kind != "alive")}
+    for spec in KEY_TABLE:
+        if spec.order not in ORDERS:
+            raise ValueError(f"key kind {spec.kind}: unknown order {spec.order!r}")
+        if not spec.order:
+            continue
+        first, then = ((spec.subscribers, spec.publishers) if spec.order == "subscribers first"
+                       else (spec.publishers, spec.subscribers))
+        for late in then:
+            for early in first:
+                if late in roles and early in roles and early != late and late not in everywhere:
+                    before[late].add(early)
+    for r in roles:
+        if r not in everywhere:
+            before[r] |= everywhere
+    return before
+
+
+def start_order(roles: list[str] | set[str]) -> list[list[str]]:
+    """The roles in layers: each layer's roles need only the earlier layers up (see
+    `KeySpec.order`); stopping goes the other way, layer by layer from the last.
+
+    Raises:
+        ValueError: the table's orders form a cycle among `roles`.
+    """
+    before = _before(set(roles))
+    layers: list[list[str]] = []
+    placed: set[str] = set()
+    while len(placed) < len(before):
+        layer = sorted(r for r, need in before.items() if r not in placed and need <= placed)
+        if not layer:
+            raise ValueError(f"the key table's start orders form a cycle among {sorted(set(before) - placed)}")
+        layers.append(layer)
+        placed |= set(layer)
+    return layers
+
+
+def waited_for(roles: list[str] | set[str]) -> set[str]:
+    """The roles some other role of `roles` must see alive before it starts."""
+    return set().union(*_before(set(roles)).values())
 
 
 def qos(key_kind: str, *, for_put: bool = False) -> dict[str, object]:

@@ -72,6 +72,7 @@ TRANSITION_FIELDS: tuple[Field, ...] = STEP_FIELDS + (
     Field("priority", torch.float32, (), finite=True),
     Field("weights_version", torch.int64, ()),
 )
+PRIORITY_KEY = "priority"  # what prioritized buffers read and the loss writes back (|TD error|)
 STEP_KEYS: tuple[NestedKey, ...] = tuple(f.key for f in STEP_FIELDS)
 TRANSITION_KEYS: tuple[NestedKey, ...] = tuple(f.key for f in TRANSITION_FIELDS)
 FIELDS_BY_NAME: dict[str, Field] = {f.name: f for f in TRANSITION_FIELDS}
@@ -104,5 +105,5 @@ def from_flat(tensors: dict[str, torch.Tensor]) -> TensorDict:
     return out
 
 
-__all__ = ["Field", "STEP_FIELDS", "TRANSITION_FIELDS", "STEP_KEYS", "TRANSITION_KEYS", "FIELDS_BY_NAME",
+__all__ = ["PRIORITY_KEY", "Field", "STEP_FIELDS", "TRANSITION_FIELDS", "STEP_KEYS", "TRANSITION_KEYS", "FIELDS_BY_NAME",
            "as_transitions", "to_flat", "from_flat"]

@@ -3,22 +3,20 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from rich.console import Console
 from rich.table import Table
 
-if TYPE_CHECKING:
-    from deploy.up import Up
+from deploy.snapshot import RunSnapshot
 
 
-def build_summary(up: Up, failed_start: bool = False) -> dict[str, Any]:
+def build_summary(snap: RunSnapshot, failed_start: bool = False) -> dict[str, Any]:
     """Counters of every role, summed over restarts, and whether they add up; how every child
     stopped, and what (restarts, unclean stops) makes the run a failed one."""
-    st = up.statuses()
     actors: dict[str, Any] = {}
-    for child in up.sup.by_role("actor"):
-        docs = st.get(child.name, [])
+    for child in snap.by_role("actor"):
+        docs = child.docs
         versions = sorted({v for d in docs for v in d["counters"].get("weights_versions", [])})
         actors[child.ident] = {
             "sent": sum(d["counters"].get("sent_transitions", 0) for d in docs),
@@ -28,25 +26,24 @@ def build_summary(up: Up, failed_start: bool = False) -> dict[str, Any]:
             "restarts": child.restarts,
             "endpoints_source": docs[-1]["counters"].get("endpoints_source") if docs else None,
         }
-    replay_docs = st.get("replay-0") or [{"counters": {}}]
-    rc = replay_docs[-1]["counters"]
+    replay, learner = snap.child("replay-0"), snap.child("learner-0")
+    rc = replay.counters if replay else {}
     accepted = rc.get("accepted_by_actor", {})
     for ident, a in actors.items():
         a["received"] = accepted.get(ident, 0)
-    learner_docs = st.get("learner-0") or [{"counters": {}}]
-    lc = learner_docs[-1]["counters"]
-    eval_path = up.out / "eval.json"
+    lc = learner.counters if learner else {}
+    eval_path = snap.out / "eval.json"
     evaluation = json.loads(eval_path.read_text()) if eval_path.exists() else None
     sent = sum(a["sent"] for a in actors.values())
-    problems = up.sup.problems()
+    problems = list(snap.problems)
     if failed_start:
         problems.insert(0, "the run did not start or was interrupted while starting")
-    summary = {
+    return {
         "ok": not problems,
         "problems": problems,
-        "run": up.run,
-        "out": str(up.out),
-        "capture": str(up.cfg.capture) if up.cfg.capture else None,
+        "run": snap.run,
+        "out": str(snap.out),
+        "capture": str(snap.capture) if snap.capture else None,
         "actors": actors,
         "transitions": {
             "sent": sent,
@@ -56,20 +53,19 @@ def build_summary(up: Up, failed_start: bool = False) -> dict[str, Any]:
             "stored": rc.get("size", 0),
             "sampled": rc.get("samples", 0),
             "adds_up": all(a["sent"] == a["received"] for a in actors.values()),
-            "backlog_at_stop": up.backlog_at_stop,
+            "backlog_at_stop": snap.backlog_at_stop,
         },
         # the budget's window: counters when every actor was producing and when the budget ended
-        "budget": {"seconds": round(up.budget_s, 2), "at_start": up.at_budget_start, "at_end": up.at_budget_end,
-                   "replay_queue_max": up.replay_queue_max},
+        "budget": {"seconds": round(snap.budget_s, 2), "at_start": snap.at_budget_start,
+                   "at_end": snap.at_budget_end, "replay_queue_max": snap.replay_queue_max},
         "learner": {"updates": lc.get("updates", 0), "weights_version": lc.get("weights_version", 0),
                     "updates_per_s": lc.get("updates_per_s"), "loss": lc.get("loss")},
-        "restarts": {c.name: c.restarts for c in up.sup.children},
+        "restarts": {c.name: c.restarts for c in snap.children},
         # every child's last exit: {"exit": code, "clean": bool, "why": text}
-        "stops": up.sup.stops(),
+        "stops": {c.name: c.stop or {"exit": None, "clean": False, "why": "not stopped"} for c in snap.children},
         "final_evaluation": evaluation["mean"] if evaluation else None,
-        "trajectory_figure": str(up.out / "trajectory.png") if (up.out / "trajectory.png").exists() else None,
+        "trajectory_figure": str(snap.out / "trajectory.png") if (snap.out / "trajectory.png").exists() else None,
     }
-    return summary
 
 
 def print_summary(summary: dict[str, Any], out: Path) -> None:

@@ -216,10 +216,6 @@ class Supervisor:
             record = c.wait(timeout_s)
             log.info("%s: %s (%s)", c.name, record["why"], record["exit"])
 
-    def stops(self) -> dict[str, dict]:
-        """How every child stopped (after `stop`), by name."""
-        return {c.name: (c.stop_record or {"exit": None, "clean": False, "why": "not stopped"}) for c in self.children}
-
     def problems(self) -> list[str]:
         """What makes the run a failed one: every restart (with why) and every unclean stop."""
         out = []

@@ -20,11 +20,12 @@ from pathlib import Path
 
 import tyro
 
-from bus.keys import Keys
+from bus.keys import Keys, start_order, waited_for
 from bus.process import STOP_DEADLINE_S, STOP_GRACE_S, setup_process
 from bus.roles import read_status, read_toml
 from bus.session import BusConfig, BusConnectError, open_session
 from deploy.summary import build_summary, print_summary
+from deploy.snapshot import ChildState, RunSnapshot
 from deploy.supervisor import Child, Supervisor
 from deploy.view import LiveView
 
@@ -115,28 +116,41 @@ class Up:
             time.sleep(0.2)
         raise RuntimeError(f"{child.name} did not come up within {self.cfg.startup_timeout_s:.0f} s")
 
-    def start(self, session) -> None:
-        logs = self.out / "logs"
-        cfg = self.cfg
-        if cfg.capture:
+    def roles(self) -> list[str]:
+        """The roles of this run (the router aside)."""
+        return ["replay", "learner", "actor"] + ["recorder"] * bool(self.cfg.capture) + ["predictor"] * self.cfg.predictor
+
+    def _children(self, role: str) -> list[Child]:
+        """The processes of one role, with their command lines."""
+        logs, cfg = self.out / "logs", self.cfg
+        if role == "recorder":
             argv = ["--connect", self.endpoint, "--run", self.run, "--out", str(cfg.capture)]
             if cfg.capture_exclude:
                 argv += ["--exclude", *cfg.capture_exclude]
-            rec = self.sup.add(Child("recorder", "0", argv, logs, status=False, command="record"))
-            self._wait_alive(session, "recorder", "0", rec)
-        replay = self.sup.add(Child("replay", "0", [*self._common("0"), "--checkpoint-dir",
-                                                    str(self.out / "replay")], logs))
-        self._wait_alive(session, "replay", "0", replay)
-        learner = self.sup.add(Child("learner", "0", [*self._common("0"), "--out", str(self.out)], logs))
-        self._wait_alive(session, "learner", "0", learner)
-        if cfg.predictor:
-            self.sup.add(Child("predictor", "0", [*self._common("0"), *shlex.split(cfg.predictor_flags)],
-                                    logs, status=False))
+            return [Child("recorder", "0", argv, logs, status=False, command="record")]
+        if role == "replay":
+            return [Child("replay", "0", [*self._common("0"), "--checkpoint-dir", str(self.out / "replay")], logs)]
+        if role == "learner":
+            return [Child("learner", "0", [*self._common("0"), "--out", str(self.out)], logs)]
+        if role == "predictor":
+            return [Child("predictor", "0", [*self._common("0"), *shlex.split(cfg.predictor_flags)], logs, status=False)]
+        actors = []
         for i in range(cfg.actors):
-            argv = [*self._common(str(i)), "--n-actors", str(cfg.actors)]
-            if cfg.envs:
-                argv += ["--envs", str(cfg.envs)]
-            self.sup.add(Child("actor", str(i), argv, logs, nice=self.cfg.actor_nice))
+            argv = [*self._common(str(i)), "--n-actors", str(cfg.actors)] + (["--envs", str(cfg.envs)] if cfg.envs else [])
+            actors.append(Child("actor", str(i), argv, logs, nice=cfg.actor_nice))
+        return actors
+
+    def start(self, session) -> None:
+        """Start the roles in the key table's order (`bus.keys.start_order`): a layer starts once
+        every role a later one needs is alive (its liveliness token), and the budget waits for
+        every actor's first batch."""
+        roles = self.roles()
+        needed = waited_for(roles)
+        for layer in start_order(roles):
+            started = [self.sup.add(child) for role in layer for child in self._children(role)]
+            for child in started:
+                if child.role in needed:
+                    self._wait_alive(session, child.role, child.ident, child)
         self._wait_producing(self.sup.by_role("actor"))
 
     def _check_interrupted(self) -> None:
@@ -169,6 +183,23 @@ class Up:
             docs = [read_status(self.status_dir / f"{c.name}.{k}.json") for k in range(1, c.incarnation + 1)]
             out[c.name] = [d for d in docs if d]
         return out
+
+    def snapshot(self) -> RunSnapshot:
+        """The run as plain data, for the live view and the summary."""
+        st = self.statuses()
+        now = time.monotonic()
+        children = tuple(ChildState(
+            name=c.name, role=c.role, ident=c.ident, pid=c.proc.pid if c.proc else None, alive=c.alive(),
+            returncode=c.proc.returncode if c.proc else None,
+            restart_in_s=max(0.0, c.restart_at - now) if c.restart_at is not None else None,
+            restarts=c.restarts, crashes=tuple(c.crashes), log_path=c.log_path, stop=c.stop_record,
+            docs=tuple(st.get(c.name, []))) for c in self.sup.children)
+        budget = f"{self.cfg.updates} updates" if self.cfg.updates else f"{self.cfg.minutes:g} min"
+        return RunSnapshot(run=self.run, out=self.out, capture=self.cfg.capture, budget=budget,
+                           elapsed_s=now - self.started, children=children, events=tuple(self.sup.events),
+                           problems=tuple(self.sup.problems()), budget_s=self.budget_s,
+                           at_budget_start=dict(self.at_budget_start), at_budget_end=dict(self.at_budget_end),
+                           replay_queue_max=self.replay_queue_max, backlog_at_stop=self.backlog_at_stop)
 
     def progress(self) -> dict[str, int]:
         """What the status files say now (up to half a second old): learner updates, transitions
@@ -207,11 +238,10 @@ class Up:
         self.budget_s = time.monotonic() - self.started
         # sent - received by the status files, which lag by up to half a second
         self.backlog_at_stop = max(0, self.at_budget_end["sent"] - self.at_budget_end["received"])
-        self._stop(["actor"])
-        self.wait_for_replay_to_drain()
-        self._stop(["learner"])
-        self._stop(["predictor", "replay"])
-        self._stop(["recorder"])
+        for layer in reversed(start_order(self.roles())):  # publishers before what they publish to
+            self._stop(layer)
+            if "actor" in layer:
+                self.wait_for_replay_to_drain()
 
     def _stop(self, roles: list[str]) -> None:
         """One SIGTERM to each child of `roles`; SIGKILL only past its stop deadline and a grace."""
@@ -223,7 +253,7 @@ class Up:
         self.out.mkdir(parents=True, exist_ok=True)
         router = self.sup.add(Child("router", "0", ["--listen", self.endpoint], self.out / "logs", threads=0,
                                     status=False))
-        view = LiveView(self, enabled=self.cfg.view)
+        view = LiveView(self.snapshot, enabled=self.cfg.view)
         try:
             session = open_session(BusConfig(connect=[self.endpoint], run=self.run,
                                              connect_timeout_s=self.cfg.startup_timeout_s))
@@ -257,7 +287,7 @@ class Up:
             if others:
                 self._stop(others)
             self._stop(["router"])
-        summary = build_summary(self, failed_start=code != 0)
+        summary = build_summary(self.snapshot(), failed_start=code != 0)
         (self.out / "summary.json").write_text(json.dumps(summary, indent=2))
         print_summary(summary, self.out)
         if code == 0 and not summary["ok"]:

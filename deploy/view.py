@@ -6,15 +6,14 @@ from __future__ import annotations
 
 import contextlib
 import time
-from typing import TYPE_CHECKING, Any, Iterator
+from typing import Any, Callable, Iterator
 
 from rich.console import Console, Group
 from rich.live import Live
 from rich.table import Table
 from rich.text import Text
 
-if TYPE_CHECKING:
-    from deploy.up import Up
+from deploy.snapshot import RunSnapshot
 
 
 def _fmt(value: Any, spec: str = "") -> str:
@@ -43,65 +42,51 @@ def describe(role: str, c: dict[str, Any]) -> str:
 
 
 class LiveView:
-    """Renders the state of an `Up` run."""
+    """Renders snapshots of an `up` run (`snapshot()` returns the current one)."""
 
-    def __init__(self, up: Up, enabled: bool = True) -> None:
-        self.up = up
+    def __init__(self, snapshot: Callable[[], RunSnapshot], enabled: bool = True) -> None:
+        self.snapshot = snapshot
         self.console = Console()
         self.enabled = enabled
         self._live: Live | None = None
         self._last_line = 0.0
         self._events_shown = 0
 
-    def crashed(self) -> list[Text]:
+    @staticmethod
+    def crashed(snap: RunSnapshot) -> list[Text]:
         """One red line per role that crashed: how often, why the last time, where its log is."""
-        lines = []
-        for child in self.up.sup.children:
-            if child.crashes:
-                lines.append(Text(f"RESTARTED {child.name} x{len(child.crashes)}: last {child.crashes[-1]}; "
-                                  f"log {child.log_path}", style="bold red"))
-        return lines
+        return [Text(f"RESTARTED {c.name} x{len(c.crashes)}: last {c.crashes[-1]}; log {c.log_path}", style="bold red")
+                for c in snap.children if c.crashes]
 
-    def table(self) -> Group:
-        up = self.up
-        elapsed = time.monotonic() - up.started
-        budget = f"{up.cfg.updates} updates" if up.cfg.updates else f"{up.cfg.minutes:g} min"
-        table = Table(title=f"risnoma up: run {up.run}  ({elapsed:.0f} s, budget {budget})", expand=True)
+    def table(self, snap: RunSnapshot) -> Group:
+        table = Table(title=f"risnoma up: run {snap.run}  ({snap.elapsed_s:.0f} s, budget {snap.budget})", expand=True)
         for col, just in (("process", "left"), ("state", "left"), ("restarts", "right"), ("what it does", "left")):
             table.add_column(col, justify=just)  # type: ignore[arg-type]
-        statuses = up.statuses()
-        for child in up.sup.children:
-            if child.alive():
-                state = Text(f"running (pid {child.proc.pid})", style="green")  # type: ignore[union-attr]
-            elif child.restart_at is not None:
-                state = Text(f"restarting in {max(0.0, child.restart_at - time.monotonic()):.0f} s", style="yellow")
+        for child in snap.children:
+            if child.alive:
+                state = Text(f"running (pid {child.pid})", style="green")
+            elif child.restart_in_s is not None:
+                state = Text(f"restarting in {child.restart_in_s:.0f} s", style="yellow")
             else:
-                code = child.proc.returncode if child.proc else None
-                state = Text(f"exited ({code})", style="red" if code else "dim")
-            docs = statuses.get(child.name) or []
-            counters = docs[-1]["counters"] if docs else {}
-            table.add_row(child.name, state, str(child.restarts), describe(child.role, counters))
-        events = up.sup.events[-4:]
-        return Group(*self.crashed(), table, *(Text(e, style="yellow") for e in events))
+                state = Text(f"exited ({child.returncode})", style="red" if child.returncode else "dim")
+            table.add_row(child.name, state, str(child.restarts), describe(child.role, child.counters))
+        return Group(*self.crashed(snap), table, *(Text(e, style="yellow") for e in snap.events[-4:]))
 
     def refresh(self) -> None:
         if not self.enabled:
             return
+        snap = self.snapshot()
         if self._live is not None:
-            self._live.update(self.table())
+            self._live.update(self.table(snap))
             return
-        for event in self.up.sup.events[self._events_shown:]:  # at once, not at the next tick
-            self.console.print(f"[{time.monotonic() - self.up.started:5.0f} s] {event}", style="bold red",
-                               highlight=False)
-        self._events_shown = len(self.up.sup.events)
+        for event in snap.events[self._events_shown:]:  # at once, not at the next tick
+            self.console.print(f"[{snap.elapsed_s:5.0f} s] {event}", style="bold red", highlight=False)
+        self._events_shown = len(snap.events)
         if time.monotonic() - self._last_line >= 10:
             self._last_line = time.monotonic()
-            st = self.up.statuses()
-            parts = []
-            for name, docs in st.items():
-                if docs and name.split("-")[0] in ("actor", "replay", "learner"):
-                    parts.append(f"{name}: {describe(name.split('-')[0], docs[-1]['counters'])}")
-            self.console.print(f"[{time.monotonic() - self.up.started:5.0f} s] " + " | ".join(parts))
+            parts = [f"{c.name}: {describe(c.role, c.counters)}" for c in snap.children
+                     if c.docs and c.role in ("actor", "replay", "learner")]
+            self.console.print(f"[{snap.elapsed_s:5.0f} s] " + " | ".join(parts))
 
     @contextlib.contextmanager
     def starting(self) -> Iterator[None]:
@@ -111,7 +96,7 @@ class LiveView:
     @contextlib.contextmanager
     def live(self) -> Iterator[None]:
         if self.enabled and self.console.is_terminal:
-            with Live(self.table(), console=self.console, refresh_per_second=2) as live:
+            with Live(self.table(self.snapshot()), console=self.console, refresh_per_second=2) as live:
                 self._live = live
                 try:
                     yield

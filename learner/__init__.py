@@ -6,8 +6,6 @@ Reused by the distributed learner (`learner.service`):
 - `learner.loss.Learner(cfg, obs_dim, nvec, seed)`: `.update(batch) -> metrics` (writes
   "priority" = |TD error| into the batch), `.policy` (greedy masked TensorDict policy),
   `.net` (its state_dict is what actors load), `.state_tensors()` / `.load_state(...)`;
-- `learner.network`: `BranchingQNet`, `make_q_policy`, `make_explore_policy`,
-  `one_hot_from_indices` / `branch_indices` (wire format: branch indices);
+- the network and its policies are the shared `policy` package (`policy.network`);
 - `learner.checkpoint`: `save_checkpoint`, `load_checkpoint` (safetensors + JSON);
-- `learner.replay`: `beta_at` (importance-sampling exponent schedule).
 """

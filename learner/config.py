@@ -22,7 +22,7 @@ ALGOS: dict[str, tuple[bool, bool]] = {
 
 @dataclass
 class LearnerConfig:
-    """Network, loss, optimiser and replay settings of the D3QN learner."""
+    """Network, loss and optimiser settings of the D3QN learner (the buffer's are `replay.config.ReplayConfig`)."""
 
     algo: Algo = "d3qn"
     """which of the paper's algorithms: d3qn (dueling + double), double, dueling or dqn"""
@@ -36,16 +36,6 @@ class LearnerConfig:
     """distance between the chosen joint Q and its target"""
     grad_clip: float = 10.0
     """clip the gradient's global norm to this (0 disables)"""
-    batch_size: int = 128
-    """transitions per update"""
-    buffer_size: int = 100_000
-    """replay capacity (transitions)"""
-    alpha: float = 0.6
-    """prioritisation exponent of the replay buffer"""
-    beta_start: float = 0.4
-    """importance-sampling exponent at the first update (annealed linearly)"""
-    beta_end: float = 1.0
-    """importance-sampling exponent at the last planned update"""
     target_update: Literal["soft", "hard"] = "soft"
     """target network update: Polyak averaging (soft) or a periodic copy (hard)"""
     tau: float = 0.01
@@ -58,8 +48,6 @@ class LearnerConfig:
             raise ValueError(f"unknown algo {self.algo!r}; choose one of {sorted(ALGOS)}")
         if not 0.0 < self.gamma < 1.0:
             raise ValueError(f"gamma must lie in (0, 1), got {self.gamma}")
-        if self.batch_size < 1 or self.buffer_size < self.batch_size:
-            raise ValueError("need 1 <= batch_size <= buffer_size")
         if not self.hidden:
             raise ValueError("hidden must name at least one trunk layer")
 

@@ -23,9 +23,9 @@ from tensordict import TensorDictBase
 from torchrl.data import MultiOneHot
 from torchrl.objectives import DQNLoss, HardUpdate, SoftUpdate, ValueEstimators
 
+from bus.transition import PRIORITY_KEY
 from learner.config import LearnerConfig
-from learner.network import BranchingQNet, make_q_policy
-from learner.replay import PRIORITY_KEY
+from policy.network import BranchingQNet, make_q_policy
 
 log = logging.getLogger("risnoma.learner")
 

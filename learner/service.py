@@ -21,11 +21,12 @@ import zenoh
 from tensordict import TensorDictBase
 
 from bus.codec import BusDecodeError, decode, encode
-from bus.keys import Keys, qos
+from bus.keys import Keys
 from bus.messages import Demand, PriorityUpdate, RunDims, SampleBatch, Weights
 from bus.process import STOP_DEADLINE_S, setup_process
-from bus.roles import MetricsPublisher, RoleOptions, StatusFile, parse_role_args, room_table
-from bus.session import declare_alive, open_session_or_log
+from bus.role import Every, Role
+from bus.roles import RoleOptions, parse_role_args, room_table
+from bus.session import open_session_or_log
 from learner.checkpoint import load_checkpoint, save_checkpoint
 from learner.config import LearnerConfig
 from learner.loss import Learner
@@ -122,18 +123,16 @@ class LearnerRole:
         self.counters = {"updates": self.learner.updates, "batches_received": 0, "batches_rejected": 0,
                          "weights_version": self.version, "loss": 0.0, "updates_per_s": 0.0, "eval_sum_rate": None,
                          "eval_arrived": None, "evaluations": 0}
-        self.status = StatusFile(args.status_file, "learner", self.ident)
-        self.metrics = MetricsPublisher(session, self.keys, "learner", self.ident)
+        self.role = role = Role("learner", self.ident, session, self.keys, args.status_file)
         self._latest_weights: bytes = b""
-        self._batches = session.declare_subscriber(self.keys.batches(self.ident), zenoh.handlers.FifoChannel(64))
-        self._demand = session.declare_publisher(self.keys.demand(self.ident), **qos("demand"))
-        self._priorities = session.declare_publisher(self.keys.priorities(), **qos("priorities"))
-        self._weights = session.declare_publisher(self.keys.weights(), **qos("weights"))
+        self._batches = role.subscriber("batches", self.keys.batches(self.ident), zenoh.handlers.FifoChannel(64))
+        self._demand = role.publisher("demand", self.keys.demand(self.ident))
+        self._priorities = role.publisher("priorities", self.keys.priorities())
+        self._weights = role.publisher("weights", self.keys.weights())
         self._queries: queue.Queue = queue.Queue()
-        self._queryable = session.declare_queryable(self.keys.weights(), self._queries.put)
+        role.queryable("weights", self.keys.weights(), self._queries.put)
         # A replay that (re)starts has no credits of ours: ask again when its token appears.
-        self._replay_up = session.liveliness().declare_subscriber(self.keys.alive_role("replay"),
-                                                                  zenoh.handlers.FifoChannel(16))
+        self._replay_up = role.watch_alive("replay", zenoh.handlers.FifoChannel(16))
         self._recent: deque[tuple[float, int]] = deque(maxlen=64)
         self.evaluator = _Evaluator(self.room, self.cfg.eval_episodes, self.cfg.eval_seed)
 
@@ -215,7 +214,8 @@ class LearnerRole:
     def run(self, stop) -> int:
         self.publish_weights()  # version 1: actors start acting with the initial network
         self.ask(self.cfg.inflight)
-        last_metrics = last_eval = last_ckpt = time.monotonic()
+        metrics, evaluation = Every(self.cfg.metrics_every_s), Every(self.cfg.eval_every_s)
+        checkpoint = Every(self.cfg.checkpoint_every_s)
         while not stop.is_set():
             self._answer_queries()
             while (token := self._replay_up.try_recv()) is not None:
@@ -228,18 +228,15 @@ class LearnerRole:
             else:
                 self.train_on(raw)
                 self.ask(1)  # one credit back for the batch just consumed
-            now = time.monotonic()
-            if now - last_metrics >= self.cfg.metrics_every_s:
+            if metrics.due():
                 self._rates()
-                self.metrics.publish(self.counters)
-                self.status.write(self.counters)
-                last_metrics = now
-            if self.cfg.eval_every_s > 0 and now - last_eval >= self.cfg.eval_every_s:
+                self.role.publish_metrics(self.counters)
+                self.role.write_status(self.counters)
+            if evaluation.due():
                 self.evaluate()
-                last_eval = time.monotonic()
-            if now - last_ckpt >= self.cfg.checkpoint_every_s:
+                evaluation.last = time.monotonic()  # the next one a full interval after this one ended
+            if checkpoint.due():
                 self.checkpoint()
-                last_ckpt = now
             if self.cfg.updates and self.learner.updates >= self.cfg.updates:
                 log.info("reached %d updates", self.learner.updates)
                 break
@@ -252,12 +249,9 @@ class LearnerRole:
         self.evaluate(final=True)
         self.checkpoint()
         self._rates()
-        self.metrics.publish(self.counters)
-        self.status.write(self.counters, final=True)
+        self.role.publish_metrics(self.counters)
+        self.role.write_status(self.counters, final=True)
         time.sleep(0.3)  # let the last puts leave before the session closes
-        for entity in (self._queryable, self._replay_up, self._batches, self._demand, self._priorities, self._weights):
-            entity.undeclare()
-        self.metrics.close()
 
 
 def main(argv: list[str]) -> int:
@@ -268,9 +262,7 @@ def main(argv: list[str]) -> int:
     if session is None:
         return 1
     with session:
-        role = LearnerRole(args, session)
-        token = declare_alive(session, Keys(args.bus.run), "learner", args.id)  # ready: weights can be fetched
-        try:
-            return role.run(stop)
-        finally:
-            token.undeclare()
+        learner = LearnerRole(args, session)
+        with learner.role:  # leaving: token, then queryable, publishers and subscribers
+            learner.role.alive()  # ready: weights can be fetched
+            return learner.run(stop)

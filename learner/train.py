@@ -12,9 +12,9 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import sys
 import threading
 import time
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
@@ -22,14 +22,16 @@ from typing import TYPE_CHECKING, Annotated
 import torch
 import tyro
 
+from bus.roles import from_table, read_toml
 from bus.transition import STEP_FIELDS, as_transitions
 from learner.checkpoint import learner_config_from_state, load_checkpoint, read_state, save_checkpoint
 from learner.config import LearnerConfig
 from learner.loss import Learner
 from learner.metrics import CsvLog, EpisodeTracker
-from learner.network import make_explore_policy
+from policy.network import make_explore_policy
 from learner.progress import TrainProgress
-from learner.replay import beta_at, make_replay_buffer, set_beta
+from replay.buffer import make_buffer
+from replay.config import ReplayConfig
 
 if TYPE_CHECKING:  # the simulator is imported lazily: `risnoma train --help` stays fast
     from actors.room import RoomConfig
@@ -49,6 +51,8 @@ class TrainConfig:
     single_process: bool = False
     """run rooms, replay and learner in this one process (the reference mode)"""
     learner: Annotated[LearnerConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=LearnerConfig)
+    replay: ReplayConfig = field(default_factory=ReplayConfig)
+    """the prioritized buffer, as the replay service's ([replay] table; --replay.batch-size, ...)"""
     scheme: str | None = None
     """room scheme (RIS-NOMA, RIS-OMA, Without-RIS-NOMA, ...); default: the config file's"""
     frames: int | None = None
@@ -64,7 +68,7 @@ class TrainConfig:
     resume: Path | None = None
     """continue from this checkpoint folder (network, optimiser, counters; the buffer starts empty)"""
     config: Path | None = None
-    """TOML file: a [room] table (or room fields at top level) and an optional [learner] table"""
+    """the system configuration TOML (deploy/local.toml): its [room], [learner] and [replay] tables"""
     threads: int = 1
     """torch threads of this process"""
     steps_per_batch: int = 4
@@ -134,7 +138,7 @@ def train(cfg: TrainConfig, room: RoomConfig, stop: threading.Event | None = Non
     torch.manual_seed(cfg.seed + counters["frames"])
     env = RoomEnv(room, batch_size=[cfg.envs], seed=cfg.seed + counters["episodes"])
     explore, egreedy = make_explore_policy(learner.policy, env.action_spec, cfg.eps_start, cfg.eps_end, anneal)
-    buffer = make_replay_buffer(cfg.learner, seed=cfg.seed + counters["updates"])
+    buffer = make_buffer(cfg.replay, seed=cfg.seed + counters["updates"])
     collector = Collector(env, explore, frames_per_batch=cfg.envs * cfg.steps_per_batch, total_frames=-1,
                           auto_register_policy_transforms=False)
     tracker = EpisodeTracker(cfg.envs)
@@ -151,7 +155,7 @@ def train(cfg: TrainConfig, room: RoomConfig, stop: threading.Event | None = Non
         return frames_goal is not None and counters["frames"] >= frames_goal
 
     def checkpoint() -> None:
-        save_checkpoint(out / "checkpoint", learner, counters, room=room, extra={"seed": cfg.seed})
+        save_checkpoint(out / "checkpoint", learner, counters, room=room, extra={"seed": cfg.seed, "replay": dataclasses.asdict(cfg.replay)})
 
     progress = TrainProgress(enabled=cfg.progress, frames=frames_goal, episodes=cfg.episodes)
     try:
@@ -167,8 +171,8 @@ def train(cfg: TrainConfig, room: RoomConfig, stop: threading.Event | None = Non
                 counters["frames"] += batch.numel()
                 counters["batches"] += 1
                 egreedy.eps.fill_(cfg.eps_end + (cfg.eps_start - cfg.eps_end) * max(0.0, 1 - counters["frames"] / anneal))
-                if len(buffer) >= max(cfg.warmup_frames, cfg.learner.batch_size):
-                    set_beta(buffer, beta_at(counters["frames"], planned, cfg.learner.beta_start, cfg.learner.beta_end))
+                if len(buffer) >= max(cfg.warmup_frames, cfg.replay.batch_size):
+                    buffer.sampler.beta = cfg.replay.beta_at(counters["frames"] / planned)
                     for _ in range(cfg.updates_per_batch):
                         sample = buffer.sample()
                         metrics = learner.update(sample)
@@ -217,20 +221,14 @@ def _flag_value(argv: list[str], flag: str) -> str | None:
 
 
 def _defaults_from_file(argv: list[str]) -> TrainConfig:
-    """Learner defaults from the checkpoint of --resume, else from the [learner] table of --config,
-    so that flags given on the command line still override them."""
+    """Learner defaults from the checkpoint of --resume, else the [learner] and [replay] tables of
+    --config (read as every role reads them, `bus.roles`), so that flags still override them."""
     resume, config = _flag_value(argv, "--resume"), _flag_value(argv, "--config")
+    data = read_toml(Path(config)) if config is not None else {}
+    replay = from_table(ReplayConfig, data.get("replay", {}), "replay")
     if resume is not None:
-        return dataclasses.replace(TrainConfig(), learner=learner_config_from_state(read_state(resume)))
-    if config is None:
-        return TrainConfig()
-    data = tomllib.loads(Path(config).read_text()).get("learner", {})
-    unknown = sorted(set(data) - {f.name for f in dataclasses.fields(LearnerConfig)})
-    if unknown:
-        raise ValueError(f"{config}: unknown [learner] field(s): {', '.join(unknown)}")
-    if "hidden" in data:
-        data["hidden"] = tuple(data["hidden"])
-    return dataclasses.replace(TrainConfig(), learner=LearnerConfig(**data))
+        return TrainConfig(learner=learner_config_from_state(read_state(resume)), replay=replay)
+    return TrainConfig(learner=from_table(LearnerConfig, data.get("learner", {}), "learner"), replay=replay)
 
 
 def load_room(config: Path | None, scheme: str | None) -> RoomConfig:
@@ -247,8 +245,8 @@ def main(argv: list[str]) -> int:
 
     try:
         defaults = _defaults_from_file(argv)
-    except (OSError, ValueError, tomllib.TOMLDecodeError) as exc:
-        print(f"risnoma train: {exc}")
+    except (OSError, ValueError) as exc:  # ConfigFileError names the file and the field
+        print(f"risnoma train: {exc}", file=sys.stderr)
         return 2
     cfg = tyro.cli(TrainConfig, args=argv, default=defaults, prog="risnoma train")
     if not cfg.single_process:

@@ -28,10 +28,11 @@ from typing import Any, Literal
 import zenoh
 
 from bus.codec import encode
-from bus.keys import Keys, qos
-from bus.messages import Endpoints, Metrics
-from bus.roles import RoleOptions, StatusFile, parse_role_args, room_table
-from bus.session import declare_alive, open_session_or_log
+from bus.keys import Keys
+from bus.messages import Endpoints
+from bus.role import Every, Role
+from bus.roles import RoleOptions, parse_role_args, room_table
+from bus.session import open_session_or_log
 from predictor.endpoints import make_endpoints
 from predictor.history import generate
 from predictor.model import ModelConfig, Predictor, fit
@@ -217,17 +218,16 @@ def serve(args: Args, stop: threading.Event, room_cfg=None) -> int:
         return 1
     started, state = time.time(), _State()
     counters = {"queries": 0, "errors": 0, "published": 0}
-    status = StatusFile(args.status_file, ROLE, args.id)
-    with session:
-        token = declare_alive(session, keys, ROLE, args.id)
-        queryable = session.declare_queryable(keys.endpoints())  # channel handler: served below
-        publisher = session.declare_publisher(keys.endpoints(), **qos("endpoints"))
+    with session, Role(ROLE, args.id, session, keys, args.status_file) as role:
+        role.alive()
+        queryable = role.queryable("endpoints", keys.endpoints())  # channel handler: served below
+        publisher = role.publisher("endpoints", keys.endpoints())
         worker = threading.Thread(target=_prepare, args=(cfg, room_cfg, state), name="predictor-fit", daemon=True)
         worker.start()
         answering = threading.Thread(target=_serve_queries, args=(queryable, state, keys.endpoints(), counters),
                                      name="predictor-queries", daemon=True)
         answering.start()
-        next_metrics = 0.0
+        metrics = Every(cfg.metrics_every_s, now=0.0)  # the first at once
         while not stop.is_set():
             if state.ready.is_set() and state.error is not None:
                 break  # a bad model file or room: exit non-zero rather than serve nothing
@@ -235,19 +235,15 @@ def serve(args: Args, stop: threading.Event, room_cfg=None) -> int:
                 publisher.put(state.payload)
                 counters["published"] += 1
                 log.info("published %d endpoint sets on %s", len(state.message.sets), keys.endpoints())
-                status.write(_metrics(state, counters, started), force=True)
-            if time.monotonic() >= next_metrics:
+                role.write_status(_metrics(state, counters, started), force=True)
+            if metrics.due():
                 values = _metrics(state, counters, started)
-                metrics = Metrics(ROLE, args.id, time.time(), values)
-                session.put(keys.metrics(ROLE, args.id), encode(metrics), **qos("metrics", for_put=True))
-                status.write(values)
-                next_metrics = time.monotonic() + cfg.metrics_every_s
+                role.publish_metrics(values)
+                role.write_status(values)
             stop.wait(0.05)
-        queryable.undeclare()  # ends the channel, and with it the answering loop
+        role.undeclare(queryable)  # ends the channel, and with it the answering loop
         answering.join(timeout=5.0)
-        publisher.undeclare()
-        token.undeclare()
-    status.write(_metrics(state, counters, started), final=True)
+        role.write_status(_metrics(state, counters, started), final=True)
     log.info("stopped after %d queries (%d errors)", counters["queries"], counters["errors"])
     return 0 if state.error is None else 1
 

@@ -39,7 +39,7 @@ import torch
 from torchrl.data import LazyTensorStorage, TensorDictPrioritizedReplayBuffer
 
 from bus.messages import PriorityUpdate, RunDims, SampleBatch, TransitionBatch
-from bus.transition import FIELDS_BY_NAME, as_transitions, from_flat, to_flat
+from bus.transition import FIELDS_BY_NAME, PRIORITY_KEY, as_transitions, from_flat, to_flat
 from bus.validate import Invalid, check_transitions
 from replay.config import ReplayConfig
 from replay.torchrl_state import priority_eps, set_tree_values, set_writer_cursor, tree_values, writer_cursor
@@ -54,6 +54,18 @@ _TREE = "_sum_tree"
 _KEYS = "_item_key"
 class CheckpointError(RuntimeError):
     """A replay checkpoint that cannot be read or does not fit this buffer; the text says why."""
+
+
+def make_buffer(cfg: ReplayConfig, seed: int | None = None) -> TensorDictPrioritizedReplayBuffer:
+    """torchrl's `TensorDictPrioritizedReplayBuffer` over a `LazyTensorStorage` of `cfg.capacity`,
+    sampling `cfg.batch_size` by (p + eps) ** alpha with importance weights under "priority_weight"
+    (the key `DQNLoss` reads); priorities come from the "priority" key. The one builder: the replay
+    service and the single-process trainer both use it."""
+    rb = TensorDictPrioritizedReplayBuffer(alpha=cfg.alpha, beta=cfg.beta_start, storage=LazyTensorStorage(cfg.capacity),
+                                           batch_size=cfg.batch_size, priority_key=PRIORITY_KEY)
+    if seed is not None:
+        rb.set_rng(torch.Generator().manual_seed(seed))
+    return rb
 
 
 class PrioritizedReplay:
@@ -74,12 +86,7 @@ class PrioritizedReplay:
         self._item_keys = torch.full((cfg.capacity,), -1, dtype=torch.int64)
 
     def _make(self) -> TensorDictPrioritizedReplayBuffer:
-        rb = TensorDictPrioritizedReplayBuffer(alpha=self.cfg.alpha, beta=self.cfg.beta_start,
-                                               storage=LazyTensorStorage(self.cfg.capacity),
-                                               priority_key="priority")
-        if self.cfg.seed is not None:
-            rb.set_rng(torch.Generator().manual_seed(self.cfg.seed))
-        return rb
+        return make_buffer(self.cfg, self.cfg.seed)
 
     def __len__(self) -> int:
         return len(self.rb)
@@ -89,8 +96,7 @@ class PrioritizedReplay:
         """The importance-sampling exponent for the next batch (linear in sampled batches)."""
         if self.cfg.beta_samples <= 0:
             return self.cfg.beta_end
-        frac = min(1.0, self.sampled_batches / self.cfg.beta_samples)
-        return self.cfg.beta_start + (self.cfg.beta_end - self.cfg.beta_start) * frac
+        return self.cfg.beta_at(self.sampled_batches / self.cfg.beta_samples)
 
     # ---- in and out ------------------------------------------------------------------
     def add(self, tb: TransitionBatch) -> int:

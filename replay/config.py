@@ -7,7 +7,7 @@ from pathlib import Path
 
 @dataclass
 class ReplayConfig:
-    """The prioritized replay service's settings."""
+    """The prioritized replay's settings: the replay service's, and the single-process trainer's buffer."""
 
     capacity: int = 100_000
     """Transitions kept; the oldest are overwritten first (FIFO) once full."""
@@ -39,6 +39,13 @@ class ReplayConfig:
     """Seconds between metrics messages."""
     seed: int | None = None
     """Seed of the sampler's random generator (none: nondeterministic)."""
+
+    def beta_at(self, progress: float) -> float:
+        """The importance-sampling exponent at `progress` in [0, 1] of its schedule: linear from
+        beta_start to beta_end (the replay's progress is sampled batches / beta_samples, the
+        single-process trainer's frames / planned frames)."""
+        frac = min(1.0, max(0.0, float(progress)))
+        return self.beta_start + (self.beta_end - self.beta_start) * frac
 
     def __post_init__(self) -> None:
         if self.capacity <= 0 or self.batch_size <= 0:

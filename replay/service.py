@@ -21,11 +21,12 @@ from typing import Any
 import zenoh
 
 from bus.codec import BusDecodeError, decode, encode
-from bus.keys import Keys, qos
+from bus.keys import Keys
 from bus.messages import Demand, PriorityUpdate, RunDims, TransitionBatch
 from bus.process import STOP_DEADLINE_S, setup_process
-from bus.roles import MetricsPublisher, RoleOptions, StatusFile, parse_role_args, room_table
-from bus.session import declare_alive, open_session_or_log
+from bus.role import Every, Rejects, Role
+from bus.roles import RoleOptions, parse_role_args, room_table
+from bus.session import open_session_or_log
 from replay.buffer import CheckpointError, PrioritizedReplay, find_checkpoint
 from replay.config import ReplayConfig
 from replay.limiter import RateLimiter
@@ -44,22 +45,6 @@ class Args(RoleOptions):
     replay: ReplayConfig = field(default_factory=ReplayConfig)
 
 
-class _RejectLog:
-    """Logs the first few rejections of each source, then at most one summary line every few seconds."""
-
-    def __init__(self, first: int = 3) -> None:
-        self.first, self._last, self._quiet = first, 0.0, 0
-
-    def __call__(self, count: int, exc: Exception) -> None:
-        now = time.monotonic()
-        if count <= self.first or now - self._last >= _LOG_EVERY_S:
-            extra = f" ({self._quiet} more not logged)" if self._quiet else ""
-            log.warning("rejected message #%d: %s%s", count, exc, extra)
-            self._last, self._quiet = now, 0
-        else:
-            self._quiet += 1
-
-
 class ReplayService:
     """The replay role's state and loop (one thread; Zenoh callbacks only enqueue)."""
 
@@ -67,15 +52,15 @@ class ReplayService:
         self.args, self.cfg, self.session, self.dims = args, args.replay, session, dims
         self.ident = args.id
         self.keys = Keys(args.bus.run)
+        self.role = Role("replay", self.ident, session, self.keys, args.status_file)
         self.buffer = PrioritizedReplay(self.cfg, dims)
         self.limiter = RateLimiter(self.cfg.min_size, self.cfg.samples_per_insert, self.cfg.error_buffer)
         self.credits: dict[str, int] = {}
         self.seq: Counter[str] = Counter()
         self.accepted_by_actor: Counter[str] = Counter()
-        self.rejected_by_source: Counter[str] = Counter()
+        self.rejects = Rejects(log, loud=3, every_s=_LOG_EVERY_S)
         self.counters: Counter[str] = Counter()
         self.restored = 0
-        self._reject_log = _RejectLog()
         self._inbox: queue.SimpleQueue[tuple[str, str, bytes]] = queue.SimpleQueue()
         self._batch_pubs: dict[str, zenoh.Publisher] = {}
         self._rate_mark = (time.monotonic(), 0, 0)
@@ -113,13 +98,12 @@ class ReplayService:
 
         for kind, key in (("transitions", self.keys.transitions_all()), ("demand", self.keys.demand_all()),
                           ("priorities", self.keys.priorities())):
-            self._subs.append(self.session.declare_subscriber(key, handler(kind)))
+            self._subs.append(self.role.subscriber(kind, key, handler(kind)))
 
     # ---- handling ------------------------------------------------------------------
     def _reject(self, source: str, exc: Exception, control: bool) -> None:
-        self.rejected_by_source[source] += 1
         self.counters["rejected_control" if control else "rejected"] += 1
-        self._reject_log(self.counters["rejected"] + self.counters["rejected_control"], exc)
+        self.rejects("control message" if control else "message", source, exc)
 
     def handle(self, kind: str, source: str, data: bytes) -> None:
         """Validate and apply one received message."""
@@ -173,8 +157,7 @@ class ReplayService:
                 batch = self.buffer.sample(n, learner_id, self.seq[learner_id])
                 pub = self._batch_pubs.get(learner_id)
                 if pub is None:
-                    pub = self._batch_pubs[learner_id] = self.session.declare_publisher(
-                        self.keys.batches(learner_id), **qos("batches"))
+                    pub = self._batch_pubs[learner_id] = self.role.publisher("batches", self.keys.batches(learner_id))
                 pub.put(encode(batch))
                 self.seq[learner_id] += 1
                 self.credits[learner_id] -= 1
@@ -211,7 +194,7 @@ class ReplayService:
     def status(self) -> dict[str, Any]:
         """Counters for the status file: the snapshot plus per-actor and per-source tables."""
         return {**self.snapshot(), "accepted_by_actor": dict(self.accepted_by_actor),
-                "rejected_by_source": dict(self.rejected_by_source), "credits_by_learner": dict(self.credits)}
+                "rejected_by_source": dict(self.rejects.by_source), "credits_by_learner": dict(self.credits)}
 
     def metrics(self) -> dict[str, Any]:
         """Flat metrics: the snapshot plus `accepted.<actor_id>`."""
@@ -232,52 +215,46 @@ class ReplayService:
                  time.monotonic() - started)
 
     # ---- loop ----------------------------------------------------------------------
-    def run(self, stop: threading.Event, status: StatusFile, metrics: MetricsPublisher) -> None:
+    def run(self, stop: threading.Event) -> None:
         """Ingest, serve and report until `stop`; then drain, checkpoint and write the final status."""
+        role = self.role
         self._samples_at_start = self.limiter.samples
-        now = time.monotonic()
-        last_metrics = last_ckpt = last_status = now
+        status, metrics = Every(role.status.min_interval_s), Every(self.cfg.metrics_every_s)
+        checkpoint = Every(self.cfg.checkpoint_every_s)
         while not stop.is_set():
             self.drain(timeout=0.02)
             self.serve()
-            now = time.monotonic()
-            if now - last_status >= status.min_interval_s:
-                status.write(self.status())
-                last_status = now
-            if now - last_metrics >= self.cfg.metrics_every_s:
-                metrics.publish(self.metrics())
-                last_metrics = now
-            if now - last_ckpt >= self.cfg.checkpoint_every_s:
+            if status.due():
+                role.write_status(self.status())
+            if metrics.due():
+                role.publish_metrics(self.metrics())
+            if checkpoint.due():
                 self.checkpoint()
-                last_ckpt = time.monotonic()
+                checkpoint.last = time.monotonic()
         # What has arrived is applied and checkpointed before anything of Zenoh is torn down, so a
         # slow teardown (or the stop deadline firing) cannot cost stored transitions.
         while self.drain(timeout=0):
             pass
         self.checkpoint()
         for sub in self._subs:  # nothing new arrives after this; what came meanwhile is applied too
-            sub.undeclare()
+            role.undeclare(sub)
         late = 0
         while handled := self.drain(timeout=0):
             late += handled
         if late:
             self.checkpoint()
         final = self.status()
-        status.write(final, final=True)
-        metrics.publish(self.metrics())
+        role.write_status(final, final=True)
+        role.publish_metrics(self.metrics())
         log.info("stopped: %d stored, %d inserted from %d actor(s), %d rejected, %d batches sent, ratio %.2f",
                  final["stored"], final["inserts"], len(self.accepted_by_actor), final["rejected"],
                  final["batches_sent"], final["ratio"])
 
-    def close(self) -> None:
-        """Undeclare the batch publishers."""
-        for pub in self._batch_pubs.values():
-            pub.undeclare()
-
 
 def run_dims(args: Args) -> RunDims:
-    """The run's dimensions, from the `[room]` table of the config file."""
-    from actors.room import RoomConfig
+    """The run's dimensions, from the system config's `[room]` table (its schema, `RoomConfig`,
+    is all of the simulator this imports)."""
+    from actors.room.config import RoomConfig
 
     room = RoomConfig.from_dict(room_table(args.config))
     return RunDims(room.obs_dim, room.nvec)
@@ -297,18 +274,12 @@ def main(argv: list[str]) -> int:
         return 1
     with session:
         service = ReplayService(args, session, dims)
-        service.restore()
-        service.subscribe()
-        token = declare_alive(session, service.keys, "replay", args.id)  # after subscribing: "ready"
-        metrics = MetricsPublisher(session, service.keys, "replay", args.id)
-        status = StatusFile(args.status_file, "replay", args.id)
-        log.info("replay up: capacity %d, min size %d, %g samples per insert, batch %d, run %s",
-                 args.replay.capacity, args.replay.min_size, args.replay.samples_per_insert,
-                 args.replay.batch_size, args.bus.run)
-        try:
-            service.run(stop, status, metrics)
-        finally:
-            service.close()
-            metrics.close()
-            token.undeclare()
+        with service.role:  # leaving: token, then the batch publishers
+            service.restore()
+            service.subscribe()
+            service.role.alive()  # after subscribing: "ready"
+            log.info("replay up: capacity %d, min size %d, %g samples per insert, batch %d, run %s",
+                     args.replay.capacity, args.replay.min_size, args.replay.samples_per_insert,
+                     args.replay.batch_size, args.bus.run)
+            service.run(stop)
     return 0

@@ -14,10 +14,10 @@ from hypothesis import strategies as st
 from tensordict import TensorDict
 
 from actors.room import RoomConfig, RoomEnv, greedy_policy, random_policy, shortest_policy
-from actors.room.actions import ActionError, allowed, indices_from_one_hot, one_hot_from_indices
+from policy.actions import ActionError, allowed, indices_from_one_hot, one_hot_from_indices
 from learner.config import LearnerConfig
 from learner.loss import Learner
-from learner.network import MASKED_VALUE, BranchingQNet, make_explore_policy, make_q_policy
+from policy.network import MASKED_VALUE, BranchingQNet, make_explore_policy, make_q_policy
 from learner.synthetic import NVEC_DEFAULT as NVEC
 from learner.synthetic import OBS_DIM_DEFAULT as OBS
 

@@ -5,8 +5,8 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from actors.actor_core import (MIN_PRIORITY, EpisodeStats, TransitionAccumulator, apex_epsilon,
-                               initial_priorities)
+from actors.actor_core import EpisodeStats, TransitionAccumulator
+from policy.priorities import MIN_PRIORITY, apex_epsilon, initial_priorities
 
 
 
@@ -86,7 +86,7 @@ def test_episode_stats_sum_rate_per_trajectory() -> None:
 @pytest.mark.parametrize("eps", [1.0, 0.4, 0.0])
 def test_explore_policy_never_picks_a_masked_action(eps: float) -> None:
     from actors.room import RoomConfig, RoomEnv
-    from learner.network import BranchingQNet, make_explore_policy, make_q_policy
+    from policy.network import BranchingQNet, make_explore_policy, make_q_policy
 
     room = RoomConfig.from_dict({})
     env = RoomEnv(room, batch_size=[16], seed=1)

@@ -21,7 +21,7 @@ from bus.roles import read_status
 from bus.session import BusConfig, open_session
 from bus.testing import free_port
 from learner.config import LearnerConfig
-from learner.network import BranchingQNet
+from policy.network import BranchingQNet
 
 DIMS = RunDims(23, (8, 8, 8, 8, 5, 5, 5, 4, 4, 4))
 RUN = "actortest"

@@ -67,7 +67,8 @@ def test_a_child_that_will_not_stop_is_killed_and_reported(tmp_path: Path) -> No
     stubborn = sup.add(FakeChild("stubborn", IGNORES_TERM, tmp_path / "logs"))
     _wait_ready(stubborn)
     sup.stop(["stubborn"], timeout_s=1)
-    record = sup.stops()["stubborn-0"]
+    record = stubborn.stop_record
+    assert record is not None
     assert record["clean"] is False and record["exit"] == -9 and "did not stop within 1 s" in record["why"]
     assert any("stubborn-0 did not stop" in p for p in sup.problems())
 

@@ -21,6 +21,8 @@ goal_band = [[1.0, 3.5], [0.0, 0.5]]
 
 [learner]
 hidden = [64, 64]
+
+[replay]
 batch_size = 32
 """
 
@@ -48,7 +50,8 @@ def run(_restore_signals: None, tmp_path_factory: pytest.TempPathFactory) -> Pat
 
 def test_train_cli_applies_file_and_flags(run: Path) -> None:
     state = json.loads((run / "run" / "checkpoint" / "state.json").read_text())
-    assert state["learner"]["hidden"] == [64, 64] and state["learner"]["batch_size"] == 32  # from the file
+    assert state["learner"]["hidden"] == [64, 64]  # from the file's [learner]
+    assert state["extra"]["replay"]["batch_size"] == 32  # from the file's [replay], as the replay service reads it
     assert state["learner"]["lr"] == pytest.approx(0.002)  # from the flag
     assert state["room"]["elements"] == 10 and state["nvec"] == [8, 8, 5, 5, 5, 4, 4, 4]
     assert state["counters"]["frames"] >= 600 and state["counters"]["updates"] > 0

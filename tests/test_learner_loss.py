@@ -7,7 +7,7 @@ from tensordict import TensorDict
 
 from learner.config import LearnerConfig
 from learner.loss import Learner
-from learner.network import BranchingQNet
+from policy.network import BranchingQNet
 
 NVEC = (3, 2)
 
@@ -63,7 +63,7 @@ def _masked_argmax(q: torch.Tensor, mask: torch.Tensor) -> list[int]:
 
 @pytest.mark.parametrize("algo", ["d3qn", "double", "dueling", "dqn"])
 def test_loss_matches_hand_computation(algo: str) -> None:
-    cfg = LearnerConfig(algo=algo, hidden=(6,), gamma=0.9, loss_function="l2", batch_size=2, buffer_size=2)
+    cfg = LearnerConfig(algo=algo, hidden=(6,), gamma=0.9, loss_function="l2")
     learner = Learner(cfg, obs_dim=4, nvec=NVEC, seed=3)
     target = {k: v.clone() for k, v in learner.net.state_dict().items()}
     _perturb(learner)
@@ -90,7 +90,7 @@ def test_double_and_plain_targets_differ() -> None:
     """The hand batch distinguishes the two targets (else the test above could not fail)."""
     values = {}
     for algo in ("dqn", "double"):
-        learner = Learner(LearnerConfig(algo=algo, hidden=(6,), loss_function="l2", batch_size=2, buffer_size=2), 4, NVEC, seed=3)
+        learner = Learner(LearnerConfig(algo=algo, hidden=(6,), loss_function="l2"), 4, NVEC, seed=3)
         _perturb(learner)
         values[algo] = float(learner.loss(_two_transitions())["loss"].detach())
     assert values["dqn"] != pytest.approx(values["double"], rel=1e-4)
@@ -109,7 +109,7 @@ def test_dueling_branch_values_sum_to_joint_q() -> None:
 
 
 def test_update_writes_priorities_and_counts() -> None:
-    learner = Learner(LearnerConfig(hidden=(6,), loss_function="l2", batch_size=2, buffer_size=2), 4, NVEC)
+    learner = Learner(LearnerConfig(hidden=(6,), loss_function="l2"), 4, NVEC)
     batch = _two_transitions()
     initial = learner.priorities(batch.clone())
     metrics = learner.update(batch)
@@ -121,7 +121,7 @@ def test_update_writes_priorities_and_counts() -> None:
 
 @pytest.mark.parametrize("interval", [1, 3])
 def test_hard_update_copies_every_interval(interval: int) -> None:
-    learner = Learner(LearnerConfig(target_update="hard", hard_interval=interval, hidden=(6,), batch_size=2, buffer_size=2), 4, NVEC)
+    learner = Learner(LearnerConfig(target_update="hard", hard_interval=interval, hidden=(6,)), 4, NVEC)
     target = learner.loss.target_value_network_params
     copies = []
     for _ in range(6):

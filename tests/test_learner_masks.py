@@ -9,7 +9,8 @@ from torchrl.modules import QValueModule
 
 from learner.config import LearnerConfig
 from learner.loss import Learner
-from learner.network import BranchingQNet, branch_indices, make_explore_policy, make_q_policy
+from policy.actions import indices_from_one_hot as branch_indices
+from policy.network import BranchingQNet, make_explore_policy, make_q_policy
 from learner.synthetic import NVEC_DEFAULT as NVEC
 from learner.synthetic import random_batch, random_mask
 
@@ -87,7 +88,7 @@ def test_all_masked_branch_is_treated_as_free() -> None:
 @pytest.mark.parametrize("algo", ["d3qn", "dqn"])
 def test_target_argmax_never_masked(algo: str) -> None:
     """Capture every argmax the loss takes (online on s' for double, target on s' for max)."""
-    learner = Learner(LearnerConfig(algo=algo, hidden=(32,), batch_size=8, buffer_size=8), 23, NVEC)
+    learner = Learner(LearnerConfig(algo=algo, hidden=(32,)), 23, NVEC)
     with torch.no_grad():
         learner.net.heads.bias.copy_(10 * torch.randn_like(learner.net.heads.bias))
     seen: list[tuple[torch.Tensor, torch.Tensor]] = []

@@ -12,6 +12,7 @@ import torch
 from actors.room import RoomConfig, RoomEnv
 from learner.checkpoint import load_checkpoint, read_state
 from learner.config import LearnerConfig
+from replay.config import ReplayConfig
 from learner.evaluate import evaluate_policy
 from learner.synthetic import random_mask
 from learner.train import TrainConfig, TrainResult, train
@@ -27,8 +28,8 @@ def room() -> RoomConfig:
 
 
 def _cfg(out: Path, frames: int, algo: str = "d3qn", seed: int = 0, **kw: object) -> TrainConfig:
-    learner = LearnerConfig(algo=algo, batch_size=64, hidden=(128, 128), lr=1e-3)
-    return TrainConfig(single_process=True, learner=learner, frames=frames, envs=8, warmup_frames=500,
+    learner = LearnerConfig(algo=algo, hidden=(128, 128), lr=1e-3)
+    return TrainConfig(single_process=True, learner=learner, replay=ReplayConfig(batch_size=64), frames=frames, envs=8, warmup_frames=500,
                        out=out, progress=False, seed=seed, **kw)
 
 

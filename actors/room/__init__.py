@@ -1,16 +1,27 @@
-"""The RIS-NOMA room simulator (shared/spec/room.md): geometry, channel, NOMA, the batched env."""
+"""The RIS-NOMA room simulator (shared/spec/room.md): geometry, channel, NOMA, the batched env.
+
+Names load on first use (PEP 562), so a process that needs only the room's configuration (the
+replay, to learn the run's dimensions from the [room] table) imports `actors.room.config` alone,
+not torch and the env.
+"""
 from __future__ import annotations
 
-from actors.room.config import SCHEMES, ConfigError, RoomConfig
-from actors.room.env import RoomEnv
-from actors.room.geometry import MOVES, Geometry
-from actors.room.model import RoomModel
-from actors.room.rates import RateResult, RoomReference, evaluate
+import importlib
+from typing import Any
 
-__all__ = ["RoomConfig", "ConfigError", "SCHEMES", "RoomEnv", "Geometry", "MOVES", "RoomModel",
-           "RateResult", "RoomReference", "evaluate"]
-from actors.room.episodes import EpisodeReport, endpoint_sets, mean_report, run_episodes  # noqa: E402
-from actors.room.policies import POLICIES, greedy_policy, random_policy, shortest_policy  # noqa: E402
+_WHERE = {
+    "RoomConfig": "config", "ConfigError": "config", "SCHEMES": "config",
+    "RoomEnv": "env", "Geometry": "geometry", "MOVES": "geometry", "RoomModel": "model",
+    "RateResult": "rates", "RoomReference": "rates", "evaluate": "rates",
+    "EpisodeReport": "episodes", "endpoint_sets": "episodes", "mean_report": "episodes", "run_episodes": "episodes",
+    "POLICIES": "policies", "greedy_policy": "policies", "random_policy": "policies", "shortest_policy": "policies",
+}
+__all__ = sorted(_WHERE)
 
-__all__ += ["EpisodeReport", "endpoint_sets", "mean_report", "run_episodes", "POLICIES", "greedy_policy",
-            "random_policy", "shortest_policy"]
+
+def __getattr__(name: str) -> Any:
+    if name not in _WHERE:
+        raise AttributeError(f"module 'actors.room' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"actors.room.{_WHERE[name]}"), name)
+    globals()[name] = value
+    return value

@@ -12,7 +12,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Binary, Categorical, Composite, MultiOneHot, Unbounded
 from torchrl.envs import EnvBase
 
-from actors.room.actions import branch_names, indices_from_one_hot
+from policy.actions import branch_names, indices_from_one_hot
 from actors.room.config import RoomConfig
 from actors.room.geometry import MOVES, STAY
 from actors.room.model import RoomModel

@@ -12,7 +12,7 @@ import itertools
 import torch
 from tensordict import TensorDictBase
 
-from actors.room.actions import allowed, one_hot_from_indices
+from policy.actions import allowed, one_hot_from_indices
 from actors.room.config import RoomConfig
 from actors.room.geometry import STAY
 from actors.room.model import RoomModel

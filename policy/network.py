@@ -36,7 +36,7 @@ from torch import nn
 from torchrl.data import MultiOneHot
 from torchrl.modules import EGreedyModule, QValueModule
 
-from actors.room.actions import allowed, indices_from_one_hot, one_hot_from_indices
+from policy.actions import allowed
 
 # Finite (not -inf / finfo.min) so that masked_value * 0 stays 0 and sums stay finite.
 MASKED_VALUE = -1.0e9
@@ -148,9 +148,3 @@ def make_explore_policy(
     nvec = list(spec.nvec)
     opened = TensorDictModule(lambda mask: allowed(mask, nvec), in_keys=["action_mask"], out_keys=["explore_mask"])
     return TensorDictSequential(q_policy, opened, egreedy), egreedy
-
-
-def branch_indices(action: torch.Tensor, nvec: Sequence[int]) -> torch.Tensor:
-    """Multi one-hot [..., sum(nvec)] -> branch indices [..., D] (long); an `ActionError` unless
-    every branch holds exactly one choice."""
-    return indices_from_one_hot(action, nvec)
