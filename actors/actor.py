@@ -28,20 +28,20 @@ import time
 import torch
 import zenoh
 
-from actors.actor_core import EpisodeStats, TransitionAccumulator
-from policy.priorities import apex_epsilon, initial_priorities
-from actors.room import ConfigError, RoomConfig, RoomEnv
-from bus.codec import BusDecodeError, decode, encode
-from bus.keys import Keys
-from bus.messages import Endpoints, TransitionBatch, Weights
-from bus.process import STOP_DEADLINE_S, setup_process
-from bus.role import Every, Rejects, Role
-from bus.roles import (ConfigFileError, RoleOptions, from_table, parse_role_args,
+from risnoma.actors.actor_core import EpisodeStats, TransitionAccumulator
+from risnoma.policy.priorities import apex_epsilon, initial_priorities
+from risnoma.actors.room import ConfigError, RoomConfig, RoomEnv
+from risnoma.bus.codec import BusDecodeError, decode, encode
+from risnoma.bus.keys import Keys
+from risnoma.bus.messages import Endpoints, TransitionBatch, Weights
+from risnoma.bus.process import STOP_DEADLINE_S, setup_process
+from risnoma.bus.role import Every, Rejects, Role
+from risnoma.bus.roles import (ConfigFileError, RoleOptions, from_table, parse_role_args,
                        read_toml)
-from bus.session import open_session_or_log
-from bus.transition import STEP_FIELDS, as_transitions
-from learner.config import LearnerConfig
-from policy.network import BranchingQNet, make_explore_policy, make_q_policy
+from risnoma.bus.session import open_session_or_log
+from risnoma.bus.transition import STEP_FIELDS, as_transitions
+from risnoma.learner.config import LearnerConfig
+from risnoma.policy.network import BranchingQNet, make_explore_policy, make_q_policy
 
 log = logging.getLogger("risnoma.actor")
 _LOUD_REJECTS = 5  # log the first few rejected messages, then every 100th

@@ -19,13 +19,13 @@ import sys
 import tempfile
 import time
 
-from bus.codec import decode, encode
-from bus.keys import Keys, qos
-from bus.messages import RunDims, TransitionBatch
-from bus.session import BusConfig, open_session
-from bus.testing import free_port, transition_batch
+from risnoma.bus.codec import decode, encode
+from risnoma.bus.keys import Keys, qos
+from risnoma.bus.messages import RunDims, TransitionBatch
+from risnoma.bus.session import BusConfig, open_session
+from risnoma.bus.testing import free_port, transition_batch
 
-CLI = [sys.executable, "-m", "deploy.cli"]
+CLI = [sys.executable, "-m", "risnoma.deploy.cli"]
 
 
 def _child(mode: str, run: str, endpoint: str, n: int) -> int:

@@ -14,9 +14,9 @@ import time
 import numpy as np
 import torch
 
-from actors.room import RoomConfig, RoomEnv, RoomReference
-from actors.room.geometry import STAY
-from actors.room.policies import masked_uniform, one_hot_action
+from risnoma.actors.room import RoomConfig, RoomEnv, RoomReference
+from risnoma.actors.room.geometry import STAY
+from risnoma.actors.room.policies import masked_uniform, one_hot_action
 
 
 def batched(config: RoomConfig, b: int, seconds: float) -> float:

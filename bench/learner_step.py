@@ -24,12 +24,12 @@ import torch
 import torch.nn.functional as F
 from tensordict import TensorDict
 
-from learner.config import LearnerConfig
-from learner.loss import Learner
-from learner.synthetic import NVEC_DEFAULT, OBS_DIM_DEFAULT, random_batch
-from policy.network import BranchingQNet
-from replay.buffer import make_buffer
-from replay.config import ReplayConfig
+from risnoma.learner.config import LearnerConfig
+from risnoma.learner.loss import Learner
+from risnoma.learner.synthetic import NVEC_DEFAULT, OBS_DIM_DEFAULT, random_batch
+from risnoma.policy.network import BranchingQNet
+from risnoma.replay.buffer import make_buffer
+from risnoma.replay.config import ReplayConfig
 
 
 class PlainDoubleDQN:

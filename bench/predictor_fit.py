@@ -24,19 +24,19 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from predictor.threads import limit_threads  # noqa: E402
+from risnoma.predictor.threads import limit_threads  # noqa: E402
 
 limit_threads(1)
 
-from bus.codec import decode  # noqa: E402
-from bus.keys import Keys  # noqa: E402
-from bus.messages import Endpoints  # noqa: E402
-from bus.session import BusConfig, open_session  # noqa: E402
-from bus.testing import free_port, stop_process  # noqa: E402
-from predictor import arima, lstm  # noqa: E402
-from predictor.history import MinMax, generate, split  # noqa: E402
-from predictor.model import ModelConfig, fit  # noqa: E402
-from predictor.store import save  # noqa: E402
+from risnoma.bus.codec import decode  # noqa: E402
+from risnoma.bus.keys import Keys  # noqa: E402
+from risnoma.bus.messages import Endpoints  # noqa: E402
+from risnoma.bus.session import BusConfig, open_session  # noqa: E402
+from risnoma.bus.testing import free_port, stop_process  # noqa: E402
+from risnoma.predictor import arima, lstm  # noqa: E402
+from risnoma.predictor.history import MinMax, generate, split  # noqa: E402
+from risnoma.predictor.model import ModelConfig, fit  # noqa: E402
+from risnoma.predictor.store import save  # noqa: E402
 
 N = 90
 GETS = 200
@@ -83,7 +83,7 @@ def get_latency(model) -> dict[str, float]:
     with tempfile.TemporaryDirectory() as tmp:
         save(model, Path(tmp) / "model")
         router = open_session(BusConfig(mode="router", listen=[endpoint], connect=[]))
-        proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", "predictor", "--connect", endpoint,
+        proc = subprocess.Popen([sys.executable, "-m", "risnoma.deploy.cli", "predictor", "--connect", endpoint,
                                  "--run", run, "--model", str(Path(tmp) / "model")], cwd=ROOT,
                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         client = open_session(BusConfig(mode="client", connect=[endpoint], run=run))

@@ -26,8 +26,8 @@ DEPLOY = Path(__file__).resolve().parents[1] / "deploy" / "local.toml"
 def single_process(seconds: float, out: Path) -> dict[str, float]:
     import torch
 
-    from actors.room import RoomConfig
-    from learner.train import TrainConfig, train
+    from risnoma.actors.room import RoomConfig
+    from risnoma.learner.train import TrainConfig, train
 
     torch.set_num_threads(1)
     stop = threading.Event()
@@ -46,7 +46,7 @@ def single_process(seconds: float, out: Path) -> dict[str, float]:
 
 def distributed(actors: int, seconds: float, out: Path) -> dict[str, float]:
     run = f"bench{actors}-{int(time.time())}"
-    cmd = [sys.executable, "-m", "deploy.cli", "up", "--config", str(DEPLOY), "--actors", str(actors),
+    cmd = [sys.executable, "-m", "risnoma.deploy.cli", "up", "--config", str(DEPLOY), "--actors", str(actors),
            "--minutes", str(seconds / 60), "--no-predictor", "--no-view", "--port", "0", "--run", run,
            "--out", str(out / run)]
     subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)

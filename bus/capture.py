@@ -27,10 +27,10 @@ from pathlib import Path
 import zenoh
 from mcap.writer import CompressionType, Writer
 
-from bus.codec import BusDecodeError, schema_of
-from bus.keys import KEY_SPECS, Keys, kind_of_key
-from bus.schemas import schema_record
-from bus.session import sample_times
+from risnoma.bus.codec import BusDecodeError, schema_of
+from risnoma.bus.keys import KEY_SPECS, Keys, kind_of_key
+from risnoma.bus.schemas import schema_record
+from risnoma.bus.session import sample_times
 
 log = logging.getLogger(__name__)
 

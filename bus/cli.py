@@ -9,7 +9,7 @@ from pathlib import Path
 
 import tyro
 
-from bus.session import BusConfig, BusConnectError
+from risnoma.bus.session import BusConfig, BusConnectError
 
 log = logging.getLogger("bus.cli")
 _FLAT = (tyro.conf.OmitArgPrefixes,)
@@ -17,8 +17,8 @@ _FLAT = (tyro.conf.OmitArgPrefixes,)
 
 def router_main(argv: list[str]) -> int:
     """`risnoma router [--listen tcp/0.0.0.0:7447] ...`: run a router until SIGINT/SIGTERM."""
-    from bus.process import STOP_DEADLINE_S, setup_process
-    from bus.router import RouterConfig, run_router
+    from risnoma.bus.process import STOP_DEADLINE_S, setup_process
+    from risnoma.bus.router import RouterConfig, run_router
     cfg = tyro.cli(RouterConfig, args=argv, prog="risnoma router", config=_FLAT)
     stop = setup_process("router", "0", threads=0, stop_deadline_s=STOP_DEADLINE_S["router"])
     try:
@@ -56,11 +56,11 @@ class RecordArgs:
 
 def record_main(argv: list[str]) -> int:
     """`risnoma record [--connect ...] [--run NAME] --out run.mcap`."""
-    from bus.capture import Recorder
-    from bus.keys import Keys
-    from bus.process import STOP_DEADLINE_S, setup_process
-    from bus.role import Role
-    from bus.session import open_session_or_log
+    from risnoma.bus.capture import Recorder
+    from risnoma.bus.keys import Keys
+    from risnoma.bus.process import STOP_DEADLINE_S, setup_process
+    from risnoma.bus.role import Role
+    from risnoma.bus.session import open_session_or_log
     args = tyro.cli(RecordArgs, args=argv, prog="risnoma record", config=_FLAT)
     stop = setup_process("recorder", args.bus.run, stop_deadline_s=STOP_DEADLINE_S["recorder"])
     session = open_session_or_log(args.bus, log)
@@ -104,9 +104,9 @@ class InspectArgs:
 
 def inspect_main(argv: list[str]) -> int:
     """`risnoma inspect run.mcap [--json] [--topic KEY --show N] [--export DIR]`."""
-    from bus import inspect
-    from bus.messages import RunDims
-    from bus.reading import check_patterns
+    from risnoma.bus import inspect
+    from risnoma.bus.messages import RunDims
+    from risnoma.bus.reading import check_patterns
     args = tyro.cli(InspectArgs, args=argv, prog="risnoma inspect")
     if not args.path.is_file():
         print(f"risnoma inspect: no such file {args.path}", file=sys.stderr)
@@ -156,10 +156,10 @@ class PlayArgs:
 
 def play_main(argv: list[str]) -> int:
     """`risnoma play run.mcap [--rate 1.0 | --fast] [--connect ...] [--topics ...]`."""
-    from bus.play import play
-    from bus.process import setup_process
-    from bus.reading import check_patterns
-    from bus.session import open_session_or_log
+    from risnoma.bus.play import play
+    from risnoma.bus.process import setup_process
+    from risnoma.bus.reading import check_patterns
+    from risnoma.bus.session import open_session_or_log
     args = tyro.cli(PlayArgs, args=argv, prog="risnoma play", config=_FLAT)
     stop = setup_process("play", args.bus.run)
     if not args.path.is_file():

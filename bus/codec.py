@@ -17,10 +17,10 @@ import torch
 from safetensors import SafetensorError
 from torch import Tensor
 
-from bus import validate as v
-from bus.messages import (BINARY_TYPES, MESSAGE_TYPES, Demand, Endpoints, Message, Metrics, PriorityUpdate,
+from risnoma.bus import validate as v
+from risnoma.bus.messages import (BINARY_TYPES, MESSAGE_TYPES, Demand, Endpoints, Message, Metrics, PriorityUpdate,
                           RunDims, SampleBatch, TransitionBatch, Weights)
-from bus.transition import FIELDS_BY_NAME, from_flat, to_flat
+from risnoma.bus.transition import FIELDS_BY_NAME, from_flat, to_flat
 
 DEFAULT_MAX_BYTES = 64 << 20
 _TRANSITION_NAMES = tuple(FIELDS_BY_NAME)

@@ -11,11 +11,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from bus.codec import BusDecodeError, decode
-from bus.messages import (MESSAGE_TYPES, Demand, Endpoints, Message, Metrics, PriorityUpdate, RunDims,
+from risnoma.bus.codec import BusDecodeError, decode
+from risnoma.bus.messages import (MESSAGE_TYPES, Demand, Endpoints, Message, Metrics, PriorityUpdate, RunDims,
                           SampleBatch, TransitionBatch, Weights)
-from bus.reading import Capture
-from bus.transition import to_flat
+from risnoma.bus.reading import Capture
+from risnoma.bus.transition import to_flat
 
 
 @dataclasses.dataclass

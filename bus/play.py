@@ -12,8 +12,8 @@ from pathlib import Path
 
 import zenoh
 
-from bus.keys import PREFIX
-from bus.reading import Capture, topic_matches
+from risnoma.bus.keys import PREFIX
+from risnoma.bus.reading import Capture, topic_matches
 
 log = logging.getLogger(__name__)
 

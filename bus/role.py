@@ -26,9 +26,9 @@ from typing import Any
 
 import zenoh
 
-from bus.keys import KEY_SPECS, KEY_TABLE, Keys, qos
-from bus.roles import MetricsPublisher, StatusFile
-from bus.session import declare_alive
+from risnoma.bus.keys import KEY_SPECS, KEY_TABLE, Keys, qos
+from risnoma.bus.roles import MetricsPublisher, StatusFile
+from risnoma.bus.session import declare_alive
 
 log = logging.getLogger(__name__)
 

@@ -24,7 +24,7 @@ from typing import Any, TypeVar
 
 import tyro
 
-from bus.session import BusConfig
+from risnoma.bus.session import BusConfig
 
 T = TypeVar("T")
 
@@ -165,7 +165,7 @@ class MetricsPublisher:
     """Puts a role's `Metrics` on `metrics/<role>/<id>` (best effort; never raises on NaN)."""
 
     def __init__(self, session, keys, role: str, ident: str) -> None:
-        from bus.keys import qos
+        from risnoma.bus.keys import qos
 
         self.publisher = session.declare_publisher(keys.metrics(role, ident), **qos("metrics"))
         self.role, self.ident = role, ident
@@ -173,8 +173,8 @@ class MetricsPublisher:
     def publish(self, values: dict[str, Any]) -> None:
         import math
 
-        from bus.codec import encode
-        from bus.messages import Metrics
+        from risnoma.bus.codec import encode
+        from risnoma.bus.messages import Metrics
 
         clean = {k: (v if not (isinstance(v, float) and not math.isfinite(v)) else None) for k, v in values.items()}
         clean = {k: v for k, v in clean.items() if v is not None}

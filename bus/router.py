@@ -5,7 +5,7 @@ import dataclasses
 import logging
 import threading
 
-from bus.session import BusConfig, BusSecurity, open_session
+from risnoma.bus.session import BusConfig, BusSecurity, open_session
 
 log = logging.getLogger(__name__)
 

@@ -7,9 +7,9 @@ from __future__ import annotations
 
 import json
 
-from bus.messages import (Demand, Endpoints, Metrics, PriorityUpdate, SampleBatch,
+from risnoma.bus.messages import (Demand, Endpoints, Metrics, PriorityUpdate, SampleBatch,
                           TransitionBatch, Weights)
-from bus.transition import TRANSITION_FIELDS
+from risnoma.bus.transition import TRANSITION_FIELDS
 
 BINARY_ENCODING = "safetensors"
 BINARY_SCHEMA_ENCODING = "x-risnoma-safetensors"  # schema data: a JSON description of the tensors

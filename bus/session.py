@@ -19,7 +19,7 @@ from typing import Literal
 
 import zenoh
 
-from bus.keys import Keys
+from risnoma.bus.keys import Keys
 
 log = logging.getLogger(__name__)
 

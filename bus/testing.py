@@ -8,7 +8,7 @@ import subprocess
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from bus.messages import (Demand, Endpoints, Message, Metrics, PriorityUpdate, RunDims, SampleBatch,
+from risnoma.bus.messages import (Demand, Endpoints, Message, Metrics, PriorityUpdate, RunDims, SampleBatch,
                           TransitionBatch, Weights)
 
 

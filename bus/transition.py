@@ -32,7 +32,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 if TYPE_CHECKING:
-    from bus.messages import RunDims
+    from risnoma.bus.messages import RunDims
 
 NestedKey = Union[str, tuple[str, ...]]
 

@@ -15,8 +15,8 @@ from torch import Tensor
 
 from tensordict import TensorDictBase
 
-from bus.messages import Demand, Endpoints, Metrics, PriorityUpdate, RunDims, SampleBatch, TransitionBatch, Weights
-from bus.transition import TRANSITION_FIELDS, TRANSITION_KEYS
+from risnoma.bus.messages import Demand, Endpoints, Metrics, PriorityUpdate, RunDims, SampleBatch, TransitionBatch, Weights
+from risnoma.bus.transition import TRANSITION_FIELDS, TRANSITION_KEYS
 
 
 class Invalid(ValueError):

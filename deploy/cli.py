@@ -11,19 +11,19 @@ import sys
 
 # name -> (module:function, one-line help). The order is the order of `risnoma --help`.
 COMMANDS: dict[str, tuple[str, str]] = {
-    "run": ("deploy.run:main", "the main job on the default configuration (what `make run` runs)"),
-    "room": ("actors.room.cli:main", "the simulator: `room rates`, `room map`, `room demo`"),
-    "train": ("learner.train:main", "train D3QN (use --single-process for the one-process reference)"),
-    "evaluate": ("learner.evaluate:main", "roll out a learned or baseline policy on fixed endpoints"),
-    "up": ("deploy.up:main", "start router, replay, learner, predictor, actors and recorder on this machine"),
-    "router": ("bus.cli:router_main", "a Zenoh router-mode session every other process connects to"),
-    "actor": ("actors.actor:main", "the actor role: steps rooms, publishes transitions"),
-    "replay": ("replay.service:main", "the prioritized replay service"),
-    "learner": ("learner.service:main", "the learner role: trains on replay batches, publishes weights"),
-    "predictor": ("predictor.service:main", "the LSTM-ARIMA endpoint predictor service (`predictor report`)"),
-    "record": ("bus.cli:record_main", "capture every message of a run to an MCAP file"),
-    "inspect": ("bus.cli:inspect_main", "summarise, decode or export an MCAP capture"),
-    "play": ("bus.cli:play_main", "publish an MCAP capture back onto Zenoh"),
+    "run": ("risnoma.deploy.run:main", "the main job on the default configuration (what `make run` runs)"),
+    "room": ("risnoma.actors.room.cli:main", "the simulator: `room rates`, `room map`, `room demo`"),
+    "train": ("risnoma.learner.train:main", "train D3QN (use --single-process for the one-process reference)"),
+    "evaluate": ("risnoma.learner.evaluate:main", "roll out a learned or baseline policy on fixed endpoints"),
+    "up": ("risnoma.deploy.up:main", "start router, replay, learner, predictor, actors and recorder on this machine"),
+    "router": ("risnoma.bus.cli:router_main", "a Zenoh router-mode session every other process connects to"),
+    "actor": ("risnoma.actors.actor:main", "the actor role: steps rooms, publishes transitions"),
+    "replay": ("risnoma.replay.service:main", "the prioritized replay service"),
+    "learner": ("risnoma.learner.service:main", "the learner role: trains on replay batches, publishes weights"),
+    "predictor": ("risnoma.predictor.service:main", "the LSTM-ARIMA endpoint predictor service (`predictor report`)"),
+    "record": ("risnoma.bus.cli:record_main", "capture every message of a run to an MCAP file"),
+    "inspect": ("risnoma.bus.cli:inspect_main", "summarise, decode or export an MCAP capture"),
+    "play": ("risnoma.bus.cli:play_main", "publish an MCAP capture back onto Zenoh"),
 }
 
 

@@ -17,7 +17,7 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--actors", type=int, default=2, help="actor processes")
     parser.add_argument("--port", type=int, default=0, help="router port on 127.0.0.1 (0: a free one)")
     args = parser.parse_args(argv)
-    from deploy import up
+    from risnoma.deploy import up
 
     run = time.strftime("run-%Y%m%d-%H%M%S")
     out = Path("runs") / run

@@ -8,7 +8,7 @@ from typing import Any
 from rich.console import Console
 from rich.table import Table
 
-from deploy.snapshot import RunSnapshot
+from risnoma.deploy.snapshot import RunSnapshot
 
 
 def build_summary(snap: RunSnapshot, failed_start: bool = False) -> dict[str, Any]:

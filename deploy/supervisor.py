@@ -1,6 +1,6 @@
 """Child processes of `risnoma up`: start, watch, restart with back-off, stop in order.
 
-Every child is `python -m deploy.cli <role> ...` in its own process group, with its output in a
+Every child is `python -m risnoma.deploy.cli <role> ...` in its own process group, with its output in a
 log file, one torch/OpenMP thread unless told otherwise, and a parent-death signal (Linux
 `PR_SET_PDEATHSIG`), so that even a launcher killed with SIGKILL leaves no process behind.
 """
@@ -68,8 +68,8 @@ class Child:
         return self.log_dir / f"{self.name}.log"
 
     def cmdline(self, argv: list[str]) -> list[str]:
-        """The process's command line (`python -m deploy.cli <command> ...`)."""
-        return [sys.executable, "-m", "deploy.cli", self.command or self.role, *argv]
+        """The process's command line (`python -m risnoma.deploy.cli <command> ...`)."""
+        return [sys.executable, "-m", "risnoma.deploy.cli", self.command or self.role, *argv]
 
     def start(self, status_dir: Path) -> None:
         self.incarnation += 1

@@ -20,14 +20,14 @@ from pathlib import Path
 
 import tyro
 
-from bus.keys import Keys, start_order, waited_for
-from bus.process import STOP_DEADLINE_S, STOP_GRACE_S, setup_process
-from bus.roles import read_status, read_toml
-from bus.session import BusConfig, BusConnectError, open_session
-from deploy.summary import build_summary, print_summary
-from deploy.snapshot import ChildState, RunSnapshot
-from deploy.supervisor import Child, Supervisor
-from deploy.view import LiveView
+from risnoma.bus.keys import Keys, start_order, waited_for
+from risnoma.bus.process import STOP_DEADLINE_S, STOP_GRACE_S, setup_process
+from risnoma.bus.roles import read_status, read_toml
+from risnoma.bus.session import BusConfig, BusConnectError, open_session
+from risnoma.deploy.summary import build_summary, print_summary
+from risnoma.deploy.snapshot import ChildState, RunSnapshot
+from risnoma.deploy.supervisor import Child, Supervisor
+from risnoma.deploy.view import LiveView
 
 log = logging.getLogger("risnoma.up")
 DEFAULT_CONFIG = Path(__file__).with_name("local.toml")

@@ -13,7 +13,7 @@ from rich.live import Live
 from rich.table import Table
 from rich.text import Text
 
-from deploy.snapshot import RunSnapshot
+from risnoma.deploy.snapshot import RunSnapshot
 
 
 def _fmt(value: Any, spec: str = "") -> str:

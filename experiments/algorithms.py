@@ -29,10 +29,10 @@ import numpy as np  # noqa: E402
 from rich.console import Console  # noqa: E402
 from rich.table import Table  # noqa: E402
 
-from actors.room import RoomConfig, endpoint_sets, mean_report  # noqa: E402
-from learner.config import ALGOS, LearnerConfig  # noqa: E402
-from learner.evaluate import evaluate_policy  # noqa: E402
-from learner.train import TrainConfig, train  # noqa: E402
+from risnoma.actors.room import RoomConfig, endpoint_sets, mean_report  # noqa: E402
+from risnoma.learner.config import ALGOS, LearnerConfig  # noqa: E402
+from risnoma.learner.evaluate import evaluate_policy  # noqa: E402
+from risnoma.learner.train import TrainConfig, train  # noqa: E402
 
 LABELS = {"d3qn": "D$^3$QN", "double": "Double DQN", "dueling": "Dueling DQN", "dqn": "DQN"}
 

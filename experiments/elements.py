@@ -24,7 +24,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
 
-from actors.room import POLICIES, RoomConfig, SCHEMES, endpoint_sets, mean_report, run_episodes  # noqa: E402
+from risnoma.actors.room import POLICIES, RoomConfig, SCHEMES, endpoint_sets, mean_report, run_episodes  # noqa: E402
 
 ORDERS = ("optimal", "random", "fixed")
 

@@ -21,8 +21,8 @@ from typing import Any
 import torch
 from safetensors.torch import load_file, save_file
 
-from learner.config import LearnerConfig
-from learner.loss import Learner
+from risnoma.learner.config import LearnerConfig
+from risnoma.learner.loss import Learner
 
 log = logging.getLogger("risnoma.learner")
 

@@ -22,11 +22,11 @@ from rich.console import Console
 from rich.table import Table
 from tensordict import TensorDictBase
 
-from learner.checkpoint import load_checkpoint, read_state
-from learner.loss import Learner
+from risnoma.learner.checkpoint import load_checkpoint, read_state
+from risnoma.learner.loss import Learner
 
 if TYPE_CHECKING:  # the simulator is imported lazily: `risnoma train --help` stays fast
-    from actors.room import RoomConfig
+    from risnoma.actors.room import RoomConfig
 
 log = logging.getLogger("risnoma.learner")
 
@@ -47,7 +47,7 @@ def learned_policy(learner: Learner) -> Any:
 
 def room_of_checkpoint(checkpoint: str | Path) -> RoomConfig:
     """The `RoomConfig` a checkpoint was trained on."""
-    from actors.room import RoomConfig
+    from risnoma.actors.room import RoomConfig
 
     state = read_state(checkpoint)
     if not state.get("room"):
@@ -71,7 +71,7 @@ def evaluate_policy(room: RoomConfig, name: str, sets: np.ndarray, learner: Lear
     """Roll out the policy `name` once on each endpoint set; returns one `EpisodeReport` each.
 
     `env`: a `RoomEnv` of batch len(sets) to reuse (building one computes the room's geodesics)."""
-    from actors.room import greedy_policy, random_policy, run_episodes, shortest_policy
+    from risnoma.actors.room import greedy_policy, random_policy, run_episodes, shortest_policy
 
     if name == "learned":
         if learner is None:
@@ -113,14 +113,14 @@ def print_table(title: str, rows: dict[str, dict[str, Any]], console: Console | 
 
 def summarise(reports: list[Any]) -> dict[str, Any]:
     """Per-episode scalars and their means (arrival as a fraction)."""
-    from actors.room import mean_report
+    from risnoma.actors.room import mean_report
 
     return {"episodes": [r.summary() for r in reports], "mean": mean_report(reports)}
 
 
 def write_figures(room: RoomConfig, reports: dict[str, list[Any]], out: Path, episode: int = 0) -> list[Path]:
     """Trajectory figure per policy and one per-step rate plot, for episode `episode`."""
-    from learner.plots import rates_figure, trajectory_figure
+    from risnoma.learner.plots import rates_figure, trajectory_figure
 
     out.mkdir(parents=True, exist_ok=True)
     paths = [trajectory_figure(room, reps[episode], out / f"trajectory_{name}.png",
@@ -142,7 +142,7 @@ def evaluate_run(checkpoint: str | Path | None, room: RoomConfig, episodes: int 
     `trajectories.json` (every step's positions, phases, powers, order, rates) and the figures
     under `out`.
     Returns {policy: {"episodes": [...], "mean": {...}}}."""
-    from actors.room import RoomEnv
+    from risnoma.actors.room import RoomEnv
 
     if sets is None:
         env = RoomEnv(room, batch_size=[episodes], seed=seed)
@@ -199,9 +199,9 @@ class EvaluateConfig:
 
 def main(argv: list[str]) -> int:
     """Entry point of `risnoma evaluate`."""
-    from actors.room import RoomConfig
+    from risnoma.actors.room import RoomConfig
 
-    from bus.process import setup_process
+    from risnoma.bus.process import setup_process
 
     cfg = tyro.cli(EvaluateConfig, args=argv, prog="risnoma evaluate")
     setup_process("evaluate", "0", 1)

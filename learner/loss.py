@@ -23,9 +23,9 @@ from tensordict import TensorDictBase
 from torchrl.data import MultiOneHot
 from torchrl.objectives import DQNLoss, HardUpdate, SoftUpdate, ValueEstimators
 
-from bus.transition import PRIORITY_KEY
-from learner.config import LearnerConfig
-from policy.network import BranchingQNet, make_q_policy
+from risnoma.bus.transition import PRIORITY_KEY
+from risnoma.learner.config import LearnerConfig
+from risnoma.policy.network import BranchingQNet, make_q_policy
 
 log = logging.getLogger("risnoma.learner")
 

@@ -20,16 +20,16 @@ from pathlib import Path
 import zenoh
 from tensordict import TensorDictBase
 
-from bus.codec import BusDecodeError, decode, encode
-from bus.keys import Keys
-from bus.messages import Demand, PriorityUpdate, RunDims, SampleBatch, Weights
-from bus.process import STOP_DEADLINE_S, setup_process
-from bus.role import Every, Role
-from bus.roles import RoleOptions, parse_role_args, room_table
-from bus.session import open_session_or_log
-from learner.checkpoint import load_checkpoint, save_checkpoint
-from learner.config import LearnerConfig
-from learner.loss import Learner
+from risnoma.bus.codec import BusDecodeError, decode, encode
+from risnoma.bus.keys import Keys
+from risnoma.bus.messages import Demand, PriorityUpdate, RunDims, SampleBatch, Weights
+from risnoma.bus.process import STOP_DEADLINE_S, setup_process
+from risnoma.bus.role import Every, Role
+from risnoma.bus.roles import RoleOptions, parse_role_args, room_table
+from risnoma.bus.session import open_session_or_log
+from risnoma.learner.checkpoint import load_checkpoint, save_checkpoint
+from risnoma.learner.config import LearnerConfig
+from risnoma.learner.loss import Learner
 
 log = logging.getLogger("risnoma.learner.service")
 
@@ -82,7 +82,7 @@ class _Evaluator:
     """Greedy rollouts of the current network on the same endpoint sets every time."""
 
     def __init__(self, room, episodes: int, seed: int) -> None:
-        from actors.room import RoomEnv
+        from risnoma.actors.room import RoomEnv
 
         self.room = room
         self.env = RoomEnv(room, batch_size=[episodes], seed=seed)
@@ -90,7 +90,7 @@ class _Evaluator:
         self.seed = seed
 
     def run(self, learner: Learner):
-        from learner.evaluate import evaluate_policy, summarise
+        from risnoma.learner.evaluate import evaluate_policy, summarise
 
         reports = evaluate_policy(self.room, "learned", self.sets, learner, seed=self.seed, env=self.env)
         return reports, summarise(reports)["mean"]
@@ -100,7 +100,7 @@ class LearnerRole:
     """State and loop of one learner process."""
 
     def __init__(self, args: Args, session: zenoh.Session) -> None:
-        from actors.room import RoomConfig
+        from risnoma.actors.room import RoomConfig
 
         self.args, self.cfg = args, args.learner_service
         self.session = session
@@ -195,7 +195,7 @@ class LearnerRole:
                    "endpoints": self.evaluator.sets.tolist(), "episodes": [r.summary() for r in reports]}
             (out / "eval.json").write_text(json.dumps(doc, indent=2))
             if final:
-                from learner.plots import trajectory_figure
+                from risnoma.learner.plots import trajectory_figure
 
                 trajectory_figure(self.room, reports[0], out / "trajectory.png",
                                   title=f"learned policy after {self.learner.updates} updates")

@@ -22,19 +22,19 @@ from typing import TYPE_CHECKING, Annotated
 import torch
 import tyro
 
-from bus.roles import from_table, read_toml
-from bus.transition import STEP_FIELDS, as_transitions
-from learner.checkpoint import learner_config_from_state, load_checkpoint, read_state, save_checkpoint
-from learner.config import LearnerConfig
-from learner.loss import Learner
-from learner.metrics import CsvLog, EpisodeTracker
-from policy.network import make_explore_policy
-from learner.progress import TrainProgress
-from replay.buffer import make_buffer
-from replay.config import ReplayConfig
+from risnoma.bus.roles import from_table, read_toml
+from risnoma.bus.transition import STEP_FIELDS, as_transitions
+from risnoma.learner.checkpoint import learner_config_from_state, load_checkpoint, read_state, save_checkpoint
+from risnoma.learner.config import LearnerConfig
+from risnoma.learner.loss import Learner
+from risnoma.learner.metrics import CsvLog, EpisodeTracker
+from risnoma.policy.network import make_explore_policy
+from risnoma.learner.progress import TrainProgress
+from risnoma.replay.buffer import make_buffer
+from risnoma.replay.config import ReplayConfig
 
 if TYPE_CHECKING:  # the simulator is imported lazily: `risnoma train --help` stays fast
-    from actors.room import RoomConfig
+    from risnoma.actors.room import RoomConfig
 
 log = logging.getLogger("risnoma.learner")
 
@@ -115,7 +115,7 @@ def planned_frames(cfg: TrainConfig, room: RoomConfig) -> int:
 
 def train(cfg: TrainConfig, room: RoomConfig, stop: threading.Event | None = None) -> TrainResult:
     """Run the single-process training loop on rooms of `room` (a `RoomConfig`)."""
-    from actors.room import RoomEnv
+    from risnoma.actors.room import RoomEnv
     from torchrl.collectors import Collector
 
     stop = stop or threading.Event()
@@ -233,7 +233,7 @@ def _defaults_from_file(argv: list[str]) -> TrainConfig:
 
 def load_room(config: Path | None, scheme: str | None) -> RoomConfig:
     """The room of a run: the config file's (or the defaults), with --scheme applied."""
-    from actors.room import RoomConfig
+    from risnoma.actors.room import RoomConfig
 
     room = RoomConfig.from_toml(config) if config is not None else RoomConfig()
     return room.replace(scheme=scheme) if scheme is not None else room
@@ -241,7 +241,7 @@ def load_room(config: Path | None, scheme: str | None) -> RoomConfig:
 
 def main(argv: list[str]) -> int:
     """Entry point of `risnoma train`."""
-    from bus.process import setup_process
+    from risnoma.bus.process import setup_process
 
     try:
         defaults = _defaults_from_file(argv)
@@ -261,7 +261,7 @@ def main(argv: list[str]) -> int:
         return 2
     result = train(cfg, room, stop)
     if cfg.eval_episodes > 0 and not stop.is_set():
-        from learner.evaluate import evaluate_run
+        from risnoma.learner.evaluate import evaluate_run
 
         evaluate_run(result.out / "checkpoint", room, episodes=cfg.eval_episodes, seed=cfg.eval_seed, out=result.out / "eval")
     return 0

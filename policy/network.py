@@ -36,7 +36,7 @@ from torch import nn
 from torchrl.data import MultiOneHot
 from torchrl.modules import EGreedyModule, QValueModule
 
-from policy.actions import allowed
+from risnoma.policy.actions import allowed
 
 # Finite (not -inf / finfo.min) so that masked_value * 0 stays 0 and sums stay finite.
 MASKED_VALUE = -1.0e9

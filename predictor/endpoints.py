@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
-from bus.messages import Endpoints
+from risnoma.bus.messages import Endpoints
 
 if TYPE_CHECKING:
     from tensordict import TensorDict

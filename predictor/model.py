@@ -15,9 +15,9 @@ from typing import Any
 
 import numpy as np
 
-from predictor import arima, lstm
-from predictor.fusion import WEIGHTINGS, Weighting, dynamic_weights, fuse
-from predictor.history import MinMax, split
+from risnoma.predictor import arima, lstm
+from risnoma.predictor.fusion import WEIGHTINGS, Weighting, dynamic_weights, fuse
+from risnoma.predictor.history import MinMax, split
 
 log = logging.getLogger("predictor.model")
 

@@ -20,9 +20,9 @@ from rich.console import Console
 from rich.progress import Progress
 from rich.table import Table
 
-from predictor.history import generate
-from predictor.model import MODELS, ModelConfig, fit
-from predictor.threads import limit_threads
+from risnoma.predictor.history import generate
+from risnoma.predictor.model import MODELS, ModelConfig, fit
+from risnoma.predictor.threads import limit_threads
 
 log = logging.getLogger("predictor.report")
 

@@ -27,16 +27,16 @@ from typing import Any, Literal
 
 import zenoh
 
-from bus.codec import encode
-from bus.keys import Keys
-from bus.messages import Endpoints
-from bus.role import Every, Role
-from bus.roles import RoleOptions, parse_role_args, room_table
-from bus.session import open_session_or_log
-from predictor.endpoints import make_endpoints
-from predictor.history import generate
-from predictor.model import ModelConfig, Predictor, fit
-from predictor.threads import limit_threads
+from risnoma.bus.codec import encode
+from risnoma.bus.keys import Keys
+from risnoma.bus.messages import Endpoints
+from risnoma.bus.role import Every, Role
+from risnoma.bus.roles import RoleOptions, parse_role_args, room_table
+from risnoma.bus.session import open_session_or_log
+from risnoma.predictor.endpoints import make_endpoints
+from risnoma.predictor.history import generate
+from risnoma.predictor.model import ModelConfig, Predictor, fit
+from risnoma.predictor.threads import limit_threads
 
 log = logging.getLogger("predictor.service")
 ROLE = "predictor"
@@ -100,7 +100,7 @@ class _State:
 def resolve_room(args: Args):
     """The room the candidates snap to: ``--room FILE``, else the ``[room]`` table of ``--config``
     (the default room without either); ValueError naming what is wrong."""
-    from actors.room import RoomConfig
+    from risnoma.actors.room import RoomConfig
 
     if args.room is not None:
         return RoomConfig.from_toml(args.room)
@@ -109,7 +109,7 @@ def resolve_room(args: Args):
 
 def build_endpoints(model: Predictor, room_cfg) -> Endpoints:
     """Snap a model's candidates to a room and pack them with the model's report."""
-    from predictor.snap import snap_for_room
+    from risnoma.predictor.snap import snap_for_room
 
     if model.robots != room_cfg.robots:
         raise ValueError(f"the model predicts {model.robots} robots, the room has {room_cfg.robots}")
@@ -122,7 +122,7 @@ def _prepare(cfg: PredictorConfig, room_cfg, state: _State) -> None:
     """Fit or load, snap, encode; runs in a worker thread."""
     try:
         if cfg.model is not None:
-            from predictor.store import load
+            from risnoma.predictor.store import load
 
             model = load(cfg.model)
             log.info("loaded model %s (generator %s, N %d)", cfg.model, model.info.get("generator"), model.n)
@@ -132,7 +132,7 @@ def _prepare(cfg: PredictorConfig, room_cfg, state: _State) -> None:
                                start_band=room_cfg.start_band, goal_band=room_cfg.goal_band)
             model = fit(history, cfg.model_config(), seed=cfg.seed, generator=cfg.generator, progress=log.info)
         if cfg.save is not None:
-            from predictor.store import save
+            from risnoma.predictor.store import save
 
             paths = save(model, cfg.save)
             log.info("model saved to %s", ", ".join(map(str, paths)))
@@ -252,10 +252,10 @@ def main(argv: list[str]) -> int:
     """`risnoma predictor [--config F] [flags]` runs the service; `risnoma predictor report [flags]`
     the report. Exit status: 0 clean stop, 1 bus unreachable or fit failed, 2 bad configuration."""
     if argv and argv[0] == "report":
-        from predictor.report import main as report_main
+        from risnoma.predictor.report import main as report_main
 
         return report_main(argv[1:])
-    from bus.process import STOP_DEADLINE_S, setup_process
+    from risnoma.bus.process import STOP_DEADLINE_S, setup_process
 
     args = parse_role_args(Args, argv, prog="risnoma predictor", section=ROLE)  # bad file or values: exit 2
     stop = setup_process(ROLE, args.id, args.threads, stop_deadline_s=STOP_DEADLINE_S[ROLE])

@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 if TYPE_CHECKING:
-    from actors.room import RoomConfig
+    from risnoma.actors.room import RoomConfig
 
 Band = tuple[tuple[float, float], tuple[float, float]]
 _EPS = 1e-9
@@ -104,7 +104,7 @@ def snap(sets: np.ndarray, free: np.ndarray, cell: float, start_band: Band, goal
 
 def snap_for_room(sets: np.ndarray, cfg: RoomConfig | None = None) -> np.ndarray:
     """``snap`` with the free mask, cell, bands and separation of the simulator's room."""
-    from actors.room import Geometry, RoomConfig
+    from risnoma.actors.room import Geometry, RoomConfig
 
     cfg = cfg or RoomConfig()
     geo = Geometry(cfg)

@@ -18,10 +18,10 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
-from predictor import arima, lstm
-from predictor.endpoints import _json_safe
-from predictor.history import MinMax
-from predictor.model import ModelConfig, Predictor
+from risnoma.predictor import arima, lstm
+from risnoma.predictor.endpoints import _json_safe
+from risnoma.predictor.history import MinMax
+from risnoma.predictor.model import ModelConfig, Predictor
 
 FORMAT = "risnoma.predictor"
 VERSION = 1

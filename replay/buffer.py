@@ -38,11 +38,11 @@ from safetensors.torch import load as load_safetensors  # bytes -> tensors; neve
 import torch
 from torchrl.data import LazyTensorStorage, TensorDictPrioritizedReplayBuffer
 
-from bus.messages import PriorityUpdate, RunDims, SampleBatch, TransitionBatch
-from bus.transition import FIELDS_BY_NAME, PRIORITY_KEY, as_transitions, from_flat, to_flat
-from bus.validate import Invalid, check_transitions
-from replay.config import ReplayConfig
-from replay.torchrl_state import priority_eps, set_tree_values, set_writer_cursor, tree_values, writer_cursor
+from risnoma.bus.messages import PriorityUpdate, RunDims, SampleBatch, TransitionBatch
+from risnoma.bus.transition import FIELDS_BY_NAME, PRIORITY_KEY, as_transitions, from_flat, to_flat
+from risnoma.bus.validate import Invalid, check_transitions
+from risnoma.replay.config import ReplayConfig
+from risnoma.replay.torchrl_state import priority_eps, set_tree_values, set_writer_cursor, tree_values, writer_cursor
 
 log = logging.getLogger("risnoma.replay")
 

@@ -20,16 +20,16 @@ from typing import Any
 
 import zenoh
 
-from bus.codec import BusDecodeError, decode, encode
-from bus.keys import Keys
-from bus.messages import Demand, PriorityUpdate, RunDims, TransitionBatch
-from bus.process import STOP_DEADLINE_S, setup_process
-from bus.role import Every, Rejects, Role
-from bus.roles import RoleOptions, parse_role_args, room_table
-from bus.session import open_session_or_log
-from replay.buffer import CheckpointError, PrioritizedReplay, find_checkpoint
-from replay.config import ReplayConfig
-from replay.limiter import RateLimiter
+from risnoma.bus.codec import BusDecodeError, decode, encode
+from risnoma.bus.keys import Keys
+from risnoma.bus.messages import Demand, PriorityUpdate, RunDims, TransitionBatch
+from risnoma.bus.process import STOP_DEADLINE_S, setup_process
+from risnoma.bus.role import Every, Rejects, Role
+from risnoma.bus.roles import RoleOptions, parse_role_args, room_table
+from risnoma.bus.session import open_session_or_log
+from risnoma.replay.buffer import CheckpointError, PrioritizedReplay, find_checkpoint
+from risnoma.replay.config import ReplayConfig
+from risnoma.replay.limiter import RateLimiter
 
 log = logging.getLogger("risnoma.replay")
 
@@ -254,7 +254,7 @@ class ReplayService:
 def run_dims(args: Args) -> RunDims:
     """The run's dimensions, from the system config's `[room]` table (its schema, `RoomConfig`,
     is all of the simulator this imports)."""
-    from actors.room.config import RoomConfig
+    from risnoma.actors.room.config import RoomConfig
 
     room = RoomConfig.from_dict(room_table(args.config))
     return RunDims(room.obs_dim, room.nvec)

@@ -13,13 +13,13 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from tensordict import TensorDict
 
-from actors.room import RoomConfig, RoomEnv, greedy_policy, random_policy, shortest_policy
-from policy.actions import ActionError, allowed, indices_from_one_hot, one_hot_from_indices
-from learner.config import LearnerConfig
-from learner.loss import Learner
-from policy.network import MASKED_VALUE, BranchingQNet, make_explore_policy, make_q_policy
-from learner.synthetic import NVEC_DEFAULT as NVEC
-from learner.synthetic import OBS_DIM_DEFAULT as OBS
+from risnoma.actors.room import RoomConfig, RoomEnv, greedy_policy, random_policy, shortest_policy
+from risnoma.policy.actions import ActionError, allowed, indices_from_one_hot, one_hot_from_indices
+from risnoma.learner.config import LearnerConfig
+from risnoma.learner.loss import Learner
+from risnoma.policy.network import MASKED_VALUE, BranchingQNet, make_explore_policy, make_q_policy
+from risnoma.learner.synthetic import NVEC_DEFAULT as NVEC
+from risnoma.learner.synthetic import OBS_DIM_DEFAULT as OBS
 
 NETS = ("zero", "equal_advantages", "huge", "random")
 

@@ -5,8 +5,8 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from actors.actor_core import EpisodeStats, TransitionAccumulator
-from policy.priorities import MIN_PRIORITY, apex_epsilon, initial_priorities
+from risnoma.actors.actor_core import EpisodeStats, TransitionAccumulator
+from risnoma.policy.priorities import MIN_PRIORITY, apex_epsilon, initial_priorities
 
 
 
@@ -85,8 +85,8 @@ def test_episode_stats_sum_rate_per_trajectory() -> None:
 
 @pytest.mark.parametrize("eps", [1.0, 0.4, 0.0])
 def test_explore_policy_never_picks_a_masked_action(eps: float) -> None:
-    from actors.room import RoomConfig, RoomEnv
-    from policy.network import BranchingQNet, make_explore_policy, make_q_policy
+    from risnoma.actors.room import RoomConfig, RoomEnv
+    from risnoma.policy.network import BranchingQNet, make_explore_policy, make_q_policy
 
     room = RoomConfig.from_dict({})
     env = RoomEnv(room, batch_size=[16], seed=1)

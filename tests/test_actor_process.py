@@ -14,14 +14,14 @@ import pytest
 import torch
 import zenoh
 
-from bus.codec import decode, encode
-from bus.keys import Keys, qos
-from bus.messages import Endpoints, RunDims, TransitionBatch, Weights
-from bus.roles import read_status
-from bus.session import BusConfig, open_session
-from bus.testing import free_port
-from learner.config import LearnerConfig
-from policy.network import BranchingQNet
+from risnoma.bus.codec import decode, encode
+from risnoma.bus.keys import Keys, qos
+from risnoma.bus.messages import Endpoints, RunDims, TransitionBatch, Weights
+from risnoma.bus.roles import read_status
+from risnoma.bus.session import BusConfig, open_session
+from risnoma.bus.testing import free_port
+from risnoma.learner.config import LearnerConfig
+from risnoma.policy.network import BranchingQNet
 
 DIMS = RunDims(23, (8, 8, 8, 8, 5, 5, 5, 4, 4, 4))
 RUN = "actortest"
@@ -40,7 +40,7 @@ class Bus:
 
     def actor(self, tmp: Path, *flags: str) -> tuple[subprocess.Popen[bytes], Path]:
         status = tmp / "actor.json"
-        cmd = [sys.executable, "-m", "deploy.cli", "actor", "--connect", f"tcp/127.0.0.1:{self.port}", "--run", RUN,
+        cmd = [sys.executable, "-m", "risnoma.deploy.cli", "actor", "--connect", f"tcp/127.0.0.1:{self.port}", "--run", RUN,
                "--status-file", str(status), "--envs", "4", "--batch", "32", "--connect-timeout-s", "10", *flags]
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
         self.procs.append(proc)
@@ -105,7 +105,7 @@ def _serve(session: zenoh.Session, key: str, payload: bytes, stop: threading.Eve
 
 def test_actor_follows_weights_rejects_garbage_and_counts_exactly(bus: Bus, tmp_path: Path) -> None:
     stop = threading.Event()
-    from actors.room import RoomConfig, RoomEnv
+    from risnoma.actors.room import RoomConfig, RoomEnv
     sets = RoomEnv(RoomConfig.from_dict({}), batch_size=[1]).draw_endpoint_sets(3).tolist()
     queryables = [_serve(bus.session, KEYS.weights(), _weights(1, 1), stop),
                   _serve(bus.session, KEYS.endpoints(), encode(Endpoints(sets, {"model": "test"})), stop)]
@@ -191,7 +191,7 @@ def test_actor_builds_the_network_of_the_learner_table(bus: Bus, tmp_path: Path)
 
 def test_actor_exits_1_when_the_bus_is_unreachable(tmp_path: Path) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    proc = subprocess.run([sys.executable, "-m", "deploy.cli", "actor", "--connect", endpoint,
+    proc = subprocess.run([sys.executable, "-m", "risnoma.deploy.cli", "actor", "--connect", endpoint,
                            "--connect-timeout-s", "0.5", "--id", "1"], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 1
     assert f"could not reach a zenoh router or peer at {endpoint}" in proc.stderr and "actor/1" in proc.stderr

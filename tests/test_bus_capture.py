@@ -15,16 +15,16 @@ import pytest
 import zenoh
 from mcap.reader import make_reader
 
-from bus.capture import Recorder
-from bus.cli import inspect_main
-from bus.codec import encode
-from bus.keys import Keys, kind_of_key, qos
-from bus.messages import Demand, Metrics
-from bus.reading import Capture
-from bus.session import BusConfig, open_session
-from bus.testing import free_port, sample_messages, stop_process, transition_batch
+from risnoma.bus.capture import Recorder
+from risnoma.bus.cli import inspect_main
+from risnoma.bus.codec import encode
+from risnoma.bus.keys import Keys, kind_of_key, qos
+from risnoma.bus.messages import Demand, Metrics
+from risnoma.bus.reading import Capture
+from risnoma.bus.session import BusConfig, open_session
+from risnoma.bus.testing import free_port, sample_messages, stop_process, transition_batch
 
-CLI = [sys.executable, "-m", "deploy.cli"]
+CLI = [sys.executable, "-m", "risnoma.deploy.cli"]
 KIND_KEY = {"risnoma.TransitionBatch": "transitions", "risnoma.SampleBatch": "batches",
             "risnoma.PriorityUpdate": "priorities", "risnoma.Weights": "weights", "risnoma.Demand": "demand",
             "risnoma.Endpoints": "endpoints", "risnoma.Metrics": "metrics"}

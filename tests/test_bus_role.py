@@ -9,11 +9,11 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from bus.keys import KEY_TABLE, Keys, start_order, waited_for
-from bus.role import Every, Rejects, Role, WiringError
-from deploy.snapshot import ChildState, RunSnapshot
-from deploy.summary import build_summary
-from deploy.view import LiveView
+from risnoma.bus.keys import KEY_TABLE, Keys, start_order, waited_for
+from risnoma.bus.role import Every, Rejects, Role, WiringError
+from risnoma.deploy.snapshot import ChildState, RunSnapshot
+from risnoma.deploy.summary import build_summary
+from risnoma.deploy.view import LiveView
 
 KEYS = Keys("wiring")
 
@@ -57,7 +57,7 @@ def test_up_starts_and_stops_in_the_order_the_table_gives() -> None:
 
 
 def test_a_cycle_of_orders_is_refused(monkeypatch: pytest.MonkeyPatch) -> None:
-    import bus.keys as keys
+    import risnoma.bus.keys as keys
 
     # batches "subscribers first" puts the learner before the replay; demand puts it after
     cyclic = tuple(dataclasses.replace(s, order="subscribers first") if s.kind == "batches" else s for s in KEY_TABLE)

@@ -14,8 +14,8 @@ from pathlib import Path
 
 import pytest
 
-from bus.session import BusConfig, BusConnectError, BusSecurity, open_session
-from bus.testing import free_port, stop_process
+from risnoma.bus.session import BusConfig, BusConnectError, BusSecurity, open_session
+from risnoma.bus.testing import free_port, stop_process
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -58,7 +58,7 @@ def tls_router(tmp_path):  # type: ignore[no-untyped-def]
     users = tmp_path / "users.txt"
     users.write_text("alice:secret\nbob:hunter2\n")
     endpoint = f"tls/localhost:{free_port()}"
-    proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", "router", "--listen", endpoint,
+    proc = subprocess.Popen([sys.executable, "-m", "risnoma.deploy.cli", "router", "--listen", endpoint,
                              "--root-ca", files["root_ca"], "--cert", files["cert"], "--key", files["key"],
                              "--users-file", str(users)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     yield endpoint, files["root_ca"]
@@ -104,7 +104,7 @@ def test_router_refuses_what_it_should(tls_router, security) -> None:
 
 def test_bad_security_options_name_what_is_wrong(tmp_path) -> None:
     def router(*flags: str) -> subprocess.CompletedProcess:
-        return subprocess.run([sys.executable, "-m", "deploy.cli", "router", "--listen",
+        return subprocess.run([sys.executable, "-m", "risnoma.deploy.cli", "router", "--listen",
                                f"tcp/127.0.0.1:{free_port()}", *flags], capture_output=True, text=True, timeout=60)
 
     proc = router("--user", "u", "--password", "p")

@@ -9,12 +9,12 @@ from collections.abc import Iterator
 import pytest
 import zenoh
 
-from bus.codec import decode, encode
-from bus.keys import Keys, qos
-from bus.messages import Demand, Endpoints, Metrics, PriorityUpdate, SampleBatch, TransitionBatch, Weights
-from bus.session import (BusConfig, BusConnectError, BusSecurity, declare_alive, make_zenoh_config, open_session,
+from risnoma.bus.codec import decode, encode
+from risnoma.bus.keys import Keys, qos
+from risnoma.bus.messages import Demand, Endpoints, Metrics, PriorityUpdate, SampleBatch, TransitionBatch, Weights
+from risnoma.bus.session import (BusConfig, BusConnectError, BusSecurity, declare_alive, make_zenoh_config, open_session,
                          sample_times)
-from bus.testing import free_port, messages_equal, sample_messages
+from risnoma.bus.testing import free_port, messages_equal, sample_messages
 
 KEYS = Keys("t")
 KEY_OF = {TransitionBatch: ("transitions", KEYS.transitions("a0")), SampleBatch: ("batches", KEYS.batches("l0")),
@@ -94,7 +94,7 @@ def test_dead_endpoint_raises_clear_error() -> None:
 
 def test_dead_endpoint_cli_exits_with_message(tmp_path: object) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    proc = subprocess.run([sys.executable, "-m", "deploy.cli", "record", "--connect", endpoint,
+    proc = subprocess.run([sys.executable, "-m", "risnoma.deploy.cli", "record", "--connect", endpoint,
                            "--connect-timeout-s", "0.5", "--out", f"{tmp_path}/x.mcap"],
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 1

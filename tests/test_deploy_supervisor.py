@@ -8,7 +8,7 @@ import textwrap
 import time
 from pathlib import Path
 
-from deploy.supervisor import Child, Supervisor
+from risnoma.deploy.supervisor import Child, Supervisor
 
 # A child that counts the SIGTERMs it gets (one line per signal in its count file) and takes
 # half a second to stop, so that a second signal sent on the heels of the first is counted.

@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from actors.room import RoomConfig
-from learner import evaluate as ev
-from learner import train as tr
+from risnoma.actors.room import RoomConfig
+from risnoma.learner import evaluate as ev
+from risnoma.learner import train as tr
 
 ROOM_TOML = """
 [room]

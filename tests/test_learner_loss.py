@@ -5,9 +5,9 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from learner.config import LearnerConfig
-from learner.loss import Learner
-from policy.network import BranchingQNet
+from risnoma.learner.config import LearnerConfig
+from risnoma.learner.loss import Learner
+from risnoma.policy.network import BranchingQNet
 
 NVEC = (3, 2)
 

@@ -7,12 +7,12 @@ from tensordict import TensorDictBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import QValueModule
 
-from learner.config import LearnerConfig
-from learner.loss import Learner
-from policy.actions import indices_from_one_hot as branch_indices
-from policy.network import BranchingQNet, make_explore_policy, make_q_policy
-from learner.synthetic import NVEC_DEFAULT as NVEC
-from learner.synthetic import random_batch, random_mask
+from risnoma.learner.config import LearnerConfig
+from risnoma.learner.loss import Learner
+from risnoma.policy.actions import indices_from_one_hot as branch_indices
+from risnoma.policy.network import BranchingQNet, make_explore_policy, make_q_policy
+from risnoma.learner.synthetic import NVEC_DEFAULT as NVEC
+from risnoma.learner.synthetic import random_batch, random_mask
 
 N_STATES = 4000
 

@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 import torch
 
-from actors.room import RoomConfig, RoomEnv
-from learner.checkpoint import load_checkpoint, read_state
-from learner.config import LearnerConfig
-from replay.config import ReplayConfig
-from learner.evaluate import evaluate_policy
-from learner.synthetic import random_mask
-from learner.train import TrainConfig, TrainResult, train
+from risnoma.actors.room import RoomConfig, RoomEnv
+from risnoma.learner.checkpoint import load_checkpoint, read_state
+from risnoma.learner.config import LearnerConfig
+from risnoma.replay.config import ReplayConfig
+from risnoma.learner.evaluate import evaluate_policy
+from risnoma.learner.synthetic import random_mask
+from risnoma.learner.train import TrainConfig, TrainResult, train
 
 # Three robots near the AP, K = 10 (M = 2), fixed endpoints, horizon 15: small and fast.
 ENDPOINTS = ((1.25, 1.35, 1.45, 0.35), (2.25, 1.25, 2.05, 0.45), (3.05, 1.15, 3.45, 0.25))

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from predictor import arima
+from risnoma.predictor import arima
 
 PHI = (0.6, -0.3)
 

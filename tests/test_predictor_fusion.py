@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from predictor.fusion import critic_weights, dynamic_weights, fuse, inverse_error_weights
+from risnoma.predictor.fusion import critic_weights, dynamic_weights, fuse, inverse_error_weights
 
 # Columns a, b, c over four alternatives; c = 2a, so r_ac = 1, r_ab = r_bc = 0.
 VALUES = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 2.0], [0.0, 1.0, 0.0], [1.0, 1.0, 2.0]])

@@ -6,11 +6,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from predictor.arima import ARIMAConfig
-from predictor.history import MinMax, generate, split
-from predictor.model import MODELS, ModelConfig, Predictor, fit
-from predictor.store import ModelFileError, load, save
-from predictor.threads import limit_threads
+from risnoma.predictor.arima import ARIMAConfig
+from risnoma.predictor.history import MinMax, generate, split
+from risnoma.predictor.model import MODELS, ModelConfig, Predictor, fit
+from risnoma.predictor.store import ModelFileError, load, save
+from risnoma.predictor.threads import limit_threads
 
 N = 50
 # A smaller order grid keeps the suite fast; the default grid is exercised by the benchmark.

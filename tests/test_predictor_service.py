@@ -1,6 +1,6 @@
 """The predictor service over Zenoh on localhost: a router-mode session on a free port, scouting off.
 
-The service runs as a real subprocess (`python -m deploy.cli predictor ...`) with a tiny model;
+The service runs as a real subprocess (`python -m risnoma.deploy.cli predictor ...`) with a tiny model;
 it must publish its Endpoints, answer a `get`, answer malformed requests with an error reply and
 keep running, declare its liveliness token and publish metrics. Like every role it reads the
 system configuration file (`--config`: [bus], [predictor], [room]) with flags overriding it, and
@@ -20,13 +20,13 @@ import numpy as np
 import pytest
 import zenoh
 
-from bus.codec import decode
-from bus.keys import Keys
-from bus.messages import Endpoints, Metrics
-from bus.session import BusConfig, open_session
-from bus.testing import free_port, stop_process
-from predictor.endpoints import endpoints_to_tensordict
-from predictor.snap import check
+from risnoma.bus.codec import decode
+from risnoma.bus.keys import Keys
+from risnoma.bus.messages import Endpoints, Metrics
+from risnoma.bus.session import BusConfig, open_session
+from risnoma.bus.testing import free_port, stop_process
+from risnoma.predictor.endpoints import endpoints_to_tensordict
+from risnoma.predictor.snap import check
 
 ROOT = Path(__file__).resolve().parents[1]
 RUN = "predtest"
@@ -63,7 +63,7 @@ def start_service(router: str, tmp_path: Path) -> Iterator[Callable[[], subproce
     def start(*argv: str) -> subprocess.Popen:
         """The service with `argv` (default: the router, the run and FAST_FLAGS)."""
         argv = argv or ("--connect", router, "--run", RUN, *FAST_FLAGS)
-        procs.append(subprocess.Popen([sys.executable, "-m", "deploy.cli", "predictor", *argv],
+        procs.append(subprocess.Popen([sys.executable, "-m", "risnoma.deploy.cli", "predictor", *argv],
                                       cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, text=True))
         return procs[-1]
 
@@ -105,7 +105,7 @@ def test_service_answers_get_and_survives_malformed_requests(
     assert sets.shape == (N, 3, 4)
     assert msg.report["n"] == N and "metrics" in msg.report and msg.report["generator"] == "drift"
     td = endpoints_to_tensordict(msg)
-    from actors.room import Geometry, RoomConfig
+    from risnoma.actors.room import Geometry, RoomConfig
     cfg = RoomConfig()
     cells = np.concatenate([td["start_cell"].numpy(), td["goal_cell"].numpy()], axis=-1)
     assert check(cells, Geometry(cfg).free, cfg.cell, cfg.start_band, cfg.goal_band) == []
@@ -194,9 +194,9 @@ def test_service_reads_the_system_config_and_flags_override_it(
 
 
 def test_config_file_fills_bus_security_and_predictor_tables(tmp_path: Path) -> None:
-    from bus.roles import parse_role_args
-    from predictor.model import ModelConfig
-    from predictor.service import Args, resolve_room
+    from risnoma.bus.roles import parse_role_args
+    from risnoma.predictor.model import ModelConfig
+    from risnoma.predictor.service import Args, resolve_room
 
     config = _write_config(tmp_path / "system.toml", """
         [bus]
@@ -236,7 +236,7 @@ def test_config_file_fills_bus_security_and_predictor_tables(tmp_path: Path) -> 
 ])
 def test_bad_predictor_table_exits_2_naming_it(tmp_path: Path, capsys: pytest.CaptureFixture[str],
                                                table: str, words: str) -> None:
-    from predictor.service import main
+    from risnoma.predictor.service import main
 
     config = _write_config(tmp_path / "bad.toml", table)
     with pytest.raises(SystemExit) as exc:
@@ -249,7 +249,7 @@ def test_cli_exit_codes_bad_key_bad_room_and_unreachable_bus(tmp_path: Path) -> 
     """Through `risnoma predictor`: 2 on a bad [predictor] key or [room] table (the message names
     it), 1 when no router answers."""
     def run(config: Path) -> subprocess.CompletedProcess:
-        return subprocess.run([sys.executable, "-m", "deploy.cli", "predictor", "--config", str(config)],
+        return subprocess.run([sys.executable, "-m", "risnoma.deploy.cli", "predictor", "--config", str(config)],
                               cwd=ROOT, capture_output=True, text=True, timeout=120, check=False)
 
     bad_key = run(_write_config(tmp_path / "key.toml", "[predictor]\nnn = 30\n"))
@@ -265,7 +265,7 @@ def test_cli_exit_codes_bad_key_bad_room_and_unreachable_bus(tmp_path: Path) -> 
 
 
 def test_report_subcommand_still_dispatches(capsys: pytest.CaptureFixture[str]) -> None:
-    from predictor.service import main
+    from risnoma.predictor.service import main
 
     assert main(["report", "--n", "5"]) == 2  # rejected by the report's own check, before any fit
     assert "risnoma predictor report" in capsys.readouterr().err
@@ -274,8 +274,8 @@ def test_report_subcommand_still_dispatches(capsys: pytest.CaptureFixture[str]) 
 def test_report_table_shows_rmse_and_indicator_of_every_model() -> None:
     from rich.console import Console
 
-    from predictor.model import MODELS
-    from predictor.report import SHORT, render
+    from risnoma.predictor.model import MODELS
+    from risnoma.predictor.report import SHORT, render
 
     rows = []
     for k, (g, n) in enumerate((("drift", 50), ("uniform", 100))):

@@ -4,8 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from predictor.endpoints import endpoints_to_tensordict, make_endpoints
-from predictor.snap import band_mask, check, snap, snap_cells, snap_for_room
+from risnoma.predictor.endpoints import endpoints_to_tensordict, make_endpoints
+from risnoma.predictor.snap import band_mask, check, snap, snap_cells, snap_for_room
 
 CELL = 0.1
 START = ((1.0, 7.0), (5.0, 6.0))

@@ -7,11 +7,11 @@ from pathlib import Path
 import pytest
 import torch
 
-from bus.messages import PriorityUpdate, RunDims
-from bus.testing import transition_batch
-from bus.transition import TRANSITION_KEYS
-from replay.buffer import CheckpointError, PrioritizedReplay, find_checkpoint
-from replay.config import ReplayConfig
+from risnoma.bus.messages import PriorityUpdate, RunDims
+from risnoma.bus.testing import transition_batch
+from risnoma.bus.transition import TRANSITION_KEYS
+from risnoma.replay.buffer import CheckpointError, PrioritizedReplay, find_checkpoint
+from risnoma.replay.config import ReplayConfig
 
 DIMS = RunDims()
 

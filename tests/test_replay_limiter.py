@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import pytest
 
-from replay.limiter import RateLimiter
+from risnoma.replay.limiter import RateLimiter
 
 
 @pytest.mark.parametrize("min_size", [1, 10, 1000])

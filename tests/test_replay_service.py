@@ -15,12 +15,12 @@ import pytest
 import torch
 import zenoh
 
-from bus.codec import decode, encode
-from bus.keys import Keys, qos
-from bus.messages import Demand, PriorityUpdate, RunDims, SampleBatch
-from bus.roles import read_status
-from bus.session import BusConfig, open_session
-from bus.testing import free_port, transition_batch
+from risnoma.bus.codec import decode, encode
+from risnoma.bus.keys import Keys, qos
+from risnoma.bus.messages import Demand, PriorityUpdate, RunDims, SampleBatch
+from risnoma.bus.roles import read_status
+from risnoma.bus.session import BusConfig, open_session
+from risnoma.bus.testing import free_port, transition_batch
 
 ROOT = Path(__file__).resolve().parents[1]
 RUN = "rt"
@@ -59,7 +59,7 @@ class Replay:
 
     def start(self, session: zenoh.Session) -> subprocess.Popen[str]:
         self.status_file.unlink(missing_ok=True)
-        cmd = [sys.executable, "-m", "deploy.cli", "replay", "--connect", self.endpoint, "--run", RUN,
+        cmd = [sys.executable, "-m", "risnoma.deploy.cli", "replay", "--connect", self.endpoint, "--run", RUN,
                "--status-file", str(self.status_file), "--checkpoint-dir", str(self.ckpt),
                "--min-size", "32", "--batch-size", "16", "--samples-per-insert", "4", "--error-buffer", "64",
                "--capacity", "1000", "--seed", "0"]
@@ -169,7 +169,7 @@ def test_replay_process(bus: tuple[str, zenoh.Session], replay: Replay) -> None:
 
 
 def test_bad_flag_value_exits_2(capsys: pytest.CaptureFixture[str]) -> None:
-    from replay.service import main
+    from risnoma.replay.service import main
 
     with pytest.raises(SystemExit) as exc:
         main(["--capacity", "0"])

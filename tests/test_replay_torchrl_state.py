@@ -6,7 +6,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, TensorDictPrioritizedReplayBuffer
 
-from replay.torchrl_state import priority_eps, set_tree_values, set_writer_cursor, tree_values, writer_cursor
+from risnoma.replay.torchrl_state import priority_eps, set_tree_values, set_writer_cursor, tree_values, writer_cursor
 
 ALPHA = 0.6
 

@@ -7,9 +7,9 @@ import sys
 
 import pytest
 
-from deploy import cli
+from risnoma.deploy import cli
 
-RISNOMA = [sys.executable, "-m", "deploy.cli"]
+RISNOMA = [sys.executable, "-m", "risnoma.deploy.cli"]
 EXAMPLE = ["--positions", "1.05,5.45;4.05,5.45;6.95,5.45", "--phases", "0,2,4,6", "--powers", "3,2,0"]
 
 
@@ -73,7 +73,7 @@ def test_rates_config_file_is_honoured_and_flags_override_it(tmp_path, capsys, f
     (["--elements", "10"], "RIS-OMA", 10),
 ])
 def test_map_config_file_is_honoured_and_flags_override_it(tmp_path, monkeypatch, flags, scheme, elements):
-    from actors.room import plots
+    from risnoma.actors.room import plots
 
     seen = {}
     monkeypatch.setattr(plots, "room_map", lambda config, out: seen.update(config=config))

@@ -6,9 +6,9 @@ import pytest
 import torch
 from torchrl.envs.utils import check_env_specs
 
-from actors.room import ConfigError, RoomConfig, RoomEnv, endpoint_sets, run_episodes
-from actors.room.geometry import STAY
-from actors.room.policies import RandomPolicy, greedy_policy, masked_uniform, one_hot_action, shortest_policy
+from risnoma.actors.room import ConfigError, RoomConfig, RoomEnv, endpoint_sets, run_episodes
+from risnoma.actors.room.geometry import STAY
+from risnoma.actors.room.policies import RandomPolicy, greedy_policy, masked_uniform, one_hot_action, shortest_policy
 
 
 def _random_rollout(config: RoomConfig, b: int, seed: int):

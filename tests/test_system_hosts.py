@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from bus.testing import stop_process
+from risnoma.bus.testing import stop_process
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -55,7 +55,7 @@ def two_hosts():
 
 
 def _start(ns: str, *args: str, log: Path) -> subprocess.Popen:
-    return subprocess.Popen(["ip", "netns", "exec", ns, sys.executable, "-m", "deploy.cli", *args],
+    return subprocess.Popen(["ip", "netns", "exec", ns, sys.executable, "-m", "risnoma.deploy.cli", *args],
                             stdout=open(log, "wb"), stderr=subprocess.STDOUT)
 
 

@@ -16,10 +16,10 @@ from pathlib import Path
 
 import pytest
 
-from bus.codec import encode
-from bus.messages import RunDims
-from bus.roles import read_status
-from bus.testing import free_port, transition_batch
+from risnoma.bus.codec import encode
+from risnoma.bus.messages import RunDims
+from risnoma.bus.roles import read_status
+from risnoma.bus.testing import free_port, transition_batch
 
 pytestmark = pytest.mark.timeout(600)
 
@@ -62,7 +62,7 @@ def _processes_with(marker: str) -> list[int]:
 def _up(tmp_path: Path, run: str, *flags: str, port: int = 0) -> subprocess.Popen:
     config = tmp_path / "system.toml"
     config.write_text(TEST_CONFIG)
-    cmd = [sys.executable, "-m", "deploy.cli", "up", "--config", str(config), "--run", run,
+    cmd = [sys.executable, "-m", "risnoma.deploy.cli", "up", "--config", str(config), "--run", run,
            "--out", str(tmp_path / run), "--port", str(port or free_port()), *flags]
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
@@ -117,9 +117,9 @@ def test_up_accounts_for_every_transition(tmp_path):
     assert not any(summary["restarts"].values()), summary["restarts"]
     _assert_stopped_cleanly(summary)
     # The replay's checkpoint at stop is there and loads, holding what the replay stored.
-    from actors.room import RoomConfig
-    from replay.buffer import PrioritizedReplay
-    from replay.config import ReplayConfig
+    from risnoma.actors.room import RoomConfig
+    from risnoma.replay.buffer import PrioritizedReplay
+    from risnoma.replay.config import ReplayConfig
 
     room = RoomConfig(elements=20)
     replay = PrioritizedReplay(ReplayConfig(capacity=20000), RunDims(room.obs_dim, room.nvec))

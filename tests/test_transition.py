@@ -5,15 +5,15 @@ from __future__ import annotations
 
 import torch
 
-from actors.room import RoomConfig, RoomEnv, random_policy
-from bus.codec import decode, encode
-from bus.messages import RunDims, SampleBatch, TransitionBatch
-from bus.transition import STEP_FIELDS, TRANSITION_FIELDS, TRANSITION_KEYS, as_transitions
-from learner.config import LearnerConfig
-from learner.loss import Learner
-from learner.service import to_loss_batch
-from replay.buffer import PrioritizedReplay
-from replay.config import ReplayConfig
+from risnoma.actors.room import RoomConfig, RoomEnv, random_policy
+from risnoma.bus.codec import decode, encode
+from risnoma.bus.messages import RunDims, SampleBatch, TransitionBatch
+from risnoma.bus.transition import STEP_FIELDS, TRANSITION_FIELDS, TRANSITION_KEYS, as_transitions
+from risnoma.learner.config import LearnerConfig
+from risnoma.learner.loss import Learner
+from risnoma.learner.service import to_loss_batch
+from risnoma.replay.buffer import PrioritizedReplay
+from risnoma.replay.config import ReplayConfig
 
 ROOM = RoomConfig(elements=20)
 DIMS = RunDims(ROOM.obs_dim, ROOM.nvec)

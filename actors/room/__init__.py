@@ -21,7 +21,7 @@ __all__ = sorted(_WHERE)
 
 def __getattr__(name: str) -> Any:
     if name not in _WHERE:
-        raise AttributeError(f"module 'actors.room' has no attribute {name!r}")
-    value = getattr(importlib.import_module(f"actors.room.{_WHERE[name]}"), name)
+        raise AttributeError(f"module 'risnoma.actors.room' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"risnoma.actors.room.{_WHERE[name]}"), name)
     globals()[name] = value
     return value

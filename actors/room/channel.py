@@ -16,8 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from actors.room.config import RoomConfig
-from actors.room.geometry import Geometry, segment_blocked
+from risnoma.actors.room.config import RoomConfig
+from risnoma.actors.room.geometry import Geometry, segment_blocked
 
 
 def _link(distance: np.ndarray, exponent: float, blocked: np.ndarray, config: RoomConfig,

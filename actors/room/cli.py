@@ -9,7 +9,7 @@ from typing import Literal
 
 import tyro
 
-from actors.room.config import SCHEMES, ConfigError, RoomConfig
+from risnoma.actors.room.config import SCHEMES, ConfigError, RoomConfig
 
 
 @dataclass
@@ -98,7 +98,7 @@ def rates_main(argv: list[str]) -> int:
     from rich.console import Console
     from rich.table import Table
 
-    from actors.room.rates import evaluate
+    from risnoma.actors.room.rates import evaluate
 
     args = tyro.cli(RatesArgs, args=argv, prog="risnoma room rates")
     try:
@@ -125,7 +125,7 @@ def rates_main(argv: list[str]) -> int:
 
 
 def map_main(argv: list[str]) -> int:
-    from actors.room.plots import room_map
+    from risnoma.actors.room.plots import room_map
 
     args = tyro.cli(MapArgs, args=argv, prog="risnoma room map")
     try:
@@ -139,7 +139,7 @@ def map_main(argv: list[str]) -> int:
 
 
 def demo_main(argv: list[str]) -> int:
-    from actors.room.demo import demo
+    from risnoma.actors.room.demo import demo
 
     args = tyro.cli(DemoArgs, args=argv, prog="risnoma room demo")
     try:

@@ -7,9 +7,9 @@ from typing import Sequence
 from rich.console import Console
 from rich.table import Table
 
-from actors.room.config import RoomConfig
-from actors.room.episodes import EpisodeReport, endpoint_sets, mean_report, run_episodes
-from actors.room.policies import POLICIES
+from risnoma.actors.room.config import RoomConfig
+from risnoma.actors.room.episodes import EpisodeReport, endpoint_sets, mean_report, run_episodes
+from risnoma.actors.room.policies import POLICIES
 
 
 def compare_table(title: str, results: dict[str, list[EpisodeReport]]) -> Table:

@@ -8,8 +8,8 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 
-from actors.room.config import RoomConfig
-from actors.room.env import RoomEnv
+from risnoma.actors.room.config import RoomConfig
+from risnoma.actors.room.env import RoomEnv
 
 Policy = Callable[[TensorDictBase], TensorDictBase]
 

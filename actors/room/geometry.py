@@ -5,7 +5,7 @@ from collections import deque
 
 import numpy as np
 
-from actors.room.config import RoomConfig, in_band
+from risnoma.actors.room.config import RoomConfig, in_band
 
 # Moves in action order (room.md section 6): right, left, stay, up, down.
 MOVES = np.array([(1, 0), (-1, 0), (0, 0), (0, 1), (0, -1)], dtype=np.int64)

@@ -8,10 +8,10 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from actors.room.channel import ChannelTables
-from actors.room.config import RoomConfig
-from actors.room.geometry import Geometry
-from actors.room.noma import batched_noma_rates, oma_rates, permutations, powers_from_levels
+from risnoma.actors.room.channel import ChannelTables
+from risnoma.actors.room.config import RoomConfig
+from risnoma.actors.room.geometry import Geometry
+from risnoma.actors.room.noma import batched_noma_rates, oma_rates, permutations, powers_from_levels
 
 
 class RoomModel:

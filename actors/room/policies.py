@@ -12,10 +12,10 @@ import itertools
 import torch
 from tensordict import TensorDictBase
 
-from policy.actions import allowed, one_hot_from_indices
-from actors.room.config import RoomConfig
-from actors.room.geometry import STAY
-from actors.room.model import RoomModel
+from risnoma.policy.actions import allowed, one_hot_from_indices
+from risnoma.actors.room.config import RoomConfig
+from risnoma.actors.room.geometry import STAY
+from risnoma.actors.room.model import RoomModel
 
 
 def one_hot_action(choice: torch.Tensor, nvec: tuple[int, ...]) -> torch.Tensor:

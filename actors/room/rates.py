@@ -10,10 +10,10 @@ from typing import Sequence
 
 import numpy as np
 
-from actors.room.channel import ChannelTables
-from actors.room.config import RoomConfig
-from actors.room.geometry import Geometry
-from actors.room.noma import best_order, noma_rates, oma_rates, permutations, powers_from_levels
+from risnoma.actors.room.channel import ChannelTables
+from risnoma.actors.room.config import RoomConfig
+from risnoma.actors.room.geometry import Geometry
+from risnoma.actors.room.noma import best_order, noma_rates, oma_rates, permutations, powers_from_levels
 
 
 @dataclass
