@@ -216,7 +216,10 @@ def _tensors(data: bytes, header: dict[str, object], names: tuple[str, ...] | No
         raise v.Invalid(f"safetensors payload rejected: {str(exc).splitlines()[0][:200]}") from None
 
 
-def _build(schema: str, data: bytes, header: dict[str, object] | None, body: dict[str, object] | None) -> Message:
+def _build(schema: str, data: bytes, header: dict[str, object] | None, body: dict[str, object] | None,
+           dims: RunDims | None) -> Message:
+    """The message; transitions are validated on their flat tensors here, before a TensorDict is
+    built of them (cheaper, and nothing unchecked is ever nested)."""
     if body is not None:
         cls = MESSAGE_TYPES[schema]
         fields = {f.name for f in dataclasses.fields(cls)}
@@ -229,12 +232,20 @@ def _build(schema: str, data: bytes, header: dict[str, object] | None, body: dic
     assert isinstance(meta, dict)
     if schema == TransitionBatch.SCHEMA:
         t = _tensors(data, header, _TRANSITION_NAMES)
-        return TransitionBatch(from_flat(t), actor_id=_str_meta(meta, "actor_id"), seq=_int_meta(meta, "seq"))
+        n = v.check_transition_tensors(t, dims)
+        actor_id, seq = _str_meta(meta, "actor_id"), _int_meta(meta, "seq")
+        v.check_ident_seq(actor_id, seq)
+        return TransitionBatch(from_flat(t, n), actor_id=actor_id, seq=seq)
     if schema == SampleBatch.SCHEMA:
         t = _tensors(data, header, _TRANSITION_NAMES + ("index", "priority_weight"))
         index, weight = t.pop("index"), t.pop("priority_weight")
-        batch = TransitionBatch(from_flat(t), actor_id=_str_meta(meta, "actor_id"), seq=_int_meta(meta, "batch_seq"))
-        return SampleBatch(batch, index, weight, _str_meta(meta, "learner_id"), _int_meta(meta, "seq"))
+        n = v.check_transition_tensors(t, dims, "batch.")
+        actor_id, batch_seq = _str_meta(meta, "actor_id"), _int_meta(meta, "batch_seq")
+        v.check_ident_seq(actor_id, batch_seq, "batch.")
+        batch = TransitionBatch(from_flat(t, n), actor_id=actor_id, seq=batch_seq)
+        msg = SampleBatch(batch, index, weight, _str_meta(meta, "learner_id"), _int_meta(meta, "seq"))
+        v.check_sample_fields(msg, n)
+        return msg
     if schema == PriorityUpdate.SCHEMA:
         t = _tensors(data, header, ("index", "priority"))
         return PriorityUpdate(t["index"], t["priority"], _str_meta(meta, "learner_id"))
@@ -272,8 +283,9 @@ def decode(data: bytes, expected: type | None = None, dims: RunDims | None = Non
             raise v.Invalid(f"{schema} version {version} is not supported (this build reads {cls.VERSION})")
         if (header is None) == (cls in BINARY_TYPES):
             raise v.Invalid(f"{schema} arrived in the wrong encoding")
-        msg = _build(schema, data, header, body)
-        _check(msg, dims, reference)
+        msg = _build(schema, data, header, body, dims)
+        if not isinstance(msg, (TransitionBatch, SampleBatch)):  # those were checked while built
+            _check(msg, dims, reference)
     except v.Invalid as exc:
         raise BusDecodeError(f"{where}: {exc}") from None
     except TypeError as exc:  # a JSON field of the wrong type reaching a dataclass

@@ -91,7 +91,8 @@ def format_summary(s: dict[str, object]) -> str:
     for c in chans:
         lines.append(f"{c['topic']:<{width}}  {c['schema'] or '-':<24} {c['count']:>8} {_size(c['bytes']):>10} "
                      f"{c['rate_hz']:>9.2f} {c['invalid']:>7}")
-    lines += [f"  {c['topic']}: {c['first_error']}" for c in chans if c["first_error"]]
+    lines += [f"  {c['first_error']}" if c["first_error"].startswith(c["topic"]) else f"  {c['topic']}: {c['first_error']}"
+              for c in chans if c["first_error"]]  # a decode error names its key already
     return "\n".join(lines)
 
 

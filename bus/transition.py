@@ -26,7 +26,7 @@ A test holds this table against `RoomEnv`'s specs.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Union
+from typing import TYPE_CHECKING, Any, Union
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -46,11 +46,10 @@ class Field:
     dtype: torch.dtype
     shape: tuple[str | int, ...]
     finite: bool = False
+    name: str = ""  # the key as one string ("next.reward"): its name on the wire and in checkpoints
 
-    @property
-    def name(self) -> str:
-        """The key as one string ("next.reward"): its name on the wire and in checkpoints."""
-        return ".".join(self.key) if isinstance(self.key, tuple) else self.key
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "name", ".".join(self.key) if isinstance(self.key, tuple) else self.key)
 
     def trailing(self, dims: RunDims | None) -> tuple[int | None, ...]:
         """The shape after the batch dimension for `dims` (None where dims are not known)."""
@@ -92,17 +91,17 @@ def to_flat(td: TensorDictBase) -> dict[str, torch.Tensor]:
     return {f.name: td.get(f.key) for f in TRANSITION_FIELDS}
 
 
-def from_flat(tensors: dict[str, torch.Tensor]) -> TensorDict:
-    """The inverse of `to_flat`: a TensorDict whose batch size is the leading dim of "observation"
-    (shapes and dtypes are validation's to check; this only nests the keys)."""
-    obs = tensors.get("observation")
-    batch = [int(obs.shape[0])] if obs is not None and obs.dim() >= 1 else []
-    out = TensorDict({}, batch_size=[])
+def from_flat(tensors: dict[str, torch.Tensor], batch: int) -> TensorDict:
+    """The inverse of `to_flat` for `batch` rows (validated tensors: `bus.validate`): the keys
+    nested ("next.reward" -> ("next", "reward")) in one TensorDict built at once."""
+    nested: dict[str, Any] = {}
     for name, t in tensors.items():
         key = FIELDS_BY_NAME[name].key if name in FIELDS_BY_NAME else name
-        out.set(key, t)
-    out.batch_size = batch if all(t.dim() >= 1 and t.shape[0] == batch[0] for t in tensors.values()) and batch else []
-    return out
+        if isinstance(key, tuple):
+            nested.setdefault(key[0], {})[key[1]] = t
+        else:
+            nested[key] = t
+    return TensorDict(nested, batch_size=[batch])
 
 
 __all__ = ["PRIORITY_KEY", "Field", "STEP_FIELDS", "TRANSITION_FIELDS", "STEP_KEYS", "TRANSITION_KEYS", "FIELDS_BY_NAME",

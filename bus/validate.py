@@ -16,7 +16,7 @@ from torch import Tensor
 from tensordict import TensorDictBase
 
 from risnoma.bus.messages import Demand, Endpoints, Metrics, PriorityUpdate, RunDims, SampleBatch, TransitionBatch, Weights
-from risnoma.bus.transition import TRANSITION_FIELDS, TRANSITION_KEYS
+from risnoma.bus.transition import FIELDS_BY_NAME, TRANSITION_FIELDS
 
 
 class Invalid(ValueError):
@@ -52,9 +52,17 @@ def _finite(name: str, t: Tensor) -> None:
 
 
 @functools.lru_cache(maxsize=16)
-def _offsets(nvec: tuple[int, ...]) -> np.ndarray:
-    """Where each branch starts in the flat action."""
-    return np.concatenate([[0], np.cumsum(nvec)[:-1]]).astype(np.int64)
+def _membership(nvec: tuple[int, ...]) -> np.ndarray:
+    """[sum(nvec), D] float32: entry j belongs to branch d (a flat action times it counts choices per branch)."""
+    member = np.zeros((sum(nvec), len(nvec)), dtype=np.float32)
+    start = 0
+    for d, n in enumerate(nvec):
+        member[start:start + n, d] = 1.0
+        start += n
+    return member
+
+
+_TRANSITION_NAMES = frozenset(FIELDS_BY_NAME)
 
 
 def _wire_name(key: object) -> str:
@@ -71,53 +79,69 @@ def _count(name: str, value: object) -> None:
         raise Invalid(f"{name} must be an integer >= 0, got {value!r}")
 
 
-def check_transitions(tb: TransitionBatch, dims: RunDims | None, where: str = "") -> int:
-    """Check a TransitionBatch against the one declaration of a transition (`bus.transition`):
-    exactly its keys, their dtypes, shapes (against each other and the run's dimensions) and
-    finiteness; priorities > 0, terminated only where done, and exactly one choice per action
-    branch. Returns B."""
-    td = tb.data
-    if not isinstance(td, TensorDictBase):
-        raise Invalid(f"{where}data is {type(td).__name__}, not a TensorDict")
-    present = set(td.keys(include_nested=True, leaves_only=True))
-    declared = set(TRANSITION_KEYS)
-    if present != declared:
-        missing = sorted(_wire_name(k) for k in declared - present)
-        extra = sorted(_wire_name(k) for k in present - declared)
+def check_transition_tensors(t: Mapping[str, Tensor], dims: RunDims | None, where: str = "") -> int:
+    """Check a transition batch's tensors by wire name ("next.reward") against the one
+    declaration (`bus.transition`): exactly its keys, their dtypes, shapes (against each other and
+    the run's dimensions) and finiteness; priorities > 0, terminated only where done, and exactly
+    one choice per action branch. Returns B."""
+    if set(t) != _TRANSITION_NAMES:
+        missing, extra = sorted(_TRANSITION_NAMES - set(t)), sorted(set(t) - _TRANSITION_NAMES)
         raise Invalid(f"{where}transition keys missing {missing}" + (f", unexpected {extra}" if extra else ""))
-    obs = td.get("observation")
+    obs, mask = t["observation"], t["action_mask"]
+    for name, x in (("observation", obs), ("action_mask", mask)):
+        if not isinstance(x, Tensor):
+            raise Invalid(f"{where}{name} is {type(x).__name__}, not a tensor")
     batch = int(obs.shape[0]) if obs.dim() >= 1 else 0
     if batch == 0:
         raise Invalid(f"{where}observation is empty or not a batch (shape {list(obs.shape)})")
-    known = {"obs_dim": dims.obs_dim if dims else (int(obs.shape[1]) if obs.dim() == 2 else None)}
-    mask = td.get("action_mask")
-    known["mask_dim"] = dims.mask_dim if dims else (int(mask.shape[1]) if mask.dim() == 2 else None)
+    known = {"obs_dim": dims.obs_dim if dims else (int(obs.shape[1]) if obs.dim() == 2 else None),
+             "mask_dim": dims.mask_dim if dims else (int(mask.shape[1]) if mask.dim() == 2 else None)}
     for f in TRANSITION_FIELDS:
-        t = td.get(f.key)
-        _dtype(where + f.name, t, f.dtype)
-        _shape(where + f.name, t, (batch, *(d if isinstance(d, int) else known[d] for d in f.shape)))
+        x = t[f.name]
+        _dtype(where + f.name, x, f.dtype)
+        _shape(where + f.name, x, (batch, *(d if isinstance(d, int) else known[d] for d in f.shape)))
         if f.finite:
-            _finite(where + f.name, t)
-    priority = _np(td.get("priority"))
+            _finite(where + f.name, x)
+    priority = _np(t["priority"])
     if not (priority > 0).all():
         raise Invalid(f"{where}priority must be > 0 (min {priority.min():g})")
-    if (_np(td.get(("next", "terminated"))) > _np(td.get(("next", "done")))).any():
+    if (_np(t["next.terminated"]) > _np(t["next.done"])).any():
         raise Invalid(f"{where}next.terminated is set where next.done is not")
     if dims is not None:
-        counts = np.add.reduceat(_np(td.get("action")).astype(np.int64), _offsets(dims.nvec), axis=1)
+        counts = _np(t["action"]).astype(np.float32) @ _membership(dims.nvec)
         bad = counts != 1
         if bad.any():
             row, branch = (int(i) for i in np.argwhere(bad)[0])
-            raise Invalid(f"{where}action[{row}] has {int(counts[row, branch])} choices in branch {branch} "
+            raise Invalid(f"{where}action[{row}] has {int(round(counts[row, branch]))} choices in branch {branch} "
                           f"(of size {dims.nvec[branch]}); exactly one per branch")
-    _ident(where + "actor_id", tb.actor_id)
-    _count(where + "seq", tb.seq)
     return batch
+
+
+def check_transitions(tb: TransitionBatch, dims: RunDims | None, where: str = "") -> int:
+    """Check a TransitionBatch: its TensorDict holds exactly a transition's keys, which pass
+    `check_transition_tensors`, and its actor id and seq are sound. Returns B."""
+    td = tb.data
+    if not isinstance(td, TensorDictBase):
+        raise Invalid(f"{where}data is {type(td).__name__}, not a TensorDict")
+    flat = {_wire_name(k): td.get(k) for k in td.keys(include_nested=True, leaves_only=True)}
+    batch = check_transition_tensors(flat, dims, where)
+    check_ident_seq(tb.actor_id, tb.seq, where)
+    return batch
+
+
+def check_ident_seq(actor_id: object, seq: object, where: str = "") -> None:
+    """A batch's actor id (one plain string) and its sequence number (an integer >= 0)."""
+    _ident(where + "actor_id", actor_id)
+    _count(where + "seq", seq)
 
 
 def check_sample(sb: SampleBatch, dims: RunDims | None) -> None:
     """Check a SampleBatch: its transitions, indices and importance weights."""
-    batch = check_transitions(sb.batch, dims, "batch.")
+    check_sample_fields(sb, check_transitions(sb.batch, dims, "batch."))
+
+
+def check_sample_fields(sb: SampleBatch, batch: int) -> None:
+    """A SampleBatch's own fields for `batch` transitions: item keys, weights, learner id, seq."""
     _dtype("index", sb.index, torch.int64)
     _dtype("priority_weight", sb.priority_weight, torch.float32)
     _shape("index", sb.index, (batch,))

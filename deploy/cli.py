@@ -13,7 +13,7 @@ import sys
 COMMANDS: dict[str, tuple[str, str]] = {
     "run": ("risnoma.deploy.run:main", "the main job on the default configuration (what `make run` runs)"),
     "room": ("risnoma.actors.room.cli:main", "the simulator: `room rates`, `room map`, `room demo`"),
-    "train": ("risnoma.learner.train:main", "train D3QN (use --single-process for the one-process reference)"),
+    "train": ("risnoma.learner.train:main", "train D3QN in one process (the reference for `risnoma up`)"),
     "evaluate": ("risnoma.learner.evaluate:main", "roll out a learned or baseline policy on fixed endpoints"),
     "up": ("risnoma.deploy.up:main", "start router, replay, learner, predictor, actors and recorder on this machine"),
     "router": ("risnoma.bus.cli:router_main", "a Zenoh router-mode session every other process connects to"),
@@ -29,7 +29,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 def _usage() -> str:
     width = max(map(len, COMMANDS))
-    lines = ["usage: risnoma <command> [options]   (risnoma <command> --help for its options)", "", "commands:"]
+    lines = ["usage: risnoma <command> [options]   (risnoma <command> --help for its options; risnoma --version)",
+             "", "commands:"]
     lines += [f"  {name:<{width}}  {help_}" for name, (_, help_) in COMMANDS.items()]
     return "\n".join(lines)
 
@@ -39,6 +40,11 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if not argv or argv[0] in ("-h", "--help", "help"):
         print(_usage())
+        return 0
+    if argv[0] in ("-V", "--version", "version"):
+        from risnoma.deploy.versions import version_line
+
+        print(version_line())
         return 0
     name, rest = argv[0], argv[1:]
     if name not in COMMANDS:

@@ -9,9 +9,10 @@ from rich.console import Console
 from rich.table import Table
 
 from risnoma.deploy.snapshot import RunSnapshot
+from risnoma.deploy.versions import versions as package_versions
 
 
-def build_summary(snap: RunSnapshot, failed_start: bool = False) -> dict[str, Any]:
+def build_summary(snap: RunSnapshot, failed_start: bool = False, optimal: dict[str, Any] | None = None) -> dict[str, Any]:
     """Counters of every role, summed over restarts, and whether they add up; how every child
     stopped, and what (restarts, unclean stops) makes the run a failed one."""
     actors: dict[str, Any] = {}
@@ -38,10 +39,13 @@ def build_summary(snap: RunSnapshot, failed_start: bool = False) -> dict[str, An
     problems = list(snap.problems)
     if failed_start:
         problems.insert(0, "the run did not start or was interrupted while starting")
+    if optimal and "failed" in optimal:
+        problems.append(f"no optimal pair: {optimal['failed']}")
     return {
         "ok": not problems,
         "problems": problems,
         "run": snap.run,
+        "versions": package_versions(),
         "out": str(snap.out),
         "capture": str(snap.capture) if snap.capture else None,
         "actors": actors,
@@ -65,6 +69,8 @@ def build_summary(snap: RunSnapshot, failed_start: bool = False) -> dict[str, An
         "stops": {c.name: c.stop or {"exit": None, "clean": False, "why": "not stopped"} for c in snap.children},
         "final_evaluation": evaluation["mean"] if evaluation else None,
         "trajectory_figure": str(snap.out / "trajectory.png") if (snap.out / "trajectory.png").exists() else None,
+        # Algorithm 2's last line: the best of the predictor's candidate sets under the learned policy
+        "optimal_pair": optimal,
     }
 
 
@@ -100,6 +106,12 @@ def print_summary(summary: dict[str, Any], out: Path) -> None:
         console.print(f"[red]restarts: {restarts}[/red]")
     if summary["trajectory_figure"]:
         console.print(f"trajectory figure: {summary['trajectory_figure']}")
+    opt = summary.get("optimal_pair") or {}
+    if "line" in opt:
+        console.print(opt["line"], highlight=False)
+        console.print(f"ranking of every candidate: {opt['file']}; the chosen trajectory: {opt['figure']}")
+    elif opt:
+        console.print(f"optimal pair: {opt.get('skipped') or opt.get('failed')}")
     if summary["ok"]:
         console.print("[green]run OK[/green]: no role restarted, every role stopped cleanly")
     else:

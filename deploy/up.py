@@ -11,12 +11,16 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import shlex
+import shutil
+import subprocess
 import sys
 import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import tyro
 
@@ -27,6 +31,7 @@ from risnoma.bus.session import BusConfig, BusConnectError, open_session
 from risnoma.deploy.summary import build_summary, print_summary
 from risnoma.deploy.snapshot import ChildState, RunSnapshot
 from risnoma.deploy.supervisor import Child, Supervisor
+from risnoma.learner.optimal import describe
 from risnoma.deploy.view import LiveView
 
 log = logging.getLogger("risnoma.up")
@@ -133,7 +138,8 @@ class Up:
         if role == "learner":
             return [Child("learner", "0", [*self._common("0"), "--out", str(self.out)], logs)]
         if role == "predictor":
-            return [Child("predictor", "0", [*self._common("0"), *shlex.split(cfg.predictor_flags)], logs, status=False)]
+            argv = [*self._common("0"), "--out", str(self.out / "endpoints.json"), *shlex.split(cfg.predictor_flags)]
+            return [Child("predictor", "0", argv, logs, status=False)]
         actors = []
         for i in range(cfg.actors):
             argv = [*self._common(str(i)), "--n-actors", str(cfg.actors)] + (["--envs", str(cfg.envs)] if cfg.envs else [])
@@ -247,6 +253,36 @@ class Up:
         """One SIGTERM to each child of `roles`; SIGKILL only past its stop deadline and a grace."""
         self.sup.stop(roles, timeout_s=max(STOP_DEADLINE_S[r] for r in roles) + STOP_GRACE_S)
 
+    def find_optimal_pair(self) -> dict[str, Any]:
+        """Algorithm 2's last line, after training: the learned policy on every candidate set the
+        predictor proposed, ranked (`risnoma evaluate --endpoints`, a child process: this launcher
+        imports no torch). Returns what the summary says about it."""
+        candidates, checkpoint = self.out / "endpoints.json", self.out / "checkpoint"
+        if not self.cfg.predictor:
+            return {"skipped": "no predictor (--no-predictor): no candidate sets to rank"}
+        if not candidates.exists():
+            return {"skipped": f"the predictor wrote no candidate sets (see {self.out / 'logs' / 'predictor-0.log'})"}
+        if not checkpoint.is_dir():
+            return {"skipped": "the learner left no checkpoint"}
+        out, log_path = self.out / "optimal", self.out / "logs" / "optimal.log"
+        cmd = [sys.executable, "-m", "risnoma.deploy.cli", "evaluate", "--checkpoint", str(checkpoint),
+               "--endpoints", str(candidates), "--out", str(out), "--policy", "learned"]
+        print("ranking the predictor's candidate sets with the learned policy (Algorithm 2's optimal pair) ...",
+              flush=True)
+        with open(log_path, "w") as log_file:
+            try:
+                code = subprocess.run(cmd, stdout=log_file, stderr=subprocess.STDOUT, timeout=900,
+                                      env=dict(os.environ, OMP_NUM_THREADS="2")).returncode
+            except subprocess.TimeoutExpired:
+                return {"failed": f"the ranking took over 900 s (see {log_path})"}
+        if code != 0 or not (out / "optimal_endpoints.json").exists():
+            return {"failed": f"`risnoma evaluate --endpoints` exited with {code} (see {log_path})"}
+        shutil.copy(out / "optimal_endpoints.json", self.out / "optimal_endpoints.json")
+        doc = json.loads((out / "optimal_endpoints.json").read_text())
+        return {"file": str(self.out / "optimal_endpoints.json"), "figure": doc.get("figure"),
+                "line": describe(doc), "chosen": doc["chosen"], "candidates": doc["candidates"],
+                "arrived_count": doc["arrived_count"], "rule": doc["rule"]}
+
     def main(self, stop) -> int:
         self.interrupted = stop
         logging.getLogger().setLevel(logging.WARNING)
@@ -287,7 +323,8 @@ class Up:
             if others:
                 self._stop(others)
             self._stop(["router"])
-        summary = build_summary(self.snapshot(), failed_start=code != 0)
+        optimal = self.find_optimal_pair() if code == 0 else None
+        summary = build_summary(self.snapshot(), failed_start=code != 0, optimal=optimal)
         (self.out / "summary.json").write_text(json.dumps(summary, indent=2))
         print_summary(summary, self.out)
         if code == 0 and not summary["ok"]:

@@ -41,6 +41,21 @@ def describe(role: str, c: dict[str, Any]) -> str:
     return ""
 
 
+def compact_line(snap: RunSnapshot) -> str:
+    """One short line of the whole run, for logs and CI (the table is for terminals)."""
+    learner = next((c.counters for c in snap.children if c.role == "learner"), {})
+    replay = next((c.counters for c in snap.children if c.role == "replay"), {})
+    actors = [c.counters for c in snap.children if c.role == "actor"]
+    steps = "+".join(_fmt(a.get("steps_per_s"), ".0f") for a in actors)
+    sent = sum(a.get("sent_transitions", 0) for a in actors)
+    restarts = sum(c.restarts for c in snap.children)
+    return (f"[{snap.elapsed_s:5.0f} s] learner {_fmt(learner.get('updates'))} updates "
+            f"({_fmt(learner.get('updates_per_s'), '.0f')}/s) eval {_fmt(learner.get('eval_sum_rate'), '.1f')} | "
+            f"replay {_fmt(replay.get('size'))} in {_fmt(replay.get('inserts_per_s'), '.0f')}/s "
+            f"out {_fmt(replay.get('samples_per_s'), '.0f')}/s | actors {steps} steps/s, sent {sent}"
+            + (f" | RESTARTS {restarts}" if restarts else ""))
+
+
 class LiveView:
     """Renders snapshots of an `up` run (`snapshot()` returns the current one)."""
 
@@ -84,9 +99,7 @@ class LiveView:
         self._events_shown = len(snap.events)
         if time.monotonic() - self._last_line >= 10:
             self._last_line = time.monotonic()
-            parts = [f"{c.name}: {describe(c.role, c.counters)}" for c in snap.children
-                     if c.docs and c.role in ("actor", "replay", "learner")]
-            self.console.print(f"[{snap.elapsed_s:5.0f} s] " + " | ".join(parts))
+            self.console.print(compact_line(snap), soft_wrap=True, highlight=False)
 
     @contextlib.contextmanager
     def starting(self) -> Iterator[None]:

@@ -175,14 +175,22 @@ def evaluate_run(checkpoint: str | Path | None, room: RoomConfig, episodes: int 
 
 @dataclass
 class EvaluateConfig:
-    """Flags of `risnoma evaluate`."""
+    """Roll out the learned policy or a baseline on fixed endpoint sets; with --endpoints, rank every
+    candidate set (the optimal pair). Example: risnoma evaluate --checkpoint runs/R/checkpoint --policy all --out runs/R/eval"""
 
     checkpoint: Path | None = None
     """checkpoint folder of a trained network (needed by --policy learned; gives the room too)"""
     policy: Literal["learned", "shortest", "greedy", "random", "all"] = "learned"
     """which policy to roll out (all: the four side by side)"""
-    endpoints: Path | None = None
-    """JSON file of endpoint sets [S][X][4] in metres (x0, y0, x1, y1); else --episodes random sets"""
+    endpoints: str | None = None
+    """candidate endpoint sets: a JSON file [S][X][4] in metres (or {"sets": ...}: the predictor's
+    --out, an optimal_endpoints.json), or "predictor" to fetch them from a live predictor
+    (--connect, --run); then every set is ranked (Algorithm 2's last line) into
+    <out>/optimal_endpoints.json. Without it: --episodes random sets"""
+    connect: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+    """router endpoint(s) for --endpoints predictor"""
+    run: str = "default"
+    """run name (key prefix risnoma/<run>/) for --endpoints predictor"""
     episodes: int = 10
     """number of random endpoint sets when --endpoints is not given"""
     seed: int = 1234
@@ -210,7 +218,7 @@ def main(argv: list[str]) -> int:
         if cfg.policy == "all":
             policies = POLICY_NAMES[1:]
         else:
-            log.error("--policy learned needs --checkpoint PATH")
+            print("risnoma evaluate: --policy learned needs --checkpoint PATH", file=sys.stderr)
             return 2
     try:
         if cfg.config is not None:
@@ -221,17 +229,49 @@ def main(argv: list[str]) -> int:
             room = RoomConfig()
         if cfg.scheme is not None:
             room = room.replace(scheme=cfg.scheme)
-        sets = load_endpoint_file(cfg.endpoints) if cfg.endpoints else None
-    except (OSError, ValueError) as exc:
-        log.error("%s", exc)
+        if cfg.endpoints == "predictor":
+            sets = fetch_predictor_endpoints(cfg.connect, cfg.run)
+        else:
+            sets = load_endpoint_file(cfg.endpoints) if cfg.endpoints else None
+    except (OSError, ValueError, RuntimeError) as exc:
+        print(f"risnoma evaluate: {exc}", file=sys.stderr)
         return 2
     console = Console(quiet=True) if cfg.json else Console()
     try:
         summary = evaluate_run(cfg.checkpoint, room, episodes=cfg.episodes, seed=cfg.seed, out=cfg.out,
                                policies=policies, sets=sets, console=console, per_episode=True)
-    except ValueError as exc:  # endpoint sets that break the room's rules, a network that does not fit
+    except (OSError, ValueError) as exc:  # endpoint sets that break the room's rules, a network that does not fit
         print(f"risnoma evaluate: {exc}", file=sys.stderr)
         return 2
+    if sets is not None:  # Algorithm 2's last line: the optimal pair among the candidates
+        from risnoma.learner.optimal import describe, find_optimal
+
+        ranked = "learned" if "learned" in policies else policies[0]
+        learner = load_checkpoint(cfg.checkpoint)[0] if ranked == "learned" else None
+        out = cfg.out if cfg.out is not None else (Path(cfg.checkpoint).parent if cfg.checkpoint else Path("."))
+        doc = find_optimal(room, sets, learner, ranked, seed=cfg.seed, out=out, source=cfg.endpoints)
+        summary["optimal"] = {k: doc[k] for k in ("rule", "policy", "chosen", "arrived_count", "candidates")}
+        console.print(describe(doc))
+        console.print(f"ranking of every candidate: {out / 'optimal_endpoints.json'}")
     if cfg.json:
         print(json.dumps(summary, indent=2))
     return 0
+
+
+def fetch_predictor_endpoints(connect: tuple[str, ...], run: str, timeout_s: float = 10.0) -> np.ndarray:
+    """The candidate sets a live predictor serves (a query of its endpoints key)."""
+    from risnoma.bus.codec import BusDecodeError, decode
+    from risnoma.bus.keys import Keys
+    from risnoma.bus.messages import Endpoints
+    from risnoma.bus.session import BusConfig, open_session
+
+    key = Keys(run).endpoints()
+    with open_session(BusConfig(connect=list(connect), run=run, connect_timeout_s=timeout_s)) as session:
+        for reply in session.get(key, timeout=timeout_s):
+            if reply.ok is not None:
+                try:
+                    msg = decode(reply.ok.payload.to_bytes(), expected=Endpoints, source=key)
+                except BusDecodeError as exc:
+                    raise ValueError(str(exc)) from None
+                return np.asarray(msg.sets, dtype=np.float64)
+    raise RuntimeError(f"no predictor answered on {key} within {timeout_s:.0f} s (is it up, and ready?)")

@@ -22,7 +22,7 @@ from tensordict import TensorDictBase
 
 from risnoma.bus.codec import BusDecodeError, decode, encode
 from risnoma.bus.keys import Keys
-from risnoma.bus.messages import Demand, PriorityUpdate, RunDims, SampleBatch, Weights
+from risnoma.bus.messages import Demand, Endpoints, PriorityUpdate, RunDims, SampleBatch, Weights
 from risnoma.bus.process import STOP_DEADLINE_S, setup_process
 from risnoma.bus.role import Every, Role
 from risnoma.bus.roles import RoleOptions, parse_role_args, room_table
@@ -79,7 +79,9 @@ def to_loss_batch(msg: SampleBatch) -> TensorDictBase:
 
 
 class _Evaluator:
-    """Greedy rollouts of the current network on the same endpoint sets every time."""
+    """Greedy rollouts of the current network on the same endpoint sets every time: `episodes`
+    uniform sets until the predictor's candidates arrive, then those (all of them, from then on:
+    `source` says which an evaluation used)."""
 
     def __init__(self, room, episodes: int, seed: int) -> None:
         from risnoma.actors.room import RoomEnv
@@ -88,6 +90,18 @@ class _Evaluator:
         self.env = RoomEnv(room, batch_size=[episodes], seed=seed)
         self.sets = self.env.draw_endpoint_sets(episodes)
         self.seed = seed
+        self.source = "uniform"
+
+    def use_candidates(self, sets) -> None:  # type: ignore[no-untyped-def]
+        """Evaluate on the predictor's candidate sets from now on (checked against the room)."""
+        import numpy as np
+
+        from risnoma.actors.room import RoomEnv
+
+        sets = np.asarray(sets, dtype=np.float64)
+        env = RoomEnv(self.room, batch_size=[len(sets)], seed=self.seed)
+        env.assign_endpoints(sets)  # a ValueError names a set that breaks the room's rules
+        self.env, self.sets, self.source = env, sets, "predictor"
 
     def run(self, learner: Learner):
         from risnoma.learner.evaluate import evaluate_policy, summarise
@@ -122,7 +136,7 @@ class LearnerRole:
         self.keys = Keys(args.bus.run)
         self.counters = {"updates": self.learner.updates, "batches_received": 0, "batches_rejected": 0,
                          "weights_version": self.version, "loss": 0.0, "updates_per_s": 0.0, "eval_sum_rate": None,
-                         "eval_arrived": None, "evaluations": 0}
+                         "eval_arrived": None, "evaluations": 0, "endpoints_rejected": 0}
         self.role = role = Role("learner", self.ident, session, self.keys, args.status_file)
         self._latest_weights: bytes = b""
         self._batches = role.subscriber("batches", self.keys.batches(self.ident), zenoh.handlers.FifoChannel(64))
@@ -133,6 +147,7 @@ class LearnerRole:
         role.queryable("weights", self.keys.weights(), self._queries.put)
         # A replay that (re)starts has no credits of ours: ask again when its token appears.
         self._replay_up = role.watch_alive("replay", zenoh.handlers.FifoChannel(16))
+        self._endpoints = role.subscriber("endpoints", self.keys.endpoints(), zenoh.handlers.RingChannel(1))
         self._recent: deque[tuple[float, int]] = deque(maxlen=64)
         self.evaluator = _Evaluator(self.room, self.cfg.eval_episodes, self.cfg.eval_seed)
 
@@ -180,7 +195,25 @@ class LearnerRole:
         if self.learner.updates % self.cfg.weights_every == 0:
             self.publish_weights()
 
+    def _take_endpoints(self, payload: bytes, source: str) -> None:
+        if self.evaluator.source == "predictor":
+            return  # the same sets every time: the first candidates stay
+        try:
+            msg = decode(payload, expected=Endpoints, source=source)
+            self.evaluator.use_candidates(msg.sets)
+        except (BusDecodeError, ValueError) as exc:
+            self.counters["endpoints_rejected"] += 1
+            log.warning("rejected endpoints: %s", exc)
+            return
+        log.info("evaluating on the predictor's %d candidate sets from now on", len(msg.sets))
+
+    def _poll_endpoints(self) -> None:
+        sample = self._endpoints.try_recv()
+        if sample is not None:
+            self._take_endpoints(sample.payload.to_bytes(), str(sample.key_expr))
+
     def evaluate(self, final: bool = False) -> None:
+        self._poll_endpoints()
         started = time.monotonic()
         reports, mean = self.evaluator.run(self.learner)
         self.counters["eval_sum_rate"] = mean["sum_rate"]
@@ -191,9 +224,13 @@ class LearnerRole:
         if self.cfg.out:
             out = Path(self.cfg.out)
             out.mkdir(parents=True, exist_ok=True)
-            doc = {"updates": self.learner.updates, "weights_version": self.version, "mean": mean,
+            doc = {"updates": self.learner.updates, "weights_version": self.version, "time": time.time(),
+                   "endpoints_source": self.evaluator.source, "mean": mean,
                    "endpoints": self.evaluator.sets.tolist(), "episodes": [r.summary() for r in reports]}
-            (out / "eval.json").write_text(json.dumps(doc, indent=2))
+            (out / "eval.json").write_text(json.dumps(doc, indent=2))  # the latest
+            with open(out / "eval.jsonl", "a") as history:  # every evaluation, one line each
+                history.write(json.dumps({k: doc[k] for k in ("updates", "weights_version", "time",
+                                                               "endpoints_source", "mean")}) + "\n")
             if final:
                 from risnoma.learner.plots import trajectory_figure
 
@@ -213,6 +250,9 @@ class LearnerRole:
 
     def run(self, stop) -> int:
         self.publish_weights()  # version 1: actors start acting with the initial network
+        for reply in self.role.get("endpoints", self.keys.endpoints(), timeout=1.0):  # a predictor already up
+            if reply.ok is not None:
+                self._take_endpoints(reply.ok.payload.to_bytes(), f"get {self.keys.endpoints()}")
         self.ask(self.cfg.inflight)
         metrics, evaluation = Every(self.cfg.metrics_every_s), Every(self.cfg.eval_every_s)
         checkpoint = Every(self.cfg.checkpoint_every_s)

@@ -1,4 +1,4 @@
-"""`risnoma train --single-process`: collector, prioritized replay and the D3QN learner in one
+"""`risnoma train`: collector, prioritized replay and the D3QN learner in one
 process. The single-machine reference the distributed system is measured against.
 
 Loop: the torchrl collector steps `envs` rooms `steps_per_batch` times with epsilon-greedy over
@@ -46,10 +46,12 @@ EPISODE_FIELDS = ["episode", "frames", "return", "sum_rate", "steps", "refused",
 
 @dataclass
 class TrainConfig:
-    """Flags of `risnoma train`."""
+    """Train D3QN in one process: rooms, prioritized buffer and learner, then evaluation beside the
+    baselines. Example: risnoma train --frames 140000 --out runs/single (the distributed system: risnoma up)."""
 
-    single_process: bool = False
-    """run rooms, replay and learner in this one process (the reference mode)"""
+    single_process: bool = True
+    """kept for old command lines: `risnoma train` is always the one-process trainer (the
+    distributed one is `risnoma up`)"""
     learner: Annotated[LearnerConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=LearnerConfig)
     replay: ReplayConfig = field(default_factory=ReplayConfig)
     """the prioritized buffer, as the replay service's ([replay] table; --replay.batch-size, ...)"""
@@ -249,10 +251,6 @@ def main(argv: list[str]) -> int:
         print(f"risnoma train: {exc}", file=sys.stderr)
         return 2
     cfg = tyro.cli(TrainConfig, args=argv, default=defaults, prog="risnoma train")
-    if not cfg.single_process:
-        print("risnoma train: the distributed learner is started by `risnoma up` (or `risnoma learner`); "
-              "pass --single-process for the one-process reference")
-        return 2
     stop = setup_process("train", "single", cfg.threads)
     try:
         room = load_room(cfg.config, cfg.scheme)

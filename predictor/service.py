@@ -59,6 +59,11 @@ class PredictorConfig(ModelConfig):
     """save the fitted model to PATH.safetensors + PATH.json."""
     metrics_every_s: float = 5.0
     """publish metrics this often, s."""
+    out: Path | None = None
+    """also write the candidate sets to this JSON file ({"sets": [S][X][4] metres, "report": ...}),
+    what `risnoma evaluate --endpoints FILE` reads."""
+    serve: bool = True
+    """serve the candidates on the bus; --no-serve (with --out) fits, writes the file and exits, no bus needed."""
 
     def __post_init__(self) -> None:
         if self.n < 10:
@@ -69,6 +74,10 @@ class PredictorConfig(ModelConfig):
             self.model = Path(self.model)
         if self.save is not None:
             self.save = Path(self.save)
+        if self.out is not None:
+            self.out = Path(self.out)
+        if not self.serve and self.out is None:
+            raise ValueError("--no-serve needs --out FILE (else the candidates go nowhere)")
 
     def model_config(self) -> ModelConfig:
         """The model's settings alone (what `fit` takes and a saved model records)."""
@@ -118,6 +127,17 @@ def build_endpoints(model: Predictor, room_cfg) -> Endpoints:
     return make_endpoints(sets, report)
 
 
+def write_endpoints(msg: Endpoints, path: Path) -> None:
+    """The candidate sets as JSON (written atomically): {"sets": [S][X][4] in metres, "report": {...}}."""
+    import json
+    import os
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps({"sets": msg.sets, "report": msg.report}, indent=1))
+    os.replace(tmp, path)
+
+
 def _prepare(cfg: PredictorConfig, room_cfg, state: _State) -> None:
     """Fit or load, snap, encode; runs in a worker thread."""
     try:
@@ -137,6 +157,9 @@ def _prepare(cfg: PredictorConfig, room_cfg, state: _State) -> None:
             paths = save(model, cfg.save)
             log.info("model saved to %s", ", ".join(map(str, paths)))
         msg = build_endpoints(model, room_cfg)
+        if cfg.out is not None:
+            write_endpoints(msg, cfg.out)
+            log.info("candidate sets written to %s", cfg.out)
         state.message, state.payload = msg, encode(msg)
         m = msg.report["metrics"]
         log.info("ready: %d sets; test RMSE lstm %.4f arima %.4f fusion %.4f (I %.3f, accepted %s) in %.1f s",
@@ -212,6 +235,10 @@ def serve(args: Args, stop: threading.Event, room_cfg=None) -> int:
     the fit failed). ``room_cfg`` defaults to ``resolve_room(args)``."""
     cfg = args.predictor
     room_cfg = resolve_room(args) if room_cfg is None else room_cfg
+    if not cfg.serve:  # fit (or load), write --out, done: no bus
+        state = _State()
+        _prepare(cfg, room_cfg, state)
+        return 0 if state.error is None else 1
     keys = Keys(args.bus.run)
     session = open_session_or_log(args.bus, log)
     if session is None:

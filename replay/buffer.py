@@ -40,7 +40,7 @@ from torchrl.data import LazyTensorStorage, TensorDictPrioritizedReplayBuffer
 
 from risnoma.bus.messages import PriorityUpdate, RunDims, SampleBatch, TransitionBatch
 from risnoma.bus.transition import FIELDS_BY_NAME, PRIORITY_KEY, as_transitions, from_flat, to_flat
-from risnoma.bus.validate import Invalid, check_transitions
+from risnoma.bus.validate import Invalid, check_transition_tensors
 from risnoma.replay.config import ReplayConfig
 from risnoma.replay.torchrl_state import priority_eps, set_tree_values, set_writer_cursor, tree_values, writer_cursor
 
@@ -219,7 +219,7 @@ class PrioritizedReplay:
         self._check_tensors(path, tensors, n)
         rb = self._make()
         if n:
-            rb.extend(from_flat({name: tensors[name] for name in FIELDS_BY_NAME}))
+            rb.extend(from_flat({name: tensors[name] for name in FIELDS_BY_NAME}, n))
             tree = tensors[_TREE]
             if state.get("alpha") == self.cfg.alpha:  # exact: write the trees as they were
                 set_tree_values(rb, torch.arange(n), tree)
@@ -249,10 +249,11 @@ class PrioritizedReplay:
         missing = sorted(set(FIELDS_BY_NAME) - set(tensors))
         if missing:
             raise CheckpointError(f"{path}: {_DATA} lacks {missing}")
-        stored = TransitionBatch(from_flat({name: tensors[name] for name in FIELDS_BY_NAME}), "checkpoint", 0)
+        stored = {name: tensors[name] for name in FIELDS_BY_NAME}
         try:
-            if check_transitions(stored, self.dims) != n:
-                raise Invalid(f"holds {len(stored)} transitions, state.json says {n}")
+            held = check_transition_tensors(stored, self.dims)
+            if held != n:
+                raise Invalid(f"holds {held} transitions, state.json says {n}")
         except Invalid as exc:
             raise CheckpointError(f"{path}: {exc}") from None
         tree = tensors[_TREE]

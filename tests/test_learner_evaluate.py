@@ -57,9 +57,11 @@ def test_train_cli_applies_file_and_flags(run: Path) -> None:
     assert state["counters"]["frames"] >= 600 and state["counters"]["updates"] > 0
 
 
-def test_train_needs_single_process(capsys: pytest.CaptureFixture[str]) -> None:
-    assert tr.main(["--frames", "10"]) == 2
-    assert "--single-process" in capsys.readouterr().out
+def test_plain_train_trains(tmp_path: Path) -> None:
+    """`risnoma train` is the one-process trainer with or without --single-process (kept as a no-op)."""
+    assert tr.main(["--frames", "64", "--envs", "4", "--warmup-frames", "32", "--out", str(tmp_path / "plain"),
+                    "--no-progress", "--eval-episodes", "0"]) == 0
+    assert (tmp_path / "plain" / "checkpoint" / "state.json").exists()
 
 
 def test_every_policy_reports_arrival_for_every_episode(run: Path, tmp_path: Path) -> None:
@@ -94,7 +96,9 @@ def test_evaluate_cli_json_and_endpoint_file(run: Path, tmp_path: Path, capsys: 
                     "--endpoints", str(tmp_path / "sets.json"), "--json"])
     assert code == 0
     out = json.loads(capsys.readouterr().out)
-    assert list(out) == ["shortest"] and isinstance(out["shortest"]["episodes"][0]["arrived"], bool)
+    assert list(out) == ["shortest", "optimal"] and isinstance(out["shortest"]["episodes"][0]["arrived"], bool)
+    assert out["optimal"]["policy"] == "shortest" and out["optimal"]["candidates"] == 1  # the sets ranked
+    assert (run / "run" / "optimal_endpoints.json").exists()  # beside the checkpoint without --out
 
 
 def test_evaluate_cli_rejects_learned_without_checkpoint() -> None:
