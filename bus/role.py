@@ -19,6 +19,7 @@ key table (`bus.keys.KEY_TABLE`) does not give that role, so the table is the wi
 from __future__ import annotations
 
 import logging
+import queue
 import time
 from collections import Counter
 from pathlib import Path
@@ -87,6 +88,17 @@ class Rejects:
             self._last, self._quiet = now, 0
         else:
             self._quiet += 1
+
+
+class Inbox(queue.Queue):
+    """What Zenoh callbacks hand to a role's main thread (`put` from any thread, `get` in the loop).
+
+    A `queue.Queue`, on purpose not a `queue.SimpleQueue`: in CPython 3.11 a signal handler that
+    runs during `SimpleQueue.get(timeout=t)` and returns after the deadline leaves the remaining
+    timeout negative, which the lock takes as "wait forever" (threading's locks check for it;
+    `_queue` does not). The replay's loop then blocked in `get` after its SIGTERM until its stop
+    deadline killed it, whenever nothing more arrived: the stop that sometimes failed
+    (tests/test_bus_role.py reproduces it)."""
 
 
 class Role:
@@ -188,4 +200,4 @@ class Role:
         self.close()
 
 
-__all__ = ["Role", "Every", "Rejects", "WiringError", "may_publish", "may_subscribe"]
+__all__ = ["Role", "Inbox", "Every", "Rejects", "WiringError", "may_publish", "may_subscribe"]

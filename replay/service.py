@@ -24,7 +24,7 @@ from risnoma.bus.codec import BusDecodeError, decode, encode
 from risnoma.bus.keys import Keys
 from risnoma.bus.messages import Demand, PriorityUpdate, RunDims, TransitionBatch
 from risnoma.bus.process import STOP_DEADLINE_S, setup_process
-from risnoma.bus.role import Every, Rejects, Role
+from risnoma.bus.role import Every, Inbox, Rejects, Role
 from risnoma.bus.roles import RoleOptions, parse_role_args, room_table
 from risnoma.bus.session import open_session_or_log
 from risnoma.replay.buffer import CheckpointError, PrioritizedReplay, find_checkpoint
@@ -61,7 +61,7 @@ class ReplayService:
         self.rejects = Rejects(log, loud=3, every_s=_LOG_EVERY_S)
         self.counters: Counter[str] = Counter()
         self.restored = 0
-        self._inbox: queue.SimpleQueue[tuple[str, str, bytes]] = queue.SimpleQueue()
+        self._inbox: Inbox = Inbox()  # (kind, key, bytes) from the subscribers' callbacks
         self._batch_pubs: dict[str, zenoh.Publisher] = {}
         self._rate_mark = (time.monotonic(), 0, 0)
         self._rates = {"inserts_per_s": 0.0, "samples_per_s": 0.0}

@@ -66,6 +66,32 @@ def test_a_cycle_of_orders_is_refused(monkeypatch: pytest.MonkeyPatch) -> None:
         keys.start_order(["replay", "learner"])
 
 
+def test_a_wait_interrupted_past_its_deadline_returns() -> None:
+    """A stop signal whose handler outlives the wait's timeout (a log write on a busy machine):
+    `Inbox.get(timeout)` returns (CPython 3.11's `SimpleQueue.get(timeout)` blocks for good here:
+    the replay's rare failed stop). Run in a child process, so a hang cannot hold up the tests."""
+    import subprocess
+    import sys
+    import textwrap
+
+    code = textwrap.dedent("""
+        import os, queue, signal, threading, time
+        from risnoma.bus.role import Inbox
+        q = Inbox()
+        signal.signal(signal.SIGTERM, lambda s, f: time.sleep(0.05))
+        threading.Thread(target=lambda: (time.sleep(0.005), os.kill(os.getpid(), signal.SIGTERM))).start()
+        try:
+            q.get(timeout=0.02)
+        except queue.Empty:
+            print("returned")
+    """)
+    try:
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=10).stdout
+    except subprocess.TimeoutExpired:
+        out = "hung"
+    assert out.strip() == "returned"
+
+
 def test_every_fires_once_per_interval() -> None:
     timer = Every(1.0, now=0.0)
     assert not timer.due(0.5) and timer.due(1.0) and not timer.due(1.5) and timer.due(2.1)
