@@ -65,6 +65,9 @@ class ActorConfig:
     """discount for the initial priorities (None: the [learner] table's gamma, 0.9 by default)"""
     weights_timeout_s: float = 30.0
     """how long to wait for the first weights before acting (0: start with random weights at once)"""
+    max_version_jump: int = 100_000
+    """weights more than this many versions ahead of the ones held are refused (a forged version
+    of 1e9 would otherwise freeze the actor on it: every real one after it looks old)"""
     endpoints_timeout_s: float = 1.0
     """how long the start-up query for the predictor's endpoints waits"""
     metrics_every_s: float = 1.0
@@ -120,6 +123,7 @@ class Actor:
         self.endpoints_source = "uniform"
         self.steps_per_s = 0.0
         self.rejects = Rejects(log, loud=_LOUD_REJECTS, every_s=10.0)
+        self._learner_restarted = False  # a learner token reappeared: take its next weights
         self.role = Role("actor", self.ident, session, self.keys, args.status_file)
 
     # ---- weights and endpoints ---------------------------------------------------------
@@ -128,15 +132,26 @@ class Actor:
         self.rejects(what, source, exc)
 
     def _take_weights(self, payload: bytes, source: str) -> None:
+        """The version rule: newer than the held version (older ones are stale, ignored) and at
+        most `max_version_jump` ahead of it (further is refused and counted); once a learner's
+        liveliness token appears again (a restart, perhaps from an older checkpoint) the next
+        weights are taken whatever their version, within the same jump from 0."""
         try:
             msg = decode(payload, expected=Weights, reference=self.reference, source=source)
-            if msg.version <= self.version:
+            floor = -1 if self._learner_restarted else self.version
+            if msg.version <= floor:
                 self.counts["weights_stale"] += 1
                 return
+            if msg.version > max(floor, 0) + self.cfg.max_version_jump:
+                raise ValueError(f"weights version {msg.version} is more than {self.cfg.max_version_jump} ahead of "
+                                 f"the held version {self.version} (forged, or from another run?)")
             self.net.load_state_dict(msg.state, strict=True)
-        except (BusDecodeError, RuntimeError) as exc:
+        except (BusDecodeError, RuntimeError, ValueError) as exc:
             self._reject("weights", source, exc)
             return
+        if self._learner_restarted and msg.version <= self.version:
+            log.warning("a restarted learner publishes version %d (held %d): following it", msg.version, self.version)
+        self._learner_restarted = False
         if self.version < 0:
             log.info("acting with weights version %d from %s", msg.version, msg.learner_id)
         else:
@@ -162,6 +177,10 @@ class Actor:
                 log.warning("get %s: error reply: %s", key, reply.err.payload.to_string()[:200])
 
     def _poll(self) -> None:
+        while (token := self.learner_up.try_recv()) is not None:
+            if token.kind == zenoh.SampleKind.PUT and self.version >= 0:
+                log.info("learner %s is up again: its next weights are taken whatever their version", token.key_expr)
+                self._learner_restarted = True
         sample = self.weights_sub.try_recv()
         if sample is not None:
             self._take_weights(sample.payload.to_bytes(), str(sample.key_expr))
@@ -233,6 +252,7 @@ class Actor:
             self.weights_sub = role.subscriber("weights", keys.weights(), zenoh.handlers.RingChannel(1))
             self.endpoints_sub = role.subscriber("endpoints", keys.endpoints(), zenoh.handlers.RingChannel(1))
             self.publisher = role.publisher("transitions", keys.transitions(self.ident))
+            self.learner_up = role.watch_alive("learner", zenoh.handlers.FifoChannel(16))
             log.info("actor %s: %d rooms, epsilon %.4g, gamma %g, batch %d, network %s (%s)", self.ident, cfg.envs,
                      self.epsilon, self.gamma, cfg.batch, list(self.net.nvec),
                      "dueling" if self.net.dueling else "plain")

@@ -127,6 +127,20 @@ def test_actor_follows_weights_rejects_garbage_and_counts_exactly(bus: Bus, tmp_
         assert _wait(lambda: (bus.session.put(KEYS.weights(), _weights(2, 2), **put), time.sleep(0.3),
                               _counters(status)["weights_version"] == 2)[-1], 20, proc), "version 2 not taken"
         assert _wait(lambda: 2 in {int(v) for b in _decoded(bus.samples) for v in b.data["weights_version"]}, 20, proc)
+        # An outsider's weights with a version far ahead (the freeze attack): refused, counted.
+        n = _counters(status)["weights_rejected"]
+        assert _wait(lambda: (bus.session.put(KEYS.weights(), _weights(10**9, 9), **put), time.sleep(0.3),
+                              _counters(status)["weights_rejected"] > n)[-1], 20, proc), "forged version taken"
+        assert _counters(status)["weights_version"] == 2
+        assert _wait(lambda: (bus.session.put(KEYS.weights(), _weights(3, 3), **put), time.sleep(0.3),
+                              _counters(status)["weights_version"] == 3)[-1], 20, proc), "real version 3 not taken"
+        # A learner that restarts from an older checkpoint (its token appears again): followed.
+        token = bus.session.liveliness().declare_token(KEYS.alive("learner", "0"))
+        try:
+            assert _wait(lambda: (bus.session.put(KEYS.weights(), _weights(1, 4), **put), time.sleep(0.3),
+                                  _counters(status)["weights_version"] == 1)[-1], 20, proc), "restarted learner ignored"
+        finally:
+            token.undeclare()
         proc.send_signal(signal.SIGINT)
         out = proc.communicate(timeout=30)[0].decode()
     finally:
@@ -142,8 +156,8 @@ def test_actor_follows_weights_rejects_garbage_and_counts_exactly(bus: Bus, tmp_
     assert sum(len(b) for b in batches) == c["sent_transitions"] and len(batches) == c["sent_batches"]
     assert all(len(b) == 32 and b.actor_id == "0" for b in batches)
     assert [b.seq for b in batches] == list(range(len(batches)))
-    assert c["weights_rejected"] >= 2 and c["weights_version"] == 2
-    assert {1, 2} <= set(c["weights_versions"])
+    assert c["weights_rejected"] >= 3 and c["weights_version"] == 1  # the restarted learner's
+    assert {1, 2, 3} <= set(c["weights_versions"]) and 10**9 not in c["weights_versions"]
     assert {int(v) for b in batches for v in b.data["weights_version"]} == set(c["weights_versions"])
     assert all(bool((b.data["priority"] > 0).all()) for b in batches)
     assert c["endpoints_rejected"] == 0 and c["endpoints_source"] == "predictor" and c["epsilon"] == pytest.approx(0.4)
