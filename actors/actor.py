@@ -92,7 +92,8 @@ class ActorConfig:
 
 @dataclasses.dataclass
 class Args(RoleOptions):
-    """`risnoma actor`: the common role flags plus the actor's own settings."""
+    """An actor: steps a batch of rooms with its copy of the Q-network, publishes transitions.
+    Example: risnoma actor --config deploy/hosts.toml --id 0 --n-actors 4"""
 
     actor: ActorConfig = dataclasses.field(default_factory=ActorConfig)
 

@@ -33,7 +33,8 @@ def router_main(argv: list[str]) -> int:
 
 @dataclasses.dataclass
 class RecordArgs:
-    """Capture every message of a run to an MCAP file (SIGINT/SIGTERM finish the file)."""
+    """Capture every message of a run to an MCAP file (SIGINT/SIGTERM finish the file).
+    Example: risnoma record --connect tcp/127.0.0.1:7447 --run myrun --out run.mcap"""
 
     out: Path = Path("run.mcap")
     """MCAP file to write."""
@@ -84,7 +85,7 @@ def record_main(argv: list[str]) -> int:
 
 @dataclasses.dataclass
 class InspectArgs:
-    """Summarise, decode or export an MCAP capture."""
+    """Summarise, decode or export an MCAP capture. Example: risnoma inspect run.mcap --topic 'risnoma/*/weights' --show 1"""
 
     path: tyro.conf.Positional[Path]
     """The MCAP file."""
@@ -129,15 +130,38 @@ def inspect_main(argv: list[str]) -> int:
         for file in files:
             print(f"  {file}")
         return 0
+    with open(args.path, "rb") as f:
+        if f.read(8) != b"\x89MCAP0\r\n":
+            print(f"risnoma inspect: {args.path} is not an MCAP file (no MCAP magic at its start)", file=sys.stderr)
+            return 2
     dims = RunDims(args.obs_dim, args.nvec) if args.obs_dim is not None and args.nvec is not None else None
     summary = inspect.summarise(args.path, dims)
     print(json.dumps(summary, indent=2) if args.json else inspect.format_summary(summary))
-    return 0
+    # Scripts can rely on the exit status: 1 for a file the seeking reader cannot load, or messages
+    # that fail validation (what was readable is summarised above either way).
+    code = 0
+    from mcap.reader import make_reader
+
+    try:
+        with open(args.path, "rb") as f:
+            finished = make_reader(f).get_summary() is not None
+    except Exception as exc:  # noqa: BLE001  (mcap raises several types on a cut file)
+        finished, why = False, f"{type(exc).__name__}: {exc}"
+    else:
+        why = "no summary section"
+    if not finished:
+        print(f"risnoma inspect: {args.path} is not a finished MCAP file ({why}; cut short?)", file=sys.stderr)
+        code = 1
+    if summary.get("invalid"):
+        print(f"risnoma inspect: {summary['invalid']} message(s) fail validation", file=sys.stderr)
+        code = 1
+    return code
 
 
 @dataclasses.dataclass
 class PlayArgs:
-    """Publish an MCAP capture back onto Zenoh, like `ros2 bag play`."""
+    """Publish an MCAP capture back onto Zenoh, like `ros2 bag play`.
+    Example: risnoma play run.mcap --fast --connect tcp/127.0.0.1:7447"""
 
     path: tyro.conf.Positional[Path]
     """The MCAP file."""

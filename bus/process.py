@@ -29,7 +29,7 @@ def setup_process(role: str, ident: str, threads: int = 1, stop_deadline_s: floa
     Args:
         role: the role name (``actor``, ``replay``, ...).
         ident: this process's id within its role.
-        threads: torch intra-op and inter-op threads (seven processes share two cores: keep it 1);
+        threads: torch intra-op and inter-op threads (the processes of one machine share its cores: keep it 1);
             0 leaves torch alone and unimported (the router needs none).
         stop_deadline_s: a service's promise to stop: if it is still running this long after the
             first SIGINT/SIGTERM, every thread's stack goes to stderr (its log) and it exits

@@ -42,7 +42,7 @@ class RoleOptions:
     id: str = "0"
     """This process's id within its role (actor 0, 1, ...)."""
     threads: int = 1
-    """torch threads for this process (seven processes share two cores)."""
+    """torch threads for this process (every process of a machine shares its cores: 1 unless it has them to itself)."""
     status_file: Path | None = None
     """Where to keep this process's counters as JSON (rewritten atomically, read by `risnoma up`)."""
     bus: BusConfig = dataclasses.field(default_factory=BusConfig)

@@ -12,7 +12,7 @@ log = logging.getLogger(__name__)
 
 @dataclasses.dataclass
 class RouterConfig:
-    """Options of `risnoma router`."""
+    """A Zenoh router every process of a run connects to. Example: risnoma router --listen tcp/0.0.0.0:7447"""
 
     listen: list[str] = dataclasses.field(default_factory=lambda: ["tcp/0.0.0.0:7447"])
     """Endpoints to listen on (clients connect here)."""

@@ -2,21 +2,33 @@
 
 `risnoma up` on this machine with `deploy/local.toml`: router, replay, learner, predictor, two
 actors and the recorder, for a few minutes; then the summary, the final greedy evaluation and its
-trajectory figure, and the MCAP capture of every message, all under `runs/<run>/`.
+trajectory figure, the optimal endpoint pair among the predictor's candidates, and the MCAP
+capture of every message, all under `runs/<run>/`.
 """
 from __future__ import annotations
 
-import argparse
 import time
+from dataclasses import dataclass
 from pathlib import Path
+
+import tyro
+
+
+@dataclass
+class RunConfig:
+    """The main job: the whole system on this machine for a few minutes, then its results.
+    Example: risnoma run --minutes 5"""
+
+    minutes: float = 3.0
+    """training budget once everything is up"""
+    actors: int = 2
+    """actor processes"""
+    port: int = 0
+    """router port on 127.0.0.1 (0: a free one)"""
 
 
 def main(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="risnoma run", description=__doc__.splitlines()[0])
-    parser.add_argument("--minutes", type=float, default=3.0, help="training budget once everything is up")
-    parser.add_argument("--actors", type=int, default=2, help="actor processes")
-    parser.add_argument("--port", type=int, default=0, help="router port on 127.0.0.1 (0: a free one)")
-    args = parser.parse_args(argv)
+    args = tyro.cli(RunConfig, args=argv, prog="risnoma run")
     from risnoma.deploy import up
 
     run = time.strftime("run-%Y%m%d-%H%M%S")

@@ -40,7 +40,8 @@ DEFAULT_CONFIG = Path(__file__).with_name("local.toml")
 
 @dataclass
 class UpConfig:
-    """Start the whole system on this machine (router, replay, learner, predictor, actors, recorder)."""
+    """Start the whole system on this machine (router, replay, learner, predictor, actors, recorder).
+    Example: risnoma up --actors 2 --minutes 5 --capture run.mcap"""
 
     config: Path = DEFAULT_CONFIG
     """System configuration TOML given to every role ([bus], [room], [actor], [replay], [learner], ...)."""
@@ -58,7 +59,7 @@ class UpConfig:
     out: Path | None = None
     """Run folder (default runs/<run name>)."""
     run: str = ""
-    """Run name: the key prefix risnoma/<run>/ (default: up-<date>-<time>)."""
+    """Run name, the key prefix risnoma/<run>/; empty: up-<date>-<time>."""
     port: int = 7447
     """TCP port of the router on 127.0.0.1 (0: any free port)."""
     predictor: bool = True

@@ -64,7 +64,8 @@ class LearnerServiceConfig:
 
 @dataclass
 class Args(RoleOptions):
-    """The distributed learner: trains on replay batches, publishes priorities and weights."""
+    """The distributed learner: trains on replay batches, publishes priorities and weights.
+    Example: risnoma learner --config deploy/local.toml --out runs/myrun"""
 
     learner: LearnerConfig = field(default_factory=LearnerConfig)
     learner_service: LearnerServiceConfig = field(default_factory=LearnerServiceConfig)

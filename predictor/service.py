@@ -86,7 +86,8 @@ class PredictorConfig(ModelConfig):
 
 @dataclass
 class Args(RoleOptions):
-    """`risnoma predictor`: the LSTM-ARIMA endpoint predictor service (common role flags plus its own)."""
+    """The LSTM-ARIMA endpoint predictor: fits, then serves candidate endpoint sets (`predictor report`: its RMSE table).
+    Example: risnoma predictor --config deploy/local.toml   (or: risnoma predictor --out cands.json --no-serve)"""
 
     room: Path | None = None
     """room TOML whose free cells, bands, robots and separation the candidates snap to (its [room]

@@ -40,7 +40,8 @@ _LOG_EVERY_S = 10.0
 
 @dataclass
 class Args(RoleOptions):
-    """Flags of `risnoma replay` (over the `[bus]` and `[replay]` tables of `--config`)."""
+    """The prioritized replay service: validates and stores transitions, serves sample batches on demand.
+    Example: risnoma replay --config deploy/local.toml --checkpoint-dir runs/myrun/replay"""
 
     replay: ReplayConfig = field(default_factory=ReplayConfig)
 

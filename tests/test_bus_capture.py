@@ -159,9 +159,13 @@ def test_inspect_counts_invalid_messages(endpoint: str, tmp_path: Path, capsys: 
         _publish(ps, [(keys.demand("l0"), encode(Demand("l0", 1))), (keys.demand("l0"), b"garbage")])
         assert _wait(lambda: recorder.written >= 2)
         recorder.stop()
-    assert inspect_main([str(path)]) == 0
-    text = capsys.readouterr().out
-    assert "invalid: 1" in text and "neither safetensors nor JSON" in text
+    assert inspect_main([str(path)]) == 1  # scripts can rely on it
+    captured = capsys.readouterr()
+    assert "invalid: 1" in captured.out and "neither safetensors nor JSON" in captured.out
+    assert "1 message(s) fail validation" in captured.err
+    (tmp_path / "not.mcap").write_bytes(b"hello, not a capture")
+    assert inspect_main([str(tmp_path / "not.mcap")]) == 2
+    assert "is not an MCAP file" in capsys.readouterr().err
 
 
 def test_killed_recorder_leaves_readable_prefix_then_play(endpoint: str, tmp_path: Path,
@@ -183,8 +187,9 @@ def test_killed_recorder_leaves_readable_prefix_then_play(endpoint: str, tmp_pat
     prefix = [(r.topic, r.data) for r in capture.records()]
     assert capture.truncated and len(prefix) >= 100
     assert prefix == stream[: len(prefix)]
-    assert inspect_main([str(path)]) == 0
-    assert "CUT SHORT" in capsys.readouterr().out
+    assert inspect_main([str(path)]) == 1  # what was readable is summarised, and the status says it is cut
+    captured = capsys.readouterr()
+    assert "CUT SHORT" in captured.out and "is not a finished MCAP file" in captured.err
 
     # play --fast into a fresh subscriber delivers every message of the capture
     with _session(endpoint, "kill") as sub_session:

@@ -14,14 +14,15 @@ from risnoma.actors.room.config import SCHEMES, ConfigError, RoomConfig
 
 @dataclass
 class RatesArgs:
-    """Exact gains and rates of one room state (room.md sections 3-4)."""
+    """Exact gains and rates of one room state (room.md sections 3-4).
+    Example: risnoma room rates --positions "1.05,5.45;4.05,5.45;6.95,5.45" --phases 0,2,4,6 --powers 3,2,0"""
 
     positions: str
     """Robot positions 'x,y;x,y;x,y' in metres."""
     phases: str
     """Phase index per sub-surface, 'n,n,n,n' (0 .. 2^B0 - 1)."""
     powers: str
-    """Power level per robot, 'n,n,n' (0 .. a - 1)."""
+    """Power level per robot, 'n,n,n' (0 .. power_levels - 1: the room's a levels, 4 by default)."""
     order: str = "optimal"
     """Decoding order: optimal, fixed, random, or an explicit permutation 'i,j,k' (first decoded first)."""
     scheme: str | None = None
@@ -38,12 +39,13 @@ class RatesArgs:
 
 @dataclass
 class MapArgs:
-    """A picture of the room: obstacles, AP, RIS, bands, blind zones and the best rate per cell."""
+    """A picture of the room: obstacles, AP, RIS, bands, blind zones and the best rate per cell.
+    Example: risnoma room map --out room.png --scheme RIS-OMA"""
 
     out: Path = Path("room.png")
     """Output PNG."""
     scheme: str | None = None
-    """Scheme (see `room rates --help`; default: the config's, else RIS-NOMA)."""
+    """Scheme: one of RIS-NOMA, RIS-NOMA-2bit, RIS-NOMA-1bit, RIS-Random-NOMA, RIS-Fix-NOMA, RIS-OMA, Without-RIS-NOMA, Without-RIS-OMA (default: the config's, else RIS-NOMA)."""
     elements: int | None = None
     """K: RIS elements (default: the config's, else 20)."""
     config: Path | None = None
@@ -52,7 +54,8 @@ class MapArgs:
 
 @dataclass
 class DemoArgs:
-    """Random and shortest-path episodes on the default room, with a readable summary."""
+    """Random and shortest-path episodes on the default room, with a readable summary.
+    Example: risnoma room demo --episodes 2"""
 
     episodes: int = 4
     """Episodes per policy (the same endpoint sets for every policy)."""

@@ -34,8 +34,13 @@ def demo(config: RoomConfig, episodes: int = 4, seed: int = 0,
     results: dict[str, list[EpisodeReport]] = {}
     for name in policies:
         start = time.perf_counter()
-        with console.status(f"{name}: rolling out {episodes} episodes"):
-            results[name] = run_episodes(config, POLICIES[name](config), sets, seed)
+        with console.status(f"{name}: rolling out {episodes} episodes") as status:
+            def progress(t: int, horizon: int, running: int, name: str = name, start: float = start) -> None:
+                spent = time.perf_counter() - start
+                left = spent / max(t, 1) * max(horizon - t, 0)
+                status.update(f"{name}: step {t} of at most {horizon}, {running} of {episodes} episodes running, "
+                              f"{spent:.0f} s so far, at most ~{left:.0f} s left")
+            results[name] = run_episodes(config, POLICIES[name](config), sets, seed, on_step=progress)
         console.print(f"  {name}: done in {time.perf_counter() - start:.1f} s")
     console.print(compare_table("Baseline policies on the same endpoint sets", results))
     return results

@@ -48,10 +48,11 @@ def endpoint_sets(config: RoomConfig, n: int, seed: int = 0) -> np.ndarray:
 
 @torch.no_grad()
 def run_episodes(config: RoomConfig, policy: Policy, sets: np.ndarray | torch.Tensor, seed: int = 0,
-                 env: RoomEnv | None = None) -> list[EpisodeReport]:
+                 env: RoomEnv | None = None, on_step=None) -> list[EpisodeReport]:  # type: ignore[no-untyped-def]
     """Roll out `policy` once on each endpoint set, all sets side by side in one batched env.
 
-    Policies with a `bind(env)` method (the planners) are bound to the env first.
+    Policies with a `bind(env)` method (the planners) are bound to the env first. `on_step(t,
+    horizon, running)` is called after every step (progress for a person waiting).
     """
     sets = np.asarray(sets, dtype=np.float64)
     env = env or RoomEnv(config, batch_size=[len(sets)], seed=seed)
@@ -86,6 +87,8 @@ def run_episodes(config: RoomConfig, policy: Policy, sets: np.ndarray | torch.Te
                 r.arrived = bool(out["terminated"][b])
         live &= ~out["done"].squeeze(1)
         td = out
+        if on_step is not None:
+            on_step(max(r.steps for r in reports), int(env.horizon.max()), int(live.sum()))
     for b, r in enumerate(reports):
         r.path_length = (moved[b] * config.cell).round(6).tolist()
     return reports
