@@ -157,14 +157,23 @@ def evaluate_run(checkpoint: str | Path | None, room: RoomConfig, episodes: int 
         reports[name] = evaluate_policy(room, name, sets, learner, seed=seed, env=env)
         log.info("evaluated %s on %d endpoint sets", name, len(sets))
     summary = {name: summarise(reps) for name, reps in reports.items()}
+    bound = None
+    if room.fading == "mean":  # what no policy can exceed (actors.room.bound), to say how far each is
+        from risnoma.actors.room.bound import trajectory_upper_bound
+
+        bound = trajectory_upper_bound(room, sets, seed=seed).tolist()
     if per_episode:
         for name, s in summary.items():
             print_table(f"{name}: per episode", {f"episode {i}": e for i, e in enumerate(s["episodes"])}, console)
-    print_table(f"mean over {len(sets)} episodes (same endpoints)", {n: s["mean"] for n, s in summary.items()}, console)
+    rows = {n: s["mean"] for n, s in summary.items()}
+    if bound is not None:
+        rows["upper bound"] = {"sum_rate": float(np.mean(bound))}
+    print_table(f"mean over {len(sets)} episodes (same endpoints)", rows, console)
     if out is not None:
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
-        (out / "report.json").write_text(json.dumps({"endpoints": sets.tolist(), "policies": summary}, indent=2))
+        (out / "report.json").write_text(json.dumps({"endpoints": sets.tolist(), "policies": summary,
+                                                     "upper_bound_sum_rate": bound}, indent=2))
         # room.md section 8 per step: positions (incl. start), phases, power levels, decoding order, rates
         steps = {name: [{k: getattr(r, k) for k in STEP_FIELDS} for r in reps] for name, reps in reports.items()}
         (out / "trajectories.json").write_text(json.dumps({"endpoints": sets.tolist(), "policies": steps}))

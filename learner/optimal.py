@@ -62,6 +62,12 @@ def find_optimal(room: Any, sets: np.ndarray, learner: Any = None, policy: str =
     sets = np.asarray(sets, dtype=np.float64)
     reports = evaluate_policy(room, policy, sets, learner, seed=seed)
     doc = ranking(sets, reports, policy, source)
+    if room.fading == "mean":  # each candidate's upper bound (actors.room.bound), in the ranking's order
+        from risnoma.actors.room.bound import trajectory_upper_bound
+
+        bound = trajectory_upper_bound(room, sets, seed=seed)
+        doc["upper_bound"] = [float(bound[i]) for i in doc["candidate_index"]]
+        doc["chosen"]["upper_bound"] = doc["upper_bound"][0]
     if out is not None:
         from risnoma.learner.plots import trajectory_figure
 

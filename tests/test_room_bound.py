@@ -1,0 +1,52 @@
+"""The trajectory sum-rate upper bound (`actors.room.bound`): no rollout of any policy exceeds it,
+on several schemes, and every step's sum-rate stays under the best single-robot capacity."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from risnoma.actors.room import RoomConfig, endpoint_sets, run_episodes
+from risnoma.actors.room.bound import best_single_capacity, trajectory_upper_bound
+from risnoma.actors.room.env import RoomEnv
+from risnoma.actors.room.policies import POLICIES
+from risnoma.learner.evaluate import learned_policy
+from risnoma.learner.config import LearnerConfig
+from risnoma.learner.loss import Learner
+
+
+@pytest.mark.parametrize("scheme", ["RIS-NOMA", "RIS-OMA", "RIS-Random-NOMA", "Without-RIS-NOMA"])
+def test_no_rollout_exceeds_the_bound(scheme: str) -> None:
+    room = RoomConfig(elements=10, scheme=scheme)
+    sets = endpoint_sets(room, 5, seed=7)
+    bound = trajectory_upper_bound(room, sets)
+    capacity = best_single_capacity(room)
+    geo = RoomEnv(room, batch_size=[1]).geometry
+    policies = {name: make(room) for name, make in POLICIES.items()}
+    policies["learned"] = learned_policy(Learner(LearnerConfig(hidden=(16,)), room.obs_dim, room.nvec, seed=1))
+    best = np.zeros(len(sets))
+    for name, policy in policies.items():
+        reports = run_episodes(room, policy, sets, seed=3)
+        for k, r in enumerate(reports):
+            assert r.sum_rate <= bound[k] + 1e-6, (scheme, name, k, r.sum_rate, bound[k])
+            best[k] = max(best[k], r.sum_rate)
+            for pos, rates in zip(r.positions[1:], r.rates):  # every step: sum-rate <= max_i C(cell_i)
+                cells = [geo.cell_of(x, y) for x, y in pos]
+                assert sum(rates) <= max(capacity[c] for c in cells) + 1e-6, (scheme, name, k)
+    assert np.all(np.isfinite(bound)) and np.all(bound >= best)
+
+
+def test_sampled_fading_is_refused() -> None:
+    with pytest.raises(ValueError, match="mean fading"):
+        trajectory_upper_bound(RoomConfig(elements=10, fading="sampled"), np.zeros((1, 3, 4)))
+
+
+def test_walk_values_on_a_line() -> None:
+    from risnoma.actors.room.bound import walk_values
+
+    # three cells in a row: 0 - 1 - 2; moves: stay, left, right (as neighbour indices), 2 steps
+    neighbours = np.array([[0, -1, 1], [1, 0, 2], [2, 1, -1]])
+    capacity = np.array([1.0, 0.0, 5.0])
+    values = walk_values(capacity, neighbours, np.ones(3, dtype=bool), 2)
+    assert values.tolist() == [5.0, 10.0, 10.0]  # from 0: 1 then 2 (0 + 5); from 1 and 2: 2, 2
+    assert torch.isfinite(torch.tensor(values)).all()
