@@ -30,7 +30,7 @@ if TYPE_CHECKING:  # the simulator is imported lazily: `risnoma train --help` st
 
 log = logging.getLogger("risnoma.learner")
 
-POLICY_NAMES = ("learned", "shortest", "greedy", "random")
+POLICY_NAMES = ("learned", "rate-aware", "shortest", "greedy", "random")
 _COLUMNS = ("sum_rate", "episode_return", "steps", "path_length", "qos_violations", "refused", "arrived")
 _HEADERS = ("sum-rate", "return", "steps", "path m", "QoS", "refused", "arrived")
 
@@ -71,7 +71,7 @@ def evaluate_policy(room: RoomConfig, name: str, sets: np.ndarray, learner: Lear
     """Roll out the policy `name` once on each endpoint set; returns one `EpisodeReport` each.
 
     `env`: a `RoomEnv` of batch len(sets) to reuse (building one computes the room's geodesics)."""
-    from risnoma.actors.room import greedy_policy, random_policy, run_episodes, shortest_policy
+    from risnoma.actors.room import POLICIES, random_policy, run_episodes
 
     if name == "learned":
         if learner is None:
@@ -79,12 +79,10 @@ def evaluate_policy(room: RoomConfig, name: str, sets: np.ndarray, learner: Lear
         if learner.nvec != tuple(room.nvec) or learner.obs_dim != room.obs_dim:
             raise ValueError(f"the checkpoint's network (nvec {learner.nvec}) does not fit the room (nvec {room.nvec})")
         policy = learned_policy(learner)
-    elif name == "shortest":
-        policy = shortest_policy(room)
-    elif name == "greedy":
-        policy = greedy_policy(room)
     elif name == "random":
         policy = random_policy(room, seed=seed)
+    elif name in POLICIES:
+        policy = POLICIES[name](room)
     else:
         raise ValueError(f"unknown policy {name!r}; choose one of {', '.join(POLICY_NAMES)}")
     return run_episodes(room, policy, sets, seed=seed, env=env)
@@ -189,8 +187,8 @@ class EvaluateConfig:
 
     checkpoint: Path | None = None
     """checkpoint folder of a trained network (needed by --policy learned; gives the room too)"""
-    policy: Literal["learned", "shortest", "greedy", "random", "all"] = "learned"
-    """which policy to roll out (all: the four side by side)"""
+    policy: Literal["learned", "rate-aware", "shortest", "greedy", "random", "all"] = "learned"
+    """which policy to roll out (all: every one side by side, with the upper bound)"""
     endpoints: str | None = None
     """candidate endpoint sets: a JSON file [S][X][4] in metres (or {"sets": ...}: the predictor's
     --out, an optimal_endpoints.json), or "predictor" to fetch them from a live predictor

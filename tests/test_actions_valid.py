@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 from tensordict import TensorDict
 
 from risnoma.actors.room import RoomConfig, RoomEnv, greedy_policy, random_policy, shortest_policy
+from risnoma.actors.room.policies import rate_aware_policy
 from risnoma.policy.actions import ActionError, allowed, indices_from_one_hot, one_hot_from_indices
 from risnoma.learner.config import LearnerConfig
 from risnoma.learner.loss import Learner
@@ -112,7 +113,7 @@ def test_double_dqn_target_takes_one_action_when_next_values_tie() -> None:
     assert torch.allclose(prio, torch.full((n,), 0.8), atol=1e-5), prio
 
 
-@pytest.mark.parametrize("make", [random_policy, shortest_policy, greedy_policy])
+@pytest.mark.parametrize("make", [random_policy, shortest_policy, greedy_policy, rate_aware_policy])
 def test_baselines_act_validly_in_the_env(make) -> None:
     room = RoomConfig(elements=20)
     env = RoomEnv(room, batch_size=[4], seed=3)

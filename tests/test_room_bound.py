@@ -50,3 +50,15 @@ def test_walk_values_on_a_line() -> None:
     values = walk_values(capacity, neighbours, np.ones(3, dtype=bool), 2)
     assert values.tolist() == [5.0, 10.0, 10.0]  # from 0: 1 then 2 (0 + 5); from 1 and 2: 2, 2
     assert torch.isfinite(torch.tensor(values)).all()
+
+
+def test_rate_aware_arrives_and_collects_more_rate_than_shortest() -> None:
+    """The planner that plans for rate: every robot on time, and more trajectory sum-rate than the
+    shortest paths on the same sets (the default room), still under the bound."""
+    room = RoomConfig()
+    sets = endpoint_sets(room, 3, seed=1234)
+    aware = run_episodes(room, POLICIES["rate-aware"](room), sets, seed=0)
+    shortest = run_episodes(room, POLICIES["shortest"](room), sets, seed=0)
+    assert all(r.arrived for r in aware)
+    assert sum(r.sum_rate for r in aware) > 1.5 * sum(r.sum_rate for r in shortest)
+    assert all(r.sum_rate <= b for r, b in zip(aware, trajectory_upper_bound(room, sets)))

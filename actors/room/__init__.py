@@ -15,6 +15,7 @@ _WHERE = {
     "RateResult": "rates", "RoomReference": "rates", "evaluate": "rates",
     "EpisodeReport": "episodes", "endpoint_sets": "episodes", "mean_report": "episodes", "run_episodes": "episodes",
     "POLICIES": "policies", "greedy_policy": "policies", "random_policy": "policies", "shortest_policy": "policies",
+    "rate_aware_policy": "policies", "trajectory_upper_bound": "bound",
 }
 __all__ = sorted(_WHERE)
 

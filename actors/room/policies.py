@@ -162,6 +162,82 @@ class ShortestPolicy(_Planner):
         return td
 
 
+class RateAwarePolicy(_Planner):
+    """Paths planned for rate: each robot's by dynamic programming over (cell, time) on its own
+    single-robot rate map (`bound.best_single_capacity`: all the power, phases aligned for it
+    alone) within its horizon less the masks' `reserve_steps`, arriving at its goal on time and
+    avoiding obstacles; conflicts resolved as `shortest` does (robots in index order, none enters
+    a cell an earlier one enters this step); each step's phases and powers searched as `shortest`
+    does. The value table is kept per room and robot (float32, horizon x cells) for its episode.
+    """
+
+    def bind(self, env) -> RateAwarePolicy:
+        super().bind(env)
+        from risnoma.actors.room.bound import best_single_capacity
+
+        geo = env.geometry
+        self.capacity = torch.as_tensor(best_single_capacity(self.config), dtype=torch.float32)
+        nb = torch.as_tensor(geo.neighbours)
+        self._valid = (nb >= 0) & torch.as_tensor(geo.free.reshape(-1))[nb.clamp(min=0)]
+        self._next = nb.clamp(min=0)  # (n_cells, 5)
+        self._plans: dict[tuple[int, int], torch.Tensor] = {}
+        self._planned_for: dict[int, tuple] = {}
+        return self
+
+    def _values(self, goal: int, steps: int) -> torch.Tensor:
+        """V[t, c]: the most rate a robot at c after t steps can still collect and be at `goal`
+        after `steps` steps (-inf where it cannot)."""
+        n = self.capacity.shape[0]
+        values = torch.full((steps + 1, n), -torch.inf)
+        values[steps, goal] = 0.0
+        gain = torch.where(self._valid, self.capacity[self._next], torch.tensor(-torch.inf))  # (n, 5)
+        for t in range(steps - 1, -1, -1):
+            values[t] = (gain + values[t + 1][self._next]).masked_fill(~self._valid, -torch.inf).max(1).values
+        return values
+
+    def _replan(self) -> None:
+        env = self.env
+        for b in range(env.batch_size[0]):
+            key = (int(env.horizon[b]), tuple(env.start[b].tolist()), tuple(env.goal[b].tolist()))
+            if self._planned_for.get(b) == key and int(env.t[b]) > 0:
+                continue
+            steps = max(int(env.horizon[b]) - self.config.reserve_steps, 1)
+            for i in range(self.config.robots):
+                self._plans[b, i] = self._values(int(env.goal[b, i]), steps)
+            self._planned_for[b] = key
+
+    def __call__(self, td: TensorDictBase) -> TensorDictBase:
+        env, c = self.env, self.config
+        self._replan()
+        allowed = self._move_mask(td)
+        targets = self._targets()  # (B, X, 5)
+        b = targets.shape[0]
+        score = torch.full((b, c.robots, 5), -torch.inf)
+        for r in range(b):
+            t = int(env.t[r])
+            for i in range(c.robots):
+                plan = self._plans[r, i]
+                row = plan[min(t + 1, plan.shape[0] - 1)]
+                score[r, i] = self.capacity[targets[r, i]] + row[targets[r, i]]
+        score = torch.where(allowed, score, torch.tensor(-torch.inf))
+        # Off the plan (refused or waited too long): head for the goal as `shortest` does.
+        dist = env.distance_to_goal(targets).float()
+        fallback = -torch.where(allowed, dist + 0.5 * (torch.arange(5) == STAY), torch.tensor(torch.inf))
+        score = torch.where(torch.isinf(score).all(-1, keepdim=True), fallback, score)
+        moves = torch.zeros(b, c.robots, dtype=torch.long)
+        chosen = torch.zeros(b, c.robots, dtype=torch.long)
+        for i in range(c.robots):
+            s = score[:, i].clone()
+            for j in range(i):
+                s[targets[:, i] == chosen[:, j : j + 1]] = -torch.inf
+            moves[:, i] = torch.where(torch.isinf(s).all(1), score[:, i].argmax(1), s.argmax(1))
+            chosen[:, i] = targets[torch.arange(b), i, moves[:, i]]
+        assert self.allocator is not None
+        phases, levels, _ = self.allocator.best(chosen)
+        td["action"] = self._action(phases, moves, levels)
+        return td
+
+
 class GreedyPolicy(_Planner):
     """The allowed joint move, phases and powers that maximise the next step's sum-rate.
 
@@ -209,7 +285,12 @@ def greedy_policy(config: RoomConfig) -> GreedyPolicy:
     return GreedyPolicy(config)
 
 
-POLICIES = {"random": random_policy, "shortest": shortest_policy, "greedy": greedy_policy}
+def rate_aware_policy(config: RoomConfig) -> RateAwarePolicy:
+    return RateAwarePolicy(config)
 
-__all__ = ["RandomPolicy", "ShortestPolicy", "GreedyPolicy", "Allocator", "random_policy", "shortest_policy",
-           "greedy_policy", "POLICIES", "one_hot_action", "masked_uniform"]
+
+POLICIES = {"random": random_policy, "shortest": shortest_policy, "greedy": greedy_policy,
+            "rate-aware": rate_aware_policy}
+
+__all__ = ["RandomPolicy", "ShortestPolicy", "GreedyPolicy", "RateAwarePolicy", "Allocator", "random_policy",
+           "shortest_policy", "greedy_policy", "rate_aware_policy", "POLICIES", "one_hot_action", "masked_uniform"]
