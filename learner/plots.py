@@ -9,15 +9,25 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-from risnoma.actors.room.plots import draw_room  # noqa: E402
+from risnoma.actors.room.plots import best_single_rates, draw_room  # noqa: E402
 
 _COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown")
 
 
 def trajectory_figure(room: Any, report: Any, path: Path, title: str = "") -> Path:
-    """The room (obstacles, AP, RIS, bands: `actors.room.plots.draw_room`) and each robot's path
-    from its start (circle) to its goal (star)."""
-    fig, ax = plt.subplots(figsize=(10, 6.4))
+    """Each robot's path from its start (circle) to its goal (star) over the room (obstacles, AP,
+    RIS, bands: `actors.room.plots.draw_room`) and its best single-robot rate per cell (the heat
+    map of `risnoma room map`), so a path through the bright cells shows."""
+    import numpy as np
+    from matplotlib.colors import LogNorm
+
+    fig, ax = plt.subplots(figsize=(10.6, 6.4))
+    rates = best_single_rates(room)
+    finite = rates[np.isfinite(rates)]
+    image = ax.imshow(rates.T, origin="lower", extent=(0, room.room_x, 0, room.room_y), cmap="Greys",
+                      norm=LogNorm(vmin=max(float(finite.min()), 1e-4), vmax=float(finite.max())),
+                      interpolation="nearest", zorder=0, alpha=0.55)
+    fig.colorbar(image, ax=ax, fraction=0.03, pad=0.01, label="best single-robot rate (bit/s/Hz)")
     draw_room(ax, room)
     positions = report.positions  # per step: X x (x, y)
     for i in range(room.robots):
@@ -29,7 +39,7 @@ def trajectory_figure(room: Any, report: Any, path: Path, title: str = "") -> Pa
         goal = report.endpoints[i]
         ax.plot(goal[2], goal[3], "*", color=colour, ms=16, mec="k", zorder=8, clip_on=False)
     ax.set_title(title or f"trajectory: sum-rate {report.sum_rate:.1f} bit/s/Hz, {report.steps} steps")
-    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.16, 1.0), fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
