@@ -134,28 +134,34 @@ class _Planner:
     def _targets(self) -> torch.Tensor:
         return self.env.neighbour_cells().clamp(min=0)  # (B, X, 5)
 
+    @staticmethod
+    def _resolve(cost: torch.Tensor, targets: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Moves (B, X) and the cells they enter: each robot's cheapest move by `cost` (B, X, 5),
+        robots in index order, none entering a cell an earlier one enters this step (it takes its
+        next cheapest instead, or, with nothing left, its cheapest: the env will refuse it)."""
+        b, x = cost.shape[:2]
+        moves = torch.zeros(b, x, dtype=torch.long)
+        chosen = torch.zeros(b, x, dtype=torch.long)
+        for i in range(x):
+            d = cost[:, i].clone()
+            for j in range(i):
+                d[targets[:, i] == chosen[:, j : j + 1]] = torch.inf
+            moves[:, i] = torch.where(torch.isinf(d).all(1), cost[:, i].argmin(1), d.argmin(1))
+            chosen[:, i] = targets[torch.arange(b), i, moves[:, i]]
+        return moves, chosen
+
 
 class ShortestPolicy(_Planner):
     """Geodesic shortest paths, waiting in place to avoid conflicts; best phases and powers."""
 
     def __call__(self, td: TensorDictBase) -> TensorDictBase:
-        env, c = self.env, self.config
+        env = self.env
         allowed = self._move_mask(td)
         targets = self._targets()
         dist = env.distance_to_goal(targets).float()
         dist = torch.where(allowed, dist, torch.inf)
         dist[..., STAY] += 0.5  # wait only when no allowed move gets closer
-        # Robots in index order; a robot does not enter a cell an earlier one enters this step
-        # (it waits or takes its next best move instead).
-        b = dist.shape[0]
-        moves = torch.zeros(b, c.robots, dtype=torch.long)
-        chosen = torch.zeros(b, c.robots, dtype=torch.long)
-        for i in range(c.robots):
-            d = dist[:, i].clone()
-            for j in range(i):
-                d[targets[:, i] == chosen[:, j : j + 1]] = torch.inf
-            moves[:, i] = torch.where(torch.isinf(d).all(1), dist[:, i].argmin(1), d.argmin(1))
-            chosen[:, i] = targets[torch.arange(b), i, moves[:, i]]
+        moves, chosen = self._resolve(dist, targets)
         assert self.allocator is not None
         phases, levels, _ = self.allocator.best(chosen)
         td["action"] = self._action(phases, moves, levels)
@@ -224,14 +230,7 @@ class RateAwarePolicy(_Planner):
         dist = env.distance_to_goal(targets).float()
         fallback = -torch.where(allowed, dist + 0.5 * (torch.arange(5) == STAY), torch.tensor(torch.inf))
         score = torch.where(torch.isinf(score).all(-1, keepdim=True), fallback, score)
-        moves = torch.zeros(b, c.robots, dtype=torch.long)
-        chosen = torch.zeros(b, c.robots, dtype=torch.long)
-        for i in range(c.robots):
-            s = score[:, i].clone()
-            for j in range(i):
-                s[targets[:, i] == chosen[:, j : j + 1]] = -torch.inf
-            moves[:, i] = torch.where(torch.isinf(s).all(1), score[:, i].argmax(1), s.argmax(1))
-            chosen[:, i] = targets[torch.arange(b), i, moves[:, i]]
+        moves, chosen = self._resolve(-score, targets)
         assert self.allocator is not None
         phases, levels, _ = self.allocator.best(chosen)
         td["action"] = self._action(phases, moves, levels)
