@@ -40,7 +40,7 @@ from risnoma.bus.roles import (ConfigFileError, RoleOptions, from_table, parse_r
                        read_toml)
 from risnoma.bus.session import open_session_or_log
 from risnoma.bus.transition import STEP_FIELDS, as_transitions
-from risnoma.learner.config import LearnerConfig
+from risnoma.policy.config import LearnerConfig
 from risnoma.policy.network import BranchingQNet, make_explore_policy, make_q_policy
 
 log = logging.getLogger("risnoma.actor")

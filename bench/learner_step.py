@@ -24,7 +24,7 @@ import torch
 import torch.nn.functional as F
 from tensordict import TensorDict
 
-from risnoma.learner.config import LearnerConfig
+from risnoma.policy.config import LearnerConfig
 from risnoma.learner.loss import Learner
 from risnoma.learner.synthetic import NVEC_DEFAULT, OBS_DIM_DEFAULT, random_batch
 from risnoma.policy.network import BranchingQNet

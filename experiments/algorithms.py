@@ -30,7 +30,7 @@ from rich.console import Console  # noqa: E402
 from rich.table import Table  # noqa: E402
 
 from risnoma.actors.room import RoomConfig, endpoint_sets, mean_report  # noqa: E402
-from risnoma.learner.config import ALGOS, LearnerConfig  # noqa: E402
+from risnoma.policy.config import ALGOS, LearnerConfig  # noqa: E402
 from risnoma.learner.evaluate import evaluate_policy  # noqa: E402
 from risnoma.learner.train import TrainConfig, train  # noqa: E402
 

@@ -2,7 +2,7 @@
 single-process training, checkpoints and evaluation.
 
 Reused by the distributed learner (`learner.service`):
-- `learner.config.LearnerConfig`: the learner's settings (algo switches dqn|double|dueling|d3qn);
+- `policy.config.LearnerConfig`: the learner's settings (algo switches dqn|double|dueling|d3qn);
 - `learner.loss.Learner(cfg, obs_dim, nvec, seed)`: `.update(batch) -> metrics` (writes
   "priority" = |TD error| into the batch), `.policy` (greedy masked TensorDict policy),
   `.net` (its state_dict is what actors load), `.state_tensors()` / `.load_state(...)`;

@@ -24,7 +24,7 @@ from torchrl.data import MultiOneHot
 from torchrl.objectives import DQNLoss, HardUpdate, SoftUpdate, ValueEstimators
 
 from risnoma.bus.transition import PRIORITY_KEY
-from risnoma.learner.config import LearnerConfig
+from risnoma.policy.config import LearnerConfig
 from risnoma.policy.network import BranchingQNet, make_q_policy
 
 log = logging.getLogger("risnoma.learner")

@@ -28,7 +28,7 @@ from risnoma.bus.role import Every, Role
 from risnoma.bus.roles import RoleOptions, parse_role_args, room_table
 from risnoma.bus.session import open_session_or_log
 from risnoma.learner.checkpoint import load_checkpoint, save_checkpoint
-from risnoma.learner.config import LearnerConfig
+from risnoma.policy.config import LearnerConfig
 from risnoma.learner.loss import Learner
 
 log = logging.getLogger("risnoma.learner.service")

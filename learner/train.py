@@ -25,7 +25,7 @@ import tyro
 from risnoma.bus.roles import from_table, read_toml
 from risnoma.bus.transition import STEP_FIELDS, as_transitions
 from risnoma.learner.checkpoint import learner_config_from_state, load_checkpoint, read_state, save_checkpoint
-from risnoma.learner.config import LearnerConfig
+from risnoma.policy.config import LearnerConfig
 from risnoma.learner.loss import Learner
 from risnoma.learner.metrics import CsvLog, EpisodeTracker
 from risnoma.policy.network import make_explore_policy

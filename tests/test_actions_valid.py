@@ -16,7 +16,7 @@ from tensordict import TensorDict
 from risnoma.actors.room import RoomConfig, RoomEnv, greedy_policy, random_policy, shortest_policy
 from risnoma.actors.room.policies import rate_aware_policy
 from risnoma.policy.actions import ActionError, allowed, indices_from_one_hot, one_hot_from_indices
-from risnoma.learner.config import LearnerConfig
+from risnoma.policy.config import LearnerConfig
 from risnoma.learner.loss import Learner
 from risnoma.policy.network import MASKED_VALUE, BranchingQNet, make_explore_policy, make_q_policy
 from risnoma.learner.synthetic import NVEC_DEFAULT as NVEC

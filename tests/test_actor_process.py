@@ -20,7 +20,7 @@ from risnoma.bus.messages import Endpoints, RunDims, TransitionBatch, Weights
 from risnoma.bus.roles import read_status
 from risnoma.bus.session import BusConfig, open_session
 from risnoma.bus.testing import free_port
-from risnoma.learner.config import LearnerConfig
+from risnoma.policy.config import LearnerConfig
 from risnoma.policy.network import BranchingQNet
 
 DIMS = RunDims(23, (8, 8, 8, 8, 5, 5, 5, 4, 4, 4))

@@ -5,7 +5,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from risnoma.learner.config import LearnerConfig
+from risnoma.policy.config import LearnerConfig
 from risnoma.learner.loss import Learner
 from risnoma.policy.network import BranchingQNet
 

@@ -7,7 +7,7 @@ from tensordict import TensorDictBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import QValueModule
 
-from risnoma.learner.config import LearnerConfig
+from risnoma.policy.config import LearnerConfig
 from risnoma.learner.loss import Learner
 from risnoma.policy.actions import indices_from_one_hot as branch_indices
 from risnoma.policy.network import BranchingQNet, make_explore_policy, make_q_policy

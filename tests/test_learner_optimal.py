@@ -16,7 +16,7 @@ import pytest
 
 from risnoma.actors.room import RoomConfig
 from risnoma.learner.checkpoint import save_checkpoint
-from risnoma.learner.config import LearnerConfig
+from risnoma.policy.config import LearnerConfig
 from risnoma.learner.evaluate import load_endpoint_file
 from risnoma.learner.loss import Learner
 from risnoma.learner.optimal import rank

@@ -11,7 +11,7 @@ import torch
 
 from risnoma.actors.room import RoomConfig, RoomEnv
 from risnoma.learner.checkpoint import load_checkpoint, read_state
-from risnoma.learner.config import LearnerConfig
+from risnoma.policy.config import LearnerConfig
 from risnoma.replay.config import ReplayConfig
 from risnoma.learner.evaluate import evaluate_policy
 from risnoma.learner.synthetic import random_mask

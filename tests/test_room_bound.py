@@ -11,7 +11,7 @@ from risnoma.actors.room.bound import best_single_capacity, trajectory_upper_bou
 from risnoma.actors.room.env import RoomEnv
 from risnoma.actors.room.policies import POLICIES
 from risnoma.learner.evaluate import learned_policy
-from risnoma.learner.config import LearnerConfig
+from risnoma.policy.config import LearnerConfig
 from risnoma.learner.loss import Learner
 
 

@@ -9,7 +9,7 @@ from risnoma.actors.room import RoomConfig, RoomEnv, random_policy
 from risnoma.bus.codec import decode, encode
 from risnoma.bus.messages import RunDims, SampleBatch, TransitionBatch
 from risnoma.bus.transition import STEP_FIELDS, TRANSITION_FIELDS, TRANSITION_KEYS, as_transitions
-from risnoma.learner.config import LearnerConfig
+from risnoma.policy.config import LearnerConfig
 from risnoma.learner.loss import Learner
 from risnoma.learner.service import to_loss_batch
 from risnoma.replay.buffer import PrioritizedReplay

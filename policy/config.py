@@ -1,5 +1,6 @@
-"""The learner's configuration: one typed dataclass, shared by the single-process trainer and the
-distributed learner role.
+"""The agent's configuration (the [learner] table): one typed dataclass, read by the learner (both
+trainers) and by the actors, which build the same network and discount (so it lives with the
+shared policy, not in a role).
 
 The paper's four algorithms are switches of the same code (`algo`): `dqn` (plain heads, max
 target), `double` (double-DQN target), `dueling` (dueling heads), `d3qn` (both; the default).
