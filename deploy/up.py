@@ -254,6 +254,18 @@ class Up:
         """One SIGTERM to each child of `roles`; SIGKILL only past its stop deadline and a grace."""
         self.sup.stop(roles, timeout_s=max(STOP_DEADLINE_S[r] for r in roles) + STOP_GRACE_S)
 
+    def write_run_record(self) -> None:
+        """`run.json`: what made this run (the system configuration as read, `up`'s own settings,
+        the package versions and the git commit), so a figure can be traced back to it."""
+        import dataclasses
+
+        from risnoma.deploy.versions import versions
+
+        flags = {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(self.cfg).items()}
+        record = {"run": self.run, "config_file": str(self.cfg.config), "config": read_toml(self.cfg.config),
+                  "up": flags, "router": self.endpoint, "versions": versions()}
+        (self.out / "run.json").write_text(json.dumps(record, indent=1, default=str))
+
     def find_optimal_pair(self) -> dict[str, Any]:
         """Algorithm 2's last line, after training: the learned policy on every candidate set the
         predictor proposed, ranked (`risnoma evaluate --endpoints`, a child process: this launcher
@@ -288,6 +300,7 @@ class Up:
         self.interrupted = stop
         logging.getLogger().setLevel(logging.WARNING)
         self.out.mkdir(parents=True, exist_ok=True)
+        self.write_run_record()
         router = self.sup.add(Child("router", "0", ["--listen", self.endpoint], self.out / "logs", threads=0,
                                     status=False))
         view = LiveView(self.snapshot, enabled=self.cfg.view)

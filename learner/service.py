@@ -111,6 +111,24 @@ class _Evaluator:
         return reports, summarise(reports)["mean"]
 
 
+def _curves(out):  # type: ignore[no-untyped-def]
+    """torchrl's loggers for the learner's curves under <out>/learner/: CSV always (scalars/<name>.csv,
+    "step,value" by update), TensorBoard as well when it is installed; none without --out."""
+    if not out:
+        return []
+    from torchrl.record.loggers import CSVLogger
+
+    loggers = [CSVLogger("learner", log_dir=str(out))]
+    try:
+        import tensorboard  # noqa: F401
+        from torchrl.record.loggers import TensorboardLogger
+
+        loggers.append(TensorboardLogger("learner", log_dir=str(Path(out) / "tensorboard")))
+    except ImportError:
+        pass
+    return loggers
+
+
 class LearnerRole:
     """State and loop of one learner process."""
 
@@ -151,6 +169,7 @@ class LearnerRole:
         self._endpoints = role.subscriber("endpoints", self.keys.endpoints(), zenoh.handlers.RingChannel(1))
         self._recent: deque[tuple[float, int]] = deque(maxlen=64)
         self.evaluator = _Evaluator(self.room, self.cfg.eval_episodes, self.cfg.eval_seed)
+        self.curves = _curves(self.cfg.out)
 
     # ---- publishing ---------------------------------------------------------------------
     def publish_weights(self) -> None:
@@ -220,6 +239,7 @@ class LearnerRole:
         self.counters["eval_sum_rate"] = mean["sum_rate"]
         self.counters["eval_arrived"] = mean["arrived"]
         self.counters["evaluations"] += 1
+        self._log_curves("eval_sum_rate", "eval_arrived")
         log.info("evaluation at %d updates: sum-rate %.2f, arrived %.0f%% (%.1f s)", self.learner.updates,
                  mean["sum_rate"], 100 * mean["arrived"], time.monotonic() - started)
         if self.cfg.out:
@@ -243,6 +263,13 @@ class LearnerRole:
             save_checkpoint(Path(self.cfg.out) / "checkpoint", self.learner,
                             counters={"updates": self.learner.updates, "weights_version": self.version},
                             room=self.room)
+
+    def _log_curves(self, *names: str) -> None:
+        for logger in self.curves:
+            for name in names:
+                value = self.counters.get(name)
+                if isinstance(value, (int, float)):
+                    logger.log_scalar(name, float(value), step=self.learner.updates)
 
     def _rates(self) -> None:
         if len(self._recent) >= 2:
@@ -273,6 +300,7 @@ class LearnerRole:
                 self._rates()
                 self.role.publish_metrics(self.counters)
                 self.role.write_status(self.counters)
+                self._log_curves("loss", "updates_per_s", "weights_version")
             if evaluation.due():
                 self.evaluate()
                 evaluation.last = time.monotonic()  # the next one a full interval after this one ended

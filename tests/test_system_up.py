@@ -112,6 +112,15 @@ def test_up_accounts_for_every_transition(tmp_path):
     budget = summary["budget"]  # counted from when both actors were producing
     assert budget["at_start"]["sent"] > 0 and budget["at_end"]["updates"] - budget["at_start"]["updates"] >= 150
     assert summary["final_evaluation"] is not None and summary["trajectory_figure"]
+    # The run folder traces what made it, and the learner's curves survive the run.
+    record = json.loads((tmp_path / run / "run.json").read_text())
+    assert record["config"]["replay"]["capacity"] == 20000 and record["versions"]["torchrl"]
+    assert (tmp_path / run / "learner" / "scalars" / "loss.csv").read_text().strip()
+    evals = [json.loads(line) for line in (tmp_path / run / "eval.jsonl").read_text().splitlines()]
+    assert evals and all("endpoints_source" in e and "sum_rate" in e["mean"] for e in evals)
+    # The predictor's candidates were ranked under the learned policy (Algorithm 2's last line).
+    optimal = json.loads((tmp_path / run / "optimal_endpoints.json").read_text())
+    assert optimal["candidates"] == len(optimal["sets"]) == 20 and summary["optimal_pair"]["line"]
     # No fault injected: nothing restarted, every role stopped cleanly, the run is OK.
     assert summary["ok"] and summary["problems"] == [], summary["problems"]
     assert not any(summary["restarts"].values()), summary["restarts"]
