@@ -193,7 +193,8 @@ class EvaluateConfig:
     """candidate endpoint sets: a JSON file [S][X][4] in metres (or {"sets": ...}: the predictor's
     --out, an optimal_endpoints.json), or "predictor" to fetch them from a live predictor
     (--connect, --run); then every set is ranked (Algorithm 2's last line) into
-    <out>/optimal_endpoints.json. Without it: --episodes random sets"""
+    optimal_endpoints.json (in --out, else beside the checkpoint, else beside FILE). Without it:
+    --episodes random sets"""
     connect: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
     """router endpoint(s) for --endpoints predictor"""
     run: str = "default"
@@ -255,7 +256,16 @@ def main(argv: list[str]) -> int:
 
         ranked = "learned" if "learned" in policies else policies[0]
         learner = load_checkpoint(cfg.checkpoint)[0] if ranked == "learned" else None
-        out = cfg.out if cfg.out is not None else (Path(cfg.checkpoint).parent if cfg.checkpoint else Path("."))
+        # where the ranking goes: --out, else beside the checkpoint (its run folder), else beside
+        # the candidates file, else here
+        if cfg.out is not None:
+            out = cfg.out
+        elif cfg.checkpoint is not None:
+            out = Path(cfg.checkpoint).parent
+        elif cfg.endpoints != "predictor":
+            out = Path(cfg.endpoints).parent
+        else:
+            out = Path(".")
         doc = find_optimal(room, sets, learner, ranked, seed=cfg.seed, out=out, source=cfg.endpoints)
         summary["optimal"] = {k: doc[k] for k in ("rule", "policy", "chosen", "arrived_count", "candidates")}
         console.print(describe(doc))

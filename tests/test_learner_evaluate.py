@@ -132,6 +132,7 @@ def test_evaluate_cli_rejects_bad_endpoint_sets(tmp_path: Path, capsys: pytest.C
     assert "Traceback" not in captured.err and captured.out == ""
     (tmp_path / "sets.json").write_text(json.dumps([GOOD_SET]))
     assert ev.main(["--policy", "shortest", "--endpoints", str(tmp_path / "sets.json"), "--json"]) == 0
+    assert (tmp_path / "optimal_endpoints.json").exists()  # beside the candidates, not in the working folder
 
 
 def test_learned_policy_checks_the_room(run: Path) -> None:
