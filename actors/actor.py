@@ -119,8 +119,8 @@ class Actor:
         self.versions: set[int] = set()
         self.acc = TransitionAccumulator(self.cfg.batch)
         self.episodes = EpisodeStats(self.cfg.envs)
-        self.counts = {"sent_transitions": 0, "sent_batches": 0, "env_steps": 0, "weights_rejected": 0,
-                       "weights_stale": 0, "endpoints_rejected": 0, "dropped_transitions": 0}
+        self.counts = {"sent_transitions": 0, "sent_batches": 0, "env_steps": 0, "weights_stale": 0,
+                       "dropped_transitions": 0}
         self.endpoints_source = "uniform"
         self.steps_per_s = 0.0
         self.rejects = Rejects(log, loud=_LOUD_REJECTS, every_s=10.0)
@@ -128,9 +128,6 @@ class Actor:
         self.role = Role("actor", self.ident, session, self.keys, args.status_file)
 
     # ---- weights and endpoints ---------------------------------------------------------
-    def _reject(self, what: str, source: str, exc: Exception) -> None:
-        self.counts[f"{what}_rejected"] += 1
-        self.rejects(what, source, exc)
 
     def _take_weights(self, payload: bytes, source: str) -> None:
         """The version rule: newer than the held version (older ones are stale, ignored) and at
@@ -148,7 +145,7 @@ class Actor:
                                  f"the held version {self.version} (forged, or from another run?)")
             self.net.load_state_dict(msg.state, strict=True)
         except (BusDecodeError, RuntimeError, ValueError) as exc:
-            self._reject("weights", source, exc)
+            self.rejects("weights", source, exc)
             return
         if self._learner_restarted and msg.version <= self.version:
             log.warning("a restarted learner publishes version %d (held %d): following it", msg.version, self.version)
@@ -164,18 +161,11 @@ class Actor:
             msg = decode(payload, expected=Endpoints, source=source)
             self.env.set_endpoints(msg.sets)  # (S, X, 4) metres; checked against the room here
         except (BusDecodeError, ValueError) as exc:
-            self._reject("endpoints", source, exc)
+            self.rejects("endpoints", source, exc)
             return
         if self.endpoints_source != "predictor":
             log.info("endpoints: %d candidate sets from the predictor", len(msg.sets))
         self.endpoints_source = "predictor"
-
-    def _query(self, kind: str, key: str, timeout: float, take) -> None:  # type: ignore[no-untyped-def]
-        for reply in self.role.get(kind, key, timeout):
-            if reply.ok is not None:
-                take(reply.ok.payload.to_bytes(), f"get {key}")
-            else:
-                log.warning("get %s: error reply: %s", key, reply.err.payload.to_string()[:200])
 
     def _poll(self) -> None:
         while (token := self.learner_up.try_recv()) is not None:
@@ -196,7 +186,7 @@ class Actor:
             return
         deadline = time.monotonic() + timeout
         while not self.stop.is_set() and self.version < 0 and (left := deadline - time.monotonic()) > 0:
-            self._query("weights", self.keys.weights(), min(2.0, left), self._take_weights)
+            self.role.fetch("weights", self.keys.weights(), min(2.0, left), self._take_weights)
             self._poll()
             if self.version < 0:
                 self.stop.wait(min(0.2, max(0.0, deadline - time.monotonic())))
@@ -208,7 +198,9 @@ class Actor:
     def counters(self) -> dict[str, object]:
         """Everything the status file holds."""
         rate = self.episodes.recent_mean()
-        return {**self.counts, "episodes": self.episodes.episodes, "weights_version": self.version,
+        return {**self.counts, "weights_rejected": self.rejects.by_what["weights"],
+                "endpoints_rejected": self.rejects.by_what["endpoints"],
+                "episodes": self.episodes.episodes, "weights_version": self.version,
                 "weights_versions": sorted(self.versions), "recent_sum_rate": None if math.isnan(rate) else rate,
                 "steps_per_s": self.steps_per_s, "epsilon": self.epsilon, "endpoints_source": self.endpoints_source}
 
@@ -257,7 +249,7 @@ class Actor:
             log.info("actor %s: %d rooms, epsilon %.4g, gamma %g, batch %d, network %s (%s)", self.ident, cfg.envs,
                      self.epsilon, self.gamma, cfg.batch, list(self.net.nvec),
                      "dueling" if self.net.dueling else "plain")
-            self._query("endpoints", keys.endpoints(), cfg.endpoints_timeout_s, self._take_endpoints)
+            role.fetch("endpoints", keys.endpoints(), cfg.endpoints_timeout_s, self._take_endpoints)
             if self.endpoints_source == "uniform":
                 log.info("no endpoints from the predictor: drawing endpoints uniformly in the bands")
             self._first_weights()

@@ -79,21 +79,30 @@ def encode(msg: Message, validate: bool = False) -> bytes:
         return json.dumps(body, allow_nan=False, separators=(",", ":")).encode()
     meta = _meta(msg)
     if isinstance(msg, TransitionBatch):
-        tensors = to_flat(msg.data)
         meta.update(actor_id=msg.actor_id, seq=str(msg.seq))
     elif isinstance(msg, SampleBatch):
-        tensors = {**to_flat(msg.batch.data), "index": msg.index, "priority_weight": msg.priority_weight}
         meta.update(learner_id=msg.learner_id, seq=str(msg.seq), actor_id=msg.batch.actor_id,
                     batch_seq=str(msg.batch.seq))
     elif isinstance(msg, PriorityUpdate):
-        tensors = {"index": msg.index, "priority": msg.priority}
         meta.update(learner_id=msg.learner_id)
     elif isinstance(msg, Weights):
-        tensors = dict(msg.state)
         meta.update(weights_version=str(msg.version), learner_id=msg.learner_id)
     else:
         raise TypeError(f"not a bus message: {type(msg).__name__}")
-    return _st_save(tensors, meta)
+    return _st_save(tensors_of(msg), meta)
+
+
+def tensors_of(msg: Message) -> dict[str, Tensor]:
+    """A binary message's tensors by their names on the wire (empty for JSON messages)."""
+    if isinstance(msg, TransitionBatch):
+        return to_flat(msg.data)
+    if isinstance(msg, SampleBatch):
+        return {**to_flat(msg.batch.data), "index": msg.index, "priority_weight": msg.priority_weight}
+    if isinstance(msg, PriorityUpdate):
+        return {"index": msg.index, "priority": msg.priority}
+    if isinstance(msg, Weights):
+        return dict(msg.state)
+    return {}
 
 
 def _check(msg: Message, dims: RunDims | None, reference: Mapping[str, Tensor] | None) -> None:

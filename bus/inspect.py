@@ -9,13 +9,10 @@ from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
-import torch
 
-from risnoma.bus.codec import BusDecodeError, decode
-from risnoma.bus.messages import (MESSAGE_TYPES, Demand, Endpoints, Message, Metrics, PriorityUpdate, RunDims,
-                          SampleBatch, TransitionBatch, Weights)
+from risnoma.bus.codec import BusDecodeError, decode, tensors_of
+from risnoma.bus.messages import MESSAGE_TYPES, Demand, Endpoints, Message, Metrics, RunDims, Weights
 from risnoma.bus.reading import Capture
-from risnoma.bus.transition import to_flat
 
 
 @dataclasses.dataclass
@@ -94,19 +91,6 @@ def format_summary(s: dict[str, object]) -> str:
     lines += [f"  {c['first_error']}" if c["first_error"].startswith(c["topic"]) else f"  {c['topic']}: {c['first_error']}"
               for c in chans if c["first_error"]]  # a decode error names its key already
     return "\n".join(lines)
-
-
-def tensors_of(msg: Message) -> dict[str, torch.Tensor]:
-    """The tensors of a binary message by name (empty for JSON messages)."""
-    if isinstance(msg, TransitionBatch):
-        return to_flat(msg.data)
-    if isinstance(msg, SampleBatch):
-        return {**to_flat(msg.batch.data), "index": msg.index, "priority_weight": msg.priority_weight}
-    if isinstance(msg, PriorityUpdate):
-        return {"index": msg.index, "priority": msg.priority}
-    if isinstance(msg, Weights):
-        return dict(msg.state)
-    return {}
 
 
 def describe(msg: Message) -> str:

@@ -148,6 +148,15 @@ class Role:
         self._check(may_subscribe(self.name, kind), "query", kind, key)
         return self.session.get(key, timeout=timeout)
 
+    def fetch(self, kind: str, key: str, timeout: float, take: Any) -> None:
+        """Query `key` and hand each good reply's bytes to `take(payload, source)`; error replies
+        are logged (a late joiner fetching the latest weights or endpoints)."""
+        for reply in self.get(kind, key, timeout):
+            if reply.ok is not None:
+                take(reply.ok.payload.to_bytes(), f"get {key}")
+            else:
+                log.warning("get %s: error reply: %s", key, reply.err.payload.to_string()[:200])
+
     def watch_alive(self, role: str, handler: Any) -> Any:
         """A liveliness subscriber on every process of `role` (tokens appear and disappear)."""
         key = self.keys.alive_role(role)

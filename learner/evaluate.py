@@ -134,11 +134,13 @@ STEP_FIELDS = ("positions", "phases", "powers", "order", "rates")
 def evaluate_run(checkpoint: str | Path | None, room: RoomConfig, episodes: int = 10, seed: int = 1234,
                  out: str | Path | None = None, policies: tuple[str, ...] = POLICY_NAMES,
                  sets: np.ndarray | None = None, console: Console | None = None,
-                 per_episode: bool = False) -> dict[str, dict[str, Any]]:
+                 per_episode: bool = False, rank: str | None = None, rank_out: Path | None = None,
+                 source: str = "") -> dict[str, dict[str, Any]]:
     """Every policy in `policies` on the same endpoint sets; prints the mean table (and with
     `per_episode` one table per policy), writes `report.json` (per-episode scalars and means),
     `trajectories.json` (every step's positions, phases, powers, order, rates) and the figures
-    under `out`.
+    under `out`; with `rank`, that policy's rollouts ranked into `rank_out`/optimal_endpoints.json
+    (returned under "optimal").
     Returns {policy: {"episodes": [...], "mean": {...}}}."""
     from risnoma.actors.room import RoomEnv
 
@@ -177,6 +179,11 @@ def evaluate_run(checkpoint: str | Path | None, room: RoomConfig, episodes: int 
         (out / "trajectories.json").write_text(json.dumps({"endpoints": sets.tolist(), "policies": steps}))
         write_figures(room, reports, out)
         log.info("evaluation written to %s", out)
+    if rank is not None:  # Algorithm 2's last line: the optimal pair among these sets, under `rank`
+        from risnoma.learner.optimal import write_optimal
+
+        doc = write_optimal(room, sets, reports[rank], rank, Path(rank_out or out or "."), source, bound)
+        summary["optimal"] = doc
     return summary
 
 
@@ -245,31 +252,33 @@ def main(argv: list[str]) -> int:
         print(f"risnoma evaluate: {exc}", file=sys.stderr)
         return 2
     console = Console(quiet=True) if cfg.json else Console()
-    try:
-        summary = evaluate_run(cfg.checkpoint, room, episodes=cfg.episodes, seed=cfg.seed, out=cfg.out,
-                               policies=policies, sets=sets, console=console, per_episode=True)
-    except (OSError, ValueError) as exc:  # endpoint sets that break the room's rules, a network that does not fit
-        print(f"risnoma evaluate: {exc}", file=sys.stderr)
-        return 2
-    if sets is not None:  # Algorithm 2's last line: the optimal pair among the candidates
-        from risnoma.learner.optimal import describe, find_optimal
-
+    ranked, rank_out = None, None
+    if sets is not None:  # every candidate ranked under the learned policy (else the one asked for)
         ranked = "learned" if "learned" in policies else policies[0]
-        learner = load_checkpoint(cfg.checkpoint)[0] if ranked == "learned" else None
         # where the ranking goes: --out, else beside the checkpoint (its run folder), else beside
         # the candidates file, else here
         if cfg.out is not None:
-            out = cfg.out
+            rank_out = cfg.out
         elif cfg.checkpoint is not None:
-            out = Path(cfg.checkpoint).parent
+            rank_out = Path(cfg.checkpoint).parent
         elif cfg.endpoints != "predictor":
-            out = Path(cfg.endpoints).parent
+            rank_out = Path(cfg.endpoints).parent
         else:
-            out = Path(".")
-        doc = find_optimal(room, sets, learner, ranked, seed=cfg.seed, out=out, source=cfg.endpoints)
+            rank_out = Path(".")
+    try:
+        summary = evaluate_run(cfg.checkpoint, room, episodes=cfg.episodes, seed=cfg.seed, out=cfg.out,
+                               policies=policies, sets=sets, console=console, per_episode=True, rank=ranked,
+                               rank_out=rank_out, source=cfg.endpoints or "")
+    except (OSError, ValueError) as exc:  # endpoint sets that break the room's rules, a network that does not fit
+        print(f"risnoma evaluate: {exc}", file=sys.stderr)
+        return 2
+    if ranked is not None:
+        from risnoma.learner.optimal import describe
+
+        doc = summary["optimal"]
         summary["optimal"] = {k: doc[k] for k in ("rule", "policy", "chosen", "arrived_count", "candidates")}
         console.print(describe(doc))
-        console.print(f"ranking of every candidate: {out / 'optimal_endpoints.json'}")
+        console.print(f"ranking of every candidate: {rank_out / 'optimal_endpoints.json'}")
     if cfg.json:
         print(json.dumps(summary, indent=2))
     return 0

@@ -1,9 +1,9 @@
 """Algorithm 2's last line: "obtain the optimal initial-final pair from the N explored pairs
 according to the reward".
 
-The trained greedy policy is rolled out once on every candidate endpoint set (all side by side in
-one batched env, with a fixed seed: the same checkpoint and sets give the same numbers), and the
-sets are ranked. The rule: a set whose trajectory does not bring every robot to its goal cannot
+The trained greedy policy is rolled out once on every candidate endpoint set (`risnoma evaluate`:
+all side by side in one batched env, with a fixed seed, so the same checkpoint and sets give the
+same numbers), and the sets are ranked. The rule: a set whose trajectory does not bring every robot to its goal cannot
 be the optimal pair, so sets that arrive come first; within each group, the higher trajectory
 sum-rate first (ties: fewer QoS violations, then fewer refused moves, then the earlier set).
 
@@ -53,32 +53,24 @@ def ranking(sets: np.ndarray, reports: list[Any], policy: str, source: str) -> d
     return doc
 
 
-def find_optimal(room: Any, sets: np.ndarray, learner: Any = None, policy: str = "learned", seed: int = 0,
-                 out: Path | None = None, source: str = "") -> dict[str, Any]:
-    """Roll `policy` out on every set, rank them, and (with `out`) write `optimal_endpoints.json`
-    and the chosen trajectory's figure `optimal_trajectory.png` there. Returns the document."""
-    from risnoma.learner.evaluate import evaluate_policy
+def write_optimal(room: Any, sets: np.ndarray, reports: list[Any], policy: str, out: Path, source: str = "",
+                  bound: list[float] | None = None) -> dict[str, Any]:
+    """Rank `policy`'s rollouts `reports` of `sets` (one each) and write `optimal_endpoints.json`
+    (with each candidate's upper bound, when given) and the chosen trajectory's figure
+    `optimal_trajectory.png` under `out`. Returns the document."""
+    from risnoma.learner.plots import trajectory_figure
 
-    sets = np.asarray(sets, dtype=np.float64)
-    reports = evaluate_policy(room, policy, sets, learner, seed=seed)
-    doc = ranking(sets, reports, policy, source)
-    if room.fading == "mean":  # each candidate's upper bound (actors.room.bound), in the ranking's order
-        from risnoma.actors.room.bound import trajectory_upper_bound
-
-        bound = trajectory_upper_bound(room, sets, seed=seed)
+    doc = ranking(np.asarray(sets, dtype=np.float64), reports, policy, source)
+    if bound is not None:  # in the ranking's order
         doc["upper_bound"] = [float(bound[i]) for i in doc["candidate_index"]]
         doc["chosen"]["upper_bound"] = doc["upper_bound"][0]
-    if out is not None:
-        from risnoma.learner.plots import trajectory_figure
-
-        out = Path(out)
-        out.mkdir(parents=True, exist_ok=True)
-        best = reports[doc["chosen"]["candidate_index"]]
-        figure = trajectory_figure(room, best, out / "optimal_trajectory.png",
-                                   f"optimal pair (candidate {doc['chosen']['candidate_index']} of {len(sets)}): "
-                                   f"sum-rate {best.sum_rate:.1f} bit/s/Hz, {best.steps} steps")
-        doc["figure"] = str(figure)
-        (out / "optimal_endpoints.json").write_text(json.dumps(doc, indent=1))
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    best = reports[doc["chosen"]["candidate_index"]]
+    doc["figure"] = str(trajectory_figure(room, best, out / "optimal_trajectory.png",
+                                          f"optimal pair (candidate {doc['chosen']['candidate_index']} of "
+                                          f"{len(sets)}): sum-rate {best.sum_rate:.1f} bit/s/Hz, {best.steps} steps"))
+    (out / "optimal_endpoints.json").write_text(json.dumps(doc, indent=1))
     return doc
 
 
@@ -91,4 +83,4 @@ def describe(doc: dict[str, Any]) -> str:
             f"{doc['arrived_count']}/{doc['candidates']} candidates arrive")
 
 
-__all__ = ["RULE", "rank", "ranking", "find_optimal", "describe"]
+__all__ = ["RULE", "rank", "ranking", "write_optimal", "describe"]

@@ -16,6 +16,7 @@ import time
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import zenoh
 from tensordict import TensorDictBase
@@ -24,7 +25,7 @@ from risnoma.bus.codec import BusDecodeError, decode, encode
 from risnoma.bus.keys import Keys
 from risnoma.bus.messages import Demand, Endpoints, PriorityUpdate, RunDims, SampleBatch, Weights
 from risnoma.bus.process import STOP_DEADLINE_S, setup_process
-from risnoma.bus.role import Every, Role
+from risnoma.bus.role import Every, Rejects, Role
 from risnoma.bus.roles import RoleOptions, parse_role_args, room_table
 from risnoma.bus.session import open_session_or_log
 from risnoma.learner.checkpoint import load_checkpoint, save_checkpoint
@@ -153,9 +154,10 @@ class LearnerRole:
         else:
             self.learner = Learner(args.learner, self.room.obs_dim, self.nvec, seed=self.cfg.seed)
         self.keys = Keys(args.bus.run)
-        self.counters = {"updates": self.learner.updates, "batches_received": 0, "batches_rejected": 0,
+        self.rejects = Rejects(log)
+        self.counters = {"updates": self.learner.updates, "batches_received": 0,
                          "weights_version": self.version, "loss": 0.0, "updates_per_s": 0.0, "eval_sum_rate": None,
-                         "eval_arrived": None, "evaluations": 0, "endpoints_rejected": 0}
+                         "eval_arrived": None, "evaluations": 0}
         self.role = role = Role("learner", self.ident, session, self.keys, args.status_file)
         self._latest_weights: bytes = b""
         self._batches = role.subscriber("batches", self.keys.batches(self.ident), zenoh.handlers.FifoChannel(64))
@@ -201,8 +203,7 @@ class LearnerRole:
         try:
             msg = decode(raw.payload.to_bytes(), expected=SampleBatch, dims=self.dims, source=str(raw.key_expr))
         except BusDecodeError as exc:
-            self.counters["batches_rejected"] += 1
-            log.warning("rejected a sample batch: %s", exc)
+            self.rejects("sample batch", str(raw.key_expr), exc)
             return
         self.counters["batches_received"] += 1
         batch = to_loss_batch(msg)
@@ -222,8 +223,7 @@ class LearnerRole:
             msg = decode(payload, expected=Endpoints, source=source)
             self.evaluator.use_candidates(msg.sets)
         except (BusDecodeError, ValueError) as exc:
-            self.counters["endpoints_rejected"] += 1
-            log.warning("rejected endpoints: %s", exc)
+            self.rejects("endpoints", source, exc)
             return
         log.info("evaluating on the predictor's %d candidate sets from now on", len(msg.sets))
 
@@ -264,6 +264,11 @@ class LearnerRole:
                             counters={"updates": self.learner.updates, "weights_version": self.version},
                             room=self.room)
 
+    def report(self) -> dict[str, Any]:
+        """The counters as status files and metrics carry them (rejections counted by `Rejects`)."""
+        return {**self.counters, "batches_rejected": self.rejects.by_what["sample batch"],
+                "endpoints_rejected": self.rejects.by_what["endpoints"]}
+
     def _log_curves(self, *names: str) -> None:
         for logger in self.curves:
             for name in names:
@@ -278,9 +283,7 @@ class LearnerRole:
 
     def run(self, stop) -> int:
         self.publish_weights()  # version 1: actors start acting with the initial network
-        for reply in self.role.get("endpoints", self.keys.endpoints(), timeout=1.0):  # a predictor already up
-            if reply.ok is not None:
-                self._take_endpoints(reply.ok.payload.to_bytes(), f"get {self.keys.endpoints()}")
+        self.role.fetch("endpoints", self.keys.endpoints(), 1.0, self._take_endpoints)  # a predictor already up
         self.ask(self.cfg.inflight)
         metrics, evaluation = Every(self.cfg.metrics_every_s), Every(self.cfg.eval_every_s)
         checkpoint = Every(self.cfg.checkpoint_every_s)
@@ -298,8 +301,8 @@ class LearnerRole:
                 self.ask(1)  # one credit back for the batch just consumed
             if metrics.due():
                 self._rates()
-                self.role.publish_metrics(self.counters)
-                self.role.write_status(self.counters)
+                self.role.publish_metrics(self.report())
+                self.role.write_status(self.report())
                 self._log_curves("loss", "updates_per_s", "weights_version")
             if evaluation.due():
                 self.evaluate()
@@ -318,8 +321,8 @@ class LearnerRole:
         self.evaluate(final=True)
         self.checkpoint()
         self._rates()
-        self.role.publish_metrics(self.counters)
-        self.role.write_status(self.counters, final=True)
+        self.role.publish_metrics(self.report())
+        self.role.write_status(self.report(), final=True)
         time.sleep(0.3)  # let the last puts leave before the session closes
 
 

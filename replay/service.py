@@ -103,7 +103,6 @@ class ReplayService:
 
     # ---- handling ------------------------------------------------------------------
     def _reject(self, source: str, exc: Exception, control: bool) -> None:
-        self.counters["rejected_control" if control else "rejected"] += 1
         self.rejects("control message" if control else "message", source, exc)
 
     def handle(self, kind: str, source: str, data: bytes) -> None:
@@ -183,7 +182,7 @@ class ReplayService:
         return {"size": len(self.buffer), "stored": len(self.buffer), "capacity": self.cfg.capacity,
                 "inserts": c["inserts"], "messages": c["messages"], **self._rates,
                 "samples": self.limiter.samples - self._samples_at_start, "batches_sent": c["batches_sent"],
-                "rejected": c["rejected"], "rejected_control": c["rejected_control"],
+                "rejected": self.rejects.by_what["message"], "rejected_control": self.rejects.by_what["control message"],
                 "ratio": self.limiter.ratio, "ratio_ok": self.limiter.ratio_ok,
                 "limiter_inserts": self.limiter.inserts, "limiter_samples": self.limiter.samples,
                 "priority_updates": c["priority_updates"], "priority_ignored": self.buffer.ignored_indices,
