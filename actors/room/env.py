@@ -242,7 +242,7 @@ class RoomEnv(EnvBase):
         self.phases, self.levels = phases, levels
         _, rates, order = self.model.evaluate(self.pos, phases, levels, c.order, self._rng)
         previous = self.rates.sum(1)
-        self.rates, self.order = rates, order
+        self.rates, self.order = rates, order.contiguous()  # OMA and fixed orders come expanded
         self.t = self.t + 1
         sum_rate = rates.sum(1)
         shortfall = (c.qos - rates).clamp(min=0)

@@ -1,0 +1,137 @@
+"""`risnoma reproduce`: the whole pipeline on the smoke profile (real processes, `risnoma up` included),
+stopped and resumed; the report and its figures; the convergence criterion; bad flags."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from risnoma.experiments.points import Point
+from risnoma.experiments.report import convergence_episode
+from risnoma.experiments.reproduce import PROFILES, Store, plan_points
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _start(out: Path, mark: str, *flags: str) -> subprocess.Popen:
+    env = {**os.environ, "RISNOMA_TEST_MARK": mark}
+    return subprocess.Popen([sys.executable, "-m", "risnoma.deploy.cli", "reproduce", "--smoke", "--out", str(out),
+                             *flags], cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def _marked(mark: str) -> list[int]:
+    """Processes still alive that were started under `mark` (pool workers and `up` inherit it)."""
+    found = []
+    for pid in os.listdir("/proc"):
+        if not pid.isdigit():
+            continue
+        try:
+            if f"RISNOMA_TEST_MARK={mark}".encode() in Path(f"/proc/{pid}/environ").read_bytes():
+                state = Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0]
+                if state != "Z":
+                    found.append(int(pid))
+        except OSError:
+            continue
+    return found
+
+
+@pytest.mark.timeout(900)
+def test_smoke_reproduction_stops_resumes_and_reports(tmp_path) -> None:
+    out, mark = tmp_path / "repro", uuid.uuid4().hex
+    points = plan_points(PROFILES["smoke"])
+    # Stopped part-way (SIGTERM, as a supervisor would): it says so, keeps what is done, leaves nothing running.
+    proc = _start(out, mark)
+    deadline = time.monotonic() + 400
+    while len(list((out / "points").glob("*.json"))) < 3 and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.5)
+    assert proc.poll() is None, proc.communicate()[0][-3000:]
+    proc.send_signal(signal.SIGTERM)
+    text = proc.communicate(timeout=180)[0]
+    assert proc.returncode == 130, text[-3000:]
+    assert "run the same command to go on" in text
+    kept = {p.stem for p in (out / "points").glob("*.json")}
+    assert len(kept) >= 3
+    deadline = time.monotonic() + 30
+    while _marked(mark) and time.monotonic() < deadline:
+        time.sleep(0.5)
+    assert not _marked(mark), "reproduce left processes behind after SIGTERM"
+
+    # Resumed: what was done is read back, the rest runs, and the report is written.
+    proc = _start(out, mark)
+    text = proc.communicate(timeout=700)[0]
+    assert proc.returncode == 0, text[-4000:]
+    assert f"{len(kept)} of {len(points)} points already done" in text
+    assert {p.id for p in points} <= {p.stem for p in (out / "points").glob("*.json")}
+    for figure in ("prediction.png", "convergence.png", "sum_rate_vs_k.png", "path_length_vs_k.png", "orders.png",
+                   "algorithms_vs_k.png", "trajectory_RIS-NOMA_K30.png", "rate_vs_path_K30.png"):
+        assert (out / figure).stat().st_size > 10_000, figure
+    for data in ("prediction.csv", "convergence.csv", "convergence.json", "sum_rate_vs_k.csv", "rate_vs_path_K30.csv"):
+        assert (out / data).stat().st_size > 50, data
+    report = (out / "REPORT.md").read_text()
+    for section in ("## Prediction", "## Convergence", "## Sum-rate against K", "## Path length", "## Decoding orders",
+                    "## Trajectories at K = 30", "## Where we agree with the paper", "## Simulation parameters"):
+        assert section in report, section
+    assert "Missing points" not in report
+    assert "6.44 dB" in report and "618" in report
+    # The learned point went through the real system: `up` ran, stopped cleanly, and its agent was evaluated.
+    up = json.loads(next((out / "points").glob("up_*.json")).read_text())
+    summary = json.loads((out / "runs" / up["id"] / "summary.json").read_text())
+    assert summary["ok"] and not any(summary["restarts"].values())
+    assert 0 < up["result"]["learned"]["sum_rate"] and set(up["result"]["orders"]) == {"optimal", "random", "fixed"}
+    assert not _marked(mark)
+
+    # A third run reads every point back and only redraws.
+    proc = _start(out, mark)
+    text = proc.communicate(timeout=300)[0]
+    assert proc.returncode == 0, text[-3000:]
+    assert f"{len(points)} of {len(points)} points already done" in text and "points to run" not in text
+
+
+def test_a_point_run_with_another_spec_is_not_read_back(tmp_path) -> None:
+    store = Store(tmp_path)
+    point = Point("planners", {"scheme": "RIS-NOMA", "elements": 20, "order": "optimal", "sets": 10})
+    store.put({"id": point.id, **point.spec(), "result": {}, "wall_s": 1.0})
+    assert store.get(point) is not None
+    other = Point("planners", {"scheme": "RIS-NOMA", "elements": 20, "order": "optimal", "sets": 30})
+    assert other.id == point.id and store.get(other) is None  # same measurement, other budget: run again
+    (tmp_path / "points" / f"{point.id}.json").write_text('{"id": "cut')  # a torn file is run again
+    assert store.get(point) is None
+
+
+def test_every_point_of_a_profile_has_its_own_id() -> None:
+    for profile in PROFILES.values():
+        ids = [p.id for p in plan_points(profile)]
+        assert len(ids) == len(set(ids)), profile.name
+        assert all("/" not in i and " " not in i for i in ids)
+
+
+def test_convergence_criterion() -> None:
+    rng = np.random.default_rng(0)
+    steps = np.concatenate([np.zeros(300), np.full(700, 10.0)]) + rng.normal(0, 0.5, 1000)
+    episode = convergence_episode(steps, window=50)
+    assert 300 < episode <= 350  # the trailing mean crosses 90% of the way within one window of the step
+    assert convergence_episode(np.full(1000, 3.0)) is None  # never improves
+    assert convergence_episode(np.linspace(10, 0, 1000)) is None  # gets worse
+    assert convergence_episode(np.arange(60.0)) is None  # too short to tell
+    # A late collapse below the level moves the episode past it.
+    late = steps.copy()
+    late[800:830] = 0.0
+    assert convergence_episode(late, window=50) > 800
+
+
+@pytest.mark.parametrize("flags, message", [(["--quick", "--full"], "choose one of"),
+                                            (["--seeds", "1", "1"], "--seeds"),
+                                            (["--jobs", "0"], "--jobs")])
+def test_bad_flags_are_refused(tmp_path, flags, message) -> None:
+    proc = subprocess.run([sys.executable, "-m", "risnoma.deploy.cli", "reproduce", "--out", str(tmp_path), *flags],
+                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and message in proc.stderr and proc.stderr.startswith("risnoma reproduce:")
+    assert not (tmp_path / "points").exists()
