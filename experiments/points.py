@@ -153,6 +153,10 @@ def run_train(p: dict[str, Any], out: Path, log: Path) -> dict[str, Any]:
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     room = _room(p["scheme"], p["elements"])
     folder = out / "runs" / p["_id"]
+    if folder.exists():  # a run cut short before: its episodes.csv would be appended to
+        import shutil
+
+        shutil.rmtree(folder)
     started = time.monotonic()
     cfg = TrainConfig(learner=LearnerConfig(algo=p["algo"]), frames=p["frames"], seed=p["seed"], out=folder,
                       progress=False, eval_episodes=0)

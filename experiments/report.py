@@ -233,7 +233,7 @@ def _fig_k(rows: list[dict], out: Path) -> list[str]:
     if not rows:
         return []
     _write_csv(out / "sum_rate_vs_k.csv", rows)
-    ks = sorted({r["elements"] for r in rows if r["policy"] == "rate-aware"})
+    ks = sorted({r["elements"] for r in rows if r["policy"] == "rate-aware"}) or sorted({r["elements"] for r in rows})
     figures = []
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(13, 5))
     for i, scheme in enumerate(SCHEMES):
@@ -453,7 +453,7 @@ def write_report(out: Path, profile: Any, points: list[Point], console: Console 
     rows = _k_rows(pts)
     k_figs = _fig_k(rows, out)
     shown, traj_figs = _fig_trajectories(pts, out)
-    ks = sorted({r["elements"] for r in rows if r["policy"] == "rate-aware"})
+    ks = sorted({r["elements"] for r in rows if r["policy"] == "rate-aware"}) or sorted({r["elements"] for r in rows})
 
     def value(scheme: str, k: int, policy: str, key: str = "sum_rate", order: str = "optimal") -> float:
         for r in rows:

@@ -135,3 +135,15 @@ def test_bad_flags_are_refused(tmp_path, flags, message) -> None:
                           cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and message in proc.stderr and proc.stderr.startswith("risnoma reproduce:")
     assert not (tmp_path / "points").exists()
+
+
+def test_a_training_point_run_again_starts_its_curve_afresh(tmp_path) -> None:
+    """A point cut short and run again must not append to the first attempt's episodes.csv."""
+    from risnoma.actors.room import RoomConfig, endpoint_sets
+    from risnoma.experiments.points import run_point
+
+    (tmp_path / "candidates.json").write_text(json.dumps({"sets": endpoint_sets(RoomConfig(), 2, seed=1).tolist()}))
+    point = Point("train", {"algo": "dqn", "scheme": "RIS-NOMA", "elements": 10, "seed": 0, "frames": 2500, "sets": 1})
+    first = run_point(point, tmp_path)["result"]["curve"]["episode"]
+    again = run_point(point, tmp_path)["result"]["curve"]["episode"]
+    assert first == again == list(range(1, len(first) + 1)) and first
