@@ -29,6 +29,7 @@ import torch
 import zenoh
 
 from risnoma.actors.actor_core import EpisodeStats, TransitionAccumulator
+from risnoma.bus.claim import IdTaken, claim_id
 from risnoma.policy.priorities import apex_epsilon, initial_priorities
 from risnoma.actors.room import ConfigError, RoomConfig, RoomEnv
 from risnoma.bus.codec import BusDecodeError, decode, encode
@@ -53,10 +54,11 @@ class ActorConfig:
 
     envs: int = 16
     """rooms stepped together by this actor (one batched RoomEnv)"""
-    n_actors: int = 1
-    """number of actors in the run, for the Ape-X epsilon schedule"""
+    max_actors: int = 8
+    """the most actors the run is planned for, M: the Ape-X schedule spreads over M ids, so an actor's
+    epsilon depends on its id only and adding actors changes no other actor's"""
     epsilon: float = 0.4
-    """Ape-X base exploration rate: actor i explores with epsilon ** (1 + alpha_eps * i / (n_actors - 1))"""
+    """Ape-X base exploration rate: actor i explores with epsilon ** (1 + alpha_eps * min(i, M - 1) / (M - 1))"""
     alpha_eps: float = 7.0
     """Ape-X epsilon exponent spread (alpha)"""
     batch: int = 256
@@ -82,8 +84,8 @@ class ActorConfig:
     """wait this long after the last publish before closing the session (closing drops queued messages)"""
 
     def __post_init__(self) -> None:
-        if self.envs < 1 or self.batch < 1 or self.n_actors < 1 or self.sync_every_steps < 1:
-            raise ValueError("envs, batch, n_actors and sync_every_steps must be >= 1")
+        if self.envs < 1 or self.batch < 1 or self.max_actors < 1 or self.sync_every_steps < 1:
+            raise ValueError("envs, batch, max_actors and sync_every_steps must be >= 1")
         if self.gamma is not None and not 0.0 <= self.gamma < 1.0:
             raise ValueError(f"gamma must lie in [0, 1), got {self.gamma}")
         if self.max_steps < 0 or self.weights_timeout_s < 0 or self.metrics_every_s <= 0:
@@ -93,8 +95,11 @@ class ActorConfig:
 @dataclasses.dataclass
 class Args(RoleOptions):
     """An actor: steps a batch of rooms with its copy of the Q-network, publishes transitions.
-    Example: risnoma actor --config deploy/hosts.toml --id 0 --n-actors 4"""
+    Example: risnoma actor --config deploy/hosts.toml   (joins a running system with a free id)"""
 
+    id: str = ""
+    """this actor's id (0, 1, ...; it sets the Ape-X epsilon); empty: the lowest id no live actor of
+    the run holds, claimed through liveliness (two actors starting at once never get the same one)"""
     actor: ActorConfig = dataclasses.field(default_factory=ActorConfig)
 
 
@@ -112,7 +117,7 @@ class Actor:
         self.net = BranchingQNet(room.obs_dim, self.nvec, lcfg.hidden, dueling=lcfg.dueling)
         self.reference = {k: v.detach().clone() for k, v in self.net.state_dict().items()}
         self.env = RoomEnv(room, batch_size=[self.cfg.envs], seed=self.cfg.seed + index)
-        self.epsilon = apex_epsilon(self.cfg.epsilon, index, self.cfg.n_actors, self.cfg.alpha_eps)
+        self.epsilon = apex_epsilon(self.cfg.epsilon, index, self.cfg.max_actors, self.cfg.alpha_eps)
         self.policy, _ = make_explore_policy(make_q_policy(self.net), self.env.action_spec,
                                              self.epsilon, self.epsilon, 1)
         self.version = -1
@@ -284,16 +289,11 @@ def main(argv: list[str]) -> int:
     """`risnoma actor [flags]`: run one actor until stopped; 0 on a clean stop, 1 if the bus is
     unreachable, 2 on a bad configuration."""
     args = parse_role_args(Args, argv, prog="risnoma actor", section="actor")
-    stop = setup_process("actor", args.id, args.threads, stop_deadline_s=STOP_DEADLINE_S["actor"])
-    try:
-        index = int(args.id)
-        if index < 0:
-            raise ValueError
-    except ValueError:
-        log.error("actor id %r must be a non-negative integer (it sets the Ape-X epsilon)", args.id)
+    stop = setup_process("actor", args.id or "?", args.threads, stop_deadline_s=STOP_DEADLINE_S["actor"])
+    if args.id and not (args.id.isdigit() and str(int(args.id)) == args.id):
+        log.error("actor id %r must be a non-negative integer without leading zeros (it sets the Ape-X epsilon); "
+                  "leave --id out to take a free one", args.id)
         return 2
-    if index >= args.actor.n_actors:
-        log.warning("actor id %d >= n_actors %d: epsilon below the Ape-X range", index, args.actor.n_actors)
     try:
         data = read_toml(args.config)
         room = RoomConfig.from_dict(data.get("room", {}))
@@ -305,6 +305,15 @@ def main(argv: list[str]) -> int:
     if session is None:
         return 1
     try:
+        try:  # held for the actor's whole life: the token goes with the session
+            args.id, _claim = claim_id(session, Keys(args.bus.run), "actor", args.id or None)
+        except (IdTaken, RuntimeError) as exc:
+            log.error("%s", exc)
+            return 2
+        index = int(args.id)
+        if index >= args.actor.max_actors:
+            log.warning("actor id %d >= max_actors %d: it explores like actor %d (the smallest epsilon)", index,
+                        args.actor.max_actors, args.actor.max_actors - 1)
         return Actor(args, room, lcfg, index, session, stop).run()
     finally:
         session.close()

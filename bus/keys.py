@@ -72,6 +72,9 @@ KEY_TABLE: tuple[KeySpec, ...] = (
             "risnoma.Metrics", reliable=False, block=False, express=False),
     KeySpec("alive", "alive/<role>/<id>", ("*",), ("*",),
             "liveliness token (no payload)", reliable=True, block=True, express=False),
+    # An id held (or being claimed) by a process for its whole life: `bus.claim` hands out free ids.
+    KeySpec("claims", "claim/<role>/<id>/<nonce>", ("*",), ("*",),
+            "liveliness token (no payload)", reliable=True, block=True, express=False),
 )
 KEY_SPECS: dict[str, KeySpec] = {spec.kind: spec for spec in KEY_TABLE}
 ORDERS = ("subscribers first", "publishers first", "")
@@ -207,6 +210,14 @@ class Keys:
     def alive_all(self) -> str:
         """Liveliness tokens of every process (wildcard)."""
         return self._k("alive", "**")
+
+    def claim(self, role: str, ident: str, nonce: str) -> str:
+        """One process's claim on an id of its role (`bus.claim`)."""
+        return self._k("claim", _chunk(role, "role"), _chunk(ident, "id"), _chunk(nonce, "nonce"))
+
+    def claims(self, role: str, ident: str = "*") -> str:
+        """The claims on one id of a role, or (default) on every id of it (wildcard)."""
+        return self._k("claim", _chunk(role, "role"), ident if ident == "*" else _chunk(ident, "id"), "*")
 
     def everything(self) -> str:
         """Every key of the run."""

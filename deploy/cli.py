@@ -17,6 +17,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "evaluate": ("risnoma.learner.evaluate:main", "roll out a learned or baseline policy on fixed endpoints"),
     "up": ("risnoma.deploy.up:main", "start router, replay, learner, predictor, actors and recorder on this machine"),
     "reproduce": ("risnoma.experiments.reproduce:main", "every results figure of the paper from trained agents, REPORT.md"),
+    "status": ("risnoma.deploy.fleet:main", "every live process of a run on any host, from the bus"),
     "router": ("risnoma.bus.cli:router_main", "a Zenoh router-mode session every other process connects to"),
     "actor": ("risnoma.actors.actor:main", "the actor role: steps rooms, publishes transitions"),
     "replay": ("risnoma.replay.service:main", "the prioritized replay service"),

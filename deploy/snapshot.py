@@ -32,6 +32,17 @@ class ChildState:
 
 
 @dataclass(frozen=True)
+class Guest:
+    """A process of the run that `up` did not start (an actor joined from another host), as the bus
+    shows it (deploy.fleet): its liveliness and latest metrics."""
+
+    role: str
+    ident: str
+    alive: bool
+    metrics: dict[str, Any]
+
+
+@dataclass(frozen=True)
 class RunSnapshot:
     """The run: its children, what happened, the budget's window."""
 
@@ -48,6 +59,8 @@ class RunSnapshot:
     at_budget_end: dict[str, int] = field(default_factory=dict)
     replay_queue_max: int = 0
     backlog_at_stop: int = 0
+    guests: tuple[Guest, ...] = ()
+    joined: dict[str, tuple[str, ...]] = field(default_factory=dict)  # role -> every id ever alive on the bus
 
     def by_role(self, role: str) -> list[ChildState]:
         return [c for c in self.children if c.role == role]

@@ -16,6 +16,7 @@ def build_summary(snap: RunSnapshot, failed_start: bool = False, optimal: dict[s
     """Counters of every role, summed over restarts, and whether they add up; how every child
     stopped, and what (restarts, unclean stops) makes the run a failed one."""
     actors: dict[str, Any] = {}
+    external: dict[str, Any] = {}
     for child in snap.by_role("actor"):
         docs = child.docs
         versions = sorted({v for d in docs for v in d["counters"].get("weights_versions", [])})
@@ -32,6 +33,13 @@ def build_summary(snap: RunSnapshot, failed_start: bool = False, optimal: dict[s
     accepted = rc.get("accepted_by_actor", {})
     for ident, a in actors.items():
         a["received"] = accepted.get(ident, 0)
+    # Actors `up` did not start (joined from elsewhere): what the replay received, what they last said.
+    guests = {g.ident: g for g in snap.guests if g.role == "actor"}
+    for ident in sorted(set(accepted) - set(actors), key=lambda i: (len(i), i)):
+        metrics = guests[ident].metrics if ident in guests else {}
+        external[ident] = {"received": accepted[ident], "sent_last_reported": metrics.get("sent_transitions"),
+                           "epsilon": metrics.get("epsilon")}
+    joined = sorted(set(actors) | set(external) | set(snap.joined.get("actor", ())), key=lambda i: (len(i), i))
     lc = learner.counters if learner else {}
     eval_path = snap.out / "eval.json"
     evaluation = json.loads(eval_path.read_text()) if eval_path.exists() else None
@@ -49,14 +57,17 @@ def build_summary(snap: RunSnapshot, failed_start: bool = False, optimal: dict[s
         "out": str(snap.out),
         "capture": str(snap.capture) if snap.capture else None,
         "actors": actors,
+        # every actor that ever joined: those `up` started and those that came from elsewhere
+        "actors_joined": joined,
+        "external_actors": external,
         "transitions": {
             "sent": sent,
-            "received": rc.get("inserts", 0),
+            "received": rc.get("inserts", 0),  # from every actor, external ones too
             "rejected_messages": rc.get("rejected", 0),
             "rejected_by_source": rc.get("rejected_by_source", {}),
             "stored": rc.get("size", 0),
             "sampled": rc.get("samples", 0),
-            "adds_up": all(a["sent"] == a["received"] for a in actors.values()),
+            "adds_up": all(a["sent"] == a["received"] for a in actors.values()),  # up's own actors
             "backlog_at_stop": snap.backlog_at_stop,
         },
         # the budget's window: counters when every actor was producing and when the budget ended
@@ -84,7 +95,11 @@ def print_summary(summary: dict[str, Any], out: Path) -> None:
         versions = f"{len(v)} ({v[0]}..{v[-1]})" if v else "0"
         table.add_row(ident, str(a["sent"]), str(a["received"]), str(a["env_steps"]), str(a["episodes"]), versions,
                       str(a["restarts"]))
+    for ident, a in summary.get("external_actors", {}).items():  # joined from elsewhere: the replay's count
+        table.add_row(f"{ident} (joined)", str(a["sent_last_reported"] or "-"), str(a["received"]), "-", "-", "-", "-")
     console.print(table)
+    if len(summary.get("actors_joined", [])) > len(summary["actors"]):
+        console.print(f"actors that joined the run: {', '.join(summary['actors_joined'])}")
     t = summary["transitions"]
     ok = "[green]add up[/green]" if t["adds_up"] else "[red]do NOT add up[/red]"
     console.print(f"transitions: sent {t['sent']}, received {t['received']} ({ok}), rejected messages "

@@ -29,7 +29,8 @@ from risnoma.bus.process import STOP_DEADLINE_S, STOP_GRACE_S, setup_process
 from risnoma.bus.roles import read_status, read_toml
 from risnoma.bus.session import BusConfig, BusConnectError, open_session
 from risnoma.deploy.summary import build_summary, print_summary
-from risnoma.deploy.snapshot import ChildState, RunSnapshot
+from risnoma.deploy.fleet import Fleet
+from risnoma.deploy.snapshot import ChildState, Guest, RunSnapshot
 from risnoma.deploy.supervisor import Child, Supervisor
 from risnoma.learner.optimal import describe
 from risnoma.deploy.view import LiveView
@@ -89,7 +90,9 @@ class Up:
 
     def __init__(self, cfg: UpConfig) -> None:
         self.cfg = cfg
-        read_toml(cfg.config)  # a bad file fails here, before anything starts
+        planned = read_toml(cfg.config).get("actor", {}).get("max_actors")  # a bad file fails here, before anything starts
+        # The Ape-X schedule spans [actor] max_actors ids; more actors than that widen it for this run.
+        self.actor_flags = ["--max-actors", str(cfg.actors)] if isinstance(planned, int) and cfg.actors > planned else []
         self.run = cfg.run or time.strftime("up-%Y%m%d-%H%M%S")
         self.out = cfg.out or Path("runs") / self.run
         self.port = cfg.port or _free_port()
@@ -104,6 +107,8 @@ class Up:
         self.replay_queue_max = 0
         self.backlog_at_stop = 0
         self.interrupted = threading.Event()  # the stop signal, so that start-up waits give way to Ctrl-C
+        self.fleet: Fleet | None = None
+        self.bus_view: tuple[tuple[Guest, ...], dict[str, tuple[str, ...]]] = ((), {})
 
     # ---- starting -----------------------------------------------------------------------
     def _common(self, ident: str) -> list[str]:
@@ -143,7 +148,7 @@ class Up:
             return [Child("predictor", "0", argv, logs, status=False)]
         actors = []
         for i in range(cfg.actors):
-            argv = [*self._common(str(i)), "--n-actors", str(cfg.actors)] + (["--envs", str(cfg.envs)] if cfg.envs else [])
+            argv = [*self._common(str(i)), *self.actor_flags] + (["--envs", str(cfg.envs)] if cfg.envs else [])
             actors.append(Child("actor", str(i), argv, logs, nice=cfg.actor_nice))
         return actors
 
@@ -202,11 +207,19 @@ class Up:
             restarts=c.restarts, crashes=tuple(c.crashes), log_path=c.log_path, stop=c.stop_record,
             docs=tuple(st.get(c.name, []))) for c in self.sup.children)
         budget = f"{self.cfg.updates} updates" if self.cfg.updates else f"{self.cfg.minutes:g} min"
+        if self.fleet is not None:  # what the bus shows (kept once the session is closed)
+            members = self.fleet.members()
+            own = {(c.role, c.ident) for c in self.sup.children}
+            self.bus_view = (tuple(Guest(m.role, m.ident, m.alive, m.metrics) for m in members
+                                   if (m.role, m.ident) not in own),
+                             {role: tuple(self.fleet.ever(role)) for role in {m.role for m in members}})
+        guests, joined = self.bus_view
         return RunSnapshot(run=self.run, out=self.out, capture=self.cfg.capture, budget=budget,
                            elapsed_s=now - self.started, children=children, events=tuple(self.sup.events),
                            problems=tuple(self.sup.problems()), budget_s=self.budget_s,
                            at_budget_start=dict(self.at_budget_start), at_budget_end=dict(self.at_budget_end),
-                           replay_queue_max=self.replay_queue_max, backlog_at_stop=self.backlog_at_stop)
+                           replay_queue_max=self.replay_queue_max, backlog_at_stop=self.backlog_at_stop,
+                           guests=guests, joined=joined)
 
     def progress(self) -> dict[str, int]:
         """What the status files say now (up to half a second old): learner updates, transitions
@@ -314,6 +327,7 @@ class Up:
         code = 0
         try:
             with session:
+                self.fleet = Fleet(session, self.keys)
                 with view.starting():
                     self.start(session)
                 self.started = time.monotonic()  # the budget counts from when everything is up
@@ -329,6 +343,9 @@ class Up:
                         stop.wait(0.5)
                 with view.stopping():
                     self.stop()
+                self.snapshot()  # the bus's last view, for the summary
+                self.fleet.close()
+                self.fleet = None
         except RuntimeError as exc:
             print(f"risnoma up: {exc}", file=sys.stderr)
             code = 1

@@ -46,6 +46,7 @@ def compact_line(snap: RunSnapshot) -> str:
     learner = next((c.counters for c in snap.children if c.role == "learner"), {})
     replay = next((c.counters for c in snap.children if c.role == "replay"), {})
     actors = [c.counters for c in snap.children if c.role == "actor"]
+    actors += [g.metrics for g in snap.guests if g.role == "actor" and g.alive]
     steps = "+".join(_fmt(a.get("steps_per_s"), ".0f") for a in actors)
     sent = sum(a.get("sent_transitions", 0) for a in actors)
     restarts = sum(c.restarts for c in snap.children)
@@ -85,6 +86,9 @@ class LiveView:
             else:
                 state = Text(f"exited ({child.returncode})", style="red" if child.returncode else "dim")
             table.add_row(child.name, state, str(child.restarts), describe(child.role, child.counters))
+        for guest in snap.guests:  # started elsewhere: what the bus says of it
+            state = Text("alive (joined)", style="green") if guest.alive else Text("left", style="dim")
+            table.add_row(f"{guest.role}-{guest.ident}", state, "-", describe(guest.role, guest.metrics))
         return Group(*self.crashed(snap), table, *(Text(e, style="yellow") for e in snap.events[-4:]))
 
     def refresh(self) -> None:

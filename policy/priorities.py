@@ -10,18 +10,21 @@ from torch import Tensor
 MIN_PRIORITY = 1e-6
 
 
-def apex_epsilon(base: float, index: int, n_actors: int, alpha: float = 7.0) -> float:
-    """Ape-X per-actor exploration rate: eps_i = eps ** (1 + alpha * i / (n - 1)); eps for n = 1.
+def apex_epsilon(base: float, index: int, max_actors: int, alpha: float = 7.0) -> float:
+    """Ape-X per-actor exploration rate over a planned maximum of M actors:
+    eps_i = eps ** (1 + alpha * min(i, M - 1) / (M - 1)); eps for M = 1.
 
-    Horgan et al. 2018, section 4.1 (alpha = 7, eps = 0.4).
+    Horgan et al. 2018, section 4.1 (alpha = 7, eps = 0.4) spread the schedule over the N actors
+    of a run; spreading it over M >= N instead makes an actor's rate depend on its own id only, so
+    an actor that joins a running system changes no other actor's (ids from M on take the smallest).
     """
     if not 0.0 <= base <= 1.0:
         raise ValueError(f"epsilon must lie in [0, 1], got {base}")
-    if n_actors < 1 or index < 0:
-        raise ValueError(f"need n_actors >= 1 and index >= 0, got n_actors={n_actors}, index={index}")
-    if n_actors == 1:
+    if max_actors < 1 or index < 0:
+        raise ValueError(f"need max_actors >= 1 and index >= 0, got max_actors={max_actors}, index={index}")
+    if max_actors == 1:
         return float(base)
-    return float(base ** (1.0 + alpha * index / (n_actors - 1)))
+    return float(base ** (1.0 + alpha * min(index, max_actors - 1) / (max_actors - 1)))
 
 
 def _branch_max(values: Tensor, nvec: Sequence[int]) -> Tensor:

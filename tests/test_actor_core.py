@@ -16,6 +16,12 @@ def test_apex_epsilon_schedule(index: int, n: int, expected: float) -> None:
     assert apex_epsilon(0.4, index, n) == pytest.approx(expected, rel=1e-12)
 
 
+def test_apex_epsilon_of_an_id_does_not_depend_on_how_many_actors_run() -> None:
+    planned = [apex_epsilon(0.4, i, 8) for i in range(8)]
+    assert planned[:2] == [0.4, 0.4 ** 2]  # the first two of a 2-actor run: 0.4 and 0.16, not 0.4 and 0.4**8
+    assert apex_epsilon(0.4, 11, 8) == planned[-1]  # ids from M on explore like the last planned one
+
+
 def test_apex_epsilon_decreases_and_rejects_bad_input() -> None:
     eps = [apex_epsilon(0.4, i, 5) for i in range(5)]
     assert eps == sorted(eps, reverse=True) and eps[0] == 0.4

@@ -166,7 +166,7 @@ def test_actor_follows_weights_rejects_garbage_and_counts_exactly(bus: Bus, tmp_
 
 def test_actor_without_learner_or_predictor_runs_to_max_steps(bus: Bus, tmp_path: Path) -> None:
     proc, status = bus.actor(tmp_path, "--max-steps", "50", "--weights-timeout-s", "0", "--id", "2",
-                             "--n-actors", "3", "--endpoints-timeout-s", "0.2")
+                             "--max-actors", "3", "--endpoints-timeout-s", "0.2")
     out = proc.communicate(timeout=60)[0].decode()
     assert proc.returncode == 0, out
     c = read_status(status)["counters"]  # type: ignore[index]
@@ -209,3 +209,22 @@ def test_actor_exits_1_when_the_bus_is_unreachable(tmp_path: Path) -> None:
                            "--connect-timeout-s", "0.5", "--id", "1"], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 1
     assert f"could not reach a zenoh router or peer at {endpoint}" in proc.stderr and "actor/1" in proc.stderr
+
+
+def test_two_actors_started_at_once_without_ids_take_distinct_ones(bus: Bus, tmp_path: Path) -> None:
+    started = [bus.actor(tmp_path / name, "--max-steps", "20", "--weights-timeout-s", "0", "--endpoints-timeout-s",
+                         "0.2") for name in ("a", "b") if (tmp_path / name).mkdir() is None]
+    outs = [proc.communicate(timeout=90)[0].decode() for proc, _ in started]
+    assert all(proc.returncode == 0 for proc, _ in started), outs
+    counters = [read_status(status)["counters"] for _, status in started]  # type: ignore[index]
+    assert sorted(c["epsilon"] for c in counters) == pytest.approx([0.4 ** 2, 0.4])  # ids 0 and 1 of M = 8
+    assert _wait(lambda: len(bus.samples) >= sum(c["sent_batches"] for c in counters), 10)
+    assert {str(s.key_expr) for s in bus.samples} == {KEYS.transitions("0"), KEYS.transitions("1")}
+
+
+def test_actor_refuses_an_id_another_live_actor_holds(bus: Bus, tmp_path: Path) -> None:
+    holder = bus.session.liveliness().declare_token(KEYS.claim("actor", "4", "someoneelse"))
+    proc, _ = bus.actor(tmp_path, "--id", "4", "--max-steps", "5", "--weights-timeout-s", "0")
+    out = proc.communicate(timeout=90)[0].decode()
+    assert proc.returncode == 2 and "actor id 4 is held by another live actor" in out
+    holder.undeclare()

@@ -207,3 +207,37 @@ def test_up_survives_a_killed_actor_and_a_stranger(tmp_path):
     assert summary["transitions"]["stored"] == min(summary["transitions"]["received"], 20000)
     assert summary["final_evaluation"] is not None
     assert not _processes_with(run), "processes left behind"
+
+
+def test_an_actor_joins_a_running_system_with_a_free_id(tmp_path):
+    """`risnoma actor` started by hand against a running `up` (as from another host): it takes the
+    free id 1 through liveliness, its Ape-X epsilon is id 1's, the replay takes all it sends, the
+    live view and the summary count it, and nothing else restarts."""
+    run = f"join{os.getpid()}"
+    port = free_port()
+    proc = _up(tmp_path, run, "--actors", "1", "--minutes", "8", "--no-predictor", "--no-view", port=port)
+    status = tmp_path / run / "status"
+    joiner_status = tmp_path / "joiner.json"
+    try:
+        _wait_for(proc, "batch from actor 0", lambda: _counter(status, "actor-0.1", "sent_batches") > 0)
+        joiner = subprocess.run([sys.executable, "-m", "risnoma.deploy.cli", "actor", "--config", str(tmp_path / "system.toml"),
+                                 "--connect", f"tcp/127.0.0.1:{port}", "--run", run, "--status-file", str(joiner_status),
+                                 "--max-steps", "40"], capture_output=True, text=True, timeout=180)
+        assert joiner.returncode == 0, joiner.stdout[-3000:] + joiner.stderr[-3000:]
+        joined = read_status(joiner_status)["counters"]  # type: ignore[index]
+        assert joined["epsilon"] == pytest.approx(0.4 ** 2)  # id 1 of the planned 8, whatever else runs
+        _wait_for(proc, "the joiner's transitions in the replay", lambda: _counter(status, "replay-0.1", "inserts")
+                  >= _counter(status, "actor-0.1", "sent_transitions") + joined["sent_transitions"])
+        proc.send_signal(signal.SIGINT)
+    except BaseException:
+        proc.kill()
+        raise
+    out = _finish(proc, run)
+    assert proc.returncode == 0, out
+    summary = json.loads((tmp_path / run / "summary.json").read_text())
+    assert summary["ok"], summary["problems"]
+    assert summary["actors_joined"] == ["0", "1"]
+    assert summary["external_actors"]["1"]["received"] == joined["sent_transitions"] > 0
+    assert summary["actors"]["0"]["sent"] == summary["actors"]["0"]["received"]
+    assert not any(summary["restarts"].values())
+    assert not _processes_with(run), "processes left behind"
