@@ -24,6 +24,7 @@ class ChildState:
     log_path: Path
     stop: dict | None  # how it stopped ({"exit", "clean", "why"}), once stopped
     docs: tuple[dict, ...]  # its status files, oldest incarnation first
+    node: str = ""  # where it runs when placed elsewhere (--ray); "" here
 
     @property
     def counters(self) -> dict[str, Any]:

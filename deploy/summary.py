@@ -76,6 +76,7 @@ def build_summary(snap: RunSnapshot, failed_start: bool = False, optimal: dict[s
         "learner": {"updates": lc.get("updates", 0), "weights_version": lc.get("weights_version", 0),
                     "updates_per_s": lc.get("updates_per_s"), "loss": lc.get("loss")},
         "restarts": {c.name: c.restarts for c in snap.children},
+        "placement": {c.name: c.node or "local" for c in snap.children},
         # every child's last exit: {"exit": code, "clean": bool, "why": text}
         "stops": {c.name: c.stop or {"exit": None, "clean": False, "why": "not stopped"} for c in snap.children},
         "final_evaluation": evaluation["mean"] if evaluation else None,

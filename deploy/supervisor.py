@@ -15,11 +15,22 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 log = logging.getLogger("risnoma.up")
 
 
-def _child_setup(nice: int):
+class GroupPopen(subprocess.Popen):
+    """A local child: `subprocess.Popen` plus `signal_group` (the child leads its own process group)."""
+
+    def signal_group(self, sig: int) -> None:
+        try:
+            os.killpg(self.pid, sig)
+        except ProcessLookupError:
+            pass
+
+
+def child_setup(nice: int):
     def setup() -> None:  # runs in the child between fork and exec
         try:
             ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
@@ -55,6 +66,8 @@ class Child:
     term_sent: bool = False  # this incarnation has had its one SIGTERM
     stop_record: dict | None = None  # how the last incarnation stopped (Child.wait)
     crashes: list[str] = field(default_factory=list)  # why each unasked exit happened
+    launcher: Any = None  # None: a local process; else what places it elsewhere (deploy.ray_placement)
+    node: str = ""  # where it runs, when placed elsewhere
 
     @property
     def name(self) -> str:
@@ -84,8 +97,12 @@ class Child:
         cmd = self.cmdline(argv)
         out.write(f"\n=== start {self.incarnation}: {' '.join(cmd[2:] if cmd[1:2] == ['-m'] else cmd)}\n".encode())
         out.flush()
-        self.proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env,
-                                     preexec_fn=_child_setup(self.nice))
+        if self.launcher is not None:
+            out.close()
+            threads = {k: env[k] for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "PYTHONUNBUFFERED")}
+            self.proc = self.launcher.launch(self, cmd, threads, self.status_path(status_dir) if self.status else None)
+            return
+        self.proc = GroupPopen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env, preexec_fn=child_setup(self.nice))
         out.close()
         log.info("started %s (pid %d)", self.name, self.proc.pid)
 
@@ -95,10 +112,7 @@ class Child:
     def signal(self, sig: int) -> None:
         if self.alive():
             assert self.proc is not None
-            try:
-                os.killpg(self.proc.pid, sig)
-            except ProcessLookupError:
-                pass
+            self.proc.signal_group(sig)
 
     def last_error(self) -> str:
         """The last line of this child's log that says what went wrong (or its last line)."""

@@ -75,6 +75,16 @@ class UpConfig:
     """How long each role may take to come up (torch imports are slow on a busy machine)."""
     view: bool = True
     """Show the live view (a line every few seconds when the output is not a terminal)."""
+    ray: str | None = None
+    """Place replay, learner, predictor and actors on a Ray cluster: its address (host:port) or
+    auto (a running cluster, else a local one); router and recorder stay here. Needs pip install
+    'risnoma[ray]' (deploy/ray_placement.py)."""
+    ray_actor_resource: str | None = None
+    """With --ray: place actors only on nodes offering this custom resource (one unit each), e.g.
+    the nodes started with ray start --resources '{"actor_host": 8}'."""
+    router_host: str = ""
+    """Address the router listens on and every role connects to (default 127.0.0.1; with --ray,
+    this node's address in the cluster)."""
 
 
 def _free_port() -> int:
@@ -96,7 +106,11 @@ class Up:
         self.run = cfg.run or time.strftime("up-%Y%m%d-%H%M%S")
         self.out = cfg.out or Path("runs") / self.run
         self.port = cfg.port or _free_port()
-        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.endpoint = f"tcp/{cfg.router_host or '127.0.0.1'}:{self.port}"
+        self.launcher: Any = None  # deploy.ray_placement.RayLauncher with --ray
+        if cfg.ray:  # roles run elsewhere: every path they are given must mean the same there
+            self.out = self.out.resolve()
+            cfg.config = Path(cfg.config).resolve()
         self.keys = Keys(self.run)
         self.status_dir = self.out / "status"
         self.sup = Supervisor(self.status_dir)
@@ -140,16 +154,17 @@ class Up:
                 argv += ["--exclude", *cfg.capture_exclude]
             return [Child("recorder", "0", argv, logs, status=False, command="record")]
         if role == "replay":
-            return [Child("replay", "0", [*self._common("0"), "--checkpoint-dir", str(self.out / "replay")], logs)]
+            return [Child("replay", "0", [*self._common("0"), "--checkpoint-dir", str(self.out / "replay")], logs,
+                          launcher=self.launcher)]
         if role == "learner":
-            return [Child("learner", "0", [*self._common("0"), "--out", str(self.out)], logs)]
+            return [Child("learner", "0", [*self._common("0"), "--out", str(self.out)], logs, launcher=self.launcher)]
         if role == "predictor":
             argv = [*self._common("0"), "--out", str(self.out / "endpoints.json"), *shlex.split(cfg.predictor_flags)]
-            return [Child("predictor", "0", argv, logs, status=False)]
+            return [Child("predictor", "0", argv, logs, status=False, launcher=self.launcher)]
         actors = []
         for i in range(cfg.actors):
             argv = [*self._common(str(i)), *self.actor_flags] + (["--envs", str(cfg.envs)] if cfg.envs else [])
-            actors.append(Child("actor", str(i), argv, logs, nice=cfg.actor_nice))
+            actors.append(Child("actor", str(i), argv, logs, nice=cfg.actor_nice, launcher=self.launcher))
         return actors
 
     def start(self, session) -> None:
@@ -192,6 +207,8 @@ class Up:
         """Every status file, by child name, oldest incarnation first."""
         out: dict[str, list[dict]] = {}
         for c in self.sup.children:
+            if c.launcher is not None and c.proc is not None:
+                c.proc.poll()  # a placed role's status file and log are copied back here (at most once a second)
             docs = [read_status(self.status_dir / f"{c.name}.{k}.json") for k in range(1, c.incarnation + 1)]
             out[c.name] = [d for d in docs if d]
         return out
@@ -204,7 +221,7 @@ class Up:
             name=c.name, role=c.role, ident=c.ident, pid=c.proc.pid if c.proc else None, alive=c.alive(),
             returncode=c.proc.returncode if c.proc else None,
             restart_in_s=max(0.0, c.restart_at - now) if c.restart_at is not None else None,
-            restarts=c.restarts, crashes=tuple(c.crashes), log_path=c.log_path, stop=c.stop_record,
+            restarts=c.restarts, crashes=tuple(c.crashes), log_path=c.log_path, stop=c.stop_record, node=c.node,
             docs=tuple(st.get(c.name, []))) for c in self.sup.children)
         budget = f"{self.cfg.updates} updates" if self.cfg.updates else f"{self.cfg.minutes:g} min"
         if self.fleet is not None:  # what the bus shows (kept once the session is closed)
@@ -277,6 +294,9 @@ class Up:
         flags = {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(self.cfg).items()}
         record = {"run": self.run, "config_file": str(self.cfg.config), "config": read_toml(self.cfg.config),
                   "up": flags, "router": self.endpoint, "versions": versions()}
+        if self.launcher is not None:
+            record["ray"] = {"nodes": self.launcher.nodes, "gpus": self.launcher.gpus,
+                             "connect_s": round(self.launcher.connect_s, 2)}
         (self.out / "run.json").write_text(json.dumps(record, indent=1, default=str))
 
     def find_optimal_pair(self) -> dict[str, Any]:
@@ -313,6 +333,16 @@ class Up:
         self.interrupted = stop
         logging.getLogger().setLevel(logging.WARNING)
         self.out.mkdir(parents=True, exist_ok=True)
+        if self.cfg.ray:
+            from risnoma.deploy.ray_placement import RayLauncher
+
+            try:
+                self.launcher = RayLauncher(self.cfg.ray, self.run, self.cfg.ray_actor_resource,
+                                            home_ip=self.cfg.router_host)
+            except Exception as exc:  # no Ray, no cluster at that address, a missing resource
+                print(f"risnoma up: --ray {self.cfg.ray}: {exc}", file=sys.stderr)
+                return 1
+            self.endpoint = f"tcp/{self.cfg.router_host or self.launcher.node_ip}:{self.port}"
         self.write_run_record()
         router = self.sup.add(Child("router", "0", ["--listen", self.endpoint], self.out / "logs", threads=0,
                                     status=False))
@@ -354,6 +384,8 @@ class Up:
             if others:
                 self._stop(others)
             self._stop(["router"])
+            if self.launcher is not None:
+                self.launcher.close()
         optimal = self.find_optimal_pair() if code == 0 else None
         summary = build_summary(self.snapshot(), failed_start=code != 0, optimal=optimal)
         (self.out / "summary.json").write_text(json.dumps(summary, indent=2))

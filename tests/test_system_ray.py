@@ -1,0 +1,138 @@
+"""`risnoma up --ray`: the roles placed by Ray on a two-node cluster, the second node in a network
+namespace joined by a veth pair (as the two-host test does). Actors land on the second node, replay
+and learner on the first; every transition sent arrives, the learner trains, every actor follows
+its weights, and nothing (Ray included) is left running. Skipped where Ray is not installed or
+namespaces are not allowed."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from risnoma.bus.testing import free_port
+
+pytest.importorskip("ray", reason="Ray is not installed (pip install 'risnoma[ray]')")
+pytestmark = pytest.mark.timeout(900)
+
+HEAD_IP, NODE_IP = "10.232.0.1", "10.232.0.2"
+CONFIG = """
+[bus]
+connect_timeout_s = 120.0
+shared_memory = false
+[actor]
+envs = 8
+batch = 64
+[replay]
+capacity = 20000
+batch_size = 64
+min_size = 256
+samples_per_insert = 16.0
+[learner]
+hidden = [64, 64]
+[learner_service]
+inflight = 2
+weights_every = 10
+eval_every_s = 0.0
+eval_episodes = 2
+"""
+
+
+def _run(*cmd: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    return subprocess.run(list(cmd), capture_output=True, text=True, timeout=timeout,
+                          env={**os.environ, "RAY_USAGE_STATS_ENABLED": "0"})
+
+
+def _ray_processes() -> list[int]:
+    found = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                if b"raylet" in (entry / "cmdline").read_bytes() or b"gcs_server" in (entry / "cmdline").read_bytes():
+                    found.append(int(entry.name))
+            except OSError:
+                pass
+    return found
+
+
+def _cmdline_has(entry: Path, marker: str) -> bool:
+    try:
+        return marker.encode() in (entry / "cmdline").read_bytes() and int(entry.name) != os.getpid()
+    except OSError:
+        return False
+
+
+@pytest.fixture
+def two_node_cluster(tmp_path):
+    if shutil.which("ip") is None or os.geteuid() != 0:
+        pytest.skip("needs root and iproute2 to make a network namespace")
+    if _ray_processes():
+        pytest.skip("a Ray cluster is already running on this machine (the test stops every Ray process it finds)")
+    tag = os.getpid() % 10000
+    ns, host_end, ns_end = f"rr-{tag}", f"rh{tag}", f"rn{tag}"
+    if _run("ip", "netns", "add", ns).returncode != 0:
+        pytest.skip("this machine does not allow network namespaces")
+    ray_bin = str(Path(sys.executable).with_name("ray"))
+    port = free_port()
+    temp = f"/tmp/rt{tag}"
+    try:
+        for step in (("link", "add", host_end, "type", "veth", "peer", "name", ns_end),
+                     ("link", "set", ns_end, "netns", ns), ("addr", "add", f"{HEAD_IP}/24", "dev", host_end),
+                     ("link", "set", host_end, "up"), ("-n", ns, "addr", "add", f"{NODE_IP}/24", "dev", ns_end),
+                     ("-n", ns, "link", "set", ns_end, "up"), ("-n", ns, "link", "set", "lo", "up")):
+            done = _run("ip", *step)
+            assert done.returncode == 0, (step, done.stderr)
+        head = _run(ray_bin, "start", "--head", "--node-ip-address", HEAD_IP, "--port", str(port), "--num-cpus", "2",
+                    "--include-dashboard=false", "--disable-usage-stats", "--temp-dir", temp, timeout=180)
+        assert head.returncode == 0, head.stdout[-2000:] + head.stderr[-2000:]
+        node = _run("ip", "netns", "exec", ns, ray_bin, "start", "--address", f"{HEAD_IP}:{port}", "--node-ip-address",
+                    NODE_IP, "--num-cpus", "2", "--resources", '{"actor_host": 4}', "--disable-usage-stats", timeout=180)
+        assert node.returncode == 0, node.stdout[-2000:] + node.stderr[-2000:]
+        deadline = time.monotonic() + 120
+        while "actor_host" not in _run(ray_bin, "status", "--address", f"{HEAD_IP}:{port}").stdout:
+            assert time.monotonic() < deadline, "the second node did not join the cluster"
+            time.sleep(2)
+        yield f"{HEAD_IP}:{port}"
+    finally:
+        _run("ip", "netns", "exec", ns, ray_bin, "stop", "--force", timeout=120)
+        _run(ray_bin, "stop", "--force", timeout=120)
+        _run("ip", "netns", "del", ns)
+        _run("ip", "link", "del", host_end)
+        shutil.rmtree(temp, ignore_errors=True)
+        deadline = time.monotonic() + 30
+        while _ray_processes() and time.monotonic() < deadline:
+            time.sleep(1)
+        assert not _ray_processes(), "Ray processes left running"
+
+
+def test_up_places_actors_on_the_second_node_and_leaves_nothing_running(two_node_cluster, tmp_path):
+    run = f"ray{os.getpid()}"
+    config = tmp_path / "system.toml"
+    config.write_text(CONFIG)
+    out = tmp_path / run
+    cmd = [sys.executable, "-m", "risnoma.deploy.cli", "up", "--ray", two_node_cluster, "--ray-actor-resource",
+           "actor_host", "--router-host", HEAD_IP, "--port", str(free_port()), "--config", str(config), "--run", run,
+           "--out", str(out), "--actors", "2", "--updates", "150", "--no-predictor", "--no-view"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=800)
+    assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-4000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["ok"], summary["problems"]
+    assert summary["placement"] == {"router-0": "local", "replay-0": HEAD_IP, "learner-0": HEAD_IP,
+                                    "actor-0": NODE_IP, "actor-1": NODE_IP}
+    for ident, a in summary["actors"].items():
+        assert a["sent"] == a["received"] > 0, (ident, a)
+        assert len(a["weights_versions"]) >= 2, (ident, a["weights_versions"])  # it followed the learner
+    assert summary["transitions"]["adds_up"]
+    assert summary["learner"]["updates"] >= 150
+    # Logs and status files came back into the run folder from the node the role ran on.
+    assert "acting with weights version" in (out / "logs" / "actor-1.log").read_text()
+    assert (out / "status" / "actor-1.1.json").exists()
+    left = [p for p in Path("/proc").iterdir() if p.name.isdigit() and _cmdline_has(p, run)]
+    assert not left, "role processes left running"
+    record = json.loads((out / "run.json").read_text())
+    assert sorted(record["ray"]["nodes"]) == [HEAD_IP, NODE_IP]
