@@ -156,7 +156,7 @@ class Recorder:
         if channel is not None:
             return channel
         kind = kind_of_key(key)
-        name: str | None = KEY_SPECS[kind].message if kind and KEY_SPECS[kind].message.startswith("risnoma.") else None
+        name: str | None = KEY_SPECS[kind].message if kind and not KEY_SPECS[kind].liveliness else None
         if name is None:
             try:
                 name = schema_of(data, key)[0]

@@ -51,6 +51,11 @@ class KeySpec:
     express: bool
     order: str = ""
 
+    @property
+    def liveliness(self) -> bool:
+        """A liveliness token's key (no payload, not a message stream)."""
+        return self.message.startswith("liveliness")
+
 
 KEY_TABLE: tuple[KeySpec, ...] = (
     KeySpec("transitions", "transitions/<actor>", ("actor",), ("replay", "recorder"),
@@ -84,7 +89,7 @@ def _before(roles: set[str]) -> dict[str, set[str]]:
     """role -> the roles (of `roles`) that must be up before it starts, by the table's orders; a
     role that subscribes to every kind (the recorder) starts before every other."""
     before: dict[str, set[str]] = {r: set() for r in roles}
-    everywhere = {r for r in roles if all(r in spec.subscribers for spec in KEY_TABLE if spec.kind != "alive")}
+    everywhere = {r for r in roles if all(r in spec.subscribers for spec in KEY_TABLE if not spec.liveliness)}
     for spec in KEY_TABLE:
         if spec.order not in ORDERS:
             raise ValueError(f"key kind {spec.kind}: unknown order {spec.order!r}")
