@@ -111,17 +111,20 @@ def learner_config_from_state(state: dict[str, Any]) -> LearnerConfig:
     return LearnerConfig(**values)
 
 
-def load_checkpoint(path: str | Path, cfg: LearnerConfig | None = None) -> tuple[Learner, dict[str, Any]]:
-    """Rebuild the `Learner` saved in `path`; returns it and the checkpoint's JSON state.
+def load_checkpoint(path: str | Path, cfg: LearnerConfig | None = None,
+                    device: Any = "cpu") -> tuple[Learner, dict[str, Any]]:
+    """Rebuild the `Learner` saved in `path` on `device` (tensors are stored from the CPU, so a
+    checkpoint loads on either device); returns it and the checkpoint's JSON state.
 
     Args:
         path: the checkpoint folder.
         cfg: use this learner config instead of the stored one (it must give the same network).
+        device: where the rebuilt learner runs.
     """
     path = Path(path)
     state = read_state(path)
     cfg = cfg if cfg is not None else learner_config_from_state(state)
-    learner = Learner(cfg, state["obs_dim"], tuple(state["nvec"]))
+    learner = Learner(cfg, state["obs_dim"], tuple(state["nvec"]), device=device)
     tensors = load_file(str(path / TENSORS))
     learner.load_state(tensors, state["learner_state"])
     return learner, state

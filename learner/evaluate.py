@@ -40,7 +40,7 @@ def learned_policy(learner: Learner) -> Any:
 
     @torch.no_grad()
     def policy(td: TensorDictBase) -> TensorDictBase:
-        return learner.policy(td)
+        return learner.act(td)
 
     return policy
 

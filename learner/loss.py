@@ -40,13 +40,15 @@ class Learner:
         seed: seeds the network's initial weights.
     """
 
-    def __init__(self, cfg: LearnerConfig, obs_dim: int, nvec: tuple[int, ...], seed: int = 0) -> None:
+    def __init__(self, cfg: LearnerConfig, obs_dim: int, nvec: tuple[int, ...], seed: int = 0,
+                 device: torch.device | str = "cpu") -> None:
         self.cfg = cfg
+        self.device = torch.device(device)
         self.obs_dim, self.nvec = int(obs_dim), tuple(int(n) for n in nvec)
-        self.spec = MultiOneHot(self.nvec)
-        with torch.random.fork_rng():
+        self.spec = MultiOneHot(self.nvec, device=self.device)
+        with torch.random.fork_rng():  # built on the CPU, so a seed gives the same weights on every device
             torch.manual_seed(seed)
-            self.net = BranchingQNet(self.obs_dim, self.nvec, cfg.hidden, dueling=cfg.dueling)
+            self.net = BranchingQNet(self.obs_dim, self.nvec, cfg.hidden, dueling=cfg.dueling).to(self.device)
         self.policy = make_q_policy(self.net, self.spec)
         self.loss = DQNLoss(
             self.policy,
@@ -65,17 +67,25 @@ class Learner:
         self._params = [p for p in self.loss.parameters() if p.requires_grad]
         self.updates = 0
 
+    def _here(self, td: TensorDictBase) -> TensorDictBase:
+        """`td` on the learner's device (pinned CPU memory moves without blocking)."""
+        return td if td.device == self.device else td.to(self.device, non_blocking=True)
+
     @torch.no_grad()
     def act(self, td: TensorDictBase) -> TensorDictBase:
-        """Greedy masked action for the states in `td` (writes "action")."""
-        return self.policy(td)
+        """Greedy masked action for the states in `td` (writes "action", on `td`'s device)."""
+        if self.device.type == "cpu":
+            return self.policy(td)
+        td.set("action", self.policy(self._here(td))["action"].to(td.device))
+        return td
 
     @torch.no_grad()
     def priorities(self, batch: TensorDictBase) -> torch.Tensor:
         """|TD error| [B] of `batch` under the current networks, without a gradient step (what an
         actor sends as the initial priority of its transitions)."""
-        self.loss(batch)
-        return batch["td_error"].clamp_min(0).sqrt().reshape(batch.shape)
+        work = self._here(batch)
+        self.loss(work)
+        return work["td_error"].clamp_min(0).sqrt().reshape(batch.shape).to(batch.device)
 
     def update(self, batch: TensorDictBase) -> dict[str, float]:
         """One gradient step on `batch`; writes "td_error" and "priority" into it.
@@ -83,7 +93,8 @@ class Learner:
         Returns:
             metrics: loss, mean chosen Q, mean |TD error|, gradient norm (before clipping).
         """
-        loss_td = self.loss(batch)
+        work = self._here(batch)  # a CUDA learner: the batch moves once, the update stays on the GPU
+        loss_td = self.loss(work)
         loss = loss_td["loss"]
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -94,8 +105,10 @@ class Learner:
         self.optimizer.step()
         self.target_updater.step()
         self.updates += 1
-        td_abs = batch["td_error"].detach().clamp_min(0).sqrt()
-        batch.set(PRIORITY_KEY, td_abs.reshape(batch.shape))
+        td_abs = work["td_error"].detach().clamp_min(0).sqrt()
+        if work is not batch:
+            batch.set("td_error", work["td_error"].detach().to(batch.device))
+        batch.set(PRIORITY_KEY, td_abs.reshape(batch.shape).to(batch.device))
         return {"loss": float(loss.detach()), "td_abs": float(td_abs.mean()), "grad_norm": float(grad_norm)}
 
     # --- state for checkpoints (tensors only; see learner.checkpoint) ---
@@ -134,7 +147,8 @@ class Learner:
         for key, value in tensors.items():
             if key.startswith("optim."):
                 _, index, field = key.split(".", 2)
-                state.setdefault(int(index), {})[field] = value.clone()
+                # Adam keeps "step" on the CPU (capturable=False); its moments live with the parameters.
+                state.setdefault(int(index), {})[field] = value.clone() if field == "step" else value.to(self.device)
         self.optimizer.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
         self.updates = int(meta.get("updates", 0))
         if meta.get("hard_counter") is not None and hasattr(self.target_updater, "counter"):

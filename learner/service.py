@@ -29,6 +29,7 @@ from risnoma.bus.role import Every, Rejects, Role
 from risnoma.bus.roles import RoleOptions, parse_role_args, room_table
 from risnoma.bus.session import open_session_or_log
 from risnoma.learner.checkpoint import load_checkpoint, save_checkpoint
+from risnoma.policy.device import resolve_device
 from risnoma.policy.config import LearnerConfig
 from risnoma.learner.loss import Learner
 
@@ -61,6 +62,9 @@ class LearnerServiceConfig:
     """Publish metrics this often."""
     seed: int = 0
     """Seeds the network's initial weights."""
+    device: str = "auto"
+    """Where the networks and the update run: auto (CUDA when present), cpu, cuda or cuda:N; on
+    CUDA each sample batch lands in pinned memory and moves without blocking."""
 
 
 @dataclass
@@ -146,13 +150,15 @@ class LearnerRole:
         if resume is None and self.cfg.out and (Path(self.cfg.out) / "checkpoint").is_dir():
             resume = Path(self.cfg.out) / "checkpoint"  # a restarted learner goes on where it stopped
         self.version = 0
+        self.device = resolve_device(self.cfg.device)
         if resume:
-            self.learner, state = load_checkpoint(resume, args.learner)
+            self.learner, state = load_checkpoint(resume, args.learner, device=self.device)
             # Versions keep growing across restarts: actors ignore weights older than theirs.
             self.version = int(state.get("counters", {}).get("weights_version", 0))
             log.info("resumed from %s at %d updates, weights version %d", resume, self.learner.updates, self.version)
         else:
-            self.learner = Learner(args.learner, self.room.obs_dim, self.nvec, seed=self.cfg.seed)
+            self.learner = Learner(args.learner, self.room.obs_dim, self.nvec, seed=self.cfg.seed, device=self.device)
+        log.info("learner on %s", self.device)
         self.keys = Keys(args.bus.run)
         self.rejects = Rejects(log)
         self.counters = {"updates": self.learner.updates, "batches_received": 0,
@@ -176,7 +182,7 @@ class LearnerRole:
     # ---- publishing ---------------------------------------------------------------------
     def publish_weights(self) -> None:
         self.version += 1
-        state = {k: v.detach().contiguous() for k, v in self.learner.net.state_dict().items()}
+        state = {k: v.detach().cpu().contiguous() for k, v in self.learner.net.state_dict().items()}
         self._latest_weights = encode(Weights(self.version, state, self.ident))
         self._weights.put(self._latest_weights)
         self.counters["weights_version"] = self.version
@@ -207,6 +213,8 @@ class LearnerRole:
             return
         self.counters["batches_received"] += 1
         batch = to_loss_batch(msg)
+        if self.device.type == "cuda":
+            batch = batch.pin_memory()  # so that its copy to the GPU does not block this thread
         out = self.learner.update(batch)
         priority = batch["priority"].detach().float().clamp_min(1e-6)
         self._priorities.put(encode(PriorityUpdate(msg.index, priority, self.ident)))
@@ -330,6 +338,11 @@ def main(argv: list[str]) -> int:
     """`risnoma learner [--config FILE] [--connect ...] [--updates U] [--out DIR] ...`."""
     args = parse_role_args(Args, argv, "risnoma learner", section=("learner", "learner_service"))
     stop = setup_process("learner", args.id, args.threads, stop_deadline_s=STOP_DEADLINE_S["learner"])
+    try:
+        resolve_device(args.learner_service.device)
+    except ValueError as exc:
+        log.error("%s", exc)
+        return 2
     session = open_session_or_log(args.bus, log)
     if session is None:
         return 1
