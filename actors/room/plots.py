@@ -81,14 +81,20 @@ def room_map(config: RoomConfig, out: str | Path) -> Path:
     extent = (0, config.room_x, 0, config.room_y)
     finite = rates[np.isfinite(rates)]
     norm = LogNorm(vmin=max(float(finite.min()), 1e-4), vmax=float(finite.max()))
-    im = ax.imshow(rates.T, origin="lower", extent=extent, cmap="viridis", norm=norm, interpolation="nearest",
+    cmap = plt.get_cmap("viridis").copy()
+    cmap.set_bad("0.55")  # cells no robot can enter, as the obstacles are drawn (white read like a blind-zone edge)
+    im = ax.imshow(rates.T, origin="lower", extent=extent, cmap=cmap, norm=norm, interpolation="nearest",
                    zorder=1)
     blind = model.tables.blocked_ap.reshape(geo.nx, geo.ny) & geo.free
     ax.contourf(geo.xy[..., 0], geo.xy[..., 1], blind.astype(float), levels=[0.5, 1.5], colors="none",
                 hatches=["////"], zorder=2)
-    ax.contour(geo.xy[..., 0], geo.xy[..., 1], blind.astype(float), levels=[0.5], colors="white",
-               linewidths=0.7, zorder=2)
+    # The edge only between blind and seen free cells: obstacle cells are NaN, so no line runs along an
+    # obstacle's side (a white frame around the fountain read like a blind-zone edge).
+    ax.contour(geo.xy[..., 0], geo.xy[..., 1], np.where(geo.free, blind.astype(float), np.nan), levels=[0.5],
+               colors="white", linewidths=0.7, zorder=2)
     draw_room(ax, config)
+    ax.set_xlim(-0.3, config.room_x + 0.05)  # room for the AP marker at the corner, whole
+    ax.set_ylim(-0.3, config.room_y + 0.05)
     fig.colorbar(im, ax=ax, shrink=0.85, label="best single-robot rate (bit/s/Hz, log scale): all power, best phases")
     ax.set_title(f"{config.scheme}: K = {config.elements} elements, B0 = {config.bits} bits, "
                  f"P = {config.power_dbm:g} dBm; blind zone {blind.sum() / geo.free.sum():.0%} of free cells")
