@@ -27,7 +27,7 @@ from pathlib import Path
 import zenoh
 from mcap.writer import CompressionType, Writer
 
-from risnoma.bus.codec import BusDecodeError, schema_of
+from risnoma.bus.wire import BusDecodeError, schema_of
 from risnoma.bus.keys import KEY_SPECS, Keys, kind_of_key
 from risnoma.bus.schemas import schema_record
 from risnoma.bus.session import sample_times

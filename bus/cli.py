@@ -63,7 +63,7 @@ def record_main(argv: list[str]) -> int:
     from risnoma.bus.role import Role
     from risnoma.bus.session import open_session_or_log
     args = tyro.cli(RecordArgs, args=argv, prog="risnoma record", config=_FLAT)
-    stop = setup_process("recorder", args.bus.run, stop_deadline_s=STOP_DEADLINE_S["recorder"])
+    stop = setup_process("recorder", args.bus.run, threads=0, stop_deadline_s=STOP_DEADLINE_S["recorder"])  # no torch
     session = open_session_or_log(args.bus, log)
     if session is None:
         return 1
@@ -185,7 +185,7 @@ def play_main(argv: list[str]) -> int:
     from risnoma.bus.reading import check_patterns
     from risnoma.bus.session import open_session_or_log
     args = tyro.cli(PlayArgs, args=argv, prog="risnoma play", config=_FLAT)
-    stop = setup_process("play", args.bus.run)
+    stop = setup_process("play", args.bus.run, threads=0)  # bytes only: no torch
     if not args.path.is_file():
         log.error("no such file %s", args.path)
         return 2

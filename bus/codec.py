@@ -21,16 +21,10 @@ from risnoma.bus import validate as v
 from risnoma.bus.messages import (BINARY_TYPES, MESSAGE_TYPES, Demand, Endpoints, Message, Metrics, PriorityUpdate,
                           RunDims, SampleBatch, TransitionBatch, Weights)
 from risnoma.bus.transition import FIELDS_BY_NAME, from_flat, to_flat
+from risnoma.bus.wire import BusDecodeError, _check_header, _peek, schema_of  # noqa: F401  (re-exported)
 
 DEFAULT_MAX_BYTES = 64 << 20
 _TRANSITION_NAMES = tuple(FIELDS_BY_NAME)
-_ST_DTYPES = {"F64", "F32", "F16", "BF16", "I64", "I32", "I16", "I8", "U8", "BOOL"}
-
-
-class BusDecodeError(ValueError):
-    """Bytes that are not a valid message; the text says what was wrong and where they came from."""
-
-
 _TORCH_TO_ST = {torch.float64: "F64", torch.float32: "F32", torch.float16: "F16", torch.bfloat16: "BF16",
                 torch.int64: "I64", torch.int32: "I32", torch.int16: "I16", torch.int8: "I8", torch.uint8: "U8",
                 torch.bool: "BOOL"}
@@ -122,81 +116,6 @@ def _check(msg: Message, dims: RunDims | None, reference: Mapping[str, Tensor] |
         v.check_metrics(msg)
     else:
         raise TypeError(f"not a bus message: {type(msg).__name__}")
-
-
-def _st_header(data: bytes) -> dict[str, object] | None:
-    """The safetensors JSON header, None if ``data`` is not safetensors-shaped; raises Invalid if broken."""
-    if len(data) < 10:
-        return None
-    n = int.from_bytes(data[:8], "little")
-    if n > len(data) - 8 or data[8:9] != b"{":
-        return None
-    try:
-        header = json.loads(bytes(data[8:8 + n]))
-    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
-        raise v.Invalid(f"unreadable safetensors header ({exc.__class__.__name__})") from None
-    if not isinstance(header, dict):
-        raise v.Invalid("safetensors header is not an object")
-    return header
-
-
-def _json_body(data: bytes) -> dict[str, object]:
-    def _no_constant(token: str) -> object:
-        raise v.Invalid(f"JSON holds {token}, which is not a finite number")
-    try:
-        body = json.loads(bytes(data).decode("utf-8"), parse_constant=_no_constant)
-    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
-        raise v.Invalid(f"neither safetensors nor valid JSON ({exc.__class__.__name__})") from None
-    if not isinstance(body, dict):
-        raise v.Invalid(f"JSON message is a {type(body).__name__}, not an object")
-    return body
-
-
-def _peek(data: bytes) -> tuple[str, int, dict[str, object] | None, dict[str, object] | None]:
-    """(schema, version, safetensors header or None, JSON body or None)."""
-    header = _st_header(data)
-    if header is not None:
-        meta = header.get("__metadata__")
-        if not isinstance(meta, dict):
-            raise v.Invalid("safetensors header has no __metadata__ with schema and version")
-        schema, version, body = meta.get("schema"), meta.get("version"), None
-        try:
-            version = int(version)  # type: ignore[arg-type]
-        except (TypeError, ValueError):
-            raise v.Invalid(f"metadata version {version!r} is not an integer") from None
-    elif data[:1] == b"{":
-        body = _json_body(data)
-        schema, version = body.get("schema"), body.get("version")
-    else:
-        raise v.Invalid("neither safetensors nor JSON (corrupted or truncated)")
-    if not isinstance(schema, str) or schema not in MESSAGE_TYPES:
-        raise v.Invalid(f"unknown schema {schema!r}")
-    if isinstance(version, bool) or not isinstance(version, int):
-        raise v.Invalid(f"version {version!r} is not an integer")
-    return schema, version, header, body
-
-
-def schema_of(data: bytes, source: str = "") -> tuple[str, int]:
-    """Cheaply read a message's ``(schema name, version)`` without decoding its tensors."""
-    try:
-        schema, version, _, _ = _peek(data)
-    except v.Invalid as exc:
-        raise BusDecodeError(f"{source or '<bytes>'}: {exc}") from None
-    return schema, version
-
-
-def _check_header(header: dict[str, object], size: int) -> None:
-    for name, entry in header.items():
-        if name == "__metadata__":
-            continue
-        if not isinstance(entry, dict) or entry.get("dtype") not in _ST_DTYPES:
-            raise v.Invalid(f"tensor {name!r} has a missing or unsupported dtype")
-        shape, offsets = entry.get("shape"), entry.get("data_offsets")
-        if not isinstance(shape, list) or any(isinstance(d, bool) or not isinstance(d, int) or d < 0 for d in shape):
-            raise v.Invalid(f"tensor {name!r} has a bad shape {shape!r}")
-        if (not isinstance(offsets, list) or len(offsets) != 2
-                or not all(isinstance(o, int) and 0 <= o <= size for o in offsets) or offsets[0] > offsets[1]):
-            raise v.Invalid(f"tensor {name!r} has data offsets outside the message (truncated?)")
 
 
 def _str_meta(meta: dict[str, object], key: str) -> str:

@@ -8,10 +8,11 @@ JSON objects with ``schema`` and ``version`` fields. See ``bus.codec`` for the w
 from __future__ import annotations
 
 import dataclasses
-from typing import ClassVar, Union
+from typing import TYPE_CHECKING, ClassVar, Union
 
-from tensordict import TensorDictBase
-from torch import Tensor
+if TYPE_CHECKING:  # annotations only: the recorder and other byte-only tools load this without torch
+    from tensordict import TensorDictBase
+    from torch import Tensor
 
 MetricValue = Union[float, int, str, bool]
 

@@ -53,7 +53,7 @@ JSON_SCHEMAS: dict[str, dict[str, object]] = {
     },
 }
 
-_TRANSITION_FIELDS = {f.name: {"dtype": str(f.dtype).removeprefix("torch."), "shape": ["B", *f.shape]}
+_TRANSITION_FIELDS = {f.name: {"dtype": f.dtype_name, "shape": ["B", *f.shape]}
                       for f in TRANSITION_FIELDS}
 
 BINARY_DESCRIPTIONS: dict[str, dict[str, object]] = {

@@ -28,10 +28,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Union
 
-import torch
-from tensordict import TensorDict, TensorDictBase
+if TYPE_CHECKING:  # torch and tensordict load when a function runs: the declaration alone needs neither
+    import torch
+    from tensordict import TensorDict, TensorDictBase
 
-if TYPE_CHECKING:
     from risnoma.bus.messages import RunDims
 
 NestedKey = Union[str, tuple[str, ...]]
@@ -43,13 +43,19 @@ class Field:
     dimensions or numbers), and whether its values must be finite."""
 
     key: NestedKey
-    dtype: torch.dtype
+    dtype_name: str  # a torch dtype's name: "float32", "bool", "int64"
     shape: tuple[str | int, ...]
     finite: bool = False
     name: str = ""  # the key as one string ("next.reward"): its name on the wire and in checkpoints
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "name", ".".join(self.key) if isinstance(self.key, tuple) else self.key)
+
+    @property
+    def dtype(self) -> torch.dtype:
+        import torch
+
+        return getattr(torch, self.dtype_name)
 
     def trailing(self, dims: RunDims | None) -> tuple[int | None, ...]:
         """The shape after the batch dimension for `dims` (None where dims are not known)."""
@@ -58,18 +64,18 @@ class Field:
 
 
 STEP_FIELDS: tuple[Field, ...] = (
-    Field("observation", torch.float32, ("obs_dim",), finite=True),
-    Field("action_mask", torch.bool, ("mask_dim",)),
-    Field("action", torch.bool, ("mask_dim",)),
-    Field(("next", "observation"), torch.float32, ("obs_dim",), finite=True),
-    Field(("next", "action_mask"), torch.bool, ("mask_dim",)),
-    Field(("next", "reward"), torch.float32, (1,), finite=True),
-    Field(("next", "done"), torch.bool, (1,)),
-    Field(("next", "terminated"), torch.bool, (1,)),
+    Field("observation", "float32", ("obs_dim",), finite=True),
+    Field("action_mask", "bool", ("mask_dim",)),
+    Field("action", "bool", ("mask_dim",)),
+    Field(("next", "observation"), "float32", ("obs_dim",), finite=True),
+    Field(("next", "action_mask"), "bool", ("mask_dim",)),
+    Field(("next", "reward"), "float32", (1,), finite=True),
+    Field(("next", "done"), "bool", (1,)),
+    Field(("next", "terminated"), "bool", (1,)),
 )
 TRANSITION_FIELDS: tuple[Field, ...] = STEP_FIELDS + (
-    Field("priority", torch.float32, (), finite=True),
-    Field("weights_version", torch.int64, ()),
+    Field("priority", "float32", (), finite=True),
+    Field("weights_version", "int64", ()),
 )
 PRIORITY_KEY = "priority"  # what prioritized buffers read and the loss writes back (|TD error|)
 STEP_KEYS: tuple[NestedKey, ...] = tuple(f.key for f in STEP_FIELDS)
@@ -80,6 +86,8 @@ FIELDS_BY_NAME: dict[str, Field] = {f.name: f for f in TRANSITION_FIELDS}
 def as_transitions(td: TensorDictBase, fields: tuple[Field, ...] = TRANSITION_FIELDS) -> TensorDict:
     """`td`'s transition keys only, each in its declared dtype, as a flat batch [B] (a KeyError
     names a missing key)."""
+    from tensordict import TensorDict
+
     out = TensorDict({}, batch_size=td.batch_size)
     for f in fields:
         out.set(f.key, td.get(f.key).to(f.dtype))
@@ -94,6 +102,8 @@ def to_flat(td: TensorDictBase) -> dict[str, torch.Tensor]:
 def from_flat(tensors: dict[str, torch.Tensor], batch: int) -> TensorDict:
     """The inverse of `to_flat` for `batch` rows (validated tensors: `bus.validate`): the keys
     nested ("next.reward" -> ("next", "reward")) in one TensorDict built at once."""
+    from tensordict import TensorDict
+
     nested: dict[str, Any] = {}
     for name, t in tensors.items():
         key = FIELDS_BY_NAME[name].key if name in FIELDS_BY_NAME else name

@@ -17,10 +17,7 @@ from tensordict import TensorDictBase
 
 from risnoma.bus.messages import Demand, Endpoints, Metrics, PriorityUpdate, RunDims, SampleBatch, TransitionBatch, Weights
 from risnoma.bus.transition import FIELDS_BY_NAME, TRANSITION_FIELDS
-
-
-class Invalid(ValueError):
-    """A message that breaks its schema; the text says how."""
+from risnoma.bus.wire import Invalid  # defined torch-free (bus.wire reads envelopes without torch)
 
 
 def _dtype(name: str, t: Tensor, want: torch.dtype) -> None:

@@ -62,6 +62,7 @@ class RunSnapshot:
     backlog_at_stop: int = 0
     guests: tuple[Guest, ...] = ()
     joined: dict[str, tuple[str, ...]] = field(default_factory=dict)  # role -> every id ever alive on the bus
+    pss_mb: dict[str, float] = field(default_factory=dict)  # child name -> peak PSS seen (local children)
 
     def by_role(self, role: str) -> list[ChildState]:
         return [c for c in self.children if c.role == role]

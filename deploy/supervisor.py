@@ -20,6 +20,19 @@ from typing import Any
 log = logging.getLogger("risnoma.up")
 
 
+def pss_mb(pid: int) -> float | None:
+    """A process's proportional set size in MB (shared pages split among their users: what a role
+    really costs a host), from /proc/PID/smaps_rollup; None where it cannot be read."""
+    try:
+        with open(f"/proc/{pid}/smaps_rollup") as f:
+            for line in f:
+                if line.startswith("Pss:"):
+                    return int(line.split()[1]) / 1024
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
 class GroupPopen(subprocess.Popen):
     """A local child: `subprocess.Popen` plus `signal_group` (the child leads its own process group)."""
 

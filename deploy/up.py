@@ -31,7 +31,8 @@ from risnoma.bus.session import BusConfig, BusConnectError, open_session
 from risnoma.deploy.summary import build_summary, print_summary
 from risnoma.deploy.fleet import Fleet
 from risnoma.deploy.snapshot import ChildState, Guest, RunSnapshot
-from risnoma.deploy.supervisor import Child, Supervisor
+from risnoma.bus.role import Every
+from risnoma.deploy.supervisor import Child, Supervisor, pss_mb
 from risnoma.learner.optimal import describe
 from risnoma.deploy.view import LiveView
 
@@ -123,6 +124,7 @@ class Up:
         self.interrupted = threading.Event()  # the stop signal, so that start-up waits give way to Ctrl-C
         self.fleet: Fleet | None = None
         self.bus_view: tuple[tuple[Guest, ...], dict[str, tuple[str, ...]]] = ((), {})
+        self.pss: dict[str, float] = {}  # child name -> peak PSS (MB), sampled every few seconds
 
     # ---- starting -----------------------------------------------------------------------
     def _common(self, ident: str) -> list[str]:
@@ -236,7 +238,15 @@ class Up:
                            problems=tuple(self.sup.problems()), budget_s=self.budget_s,
                            at_budget_start=dict(self.at_budget_start), at_budget_end=dict(self.at_budget_end),
                            replay_queue_max=self.replay_queue_max, backlog_at_stop=self.backlog_at_stop,
-                           guests=guests, joined=joined)
+                           guests=guests, joined=joined, pss_mb={k: round(v, 1) for k, v in self.pss.items()})
+
+    def sample_memory(self) -> None:
+        """Each local child's PSS now, kept as its peak (placed roles run on other hosts: not read)."""
+        for c in self.sup.children:
+            if c.launcher is None and c.alive():
+                value = pss_mb(c.proc.pid)
+                if value is not None:
+                    self.pss[c.name] = max(value, self.pss.get(c.name, 0.0))
 
     def progress(self) -> dict[str, int]:
         """What the status files say now (up to half a second old): learner updates, transitions
@@ -362,8 +372,11 @@ class Up:
                     self.start(session)
                 self.started = time.monotonic()  # the budget counts from when everything is up
                 self.at_budget_start = self.progress()
+                memory = Every(5.0, now=0.0)
                 with view.live():
                     while not stop.is_set():
+                        if memory.due():
+                            self.sample_memory()
                         now = self.progress()
                         self.replay_queue_max = max(self.replay_queue_max, now["replay_queue"])
                         if self.budget_reached(now):

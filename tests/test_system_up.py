@@ -125,6 +125,9 @@ def test_up_accounts_for_every_transition(tmp_path):
     assert summary["ok"] and summary["problems"] == [], summary["problems"]
     assert not any(summary["restarts"].values()), summary["restarts"]
     _assert_stopped_cleanly(summary)
+    # Every local role's memory is in the summary; the byte movers load no torch (~700 MB each).
+    assert set(summary["pss_mb"]) == set(summary["stops"]), summary["pss_mb"]
+    assert summary["pss_mb"]["router-0"] < 100 and summary["pss_mb"]["recorder-0"] < 150, summary["pss_mb"]
     # The replay's checkpoint at stop is there and loads, holding what the replay stored.
     from risnoma.actors.room import RoomConfig
     from risnoma.replay.buffer import PrioritizedReplay
