@@ -27,7 +27,7 @@ from pathlib import Path
 import zenoh
 from mcap.writer import CompressionType, Writer
 
-from risnoma.bus.codec import BusDecodeError, schema_of
+from risnoma.bus.wire import BusDecodeError, schema_of
 from risnoma.bus.keys import KEY_SPECS, Keys, kind_of_key
 from risnoma.bus.schemas import schema_record
 from risnoma.bus.session import sample_times
@@ -156,7 +156,7 @@ class Recorder:
         if channel is not None:
             return channel
         kind = kind_of_key(key)
-        name: str | None = KEY_SPECS[kind].message if kind and kind != "alive" else None
+        name: str | None = KEY_SPECS[kind].message if kind and not KEY_SPECS[kind].liveliness else None
         if name is None:
             try:
                 name = schema_of(data, key)[0]

@@ -51,6 +51,11 @@ class KeySpec:
     express: bool
     order: str = ""
 
+    @property
+    def liveliness(self) -> bool:
+        """A liveliness token's key (no payload, not a message stream)."""
+        return self.message.startswith("liveliness")
+
 
 KEY_TABLE: tuple[KeySpec, ...] = (
     KeySpec("transitions", "transitions/<actor>", ("actor",), ("replay", "recorder"),
@@ -72,6 +77,9 @@ KEY_TABLE: tuple[KeySpec, ...] = (
             "risnoma.Metrics", reliable=False, block=False, express=False),
     KeySpec("alive", "alive/<role>/<id>", ("*",), ("*",),
             "liveliness token (no payload)", reliable=True, block=True, express=False),
+    # An id held (or being claimed) by a process for its whole life: `bus.claim` hands out free ids.
+    KeySpec("claims", "claim/<role>/<id>/<nonce>", ("*",), ("*",),
+            "liveliness token (no payload)", reliable=True, block=True, express=False),
 )
 KEY_SPECS: dict[str, KeySpec] = {spec.kind: spec for spec in KEY_TABLE}
 ORDERS = ("subscribers first", "publishers first", "")
@@ -81,7 +89,7 @@ def _before(roles: set[str]) -> dict[str, set[str]]:
     """role -> the roles (of `roles`) that must be up before it starts, by the table's orders; a
     role that subscribes to every kind (the recorder) starts before every other."""
     before: dict[str, set[str]] = {r: set() for r in roles}
-    everywhere = {r for r in roles if all(r in spec.subscribers for spec in KEY_TABLE if spec.kind != "alive")}
+    everywhere = {r for r in roles if all(r in spec.subscribers for spec in KEY_TABLE if not spec.liveliness)}
     for spec in KEY_TABLE:
         if spec.order not in ORDERS:
             raise ValueError(f"key kind {spec.kind}: unknown order {spec.order!r}")
@@ -207,6 +215,14 @@ class Keys:
     def alive_all(self) -> str:
         """Liveliness tokens of every process (wildcard)."""
         return self._k("alive", "**")
+
+    def claim(self, role: str, ident: str, nonce: str) -> str:
+        """One process's claim on an id of its role (`bus.claim`)."""
+        return self._k("claim", _chunk(role, "role"), _chunk(ident, "id"), _chunk(nonce, "nonce"))
+
+    def claims(self, role: str, ident: str = "*") -> str:
+        """The claims on one id of a role, or (default) on every id of it (wildcard)."""
+        return self._k("claim", _chunk(role, "role"), ident if ident == "*" else _chunk(ident, "id"), "*")
 
     def everything(self) -> str:
         """Every key of the run."""

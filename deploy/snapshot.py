@@ -24,11 +24,23 @@ class ChildState:
     log_path: Path
     stop: dict | None  # how it stopped ({"exit", "clean", "why"}), once stopped
     docs: tuple[dict, ...]  # its status files, oldest incarnation first
+    node: str = ""  # where it runs when placed elsewhere (--ray); "" here
 
     @property
     def counters(self) -> dict[str, Any]:
         """The newest status file's counters (empty before the first)."""
         return self.docs[-1].get("counters", {}) if self.docs else {}
+
+
+@dataclass(frozen=True)
+class Guest:
+    """A process of the run that `up` did not start (an actor joined from another host), as the bus
+    shows it (deploy.fleet): its liveliness and latest metrics."""
+
+    role: str
+    ident: str
+    alive: bool
+    metrics: dict[str, Any]
 
 
 @dataclass(frozen=True)
@@ -48,6 +60,9 @@ class RunSnapshot:
     at_budget_end: dict[str, int] = field(default_factory=dict)
     replay_queue_max: int = 0
     backlog_at_stop: int = 0
+    guests: tuple[Guest, ...] = ()
+    joined: dict[str, tuple[str, ...]] = field(default_factory=dict)  # role -> every id ever alive on the bus
+    pss_mb: dict[str, float] = field(default_factory=dict)  # child name -> peak PSS seen (local children)
 
     def by_role(self, role: str) -> list[ChildState]:
         return [c for c in self.children if c.role == role]
