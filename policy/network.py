@@ -77,8 +77,9 @@ class BranchingQNet(nn.Module):
         self.trunk = nn.Sequential(*layers)
         self.heads = nn.Linear(width, sum(self.nvec))
         self.value = nn.Linear(width, 1) if self.dueling else None
-        _, centre = _block_matrices(self.nvec)
+        member, centre = _block_matrices(self.nvec)
         self.register_buffer("_centre", centre, persistent=False)
+        self.register_buffer("_member", member, persistent=False)
 
     def q_values(self, observation: torch.Tensor) -> torch.Tensor:
         """Unmasked per-branch values [..., sum(nvec)]; their per-branch picks sum to the joint Q."""
@@ -92,8 +93,11 @@ class BranchingQNet(nn.Module):
     def forward(self, observation: torch.Tensor, action_mask: torch.Tensor) -> torch.Tensor:
         """Per-branch values with masked entries set to `MASKED_VALUE`, below every allowed one."""
         q = self.q_values(observation)
-        # A branch with nothing allowed would make every entry tie; allow it all instead.
-        mask = allowed(action_mask, self.nvec)
+        # A branch with nothing allowed would make every entry tie; allow it all instead (what
+        # `policy.actions.allowed` does, here in two matmuls instead of a loop over branches).
+        mask = action_mask.to(torch.bool)
+        dead = (mask.to(q.dtype) @ self._member) == 0  # [..., D]: branches with nothing allowed
+        mask = mask | ((dead.to(q.dtype) @ self._member.T) > 0)
         # Allowed values are kept above MASKED_VALUE (a network of huge weights could go below it
         # and make a masked entry the argmax); no trained network comes near -5e8.
         return torch.where(mask, q.clamp(min=MASKED_VALUE / 2), torch.full_like(q, MASKED_VALUE))
@@ -111,6 +115,21 @@ class BranchGreedy(QValueModule):
     @staticmethod
     def _one_hot(value: torch.Tensor) -> torch.Tensor:
         return nn.functional.one_hot(value.argmax(-1), value.shape[-1]).to(torch.long)
+
+    def _mult_one_hot(self, value: torch.Tensor, support: torch.Tensor | None = None) -> torch.Tensor:
+        """`_one_hot` of every branch at once (torchrl loops over the branches: 3 ops each): the
+        values laid into a [..., D, max n_d] grid padded with -inf, one argmax, one scatter."""
+        nvec = [int(n) for n in self.var_nums]
+        if getattr(self, "_grid", None) is None or self._grid[0].device != value.device:
+            width = max(nvec)
+            slots = torch.cat([torch.arange(n) + d * width for d, n in enumerate(nvec)])
+            starts = torch.tensor([sum(nvec[:d]) for d in range(len(nvec))])
+            self._grid = (slots.to(value.device), starts.to(value.device), width)
+        slots, starts, width = self._grid
+        grid = value.new_full((*value.shape[:-1], len(nvec) * width), float("-inf"))
+        grid[..., slots] = value
+        chosen = grid.view(*value.shape[:-1], len(nvec), width).argmax(-1) + starts  # lowest tied index
+        return torch.zeros(value.shape, dtype=torch.long, device=value.device).scatter_(-1, chosen, 1)
 
 
 def make_q_policy(net: BranchingQNet, spec: MultiOneHot | None = None) -> TensorDictSequential:

@@ -147,3 +147,23 @@ def test_env_names_the_branch_of_an_invalid_action() -> None:
         one_hot_from_indices(bad, room.nvec, [*["p"] * (len(room.nvec) - 1), "power of robot 1"])
     with pytest.raises(ActionError, match="no choice|choose 0"):
         indices_from_one_hot(torch.zeros(1, sum(room.nvec), dtype=torch.long), room.nvec)
+
+
+def test_vectorised_branch_argmax_and_mask_opening_match_the_branch_loops() -> None:
+    """BranchGreedy's one-pass argmax and the network's matmul mask opening give exactly what the
+    per-branch loops give (torchrl's split/argmax/cat and `policy.actions.allowed`), ties included."""
+    from risnoma.policy.actions import allowed
+    from torchrl.data import MultiOneHot
+
+    from risnoma.policy.network import BranchGreedy, BranchingQNet
+
+    nvec = (8, 8, 5, 4, 1, 3)
+    g = torch.Generator().manual_seed(0)
+    values = torch.randint(0, 3, (64, sum(nvec)), generator=g).float()  # small integers: many ties
+    greedy = BranchGreedy(action_space="mult_one_hot", var_nums=list(nvec), spec=MultiOneHot(nvec))
+    loop = torch.cat([torch.nn.functional.one_hot(v.argmax(-1), v.shape[-1]) for v in values.split(nvec, -1)], -1)
+    assert torch.equal(greedy._mult_one_hot(values), loop)
+    net = BranchingQNet(5, nvec, (8,))
+    mask = torch.rand(64, sum(nvec), generator=g) < 0.3  # some branches fully masked
+    out = net(torch.randn(64, 5, generator=g), mask)
+    assert torch.equal(out > MASKED_VALUE, allowed(mask, nvec))
