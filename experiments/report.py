@@ -410,6 +410,18 @@ def _pair(a: float, b: float) -> str:
     return "-" if not (math.isfinite(a) and math.isfinite(b)) else f"{a:.1f} / {b:.1f}"
 
 
+def _span(records: Any) -> str:
+    """First start to last end of the points (their `finished` stamps less their wall time)."""
+    import datetime as dt
+
+    times = [(dt.datetime.fromisoformat(r["finished"]), r.get("wall_s", 0.0)) for r in records if r.get("finished")]
+    if not times:
+        return "-"
+    start = min(t - dt.timedelta(seconds=w) for t, w in times)
+    minutes = (max(t for t, _ in times) - start).total_seconds() / 60
+    return f"{int(minutes // 60)} h {int(minutes % 60):02d} min ({start:%Y-%m-%d %H:%M} to {max(t for t, _ in times):%H:%M})"
+
+
 def _verdict(ok: bool | None) -> str:
     return "agrees" if ok else "n/a" if ok is None else "**differs**"
 
@@ -473,7 +485,10 @@ def write_report(out: Path, profile: Any, points: list[Point], console: Console 
         md += [f"Missing points ({len(pts.missing)}): " + ", ".join(f"`{m}`" for m in pts.missing[:20])
                + (" ..." if len(pts.missing) > 20 else "") + "; the figures leave them out.", ""]
     wall = sum(r.get("wall_s", 0) for r in pts.records.values())
-    md += [f"Compute in the points: {wall / 60:.0f} minutes (two one-core points ran at once).", ""]
+    span = _span(pts.records.values())
+    md += [f"Wall time on this machine (2 cores): {span} from the first point's start to the last one's end; "
+           f"{wall / 60:.0f} minutes of point time in all (two one-core points ran at once, each `risnoma up` "
+           "point alone).", ""]
     verdicts: list[tuple[str, str, str, bool | None]] = []
 
     # Prediction
@@ -633,6 +648,9 @@ def write_report(out: Path, profile: Any, points: list[Point], console: Console 
     # Verdicts
     md += ["## Where we agree with the paper and where not", "",
            _table(["claim", "paper", "ours", "verdict"], [[c, p, o, _verdict(v)] for c, p, o, v in verdicts]), ""]
+    discussion = out / "DISCUSSION.md"  # written by hand after a run; kept across re-draws
+    if discussion.exists():
+        md += ["## Discussion", "", discussion.read_text().strip(), ""]
     md += ["## Simulation parameters: the paper's beside ours", "", _params_section(), ""]
     path = out / "REPORT.md"
     path.write_text("\n".join(md) + "\n")
