@@ -49,17 +49,18 @@ def _smooth(values: np.ndarray, window: int) -> np.ndarray:
 
 
 def convergence_episode(returns: np.ndarray, window: int = SMOOTH, share: float = 0.9) -> int | None:
-    """Episodes to convergence: the first episode from which the trailing-`window` mean return stays
-    at or above start + `share` x (final - start) to the end, where start is the first window's mean
-    and final the mean of the last 10% of episodes (at least `window`). None: no improvement."""
+    """Episodes to convergence: the first episode at which the trailing-`window` mean return reaches
+    start + `share` x (final - start), where start is the first window's mean and final the mean of
+    the last 10% of episodes (at least `window`). None: no improvement, or too few episodes.
+    (Requiring it to stay there to the end would count every later dip of a noisy plateau.)"""
     if len(returns) < 2 * window:
         return None
     curve = _smooth(returns, window)
     start, final = float(np.mean(returns[:window])), float(np.mean(returns[-max(window, len(returns) // 10):]))
     if final <= start:
         return None
-    below = np.nonzero(curve < start + share * (final - start))[0]
-    return int(below[-1] + 2) if len(below) else 1  # episodes are numbered from 1
+    reached = np.nonzero(curve >= start + share * (final - start))[0]
+    return int(reached[0] + 1) if len(reached) else None  # episodes are numbered from 1
 
 
 def _t95(n: int) -> float:
@@ -441,12 +442,11 @@ def _params_section() -> str:
         ["replay memory", "1000", f"{rc.capacity:,} (prioritized, alpha {rc.alpha}, beta {rc.beta_start} -> {rc.beta_end})",
          "larger, prioritized (Ape-X)"],
         ["episodes", "10000", "about 1000 per single-process run (100k room steps); `up`: 3 minutes", "fewer"],
-        ["minibatch", "64", f"{rc.batch_size} (up), 64 in `train`'s replay default" if rc.batch_size != 64 else "64",
-         "see note"],
+        ["minibatch", "64", f"{rc.batch_size} (`up` and `train`: [replay] batch_size)", "larger"],
         ["discount", "0.9", f"{lc.gamma}", "same" if abs(lc.gamma - 0.9) < 1e-9 else "differs"],
-        ["learning rate", "0.05", f"{lc.lr} (Adam)", "smaller: 0.05 diverged here"],
-        ["epsilon", "0.1", "1 -> 0.05 over 40% of the frames (`train`); Ape-X 0.4^(1+7i/(n-1)) per actor (`up`)",
-         "annealed"],
+        ["learning rate", "0.05", f"{lc.lr} (Adam)", "smaller (the paper does not name its optimiser)"],
+        ["epsilon", "0.1", "1 -> 0.05 over 40% of the frames (`train`); Ape-X 0.4^(1 + 7 min(i, 7)/7) for actor i "
+         "(`up`: 0.4 and 0.16 for two actors)", "annealed / per actor"],
         ["network", "not stated", f"MLP {list(lc.hidden)}, dueling heads per action branch ({lc.algo})", "ours"],
         ["reward", "sum-rate with QoS", f"'{room.reward}' (room.md section 6): sum-rate, QoS shortfall penalised",
          "see room.md"],
@@ -515,7 +515,7 @@ def write_report(out: Path, profile: Any, points: list[Point], console: Console 
     md += ["## Convergence of D3QN, double, dueling and DQN (paper Fig. \"Performance for D3QN\")", ""]
     if conv_fig:
         md += [f"![convergence]({conv_fig})", "",
-               f"Episodes to convergence: the first episode from which the trailing-{SMOOTH} mean return stays above "
+               f"Episodes to convergence: the first episode at which the trailing-{SMOOTH} mean return reaches "
                "90% of the way from its first window to its final level (mean of the last 10% of episodes); mean and "
                f"95% t-interval over seeds. Each run: {profile.frames:,} room steps, K = {K_DEFAULT}.", "",
                _table(["algorithm", "seeds", "episodes to convergence", "paper", "episodes run",

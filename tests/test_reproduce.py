@@ -121,10 +121,10 @@ def test_convergence_criterion() -> None:
     assert convergence_episode(np.full(1000, 3.0)) is None  # never improves
     assert convergence_episode(np.linspace(10, 0, 1000)) is None  # gets worse
     assert convergence_episode(np.arange(60.0)) is None  # too short to tell
-    # A late collapse below the level moves the episode past it.
+    # A dip after the level is reached does not move it (a noisy plateau has many).
     late = steps.copy()
     late[800:830] = 0.0
-    assert convergence_episode(late, window=50) > 800
+    assert convergence_episode(late, window=50) == episode
 
 
 @pytest.mark.parametrize("flags, message", [(["--quick", "--full"], "choose one of"),
