@@ -187,7 +187,7 @@ def main() -> None:
         sent: dict[str, int] = {}
         started = time.monotonic()
         with zenoh.open(conf) as session:
-            for key, (what, mutations, _) in seeds(run, rng).items():  # noqa: B007
+            for key, (what, mutations, receivers) in seeds(run, rng).items():
                 pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
                 pool = [mutations[i % len(mutations)]() for i in range(min(args.count, 4000))]  # built once
                 t0 = time.monotonic()
@@ -202,7 +202,7 @@ def main() -> None:
                 if args.verbose:
                     time.sleep(3)
                     now = counters(status)
-                    print("   ", {r: now.get(r.lstrip("~").split(":")[0], {}).get(r.split(":")[1]) for r in _},
+                    print("   ", {r: now.get(r.lstrip("~").split(":")[0], {}).get(r.split(":")[1]) for r in receivers},
                           flush=True)
         fuzz_s = time.monotonic() - started
         expected = {}
