@@ -290,7 +290,7 @@ def main(argv: list[str]) -> int:
     unreachable, 2 on a bad configuration."""
     args = parse_role_args(Args, argv, prog="risnoma actor", section="actor")
     stop = setup_process("actor", args.id or "?", args.threads, stop_deadline_s=STOP_DEADLINE_S["actor"])
-    if args.id and not (args.id.isdigit() and str(int(args.id)) == args.id):
+    if args.id and not (args.id.isascii() and args.id.isdigit() and str(int(args.id)) == args.id):
         log.error("actor id %r must be a non-negative integer without leading zeros (it sets the Ape-X epsilon); "
                   "leave --id out to take a free one", args.id)
         return 2

@@ -228,3 +228,10 @@ def test_actor_refuses_an_id_another_live_actor_holds(bus: Bus, tmp_path: Path) 
     out = proc.communicate(timeout=90)[0].decode()
     assert proc.returncode == 2 and "actor id 4 is held by another live actor" in out
     holder.undeclare()
+
+
+@pytest.mark.parametrize("ident", ["-1", "07", "²", "a"])
+def test_actor_refuses_an_id_that_is_not_a_plain_number(ident: str) -> None:
+    proc = subprocess.run([sys.executable, "-m", "risnoma.deploy.cli", "actor", "--id", ident,
+                           "--connect-timeout-s", "1"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "must be a non-negative integer" in proc.stdout + proc.stderr
