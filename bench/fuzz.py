@@ -34,25 +34,10 @@ from risnoma.bus.codec import encode
 from risnoma.bus.keys import Keys
 from risnoma.bus.messages import Demand, Endpoints, PriorityUpdate, RunDims, SampleBatch, Weights
 from risnoma.bus.roles import read_status
-from risnoma.bus.testing import free_port, transition_batch
+from risnoma.bus.testing import free_port, small_system_config, transition_batch
 
 DIMS = RunDims(23, (8, 8, 8, 8, 5, 5, 5, 4, 4, 4))
-CONFIG = """
-[bus]
-connect_timeout_s = 120.0
-[actor]
-envs = 8
-batch = 64
-[replay]
-capacity = 20000
-batch_size = 64
-min_size = 256
-[learner]
-hidden = [64, 64]
-[learner_service]
-eval_every_s = 0.0
-eval_episodes = 2
-"""
+CONFIG = small_system_config(connect_timeout_s=120.0)
 
 
 def _st_parts(data: bytes) -> tuple[int, dict, bytes]:

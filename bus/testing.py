@@ -90,3 +90,31 @@ def messages_equal(a: object, b: object) -> bool:
     if isinstance(a, (list, tuple)):
         return len(a) == len(b) and all(messages_equal(x, y) for x, y in zip(a, b))  # type: ignore[arg-type]
     return a == b
+
+
+def small_system_config(connect_timeout_s: float = 90.0, shared_memory: bool = True) -> str:
+    """The system configuration TOML of the process-level tests and benches: a small network,
+    buffer and batches, so that `risnoma up` trains within a minute on two shared cores."""
+    return f"""
+[bus]
+connect_timeout_s = {connect_timeout_s}
+shared_memory = {'true' if shared_memory else 'false'}
+[room]
+elements = 20
+[actor]
+envs = 8
+batch = 64
+[replay]
+capacity = 20000
+batch_size = 64
+min_size = 256
+samples_per_insert = 16.0
+error_buffer = 4000.0
+[learner]
+hidden = [64, 64]
+[learner_service]
+inflight = 2
+weights_every = 10
+eval_every_s = 0.0
+eval_episodes = 2
+"""

@@ -115,23 +115,6 @@ def _num(ident: str) -> tuple[int, str]:
     return (int(ident), "") if ident.isdigit() else (1 << 30, ident)
 
 
-_SHOWN = {"actor": ("steps_per_s", "sent_transitions", "weights_version", "epsilon", "recent_sum_rate"),
-          "replay": ("size", "inserts_per_s", "samples_per_s", "rejected"),
-          "learner": ("updates", "updates_per_s", "loss", "weights_version", "eval_sum_rate"),
-          "predictor": ("ready", "sets", "requests")}
-
-
-def describe(member: Member) -> str:
-    """The few metrics that matter for the member's role."""
-    shown = _SHOWN.get(member.role, tuple(member.metrics)[:5])
-    parts = []
-    for k in shown:
-        v = member.metrics.get(k)
-        if v is not None:
-            parts.append(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}")
-    return "  ".join(parts)
-
-
 @dataclasses.dataclass
 class StatusArgs:
     """Every live process of a run on any host, from the bus (liveliness and metrics), in one table.
@@ -153,6 +136,8 @@ def _table(members: list[Member], run: str) -> Any:
     from rich.table import Table
     from rich.text import Text
 
+    from risnoma.deploy.view import describe  # the same few numbers per role as `up`'s live view
+
     now = time.time()
     table = Table(title=f"run {run}: {sum(m.alive for m in members)} live process(es)")
     for col in ("role", "id", "state", "metrics age", "what it does"):
@@ -160,7 +145,7 @@ def _table(members: list[Member], run: str) -> Any:
     for m in members:
         state = Text("alive", style="green") if m.alive else Text(f"gone {now - (m.left or now):.0f} s ago", style="dim")
         age = "-" if m.metrics_time is None else f"{now - m.metrics_time:.1f} s"
-        table.add_row(m.role, m.ident, state, age, describe(m))
+        table.add_row(m.role, m.ident, state, age, describe(m.role, m.metrics))
     return table
 
 

@@ -12,6 +12,11 @@ from risnoma.deploy.snapshot import RunSnapshot
 from risnoma.deploy.versions import versions as package_versions
 
 
+def _id_order(ident: str) -> tuple[int, str]:
+    """Numeric ids in numeric order ("2" before "10")."""
+    return len(ident), ident
+
+
 def build_summary(snap: RunSnapshot, failed_start: bool = False, optimal: dict[str, Any] | None = None) -> dict[str, Any]:
     """Counters of every role, summed over restarts, and whether they add up; how every child
     stopped, and what (restarts, unclean stops) makes the run a failed one."""
@@ -35,11 +40,11 @@ def build_summary(snap: RunSnapshot, failed_start: bool = False, optimal: dict[s
         a["received"] = accepted.get(ident, 0)
     # Actors `up` did not start (joined from elsewhere): what the replay received, what they last said.
     guests = {g.ident: g for g in snap.guests if g.role == "actor"}
-    for ident in sorted(set(accepted) - set(actors), key=lambda i: (len(i), i)):
+    for ident in sorted(set(accepted) - set(actors), key=_id_order):
         metrics = guests[ident].metrics if ident in guests else {}
         external[ident] = {"received": accepted[ident], "sent_last_reported": metrics.get("sent_transitions"),
                            "epsilon": metrics.get("epsilon")}
-    joined = sorted(set(actors) | set(external) | set(snap.joined.get("actor", ())), key=lambda i: (len(i), i))
+    joined = sorted(set(actors) | set(external) | set(snap.joined.get("actor", ())), key=_id_order)
     lc = learner.counters if learner else {}
     eval_path = snap.out / "eval.json"
     evaluation = json.loads(eval_path.read_text()) if eval_path.exists() else None

@@ -74,13 +74,26 @@ def read_sets(out: Path, count: int) -> np.ndarray:
     return sets[:count]
 
 
+def _fresh(folder: Path) -> Path:
+    """An empty `folder`: a point cut short before left files a re-run would append to."""
+    import shutil
+
+    if folder.exists():
+        shutil.rmtree(folder)
+    folder.mkdir(parents=True)
+    return folder
+
+
+def _with_totals(mean: dict[str, Any], per_set: list[float]) -> dict[str, Any]:
+    """A policy's means plus the robots' total path and each set's sum-rate (what the figures read)."""
+    return {**mean, "total_path_length": float(sum(mean["path_length"])),
+            "per_set_sum_rate": [float(v) for v in per_set]}
+
+
 def _mean(reports: list[Any]) -> dict[str, Any]:
     from risnoma.actors.room import mean_report
 
-    mean = mean_report(reports)
-    mean["total_path_length"] = float(sum(mean["path_length"]))
-    mean["per_set_sum_rate"] = [float(r.sum_rate) for r in reports]
-    return mean
+    return _with_totals(mean_report(reports), [r.sum_rate for r in reports])
 
 
 def run_candidates(p: dict[str, Any], out: Path, log: Path) -> dict[str, Any]:
@@ -136,10 +149,7 @@ def _evaluate_learned(checkpoint: Path, room: Any, sets: np.ndarray, folder: Pat
 
     quiet = Console(file=open(os.devnull, "w"))
     summary = evaluate_run(checkpoint, room, sets=sets, out=folder, policies=("learned",), console=quiet)
-    mean = dict(summary["learned"]["mean"])
-    mean["total_path_length"] = float(sum(mean["path_length"]))
-    mean["per_set_sum_rate"] = [float(e["sum_rate"]) for e in summary["learned"]["episodes"]]
-    return mean
+    return _with_totals(summary["learned"]["mean"], [e["sum_rate"] for e in summary["learned"]["episodes"]])
 
 
 def run_train(p: dict[str, Any], out: Path, log: Path) -> dict[str, Any]:
@@ -152,11 +162,7 @@ def run_train(p: dict[str, Any], out: Path, log: Path) -> dict[str, Any]:
     logging.basicConfig(filename=log, level=logging.INFO, force=True,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     room = _room(p["scheme"], p["elements"])
-    folder = out / "runs" / p["_id"]
-    if folder.exists():  # a run cut short before: its episodes.csv would be appended to
-        import shutil
-
-        shutil.rmtree(folder)
+    folder = _fresh(out / "runs" / p["_id"])
     started = time.monotonic()
     cfg = TrainConfig(learner=LearnerConfig(algo=p["algo"]), frames=p["frames"], seed=p["seed"], out=folder,
                       progress=False, eval_episodes=0)
@@ -186,12 +192,7 @@ def _up_config(p: dict[str, Any], path: Path) -> Path:
 
 def run_up(p: dict[str, Any], out: Path, log: Path) -> dict[str, Any]:
     """D3QN trained by `risnoma up` (every role its own process), then evaluated."""
-    folder = out / "runs" / p["_id"]
-    if folder.exists():  # a run cut short before: start it again from nothing
-        import shutil
-
-        shutil.rmtree(folder)
-    folder.mkdir(parents=True)
+    folder = _fresh(out / "runs" / p["_id"])
     config = _up_config(p, folder.parent / f"{p['_id']}.toml")
     cmd = [sys.executable, "-m", "risnoma.deploy.cli", "up", "--config", str(config), "--out", str(folder),
            "--run", "repro-" + p["_id"].replace("=", "").replace("_", "-").replace(".", ""), "--port", "0",

@@ -40,6 +40,13 @@ def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
         w.writerows(rows)
 
 
+def _save(fig: Any, path: Path) -> None:
+    """Lay out, write (PNG, 110 dpi) and close one figure."""
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def _smooth(values: np.ndarray, window: int) -> np.ndarray:
     """Trailing mean over up to `window` episodes."""
     c = np.cumsum(np.insert(values, 0, 0.0))
@@ -135,9 +142,7 @@ def _fig_prediction(pts: Points, out: Path) -> tuple[list[dict], str | None]:
         ax.set(xlim=(-0.2, room.room_x + 0.2), ylim=(-0.2, room.room_y + 0.2), aspect="equal",
                title=f"the {len(sets)} predicted endpoint sets", xlabel="x (m)", ylabel="y (m)")
         ax.legend(fontsize=7, loc="center left")
-    fig.tight_layout()
-    fig.savefig(out / "prediction.png", dpi=110)
-    plt.close(fig)
+    _save(fig, out / "prediction.png")
     return rows, "prediction.png"
 
 
@@ -182,9 +187,7 @@ def _fig_convergence(pts: Points, out: Path) -> tuple[dict[str, Any], str | None
     ax.title.set_fontsize(9)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(out / "convergence.png", dpi=110)
-    plt.close(fig)
+    _save(fig, out / "convergence.png")
     _write_csv(out / "convergence.csv", rows)
     (out / "convergence.json").write_text(json.dumps(result, indent=1))
     return result, "convergence.png"
@@ -258,9 +261,7 @@ def _fig_k(rows: list[dict], out: Path) -> list[str]:
     bx.legend(fontsize=7, ncol=2)
     for a in (ax, bx):
         a.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(out / "sum_rate_vs_k.png", dpi=110)
-    plt.close(fig)
+    _save(fig, out / "sum_rate_vs_k.png")
     figures.append("sum_rate_vs_k.png")
 
     fig, ax = plt.subplots(figsize=(7.5, 4.8))
@@ -275,9 +276,7 @@ def _fig_k(rows: list[dict], out: Path) -> list[str]:
            title="path length against K")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(out / "path_length_vs_k.png", dpi=110)
-    plt.close(fig)
+    _save(fig, out / "path_length_vs_k.png")
     figures.append("path_length_vs_k.png")
 
     fig, ax = plt.subplots(figsize=(7.5, 4.8))
@@ -290,9 +289,7 @@ def _fig_k(rows: list[dict], out: Path) -> list[str]:
            title="RIS-NOMA decoding orders: optimal, random, fixed")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, ncol=2)
-    fig.tight_layout()
-    fig.savefig(out / "orders.png", dpi=110)
-    plt.close(fig)
+    _save(fig, out / "orders.png")
     figures.append("orders.png")
 
     algo_rows = [r for r in rows if r["policy"].startswith("learned ") and r["policy"] != "learned (up)"]
@@ -312,9 +309,7 @@ def _fig_k(rows: list[dict], out: Path) -> list[str]:
             a.set_xlabel("number of RIS elements K")
         ax.set(ylabel="total path length (m)", title="the algorithms against K: path length")
         bx.set(ylabel="trajectory sum-rate (bit/s/Hz)", title="the algorithms against K: sum-rate")
-        fig.tight_layout()
-        fig.savefig(out / "algorithms_vs_k.png", dpi=110)
-        plt.close(fig)
+        _save(fig, out / "algorithms_vs_k.png")
         figures.append("algorithms_vs_k.png")
     return figures
 
@@ -381,9 +376,7 @@ def _fig_trajectories(pts: Points, out: Path) -> tuple[dict[str, Any], list[str]
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
     axes[0][0].set_ylabel("robot rate (bit/s/Hz)")
-    fig.tight_layout()
-    fig.savefig(out / f"rate_vs_path_K{K_SHOW}.png", dpi=110)
-    plt.close(fig)
+    _save(fig, out / f"rate_vs_path_K{K_SHOW}.png")
     _write_csv(out / f"rate_vs_path_K{K_SHOW}.csv", rows)
     figures.append(f"rate_vs_path_K{K_SHOW}.png")
     return shown, figures

@@ -15,32 +15,13 @@ from pathlib import Path
 
 import pytest
 
-from risnoma.bus.testing import free_port
+from risnoma.bus.testing import free_port, small_system_config
 
 pytest.importorskip("ray", reason="Ray is not installed (pip install 'risnoma[ray]')")
 pytestmark = pytest.mark.timeout(900)
 
 HEAD_IP, NODE_IP = "10.232.0.1", "10.232.0.2"
-CONFIG = """
-[bus]
-connect_timeout_s = 120.0
-shared_memory = false
-[actor]
-envs = 8
-batch = 64
-[replay]
-capacity = 20000
-batch_size = 64
-min_size = 256
-samples_per_insert = 16.0
-[learner]
-hidden = [64, 64]
-[learner_service]
-inflight = 2
-weights_every = 10
-eval_every_s = 0.0
-eval_episodes = 2
-"""
+CONFIG = small_system_config(connect_timeout_s=120.0, shared_memory=False)
 
 
 def _run(*cmd: str, timeout: float = 120) -> subprocess.CompletedProcess:

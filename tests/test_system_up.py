@@ -19,32 +19,11 @@ import pytest
 from risnoma.bus.codec import encode
 from risnoma.bus.messages import RunDims
 from risnoma.bus.roles import read_status
-from risnoma.bus.testing import free_port, transition_batch
+from risnoma.bus.testing import free_port, small_system_config, transition_batch
 
 pytestmark = pytest.mark.timeout(600)
 
-TEST_CONFIG = """
-[bus]
-connect_timeout_s = 90.0
-[room]
-elements = 20
-[actor]
-envs = 8
-batch = 64
-[replay]
-capacity = 20000
-batch_size = 64
-min_size = 256
-samples_per_insert = 16.0
-error_buffer = 4000.0
-[learner]
-hidden = [64, 64]
-[learner_service]
-inflight = 2
-weights_every = 10
-eval_every_s = 0.0
-eval_episodes = 2
-"""
+TEST_CONFIG = small_system_config()
 
 
 def _processes_with(marker: str) -> list[int]:
