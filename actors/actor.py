@@ -42,6 +42,7 @@ from risnoma.bus.roles import (ConfigFileError, RoleOptions, from_table, parse_r
 from risnoma.bus.session import open_session_or_log
 from risnoma.bus.transition import STEP_FIELDS, as_transitions
 from risnoma.policy.config import LearnerConfig
+from risnoma.policy.device import resolve_device
 from risnoma.policy.network import BranchingQNet, make_explore_policy, make_q_policy
 
 log = logging.getLogger("risnoma.actor")
@@ -82,6 +83,9 @@ class ActorConfig:
     """poll the weights and endpoints subscriptions every this many env steps"""
     linger_s: float = 0.5
     """wait this long after the last publish before closing the session (closing drops queued messages)"""
+    device: str = "cpu"
+    """where the rooms and the network run: cpu, cuda, cuda:N or auto (CUDA when present). cpu by
+    default: 16 rooms are too few to fill a GPU, and actors on one host would share it"""
 
     def __post_init__(self) -> None:
         if self.envs < 1 or self.batch < 1 or self.max_actors < 1 or self.sync_every_steps < 1:
@@ -114,9 +118,10 @@ class Actor:
         self.nvec = tuple(room.nvec)
         self.gamma = lcfg.gamma if self.cfg.gamma is None else self.cfg.gamma
         torch.manual_seed(self.cfg.seed + index)
-        self.net = BranchingQNet(room.obs_dim, self.nvec, lcfg.hidden, dueling=lcfg.dueling)
-        self.reference = {k: v.detach().clone() for k, v in self.net.state_dict().items()}
-        self.env = RoomEnv(room, batch_size=[self.cfg.envs], seed=self.cfg.seed + index)
+        self.device = resolve_device(self.cfg.device)
+        self.net = BranchingQNet(room.obs_dim, self.nvec, lcfg.hidden, dueling=lcfg.dueling).to(self.device)
+        self.reference = {k: v.detach().to("cpu", copy=True) for k, v in self.net.state_dict().items()}
+        self.env = RoomEnv(room, batch_size=[self.cfg.envs], seed=self.cfg.seed + index, device=self.device)
         self.epsilon = apex_epsilon(self.cfg.epsilon, index, self.cfg.max_actors, self.cfg.alpha_eps)
         self.policy, _ = make_explore_policy(make_q_policy(self.net), self.env.action_spec,
                                              self.epsilon, self.epsilon, 1)
@@ -233,8 +238,8 @@ class Actor:
         step = as_transitions(out, STEP_FIELDS)
         step.set("priority", initial_priorities(out["action_value"], out["action"], nxt["reward"],
                                                 nxt["terminated"], next_values, self.nvec, self.gamma))
-        step.set("weights_version", torch.full((b,), self.version, dtype=torch.int64))
-        self.acc.add(step)
+        step.set("weights_version", torch.full((b,), self.version, dtype=torch.int64, device=self.device))
+        self.acc.add(step.to("cpu"))  # what travels is encoded from host memory (a no-op on the CPU)
         self.versions.add(self.version)
         self.counts["env_steps"] += b
         self.episodes.update(nxt["sum_rate"], nxt["done"])
@@ -298,6 +303,7 @@ def main(argv: list[str]) -> int:
         data = read_toml(args.config)
         room = RoomConfig.from_dict(data.get("room", {}))
         lcfg = from_table(LearnerConfig, data.get("learner", {}), "learner")
+        resolve_device(args.actor.device)
     except (ConfigError, ConfigFileError, ValueError, TypeError) as exc:
         log.error("bad configuration: %s", exc)
         return 2

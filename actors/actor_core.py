@@ -54,8 +54,8 @@ class EpisodeStats:
 
     def update(self, sum_rate: Tensor, done: Tensor) -> int:
         """Fold in one step ([B] or [B, 1] each); returns how many episodes ended."""
-        self._sum += sum_rate.reshape(-1).to(torch.float64)
-        finished = done.reshape(-1).to(torch.bool)
+        self._sum += sum_rate.reshape(-1).to("cpu", torch.float64)
+        finished = done.reshape(-1).to("cpu", torch.bool)
         n = int(finished.sum())
         if n:
             self.recent.extend(self._sum[finished].tolist())

@@ -1,4 +1,4 @@
-"""`--device`: auto picks CUDA only when present, a missing GPU is a clear error, and the learner's
+"""`--device` (learner and actor): auto picks CUDA only when present, a missing GPU is a clear error, and the learner's
 update, priorities, greedy action and checkpoint round trip are unchanged on the CPU path."""
 from __future__ import annotations
 
@@ -54,4 +54,11 @@ def test_learner_on_an_explicit_cpu_device_matches_the_default(tmp_path) -> None
 def test_learner_role_refuses_cuda_without_a_gpu() -> None:
     proc = subprocess.run([sys.executable, "-m", "risnoma.deploy.cli", "learner", "--device", "cuda"],
                           capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "no CUDA device" in proc.stdout + proc.stderr
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has a GPU: the error cannot be shown")
+def test_actor_refuses_cuda_without_a_gpu_before_it_touches_the_bus() -> None:
+    proc = subprocess.run([sys.executable, "-m", "risnoma.deploy.cli", "actor", "--device", "cuda",
+                           "--connect", "tcp/127.0.0.1:9"], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and "no CUDA device" in proc.stdout + proc.stderr

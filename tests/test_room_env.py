@@ -233,3 +233,32 @@ def test_greedy_falls_back_to_an_allowed_move_when_only_all_stay_is_left():
     chosen = action[:, n_phase : n_phase + 5 * config.robots].view(2, config.robots, 5).argmax(-1)
     assert chosen[0].eq(STAY).all()
     assert not chosen[1].eq(STAY).all()  # room 1 is unconstrained: greedy still moves
+
+
+def _tensors(obj: object) -> dict[str, torch.Tensor]:
+    return {k: v for k, v in vars(obj).items() if isinstance(v, torch.Tensor)}
+
+
+@pytest.mark.parametrize("fading", ["mean", "sampled"])
+def test_an_explicit_device_steps_like_the_default_and_keeps_everything_on_it(fading):
+    """`RoomEnv(device=...)` (an actor's `device`): the same trajectories as the default, and every
+    table and state tensor of the env and its model on that device (on CUDA the same code runs)."""
+    config = RoomConfig(fading=fading)
+    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    a, b = RoomEnv(config, batch_size=[6], seed=4), RoomEnv(config, batch_size=[6], seed=4, device=device)
+    assert b.device == device and b.model.device == device
+    ga, gb = torch.Generator().manual_seed(1), torch.Generator(device=device).manual_seed(1)
+    ta, tb = a.reset(), b.reset()
+    for _ in range(25):
+        ta["action"] = one_hot_action(masked_uniform(ta["action_mask"], config.nvec, ga), config.nvec)
+        tb["action"] = ta["action"].to(device)
+        oa, ta = a.step_and_maybe_reset(ta)
+        ob, tb = b.step_and_maybe_reset(tb)
+        if device.type == "cpu":
+            assert torch.equal(oa["next", "observation"], ob["next", "observation"])
+            assert torch.equal(oa["next", "reward"], ob["next", "reward"])
+        assert all(v.device == device for v in ob.values(include_nested=True, leaves_only=True))
+    for name, tensor in {**_tensors(b), **_tensors(b.model)}.items():
+        assert tensor.device == device, name
+    with pytest.raises(ValueError, match="the room model is on"):
+        RoomEnv(config, model=b.model, device="meta")

@@ -31,44 +31,51 @@ class RoomEnv(EnvBase):
     batch_locked = True
 
     def __init__(self, config: RoomConfig, batch_size: list[int] | torch.Size = (1,), seed: int = 0,
-                 model: RoomModel | None = None) -> None:
-        super().__init__(batch_size=torch.Size(batch_size), device="cpu")
+                 model: RoomModel | None = None, device: torch.device | str = "cpu") -> None:
+        device = torch.device(device)
+        super().__init__(batch_size=torch.Size(batch_size), device=device)
         if len(self.batch_size) != 1:
             raise ValueError(f"RoomEnv takes a 1-d batch_size [B], got {list(self.batch_size)}")
         self.config = config
-        self.model = model or RoomModel(config)
+        self.model = model or RoomModel(config, device=device)
+        if self.model.device != device:
+            raise ValueError(f"the room model is on {self.model.device}, the env on {device}")
+        d = {"device": device}  # every tensor of the state and the tables lives on the env's device
+        self._d = d
         geo = self.model.geometry
         self.geometry = geo
         b, x, m = self.batch_size[0], config.robots, config.n_sub
-        self._neighbours = torch.as_tensor(geo.neighbours)
-        self._free = torch.as_tensor(geo.free.reshape(-1))
-        self._centres = torch.as_tensor(geo.xy.reshape(-1, 2), dtype=torch.float32)
-        self._scale = torch.tensor([config.room_x, config.room_y], dtype=torch.float32)
-        self._start_cells = torch.as_tensor(geo.start_cells)
-        self._goal_cells = torch.as_tensor(geo.goal_cells)
+        self._neighbours = torch.as_tensor(geo.neighbours, **d)
+        self._free = torch.as_tensor(geo.free.reshape(-1), **d)
+        self._centres = torch.as_tensor(geo.xy.reshape(-1, 2), dtype=torch.float32, **d)
+        self._scale = torch.tensor([config.room_x, config.room_y], dtype=torch.float32, **d)
+        self._start_cells = torch.as_tensor(geo.start_cells, **d)
+        self._goal_cells = torch.as_tensor(geo.goal_cells, **d)
         # Distance maps from every goal-band cell; a room's robots index them by goal-cell slot.
-        self._dist = torch.as_tensor(geo.all_geodesics().astype(np.int32))
+        self._dist = torch.as_tensor(geo.all_geodesics().astype(np.int32), **d)
         self._branch_names = branch_names(config.n_sub, config.robots)
         self._dist_flat = self._dist.reshape(-1)
-        self._others = ~torch.eye(config.robots, dtype=torch.bool)
-        self._slot_of = torch.full((geo.n_cells,), -1, dtype=torch.long)
-        self._slot_of[self._goal_cells] = torch.arange(len(self._goal_cells))
+        self._others = ~torch.eye(config.robots, dtype=torch.bool, **d)
+        self._upper = torch.ones(config.robots, config.robots, dtype=torch.bool, **d).triu(1)
+        self._robot_index = torch.arange(config.robots, **d)
+        self._slot_of = torch.full((geo.n_cells,), -1, dtype=torch.long, **d)
+        self._slot_of[self._goal_cells] = torch.arange(len(self._goal_cells), **d)
         self._candidates: torch.Tensor | None = None  # (S, X, 2) start/goal cells
         self._assigned: torch.Tensor | None = None  # (B, X, 2): room b always gets set b
         if config.endpoints is not None:
             self.set_endpoints(torch.tensor([config.endpoints]))
-        self._rng = torch.Generator().manual_seed(seed)
+        self._rng = torch.Generator(device=device).manual_seed(seed)
         # State.
-        self.pos = torch.zeros(b, x, dtype=torch.long)
-        self.start = torch.zeros(b, x, dtype=torch.long)
-        self.goal = torch.zeros(b, x, dtype=torch.long)
-        self.goal_slot = torch.zeros(b, x, dtype=torch.long)
-        self.t = torch.zeros(b, dtype=torch.long)
-        self.horizon = torch.ones(b, dtype=torch.long)
-        self.phases = torch.zeros(b, m, dtype=torch.long)
-        self.levels = torch.zeros(b, x, dtype=torch.long)
-        self.rates = torch.zeros(b, x, dtype=torch.float64)
-        self.order = torch.zeros(b, x, dtype=torch.long)
+        self.pos = torch.zeros(b, x, dtype=torch.long, **d)
+        self.start = torch.zeros(b, x, dtype=torch.long, **d)
+        self.goal = torch.zeros(b, x, dtype=torch.long, **d)
+        self.goal_slot = torch.zeros(b, x, dtype=torch.long, **d)
+        self.t = torch.zeros(b, dtype=torch.long, **d)
+        self.horizon = torch.ones(b, dtype=torch.long, **d)
+        self.phases = torch.zeros(b, m, dtype=torch.long, **d)
+        self.levels = torch.zeros(b, x, dtype=torch.long, **d)
+        self.rates = torch.zeros(b, x, dtype=self.model.dtype, **d)
+        self.order = torch.zeros(b, x, dtype=torch.long, **d)
         n_phase = config.n_sub * config.n_phases
         self._move_slice = slice(n_phase, n_phase + 5 * x)
         self._make_specs()
@@ -84,15 +91,15 @@ class RoomEnv(EnvBase):
             sum_rate=Unbounded(b + (1,), dtype=torch.float32),
             refused=Unbounded(b + (1,), dtype=torch.int64),
             qos_violations=Unbounded(b + (1,), dtype=torch.int64),
-            shape=b,
+            shape=b, device=self.device,
         )
-        self.action_spec = MultiOneHot(nvec=list(c.nvec), shape=b + (n_mask,), dtype=torch.int64)
-        self.reward_spec = Unbounded(b + (1,), dtype=torch.float32)
+        self.action_spec = MultiOneHot(nvec=list(c.nvec), shape=b + (n_mask,), dtype=torch.int64, device=self.device)
+        self.reward_spec = Unbounded(b + (1,), dtype=torch.float32, device=self.device)
         self.done_spec = Composite(
             done=Categorical(2, b + (1,), dtype=torch.bool),
             terminated=Categorical(2, b + (1,), dtype=torch.bool),
             truncated=Categorical(2, b + (1,), dtype=torch.bool),
-            shape=b,
+            shape=b, device=self.device,
         )
 
     # ---- endpoints --------------------------------------------------------------------
@@ -115,7 +122,7 @@ class RoomEnv(EnvBase):
         geo, c = self.geometry, self.config
         in_start = np.zeros(geo.n_cells, dtype=bool)
         in_start[geo.start_cells] = True
-        ends = (("start", 0, in_start, c.start_band), ("goal", 1, (self._slot_of >= 0).numpy(), c.goal_band))
+        ends = (("start", 0, in_start, c.start_band), ("goal", 1, (self._slot_of >= 0).cpu().numpy(), c.goal_band))
         cells = np.zeros((len(arr), x, 2), dtype=np.int64)
         for s, rows in enumerate(arr):
             for i, row in enumerate(rows):
@@ -130,7 +137,7 @@ class RoomEnv(EnvBase):
                         cx, cy = geo.centre(cells[s, i, col])
                         raise ValueError(f"{where} ({px}, {py}) is not in the {end} band {band} "
                                          f"(cell centre ({cx:.2f}, {cy:.2f}))")
-        flat = torch.as_tensor(cells)
+        flat = torch.as_tensor(cells, **self._d)
         # The separation rule of the draw (`_chebyshev`); the first offending set is reported.
         close = torch.stack([self._chebyshev(flat[..., 0]), self._chebyshev(flat[..., 1])], 1)  # (S, 2, X, X)
         bad = (close < c.min_separation).nonzero()
@@ -155,17 +162,17 @@ class RoomEnv(EnvBase):
             chosen = self._assigned[which]
             return chosen[..., 0], chosen[..., 1]
         if self._candidates is not None:
-            pick = torch.randint(len(self._candidates), (n,), generator=self._rng)
+            pick = torch.randint(len(self._candidates), (n,), generator=self._rng, **self._d)
             chosen = self._candidates[pick]
             return chosen[..., 0], chosen[..., 1]
         x = self.config.robots
-        starts = torch.zeros(n, x, dtype=torch.long)
-        goals = torch.zeros(n, x, dtype=torch.long)
-        todo = torch.ones(n, dtype=torch.bool)
+        starts = torch.zeros(n, x, dtype=torch.long, **self._d)
+        goals = torch.zeros(n, x, dtype=torch.long, **self._d)
+        todo = torch.ones(n, dtype=torch.bool, **self._d)
         while todo.any():  # rejection sampling; a few rounds at most for the default bands
             k = int(todo.sum())
-            s = self._start_cells[torch.randint(len(self._start_cells), (k, x), generator=self._rng)]
-            g = self._goal_cells[torch.randint(len(self._goal_cells), (k, x), generator=self._rng)]
+            s = self._start_cells[torch.randint(len(self._start_cells), (k, x), generator=self._rng, **self._d)]
+            g = self._goal_cells[torch.randint(len(self._goal_cells), (k, x), generator=self._rng, **self._d)]
             ok = self._separated(s) & self._separated(g)
             idx = todo.nonzero().squeeze(1)[ok]
             starts[idx], goals[idx] = s[ok], g[ok]
@@ -178,8 +185,7 @@ class RoomEnv(EnvBase):
         ny = self.geometry.ny
         ix, iy = cells // ny, cells % ny
         cheb = torch.maximum((ix[:, :, None] - ix[:, None, :]).abs(), (iy[:, :, None] - iy[:, None, :]).abs())
-        upper = torch.ones(cells.shape[1], cells.shape[1], dtype=torch.bool).triu(1)
-        return torch.where(upper, cheb, 10**6)
+        return torch.where(self._upper, cheb, 10**6)
 
     def _separated(self, cells: torch.Tensor) -> torch.Tensor:
         """Every pair at least min_separation cells apart (Chebyshev): (n,) bool."""
@@ -187,14 +193,14 @@ class RoomEnv(EnvBase):
 
     # ---- torchrl hooks ----------------------------------------------------------------
     def _set_seed(self, seed: int | None) -> None:
-        self._rng = torch.Generator().manual_seed(int(seed) if seed is not None else 0)
+        self._rng = torch.Generator(device=self.device).manual_seed(int(seed) if seed is not None else 0)
 
     def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDictBase:
         b = self.batch_size[0]
         if tensordict is not None and "_reset" in tensordict.keys():
             which = tensordict["_reset"].reshape(b)
         else:
-            which = torch.ones(b, dtype=torch.bool)
+            which = torch.ones(b, dtype=torch.bool, **self._d)
         n = int(which.sum())
         if n:
             starts, goals = self._draw_endpoints(which)
@@ -213,12 +219,12 @@ class RoomEnv(EnvBase):
             obs, mask = self._observation(), self._mask()
         else:  # partial reset: torchrl keeps the other rooms' entries from its input, so only
             # the rooms being reset are computed (the rest are placeholders it discards)
-            obs = torch.zeros(b, self.config.obs_dim)
-            mask = torch.ones(b, sum(self.config.nvec), dtype=torch.bool)
+            obs = torch.zeros(b, self.config.obs_dim, **self._d)
+            mask = torch.ones(b, sum(self.config.nvec), dtype=torch.bool, **self._d)
             if n:
                 obs[which], mask[which] = self._observation(which), self._mask(which)
-        zeros = torch.zeros(b, 1, dtype=torch.long)
-        false = torch.zeros(b, 1, dtype=torch.bool)
+        zeros = torch.zeros(b, 1, dtype=torch.long, **self._d)
+        false = torch.zeros(b, 1, dtype=torch.bool, **self._d)
         return TensorDict(
             observation=obs, action_mask=mask,
             sum_rate=self.rates.sum(1, keepdim=True).float(), refused=zeros, qos_violations=zeros.clone(),
@@ -233,7 +239,7 @@ class RoomEnv(EnvBase):
         choice = indices_from_one_hot(action, c.nvec, self._branch_names)
         phases, moves, levels = choice[:, :m], choice[:, m : m + x], choice[:, m + x :]
         if c.phase_mode == "random":
-            phases = torch.randint(c.n_phases, phases.shape, generator=self._rng)
+            phases = torch.randint(c.n_phases, phases.shape, generator=self._rng, **self._d)
         elif c.phase_mode == "fixed":
             phases = torch.zeros_like(phases)
         target, refused = self._resolve_moves(moves)
@@ -269,13 +275,12 @@ class RoomEnv(EnvBase):
         target = torch.gather(self._neighbours[self.pos], 2, moves.unsqueeze(-1)).squeeze(-1)
         moving = moves != STAY
         invalid = (target < 0) | ~self._free[target.clamp(min=0)]
-        x = moves.shape[1]
-        other = ~torch.eye(x, dtype=torch.bool)
+        x, other = moves.shape[1], self._others
         into_held = ((target[:, :, None] == self.pos[:, None, :]) & other).any(2)
         # Two robots entering one cell: the one with less slack goes (ties: lower index), the
         # other is refused.
         slack = (self.horizon - self.t)[:, None] - self.distance_to_goal()
-        rank = slack * (x + 1) + torch.arange(x)
+        rank = slack * (x + 1) + self._robot_index
         beats = (rank[:, None, :] < rank[:, :, None]) & other  # [b, i, j]: j goes before i
         same_target = ((target[:, :, None] == target[:, None, :]) & beats & moving[:, None, :]).any(2)
         refused = moving & (invalid | into_held | same_target)
@@ -301,7 +306,7 @@ class RoomEnv(EnvBase):
         moves = valid & (margin >= best.clamp(0, c.reserve_steps))
         # A robot with nothing allowed (boxed in by others) may stay; the step may then be refused.
         moves[..., STAY] |= ~moves.any(-1)
-        mask = torch.ones(len(pos), sum(c.nvec), dtype=torch.bool)
+        mask = torch.ones(len(pos), sum(c.nvec), dtype=torch.bool, **self._d)
         mask[:, self._move_slice] = moves.flatten(1)
         return mask
 
@@ -323,8 +328,8 @@ class RoomEnv(EnvBase):
 
     def draw_endpoint_sets(self, n: int) -> np.ndarray:
         """n endpoint sets (n, X, 4) in metres, drawn as a reset would (uniform, separated)."""
-        starts, goals = self._draw_endpoints(torch.ones(n, dtype=torch.bool))
-        return np.concatenate([self.geometry.centre(starts.numpy()), self.geometry.centre(goals.numpy())], -1)
+        starts, goals = self._draw_endpoints(torch.ones(n, dtype=torch.bool, **self._d))
+        return np.concatenate([self.geometry.centre(starts.cpu().numpy()), self.geometry.centre(goals.cpu().numpy())], -1)
 
     def distance_to_goal(self, cells: torch.Tensor | None = None) -> torch.Tensor:
         """Geodesic distance (cells) of each robot (or of `cells`, (B, X, ...)) to its goal."""

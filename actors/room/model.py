@@ -15,26 +15,29 @@ from risnoma.actors.room.noma import batched_noma_rates, oma_rates, permutations
 
 
 class RoomModel:
-    """Batched channel and NOMA model of one room configuration."""
+    """Batched channel and NOMA model of one room configuration; its tables live on `device`, and
+    every input (cells, phases, levels, an explicit order, the generator) must be on it too."""
 
     def __init__(self, config: RoomConfig, geometry: Geometry | None = None,
-                 dtype: torch.dtype = torch.float64) -> None:
+                 dtype: torch.dtype = torch.float64, device: torch.device | str = "cpu") -> None:
         self.config = config
+        self.device = device = torch.device(device)
         self.geometry = geometry or Geometry(config)
         tables = ChannelTables.build(config, self.geometry)
         self.tables = tables
         cdtype = torch.complex128 if dtype == torch.float64 else torch.complex64
-        self.cascade = torch.as_tensor(tables.cascade, dtype=cdtype)
-        self.direct = torch.as_tensor(tables.direct, dtype=cdtype)
-        self.nlos = torch.as_tensor(tables.nlos, dtype=dtype)
-        self.nlos_sub_std = torch.as_tensor(np.sqrt(tables.nlos_sub), dtype=dtype)
-        self.nlos_direct_std = torch.as_tensor(np.sqrt(tables.nlos_direct), dtype=dtype)
-        self.perms = torch.as_tensor(permutations(config.robots))
+        self.cascade = torch.as_tensor(tables.cascade, dtype=cdtype, device=device)
+        self.direct = torch.as_tensor(tables.direct, dtype=cdtype, device=device)
+        self.nlos = torch.as_tensor(tables.nlos, dtype=dtype, device=device)
+        self.nlos_sub_std = torch.as_tensor(np.sqrt(tables.nlos_sub), dtype=dtype, device=device)
+        self.nlos_direct_std = torch.as_tensor(np.sqrt(tables.nlos_direct), dtype=dtype, device=device)
+        self.perms = torch.as_tensor(permutations(config.robots), device=device)
         self.dtype = dtype
         self.noise = config.noise_w
         self.power = config.power_w
         angles = 2 * np.pi * np.arange(config.n_phases) / config.n_phases
-        self.phasors = torch.polar(torch.ones(len(angles), dtype=dtype), torch.as_tensor(angles, dtype=dtype))
+        self.phasors = torch.polar(torch.ones(len(angles), dtype=dtype, device=device),
+                                   torch.as_tensor(angles, dtype=dtype, device=device))
 
     def gains(self, cells: torch.Tensor, phases: torch.Tensor,
               generator: torch.Generator | None = None) -> torch.Tensor:
@@ -48,9 +51,9 @@ class RoomModel:
             return h.abs() ** 2 + self.nlos[cells]
         b, x = cells.shape
         m = theta.shape[1]
-        noise_sub = _cn((b, x, m), generator, self.dtype) * self.nlos_sub_std[cells].unsqueeze(-1)
+        noise_sub = _cn((b, x, m), generator, self.dtype, self.device) * self.nlos_sub_std[cells].unsqueeze(-1)
         h = h + torch.einsum("bxm,bm->bx", noise_sub, theta)
-        h = h + _cn((b, x), generator, self.dtype) * self.nlos_direct_std[cells]
+        h = h + _cn((b, x), generator, self.dtype, self.device) * self.nlos_direct_std[cells]
         return h.abs() ** 2
 
     def rates(self, gains: torch.Tensor, levels: torch.Tensor, order: str | torch.Tensor = "optimal",
@@ -65,7 +68,7 @@ class RoomModel:
         """
         b, x = gains.shape
         if self.config.access == "oma":
-            return oma_rates(gains, self.power, self.noise), torch.arange(x).expand(b, x)
+            return oma_rates(gains, self.power, self.noise), torch.arange(x, device=gains.device).expand(b, x)
         powers = powers_from_levels(levels.to(gains.dtype), self.power)
         if isinstance(order, torch.Tensor):
             perms = order.reshape(-1, 1, x).expand(b, 1, x) if order.dim() == 1 else order.unsqueeze(1)
@@ -73,7 +76,7 @@ class RoomModel:
         if order == "fixed":
             perms = self.perms[:1]
         elif order == "random":
-            pick = torch.randint(len(self.perms), (b,), generator=generator)
+            pick = torch.randint(len(self.perms), (b,), generator=generator, device=gains.device)
             perms = self.perms[pick].unsqueeze(1)
         elif order == "optimal":
             perms = self.perms
@@ -82,8 +85,8 @@ class RoomModel:
         all_rates = batched_noma_rates(gains, powers, perms, self.noise)  # (B, P, X)
         # argmax returns the first maximum: ties go to the first order in lexicographic order.
         best = all_rates.sum(-1).argmax(-1)
-        chosen = perms.expand(b, -1, -1)[torch.arange(b), best]
-        return all_rates[torch.arange(b), best], chosen
+        rows = torch.arange(b, device=gains.device)
+        return all_rates[rows, best], perms.expand(b, -1, -1)[rows, best]
 
     def evaluate(self, cells: torch.Tensor, phases: torch.Tensor, levels: torch.Tensor,
                  order: str | torch.Tensor = "optimal", generator: torch.Generator | None = None,
@@ -94,9 +97,10 @@ class RoomModel:
         return gains, rates, used
 
 
-def _cn(shape: tuple[int, ...], generator: torch.Generator | None, dtype: torch.dtype) -> torch.Tensor:
-    re = torch.randn(shape, generator=generator, dtype=dtype)
-    im = torch.randn(shape, generator=generator, dtype=dtype)
+def _cn(shape: tuple[int, ...], generator: torch.Generator | None, dtype: torch.dtype,
+        device: torch.device) -> torch.Tensor:
+    re = torch.randn(shape, generator=generator, dtype=dtype, device=device)
+    im = torch.randn(shape, generator=generator, dtype=dtype, device=device)
     return torch.complex(re, im) / np.sqrt(2)
 
 

@@ -30,7 +30,7 @@ def masked_uniform(mask: torch.Tensor, nvec: tuple[int, ...], generator: torch.G
     The argmax of uniform noise over the allowed entries (masked ones score -1) is uniform
     among them; one random draw serves every branch.
     """
-    noise = torch.rand(mask.shape, generator=generator).masked_fill_(~allowed(mask, nvec), -1.0)
+    noise = torch.rand(mask.shape, generator=generator, device=mask.device).masked_fill_(~allowed(mask, nvec), -1.0)
     return torch.stack([part.argmax(-1) for part in noise.split(list(nvec), -1)], dim=-1)
 
 
