@@ -307,7 +307,7 @@ def main(argv: list[str]) -> int:
     except (ConfigError, ConfigFileError, ValueError, TypeError) as exc:
         log.error("bad configuration: %s", exc)
         return 2
-    session = open_session_or_log(args.bus, log)
+    session = open_session_or_log(args.bus, log, "actor")
     if session is None:
         return 1
     try:

@@ -64,7 +64,7 @@ def record_main(argv: list[str]) -> int:
     from risnoma.bus.session import open_session_or_log
     args = tyro.cli(RecordArgs, args=argv, prog="risnoma record", config=_FLAT)
     stop = setup_process("recorder", args.bus.run, threads=0, stop_deadline_s=STOP_DEADLINE_S["recorder"])  # no torch
-    session = open_session_or_log(args.bus, log)
+    session = open_session_or_log(args.bus, log, "recorder")
     if session is None:
         return 1
     keys = Keys(args.bus.run)
@@ -194,10 +194,53 @@ def play_main(argv: list[str]) -> int:
     except ValueError as exc:
         log.error("--topics: %s", exc)
         return 2
-    session = open_session_or_log(args.bus, log)
+    session = open_session_or_log(args.bus, log, "player")
     if session is None:
         return 1
     with session:
         play(session, args.path, rate=args.rate, fast=args.fast, topics=args.topics, to_run=args.to_run,
              wait_s=args.wait_s, stop=stop)
+    return 0
+
+
+@dataclasses.dataclass
+class SecureInitArgs:
+    """Write a CA, one certificate per role and a router config with mutual TLS and access rules
+    (bus/secure.py); then run every process with --secure DIR. Example: risnoma secure init certs/"""
+
+    folder: tyro.conf.Positional[Path]
+    """Where to write ca.pem, <role>.pem, <role>.key and router.json5 (created 0700)."""
+    host: list[str] = dataclasses.field(default_factory=list)
+    """Names or addresses other hosts reach the router at (repeatable; localhost, 127.0.0.1 and
+    this machine's name are always in its certificate)."""
+    days: int = 365
+    """Validity of the certificates."""
+    listen: str = "tls/0.0.0.0:7447"
+    """The router's listen endpoint written into router.json5."""
+    force: bool = False
+    """Replace an earlier init's files (the old CA's certificates stop working)."""
+
+
+def secure_main(argv: list[str]) -> int:
+    """`risnoma secure init DIR [--host H ...]`: certificates and the router's access rules."""
+    from risnoma.bus.secure import IDENTITIES, init
+    if not argv or argv[0] in ("-h", "--help"):
+        print("usage: risnoma secure init DIR [--host H ...] [--days N] [--listen tls/0.0.0.0:7447] [--force]\n"
+              "  (risnoma secure init --help for the options)")
+        return 0 if argv else 2
+    if argv[0] != "init":
+        print(f"risnoma secure: unknown sub-command {argv[0]!r} (only `init`)", file=sys.stderr)
+        return 2
+    args = tyro.cli(SecureInitArgs, args=argv[1:], prog="risnoma secure init", config=_FLAT)
+    try:
+        written = init(args.folder, args.host, args.days, args.listen, args.force)
+    except (FileExistsError, ValueError, OSError) as exc:
+        print(f"risnoma secure init: {exc}", file=sys.stderr)
+        return 2
+    print(f"wrote {len(written)} files to {args.folder}: ca.pem (+ ca.key: keep it off the hosts), certificates "
+          f"for {', '.join(IDENTITIES)}, router.json5 (mutual TLS, default deny, rules from the key table).\n"
+          f"  risnoma router --secure {args.folder}      (or: zenohd -c {args.folder}/router.json5)\n"
+          f"  risnoma up --secure {args.folder}           (every role with its own certificate)\n"
+          f"  risnoma actor --secure {args.folder} --connect tls/ROUTER:7447   (on another host: copy ca.pem, "
+          "actor.pem, actor.key)")
     return 0

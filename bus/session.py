@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import os
 import time
 from pathlib import Path
 from typing import Literal
@@ -22,6 +23,8 @@ import zenoh
 from risnoma.bus.keys import Keys
 
 log = logging.getLogger(__name__)
+PASSWORD_ENV = "RISNOMA_BUS_PASSWORD"
+"""The environment variable a password may come from (never a command-line flag: `ps` shows those)."""
 
 
 class BusConnectError(RuntimeError):
@@ -32,6 +35,10 @@ class BusConnectError(RuntimeError):
 class BusSecurity:
     """Zenoh's own TLS (for tls/ endpoints) and user/password authentication; `[bus.security]`."""
 
+    secure: str | None = None
+    """A folder made by `risnoma secure init`: mutual TLS with this process's role certificate
+    (DIR/ca.pem, DIR/<role>.pem, DIR/<role>.key) under the router's access rules; tcp/ endpoints
+    become tls/ ones."""
     root_ca: str | None = None
     """TLS: root CA certificate file used to verify the other side."""
     cert: str | None = None
@@ -40,22 +47,53 @@ class BusSecurity:
     """TLS: this process's private key file."""
     user: str | None = None
     """User name this session presents (user/password authentication)."""
-    password: str | None = None
-    """Password this session presents."""
+    password_file: str | None = None
+    """File whose first line is the password this session presents (or set RISNOMA_BUS_PASSWORD;
+    never a flag: command lines are visible to every user of the host)."""
     users_file: str | None = None
     """A router or listening peer: file of `user:password` lines it accepts (zenoh's dictionary
     file). Without it, sessions are not asked for credentials."""
 
+    def password(self) -> str | None:
+        """The password from `password_file`, else from $RISNOMA_BUS_PASSWORD, else None.
+
+        Raises:
+            ValueError: the file cannot be read or is empty.
+        """
+        if self.password_file:
+            try:
+                lines = Path(self.password_file).read_text().splitlines()
+            except (OSError, UnicodeDecodeError) as exc:
+                raise ValueError(f"security.password_file: {self.password_file}: {exc}") from None
+            if not lines or not lines[0].strip():
+                raise ValueError(f"security.password_file: {self.password_file}: the first line is empty")
+            return lines[0].strip()
+        return os.environ.get(PASSWORD_ENV) or None
+
+    def for_identity(self, identity: str) -> BusSecurity:
+        """These options with `secure`'s CA, certificate and key for `identity` filled in (the
+        explicit root_ca/cert/key win); unchanged without `secure`."""
+        if not self.secure:
+            return self
+        from risnoma.bus.secure import identity_files
+
+        files = identity_files(Path(self.secure), identity)
+        return dataclasses.replace(self, root_ca=self.root_ca or files["root_ca"], cert=self.cert or files["cert"],
+                                   key=self.key or files["key"])
+
     def check(self, mode: str) -> None:
         """Raise ValueError naming the option when the combination cannot work or a file is missing."""
-        for name in ("root_ca", "cert", "key", "users_file"):
+        if self.secure and not Path(self.secure).is_dir():
+            raise ValueError(f"security.secure: {self.secure}: no such folder (make one with `risnoma secure init`)")
+        for name in ("root_ca", "cert", "key", "users_file", "password_file"):
             path = getattr(self, name)
             if path is not None and not Path(path).is_file():
                 raise ValueError(f"security.{name}: {path}: no such file")
         if bool(self.cert) != bool(self.key):
             raise ValueError("TLS needs both cert and key")
-        if bool(self.user) != bool(self.password):
-            raise ValueError("user/password authentication needs both user and password")
+        if bool(self.user) != bool(self.password()):
+            raise ValueError(f"user/password authentication needs both a user and a password "
+                             f"(security.password_file or ${PASSWORD_ENV})")
         if self.users_file:
             if mode == "client":
                 raise ValueError("security.users_file is for a router or a listening peer, not a client")
@@ -79,15 +117,17 @@ class BusSecurity:
             for side in ("listen", "connect"):
                 _set(conf, f"transport/link/tls/{side}_certificate", self.cert)
                 _set(conf, f"transport/link/tls/{side}_private_key", self.key)
+        if self.secure:
+            _set(conf, "transport/link/tls/enable_mtls", True)
         if self.user:
             _set(conf, "transport/auth/usrpwd/user", self.user)
-            _set(conf, "transport/auth/usrpwd/password", self.password)
+            _set(conf, "transport/auth/usrpwd/password", self.password())
         if self.users_file:
             _set(conf, "transport/auth/usrpwd/dictionary_file", self.users_file)
 
     @property
     def enabled(self) -> bool:
-        return any(dataclasses.astuple(self))
+        return any(dataclasses.astuple(self)) or bool(os.environ.get(PASSWORD_ENV))
 
 
 @dataclasses.dataclass
@@ -115,19 +155,44 @@ def _set(conf: zenoh.Config, key: str, value: object) -> None:
     conf.insert_json5(key, json.dumps(value))
 
 
-def make_zenoh_config(cfg: BusConfig) -> zenoh.Config:
-    """Build the ``zenoh.Config`` for a :class:`BusConfig`."""
+def make_zenoh_config(cfg: BusConfig, identity: str = "observer", base: Path | None = None) -> zenoh.Config:
+    """Build the ``zenoh.Config`` for a :class:`BusConfig`.
+
+    Args:
+        identity: whose certificate a `security.secure` folder gives this session (the role's
+            name; "observer" for tools that only read).
+        base: a Zenoh JSON5 config file to start from (a router's `--zenoh-config`); the options
+            of `cfg` are written over it, endpoints only where `cfg` names some.
+    """
     if cfg.mode not in ("client", "peer", "router"):
         raise ValueError(f"bad zenoh mode {cfg.mode!r}: use client, peer or router")
-    conf = zenoh.Config()
-    _set(conf, "mode", cfg.mode)
-    _set(conf, "connect/endpoints", list(cfg.connect))
-    _set(conf, "listen/endpoints", list(cfg.listen))
-    _set(conf, "scouting/multicast/enabled", bool(cfg.multicast_scouting))
-    _set(conf, "transport/shared_memory/enabled", bool(cfg.shared_memory))
+    security = cfg.security
+    security.check(cfg.mode)
+    security = security.for_identity(identity)
+    connect, listen = list(cfg.connect), list(cfg.listen)
+    if security.secure:
+        from risnoma.bus.secure import tls_endpoints
+
+        connect, listen = tls_endpoints(connect), tls_endpoints(listen)
+    if base is not None:
+        try:
+            conf = zenoh.Config.from_file(str(base))
+        except (zenoh.ZError, OSError) as exc:
+            raise ValueError(f"zenoh config {base}: {exc}") from None
+        mode = json.loads(conf.get_json("mode") or "null") or "peer"  # zenoh's default mode
+        if mode != cfg.mode:
+            raise ValueError(f"zenoh config {base}: mode is {mode!r}, this process runs as {cfg.mode!r}")
+    else:
+        conf = zenoh.Config()
+        _set(conf, "mode", cfg.mode)
+        _set(conf, "scouting/multicast/enabled", bool(cfg.multicast_scouting))
+        _set(conf, "transport/shared_memory/enabled", bool(cfg.shared_memory))
+    if base is None or connect:
+        _set(conf, "connect/endpoints", connect)
+    if base is None or listen:
+        _set(conf, "listen/endpoints", listen)
     _set(conf, "timestamping/enabled", True)
-    cfg.security.check(cfg.mode)
-    cfg.security.apply(conf)
+    security.apply(conf)
     return conf
 
 
@@ -135,20 +200,24 @@ def _reached(session: zenoh.Session) -> bool:
     return bool(session.info.routers_zid() or session.info.peers_zid())
 
 
-def open_session(cfg: BusConfig) -> zenoh.Session:
+def open_session(cfg: BusConfig, identity: str = "observer", base: Path | None = None) -> zenoh.Session:
     """Open a session; for client/peer modes with connect endpoints, wait until one is reached.
+
+    Args:
+        identity, base: as for `make_zenoh_config`.
 
     Raises:
         BusConnectError: nothing answered at ``cfg.connect`` within ``cfg.connect_timeout_s``.
+        ValueError: a bad option or file, named.
     """
-    make_zenoh_config(cfg)  # bad options fail here, before any waiting
+    make_zenoh_config(cfg, identity, base)  # bad options fail here, before any waiting
     must_reach = cfg.mode in ("client", "peer") and bool(cfg.connect)
     deadline = time.monotonic() + cfg.connect_timeout_s
     where = ", ".join(cfg.connect)
     last_error = ""
     while True:
         try:
-            session = zenoh.open(make_zenoh_config(cfg))
+            session = zenoh.open(make_zenoh_config(cfg, identity, base))
         except zenoh.ZError as exc:  # client mode: no endpoint answered at all
             last_error = str(exc).split(" at ")[0]
             session = None
@@ -161,22 +230,24 @@ def open_session(cfg: BusConfig) -> zenoh.Session:
             session.close()
             last_error = "connected to nothing"
         if time.monotonic() >= deadline:
-            hint = (" (or did it refuse this session's TLS certificate or credentials?)"
-                    if cfg.security.enabled or where.startswith("tls/") else "")
+            hint = (f" (or did it refuse this session's TLS certificate or credentials? identity {identity!r}; "
+                    "with a tls/ endpoint the router's certificate must name the host connected to: "
+                    "`risnoma secure init --host`)" if cfg.security.enabled or where.startswith("tls/") else "")
             raise BusConnectError(f"could not reach a zenoh router or peer at {where} within "
                                   f"{cfg.connect_timeout_s:g} s ({last_error}); is `risnoma router` running "
                                   f"there?{hint}")
         time.sleep(0.2)
 
 
-def open_session_or_log(cfg: BusConfig, logger: logging.Logger) -> zenoh.Session | None:
-    """`open_session`, or None after logging the one-line reason (a role then exits with 1).
+def open_session_or_log(cfg: BusConfig, logger: logging.Logger, identity: str) -> zenoh.Session | None:
+    """`open_session` as `identity` (the role), or None after logging the one-line reason (a role
+    then exits with 1).
 
     A bad [bus] option (a missing certificate file, half a user/password pair) is logged and
     exits with status 2, like every other bad configuration.
     """
     try:
-        return open_session(cfg)
+        return open_session(cfg, identity)
     except BusConnectError as exc:
         logger.error("%s", exc)
         return None

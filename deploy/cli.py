@@ -26,6 +26,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "record": ("risnoma.bus.cli:record_main", "capture every message of a run to an MCAP file"),
     "inspect": ("risnoma.bus.cli:inspect_main", "summarise, decode or export an MCAP capture"),
     "play": ("risnoma.bus.cli:play_main", "publish an MCAP capture back onto Zenoh"),
+    "secure": ("risnoma.bus.cli:secure_main", "`secure init DIR`: a CA, a certificate per role, the router's access rules"),
 }
 
 

@@ -27,7 +27,8 @@ import tyro
 from risnoma.bus.keys import Keys, start_order, waited_for
 from risnoma.bus.process import STOP_DEADLINE_S, STOP_GRACE_S, setup_process
 from risnoma.bus.roles import read_status, read_toml
-from risnoma.bus.session import BusConfig, BusConnectError, open_session
+from risnoma.bus.secure import identity_files
+from risnoma.bus.session import BusConfig, BusConnectError, BusSecurity, open_session
 from risnoma.deploy.summary import build_summary, print_summary
 from risnoma.deploy.fleet import Fleet
 from risnoma.deploy.snapshot import ChildState, Guest, RunSnapshot
@@ -86,6 +87,9 @@ class UpConfig:
     router_host: str = ""
     """Address the router listens on and every role connects to (default 127.0.0.1; with --ray,
     this node's address in the cluster)."""
+    secure: Path | None = None
+    """A folder made by `risnoma secure init`: the router runs with mutual TLS and its access rules,
+    every role with its own certificate (tls/ endpoints)."""
 
 
 def _free_port() -> int:
@@ -107,11 +111,16 @@ class Up:
         self.run = cfg.run or time.strftime("up-%Y%m%d-%H%M%S")
         self.out = cfg.out or Path("runs") / self.run
         self.port = cfg.port or _free_port()
-        self.endpoint = f"tcp/{cfg.router_host or '127.0.0.1'}:{self.port}"
+        self.endpoint = self._endpoint(cfg.router_host or "127.0.0.1")
         self.launcher: Any = None  # deploy.ray_placement.RayLauncher with --ray
         if cfg.ray:  # roles run elsewhere: every path they are given must mean the same there
             self.out = self.out.resolve()
             cfg.config = Path(cfg.config).resolve()
+        if cfg.secure:  # a missing folder or certificate fails here, before anything starts
+            cfg.secure = Path(cfg.secure).resolve()
+            for identity in ("router", "observer", *self.roles()):
+                identity_files(cfg.secure, identity)
+        self.security = BusSecurity(secure=str(cfg.secure) if cfg.secure else None)
         self.keys = Keys(self.run)
         self.status_dir = self.out / "status"
         self.sup = Supervisor(self.status_dir)
@@ -127,8 +136,15 @@ class Up:
         self.pss: dict[str, float] = {}  # child name -> peak PSS (MB), sampled every few seconds
 
     # ---- starting -----------------------------------------------------------------------
+    def _endpoint(self, host: str) -> str:
+        return f"{'tls' if self.cfg.secure else 'tcp'}/{host}:{self.port}"
+
+    def _secure(self) -> list[str]:
+        return ["--secure", str(self.cfg.secure)] if self.cfg.secure else []
+
     def _common(self, ident: str) -> list[str]:
-        return ["--config", str(self.cfg.config), "--connect", self.endpoint, "--run", self.run, "--id", ident]
+        return ["--config", str(self.cfg.config), "--connect", self.endpoint, "--run", self.run, "--id", ident,
+                *self._secure()]
 
     def _wait_alive(self, session, role: str, ident: str, child: Child) -> None:
         deadline = time.monotonic() + self.cfg.startup_timeout_s
@@ -151,7 +167,7 @@ class Up:
         """The processes of one role, with their command lines."""
         logs, cfg = self.out / "logs", self.cfg
         if role == "recorder":
-            argv = ["--connect", self.endpoint, "--run", self.run, "--out", str(cfg.capture)]
+            argv = ["--connect", self.endpoint, "--run", self.run, "--out", str(cfg.capture), *self._secure()]
             if cfg.capture_exclude:
                 argv += ["--exclude", *cfg.capture_exclude]
             return [Child("recorder", "0", argv, logs, status=False, command="record")]
@@ -352,14 +368,14 @@ class Up:
             except Exception as exc:  # no Ray, no cluster at that address, a missing resource
                 print(f"risnoma up: --ray {self.cfg.ray}: {exc}", file=sys.stderr)
                 return 1
-            self.endpoint = f"tcp/{self.cfg.router_host or self.launcher.node_ip}:{self.port}"
+            self.endpoint = self._endpoint(self.cfg.router_host or self.launcher.node_ip)
         self.write_run_record()
-        router = self.sup.add(Child("router", "0", ["--listen", self.endpoint], self.out / "logs", threads=0,
+        router = self.sup.add(Child("router", "0", ["--listen", self.endpoint, *self._secure()], self.out / "logs", threads=0,
                                     status=False))
         view = LiveView(self.snapshot, enabled=self.cfg.view)
         try:
-            session = open_session(BusConfig(connect=[self.endpoint], run=self.run,
-                                             connect_timeout_s=self.cfg.startup_timeout_s))
+            session = open_session(BusConfig(connect=[self.endpoint], run=self.run, security=self.security,
+                                             connect_timeout_s=self.cfg.startup_timeout_s), "observer")
         except BusConnectError as exc:
             print(f"risnoma up: the router did not start: {exc}", file=sys.stderr)
             router.stop(STOP_DEADLINE_S["router"] + STOP_GRACE_S)

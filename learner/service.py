@@ -343,7 +343,7 @@ def main(argv: list[str]) -> int:
     except ValueError as exc:
         log.error("%s", exc)
         return 2
-    session = open_session_or_log(args.bus, log)
+    session = open_session_or_log(args.bus, log, "learner")
     if session is None:
         return 1
     with session:

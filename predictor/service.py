@@ -241,7 +241,7 @@ def serve(args: Args, stop: threading.Event, room_cfg=None) -> int:
         _prepare(cfg, room_cfg, state)
         return 0 if state.error is None else 1
     keys = Keys(args.bus.run)
-    session = open_session_or_log(args.bus, log)
+    session = open_session_or_log(args.bus, log, "predictor")
     if session is None:
         return 1
     started, state = time.time(), _State()

@@ -269,7 +269,7 @@ def main(argv: list[str]) -> int:
     except ValueError as exc:
         log.error("bad [room] configuration: %s", exc)
         return 2
-    session = open_session_or_log(args.bus, log)
+    session = open_session_or_log(args.bus, log, "replay")
     if session is None:
         return 1
     with session:

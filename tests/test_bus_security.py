@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import datetime
 import ipaddress
+import os
+import tempfile
 import subprocess
 import sys
 import time
@@ -65,7 +67,13 @@ def tls_router(tmp_path):  # type: ignore[no-untyped-def]
     stop_process(proc, timeout=20)
 
 
-def _client(endpoint: str, timeout: float = 3.0, **security: str) -> BusConfig:
+def _client(endpoint: str, timeout: float = 3.0, password: str | None = None, **security: str) -> BusConfig:
+    """A client's options; a password goes through a file, as users give it (never a flag)."""
+    if password is not None:
+        fd, path = tempfile.mkstemp(prefix="risnoma-test-pw-")
+        os.write(fd, f"{password}\n".encode())
+        os.close(fd)
+        security["password_file"] = path
     return BusConfig(connect=[endpoint], connect_timeout_s=timeout, run="sec", security=BusSecurity(**security))
 
 
@@ -107,8 +115,12 @@ def test_bad_security_options_name_what_is_wrong(tmp_path) -> None:
         return subprocess.run([sys.executable, "-m", "risnoma.deploy.cli", "router", "--listen",
                                f"tcp/127.0.0.1:{free_port()}", *flags], capture_output=True, text=True, timeout=60)
 
-    proc = router("--user", "u", "--password", "p")
+    secret = tmp_path / "pw"
+    secret.write_text("p\n")
+    proc = router("--user", "u", "--password-file", str(secret))
     assert proc.returncode == 2 and "refuses every session" in proc.stderr, proc.stderr
+    proc = router("--password", "p")  # a password on the command line is not an option
+    assert proc.returncode == 2 and "--password" in proc.stderr, proc.stderr
     proc = router("--root-ca", str(tmp_path / "missing.pem"))
     assert proc.returncode == 2 and "security.root_ca" in proc.stderr and "missing.pem" in proc.stderr, proc.stderr
     bad = tmp_path / "users.txt"
@@ -117,3 +129,15 @@ def test_bad_security_options_name_what_is_wrong(tmp_path) -> None:
     assert proc.returncode == 2 and "users.txt:2: expected user:password" in proc.stderr, proc.stderr
     with pytest.raises(ValueError, match="users_file is for a router"):
         open_session(BusConfig(security=BusSecurity(users_file=str(bad))))
+
+
+def test_a_password_comes_from_a_file_or_the_environment(tmp_path, monkeypatch) -> None:
+    empty = tmp_path / "empty"
+    empty.write_text("\n")
+    with pytest.raises(ValueError, match="the first line is empty"):
+        BusSecurity(user="alice", password_file=str(empty)).check("client")
+    monkeypatch.delenv("RISNOMA_BUS_PASSWORD", raising=False)
+    with pytest.raises(ValueError, match="RISNOMA_BUS_PASSWORD"):
+        BusSecurity(user="alice").check("client")
+    monkeypatch.setenv("RISNOMA_BUS_PASSWORD", "from-env")
+    assert BusSecurity(user="alice").password() == "from-env"

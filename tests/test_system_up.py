@@ -223,3 +223,44 @@ def test_an_actor_joins_a_running_system_with_a_free_id(tmp_path):
     assert summary["actors"]["0"]["sent"] == summary["actors"]["0"]["received"]
     assert not any(summary["restarts"].values())
     assert not _processes_with(run), "processes left behind"
+
+
+def test_the_system_runs_under_secure_and_an_actor_certificate_cannot_send_weights(tmp_path):
+    """`up --secure DIR`: every role with its own certificate under the router's access rules, the
+    run accounts for every transition; a client holding the actor's certificate puts garbage on the
+    weights key (never delivered: the actor rejects nothing) and on a transitions key (delivered,
+    rejected and counted by the replay)."""
+    from risnoma.bus.secure import init
+    from risnoma.bus.session import BusConfig, BusSecurity, open_session
+
+    certs = tmp_path / "certs"
+    init(certs)
+    run, port = f"secure{os.getpid()}", free_port()
+    capture = tmp_path / "secure.mcap"
+    proc = _up(tmp_path, run, "--actors", "1", "--updates", "150", "--no-predictor", "--no-view", "--capture",
+               str(capture), "--capture-exclude", "replay/batches/**", "--secure", str(certs), port=port)
+    status = tmp_path / run / "status"
+    try:
+        _wait_for(proc, "batch from actor 0", lambda: _counter(status, "actor-0.1", "sent_batches") > 0)
+        bus = BusConfig(connect=[f"tls/127.0.0.1:{port}"], run=run, security=BusSecurity(secure=str(certs)))
+        with open_session(bus, "actor") as session:
+            session.put(f"risnoma/{run}/weights", b"\x00forged weights\xff" * 10)
+            session.put(f"risnoma/{run}/transitions/stranger", b"\x00garbage\xff" * 10)
+            _wait_for(proc, "rejection of the transitions garbage",
+                      lambda: _counter(status, "replay-0.1", "rejected") >= 1)
+    except BaseException:
+        proc.kill()
+        raise
+    out = _finish(proc, run)
+    assert proc.returncode == 0, out
+    summary = json.loads((tmp_path / run / "summary.json").read_text())
+    assert summary["ok"] and summary["transitions"]["adds_up"], summary["problems"]
+    assert json.loads((tmp_path / run / "run.json").read_text())["router"] == f"tls/127.0.0.1:{port}"
+    actor = summary["actors"]["0"]
+    assert actor["sent"] > 0 and actor["sent"] == actor["received"] and len(actor["weights_versions"]) >= 2, actor
+    assert _counter(status, "actor-0.1", "weights_rejected") == 0  # the forged put never reached it
+    assert summary["transitions"]["rejected_messages"] == 1
+    topics = _assert_capture_sound(capture)  # the recorder read everything under its certificate
+    assert f"risnoma/{run}/weights" in topics and f"risnoma/{run}/transitions/0" in topics
+    _assert_stopped_cleanly(summary)
+    assert not _processes_with(run), "processes left behind"
