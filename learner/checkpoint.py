@@ -128,3 +128,41 @@ def load_checkpoint(path: str | Path, cfg: LearnerConfig | None = None,
     tensors = load_file(str(path / TENSORS))
     learner.load_state(tensors, state["learner_state"])
     return learner, state
+
+
+# ---- snapshots: the online network now and then, for measuring learning over wall time ----------
+SNAPSHOTS = "snapshots"
+
+
+def write_snapshot(out: str | Path, learner: Learner, meta: dict[str, Any]) -> Path:
+    """The online network's parameters (safetensors) and `meta` (JSON: time, updates, frames...) as
+    `<out>/snapshots/<updates>.safetensors` + `.json`; a few hundred KB, about a millisecond.
+    `bench/time_to_target.py` evaluates them after a run, so the run itself pays no evaluation."""
+    folder = Path(out) / SNAPSHOTS
+    folder.mkdir(parents=True, exist_ok=True)
+    stem = folder / f"{learner.updates:09d}"
+    save_file({k: v.detach().to("cpu").contiguous() for k, v in learner.net.state_dict().items()},
+              str(stem.with_suffix(".safetensors")))
+    doc = {"updates": learner.updates, "obs_dim": learner.obs_dim, "nvec": list(learner.nvec),
+           "learner": _jsonable(learner.cfg), **meta}
+    stem.with_suffix(".json").write_text(json.dumps(doc))
+    return stem
+
+
+def read_snapshots(out: str | Path) -> list[tuple[dict[str, Any], Path]]:
+    """Every snapshot of a run folder, oldest first: (its JSON, its tensors file)."""
+    folder = Path(out) / SNAPSHOTS
+    found = []
+    for meta in sorted(folder.glob("*.json")):
+        tensors = meta.with_suffix(".safetensors")
+        if tensors.is_file():
+            found.append((json.loads(meta.read_text()), tensors))
+    return found
+
+
+def learner_from_snapshot(meta: dict[str, Any], tensors: Path) -> Learner:
+    """A `Learner` whose online network holds a snapshot's parameters (to act greedily with)."""
+    cfg = learner_config_from_state({"learner": meta["learner"]})
+    learner = Learner(cfg, meta["obs_dim"], tuple(meta["nvec"]))
+    learner.net.load_state_dict(load_file(str(tensors)), strict=True)
+    return learner

@@ -28,7 +28,7 @@ from risnoma.bus.process import STOP_DEADLINE_S, setup_process
 from risnoma.bus.role import Every, Rejects, Role
 from risnoma.bus.roles import RoleOptions, parse_role_args, room_table
 from risnoma.bus.session import open_session_or_log
-from risnoma.learner.checkpoint import load_checkpoint, save_checkpoint
+from risnoma.learner.checkpoint import load_checkpoint, save_checkpoint, write_snapshot
 from risnoma.policy.device import resolve_device
 from risnoma.policy.config import LearnerConfig
 from risnoma.learner.loss import Learner
@@ -54,6 +54,8 @@ class LearnerServiceConfig:
     """Seed of the evaluation endpoint sets (the same sets every time)."""
     checkpoint_every_s: float = 30.0
     """Checkpoint this often (and at the end); a restarted learner resumes from the latest."""
+    snapshot_every_s: float = 0.0
+    """Write the online network to <out>/snapshots/ this often (0: never), for bench/time_to_target.py."""
     out: Path | None = None
     """Run folder: checkpoint/, eval.json and the final trajectory figure go here."""
     resume: Path | None = None
@@ -295,6 +297,7 @@ class LearnerRole:
         self.ask(self.cfg.inflight)
         metrics, evaluation = Every(self.cfg.metrics_every_s), Every(self.cfg.eval_every_s)
         checkpoint = Every(self.cfg.checkpoint_every_s)
+        snapshot = Every(self.cfg.snapshot_every_s or 3600.0)
         while not stop.is_set():
             self._answer_queries()
             while (token := self._replay_up.try_recv()) is not None:
@@ -317,6 +320,8 @@ class LearnerRole:
                 evaluation.last = time.monotonic()  # the next one a full interval after this one ended
             if checkpoint.due():
                 self.checkpoint()
+            if self.cfg.snapshot_every_s > 0 and self.cfg.out and snapshot.due():
+                write_snapshot(self.cfg.out, self.learner, {"time": time.time(), "weights_version": self.version})
             if self.cfg.updates and self.learner.updates >= self.cfg.updates:
                 log.info("reached %d updates", self.learner.updates)
                 break

@@ -24,7 +24,7 @@ import tyro
 
 from risnoma.bus.roles import from_table, read_toml
 from risnoma.bus.transition import STEP_FIELDS, as_transitions
-from risnoma.learner.checkpoint import learner_config_from_state, load_checkpoint, read_state, save_checkpoint
+from risnoma.learner.checkpoint import learner_config_from_state, load_checkpoint, read_state, save_checkpoint, write_snapshot
 from risnoma.policy.config import LearnerConfig
 from risnoma.learner.loss import Learner
 from risnoma.learner.metrics import CsvLog, EpisodeTracker
@@ -87,6 +87,8 @@ class TrainConfig:
     """share of the planned frames over which eps anneals (beta anneals over all of them)"""
     checkpoint_minutes: float = 3.0
     """minutes between checkpoints (one is always written at the end)"""
+    snapshot_every_s: float = 0.0
+    """write the online network to <out>/snapshots/ this often (0: never), for bench/time_to_target.py"""
     eval_episodes: int = 10
     """episodes per policy of the final evaluation (0 skips it)"""
     eval_seed: int = 1234
@@ -145,7 +147,7 @@ def train(cfg: TrainConfig, room: RoomConfig, stop: threading.Event | None = Non
                           auto_register_policy_transforms=False)
     tracker = EpisodeTracker(cfg.envs)
     metrics_csv, episodes_csv = CsvLog(out / "metrics.csv", METRIC_FIELDS), CsvLog(out / "episodes.csv", EPISODE_FIELDS)
-    last_ckpt = last_log = t0 = time.monotonic()
+    last_ckpt = last_log = last_snap = t0 = time.monotonic()
     frames0, updates0 = counters["frames"], counters["updates"]
     metrics: dict[str, float] = {}
 
@@ -193,6 +195,9 @@ def train(cfg: TrainConfig, room: RoomConfig, stop: threading.Event | None = Non
                     log.info("%d frames, %d episodes, %d updates (%.0f upd/s), eps %.2f, recent sum-rate %.1f",
                              counters["frames"], counters["episodes"], counters["updates"], row["updates_per_s"],
                              row["eps"], row["recent_sum_rate"])
+                if cfg.snapshot_every_s > 0 and time.monotonic() - last_snap >= cfg.snapshot_every_s:
+                    write_snapshot(out, learner, {"time": time.time(), "frames": counters["frames"]})
+                    last_snap = time.monotonic()
                 if time.monotonic() - last_ckpt > 60 * cfg.checkpoint_minutes:
                     checkpoint()
                     last_ckpt = time.monotonic()
