@@ -28,13 +28,13 @@ import time
 import torch
 import zenoh
 
-from risnoma.actors.actor_core import EpisodeStats, TransitionAccumulator
+from risnoma.actors.actor_core import EpisodeStats, Outbox, TransitionAccumulator
 from risnoma.bus.claim import IdTaken, claim_id
 from risnoma.policy.priorities import apex_epsilon, initial_priorities
 from risnoma.actors.room import ConfigError, RoomConfig, RoomEnv
 from risnoma.bus.codec import BusDecodeError, decode, encode
 from risnoma.bus.keys import Keys
-from risnoma.bus.messages import Endpoints, TransitionBatch, Weights
+from risnoma.bus.messages import Ack, Endpoints, TransitionBatch, Weights
 from risnoma.bus.process import STOP_DEADLINE_S, setup_process
 from risnoma.bus.role import Every, Rejects, Role
 from risnoma.bus.roles import (ConfigFileError, RoleOptions, from_table, parse_role_args,
@@ -83,13 +83,18 @@ class ActorConfig:
     """poll the weights and endpoints subscriptions every this many env steps"""
     linger_s: float = 0.5
     """wait this long after the last publish before closing the session (closing drops queued messages)"""
+    outbox_batches: int = 256
+    """batches kept until the replay acknowledges them (re-sent to a restarted replay); when that
+    many wait, the actor waits too (backpressure, never a drop)"""
+    ack_wait_s: float = 5.0
+    """at stop, wait this long for the replay to acknowledge what is still in the outbox"""
     device: str = "cpu"
     """where the rooms and the network run: cpu, cuda, cuda:N or auto (CUDA when present). cpu by
     default: 16 rooms are too few to fill a GPU, and actors on one host would share it"""
 
     def __post_init__(self) -> None:
-        if self.envs < 1 or self.batch < 1 or self.max_actors < 1 or self.sync_every_steps < 1:
-            raise ValueError("envs, batch, max_actors and sync_every_steps must be >= 1")
+        if min(self.envs, self.batch, self.max_actors, self.sync_every_steps, self.outbox_batches) < 1:
+            raise ValueError("envs, batch, max_actors, sync_every_steps and outbox_batches must be >= 1")
         if self.gamma is not None and not 0.0 <= self.gamma < 1.0:
             raise ValueError(f"gamma must lie in [0, 1), got {self.gamma}")
         if self.max_steps < 0 or self.weights_timeout_s < 0 or self.metrics_every_s <= 0:
@@ -128,9 +133,15 @@ class Actor:
         self.version = -1
         self.versions: set[int] = set()
         self.acc = TransitionAccumulator(self.cfg.batch)
+        # Batches are numbered from the start time in microseconds: a restarted actor's seqs lie past
+        # its last incarnation's, so the replay tells re-sent batches from new ones by (id, seq).
+        self.seq0 = time.time_ns() // 1000
+        self.outbox = Outbox(self.cfg.outbox_batches)
         self.episodes = EpisodeStats(self.cfg.envs)
         self.counts = {"sent_transitions": 0, "sent_batches": 0, "env_steps": 0, "weights_stale": 0,
-                       "dropped_transitions": 0}
+                       "dropped_transitions": 0, "acked_transitions": 0, "acked_batches": 0, "resent_batches": 0,
+                       "outbox_waits": 0}
+        self.outbox_wait_s = 0.0
         self.endpoints_source = "uniform"
         self.steps_per_s = 0.0
         self.rejects = Rejects(log, loud=_LOUD_REJECTS, every_s=10.0)
@@ -177,7 +188,43 @@ class Actor:
             log.info("endpoints: %d candidate sets from the predictor", len(msg.sets))
         self.endpoints_source = "predictor"
 
+    def _take_acks(self, payload: bytes, source: str) -> None:
+        try:
+            msg = decode(payload, expected=Ack, source=source)
+        except BusDecodeError as exc:
+            self.rejects("acks", source, exc)
+            return
+        ranges = msg.acked.get(self.ident)
+        if ranges:
+            batches, transitions = self.outbox.ack(ranges)
+            self.counts["acked_batches"] += batches
+            self.counts["acked_transitions"] += transitions
+
+    def _poll_delivery(self) -> None:
+        """Acknowledgements in, and everything unacknowledged re-sent to a replay that (re)appeared."""
+        sample = self.acks_sub.try_recv()
+        if sample is not None:
+            self._take_acks(sample.payload.to_bytes(), str(sample.key_expr))
+        while (token := self.replay_up.try_recv()) is not None:
+            pending = self.outbox.pending()
+            if token.kind == zenoh.SampleKind.PUT and pending:
+                log.info("replay %s is up: re-sending the %d batch(es) it has not acknowledged", token.key_expr,
+                         len(pending))
+                for _, _, payload in pending:
+                    self.publisher.put(payload)
+                self.counts["resent_batches"] += len(pending)
+
+    def _wait_for_room(self) -> None:
+        """Backpressure: hold the actor while its outbox is full, until acknowledgements free it."""
+        self.counts["outbox_waits"] += 1
+        started = time.monotonic()
+        while self.outbox.full and not self.stop.is_set():
+            self._poll_delivery()
+            self.stop.wait(0.01)
+        self.outbox_wait_s += time.monotonic() - started
+
     def _poll(self) -> None:
+        self._poll_delivery()
         while (token := self.learner_up.try_recv()) is not None:
             if token.kind == zenoh.SampleKind.PUT and self.version >= 0:
                 log.info("learner %s is up again: its next weights are taken whatever their version", token.key_expr)
@@ -212,7 +259,9 @@ class Actor:
                 "endpoints_rejected": self.rejects.by_what["endpoints"],
                 "episodes": self.episodes.episodes, "weights_version": self.version,
                 "weights_versions": sorted(self.versions), "recent_sum_rate": None if math.isnan(rate) else rate,
-                "steps_per_s": self.steps_per_s, "epsilon": self.epsilon, "endpoints_source": self.endpoints_source}
+                "steps_per_s": self.steps_per_s, "epsilon": self.epsilon, "endpoints_source": self.endpoints_source,
+                "acks_rejected": self.rejects.by_what["acks"], "outbox": len(self.outbox),
+                "outbox_wait_s": round(self.outbox_wait_s, 3)}
 
     def _metrics(self) -> None:
         values = self.counters()
@@ -220,8 +269,12 @@ class Actor:
         self.role.publish_metrics(values)
 
     def _publish(self, data) -> None:  # type: ignore[no-untyped-def]
-        seq = self.counts["sent_batches"]
-        self.publisher.put(encode(TransitionBatch(data, actor_id=self.ident, seq=seq)))
+        if self.outbox.full:
+            self._wait_for_room()
+        seq = self.seq0 + self.counts["sent_batches"]
+        payload = encode(TransitionBatch(data, actor_id=self.ident, seq=seq))
+        self.publisher.put(payload)
+        self.outbox.add(seq, int(data.batch_size[0]), payload)
         self.counts["sent_batches"] += 1
         self.counts["sent_transitions"] += int(data.batch_size[0])
         self.role.write_status(self.counters(), force=True)
@@ -256,6 +309,8 @@ class Actor:
             self.endpoints_sub = role.subscriber("endpoints", keys.endpoints(), zenoh.handlers.RingChannel(1))
             self.publisher = role.publisher("transitions", keys.transitions(self.ident))
             self.learner_up = role.watch_alive("learner", zenoh.handlers.FifoChannel(16))
+            self.replay_up = role.watch_alive("replay", zenoh.handlers.FifoChannel(16))
+            self.acks_sub = role.subscriber("acks", keys.acks(), zenoh.handlers.RingChannel(1))
             log.info("actor %s: %d rooms, epsilon %.4g, gamma %g, batch %d, network %s (%s)", self.ident, cfg.envs,
                      self.epsilon, self.gamma, cfg.batch, list(self.net.nvec),
                      "dueling" if self.net.dueling else "plain")
@@ -279,6 +334,12 @@ class Actor:
                     self._metrics()
                     role.write_status(self.counters())
             self.counts["dropped_transitions"] = self.acc.pending
+            deadline = time.monotonic() + cfg.ack_wait_s  # what is published is acknowledged before we go
+            while len(self.outbox) and time.monotonic() < deadline:
+                self._poll_delivery()
+                time.sleep(0.02)
+            if len(self.outbox):
+                log.warning("stopping with %d batch(es) the replay has not acknowledged", len(self.outbox))
             why = "stop signal" if self.stop.is_set() else f"max_steps={cfg.max_steps}"
             log.info("stopping (%s): sent %d transitions in %d batches, dropped %d unfinished, %d episodes, "
                      "weights versions %s, recent sum-rate %.4g", why, self.counts["sent_transitions"],

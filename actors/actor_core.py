@@ -66,3 +66,42 @@ class EpisodeStats:
     def recent_mean(self) -> float:
         """Mean trajectory sum-rate of the recent window (nan before the first episode ends)."""
         return sum(self.recent) / len(self.recent) if self.recent else float("nan")
+
+
+class Outbox:
+    """The batches an actor has published that the replay has not acknowledged yet, in order:
+    (seq, transitions, encoded bytes). Bounded: when `full`, the actor waits (backpressure)."""
+
+    def __init__(self, max_batches: int) -> None:
+        if max_batches < 1:
+            raise ValueError(f"outbox size must be >= 1, got {max_batches}")
+        self.max_batches = max_batches
+        self._items: deque[tuple[int, int, bytes]] = deque()
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    @property
+    def full(self) -> bool:
+        return len(self._items) >= self.max_batches
+
+    def add(self, seq: int, transitions: int, payload: bytes) -> None:
+        self._items.append((seq, transitions, payload))
+
+    def ack(self, ranges: list[list[int]]) -> tuple[int, int]:
+        """Forget every batch whose seq lies in one of `ranges` ([lo, hi], inclusive); returns
+        (batches, transitions) forgotten."""
+        keep: deque[tuple[int, int, bytes]] = deque()
+        batches = transitions = 0
+        for item in self._items:
+            if any(lo <= item[0] <= hi for lo, hi in ranges):
+                batches += 1
+                transitions += item[1]
+            else:
+                keep.append(item)
+        self._items = keep
+        return batches, transitions
+
+    def pending(self) -> list[tuple[int, int, bytes]]:
+        """What is not acknowledged, oldest first (to re-send)."""
+        return list(self._items)

@@ -11,14 +11,15 @@ writes its online network to snapshots/ every --snapshot-every-s (a millisecond 
 evaluation inside the timed run). Afterwards every snapshot is rolled out greedily on the same
 --sets held-out endpoint sets (drawn with a seed no run trains or evaluates on), and a run's time
 to target is the launch-relative time of its first snapshot whose mean trajectory sum-rate reaches
-the target: 0.8 of the `rate-aware` planner's on those sets by default (`shortest` is no bar
-here: an untrained network's masked greedy already matches it). Sample efficiency is reported too:
-updates and transitions at the target.
+the target: 0.6 of the `rate-aware` planner's on those sets by default, with 0.5, 0.7 and 0.8 of
+it reported beside (`shortest` is no bar here: an untrained network's masked greedy already
+matches it). Sample efficiency is reported too: updates and transitions at the target. The curves
+are kept (<out>/<run>.json): `--score-only` reports other targets from them without running again.
 
-Prints one row per run, then per configuration the median and range over seeds, and the ratios
-up/single of the medians; the last line reads `time-to-target up/single: R` (R for the most
-actors), so a script can read it. A run that never reaches the target counts as its whole wall
-time, marked `>`.
+Prints one row per run, then per target and configuration the median and range over seeds, and
+the ratios up/single of the medians; the last line reads `time-to-target up/single: R` (R for the
+most actors, at the default target), so a script can read it. A run that never reaches the target
+counts as the cap (--max-minutes), marked `>=`.
 """
 from __future__ import annotations
 
@@ -100,43 +101,31 @@ def run_one(kind: str, seed: int, actors: int, args: argparse.Namespace, out: Pa
             "launched": launched, "wall_s": wall, "exit": proc.returncode, "inserts": series}
 
 
-def score(run: dict, room, sets, target: float) -> dict:  # type: ignore[no-untyped-def]
-    """Roll out the run's snapshots in time order until one reaches `target` (then the last one)."""
+def curve(run: dict, room, sets) -> list[dict]:  # type: ignore[no-untyped-def]
+    """Every snapshot of the run rolled out greedily on `sets`: launch-relative time, updates,
+    transitions (the trainer's frames, or the replay's inserts at that moment) and sum-rate."""
     from risnoma.learner.checkpoint import learner_from_snapshot, read_snapshots
     from risnoma.learner.evaluate import evaluate_policy, summarise
 
-    snaps = read_snapshots(run["folder"])  # both write <out>/snapshots/
-
-    def rate(i: int) -> float:
-        meta, tensors = snaps[i]
-        return float(summarise(evaluate_policy(room, "learned", sets, learner_from_snapshot(meta, tensors)))
-                     ["mean"]["sum_rate"])
-
-    hit = None
-    for i in range(len(snaps)):
-        if rate(i) >= target:
-            hit = i
-            break
-    final = rate(len(snaps) - 1) if snaps else float("nan")
-    row = {**{k: run[k] for k in ("name", "kind", "actors", "seed", "wall_s", "exit")}, "snapshots": len(snaps),
-           "final_sum_rate": final, "reached": hit is not None}
-    if hit is None:
-        row.update(seconds=run["wall_s"], updates=None, transitions=None)
-        return row
-    meta = snaps[hit][0]
-    row["seconds"] = meta["time"] - run["launched"]
-    row["updates"] = meta["updates"]
-    if "frames" in meta:
-        row["transitions"] = meta["frames"]
-    else:  # the replay's inserts at that moment (its status file, sampled every second)
-        before = [n for t, n in run["inserts"] if t <= meta["time"]]
-        row["transitions"] = before[-1] if before else None
-    return row
+    points = []
+    for meta, tensors in read_snapshots(run["folder"]):  # both write <out>/snapshots/
+        rate = summarise(evaluate_policy(room, "learned", sets, learner_from_snapshot(meta, tensors)))["mean"]
+        if "frames" in meta:
+            transitions = meta["frames"]
+        else:
+            before = [n for t, n in run["inserts"] if t <= meta["time"]]
+            transitions = before[-1] if before else 0
+        points.append({"seconds": meta["time"] - run["launched"], "updates": meta["updates"],
+                       "transitions": transitions, "sum_rate": float(rate["sum_rate"])})
+    return points
 
 
-def _median(rows: list[dict], key: str) -> tuple[float, float, float]:
-    vals = [r[key] for r in rows if r[key] is not None]
-    return (statistics.median(vals), min(vals), max(vals)) if vals else (float("nan"),) * 3
+def at_target(record: dict, target: float, cap_s: float) -> dict:
+    """The first point of a run's curve at or above `target`; not reached: the cap, marked."""
+    for p in record["curve"]:
+        if p["sum_rate"] >= target:
+            return {**p, "reached": True}
+    return {"seconds": cap_s, "updates": None, "transitions": None, "reached": False}
 
 
 def main() -> int:
@@ -145,7 +134,9 @@ def main() -> int:
     p.add_argument("--actors", type=int, nargs="+", default=[1, 2])
     p.add_argument("--max-minutes", type=float, default=4.0, help="wall cap of each run from its launch")
     p.add_argument("--target", default="rate-aware", help="a planner (shortest, greedy, rate-aware) or a sum-rate")
-    p.add_argument("--fraction", type=float, default=0.8, help="of the planner's sum-rate that is the target")
+    p.add_argument("--fraction", type=float, default=0.6, help="of the planner's sum-rate that is the target")
+    p.add_argument("--also", type=float, nargs="*", default=[0.5, 0.7, 0.8], help="more fractions to report")
+    p.add_argument("--score-only", action="store_true", help="report from the curves of an earlier run in --out")
     p.add_argument("--sets", type=int, default=10, help="held-out endpoint sets")
     p.add_argument("--snapshot-every-s", type=float, default=10.0)
     p.add_argument("--out", type=Path, default=ROOT / "runs" / "time_to_target")
@@ -169,33 +160,55 @@ def main() -> int:
           flush=True)
     args.out.mkdir(parents=True, exist_ok=True)
     plan = [("single", 0)] + [("up", n) for n in sorted(args.actors, reverse=True)]
-    rows = []
+    records = []
     for seed in args.seeds:
         for kind, n in plan:
+            path = args.out / f"{kind}{n if kind == 'up' else ''}-s{seed}.json"
+            if args.score_only:
+                if not path.exists():
+                    print(f"{path.name}: missing (run without --score-only first)")
+                    continue
+                records.append(json.loads(path.read_text()))
+                continue
             run = run_one(kind, seed, n, args, args.out)
-            row = score(run, room, sets, target)
-            rows.append(row)
-            mark = "" if row["reached"] else ">"
-            print(f"{row['name']:>10}: exit {row['exit']}, wall {row['wall_s']:6.1f} s, to target {mark}{row['seconds']:6.1f} s, "
-                  f"updates {row['updates']}, transitions {row['transitions']}, final sum-rate "
-                  f"{row['final_sum_rate']:.1f} ({row['snapshots']} snapshots)", flush=True)
-    (args.out / "results.json").write_text(json.dumps({"target": target, "planners": planners, "rows": rows},
-                                                      indent=1, default=str))
-    print(f"\n{'config':>8} {'reached':>8} {'median s':>9} {'range s':>15} {'updates':>9} {'transitions':>12} "
-          f"{'final sum-rate':>15}")
-    medians = {}
-    for kind, n in plan:
-        mine = [r for r in rows if r["kind"] == kind and r["actors"] == n]
-        label = "single" if kind == "single" else f"up {n}"
-        med, lo, hi = _median(mine, "seconds")
-        medians[label] = med
-        upd, tr, fin = _median(mine, "updates")[0], _median(mine, "transitions")[0], _median(mine, "final_sum_rate")[0]
-        print(f"{label:>8} {sum(r['reached'] for r in mine):>5}/{len(mine):<2} {med:>9.1f} {lo:>7.1f}-{hi:<7.1f} "
-              f"{upd:>9.0f} {tr:>12.0f} {fin:>15.1f}")
-    for n in sorted(args.actors):
-        print(f"time-to-target up {n}/single: {medians[f'up {n}'] / medians['single']:.2f}")
+            record = {k: run[k] for k in ("name", "kind", "actors", "seed", "wall_s", "exit")}
+            record["curve"] = curve(run, room, sets)
+            path.write_text(json.dumps(record, indent=1))
+            records.append(record)
+            best = max((p["sum_rate"] for p in record["curve"]), default=float("nan"))
+            last = record["curve"][-1]["sum_rate"] if record["curve"] else float("nan")
+            print(f"{record['name']:>10}: exit {record['exit']}, wall {record['wall_s']:6.1f} s, "
+                  f"{len(record['curve'])} snapshots, sum-rate best {best:.1f}, last {last:.1f}", flush=True)
+    cap = args.max_minutes * 60
+    fractions = sorted({*args.also, args.fraction})
+    base = planners.get(args.target)
+    medians: dict[tuple[float, str], float] = {}
+    for fraction in fractions:
+        target = fraction * base if base is not None else float(args.target)
+        print(f"\ntarget {target:.1f} ({fraction:g} x {args.target})" if base is not None else f"\ntarget {target:.1f}")
+        print(f"{'config':>8} {'reached':>8} {'median s':>9} {'range s':>15} {'updates':>9} {'transitions':>12}")
+        for kind, n in plan:
+            label = "single" if kind == "single" else f"up {n}"
+            hits = [at_target(r, target, cap) for r in records if r["kind"] == kind and r["actors"] == n]
+            if not hits:
+                continue
+            secs = [h["seconds"] for h in hits]
+            med = statistics.median(secs)
+            medians[(fraction, label)] = med
+            reached = [h for h in hits if h["reached"]]
+            upd = statistics.median([h["updates"] for h in reached]) if reached else float("nan")
+            tr = statistics.median([h["transitions"] for h in reached]) if reached else float("nan")
+            mark = "" if len(reached) == len(hits) else ">="
+            print(f"{label:>8} {len(reached):>5}/{len(hits):<2} {mark:>2}{med:>7.1f} {min(secs):>7.1f}-{max(secs):<7.1f} "
+                  f"{upd:>9.0f} {tr:>12.0f}")
+        for n in sorted(args.actors):
+            if (fraction, f"up {n}") in medians and (fraction, "single") in medians:
+                print(f"time-to-target up {n}/single: {medians[(fraction, f'up {n}')] / medians[(fraction, 'single')]:.2f}")
+    print("\n(a run that never reaches the target counts as the cap, "
+          f"{cap:.0f} s: a median marked >= is a lower bound)")
     n = max(args.actors)
-    print(f"time-to-target up/single: {medians[f'up {n}'] / medians['single']:.2f}")
+    if (args.fraction, f"up {n}") in medians and (args.fraction, "single") in medians:
+        print(f"time-to-target up/single: {medians[(args.fraction, f'up {n}')] / medians[(args.fraction, 'single')]:.2f}")
     return 0
 
 

@@ -109,7 +109,10 @@ class Recorder:
             self._subscriber = self.session.declare_subscriber(self.keys.everything(), self._on_sample)
         else:
             self._subscriber = subscribe(self._on_sample)
-        log.info("recording %s to %s", self.keys.everything(), self.path)
+        if self.parts[0] != self.path:
+            log.warning("%s exists (a recorder before this one?): recording to %s, leaving it as it is",
+                        self.path, self.parts[0])
+        log.info("recording %s to %s", self.keys.everything(), self.parts[0])
         return self
 
     def stop(self) -> None:
@@ -127,10 +130,18 @@ class Recorder:
                      self.written_bytes / 1e6, ", ".join(str(p) for p in self.parts), self.dropped, self.excluded)
 
     # ---- parts ----------------------------------------------------------------------
+    def _part_path(self, n: int) -> Path:
+        return self.path if n == 1 else self.path.with_name(f"{self.path.stem}.{n}{self.path.suffix}")
+
     def _open_part(self) -> None:
-        n = len(self.parts) + 1
-        path = self.path if n == 1 else self.path.with_name(f"{self.path.stem}.{n}{self.path.suffix}")
-        self._file = open(path, "wb")
+        """Start the next part, never over an existing file: a recorder restarted after a crash
+        continues in the next free part (run.2.mcap, ...) and the cut one stays as it was."""
+        n = getattr(self, "_part_no", 0) + 1
+        while self._part_path(n).exists():
+            n += 1
+        self._part_no = n
+        path = self._part_path(n)
+        self._file = open(path, "xb")
         self._writer = Writer(self._file, chunk_size=self.chunk_bytes, compression=CompressionType.ZSTD)
         self._writer.start(profile="risnoma", library="risnoma bus.capture")
         self._channels.clear()

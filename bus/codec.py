@@ -18,7 +18,7 @@ from safetensors import SafetensorError
 from torch import Tensor
 
 from risnoma.bus import validate as v
-from risnoma.bus.messages import (BINARY_TYPES, MESSAGE_TYPES, Demand, Endpoints, Message, Metrics, PriorityUpdate,
+from risnoma.bus.messages import (BINARY_TYPES, JSON_TYPES, MESSAGE_TYPES, Ack, Demand, Endpoints, Message, Metrics, PriorityUpdate,
                           RunDims, SampleBatch, TransitionBatch, Weights)
 from risnoma.bus.transition import FIELDS_BY_NAME, from_flat, to_flat
 from risnoma.bus.wire import BusDecodeError, _check_header, _peek, schema_of  # noqa: F401  (re-exported)
@@ -68,7 +68,7 @@ def encode(msg: Message, validate: bool = False) -> bytes:
             _check(msg, None, None)
         except v.Invalid as exc:
             raise ValueError(f"cannot encode {type(msg).__name__}: {exc}") from None
-    if isinstance(msg, (Demand, Endpoints, Metrics)):
+    if isinstance(msg, JSON_TYPES):
         body = {"schema": msg.SCHEMA, "version": msg.VERSION, **dataclasses.asdict(msg)}
         return json.dumps(body, allow_nan=False, separators=(",", ":")).encode()
     meta = _meta(msg)
@@ -114,6 +114,8 @@ def _check(msg: Message, dims: RunDims | None, reference: Mapping[str, Tensor] |
         v.check_endpoints(msg)
     elif isinstance(msg, Metrics):
         v.check_metrics(msg)
+    elif isinstance(msg, Ack):
+        v.check_ack(msg)
     else:
         raise TypeError(f"not a bus message: {type(msg).__name__}")
 

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from risnoma.bus.codec import BusDecodeError, decode, tensors_of
-from risnoma.bus.messages import MESSAGE_TYPES, Demand, Endpoints, Message, Metrics, RunDims, Weights
+from risnoma.bus.messages import JSON_TYPES, MESSAGE_TYPES, Message, Metrics, RunDims, Weights
 from risnoma.bus.reading import Capture
 
 
@@ -95,7 +95,7 @@ def format_summary(s: dict[str, object]) -> str:
 
 def describe(msg: Message) -> str:
     """Tensor names, shapes, dtypes and min/mean/max; JSON messages pretty-printed."""
-    if isinstance(msg, (Demand, Endpoints, Metrics)):
+    if isinstance(msg, JSON_TYPES):
         return json.dumps({"schema": msg.SCHEMA, **dataclasses.asdict(msg)}, indent=2)
     scalars = {f.name: getattr(msg, f.name) for f in dataclasses.fields(msg)
                if isinstance(getattr(msg, f.name), (str, int))}
@@ -140,7 +140,7 @@ def export(path: str | Path, out_dir: str | Path) -> list[Path]:
             msg = decode(rec.data, source=rec.topic)
         except BusDecodeError:
             continue
-        if isinstance(msg, (Demand, Endpoints, Metrics)):
+        if isinstance(msg, JSON_TYPES):
             if rec.topic not in jsonl:
                 jsonl[rec.topic] = open(out / f"{_safe(rec.topic)}.jsonl", "w")
                 written.append(out / f"{_safe(rec.topic)}.jsonl")

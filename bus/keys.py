@@ -73,6 +73,9 @@ KEY_TABLE: tuple[KeySpec, ...] = (
     # Endpoints: actors draw uniformly until the predictor (minutes of fitting) publishes.
     KeySpec("endpoints", "predictor/endpoints", ("predictor",), ("actor", "learner", "recorder"),
             "risnoma.Endpoints", reliable=True, block=True, express=False),
+    # What the replay holds on disk, per actor (cumulative: latest wins); actors re-send the rest.
+    KeySpec("acks", "replay/acks", ("replay",), ("actor", "recorder"),
+            "risnoma.Ack", reliable=True, block=False, express=True),
     KeySpec("metrics", "metrics/<role>/<id>", ("*",), ("recorder",),
             "risnoma.Metrics", reliable=False, block=False, express=False),
     KeySpec("alive", "alive/<role>/<id>", ("*",), ("*",),
@@ -195,6 +198,10 @@ class Keys:
     def endpoints(self) -> str:
         """The predictor's candidate endpoint sets."""
         return self._k("predictor", "endpoints")
+
+    def acks(self) -> str:
+        """The replay's acknowledgements (`Ack`)."""
+        return self._k("replay", "acks")
 
     def metrics(self, role: str, ident: str) -> str:
         """One process's metrics."""

@@ -173,7 +173,20 @@ class Metrics:
     values: dict[str, MetricValue] = dataclasses.field(default_factory=dict)
 
 
+@dataclasses.dataclass
+class Ack:
+    """What the replay holds durably: per actor, the last few inclusive ranges [lo, hi] of the batch
+    `seq`s it has on disk (`replay.held`). Repeated, so the latest message says everything; an
+    actor forgets every batch the ranges cover and re-sends the others to a restarted replay."""
+
+    SCHEMA: ClassVar[str] = "risnoma.Ack"
+    VERSION: ClassVar[int] = 1
+
+    replay_id: str
+    acked: dict[str, list[list[int]]] = dataclasses.field(default_factory=dict)
+
+
 BINARY_TYPES: tuple[type, ...] = (TransitionBatch, SampleBatch, PriorityUpdate, Weights)
-JSON_TYPES: tuple[type, ...] = (Demand, Endpoints, Metrics)
+JSON_TYPES: tuple[type, ...] = (Demand, Endpoints, Metrics, Ack)
 MESSAGE_TYPES: dict[str, type] = {cls.SCHEMA: cls for cls in BINARY_TYPES + JSON_TYPES}
 Message = Union[TransitionBatch, SampleBatch, PriorityUpdate, Weights, Demand, Endpoints, Metrics]

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import logging
 import queue
+import threading
 import time
 from collections import Counter
 from pathlib import Path
@@ -98,7 +99,56 @@ class Inbox(queue.Queue):
     timeout negative, which the lock takes as "wait forever" (threading's locks check for it;
     `_queue` does not). The replay's loop then blocked in `get` after its SIGTERM until its stop
     deadline killed it, whenever nothing more arrived: the stop that sometimes failed
-    (tests/test_bus_role.py reproduces it)."""
+    (tests/test_bus_role.py reproduces it).
+
+    With `max_bytes` > 0 it is bounded by the bytes it holds (`size(item)` each; an item is taken
+    while less than max_bytes are queued): `offer` then blocks the calling Zenoh callback thread
+    until the main loop makes room, which is zenoh's own backpressure (as its FifoChannel handler
+    does): the router holds a BLOCK publisher's puts (actors wait) and drops a DROP publisher's.
+    `qsize()` is then in bytes; `len()` counts items.
+    """
+
+    def __init__(self, max_bytes: int = 0, size: Any = None) -> None:
+        self._size = size or (lambda item: 1)
+        self.waits = 0  # offers that found the inbox full and waited
+        self.refused = 0  # offers given up because the inbox was closed while full
+        self.closed = threading.Event()
+        super().__init__(maxsize=max_bytes)
+
+    def _init(self, maxsize: int) -> None:
+        super()._init(maxsize)
+        self.bytes = 0
+
+    def _qsize(self) -> int:
+        return self.bytes if self.maxsize > 0 else len(self.queue)
+
+    def _put(self, item: Any) -> None:
+        self.queue.append(item)
+        self.bytes += max(1, int(self._size(item)))
+
+    def _get(self) -> Any:
+        item = self.queue.popleft()
+        self.bytes -= max(1, int(self._size(item)))
+        return item
+
+    def __len__(self) -> int:
+        with self.mutex:
+            return len(self.queue)
+
+    def offer(self, item: Any) -> bool:
+        """Put `item`, waiting while the inbox is full, until it fits or the inbox is closed
+        (`closed.set()`, then False and counted in `refused`)."""
+        waited = False
+        while not self.closed.is_set():
+            try:
+                self.put(item, timeout=0.5)
+                return True
+            except queue.Full:
+                if not waited:
+                    self.waits += 1
+                    waited = True
+        self.refused += 1
+        return False
 
 
 class Role:

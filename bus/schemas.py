@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import json
 
-from risnoma.bus.messages import (Demand, Endpoints, Metrics, PriorityUpdate, SampleBatch,
+from risnoma.bus.messages import (Ack, Demand, Endpoints, Metrics, PriorityUpdate, SampleBatch,
                           TransitionBatch, Weights)
 from risnoma.bus.transition import TRANSITION_FIELDS
 
@@ -49,6 +49,19 @@ JSON_SCHEMAS: dict[str, dict[str, object]] = {
             **_header(Metrics), "role": _ID, "ident": _ID,
             "time": {"type": "number", "description": "Unix time in seconds"},
             "values": {"type": "object", "additionalProperties": {"type": ["number", "string", "boolean"]}},
+        },
+    },
+    Ack.SCHEMA: {
+        "$schema": "https://json-schema.org/draft/2020-12/schema", "title": Ack.SCHEMA,
+        "type": "object", "additionalProperties": False,
+        "required": ["schema", "version", "replay_id", "acked"],
+        "properties": {
+            **_header(Ack), "replay_id": _ID,
+            "acked": {"type": "object", "maxProperties": 4096,
+                      "description": "actor id -> the last ranges [lo, hi] of batch seqs held on disk",
+                      "additionalProperties": {"type": "array", "maxItems": 64, "items": {
+                          "type": "array", "minItems": 2, "maxItems": 2,
+                          "items": {"type": "integer", "minimum": 0}}}},
         },
     },
 }

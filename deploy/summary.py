@@ -27,6 +27,9 @@ def build_summary(snap: RunSnapshot, failed_start: bool = False, optimal: dict[s
         versions = sorted({v for d in docs for v in d["counters"].get("weights_versions", [])})
         actors[child.ident] = {
             "sent": sum(d["counters"].get("sent_transitions", 0) for d in docs),
+            # acknowledged by the replay (on disk there); re-sent to a restarted replay (batches)
+            "acknowledged": sum(d["counters"].get("acked_transitions", 0) for d in docs),
+            "resent_batches": sum(d["counters"].get("resent_batches", 0) for d in docs),
             "env_steps": sum(d["counters"].get("env_steps", 0) for d in docs),
             "episodes": sum(d["counters"].get("episodes", 0) for d in docs),
             "weights_versions": versions,
@@ -36,8 +39,12 @@ def build_summary(snap: RunSnapshot, failed_start: bool = False, optimal: dict[s
     replay, learner = snap.child("replay-0"), snap.child("learner-0")
     rc = replay.counters if replay else {}
     accepted = rc.get("accepted_by_actor", {})
+    duplicates = rc.get("duplicates_by_actor", {})
     for ident, a in actors.items():
-        a["received"] = accepted.get(ident, 0)
+        a["received"] = accepted.get(ident, 0)  # inserted into the buffer, each batch once
+        a["duplicates_dropped"] = duplicates.get(ident, 0)  # batches
+        # sent, acknowledged, and never inserted: must be 0 (eviction by capacity is not loss)
+        a["lost"] = max(0, a["acknowledged"] - a["received"])
     # Actors `up` did not start (joined from elsewhere): what the replay received, what they last said.
     guests = {g.ident: g for g in snap.guests if g.role == "actor"}
     for ident in sorted(set(accepted) - set(actors), key=_id_order):
@@ -50,6 +57,8 @@ def build_summary(snap: RunSnapshot, failed_start: bool = False, optimal: dict[s
     evaluation = json.loads(eval_path.read_text()) if eval_path.exists() else None
     sent = sum(a["sent"] for a in actors.values())
     problems = list(snap.problems)
+    problems += [f"actor-{ident} lost {a['lost']} acknowledged transitions (the replay never stored them)"
+                 for ident, a in actors.items() if a["lost"]]
     if failed_start:
         problems.insert(0, "the run did not start or was interrupted while starting")
     if optimal and "failed" in optimal:
@@ -73,6 +82,9 @@ def build_summary(snap: RunSnapshot, failed_start: bool = False, optimal: dict[s
             "stored": rc.get("size", 0),
             "sampled": rc.get("samples", 0),
             "adds_up": all(a["sent"] == a["received"] for a in actors.values()),  # up's own actors
+            "acknowledged": sum(a["acknowledged"] for a in actors.values()),
+            "lost": sum(a["lost"] for a in actors.values()),
+            "evicted": max(0, rc.get("inserts", 0) - rc.get("size", 0)),  # by the buffer's capacity: not loss
             "backlog_at_stop": snap.backlog_at_stop,
         },
         # the budget's window: counters when every actor was producing and when the budget ended
@@ -96,22 +108,24 @@ def build_summary(snap: RunSnapshot, failed_start: bool = False, optimal: dict[s
 def print_summary(summary: dict[str, Any], out: Path) -> None:
     console = Console()
     table = Table(title=f"run {summary['run']}: per actor")
-    for col in ("actor", "sent", "received", "env steps", "episodes", "weights versions", "restarts"):
+    for col in ("actor", "sent", "acked", "received", "lost", "env steps", "episodes", "weights versions", "restarts"):
         table.add_column(col, justify="right")
     for ident, a in summary["actors"].items():
         v = a["weights_versions"]
         versions = f"{len(v)} ({v[0]}..{v[-1]})" if v else "0"
-        table.add_row(ident, str(a["sent"]), str(a["received"]), str(a["env_steps"]), str(a["episodes"]), versions,
-                      str(a["restarts"]))
+        table.add_row(ident, str(a["sent"]), str(a["acknowledged"]), str(a["received"]), str(a["lost"]),
+                      str(a["env_steps"]), str(a["episodes"]), versions, str(a["restarts"]))
     for ident, a in summary.get("external_actors", {}).items():  # joined from elsewhere: the replay's count
-        table.add_row(f"{ident} (joined)", str(a["sent_last_reported"] or "-"), str(a["received"]), "-", "-", "-", "-")
+        table.add_row(f"{ident} (joined)", str(a["sent_last_reported"] or "-"), "-", str(a["received"]), "-", "-", "-",
+                      "-", "-")
     console.print(table)
     if len(summary.get("actors_joined", [])) > len(summary["actors"]):
         console.print(f"actors that joined the run: {', '.join(summary['actors_joined'])}")
     t = summary["transitions"]
     ok = "[green]add up[/green]" if t["adds_up"] else "[red]do NOT add up[/red]"
     console.print(f"transitions: sent {t['sent']}, received {t['received']} ({ok}), rejected messages "
-                  f"{t['rejected_messages']}, stored {t['stored']}, sampled {t['sampled']}")
+                  f"{t['rejected_messages']}, stored {t['stored']}, sampled {t['sampled']}; acknowledged "
+                  f"{t['acknowledged']}, lost {t['lost']}, evicted by capacity {t['evicted']}")
     lr, b = summary["learner"], summary["budget"]
     console.print(f"learner: {lr['updates']} updates, weights version {lr['weights_version']}")
     if b["at_end"]:

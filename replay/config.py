@@ -35,6 +35,20 @@ class ReplayConfig:
     """Seconds between checkpoints (one is also written at shutdown)."""
     max_message_bytes: int = 16 << 20
     """Incoming messages larger than this are rejected before parsing."""
+    durable_log: bool = True
+    """With a checkpoint_dir: write every accepted transition batch, priority update and sample to
+    a log beside it (<checkpoint_dir>.log/) and fsync it before acknowledging (at-least-once: a
+    restarted replay loses nothing it acknowledged; actors re-send the rest)."""
+    log_sync_every_s: float = 0.1
+    """fsync the log (then acknowledge) at least this often while records wait."""
+    log_sync_every_n: int = 32
+    """...or once this many records wait."""
+    max_log_mib: int = 1024
+    """Checkpoint early once the log since the last checkpoint holds this many MiB (bounds the disk)."""
+    max_inbox_mib: int = 128
+    """Messages received but not yet handled, at most this many MiB: beyond it the subscribers wait
+    (backpressure through zenoh: actors' RELIABLE + BLOCK puts wait at the router, a flood of
+    best-effort puts is dropped there), so a flood cannot grow the replay's memory without bound."""
     metrics_every_s: float = 1.0
     """Seconds between metrics messages."""
     seed: int | None = None

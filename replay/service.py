@@ -7,11 +7,20 @@ Demand grants that many more batches) and the rate limiter allow, and applies `P
 
 Zenoh callbacks only hand the received bytes to one queue; a single loop thread does all the work,
 so the receive path is never blocked (inserts are never refused: see `replay.limiter`).
+
+At least once (with a checkpoint_dir): every accepted batch, priority update and served sample
+is appended to `replay.log.DurableLog` and fsynced every ~100 ms before the replay acknowledges,
+per actor, the highest batch seq it holds (`Ack` on `replay/acks`); actors keep what is not
+acknowledged and re-send it when a (restarted) replay's liveliness token appears. A batch whose
+(actor, seq) the replay already holds is dropped as a duplicate (counted). A restart loads the
+last checkpoint, then replays the log since it: buffer, priorities, the limiter's counters and the
+duplicate filter come back as they were at the last fsync.
 """
 from __future__ import annotations
 
 import logging
 import queue
+import struct
 import threading
 import time
 from collections import Counter
@@ -22,7 +31,7 @@ import zenoh
 
 from risnoma.bus.codec import BusDecodeError, decode, encode
 from risnoma.bus.keys import Keys
-from risnoma.bus.messages import Demand, PriorityUpdate, RunDims, TransitionBatch
+from risnoma.bus.messages import Ack, Demand, PriorityUpdate, RunDims, TransitionBatch
 from risnoma.bus.process import STOP_DEADLINE_S, setup_process
 from risnoma.bus.role import Every, Inbox, Rejects, Role
 from risnoma.bus.roles import RoleOptions, parse_role_args, room_table
@@ -30,12 +39,20 @@ from risnoma.bus.session import open_session_or_log
 from risnoma.replay.buffer import CheckpointError, PrioritizedReplay, find_checkpoint
 from risnoma.replay.config import ReplayConfig
 from risnoma.replay.limiter import RateLimiter
+from risnoma.replay.held import HeldSeqs
+from risnoma.replay.log import DurableLog
 
 log = logging.getLogger("risnoma.replay")
 
 _DRAIN = 256  # messages handled per pass before serving learners again
 _BATCHES_PER_PASS = 16  # sample batches sent per pass before reading the inbox again
 _LOG_EVERY_S = 10.0
+_ACK_EVERY_S = 1.0  # acknowledgements are repeated this often even when nothing changed (late joiners)
+_SEQ_SKEW_US = 300_000_000  # actors number batches from their start time in us: a seq this far ahead of now is forged
+# Log records: a kind byte, then the message's bytes as they arrived (T, P), a sample's size (S),
+# or the actor id of a duplicate dropped (D: so the count survives a crash too).
+_TRANSITIONS, _PRIORITIES, _SAMPLED, _DUPLICATE = b"T", b"P", b"S", b"D"
+_COUNT = struct.Struct("<q")
 
 
 @dataclass
@@ -62,12 +79,26 @@ class ReplayService:
         self.rejects = Rejects(log, loud=3, every_s=_LOG_EVERY_S)
         self.counters: Counter[str] = Counter()
         self.restored = 0
-        self._inbox: Inbox = Inbox()  # (kind, key, bytes) from the subscribers' callbacks
+        # (kind, key, bytes) from the subscribers' callbacks, bounded by the bytes it holds
+        self._inbox = Inbox(max_bytes=self.cfg.max_inbox_mib << 20, size=lambda item: len(item[2]) + 64)
         self._batch_pubs: dict[str, zenoh.Publisher] = {}
         self._rate_mark = (time.monotonic(), 0, 0)
         self._rates = {"inserts_per_s": 0.0, "samples_per_s": 0.0}
         self._subs: list[zenoh.Subscriber] = []
         self._samples_at_start = 0
+        # At least once: the log, what each actor's stream holds (highest seq), what is on disk.
+        self.log: DurableLog | None = None
+        if self.cfg.checkpoint_dir is not None and self.cfg.durable_log:
+            self.log = DurableLog(self.cfg.checkpoint_dir.with_name(self.cfg.checkpoint_dir.name + ".log"))
+        self.held = HeldSeqs()
+        self.durable: dict[str, list[list[int]]] = {}
+        self.duplicates: Counter[str] = Counter()
+        self._replaying = False
+        self._log_bytes = 0  # appended since the last checkpoint
+        self._ack_pub: zenoh.Publisher | None = None
+        self._synced = time.monotonic()
+        self._acked_at = 0.0
+        self._acked: dict[str, int] = {}
 
     # ---- start ---------------------------------------------------------------------
     def restore(self) -> None:
@@ -83,18 +114,51 @@ class ReplayService:
         except CheckpointError as exc:
             log.error("not restoring: %s; starting empty", exc)
             return
-        limiter = state.get("extra", {}).get("limiter")
+        extra = state.get("extra", {})
+        limiter = extra.get("limiter")
         if limiter:
             self.limiter.load_state(limiter)
+        self.held.load(extra.get("held", {}))
+        self.accepted_by_actor.update({str(k): int(v) for k, v in extra.get("accepted_by_actor", {}).items()})
+        self.duplicates.update({str(k): int(v) for k, v in extra.get("duplicates", {}).items()})
         self.restored = len(self.buffer)
         log.info("restored %d transitions from %s (limiter: %d inserted, %d sampled; %d batches sampled)",
                  self.restored, found, self.limiter.inserts, self.limiter.samples, self.buffer.sampled_batches)
+        self._log_from = int(extra.get("log_from", 0))
+
+    def replay_log(self) -> int:
+        """Apply the log written since the last checkpoint (after `restore`); returns the records."""
+        if self.log is None:
+            return 0
+        start = getattr(self, "_log_from", 0)
+        n, self._replaying = 0, True
+        try:
+            for record in self.log.read(start):
+                kind, body = record[:1], record[1:]
+                if kind == _TRANSITIONS:
+                    self.handle("transitions", "log", body)
+                elif kind == _PRIORITIES:
+                    self.handle("priorities", "log", body)
+                elif kind == _SAMPLED:
+                    self.limiter.sampled(_COUNT.unpack(body)[0])
+                    self.buffer.sampled_batches += 1
+                elif kind == _DUPLICATE:
+                    self.duplicates[body.decode()] += 1
+                n += 1
+        finally:
+            self._replaying = False
+        self.durable = self.held.last()
+        self.counters["log_replayed"] = n
+        if n:
+            log.info("replayed %d log records from segment %d on: %d transitions stored, streams of %d actor(s)",
+                     n, start, len(self.buffer), len(self.held.ranges))
+        return n
 
     def subscribe(self) -> None:
         """Declare the three subscribers; their callbacks only enqueue the bytes."""
         def handler(kind: str):
             def enqueue(sample: zenoh.Sample) -> None:
-                self._inbox.put((kind, str(sample.key_expr), sample.payload.to_bytes()))
+                self._inbox.offer((kind, str(sample.key_expr), sample.payload.to_bytes()))
             return enqueue
 
         for kind, key in (("transitions", self.keys.transitions_all()), ("demand", self.keys.demand_all()),
@@ -111,6 +175,18 @@ class ReplayService:
             if kind == "transitions":
                 msg = decode(data, expected=TransitionBatch, dims=self.dims, max_bytes=self.cfg.max_message_bytes,
                              source=source)
+                if source != "log" and source.rsplit("/", 1)[-1] != msg.actor_id:
+                    raise ValueError(f"a batch of actor {msg.actor_id!r} on another actor's key")
+                if msg.seq > time.time() * 1e6 + _SEQ_SKEW_US:
+                    raise ValueError(f"batch seq {msg.seq} lies in the future (actors number batches from "
+                                     "their start time in microseconds)")
+                if (msg.actor_id, msg.seq) in self.held:  # a re-sent batch this replay holds
+                    self.duplicates[msg.actor_id] += 1
+                    self.counters["duplicates"] += 1
+                    self._log(_DUPLICATE, msg.actor_id.encode())
+                    return
+                self._log(_TRANSITIONS, data)
+                self.held.add(msg.actor_id, msg.seq)
                 n = self.buffer.add(msg)
                 self.limiter.insert(n)
                 self.accepted_by_actor[msg.actor_id] += n
@@ -126,10 +202,31 @@ class ReplayService:
                     self.credits[msg.learner_id] = min(credits, self.cfg.max_credits)
             else:
                 msg = decode(data, expected=PriorityUpdate, max_bytes=self.cfg.max_message_bytes, source=source)
+                self._log(_PRIORITIES, data)
                 self.counters["priority_updates"] += self.buffer.update(msg)
                 self.counters["priority_messages"] += 1
         except (BusDecodeError, ValueError) as exc:
             self._reject(source, exc, control=kind != "transitions")
+
+    def _log(self, kind: bytes, data: bytes) -> None:
+        if self.log is not None and not self._replaying:
+            self.log.append(kind + data)
+            self._log_bytes += len(data) + 9
+
+    def sync(self, force: bool = False) -> None:
+        """fsync the log when due (then what it holds is durable) and acknowledge per actor."""
+        now = time.monotonic()
+        if self.log is not None:
+            if self.log.unsynced and (force or self.log.unsynced >= self.cfg.log_sync_every_n
+                                      or now - self._synced >= self.cfg.log_sync_every_s):
+                self.log.sync()
+                self.durable = self.held.last()
+                self._synced = now
+        else:  # no log: acknowledged means inserted (in memory only)
+            self.durable = self.held.last()
+        if self._ack_pub is not None and (self.durable != self._acked or now - self._acked_at >= _ACK_EVERY_S):
+            self._ack_pub.put(encode(Ack(f"replay{self.ident}", dict(self.durable))))
+            self._acked, self._acked_at = dict(self.durable), now
 
     def drain(self, timeout: float) -> int:
         """Handle what is queued (waiting up to `timeout` s for the first message); returns how many."""
@@ -162,6 +259,7 @@ class ReplayService:
                 self.seq[learner_id] += 1
                 self.credits[learner_id] -= 1
                 self.limiter.sampled(n)
+                self._log(_SAMPLED, _COUNT.pack(n))
                 self.counters["batches_sent"] += 1
                 sent += 1
         return sent
@@ -187,13 +285,16 @@ class ReplayService:
                 "limiter_inserts": self.limiter.inserts, "limiter_samples": self.limiter.samples,
                 "priority_updates": c["priority_updates"], "priority_ignored": self.buffer.ignored_indices,
                 "priority_stale": self.buffer.stale_updates,
-                "credits": sum(self.credits.values()), "backlog": self._inbox.qsize(), "beta": self.buffer.beta,
+                "credits": sum(self.credits.values()), "backlog": len(self._inbox), "inbox_bytes": self._inbox.bytes,
+                "inbox_waits": self._inbox.waits, "inbox_refused": self._inbox.refused, "beta": self.buffer.beta,
                 "restored": self.restored,
-                "checkpoints": c["checkpoints"]}
+                "checkpoints": c["checkpoints"], "duplicates": c["duplicates"], "log_replayed": c["log_replayed"],
+                "log_torn": self.log.torn if self.log is not None else 0, "log_bytes": self._log_bytes}
 
     def status(self) -> dict[str, Any]:
         """Counters for the status file: the snapshot plus per-actor and per-source tables."""
         return {**self.snapshot(), "accepted_by_actor": dict(self.accepted_by_actor),
+                "duplicates_by_actor": dict(self.duplicates), "acked_by_actor": dict(self.durable),
                 "rejected_by_source": dict(self.rejects.by_source), "credits_by_learner": dict(self.credits)}
 
     def metrics(self) -> dict[str, Any]:
@@ -205,11 +306,18 @@ class ReplayService:
         if self.cfg.checkpoint_dir is None:
             return
         started = time.monotonic()
+        log_from = self.log.roll() if self.log is not None else 0  # what comes next goes past the checkpoint
+        self.durable = self.held.last()
+        extra = {"limiter": self.limiter.state(), "held": self.held.state(), "accepted_by_actor": dict(self.accepted_by_actor),
+                 "duplicates": dict(self.duplicates), "log_from": log_from}
         try:
-            self.buffer.save(self.cfg.checkpoint_dir, extra={"limiter": self.limiter.state()})
+            self.buffer.save(self.cfg.checkpoint_dir, extra=extra)
         except OSError as exc:
             log.error("checkpoint to %s failed: %s", self.cfg.checkpoint_dir, exc)
             return
+        if self.log is not None:
+            self.log.drop_before(log_from)
+            self._log_bytes = 0
         self.counters["checkpoints"] += 1
         log.info("checkpointed %d transitions to %s (%.2f s)", len(self.buffer), self.cfg.checkpoint_dir,
                  time.monotonic() - started)
@@ -221,14 +329,16 @@ class ReplayService:
         self._samples_at_start = self.limiter.samples
         status, metrics = Every(role.status.min_interval_s), Every(self.cfg.metrics_every_s)
         checkpoint = Every(self.cfg.checkpoint_every_s)
+        self._ack_pub = role.publisher("acks", self.keys.acks())
         while not stop.is_set():
             self.drain(timeout=0.02)
+            self.sync()
             self.serve()
             if status.due():
                 role.write_status(self.status())
             if metrics.due():
                 role.publish_metrics(self.metrics())
-            if checkpoint.due():
+            if checkpoint.due() or self._log_bytes > self.cfg.max_log_mib << 20:
                 self.checkpoint()
                 checkpoint.last = time.monotonic()
         # What has arrived is applied and checkpointed before anything of Zenoh is torn down, so a
@@ -236,13 +346,20 @@ class ReplayService:
         while self.drain(timeout=0):
             pass
         self.checkpoint()
-        for sub in self._subs:  # nothing new arrives after this; what came meanwhile is applied too
-            role.undeclare(sub)
+        # Nothing new arrives once the subscribers are undeclared; what comes meanwhile is applied
+        # too. They are undeclared from another thread while this one drains: a callback waiting
+        # for room in a full inbox must not hold the undeclare up.
+        undeclaring = threading.Thread(target=lambda: [role.undeclare(sub) for sub in self._subs], daemon=True)
+        undeclaring.start()
         late = 0
-        while handled := self.drain(timeout=0):
-            late += handled
+        while undeclaring.is_alive() or len(self._inbox):
+            late += self.drain(timeout=0.02)
+        self._inbox.closed.set()
         if late:
             self.checkpoint()
+        self.sync(force=True)  # the last word: everything held is acknowledged
+        if self.log is not None:
+            self.log.close()
         final = self.status()
         role.write_status(final, final=True)
         role.publish_metrics(self.metrics())
@@ -276,6 +393,7 @@ def main(argv: list[str]) -> int:
         service = ReplayService(args, session, dims)
         with service.role:  # leaving: token, then the batch publishers
             service.restore()
+            service.replay_log()
             service.subscribe()
             service.role.alive()  # after subscribing: "ready"
             log.info("replay up: capacity %d, min size %d, %g samples per insert, batch %d, run %s",

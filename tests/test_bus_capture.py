@@ -27,13 +27,14 @@ from risnoma.bus.testing import free_port, sample_messages, stop_process, transi
 CLI = [sys.executable, "-m", "risnoma.deploy.cli"]
 KIND_KEY = {"risnoma.TransitionBatch": "transitions", "risnoma.SampleBatch": "batches",
             "risnoma.PriorityUpdate": "priorities", "risnoma.Weights": "weights", "risnoma.Demand": "demand",
-            "risnoma.Endpoints": "endpoints", "risnoma.Metrics": "metrics"}
+            "risnoma.Endpoints": "endpoints", "risnoma.Metrics": "metrics", "risnoma.Ack": "acks"}
 
 
 def _key(keys: Keys, schema: str, i: int = 0) -> str:
     return {"transitions": keys.transitions(f"a{i % 2}"), "batches": keys.batches("l0"),
             "priorities": keys.priorities(), "weights": keys.weights(), "demand": keys.demand("l0"),
-            "endpoints": keys.endpoints(), "metrics": keys.metrics("actor", str(i % 2))}[KIND_KEY[schema]]
+            "endpoints": keys.endpoints(), "metrics": keys.metrics("actor", str(i % 2)),
+            "acks": keys.acks()}[KIND_KEY[schema]]
 
 
 def _stop(proc: subprocess.Popen[bytes]) -> None:
@@ -109,7 +110,7 @@ def test_round_trip_with_plain_mcap_reader(recorded: tuple[str, Path, list[tuple
         reader = make_reader(f, validate_crcs=True)
         summary = reader.get_summary()
         assert summary is not None and summary.statistics.message_count == len(stream)
-        assert len(summary.schemas) == 7 and len(summary.channels) == len(sent)
+        assert len(summary.schemas) == 8 and len(summary.channels) == len(sent)
         for schema, channel, message in reader.iter_messages(log_time_order=False):
             got[channel.topic].append(message.data)
             assert schema is not None and schema.name == {
@@ -270,3 +271,21 @@ def test_long_capture_is_split_into_complete_parts(endpoint: str, tmp_path: Path
         sent[key].append(data)
     assert {k: [d for _, d in v] for k, v in got.items()} == sent  # nothing lost or repeated across parts
     assert all([s for s, _ in v] == list(range(len(v))) for v in got.values())  # sequences continue
+
+
+def test_a_recorder_never_writes_over_an_existing_capture(recorded: tuple[str, Path, list[tuple[str, bytes]]]) -> None:
+    """A recorder restarted after a crash (or started twice on one path) continues in the next
+    free part; the file already there stays byte for byte what it was."""
+    endpoint, path, stream = recorded
+    before = path.read_bytes()
+    keys = Keys("rt")
+    with _session(endpoint, "rt") as rec_session, _session(endpoint, "rt") as pub_session:
+        recorder = Recorder(rec_session, keys, path).start()
+        try:
+            _publish(pub_session, stream[:5])
+            assert _wait(lambda: recorder.written >= 5)
+        finally:
+            recorder.stop()
+    assert recorder.parts == [path.with_name("run.2.mcap")] and path.read_bytes() == before
+    with open(recorder.parts[0], "rb") as f:
+        assert make_reader(f).get_summary().statistics.message_count == 5

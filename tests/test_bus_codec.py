@@ -177,7 +177,7 @@ def test_keys_and_table() -> None:
         if spec.message.startswith("risnoma."):
             encoding, _, data = schema_record(spec.message)
             assert encoding in ("jsonschema", "x-risnoma-safetensors") and json.loads(data)
-    assert set(JSON_SCHEMAS) == {"risnoma.Demand", "risnoma.Endpoints", "risnoma.Metrics"}
+    assert set(JSON_SCHEMAS) == {"risnoma.Demand", "risnoma.Endpoints", "risnoma.Metrics", "risnoma.Ack"}
     assert KEY_SPECS["demand"].express
 
 

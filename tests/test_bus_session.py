@@ -11,7 +11,7 @@ import zenoh
 
 from risnoma.bus.codec import decode, encode
 from risnoma.bus.keys import Keys, qos
-from risnoma.bus.messages import Demand, Endpoints, Metrics, PriorityUpdate, SampleBatch, TransitionBatch, Weights
+from risnoma.bus.messages import Ack, Demand, Endpoints, Metrics, PriorityUpdate, SampleBatch, TransitionBatch, Weights
 from risnoma.bus.session import (BusConfig, BusConnectError, BusSecurity, declare_alive, make_zenoh_config, open_session,
                          sample_times)
 from risnoma.bus.testing import free_port, messages_equal, sample_messages
@@ -20,7 +20,7 @@ KEYS = Keys("t")
 KEY_OF = {TransitionBatch: ("transitions", KEYS.transitions("a0")), SampleBatch: ("batches", KEYS.batches("l0")),
           PriorityUpdate: ("priorities", KEYS.priorities()), Weights: ("weights", KEYS.weights()),
           Demand: ("demand", KEYS.demand("l0")), Endpoints: ("endpoints", KEYS.endpoints()),
-          Metrics: ("metrics", KEYS.metrics("actor", "0"))}
+          Metrics: ("metrics", KEYS.metrics("actor", "0")), Ack: ("acks", KEYS.acks())}
 
 
 @pytest.fixture
@@ -103,9 +103,9 @@ def test_dead_endpoint_cli_exits_with_message(tmp_path: object) -> None:
 
 
 def test_config_options(tmp_path) -> None:
-    for name in ("ca.pem", "c.pem", "k.pem"):
+    for name in ("ca.pem", "c.pem", "k.pem", "pw"):
         (tmp_path / name).write_text("-")
-    sec = BusSecurity(user="u", password="p", root_ca=str(tmp_path / "ca.pem"), cert=str(tmp_path / "c.pem"),
+    sec = BusSecurity(user="u", password_file=str(tmp_path / "pw"), root_ca=str(tmp_path / "ca.pem"), cert=str(tmp_path / "c.pem"),
                       key=str(tmp_path / "k.pem"))
     conf = make_zenoh_config(BusConfig(mode="peer", listen=["tcp/127.0.0.1:0"], shared_memory=False, security=sec))
     assert '"peer"' in conf.get_json("mode")
@@ -113,7 +113,7 @@ def test_config_options(tmp_path) -> None:
     assert '"u"' in conf.get_json("transport/auth/usrpwd/user")
     assert "c.pem" in conf.get_json("transport/link/tls/connect_certificate")
     assert "false" in conf.get_json("scouting/multicast/enabled")
-    with pytest.raises(ValueError, match="both user and password"):
+    with pytest.raises(ValueError, match="both a user and a password"):
         make_zenoh_config(BusConfig(security=BusSecurity(user="u")))
     with pytest.raises(ValueError, match="bad zenoh mode"):
         make_zenoh_config(BusConfig(mode="hub"))  # type: ignore[arg-type]

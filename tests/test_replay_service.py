@@ -175,3 +175,69 @@ def test_bad_flag_value_exits_2(capsys: pytest.CaptureFixture[str]) -> None:
         main(["--capacity", "0"])
     assert exc.value.code == 2
     assert "capacity (0) and batch_size (128) must be > 0" in capsys.readouterr().err
+
+
+def test_a_killed_replay_loses_nothing_it_acknowledged(bus: tuple[str, zenoh.Session], replay: Replay) -> None:
+    """At least once: an actor-like client keeps every batch until the replay acknowledges it and
+    re-sends the rest after each restart; the replay is SIGKILLed at random moments, three times.
+    In the end every (actor, seq) sent is stored exactly once (re-sent ones dropped as duplicates),
+    and a priority set before a kill, and the limiter's counters, come back from the log."""
+    import random
+
+    from risnoma.bus.messages import Ack
+    from risnoma.replay.buffer import PrioritizedReplay
+    from risnoma.replay.config import ReplayConfig
+
+    _, client = bus
+    rng = random.Random(7)
+    acked: dict[str, list[list[int]]] = {}
+    client.declare_subscriber(KEYS.acks(), lambda s: acked.update(decode(s.payload.to_bytes(), expected=Ack).acked))
+    pub = client.declare_publisher(KEYS.transitions("a"), **qos("transitions"))
+    prios = client.declare_publisher(KEYS.priorities(), **qos("priorities"))
+    demand = client.declare_publisher(KEYS.demand("l0"), **qos("demand"))
+    base = time.time_ns() // 1000
+    outbox: dict[int, bytes] = {}
+    sent = 0
+
+    def forget_acked() -> None:
+        for lo, hi in acked.get("a", []):
+            for seq in [s for s in outbox if lo <= s <= hi]:
+                del outbox[seq]
+
+    def send(n: int) -> None:
+        nonlocal sent
+        for _ in range(n):
+            seq = base + sent
+            outbox[seq] = encode(transition_batch(8, DIMS, seed=sent, actor_id="a", seq=seq))
+            pub.put(outbox[seq])
+            sent += 1
+            time.sleep(rng.uniform(0, 0.01))
+        forget_acked()
+
+    proc = replay.start(client)
+    for kill in range(3):
+        send(15)
+        if kill == 0:  # item key 0 gets a priority of its own, and a learner samples some batches
+            _wait(lambda: replay.status().get("inserts", 0) >= 40, what="inserts before the priority")
+            prios.put(encode(PriorityUpdate(torch.tensor([0]), torch.tensor([77.0]), "l0")))
+            demand.put(encode(Demand("l0", 2)))
+            _wait(lambda: replay.status().get("batches_sent") == 2, what="two batches sampled")
+            time.sleep(0.5)  # past the next fsync
+        time.sleep(rng.uniform(0, 0.3))
+        proc.kill()  # SIGKILL: no checkpoint, no drain, no last ack
+        proc.wait(timeout=30)
+        send(5)  # into the void: nobody holds these until the restarted replay gets them re-sent
+        proc = replay.start(client)
+        for data in list(outbox.values()):  # what the actor does when the replay's token reappears
+            pub.put(data)
+        for seq in range(base, base + 3):  # and batches acknowledged long ago, as if their ack was missed
+            pub.put(encode(transition_batch(8, DIMS, seed=seq - base, actor_id="a", seq=seq)))
+        _wait(lambda: (forget_acked(), not outbox)[1], what="every batch acknowledged after the restart")
+    status = _wait(lambda: (s := replay.status()).get("inserts") == 8 * sent and s, what="the status after the last restart")
+    assert status["accepted_by_actor"] == {"a": 8 * sent} and status["stored"] == 8 * sent, status
+    assert status["limiter_inserts"] == 8 * sent and status["limiter_samples"] == 2 * 16
+    assert status["duplicates_by_actor"]["a"] >= 9 and status["log_replayed"] > 0
+    assert replay.stop(proc) == 0
+    buf = PrioritizedReplay(ReplayConfig(capacity=1000, min_size=32, batch_size=16), DIMS)
+    buf.load(replay.ckpt)
+    assert len(buf) == 8 * sent and abs(float(buf.priorities(torch.tensor([0]))[0]) - 77.0) < 1e-3

@@ -264,3 +264,36 @@ def test_the_system_runs_under_secure_and_an_actor_certificate_cannot_send_weigh
     assert f"risnoma/{run}/weights" in topics and f"risnoma/{run}/transitions/0" in topics
     _assert_stopped_cleanly(summary)
     assert not _processes_with(run), "processes left behind"
+
+
+def test_a_replay_killed_twice_loses_no_acknowledged_transition(tmp_path):
+    """At least once through the whole system: the replay SIGKILLed twice mid-run (no checkpoint
+    since the start), restarted by `up` each time from its log; the actors re-send what it had not
+    acknowledged. Every transition sent is stored exactly once, none acknowledged is lost, and the
+    learner trains on; the restarts make it a failed run (exit 1, named)."""
+    run = f"alo{os.getpid()}"
+    proc = _up(tmp_path, run, "--actors", "2", "--minutes", "8", "--no-predictor", "--no-view")
+    status = tmp_path / run / "status"
+    try:
+        for k in (1, 2):
+            _wait_for(proc, f"replay incarnation {k} storing", lambda: _counter(status, f"replay-0.{k}", "inserts") > 2000)
+            os.kill(read_status(status / f"replay-0.{k}.json")["pid"], signal.SIGKILL)
+        _wait_for(proc, "the third replay storing", lambda: _counter(status, "replay-0.3", "log_replayed") > 0
+                  and _counter(status, "replay-0.3", "inserts") > _counter(status, "replay-0.2", "inserts") + 1000)
+        updates = _counter(status, "learner-0.1", "updates")
+        _wait_for(proc, "updates after the kills", lambda: _counter(status, "learner-0.1", "updates") >= updates + 30)
+        proc.send_signal(signal.SIGINT)
+    except BaseException:
+        proc.kill()
+        raise
+    out = _finish(proc, run)
+    assert proc.returncode == 1 and "replay-0 crashed (killed by SIGKILL)" in out, out
+    summary = json.loads((tmp_path / run / "summary.json").read_text())
+    assert all(p.startswith("replay-0 crashed") for p in summary["problems"]), summary["problems"]
+    for ident, actor in summary["actors"].items():
+        assert actor["sent"] > 0 and actor["sent"] == actor["received"] == actor["acknowledged"], (ident, actor)
+        assert actor["lost"] == 0 and actor["restarts"] == 0, (ident, actor)
+    assert summary["transitions"]["lost"] == 0 and summary["transitions"]["adds_up"]
+    assert sum(a["resent_batches"] for a in summary["actors"].values()) > 0
+    _assert_stopped_cleanly(summary)
+    assert not _processes_with(run), "processes left behind"
