@@ -88,6 +88,9 @@ class ActorConfig:
     many wait, the actor waits too (backpressure, never a drop)"""
     ack_wait_s: float = 5.0
     """at stop, wait this long for the replay to acknowledge what is still in the outbox"""
+    resend_after_s: float = 5.0
+    """send a batch again when the replay has not acknowledged it this long after (it acknowledges
+    within a fraction of a second: the batch was lost on the way, e.g. while a replay restarted)"""
     device: str = "cpu"
     """where the rooms and the network run: cpu, cuda, cuda:N or auto (CUDA when present). cpu by
     default: 16 rooms are too few to fill a GPU, and actors on one host would share it"""
@@ -137,10 +140,12 @@ class Actor:
         # its last incarnation's, so the replay tells re-sent batches from new ones by (id, seq).
         self.seq0 = time.time_ns() // 1000
         self.outbox = Outbox(self.cfg.outbox_batches)
+        self.resend_check = Every(1.0)
         self.episodes = EpisodeStats(self.cfg.envs)
         self.counts = {"sent_transitions": 0, "sent_batches": 0, "env_steps": 0, "weights_stale": 0,
                        "dropped_transitions": 0, "acked_transitions": 0, "acked_batches": 0, "resent_batches": 0,
-                       "outbox_waits": 0}
+                       "outbox_waits": 0, "refused_batches": 0, "refused_transitions": 0}
+        self._acks_seen = False
         self.outbox_wait_s = 0.0
         self.endpoints_source = "uniform"
         self.steps_per_s = 0.0
@@ -194,11 +199,24 @@ class Actor:
         except BusDecodeError as exc:
             self.rejects("acks", source, exc)
             return
+        self._acks_seen = True
         ranges = msg.acked.get(self.ident)
         if ranges:
             batches, transitions = self.outbox.ack(ranges)
             self.counts["acked_batches"] += batches
             self.counts["acked_transitions"] += transitions
+            if self.counts["sent_batches"] == 0 and self.outbox.highest_acked >= self.seq0:
+                # This id's earlier batches are numbered past our start (a clock set back): go on above them.
+                log.warning("the replay holds batches of actor %s numbered up to %d, past this start (%d): "
+                            "numbering from there", self.ident, self.outbox.highest_acked, self.seq0)
+                self.seq0 = self.outbox.highest_acked + 1
+        refused = msg.refused.get(self.ident)
+        if refused:
+            batches, transitions = self.outbox.ack(refused)
+            if batches:
+                self.counts["refused_batches"] += batches
+                self.counts["refused_transitions"] += transitions
+                log.warning("the replay refused %d batch(es) of this actor (see its log for why): not re-sent", batches)
 
     def _poll_delivery(self) -> None:
         """Acknowledgements in, and everything unacknowledged re-sent to a replay that (re)appeared."""
@@ -213,13 +231,17 @@ class Actor:
                 for _, _, payload in pending:
                     self.publisher.put(payload)
                 self.counts["resent_batches"] += len(pending)
+        if self.resend_check.due():  # anything lost on the way (sent before the replay's subscriber was known)
+            for _, _, payload in self.outbox.stale(time.monotonic(), self.cfg.resend_after_s):
+                self.publisher.put(payload)
+                self.counts["resent_batches"] += 1
 
     def _wait_for_room(self) -> None:
         """Backpressure: hold the actor while its outbox is full, until acknowledgements free it."""
         self.counts["outbox_waits"] += 1
         started = time.monotonic()
         while self.outbox.full and not self.stop.is_set():
-            self._poll_delivery()
+            self._poll()  # acks, re-sends, and the other channels too, so that none of them fills up
             self.stop.wait(0.01)
         self.outbox_wait_s += time.monotonic() - started
 
@@ -274,7 +296,7 @@ class Actor:
         seq = self.seq0 + self.counts["sent_batches"]
         payload = encode(TransitionBatch(data, actor_id=self.ident, seq=seq))
         self.publisher.put(payload)
-        self.outbox.add(seq, int(data.batch_size[0]), payload)
+        self.outbox.add(seq, int(data.batch_size[0]), payload, time.monotonic())
         self.counts["sent_batches"] += 1
         self.counts["sent_transitions"] += int(data.batch_size[0])
         self.role.write_status(self.counters(), force=True)
@@ -318,6 +340,12 @@ class Actor:
             if self.endpoints_source == "uniform":
                 log.info("no endpoints from the predictor: drawing endpoints uniformly in the bands")
             self._first_weights()
+            # The replay acknowledges every second: one ack says whether this id's earlier batches
+            # are numbered past this start (a clock set back), before anything is numbered.
+            deadline = time.monotonic() + 1.5
+            while not self._acks_seen and time.monotonic() < deadline and not self.stop.is_set():
+                self._poll_delivery()
+                self.stop.wait(0.05)
             td = self.env.reset()
             steps = 0
             metrics, last_steps = Every(cfg.metrics_every_s), 0
@@ -335,7 +363,7 @@ class Actor:
                     role.write_status(self.counters())
             self.counts["dropped_transitions"] = self.acc.pending
             deadline = time.monotonic() + cfg.ack_wait_s  # what is published is acknowledged before we go
-            while len(self.outbox) and time.monotonic() < deadline:
+            while len(self.outbox) and self._acks_seen and time.monotonic() < deadline:  # a replay acks
                 self._poll_delivery()
                 time.sleep(0.02)
             if len(self.outbox):

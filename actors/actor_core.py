@@ -70,13 +70,16 @@ class EpisodeStats:
 
 class Outbox:
     """The batches an actor has published that the replay has not acknowledged yet, in order:
-    (seq, transitions, encoded bytes). Bounded: when `full`, the actor waits (backpressure)."""
+    (seq, transitions, encoded bytes), each with when it was last sent. Bounded: when `full`, the
+    actor waits (backpressure)."""
 
     def __init__(self, max_batches: int) -> None:
         if max_batches < 1:
             raise ValueError(f"outbox size must be >= 1, got {max_batches}")
         self.max_batches = max_batches
         self._items: deque[tuple[int, int, bytes]] = deque()
+        self._sent_at: dict[int, float] = {}
+        self.highest_acked = -1
 
     def __len__(self) -> int:
         return len(self._items)
@@ -85,18 +88,29 @@ class Outbox:
     def full(self) -> bool:
         return len(self._items) >= self.max_batches
 
-    def add(self, seq: int, transitions: int, payload: bytes) -> None:
+    def add(self, seq: int, transitions: int, payload: bytes, now: float = 0.0) -> None:
         self._items.append((seq, transitions, payload))
+        self._sent_at[seq] = now
+
+    def stale(self, now: float, older_than_s: float) -> list[tuple[int, int, bytes]]:
+        """The batches last sent more than `older_than_s` ago (lost on the way: the replay acks
+        within a fraction of a second), marked as sent `now`: the caller sends them again."""
+        out = [item for item in self._items if now - self._sent_at[item[0]] > older_than_s]
+        for item in out:
+            self._sent_at[item[0]] = now
+        return out
 
     def ack(self, ranges: list[list[int]]) -> tuple[int, int]:
         """Forget every batch whose seq lies in one of `ranges` ([lo, hi], inclusive); returns
         (batches, transitions) forgotten."""
         keep: deque[tuple[int, int, bytes]] = deque()
         batches = transitions = 0
+        self.highest_acked = max([self.highest_acked, *(hi for _, hi in ranges)])
         for item in self._items:
             if any(lo <= item[0] <= hi for lo, hi in ranges):
                 batches += 1
                 transitions += item[1]
+                self._sent_at.pop(item[0], None)
             else:
                 keep.append(item)
         self._items = keep

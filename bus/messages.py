@@ -56,7 +56,9 @@ class TransitionBatch:
         data: TensorDict [B] with exactly the keys of `bus.transition.TRANSITION_FIELDS`
             (torchrl's names: "observation", "action", ("next", "reward"), ..., "priority").
         actor_id: the actor that produced them.
-        seq: the actor's batch counter (gaps show losses).
+        seq: the actor's batch number: its start time in microseconds plus its batch counter, so
+            a restarted actor's batches never take an earlier one's numbers (the replay keeps
+            (actor_id, seq) to drop re-sent duplicates; gaps show batches never received).
     """
 
     SCHEMA: ClassVar[str] = "risnoma.TransitionBatch"
@@ -176,14 +178,16 @@ class Metrics:
 @dataclasses.dataclass
 class Ack:
     """What the replay holds durably: per actor, the last few inclusive ranges [lo, hi] of the batch
-    `seq`s it has on disk (`replay.held`). Repeated, so the latest message says everything; an
-    actor forgets every batch the ranges cover and re-sends the others to a restarted replay."""
+    `seq`s it has on disk (`replay.held`); and those it received and refused (they failed its
+    checks: re-sending them would not help). Repeated, so the latest message says everything; an
+    actor forgets every batch either covers and re-sends the others to a restarted replay."""
 
     SCHEMA: ClassVar[str] = "risnoma.Ack"
     VERSION: ClassVar[int] = 1
 
     replay_id: str
     acked: dict[str, list[list[int]]] = dataclasses.field(default_factory=dict)
+    refused: dict[str, list[list[int]]] = dataclasses.field(default_factory=dict)
 
 
 BINARY_TYPES: tuple[type, ...] = (TransitionBatch, SampleBatch, PriorityUpdate, Weights)

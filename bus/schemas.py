@@ -20,6 +20,9 @@ def _header(cls: type) -> dict[str, object]:
 
 
 _ID = {"type": "string", "minLength": 1, "maxLength": 200}
+_RANGES = {"type": "object", "maxProperties": 4096, "additionalProperties": {
+    "type": "array", "maxItems": 64, "items": {"type": "array", "minItems": 2, "maxItems": 2,
+                                               "items": {"type": "integer", "minimum": 0}}}}
 
 JSON_SCHEMAS: dict[str, dict[str, object]] = {
     Demand.SCHEMA: {
@@ -54,14 +57,11 @@ JSON_SCHEMAS: dict[str, dict[str, object]] = {
     Ack.SCHEMA: {
         "$schema": "https://json-schema.org/draft/2020-12/schema", "title": Ack.SCHEMA,
         "type": "object", "additionalProperties": False,
-        "required": ["schema", "version", "replay_id", "acked"],
+        "required": ["schema", "version", "replay_id", "acked", "refused"],
         "properties": {
             **_header(Ack), "replay_id": _ID,
-            "acked": {"type": "object", "maxProperties": 4096,
-                      "description": "actor id -> the last ranges [lo, hi] of batch seqs held on disk",
-                      "additionalProperties": {"type": "array", "maxItems": 64, "items": {
-                          "type": "array", "minItems": 2, "maxItems": 2,
-                          "items": {"type": "integer", "minimum": 0}}}},
+            "acked": {**_RANGES, "description": "actor id -> the last ranges [lo, hi] of batch seqs held on disk"},
+            "refused": {**_RANGES, "description": "actor id -> ranges [lo, hi] of batch seqs received and refused"},
         },
     },
 }

@@ -68,7 +68,7 @@ def sample_messages(dims: RunDims | None = None, batch: int = 8) -> list[Message
         PriorityUpdate(torch.arange(batch), torch.rand(batch) + 0.5, "l0"),
         Weights(12, {k: v.clone() for k, v in net.state_dict().items()}, "l0"),
         Demand("l0", 4),
-        Ack("replay0", {"0": [[0, 12]], "1": [[3, 3], [7, 9]]}),
+        Ack("replay0", {"0": [[0, 12]], "1": [[3, 3], [7, 9]]}, {"1": [[4, 6]]}),
         Endpoints([[[0.5, 1.0, 4.5, 3.0], [1.0, 1.0, 2.0, 2.0]], [[0.1, 0.2, 0.3, 0.4], [1.5, 2.5, 3.5, 4.5]]],
                   {"model": "lstm-arima", "rmse": 0.12}),
         Metrics("actor", "0", 1797070191.25, {"steps": 1000, "rate": 512.5, "phase": "explore", "ok": True}),

@@ -207,19 +207,20 @@ def check_ack(a: Ack) -> None:
     """Check an Ack: a replay id, and at most 4096 actor ids each with at most 64 ranges [lo, hi]
     of seqs, 0 <= lo <= hi."""
     _ident("replay_id", a.replay_id)
-    if not isinstance(a.acked, dict) or len(a.acked) > 4096:
-        raise Invalid("acked must be an object of at most 4096 actor ids")
-    for actor_id, ranges in a.acked.items():
-        _ident("acked actor id", actor_id)
-        if not isinstance(ranges, list) or len(ranges) > 64:
-            raise Invalid(f"acked[{actor_id!r}] must be a list of at most 64 ranges")
-        for r in ranges:
-            if not isinstance(r, list) or len(r) != 2:
-                raise Invalid(f"acked[{actor_id!r}]: a range must be [lo, hi], got {r!r}")
-            _count(f"acked[{actor_id!r}] lo", r[0])
-            _count(f"acked[{actor_id!r}] hi", r[1])
-            if r[0] > r[1]:
-                raise Invalid(f"acked[{actor_id!r}]: range {r} has lo > hi")
+    for name, table in (("acked", a.acked), ("refused", a.refused)):
+        if not isinstance(table, dict) or len(table) > 4096:
+            raise Invalid(f"{name} must be an object of at most 4096 actor ids")
+        for actor_id, ranges in table.items():
+            _ident(f"{name} actor id", actor_id)
+            if not isinstance(ranges, list) or len(ranges) > 64:
+                raise Invalid(f"{name}[{actor_id!r}] must be a list of at most 64 ranges")
+            for r in ranges:
+                if not isinstance(r, list) or len(r) != 2:
+                    raise Invalid(f"{name}[{actor_id!r}]: a range must be [lo, hi], got {r!r}")
+                _count(f"{name}[{actor_id!r}] lo", r[0])
+                _count(f"{name}[{actor_id!r}] hi", r[1])
+                if r[0] > r[1]:
+                    raise Invalid(f"{name}[{actor_id!r}]: range {r} has lo > hi")
 
 
 def check_endpoints(e: Endpoints) -> None:

@@ -80,6 +80,23 @@ def schema_of(data: bytes, source: str = "") -> tuple[str, int]:
     return schema, version
 
 
+def batch_identity(data: bytes) -> tuple[str, int] | None:
+    """The (actor_id, seq) a transition batch's metadata names, read from its header only (no
+    tensors, no checks of them); None when the bytes are not one or those fields are unreadable.
+    For acknowledging a batch the receiver refused, so that its sender does not keep it."""
+    try:
+        schema, _, header, _ = _peek(data)
+    except Invalid:
+        return None
+    if schema != "risnoma.TransitionBatch" or header is None:
+        return None
+    meta = header["__metadata__"]
+    actor_id, seq = meta.get("actor_id"), meta.get("seq")  # type: ignore[union-attr]
+    if not isinstance(actor_id, str) or not isinstance(seq, str) or not seq.isascii() or not seq.isdigit():
+        return None
+    return actor_id, int(seq)
+
+
 def _check_header(header: dict[str, object], size: int) -> None:
     for name, entry in header.items():
         if name == "__metadata__":
@@ -95,4 +112,4 @@ def _check_header(header: dict[str, object], size: int) -> None:
 
 
 
-__all__ = ["Invalid", "BusDecodeError", "schema_of"]
+__all__ = ["Invalid", "BusDecodeError", "batch_identity", "schema_of"]

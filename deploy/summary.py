@@ -84,7 +84,8 @@ def build_summary(snap: RunSnapshot, failed_start: bool = False, optimal: dict[s
             "adds_up": all(a["sent"] == a["received"] for a in actors.values()),  # up's own actors
             "acknowledged": sum(a["acknowledged"] for a in actors.values()),
             "lost": sum(a["lost"] for a in actors.values()),
-            "evicted": max(0, rc.get("inserts", 0) - rc.get("size", 0)),  # by the buffer's capacity: not loss
+            # by the buffer's capacity: not loss (the limiter's inserts survive restarts)
+            "evicted": max(0, rc.get("limiter_inserts", 0) - rc.get("size", 0)),
             "backlog_at_stop": snap.backlog_at_stop,
         },
         # the budget's window: counters when every actor was producing and when the budget ended

@@ -83,9 +83,11 @@ class DurableLog:
             os.close(fd)
 
     def roll(self) -> int:
-        """Sync, then start a new segment; returns its index (what a checkpoint replays from)."""
+        """Sync, then start a new segment (unless the open one is still empty); returns its index
+        (what a checkpoint replays from)."""
         self.sync()
-        self._next()
+        if self._file.tell() > 0:
+            self._next()
         return self.index
 
     def drop_before(self, index: int) -> int:

@@ -30,6 +30,7 @@ from typing import Any
 import zenoh
 
 from risnoma.bus.codec import BusDecodeError, decode, encode
+from risnoma.bus.wire import batch_identity
 from risnoma.bus.keys import Keys
 from risnoma.bus.messages import Ack, Demand, PriorityUpdate, RunDims, TransitionBatch
 from risnoma.bus.process import STOP_DEADLINE_S, setup_process
@@ -48,10 +49,14 @@ _DRAIN = 256  # messages handled per pass before serving learners again
 _BATCHES_PER_PASS = 16  # sample batches sent per pass before reading the inbox again
 _LOG_EVERY_S = 10.0
 _ACK_EVERY_S = 1.0  # acknowledgements are repeated this often even when nothing changed (late joiners)
+_ACK_ACTORS_SEEN_S = 600.0  # acknowledgements name the actors heard from in the last ten minutes only
+_MAX_ACTORS = 4096  # actor ids acknowledged at most (what an Ack may carry)
+_CHECKPOINT_RETRY_S = 60.0  # after a failed checkpoint, the log's size does not force another for this long
 _SEQ_SKEW_US = 300_000_000  # actors number batches from their start time in us: a seq this far ahead of now is forged
 # Log records: a kind byte, then the message's bytes as they arrived (T, P), a sample's size (S),
-# or the actor id of a duplicate dropped (D: so the count survives a crash too).
-_TRANSITIONS, _PRIORITIES, _SAMPLED, _DUPLICATE = b"T", b"P", b"S", b"D"
+# the actor id of a duplicate dropped (D: so the count survives a crash too), or a jump of the item
+# keys after a restart (K), so that replaying the log gives every transition the key it had.
+_TRANSITIONS, _PRIORITIES, _SAMPLED, _DUPLICATE, _KEYS = b"T", b"P", b"S", b"D", b"K"
 _COUNT = struct.Struct("<q")
 
 
@@ -91,6 +96,7 @@ class ReplayService:
         if self.cfg.checkpoint_dir is not None and self.cfg.durable_log:
             self.log = DurableLog(self.cfg.checkpoint_dir.with_name(self.cfg.checkpoint_dir.name + ".log"))
         self.held = HeldSeqs()
+        self.refused = HeldSeqs()  # batches of known actors received and refused (acknowledged as such)
         self.durable: dict[str, list[list[int]]] = {}
         self.duplicates: Counter[str] = Counter()
         self._replaying = False
@@ -98,7 +104,9 @@ class ReplayService:
         self._ack_pub: zenoh.Publisher | None = None
         self._synced = time.monotonic()
         self._acked_at = 0.0
-        self._acked: dict[str, int] = {}
+        self._acked: dict[str, list[list[int]]] = {}
+        self._seen: dict[str, float] = {}  # actor id -> when a batch of it last came (monotonic)
+        self._checkpoint_failed = -_CHECKPOINT_RETRY_S
 
     # ---- start ---------------------------------------------------------------------
     def restore(self) -> None:
@@ -135,18 +143,31 @@ class ReplayService:
         try:
             for record in self.log.read(start):
                 kind, body = record[:1], record[1:]
-                if kind == _TRANSITIONS:
-                    self.handle("transitions", "log", body)
-                elif kind == _PRIORITIES:
-                    self.handle("priorities", "log", body)
-                elif kind == _SAMPLED:
-                    self.limiter.sampled(_COUNT.unpack(body)[0])
-                    self.buffer.sampled_batches += 1
-                elif kind == _DUPLICATE:
-                    self.duplicates[body.decode()] += 1
+                try:
+                    if kind == _TRANSITIONS:
+                        self.handle("transitions", "log", body)
+                    elif kind == _PRIORITIES:
+                        self.handle("priorities", "log", body)
+                    elif kind == _SAMPLED:
+                        self.limiter.sampled(_COUNT.unpack(body)[0])
+                        self.buffer.sampled_batches += 1
+                    elif kind == _DUPLICATE:
+                        self.duplicates[body.decode()] += 1
+                    elif kind == _KEYS:
+                        self.buffer.inserted += _COUNT.unpack(body)[0]
+                    else:
+                        raise ValueError(f"unknown record kind {kind!r}")
+                except Exception as exc:  # noqa: BLE001  (one bad record must not stop every restart)
+                    self.counters["log_bad"] += 1
+                    log.error("log record %d from segment %d on skipped: %s", n, start, exc)
                 n += 1
         finally:
             self._replaying = False
+        # Item keys handed out before the crash for records that never reached the disk must not
+        # name new transitions: a learner's in-flight priority update for them is then stale.
+        if self.restored or n:
+            self.buffer.inserted += self.cfg.capacity
+            self._log(_KEYS, _COUNT.pack(self.cfg.capacity))
         self.durable = self.held.last()
         self.counters["log_replayed"] = n
         if n:
@@ -177,9 +198,11 @@ class ReplayService:
                              source=source)
                 if source != "log" and source.rsplit("/", 1)[-1] != msg.actor_id:
                     raise ValueError(f"a batch of actor {msg.actor_id!r} on another actor's key")
-                if msg.seq > time.time() * 1e6 + _SEQ_SKEW_US:
+                if source != "log" and msg.seq > time.time() * 1e6 + _SEQ_SKEW_US:
                     raise ValueError(f"batch seq {msg.seq} lies in the future (actors number batches from "
                                      "their start time in microseconds)")
+                if msg.actor_id in self._seen or len(self._seen) < _MAX_ACTORS:
+                    self._seen[msg.actor_id] = time.monotonic()
                 if (msg.actor_id, msg.seq) in self.held:  # a re-sent batch this replay holds
                     self.duplicates[msg.actor_id] += 1
                     self.counters["duplicates"] += 1
@@ -207,6 +230,12 @@ class ReplayService:
                 self.counters["priority_messages"] += 1
         except (BusDecodeError, ValueError) as exc:
             self._reject(source, exc, control=kind != "transitions")
+            if kind == "transitions" and source != "log":  # say so to its sender, who would keep it otherwise
+                ident = batch_identity(data)
+                if (ident is not None and source.rsplit("/", 1)[-1] == ident[0]
+                        and (ident[0] in self._seen or len(self._seen) < _MAX_ACTORS)):
+                    self.refused.add(*ident)
+                    self._seen[ident[0]] = time.monotonic()
 
     def _log(self, kind: bytes, data: bytes) -> None:
         if self.log is not None and not self._replaying:
@@ -216,16 +245,16 @@ class ReplayService:
     def sync(self, force: bool = False) -> None:
         """fsync the log when due (then what it holds is durable) and acknowledge per actor."""
         now = time.monotonic()
-        if self.log is not None:
-            if self.log.unsynced and (force or self.log.unsynced >= self.cfg.log_sync_every_n
-                                      or now - self._synced >= self.cfg.log_sync_every_s):
-                self.log.sync()
-                self.durable = self.held.last()
-                self._synced = now
-        else:  # no log: acknowledged means inserted (in memory only)
-            self.durable = self.held.last()
+        if self.log is not None and self.log.unsynced and (force or self.log.unsynced >= self.cfg.log_sync_every_n
+                                                            or now - self._synced >= self.cfg.log_sync_every_s):
+            self.log.sync()
+            self._synced = now
+        if self.log is None or not self.log.unsynced:  # everything appended is on disk (or no log: in memory)
+            recent = {a for a, t in self._seen.items() if now - t < _ACK_ACTORS_SEEN_S}
+            self.durable = {a: rs for a, rs in self.held.last().items() if a in recent}
         if self._ack_pub is not None and (self.durable != self._acked or now - self._acked_at >= _ACK_EVERY_S):
-            self._ack_pub.put(encode(Ack(f"replay{self.ident}", dict(self.durable))))
+            refused = {a: rs for a, rs in self.refused.last().items() if a in self._seen}
+            self._ack_pub.put(encode(Ack(f"replay{self.ident}", dict(self.durable), refused)))
             self._acked, self._acked_at = dict(self.durable), now
 
     def drain(self, timeout: float) -> int:
@@ -288,7 +317,7 @@ class ReplayService:
                 "credits": sum(self.credits.values()), "backlog": len(self._inbox), "inbox_bytes": self._inbox.bytes,
                 "inbox_waits": self._inbox.waits, "inbox_refused": self._inbox.refused, "beta": self.buffer.beta,
                 "restored": self.restored,
-                "checkpoints": c["checkpoints"], "duplicates": c["duplicates"], "log_replayed": c["log_replayed"],
+                "checkpoints": c["checkpoints"], "duplicates": sum(self.duplicates.values()), "log_replayed": c["log_replayed"], "log_bad": c["log_bad"],
                 "log_torn": self.log.torn if self.log is not None else 0, "log_bytes": self._log_bytes}
 
     def status(self) -> dict[str, Any]:
@@ -307,13 +336,13 @@ class ReplayService:
             return
         started = time.monotonic()
         log_from = self.log.roll() if self.log is not None else 0  # what comes next goes past the checkpoint
-        self.durable = self.held.last()
         extra = {"limiter": self.limiter.state(), "held": self.held.state(), "accepted_by_actor": dict(self.accepted_by_actor),
                  "duplicates": dict(self.duplicates), "log_from": log_from}
         try:
             self.buffer.save(self.cfg.checkpoint_dir, extra=extra)
         except OSError as exc:
             log.error("checkpoint to %s failed: %s", self.cfg.checkpoint_dir, exc)
+            self._checkpoint_failed = time.monotonic()
             return
         if self.log is not None:
             self.log.drop_before(log_from)
@@ -338,7 +367,8 @@ class ReplayService:
                 role.write_status(self.status())
             if metrics.due():
                 role.publish_metrics(self.metrics())
-            if checkpoint.due() or self._log_bytes > self.cfg.max_log_mib << 20:
+            if checkpoint.due() or (self._log_bytes > self.cfg.max_log_mib << 20
+                                    and time.monotonic() - self._checkpoint_failed > _CHECKPOINT_RETRY_S):
                 self.checkpoint()
                 checkpoint.last = time.monotonic()
         # What has arrived is applied and checkpointed before anything of Zenoh is torn down, so a

@@ -152,10 +152,14 @@ def test_actor_follows_weights_rejects_garbage_and_counts_exactly(bus: Bus, tmp_
     assert final is not None and final["final"], out
     c = final["counters"]
     assert _wait(lambda: sum(len(b) for b in _decoded(bus.samples)) >= c["sent_transitions"], 10)
-    batches = _decoded(bus.samples)
+    # No replay acknowledges here: every batch came once, and again every resend_after_s (counted).
+    received = _decoded(bus.samples)
+    assert len(received) == c["sent_batches"] + c["resent_batches"] and c["acked_batches"] == 0
+    batches = list({b.seq: b for b in received}.values())
     assert sum(len(b) for b in batches) == c["sent_transitions"] and len(batches) == c["sent_batches"]
     assert all(len(b) == 32 and b.actor_id == "0" for b in batches)
-    assert [b.seq for b in batches] == list(range(len(batches)))
+    seqs = sorted(b.seq for b in batches)  # numbered from the start time in microseconds, one by one
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs))) and abs(seqs[0] / 1e6 - time.time()) < 600
     assert c["weights_rejected"] >= 3 and c["weights_version"] == 1  # the restarted learner's
     assert {1, 2, 3} <= set(c["weights_versions"]) and 10**9 not in c["weights_versions"]
     assert {int(v) for b in batches for v in b.data["weights_version"]} == set(c["weights_versions"])

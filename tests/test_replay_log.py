@@ -80,3 +80,13 @@ def test_the_outbox_forgets_what_acks_cover_and_keeps_order() -> None:
     assert box.full
     assert box.ack([[100, 101], [103, 200]]) == (3, 24)
     assert [s for s, _, _ in box.pending()] == [102] and not box.full
+
+
+def test_the_outbox_hands_back_what_waited_too_long_once_per_interval() -> None:
+    box = Outbox(8)
+    box.add(1, 8, b"a", now=0.0)
+    box.add(2, 8, b"b", now=4.0)
+    assert [s for s, _, _ in box.stale(now=6.0, older_than_s=5.0)] == [1]  # sent at 0: due again
+    assert box.stale(now=7.0, older_than_s=5.0) == []  # 1 was just sent again; 2 is 3 s old
+    box.ack([[1, 1]])
+    assert [s for s, _, _ in box.stale(now=20.0, older_than_s=5.0)] == [2]

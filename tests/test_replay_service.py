@@ -228,6 +228,7 @@ def test_a_killed_replay_loses_nothing_it_acknowledged(bus: tuple[str, zenoh.Ses
         proc.wait(timeout=30)
         send(5)  # into the void: nobody holds these until the restarted replay gets them re-sent
         proc = replay.start(client)
+        _wait(lambda: pub.matching_status.matching, what="the new replay's subscriber")
         for data in list(outbox.values()):  # what the actor does when the replay's token reappears
             pub.put(data)
         for seq in range(base, base + 3):  # and batches acknowledged long ago, as if their ack was missed
@@ -241,3 +242,21 @@ def test_a_killed_replay_loses_nothing_it_acknowledged(bus: tuple[str, zenoh.Ses
     buf = PrioritizedReplay(ReplayConfig(capacity=1000, min_size=32, batch_size=16), DIMS)
     buf.load(replay.ckpt)
     assert len(buf) == 8 * sent and abs(float(buf.priorities(torch.tensor([0]))[0]) - 77.0) < 1e-3
+
+
+def test_a_refused_batch_is_acknowledged_as_refused(bus: tuple[str, zenoh.Session], replay: Replay) -> None:
+    """A batch the replay receives and refuses (wrong shapes) is named in its acknowledgements as
+    refused, so that its actor does not keep it (and stall on a full outbox) waiting for an ack."""
+    from risnoma.bus.messages import Ack
+
+    _, client = bus
+    last: list[Ack] = []
+    client.declare_subscriber(KEYS.acks(), lambda s: last.append(decode(s.payload.to_bytes(), expected=Ack)))
+    replay.start(client)
+    pub = client.declare_publisher(KEYS.transitions("b"), **qos("transitions"))
+    _wait(lambda: pub.matching_status.matching, what="the replay's subscriber")
+    seq = time.time_ns() // 1000
+    pub.put(encode(transition_batch(8, DIMS, actor_id="b", seq=seq)))  # taken
+    pub.put(encode(transition_batch(4, RunDims(obs_dim=5), actor_id="b", seq=seq + 1)))  # refused: wrong shapes
+    ack = _wait(lambda: next((a for a in reversed(last) if a.refused.get("b")), None), what="an ack naming the refusal")
+    assert ack.acked["b"] == [[seq, seq]] and ack.refused["b"] == [[seq + 1, seq + 1]]

@@ -297,3 +297,43 @@ def test_a_replay_killed_twice_loses_no_acknowledged_transition(tmp_path):
     assert sum(a["resent_batches"] for a in summary["actors"].values()) > 0
     _assert_stopped_cleanly(summary)
     assert not _processes_with(run), "processes left behind"
+
+
+def test_the_run_goes_on_when_the_learner_predictor_and_recorder_are_killed(tmp_path):
+    """SIGKILL the recorder, the learner and the predictor mid-run: `up` restarts each, the learner
+    resumes from its checkpoint and trains on, the cut capture part keeps a readable prefix and
+    the next part is a complete file; the restarts make it a failed run (exit 1, each named)."""
+    from risnoma.bus.reading import Capture
+
+    run = f"kill3{os.getpid()}"
+    capture = tmp_path / "k.mcap"
+    proc = _up(tmp_path, run, "--actors", "1", "--minutes", "8", "--capture", str(capture), "--capture-exclude",
+               "replay/batches/**", "--predictor-flags=--n 20 --p 1 --d 0 --q 0 --epochs 10", "--no-view")
+    status = tmp_path / run / "status"
+    try:
+        _wait_for(proc, "learner updates", lambda: _counter(status, "learner-0.1", "updates") > 100)
+        _wait_for(proc, "a capture of some size", lambda: capture.exists() and capture.stat().st_size > 1_000_000)
+        for pid in _processes_with(run):  # the recorder has no status file: find it by its command line
+            if b"record" in Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")[2:4]:
+                os.kill(pid, signal.SIGKILL)
+        os.kill(read_status(status / "learner-0.1.json")["pid"], signal.SIGKILL)
+        _wait_for(proc, "the predictor", lambda: (status / "predictor-0.1.json").exists())
+        os.kill(read_status(status / "predictor-0.1.json")["pid"], signal.SIGKILL)
+        _wait_for(proc, "the restarted learner training",
+                  lambda: _counter(status, "learner-0.2", "updates") > _counter(status, "learner-0.1", "updates") + 50)
+        _wait_for(proc, "the second capture part", lambda: capture.with_name("k.2.mcap").exists()
+                  and capture.with_name("k.2.mcap").stat().st_size > 100_000)
+        proc.send_signal(signal.SIGINT)
+    except BaseException:
+        proc.kill()
+        raise
+    out = _finish(proc, run)
+    assert proc.returncode == 1, out
+    summary = json.loads((tmp_path / run / "summary.json").read_text())
+    crashed = {p.split(" crashed")[0] for p in summary["problems"]}
+    assert crashed == {"recorder-0", "learner-0", "predictor-0"}, summary["problems"]
+    cut = Capture(capture)
+    assert cut.truncated and sum(1 for _ in cut.records()) > 10  # all but its last chunk
+    _assert_capture_sound(capture.with_name("k.2.mcap"))
+    assert summary["transitions"]["adds_up"] and summary["transitions"]["lost"] == 0
+    assert not _processes_with(run), "processes left behind"
