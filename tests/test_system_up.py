@@ -313,12 +313,13 @@ def test_the_run_goes_on_when_the_learner_predictor_and_recorder_are_killed(tmp_
     try:
         _wait_for(proc, "learner updates", lambda: _counter(status, "learner-0.1", "updates") > 100)
         _wait_for(proc, "a capture of some size", lambda: capture.exists() and capture.stat().st_size > 1_000_000)
-        for pid in _processes_with(run):  # the recorder has no status file: find it by its command line
-            if b"record" in Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")[2:4]:
-                os.kill(pid, signal.SIGKILL)
+        def command_pids(command: bytes) -> list[int]:  # recorder and predictor keep no status file
+            return [pid for pid in _processes_with(run)
+                    if command in Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")[2:4]]
+
+        for pid in command_pids(b"record") + command_pids(b"predictor"):
+            os.kill(pid, signal.SIGKILL)
         os.kill(read_status(status / "learner-0.1.json")["pid"], signal.SIGKILL)
-        _wait_for(proc, "the predictor", lambda: (status / "predictor-0.1.json").exists())
-        os.kill(read_status(status / "predictor-0.1.json")["pid"], signal.SIGKILL)
         _wait_for(proc, "the restarted learner training",
                   lambda: _counter(status, "learner-0.2", "updates") > _counter(status, "learner-0.1", "updates") + 50)
         _wait_for(proc, "the second capture part", lambda: capture.with_name("k.2.mcap").exists()
@@ -333,7 +334,7 @@ def test_the_run_goes_on_when_the_learner_predictor_and_recorder_are_killed(tmp_
     crashed = {p.split(" crashed")[0] for p in summary["problems"]}
     assert crashed == {"recorder-0", "learner-0", "predictor-0"}, summary["problems"]
     cut = Capture(capture)
-    assert cut.truncated and sum(1 for _ in cut.records()) > 10  # all but its last chunk
+    assert sum(1 for _ in cut.records()) > 10 and cut.truncated  # all but its last chunk
     _assert_capture_sound(capture.with_name("k.2.mcap"))
     assert summary["transitions"]["adds_up"] and summary["transitions"]["lost"] == 0
     assert not _processes_with(run), "processes left behind"
