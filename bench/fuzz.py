@@ -32,7 +32,7 @@ import zenoh
 
 from risnoma.bus.codec import encode
 from risnoma.bus.keys import Keys
-from risnoma.bus.messages import Demand, Endpoints, PriorityUpdate, RunDims, SampleBatch, Weights
+from risnoma.bus.messages import Ack, Demand, Endpoints, PriorityUpdate, RunDims, SampleBatch, Weights
 from risnoma.bus.roles import read_status
 from risnoma.bus.testing import free_port, small_system_config, transition_batch
 
@@ -126,6 +126,10 @@ def seeds(run: str, rng: random.Random) -> dict[str, tuple[str, list, list[str]]
         keys.endpoints(): ("endpoints", json_mutations(encode(Endpoints([[[1.0, 5.5, 2.0, 0.5]] * 3], {})), rng,
                                                        [{"sets": []}, {"sets": [[[1e9, 5.5, 2.0, 0.5]] * 3]}]),
                            ["~actor-0:endpoints_rejected", "~learner-0:endpoints_rejected"]),
+        keys.acks(): ("acks", json_mutations(encode(Ack("0", {"0": [[0, 1]]}, {})), rng,
+                                             [{"acked": {"0": [[5, 2]]}}, {"acked": {"0": [7]}}, {"refused": []},
+                                              {"acked": {"0": [[-1, 3]]}}]),
+                      ["~actor-0:acks_rejected"]),
     }
     return out
 

@@ -101,14 +101,14 @@ INVALID = {
     "json_wrong_version": (b'{"schema":"risnoma.Demand","version":7,"learner_id":"l0","credits":1}',
                            "version 7 is not supported"),
     "json_not_object": (b"[1, 2]", "neither safetensors nor JSON"),
-    "ack_range_backwards": (b'{"schema":"risnoma.Ack","version":1,"replay_id":"r0","acked":{"0":[[5,2]]}}',
+    "ack_range_backwards": (b'{"schema":"risnoma.Ack","version":1,"replay_id":"r0","acked":{"0":[[5,2]]},"refused":{}}',
                             "has lo > hi"),
-    "ack_negative": (b'{"schema":"risnoma.Ack","version":1,"replay_id":"r0","acked":{"0":[[-1,2]]}}',
+    "ack_negative": (b'{"schema":"risnoma.Ack","version":1,"replay_id":"r0","acked":{"0":[[-1,2]]},"refused":{}}',
                      "lo must be an integer >= 0"),
-    "ack_not_a_range": (b'{"schema":"risnoma.Ack","version":1,"replay_id":"r0","acked":{"0":[7]}}',
+    "ack_not_a_range": (b'{"schema":"risnoma.Ack","version":1,"replay_id":"r0","acked":{"0":[7]},"refused":{}}',
                         "a range must be [lo, hi]"),
     "ack_too_many_ranges": (b'{"schema":"risnoma.Ack","version":1,"replay_id":"r0","acked":{"0":['
-                            + b",".join([b"[1,1]"] * 65) + b"]}}", "at most 64 ranges"),
+                            + b",".join([b"[1,1]"] * 65) + b"]},\"refused\":{}}", "at most 64 ranges"),
 }
 
 

@@ -205,7 +205,7 @@ def test_config_file_fills_bus_security_and_predictor_tables(tmp_path: Path) -> 
         [bus.security]
         root_ca = "ca.pem"
         user = "alice"
-        password = "secret"
+        password_file = "pw.txt"
         [room]
         elements = 40
         [predictor]
@@ -218,8 +218,8 @@ def test_config_file_fills_bus_security_and_predictor_tables(tmp_path: Path) -> 
     args = parse_role_args(Args, ["--config", str(config), "--n", "40", "--id", "2"], "risnoma predictor",
                            "predictor")
     assert args.id == "2" and args.bus.connect == ["tls/10.0.0.5:7447"] and args.bus.connect_timeout_s == 3.0
-    assert (args.bus.security.root_ca, args.bus.security.user, args.bus.security.password) == \
-        ("ca.pem", "alice", "secret")
+    assert (args.bus.security.root_ca, args.bus.security.user, args.bus.security.password_file) == \
+        ("ca.pem", "alice", "pw.txt")
     assert args.predictor.n == 40 and args.predictor.generator == "uniform"  # the flag beats the file
     model = args.predictor.model_config()
     assert type(model) is ModelConfig and model.threshold == 0.5 and model.arima.p == (1, 2)
