@@ -102,7 +102,8 @@ def json_mutations(seed: bytes, rng: random.Random, bad_fields: list[dict]) -> l
 
 
 def seeds(run: str, rng: random.Random) -> dict[str, tuple[str, list, list[str]]]:
-    """key -> (what, mutations, status counters of the receivers that count its rejections; "~" marks a
+    """key -> (what, mutations, status counters of the receivers that count its rejections (a+b: the sum
+    of two, rejected and dropped-when-full, both counted); "~" marks a
     latest-value subscriber (a ring channel of one): it sees only the newest message, so it counts
     the rejected ones it saw, not every one sent)."""
     keys = Keys(run)
@@ -113,9 +114,9 @@ def seeds(run: str, rng: random.Random) -> dict[str, tuple[str, list, list[str]]
     prio = PriorityUpdate(torch.tensor([10 ** 9, -3]), torch.tensor([1.0, 1.0]), "0")  # indices out of range
     out = {
         keys.transitions("fuzz"): ("transitions", binary_mutations(encode(batch), rng, "observation")
-                                   + [lambda: encode(wrong_dims)], ["replay-0:rejected"]),
+                                   + [lambda: encode(wrong_dims)], ["replay-0:rejected+inbox_dropped"]),
         keys.batches("0"): ("sample batches", binary_mutations(encode(sample), rng, "observation"),
-                            ["learner-0:batches_rejected"]),
+                            ["learner-0:batches_rejected+batches_dropped"]),
         keys.weights(): ("weights", binary_mutations(encode(tiny), rng, None) + [lambda: encode(tiny)],
                          ["~actor-0:weights_rejected"]),
         keys.priorities(): ("priorities", binary_mutations(encode(prio), rng, "priority") + [lambda: encode(prio)],
@@ -200,8 +201,8 @@ def main() -> None:
                 expected.setdefault(r, 0)
                 expected[r] += sent[key]
         def rejected(snapshot: dict, receiver: str) -> int:
-            role, counter = receiver.lstrip("~").split(":")
-            return snapshot.get(role, {}).get(counter, 0) - before.get(role, {}).get(counter, 0)
+            role, names = receiver.lstrip("~").split(":")  # a+b: rejected, or dropped and counted when full
+            return sum(snapshot.get(role, {}).get(c, 0) - before.get(role, {}).get(c, 0) for c in names.split("+"))
 
         deadline = time.monotonic() + 120  # let the roles work through their queues
         while time.monotonic() < deadline:

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import logging
 import queue
-import threading
 import time
 from collections import Counter
 from pathlib import Path
@@ -102,17 +101,18 @@ class Inbox(queue.Queue):
     (tests/test_bus_role.py reproduces it).
 
     With `max_bytes` > 0 it is bounded by the bytes it holds (`size(item)` each; an item is taken
-    while less than max_bytes are queued): `offer` then blocks the calling Zenoh callback thread
-    until the main loop makes room, which is zenoh's own backpressure (as its FifoChannel handler
-    does): the router holds a BLOCK publisher's puts (actors wait) and drops a DROP publisher's.
+    while less than max_bytes are queued): `offer` then drops what does not fit and counts it
+    (`dropped`, by `kind(item)`). It never blocks the Zenoh callback thread: a blocked receive path
+    stalls the router's queues towards this process and, past Zenoh's wait, the links of whoever
+    sends to it (a flood against the replay cut a fuzzing client off; actors would be next).
+    Senders that must not lose anything re-send what was not acknowledged (the actors do).
     `qsize()` is then in bytes; `len()` counts items.
     """
 
-    def __init__(self, max_bytes: int = 0, size: Any = None) -> None:
+    def __init__(self, max_bytes: int = 0, size: Any = None, kind: Any = None) -> None:
         self._size = size or (lambda item: 1)
-        self.waits = 0  # offers that found the inbox full and waited
-        self.refused = 0  # offers given up because the inbox was closed while full
-        self.closed = threading.Event()
+        self._kind = kind or (lambda item: "message")
+        self.dropped: Counter[str] = Counter()  # offers that found the inbox full, by kind
         super().__init__(maxsize=max_bytes)
 
     def _init(self, maxsize: int) -> None:
@@ -136,19 +136,13 @@ class Inbox(queue.Queue):
             return len(self.queue)
 
     def offer(self, item: Any) -> bool:
-        """Put `item`, waiting while the inbox is full, until it fits or the inbox is closed
-        (`closed.set()`, then False and counted in `refused`)."""
-        waited = False
-        while not self.closed.is_set():
-            try:
-                self.put(item, timeout=0.5)
-                return True
-            except queue.Full:
-                if not waited:
-                    self.waits += 1
-                    waited = True
-        self.refused += 1
-        return False
+        """Put `item` if it fits; otherwise drop it, count it (`dropped`) and return False."""
+        try:
+            self.put_nowait(item)
+            return True
+        except queue.Full:
+            self.dropped[self._kind(item)] += 1
+            return False
 
 
 class Role:

@@ -25,7 +25,7 @@ from risnoma.bus.codec import BusDecodeError, decode, encode
 from risnoma.bus.keys import Keys
 from risnoma.bus.messages import Demand, Endpoints, PriorityUpdate, RunDims, SampleBatch, Weights
 from risnoma.bus.process import STOP_DEADLINE_S, setup_process
-from risnoma.bus.role import Every, Rejects, Role
+from risnoma.bus.role import Every, Inbox, Rejects, Role
 from risnoma.bus.roles import RoleOptions, parse_role_args, room_table
 from risnoma.bus.session import open_session_or_log
 from risnoma.learner.checkpoint import load_checkpoint, save_checkpoint, write_snapshot
@@ -34,6 +34,8 @@ from risnoma.policy.config import LearnerConfig
 from risnoma.learner.loss import Learner
 
 log = logging.getLogger("risnoma.learner.service")
+_REASK_S = 10.0  # no sample batch for this long: ask the replay again (lost credits)
+_MAX_BATCH_INBOX_BYTES = 256 << 20
 
 
 @dataclass
@@ -163,12 +165,17 @@ class LearnerRole:
         log.info("learner on %s", self.device)
         self.keys = Keys(args.bus.run)
         self.rejects = Rejects(log)
-        self.counters = {"updates": self.learner.updates, "batches_received": 0,
+        self.counters = {"updates": self.learner.updates, "batches_received": 0, "reasked": 0,
                          "weights_version": self.version, "loss": 0.0, "updates_per_s": 0.0, "eval_sum_rate": None,
                          "eval_arrived": None, "evaluations": 0}
         self.role = role = Role("learner", self.ident, session, self.keys, args.status_file)
         self._latest_weights: bytes = b""
-        self._batches = role.subscriber("batches", self.keys.batches(self.ident), zenoh.handlers.FifoChannel(64))
+        # Batches come against credits (a few in flight), so a legitimate replay never fills this;
+        # what does not fit is dropped and counted, never waited for (a blocked receive path would
+        # stall the router towards this process): a flood on this key cannot hold the learner up.
+        self._batch_inbox = Inbox(max_bytes=_MAX_BATCH_INBOX_BYTES, size=lambda item: len(item[1]) + 64)
+        self._batches = role.subscriber("batches", self.keys.batches(self.ident),
+                                        lambda s: self._batch_inbox.offer((str(s.key_expr), s.payload.to_bytes())))
         self._demand = role.publisher("demand", self.keys.demand(self.ident))
         self._priorities = role.publisher("priorities", self.keys.priorities())
         self._weights = role.publisher("weights", self.keys.weights())
@@ -207,11 +214,12 @@ class LearnerRole:
         self._demand.put(encode(Demand(self.ident, credits)))
 
     # ---- the loop -----------------------------------------------------------------------
-    def train_on(self, raw: zenoh.Sample) -> None:
+    def train_on(self, raw: tuple[str, bytes]) -> None:
+        key, data = raw
         try:
-            msg = decode(raw.payload.to_bytes(), expected=SampleBatch, dims=self.dims, source=str(raw.key_expr))
+            msg = decode(data, expected=SampleBatch, dims=self.dims, source=key)
         except BusDecodeError as exc:
-            self.rejects("sample batch", str(raw.key_expr), exc)
+            self.rejects("sample batch", key, exc)
             return
         self.counters["batches_received"] += 1
         batch = to_loss_batch(msg)
@@ -277,6 +285,7 @@ class LearnerRole:
     def report(self) -> dict[str, Any]:
         """The counters as status files and metrics carry them (rejections counted by `Rejects`)."""
         return {**self.counters, "batches_rejected": self.rejects.by_what["sample batch"],
+                "batches_dropped": sum(self._batch_inbox.dropped.values()),
                 "endpoints_rejected": self.rejects.by_what["endpoints"]}
 
     def _log_curves(self, *names: str) -> None:
@@ -298,16 +307,26 @@ class LearnerRole:
         metrics, evaluation = Every(self.cfg.metrics_every_s), Every(self.cfg.eval_every_s)
         checkpoint = Every(self.cfg.checkpoint_every_s)
         snapshot = Every(self.cfg.snapshot_every_s or 3600.0)
+        # Credits can be lost (a replay whose inbox was full drops what comes): with no batch for a
+        # while, ask again (credits add up at the replay, capped there; a few too many cost nothing).
+        reask, last_batch = Every(_REASK_S), time.monotonic()
         while not stop.is_set():
             self._answer_queries()
             while (token := self._replay_up.try_recv()) is not None:
                 if token.kind == zenoh.SampleKind.PUT:
                     log.info("replay %s is up: asking for %d batches", token.key_expr, self.cfg.inflight)
                     self.ask(self.cfg.inflight)
-            raw = self._batches.try_recv()
+            try:
+                raw = self._batch_inbox.get_nowait()
+            except queue.Empty:
+                raw = None
             if raw is None:
                 time.sleep(0.002)
+                if time.monotonic() - last_batch > _REASK_S and reask.due():
+                    self.ask(self.cfg.inflight)
+                    self.counters["reasked"] += 1
             else:
+                last_batch = time.monotonic()
                 self.train_on(raw)
                 self.ask(1)  # one credit back for the batch just consumed
             if metrics.due():

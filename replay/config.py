@@ -46,9 +46,9 @@ class ReplayConfig:
     max_log_mib: int = 1024
     """Checkpoint early once the log since the last checkpoint holds this many MiB (bounds the disk)."""
     max_inbox_mib: int = 128
-    """Messages received but not yet handled, at most this many MiB: beyond it the subscribers wait
-    (backpressure through zenoh: actors' RELIABLE + BLOCK puts wait at the router, a flood of
-    best-effort puts is dropped there), so a flood cannot grow the replay's memory without bound."""
+    """Messages received but not yet handled, at most this many MiB: beyond it what arrives is
+    dropped and counted (`inbox_dropped`), so a flood cannot grow the replay's memory without bound
+    (actors re-send unacknowledged batches; the learner asks again for batches it waits for)."""
     metrics_every_s: float = 1.0
     """Seconds between metrics messages."""
     seed: int | None = None

@@ -85,7 +85,8 @@ class ReplayService:
         self.counters: Counter[str] = Counter()
         self.restored = 0
         # (kind, key, bytes) from the subscribers' callbacks, bounded by the bytes it holds
-        self._inbox = Inbox(max_bytes=self.cfg.max_inbox_mib << 20, size=lambda item: len(item[2]) + 64)
+        self._inbox = Inbox(max_bytes=self.cfg.max_inbox_mib << 20, size=lambda item: len(item[2]) + 64,
+                            kind=lambda item: item[0])
         self._batch_pubs: dict[str, zenoh.Publisher] = {}
         self._rate_mark = (time.monotonic(), 0, 0)
         self._rates = {"inserts_per_s": 0.0, "samples_per_s": 0.0}
@@ -315,7 +316,7 @@ class ReplayService:
                 "priority_updates": c["priority_updates"], "priority_ignored": self.buffer.ignored_indices,
                 "priority_stale": self.buffer.stale_updates,
                 "credits": sum(self.credits.values()), "backlog": len(self._inbox), "inbox_bytes": self._inbox.bytes,
-                "inbox_waits": self._inbox.waits, "inbox_refused": self._inbox.refused, "beta": self.buffer.beta,
+                "inbox_dropped": sum(self._inbox.dropped.values()), "beta": self.buffer.beta,
                 "restored": self.restored,
                 "checkpoints": c["checkpoints"], "duplicates": sum(self.duplicates.values()), "log_replayed": c["log_replayed"], "log_bad": c["log_bad"],
                 "log_torn": self.log.torn if self.log is not None else 0, "log_bytes": self._log_bytes}
@@ -323,6 +324,7 @@ class ReplayService:
     def status(self) -> dict[str, Any]:
         """Counters for the status file: the snapshot plus per-actor and per-source tables."""
         return {**self.snapshot(), "accepted_by_actor": dict(self.accepted_by_actor),
+                "inbox_dropped_by_kind": dict(self._inbox.dropped),
                 "duplicates_by_actor": dict(self.duplicates), "acked_by_actor": dict(self.durable),
                 "rejected_by_source": dict(self.rejects.by_source), "credits_by_learner": dict(self.credits)}
 
@@ -384,7 +386,6 @@ class ReplayService:
         late = 0
         while undeclaring.is_alive() or len(self._inbox):
             late += self.drain(timeout=0.02)
-        self._inbox.closed.set()
         if late:
             self.checkpoint()
         self.sync(force=True)  # the last word: everything held is acknowledged

@@ -129,25 +129,15 @@ def test_the_view_and_the_summary_read_a_snapshot(tmp_path: Path) -> None:
     view.table(snap)  # renders without an `Up`
 
 
-def test_a_bounded_inbox_holds_its_callers_until_there_is_room() -> None:
-    """`Inbox(max_bytes)`: a caller (a Zenoh callback) waits while the queued bytes reach the
-    bound and goes on once the loop takes items; one item larger than the bound still passes
-    alone; a closed inbox releases a waiting caller (counted, not silent)."""
-    import threading
-
+def test_a_bounded_inbox_drops_and_counts_what_does_not_fit() -> None:
+    """`Inbox(max_bytes)`: an item is taken while less than the bound is queued (so one larger than
+    the bound still passes alone), the rest is dropped and counted by kind; the caller (a Zenoh
+    callback) never waits."""
     from risnoma.bus.role import Inbox
 
-    q = Inbox(max_bytes=100, size=len)
+    q = Inbox(max_bytes=100, size=len, kind=lambda item: item[:1].decode())
     assert q.offer(b"x" * 60) and q.offer(b"y" * 60)  # 60 < 100 queued when the second came: taken
     assert q.bytes == 120 and len(q) == 2
-    done = threading.Event()
-    waiter = threading.Thread(target=lambda: (q.offer(b"z" * 10), done.set()))
-    waiter.start()
-    assert not done.wait(0.7) and q.waits == 1  # held: 120 bytes >= 100
-    assert q.get_nowait() == b"x" * 60 and q.get_nowait() == b"y" * 60
-    assert done.wait(5) and len(q) == 1 and q.bytes == 10
-    q.get_nowait()
+    assert not q.offer(b"z" * 10) and not q.offer(b"zz") and q.dropped == {"z": 2}
+    assert q.get_nowait() == b"x" * 60 and q.get_nowait() == b"y" * 60 and q.bytes == 0
     assert q.offer(b"w" * 500) and q.bytes == 500  # larger than the bound, into an empty inbox
-    q.closed.set()
-    assert not q.offer(b"v") and q.refused == 1
-    waiter.join()
