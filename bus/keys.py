@@ -73,9 +73,10 @@ KEY_TABLE: tuple[KeySpec, ...] = (
     # Endpoints: actors draw uniformly until the predictor (minutes of fitting) publishes.
     KeySpec("endpoints", "predictor/endpoints", ("predictor",), ("actor", "learner", "recorder"),
             "risnoma.Endpoints", reliable=True, block=True, express=False),
-    # What the replay holds on disk, per actor (cumulative: latest wins); actors re-send the rest.
+    # What the replay holds on disk, per actor (repeated: latest wins); actors re-send the rest.
+    # BLOCK: small and at most ten a second, and every actor reads them through a ring of one.
     KeySpec("acks", "replay/acks", ("replay",), ("actor", "recorder"),
-            "risnoma.Ack", reliable=True, block=False, express=True),
+            "risnoma.Ack", reliable=True, block=True, express=True),
     KeySpec("metrics", "metrics/<role>/<id>", ("*",), ("recorder",),
             "risnoma.Metrics", reliable=False, block=False, express=False),
     KeySpec("alive", "alive/<role>/<id>", ("*",), ("*",),

@@ -90,6 +90,7 @@ def test_an_explicit_id_is_refused_while_another_live_process_holds_it(router: R
     a, b = router.client(), router.client()
     ident, _token = claim_id(a, KEYS, "actor", "3")
     assert ident == "3"
+    assert _wait(lambda: "3" in held_ids(b, KEYS, "actor"), 10)  # the claim has reached the router
     with pytest.raises(IdTaken, match="actor id 3 is held"):
         claim_id(b, KEYS, "actor", "3", wait_s=1.0)
     # A process of the old kind, with an alive token and no claim, holds its id too.
