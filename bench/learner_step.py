@@ -1,14 +1,17 @@
 """Updates per second of the D3QN learner, side by side with a plain torch double-DQN step.
 
-Three measurements on the same network shape (the default room: obs 23, nvec 8x4, 5x3, 4x3,
-trunk 256-256) and the same batch, one thread:
-- plain:  hand-written double-DQN step (3 forwards, Huber, weighted mean, backward, clip, Adam,
-          Polyak update with foreach ops) on a fixed batch;
-- loss:   `Learner.update` (torchrl DQNLoss + Adam + SoftUpdate) on the same fixed batch;
-- full:   the whole D3QN update as training runs it: sample from the prioritized buffer,
-          `Learner.update`, priorities written back.
-Prints ms per update and the ratios plain/loss and plain/full (1.0 = as fast as plain torch).
-`--profile` prints the top of a cProfile of the full update.
+Measurements on the same network shape (the default room: obs 23, nvec 8x4, 5x3, 4x3, trunk
+256-256) and the same batch, one thread, side by side in one run:
+- plain:   hand-written double-DQN step (3 forwards, Huber, weighted mean, backward, clip, Adam,
+           Polyak update with foreach ops) on a fixed batch;
+- torchrl: the step as it was: `DQNLoss(batch)` called as a module, for-loop Adam, torchrl's
+           `SoftUpdate` (the reference `Learner.update` is tested against);
+- step:    `Learner.update` on the same fixed batch (DQNLoss's loss in tensor ops, fused Adam,
+           foreach soft update);
+- full-torchrl / full: the whole D3QN update as training runs it: sample from the prioritized
+           buffer, the step, priorities written back; before (torchrl step) and now.
+Prints ms per update and the ratios plain/x (1.0 = as fast as plain torch); the goal is
+plain/full >= 0.8. `--profile` prints the top of a cProfile of the full update.
 
     .venv/bin/python bench/learner_step.py [--iters 300] [--profile]
 """
@@ -23,6 +26,7 @@ import time
 import torch
 import torch.nn.functional as F
 from tensordict import TensorDict
+from torchrl.objectives import SoftUpdate
 
 from risnoma.policy.config import LearnerConfig
 from risnoma.learner.loss import Learner
@@ -66,6 +70,25 @@ class PlainDoubleDQN:
         return (pred - y).abs().detach()
 
 
+class TorchrlStep:
+    """The update as `Learner.update` did it before its tensor-op step: torchrl's `DQNLoss` module
+    call, for-loop Adam, torchrl's `SoftUpdate` (nested-TensorDict lerp)."""
+
+    def __init__(self, learner: Learner) -> None:
+        self.learner = learner
+        self.optimizer = torch.optim.Adam(learner.loss.parameters(), lr=learner.cfg.lr)
+        self.soft = SoftUpdate(learner.loss, tau=learner.cfg.tau)
+
+    def step(self, batch: TensorDict) -> None:
+        loss = self.learner.loss(batch)["loss"]
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.learner._params, self.learner.cfg.grad_clip)
+        self.optimizer.step()
+        self.soft.step()
+        batch.set("priority", batch["td_error"].detach().clamp_min(0).sqrt().reshape(batch.shape))
+
+
 def _plain_batch(td: TensorDict) -> dict[str, torch.Tensor]:
     return {
         "obs": td["observation"], "mask": td["action_mask"], "action": td["action"].float(),
@@ -100,14 +123,23 @@ def bench(batch_size: int, iters: int, profile: bool) -> dict[str, float]:
     plain = PlainDoubleDQN(BranchingQNet(OBS_DIM_DEFAULT, NVEC_DEFAULT, cfg.hidden, dueling=True), cfg)
     plain_batch = _plain_batch(fixed)
 
+    before = TorchrlStep(Learner(cfg, OBS_DIM_DEFAULT, NVEC_DEFAULT, seed=0))
+
     def full() -> None:
         sample = buffer.sample()
         learner.update(sample)
         buffer.update_priority(sample["index"], sample["priority"])
 
+    def full_torchrl() -> None:
+        sample = buffer.sample()
+        before.step(sample)
+        buffer.update_priority(sample["index"], sample["priority"])
+
     result = {
         "plain": _time(lambda: plain.step(plain_batch), iters),
-        "loss": _time(lambda: learner.update(fixed.clone(False)), iters),
+        "torchrl": _time(lambda: before.step(fixed.clone(False)), iters),
+        "step": _time(lambda: learner.update(fixed.clone(False)), iters),
+        "full-torchrl": _time(full_torchrl, iters),
         "full": _time(full, iters),
     }
     if profile:
@@ -150,16 +182,15 @@ def main() -> int:
     parser.add_argument("--profile", action="store_true", help="print a cProfile of the full update")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    print(f"learner step, one thread, torch {torch.__version__}; ms per update and updates/s")
-    print(f"{'batch':>6} {'plain ms':>9} {'loss ms':>8} {'full ms':>8} {'plain/s':>8} {'loss/s':>7} {'full/s':>7} "
-          f"{'plain/loss':>11} {'plain/full':>11}")
+    print(f"learner step, one thread, torch {torch.__version__}; ms per update (updates/s = 1000 / ms)")
+    names = ["plain", "torchrl", "step", "full-torchrl", "full"]
+    print(f"{'batch':>6} " + " ".join(f"{n:>12}" for n in names) + "   plain/x: " + " ".join(f"{n:>12}" for n in names[1:]))
     for batch_size in args.batches:
         r = bench(batch_size, args.iters, args.profile)
-        print(f"{batch_size:>6} {r['plain']:>9.2f} {r['loss']:>8.2f} {r['full']:>8.2f} {1e3 / r['plain']:>8.0f} "
-              f"{1e3 / r['loss']:>7.0f} {1e3 / r['full']:>7.0f} "
-              f"{r['plain'] / r['loss']:>11.2f} {r['plain'] / r['full']:>11.2f}")
-    print("full/plain ratio = updates/s of the D3QN update as training runs it over a hand-written torch step "
-          "(goal >= 0.8)")
+        print(f"{batch_size:>6} " + " ".join(f"{r[n]:>12.2f}" for n in names)
+              + "            " + " ".join(f"{r['plain'] / r[n]:>12.2f}" for n in names[1:]))
+    print("plain/full = updates/s of the D3QN update as training runs it (sample, step, priorities) over a "
+          "hand-written torch step on a fixed batch (goal >= 0.8); plain/full-torchrl is the same before")
     return 0
 
 

@@ -12,9 +12,21 @@ TD error) and "priority" = |TD error|, the new priority to write back.
 
 Target network: `SoftUpdate(tau)` every update, or `HardUpdate` configured so that the copy
 happens every `hard_interval` updates (torchrl's HardUpdate copies every interval + 1 steps).
+
+The step. `DQNLoss` defines the loss; `update` computes the same value in plain tensor ops on the
+network, because on this small network the TensorDict work around the three forwards (clones,
+`step_mdp`, three parameter swaps, the value estimator's lookups) cost as much as the arithmetic
+(bench/learner_step.py). The target network is a second module whose tensors *are* the loss's
+`target_value_network_params` (set once, no swap per step), the TD(0) target is torchrl's
+`td0_return_estimate` with the loss's gamma, the distance torchrl's `distance_loss`, the argmax
+the policy's own `BranchArgmax`. tests/test_learner_loss.py checks loss, gradients and TD errors
+against `self.loss(batch)` for every algo, loss function, with and without weights, on ties,
+masks and terminal steps, and after soft and hard target updates. Adam is the fused kernel and
+the soft update one foreach lerp over the same tensors torchrl's `SoftUpdate` lerps.
 """
 from __future__ import annotations
 
+import copy
 import logging
 from typing import Any
 
@@ -22,12 +34,33 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.data import MultiOneHot
 from torchrl.objectives import DQNLoss, HardUpdate, SoftUpdate, ValueEstimators
+from torchrl.objectives.utils import distance_loss
+from torchrl.objectives.value.functional import td0_return_estimate
 
 from risnoma.bus.transition import PRIORITY_KEY
 from risnoma.policy.config import LearnerConfig
-from risnoma.policy.network import BranchingQNet, make_q_policy
+from risnoma.policy.network import BranchArgmax, BranchingQNet, make_q_policy
 
 log = logging.getLogger("risnoma.learner")
+
+
+class FlatSoftUpdate(SoftUpdate):
+    """torchrl's `SoftUpdate` (target <- target + (1 - eps) (source - target)), its step one
+    foreach lerp over the flat lists of the same source and target tensors. torchrl's step lerps
+    the nested TensorDicts, which costs ~0.4 ms of TensorDict work per update here against
+    0.03 ms for the arithmetic; everything else (init, eps, state) is torchrl's."""
+
+    def step(self) -> None:
+        pairs = self.__dict__.get("_flat")
+        if pairs is None:
+            sources, targets = [], []
+            for key, source in self._sources.items():
+                target = self._targets.get(f"target_{key}")
+                for name, value in source.items(True, True):
+                    sources.append(value.data)
+                    targets.append(target.get(name).data)
+            pairs = self.__dict__["_flat"] = (sources, targets)
+        torch._foreach_lerp_(pairs[1], pairs[0], 1 - self.eps)
 
 
 class Learner:
@@ -58,13 +91,20 @@ class Learner:
             loss_function=cfg.loss_function,
         )
         self.loss.make_value_estimator(ValueEstimators.TD0, gamma=cfg.gamma)
-        self.optimizer = torch.optim.Adam(self.loss.parameters(), lr=cfg.lr)
+        # fused: one kernel over every parameter (the for-loop default costs 0.4 ms more per step here)
+        self.optimizer = torch.optim.Adam(self.loss.parameters(), lr=cfg.lr, fused=True)
         self.target_updater: SoftUpdate | HardUpdate
         if cfg.target_update == "soft":
-            self.target_updater = SoftUpdate(self.loss, tau=cfg.tau)
+            self.target_updater = FlatSoftUpdate(self.loss, tau=cfg.tau)
         else:
             self.target_updater = HardUpdate(self.loss, value_network_update_interval=max(0, cfg.hard_interval - 1))
         self._params = [p for p in self.loss.parameters() if p.requires_grad]
+        # The target network as a module of its own, its tensors the loss's target parameters
+        # (the updaters change those in place), so a step needs no parameter swap.
+        self._target_net = copy.deepcopy(self.net).requires_grad_(False)
+        self.loss.target_value_network_params["module", "0", "module"].to_module(self._target_net)
+        self._argmax = BranchArgmax(self.nvec)
+        self._gamma = self.loss.value_estimator.gamma
         self.updates = 0
 
     def _here(self, td: TensorDictBase) -> TensorDictBase:
@@ -79,23 +119,47 @@ class Learner:
         td.set("action", self.policy(self._here(td))["action"].to(td.device))
         return td
 
+    def chosen_and_target(self, batch: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """`DQNLoss`'s two sides on `batch` (on the learner's device): the chosen joint Q [B] (with
+        its gradient) and its TD(0) target [B] (without): r + gamma (1 - terminated) V', V' the
+        target network's value at the online (double) or its own (plain) per-branch argmax."""
+        nxt = batch.get("next")
+        next_obs, next_mask = nxt.get("observation"), nxt.get("action_mask")
+        values = self.net(batch.get("observation"), batch.get("action_mask"))
+        chosen = (values * batch.get("action").to(values.dtype)).sum(-1)
+        with torch.no_grad():
+            target_values = self._target_net(next_obs, next_mask)
+            pick = self.net(next_obs, next_mask) if self.cfg.double else target_values
+            next_value = (target_values * self._argmax(pick)).sum(-1, keepdim=True)
+            reward = nxt.get("reward")
+            terminated = nxt.get("terminated", default=nxt.get("done"))
+            target = td0_return_estimate(self._gamma, next_value, reward, terminated).squeeze(-1)
+        return chosen, target
+
+    def loss_value(self, batch: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """`DQNLoss`'s loss on `batch` and the TD error [B] (chosen - target, detached)."""
+        chosen, target = self.chosen_and_target(batch)
+        per_item = distance_loss(chosen, target, self.cfg.loss_function)
+        weights = batch.get("priority_weight", None)
+        loss = per_item.mean() if weights is None else (per_item * weights).sum() / weights.sum()
+        return loss, (chosen - target).detach()
+
     @torch.no_grad()
     def priorities(self, batch: TensorDictBase) -> torch.Tensor:
         """|TD error| [B] of `batch` under the current networks, without a gradient step (what an
         actor sends as the initial priority of its transitions)."""
-        work = self._here(batch)
-        self.loss(work)
-        return work["td_error"].clamp_min(0).sqrt().reshape(batch.shape).to(batch.device)
+        chosen, target = self.chosen_and_target(self._here(batch))
+        return (chosen - target).abs().reshape(batch.shape).to(batch.device)
 
     def update(self, batch: TensorDictBase) -> dict[str, float]:
-        """One gradient step on `batch`; writes "td_error" and "priority" into it.
+        """One gradient step on `batch`; writes "td_error" (torchrl's: the squared TD error, [B, 1])
+        and "priority" (|TD error|, [B]) into it.
 
         Returns:
-            metrics: loss, mean chosen Q, mean |TD error|, gradient norm (before clipping).
+            metrics: loss, mean |TD error|, gradient norm (before clipping).
         """
         work = self._here(batch)  # a CUDA learner: the batch moves once, the update stays on the GPU
-        loss_td = self.loss(work)
-        loss = loss_td["loss"]
+        loss, td = self.loss_value(work)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if self.cfg.grad_clip > 0:
@@ -105,9 +169,8 @@ class Learner:
         self.optimizer.step()
         self.target_updater.step()
         self.updates += 1
-        td_abs = work["td_error"].detach().clamp_min(0).sqrt()
-        if work is not batch:
-            batch.set("td_error", work["td_error"].detach().to(batch.device))
+        td_abs = td.abs()
+        batch.set("td_error", td.square().unsqueeze(-1).to(batch.device))
         batch.set(PRIORITY_KEY, td_abs.reshape(batch.shape).to(batch.device))
         return {"loss": float(loss.detach()), "td_abs": float(td_abs.mean()), "grad_norm": float(grad_norm)}
 

@@ -103,6 +103,31 @@ class BranchingQNet(nn.Module):
         return torch.where(mask, q.clamp(min=MASKED_VALUE / 2), torch.full_like(q, MASKED_VALUE))
 
 
+class BranchArgmax:
+    """Per-branch greedy choice as a multi one-hot: exactly one entry per branch, the lowest of
+    tied ones (`torch.argmax` returns the first maximum). One pass for every branch: the values
+    laid into a [..., D, max n_d] grid padded with -inf, one argmax, one scatter.
+
+    Args:
+        nvec: branch sizes in branch order.
+    """
+
+    def __init__(self, nvec: Sequence[int]) -> None:
+        self.nvec = [int(n) for n in nvec]
+        self.width = max(self.nvec)
+        self._slots = torch.cat([torch.arange(n) + d * self.width for d, n in enumerate(self.nvec)])
+        self._starts = torch.tensor([sum(self.nvec[:d]) for d in range(len(self.nvec))])
+
+    def __call__(self, value: torch.Tensor) -> torch.Tensor:
+        """value [..., sum(nvec)] -> long multi one-hot of the same shape."""
+        if self._slots.device != value.device:
+            self._slots, self._starts = self._slots.to(value.device), self._starts.to(value.device)
+        grid = value.new_full((*value.shape[:-1], len(self.nvec) * self.width), float("-inf"))
+        grid[..., self._slots] = value
+        chosen = grid.view(*value.shape[:-1], len(self.nvec), self.width).argmax(-1) + self._starts
+        return torch.zeros(value.shape, dtype=torch.long, device=value.device).scatter_(-1, chosen, 1)
+
+
 class BranchGreedy(QValueModule):
     """torchrl's `QValueModule` on a multi one-hot space, with exactly one choice per branch.
 
@@ -117,19 +142,10 @@ class BranchGreedy(QValueModule):
         return nn.functional.one_hot(value.argmax(-1), value.shape[-1]).to(torch.long)
 
     def _mult_one_hot(self, value: torch.Tensor, support: torch.Tensor | None = None) -> torch.Tensor:
-        """`_one_hot` of every branch at once (torchrl loops over the branches: 3 ops each): the
-        values laid into a [..., D, max n_d] grid padded with -inf, one argmax, one scatter."""
-        nvec = [int(n) for n in self.var_nums]
-        if getattr(self, "_grid", None) is None or self._grid[0].device != value.device:
-            width = max(nvec)
-            slots = torch.cat([torch.arange(n) + d * width for d, n in enumerate(nvec)])
-            starts = torch.tensor([sum(nvec[:d]) for d in range(len(nvec))])
-            self._grid = (slots.to(value.device), starts.to(value.device), width)
-        slots, starts, width = self._grid
-        grid = value.new_full((*value.shape[:-1], len(nvec) * width), float("-inf"))
-        grid[..., slots] = value
-        chosen = grid.view(*value.shape[:-1], len(nvec), width).argmax(-1) + starts  # lowest tied index
-        return torch.zeros(value.shape, dtype=torch.long, device=value.device).scatter_(-1, chosen, 1)
+        """`BranchArgmax` of every branch at once (torchrl loops over the branches: 3 ops each)."""
+        if getattr(self, "_argmax", None) is None:
+            self._argmax = BranchArgmax(self.var_nums)
+        return self._argmax(value)
 
 
 def make_q_policy(net: BranchingQNet, spec: MultiOneHot | None = None) -> TensorDictSequential:
