@@ -1,7 +1,8 @@
 """Wall seconds to a target return: the single-process trainer against `risnoma up`, same two cores.
 
     python bench/time_to_target.py [--seeds 3 4 5] [--actors 1 2] [--max-minutes 4]
-                                   [--target rate-aware|shortest|greedy|NUMBER] [--fraction 0.8] [--sets 10]
+                                   [--target rate-aware|shortest|greedy|NUMBER] [--fraction 0.6] [--sets 10]
+                                   [--set replay.samples_per_insert=4 ...] [--no-single]
 
 Each run is a real command line, timed from its launch to when it is stopped (SIGINT at
 --max-minutes, or at its own end): `risnoma train --frames 140000` (one process, one thread:
@@ -20,6 +21,10 @@ Prints one row per run, then per target and configuration the median and range o
 the ratios up/single of the medians; the last line reads `time-to-target up/single: R` (R for the
 most actors, at the default target), so a script can read it. A run that never reaches the target
 counts as the cap (--max-minutes), marked `>=`.
+
+Tuning: `--set SECTION.KEY=VALUE` (repeatable; VALUE in TOML syntax) changes deploy/local.toml for
+every run of this invocation, and `--no-single` skips the single-process runs (compare against an
+earlier run's with `--score-only`, or keep them in the same --out).
 """
 from __future__ import annotations
 
@@ -39,13 +44,30 @@ DEPLOY = ROOT / "deploy" / "local.toml"
 HELD_OUT_SEED = 987_654
 
 
-def _config(out: Path, seed: int, snapshot_s: float) -> Path:
-    """deploy/local.toml with this run's seeds, snapshots on, and no periodic evaluation."""
+def _override(data: dict, setting: str) -> None:
+    """Apply one `SECTION.KEY=VALUE` (VALUE in TOML syntax; a bare word is a string) to `data`."""
+    import tomllib
+
+    name, sep, raw = setting.partition("=")
+    section, dot, key = name.strip().rpartition(".")
+    if not sep or not dot or not key:
+        raise SystemExit(f"--set {setting!r}: expected SECTION.KEY=VALUE, e.g. replay.samples_per_insert=4")
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    data.setdefault(section, {})[key] = value
+
+
+def _config(out: Path, seed: int, snapshot_s: float, settings: list[str]) -> Path:
+    """deploy/local.toml with --set applied, this run's seeds, snapshots on, no periodic evaluation."""
     import tomllib
 
     import tomli_w
 
     data = tomllib.loads(DEPLOY.read_text())
+    for setting in settings:
+        _override(data, setting)
     data.setdefault("learner_service", {}).update({"seed": seed, "snapshot_every_s": snapshot_s, "eval_every_s": 0})
     data.setdefault("actor", {})["seed"] = seed
     path = out / f"system-{seed}.toml"
@@ -68,7 +90,7 @@ def run_one(kind: str, seed: int, actors: int, args: argparse.Namespace, out: Pa
     """Launch one configuration, stop it at the wall cap, return its folder and timing."""
     name = f"{kind}{actors if kind == 'up' else ''}-s{seed}"
     folder = out / name
-    config = _config(out, seed, args.snapshot_every_s)
+    config = _config(out, seed, args.snapshot_every_s, args.set)
     if kind == "single":
         cmd = [sys.executable, "-m", "risnoma.deploy.cli", "train", "--config", str(config), "--frames", "140000",
                "--seed", str(seed), "--out", str(folder), "--snapshot-every-s", str(args.snapshot_every_s),
@@ -140,7 +162,12 @@ def main() -> int:
     p.add_argument("--sets", type=int, default=10, help="held-out endpoint sets")
     p.add_argument("--snapshot-every-s", type=float, default=10.0)
     p.add_argument("--out", type=Path, default=ROOT / "runs" / "time_to_target")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="change deploy/local.toml for every run (repeatable), e.g. replay.samples_per_insert=4")
+    p.add_argument("--no-single", action="store_true", help="only the `up` runs")
     args = p.parse_args()
+    for setting in args.set:
+        _override({}, setting)  # a malformed --set fails before any run
     import torch
 
     torch.set_num_threads(1)
@@ -159,7 +186,9 @@ def main() -> int:
     print(f"each run capped at {args.max_minutes:g} min from its launch; snapshots every {args.snapshot_every_s:g} s",
           flush=True)
     args.out.mkdir(parents=True, exist_ok=True)
-    plan = [("single", 0)] + [("up", n) for n in sorted(args.actors, reverse=True)]
+    if args.set:
+        print("settings changed from deploy/local.toml: " + ", ".join(args.set))
+    plan = ([] if args.no_single else [("single", 0)]) + [("up", n) for n in sorted(args.actors, reverse=True)]
     records = []
     for seed in args.seeds:
         for kind, n in plan:
