@@ -236,6 +236,14 @@ class Actor:
                 self.publisher.put(payload)
                 self.counts["resent_batches"] += 1
 
+    def _deliver_until(self, done, seconds: float, interruptible: bool) -> None:  # type: ignore[no-untyped-def]
+        """Take acknowledgements (and re-send) until `done()`, `seconds` passed, or, when
+        `interruptible`, a stop signal."""
+        deadline = time.monotonic() + seconds
+        while not done() and time.monotonic() < deadline and not (interruptible and self.stop.is_set()):
+            self._poll_delivery()
+            time.sleep(0.02)
+
     def _wait_for_room(self) -> None:
         """Backpressure: hold the actor while its outbox is full, until acknowledgements free it."""
         self.counts["outbox_waits"] += 1
@@ -342,10 +350,7 @@ class Actor:
             self._first_weights()
             # The replay acknowledges every second: one ack says whether this id's earlier batches
             # are numbered past this start (a clock set back), before anything is numbered.
-            deadline = time.monotonic() + 1.5
-            while not self._acks_seen and time.monotonic() < deadline and not self.stop.is_set():
-                self._poll_delivery()
-                self.stop.wait(0.05)
+            self._deliver_until(lambda: self._acks_seen, 1.5, interruptible=True)
             td = self.env.reset()
             steps = 0
             metrics, last_steps = Every(cfg.metrics_every_s), 0
@@ -362,10 +367,8 @@ class Actor:
                     self._metrics()
                     role.write_status(self.counters())
             self.counts["dropped_transitions"] = self.acc.pending
-            deadline = time.monotonic() + cfg.ack_wait_s  # what is published is acknowledged before we go
-            while len(self.outbox) and self._acks_seen and time.monotonic() < deadline:  # a replay acks
-                self._poll_delivery()
-                time.sleep(0.02)
+            # What is published is acknowledged before we go (when a replay acknowledges at all).
+            self._deliver_until(lambda: not (len(self.outbox) and self._acks_seen), cfg.ack_wait_s, interruptible=False)
             if len(self.outbox):
                 log.warning("stopping with %d batch(es) the replay has not acknowledged", len(self.outbox))
             why = "stop signal" if self.stop.is_set() else f"max_steps={cfg.max_steps}"

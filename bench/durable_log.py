@@ -15,13 +15,14 @@ import argparse
 import json
 import statistics
 import subprocess
-import sys
 import tempfile
 import time
 import tomllib
 from pathlib import Path
 
 import tomli_w
+
+from risnoma.deploy.up import up_command
 
 DEPLOY = Path(__file__).resolve().parents[1] / "deploy" / "local.toml"
 
@@ -32,9 +33,8 @@ def run(durable: bool, seconds: float, actors: int, out: Path) -> dict[str, floa
     config = out / f"system-{'on' if durable else 'off'}.toml"
     config.write_bytes(tomli_w.dumps(data).encode())
     name = f"log{'on' if durable else 'off'}-{int(time.time() * 1000) % 10**8}"
-    cmd = [sys.executable, "-m", "risnoma.deploy.cli", "up", "--config", str(config), "--actors", str(actors),
-           "--minutes", str(seconds / 60), "--no-predictor", "--no-view", "--port", "0", "--run", name,
-           "--out", str(out / name)]
+    cmd = up_command(config, name, out / name, "--actors", str(actors), "--minutes", str(seconds / 60),
+                     "--no-predictor", "--no-view")
     subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
     summary = json.loads((out / name / "summary.json").read_text())
     b = summary["budget"]

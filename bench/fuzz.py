@@ -22,7 +22,6 @@ import os
 import random
 import signal
 import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -35,6 +34,7 @@ from risnoma.bus.keys import Keys
 from risnoma.bus.messages import Ack, Demand, Endpoints, PriorityUpdate, RunDims, SampleBatch, Weights
 from risnoma.bus.roles import read_status
 from risnoma.bus.testing import free_port, small_system_config, transition_batch
+from risnoma.deploy.up import up_command
 
 DIMS = RunDims(23, (8, 8, 8, 8, 5, 5, 5, 4, 4, 4))
 CONFIG = small_system_config(connect_timeout_s=120.0)
@@ -158,10 +158,9 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     (out / "fuzz.toml").write_text(CONFIG)
     run, port = f"fuzz{os.getpid()}", free_port()
-    up = subprocess.Popen([sys.executable, "-m", "risnoma.deploy.cli", "up", "--config", str(out / "fuzz.toml"),
-                           "--actors", "1", "--minutes", "60", "--no-predictor", "--no-view", "--run", run,
-                           "--port", str(port), "--out", str(out / run)], stdout=open(out / "up.log", "w"),
-                          stderr=subprocess.STDOUT)
+    up = subprocess.Popen(up_command(out / "fuzz.toml", run, out / run, "--actors", "1", "--minutes", "60",
+                                     "--no-predictor", "--no-view", port=port),
+                          stdout=open(out / "up.log", "w"), stderr=subprocess.STDOUT)
     status = out / run / "status"
     try:
         deadline = time.monotonic() + 300

@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import json
 import subprocess
-import sys
 import tempfile
 import threading
 import time
@@ -46,9 +45,10 @@ def single_process(seconds: float, out: Path) -> dict[str, float]:
 
 def distributed(actors: int, seconds: float, out: Path) -> dict[str, float]:
     run = f"bench{actors}-{int(time.time())}"
-    cmd = [sys.executable, "-m", "risnoma.deploy.cli", "up", "--config", str(DEPLOY), "--actors", str(actors),
-           "--minutes", str(seconds / 60), "--no-predictor", "--no-view", "--port", "0", "--run", run,
-           "--out", str(out / run)]
+    from risnoma.deploy.up import up_command
+
+    cmd = up_command(DEPLOY, run, out / run, "--actors", str(actors), "--minutes", str(seconds / 60), "--no-predictor",
+                     "--no-view")
     subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
     b = json.loads((out / run / "summary.json").read_text())["budget"]
     start, end, t = b["at_start"], b["at_end"], max(b["seconds"], 1e-9)  # the budget's window only

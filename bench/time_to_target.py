@@ -96,9 +96,10 @@ def run_one(kind: str, seed: int, actors: int, args: argparse.Namespace, out: Pa
                "--seed", str(seed), "--out", str(folder), "--snapshot-every-s", str(args.snapshot_every_s),
                "--eval-episodes", "0", "--no-progress"]
     else:
-        cmd = [sys.executable, "-m", "risnoma.deploy.cli", "up", "--config", str(config), "--actors", str(actors),
-               "--minutes", str(args.max_minutes), "--no-predictor", "--no-view", "--port", "0",
-               "--run", f"ttt-{name}-{os.getpid()}", "--out", str(folder)]
+        from risnoma.deploy.up import up_command
+
+        cmd = up_command(config, f"ttt-{name}-{os.getpid()}", folder, "--actors", str(actors), "--minutes",
+                         str(args.max_minutes), "--no-predictor", "--no-view")
     series: list[tuple[float, int]] = []
     done = threading.Event()
     watcher = threading.Thread(target=_watch_inserts, args=(folder / "status", series, done), daemon=True)

@@ -41,6 +41,13 @@ log = logging.getLogger("risnoma.up")
 DEFAULT_CONFIG = Path(__file__).with_name("local.toml")
 
 
+def up_command(config: Path, run: str, out: Path, *flags: str, port: int = 0) -> list[str]:
+    """The command line of `risnoma up` on `config` with this interpreter, its run folder `out`, on
+    a free port unless `port` (what benchmarks and system tests launch)."""
+    return [sys.executable, "-m", "risnoma.deploy.cli", "up", "--config", str(config), "--run", run,
+            "--out", str(out), "--port", str(port), *flags]
+
+
 @dataclass
 class UpConfig:
     """Start the whole system on this machine (router, replay, learner, predictor, actors, recorder).

@@ -194,9 +194,10 @@ def run_up(p: dict[str, Any], out: Path, log: Path) -> dict[str, Any]:
     """D3QN trained by `risnoma up` (every role its own process), then evaluated."""
     folder = _fresh(out / "runs" / p["_id"])
     config = _up_config(p, folder.parent / f"{p['_id']}.toml")
-    cmd = [sys.executable, "-m", "risnoma.deploy.cli", "up", "--config", str(config), "--out", str(folder),
-           "--run", "repro-" + p["_id"].replace("=", "").replace("_", "-").replace(".", ""), "--port", "0",
-           "--actors", str(p["actors"]), "--no-view", *p["budget"]]
+    from risnoma.deploy.up import up_command
+
+    run = "repro-" + p["_id"].replace("=", "").replace("_", "-").replace(".", "")
+    cmd = up_command(config, run, folder, "--actors", str(p["actors"]), "--no-view", *p["budget"])
     started = time.monotonic()
     with open(log, "w") as f:
         proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, start_new_session=True)

@@ -16,6 +16,7 @@ from pathlib import Path
 import pytest
 
 from risnoma.bus.testing import free_port, small_system_config
+from risnoma.deploy.up import up_command
 
 pytest.importorskip("ray", reason="Ray is not installed (pip install 'risnoma[ray]')")
 pytestmark = pytest.mark.timeout(900)
@@ -96,9 +97,9 @@ def test_up_places_actors_on_the_second_node_and_leaves_nothing_running(two_node
     config = tmp_path / "system.toml"
     config.write_text(CONFIG)
     out = tmp_path / run
-    cmd = [sys.executable, "-m", "risnoma.deploy.cli", "up", "--ray", two_node_cluster, "--ray-actor-resource",
-           "actor_host", "--router-host", HEAD_IP, "--port", str(free_port()), "--config", str(config), "--run", run,
-           "--out", str(out), "--actors", "2", "--updates", "150", "--no-predictor", "--no-view"]
+    cmd = up_command(config, run, out, "--ray", two_node_cluster, "--ray-actor-resource", "actor_host",
+                     "--router-host", HEAD_IP, "--actors", "2", "--updates", "150", "--no-predictor", "--no-view",
+                     port=free_port())
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=800)
     assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-4000:]
     summary = json.loads((out / "summary.json").read_text())

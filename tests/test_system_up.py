@@ -20,6 +20,7 @@ from risnoma.bus.codec import encode
 from risnoma.bus.messages import RunDims
 from risnoma.bus.roles import read_status
 from risnoma.bus.testing import free_port, small_system_config, transition_batch
+from risnoma.deploy.up import up_command
 
 pytestmark = pytest.mark.timeout(600)
 
@@ -41,8 +42,7 @@ def _processes_with(marker: str) -> list[int]:
 def _up(tmp_path: Path, run: str, *flags: str, port: int = 0) -> subprocess.Popen:
     config = tmp_path / "system.toml"
     config.write_text(TEST_CONFIG)
-    cmd = [sys.executable, "-m", "risnoma.deploy.cli", "up", "--config", str(config), "--run", run,
-           "--out", str(tmp_path / run), "--port", str(port or free_port()), *flags]
+    cmd = up_command(config, run, tmp_path / run, *flags, port=port or free_port())
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
@@ -56,6 +56,23 @@ def _finish(proc: subprocess.Popen, run: str, timeout: float = 540) -> str:
         for pid in _processes_with(run):
             os.kill(pid, signal.SIGKILL)
     return out
+
+
+def _drive(proc: subprocess.Popen, run: str, tmp_path: Path, script=None, interrupt: bool = True):  # type: ignore[no-untyped-def]
+    """Run `script()` (waits, kills, forged messages) against a running `up`, then Ctrl-C it (when
+    `interrupt`) and wait for it to end; if anything fails, kill it and what it started. Returns
+    its output, its summary.json ({} when it wrote none) and what `script` returned."""
+    try:
+        result = script() if script is not None else None
+        if interrupt:
+            proc.send_signal(signal.SIGINT)  # Ctrl-C, as a person would
+    except BaseException:
+        proc.kill()
+        _finish(proc, run)
+        raise
+    out = _finish(proc, run)
+    path = tmp_path / run / "summary.json"
+    return out, (json.loads(path.read_text()) if path.exists() else {}), result
 
 
 def _assert_capture_sound(capture: Path) -> set[str]:
@@ -78,9 +95,8 @@ def test_up_accounts_for_every_transition(tmp_path):
     capture = tmp_path / "run.mcap"
     proc = _up(tmp_path, run, "--actors", "2", "--updates", "150", "--capture", str(capture),
                "--predictor-flags=--n 20 --p 1 --d 0 --q 0 --epochs 10", "--no-view")
-    out = _finish(proc, run)
+    out, summary, _ = _drive(proc, run, tmp_path, interrupt=False)
     assert proc.returncode == 0, out
-    summary = json.loads((tmp_path / run / "summary.json").read_text())
     t = summary["transitions"]
     assert t["adds_up"], summary
     for ident, actor in summary["actors"].items():
@@ -151,7 +167,8 @@ def test_up_survives_a_killed_actor_and_a_stranger(tmp_path):
     proc = _up(tmp_path, run, "--actors", "2", "--minutes", "8", "--no-predictor", "--no-view", "--capture",
                str(capture), "--capture-exclude", "replay/batches/**", port=port)
     status = tmp_path / run / "status"
-    try:
+
+    def script() -> int:
         _wait_for(proc, "batch from actor 1", lambda: _counter(status, "actor-1.1", "sent_batches") > 0)
         os.kill(read_status(status / "actor-1.1.json")["pid"], signal.SIGKILL)
         updates_at_kill = _counter(status, "learner-0.1", "updates")
@@ -169,15 +186,12 @@ def test_up_survives_a_killed_actor_and_a_stranger(tmp_path):
         _wait_for(proc, "batch from the restarted actor 1", lambda: _counter(status, "actor-1.2", "sent_batches") > 0)
         _wait_for(proc, "updates after the kill",
                   lambda: _counter(status, "learner-0.1", "updates") >= updates_at_kill + 50)
-        proc.send_signal(signal.SIGINT)  # Ctrl-C
-    except BaseException:
-        proc.kill()
-        raise
-    out = _finish(proc, run)
+        return updates_at_kill
+
+    out, summary, updates_at_kill = _drive(proc, run, tmp_path, script)
     # A restarted role makes a failed run: exit 1, and the summary says which and why.
     assert proc.returncode == 1, out
     assert "FAILED RUN" in out and "actor-1 crashed (killed by SIGKILL)" in out, out
-    summary = json.loads((tmp_path / run / "summary.json").read_text())
     assert not summary["ok"]
     assert summary["problems"] and all(p.startswith("actor-1 crashed (killed by SIGKILL)")
                                        for p in summary["problems"]), summary["problems"]
@@ -200,7 +214,8 @@ def test_an_actor_joins_a_running_system_with_a_free_id(tmp_path):
     proc = _up(tmp_path, run, "--actors", "1", "--minutes", "8", "--no-predictor", "--no-view", port=port)
     status = tmp_path / run / "status"
     joiner_status = tmp_path / "joiner.json"
-    try:
+
+    def script() -> dict:
         _wait_for(proc, "batch from actor 0", lambda: _counter(status, "actor-0.1", "sent_batches") > 0)
         joiner = subprocess.run([sys.executable, "-m", "risnoma.deploy.cli", "actor", "--config", str(tmp_path / "system.toml"),
                                  "--connect", f"tcp/127.0.0.1:{port}", "--run", run, "--status-file", str(joiner_status),
@@ -210,13 +225,10 @@ def test_an_actor_joins_a_running_system_with_a_free_id(tmp_path):
         assert joined["epsilon"] == pytest.approx(0.4 ** 2)  # id 1 of the planned 8, whatever else runs
         _wait_for(proc, "the joiner's transitions in the replay", lambda: _counter(status, "replay-0.1", "inserts")
                   >= _counter(status, "actor-0.1", "sent_transitions") + joined["sent_transitions"])
-        proc.send_signal(signal.SIGINT)
-    except BaseException:
-        proc.kill()
-        raise
-    out = _finish(proc, run)
+        return joined
+
+    out, summary, joined = _drive(proc, run, tmp_path, script)
     assert proc.returncode == 0, out
-    summary = json.loads((tmp_path / run / "summary.json").read_text())
     assert summary["ok"], summary["problems"]
     assert summary["actors_joined"] == ["0", "1"]
     assert summary["external_actors"]["1"]["received"] == joined["sent_transitions"] > 0
@@ -240,7 +252,8 @@ def test_the_system_runs_under_secure_and_an_actor_certificate_cannot_send_weigh
     proc = _up(tmp_path, run, "--actors", "1", "--updates", "150", "--no-predictor", "--no-view", "--capture",
                str(capture), "--capture-exclude", "replay/batches/**", "--secure", str(certs), port=port)
     status = tmp_path / run / "status"
-    try:
+
+    def script() -> None:
         _wait_for(proc, "batch from actor 0", lambda: _counter(status, "actor-0.1", "sent_batches") > 0)
         bus = BusConfig(connect=[f"tls/127.0.0.1:{port}"], run=run, security=BusSecurity(secure=str(certs)))
         with open_session(bus, "actor") as session:
@@ -248,12 +261,9 @@ def test_the_system_runs_under_secure_and_an_actor_certificate_cannot_send_weigh
             session.put(f"risnoma/{run}/transitions/stranger", b"\x00garbage\xff" * 10)
             _wait_for(proc, "rejection of the transitions garbage",
                       lambda: _counter(status, "replay-0.1", "rejected") >= 1)
-    except BaseException:
-        proc.kill()
-        raise
-    out = _finish(proc, run)
+
+    out, summary, _ = _drive(proc, run, tmp_path, script, interrupt=False)  # it ends at --updates 150
     assert proc.returncode == 0, out
-    summary = json.loads((tmp_path / run / "summary.json").read_text())
     assert summary["ok"] and summary["transitions"]["adds_up"], summary["problems"]
     assert json.loads((tmp_path / run / "run.json").read_text())["router"] == f"tls/127.0.0.1:{port}"
     actor = summary["actors"]["0"]
@@ -274,7 +284,8 @@ def test_a_replay_killed_twice_loses_no_acknowledged_transition(tmp_path):
     run = f"alo{os.getpid()}"
     proc = _up(tmp_path, run, "--actors", "2", "--minutes", "8", "--no-predictor", "--no-view")
     status = tmp_path / run / "status"
-    try:
+
+    def script() -> None:
         for k in (1, 2):
             _wait_for(proc, f"replay incarnation {k} storing", lambda: _counter(status, f"replay-0.{k}", "inserts") > 2000)
             os.kill(read_status(status / f"replay-0.{k}.json")["pid"], signal.SIGKILL)
@@ -282,13 +293,9 @@ def test_a_replay_killed_twice_loses_no_acknowledged_transition(tmp_path):
                   and _counter(status, "replay-0.3", "inserts") > _counter(status, "replay-0.2", "inserts") + 1000)
         updates = _counter(status, "learner-0.1", "updates")
         _wait_for(proc, "updates after the kills", lambda: _counter(status, "learner-0.1", "updates") >= updates + 30)
-        proc.send_signal(signal.SIGINT)
-    except BaseException:
-        proc.kill()
-        raise
-    out = _finish(proc, run)
+
+    out, summary, _ = _drive(proc, run, tmp_path, script)
     assert proc.returncode == 1 and "replay-0 crashed (killed by SIGKILL)" in out, out
-    summary = json.loads((tmp_path / run / "summary.json").read_text())
     assert all(p.startswith("replay-0 crashed") for p in summary["problems"]), summary["problems"]
     for ident, actor in summary["actors"].items():
         assert actor["sent"] > 0 and actor["sent"] == actor["received"] == actor["acknowledged"], (ident, actor)
@@ -310,7 +317,8 @@ def test_the_run_goes_on_when_the_learner_predictor_and_recorder_are_killed(tmp_
     proc = _up(tmp_path, run, "--actors", "1", "--minutes", "8", "--capture", str(capture), "--capture-exclude",
                "replay/batches/**", "--predictor-flags=--n 20 --p 1 --d 0 --q 0 --epochs 10", "--no-view")
     status = tmp_path / run / "status"
-    try:
+
+    def script() -> None:
         _wait_for(proc, "learner updates", lambda: _counter(status, "learner-0.1", "updates") > 100)
         _wait_for(proc, "a capture of some size", lambda: capture.exists() and capture.stat().st_size > 1_000_000)
         def command_pids(command: bytes) -> list[int]:  # recorder and predictor keep no status file
@@ -324,13 +332,9 @@ def test_the_run_goes_on_when_the_learner_predictor_and_recorder_are_killed(tmp_
                   lambda: _counter(status, "learner-0.2", "updates") > _counter(status, "learner-0.1", "updates") + 50)
         _wait_for(proc, "the second capture part", lambda: capture.with_name("k.2.mcap").exists()
                   and capture.with_name("k.2.mcap").stat().st_size > 100_000)
-        proc.send_signal(signal.SIGINT)
-    except BaseException:
-        proc.kill()
-        raise
-    out = _finish(proc, run)
+
+    out, summary, _ = _drive(proc, run, tmp_path, script)
     assert proc.returncode == 1, out
-    summary = json.loads((tmp_path / run / "summary.json").read_text())
     crashed = {p.split(" crashed")[0] for p in summary["problems"]}
     assert crashed == {"recorder-0", "learner-0", "predictor-0"}, summary["problems"]
     cut = Capture(capture)
