@@ -19,7 +19,7 @@ network, because on this small network the TensorDict work around the three forw
 (bench/learner_step.py). The target network is a second module whose tensors *are* the loss's
 `target_value_network_params` (set once, no swap per step), the TD(0) target is torchrl's
 `td0_return_estimate` with the loss's gamma, the distance torchrl's `distance_loss`, the argmax
-the policy's own `BranchArgmax`. tests/test_learner_loss.py checks loss, gradients and TD errors
+the policy's own `BranchArgmax`. tests/test_learner_step.py checks loss, gradients and TD errors
 against `self.loss(batch)` for every algo, loss function, with and without weights, on ties,
 masks and terminal steps, and after soft and hard target updates. Adam is the fused kernel and
 the soft update one foreach lerp over the same tensors torchrl's `SoftUpdate` lerps.
