@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import secrets
 import shutil
 import subprocess
 import sys
@@ -50,11 +51,19 @@ def _cmdline_has(entry: Path, marker: str) -> bool:
 
 
 @pytest.fixture
-def two_node_cluster(tmp_path):
+def two_node_cluster(tmp_path, monkeypatch):
     if shutil.which("ip") is None or os.geteuid() != 0:
         pytest.skip("needs root and iproute2 to make a network namespace")
     if _ray_processes():
         pytest.skip("a Ray cluster is already running on this machine (the test stops every Ray process it finds)")
+    # Token authentication, as Ray (2.61 as installed from PyPI on 2026-12-16) starts clusters by
+    # default: one token for both nodes and for `up`'s Ray client, in a file of this test's own
+    # (not ~/.ray/auth_token), handed to every process through the environment.
+    token = tmp_path / "ray_auth_token"
+    token.write_text(secrets.token_hex(32))
+    token.chmod(0o600)
+    monkeypatch.setenv("RAY_AUTH_MODE", "token")
+    monkeypatch.setenv("RAY_AUTH_TOKEN_PATH", str(token))
     tag = os.getpid() % 10000
     ns, host_end, ns_end = f"rr-{tag}", f"rh{tag}", f"rn{tag}"
     if _run("ip", "netns", "add", ns).returncode != 0:
