@@ -50,17 +50,18 @@ class FlatSoftUpdate(SoftUpdate):
     the nested TensorDicts, which costs ~0.4 ms of TensorDict work per update here against
     0.03 ms for the arithmetic; everything else (init, eps, state) is torchrl's."""
 
+    def __init__(self, loss_module: DQNLoss, tau: float) -> None:
+        super().__init__(loss_module, tau=tau)
+        self._flat_sources: list[torch.Tensor] = []
+        self._flat_targets: list[torch.Tensor] = []
+        for key, source in self._sources.items():
+            target = self._targets.get(f"target_{key}")
+            for name, value in source.items(True, True):
+                self._flat_sources.append(value.data)
+                self._flat_targets.append(target.get(name).data)
+
     def step(self) -> None:
-        pairs = self.__dict__.get("_flat")
-        if pairs is None:
-            sources, targets = [], []
-            for key, source in self._sources.items():
-                target = self._targets.get(f"target_{key}")
-                for name, value in source.items(True, True):
-                    sources.append(value.data)
-                    targets.append(target.get(name).data)
-            pairs = self.__dict__["_flat"] = (sources, targets)
-        torch._foreach_lerp_(pairs[1], pairs[0], 1 - self.eps)
+        torch._foreach_lerp_(self._flat_targets, self._flat_sources, 1 - self.eps)
 
 
 class Learner:
@@ -132,7 +133,9 @@ class Learner:
             pick = self.net(next_obs, next_mask) if self.cfg.double else target_values
             next_value = (target_values * self._argmax(pick)).sum(-1, keepdim=True)
             reward = nxt.get("reward")
-            terminated = nxt.get("terminated", default=nxt.get("done"))
+            terminated = nxt.get("terminated", None)
+            if terminated is None:  # torchrl's default: "done" stands for it
+                terminated = nxt.get("done")
             target = td0_return_estimate(self._gamma, next_value, reward, terminated).squeeze(-1)
         return chosen, target
 
