@@ -63,6 +63,7 @@ class RunSnapshot:
     guests: tuple[Guest, ...] = ()
     joined: dict[str, tuple[str, ...]] = field(default_factory=dict)  # role -> every id ever alive on the bus
     pss_mb: dict[str, float] = field(default_factory=dict)  # child name -> peak PSS seen (local children)
+    startup_s: float = 0.0  # from `up`'s start until every actor was producing (0: it never was)
 
     def by_role(self, role: str) -> list[ChildState]:
         return [c for c in self.children if c.role == role]

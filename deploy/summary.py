@@ -97,6 +97,8 @@ def build_summary(snap: RunSnapshot, failed_start: bool = False, optimal: dict[s
         "placement": {c.name: c.node or "local" for c in snap.children},
         # peak proportional set size of each local child (MB): what each role costs its host
         "pss_mb": dict(snap.pss_mb),
+        # seconds from `up`'s start until every actor was producing
+        "startup_s": round(snap.startup_s, 2),
         # every child's last exit: {"exit": code, "clean": bool, "why": text}
         "stops": {c.name: c.stop or {"exit": None, "clean": False, "why": "not stopped"} for c in snap.children},
         "final_evaluation": evaluation["mean"] if evaluation else None,
@@ -139,8 +141,12 @@ def print_summary(summary: dict[str, Any], out: Path) -> None:
     if ev:
         console.print(f"final greedy evaluation: sum-rate {ev['sum_rate']:.2f} bit/s/Hz, return "
                       f"{ev['episode_return']:.2f}, arrived {ev['arrived']:.0%}, steps {ev['steps']:.1f}")
+    if summary.get("startup_s"):
+        console.print(f"started in {summary['startup_s']:.1f} s (until every actor was producing)")
     if summary.get("pss_mb"):
-        console.print("memory (peak PSS, MB): " + ", ".join(f"{k} {v:.0f}" for k, v in summary["pss_mb"].items()))
+        pss = summary["pss_mb"]
+        console.print("memory (peak PSS, MB): " + ", ".join(f"{k} {v:.0f}" for k, v in pss.items())
+                      + f"; all {sum(pss.values()):.0f}")
     restarts = {k: v for k, v in summary["restarts"].items() if v}
     if restarts:
         console.print(f"[red]restarts: {restarts}[/red]")

@@ -1,8 +1,9 @@
 """Child processes of `risnoma up`: start, watch, restart with back-off, stop in order.
 
-Every child is `python -m risnoma.deploy.cli <role> ...` in its own process group, with its output in a
-log file, one torch/OpenMP thread unless told otherwise, and a parent-death signal (Linux
-`PR_SET_PDEATHSIG`), so that even a launcher killed with SIGKILL leaves no process behind.
+Every child is `python -m risnoma.deploy.cli <role> ...` (or the same command forked from the host's
+fork server, `deploy.forkserver`) in its own process group, with its output in a log file, one
+torch/OpenMP thread unless told otherwise, and a parent-death signal (Linux `PR_SET_PDEATHSIG`),
+so that even a launcher killed with SIGKILL leaves no process behind.
 """
 from __future__ import annotations
 
@@ -80,6 +81,7 @@ class Child:
     stop_record: dict | None = None  # how the last incarnation stopped (Child.wait)
     crashes: list[str] = field(default_factory=list)  # why each unasked exit happened
     launcher: Any = None  # None: a local process; else what places it elsewhere (deploy.ray_placement)
+    forks: Any = None  # a local process forked from this deploy.forkserver.ForkServer; None: its own interpreter
     node: str = ""  # where it runs, when placed elsewhere
 
     @property
@@ -115,8 +117,12 @@ class Child:
             threads = {k: env[k] for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "PYTHONUNBUFFERED")}
             self.proc = self.launcher.launch(self, cmd, threads, self.status_path(status_dir) if self.status else None)
             return
-        self.proc = GroupPopen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env, preexec_fn=child_setup(self.nice))
-        out.close()
+        if self.forks is not None:
+            out.close()
+            self.proc = self.forks.launch(cmd[3:], self.log_path, env, self.nice)
+        else:
+            self.proc = GroupPopen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env, preexec_fn=child_setup(self.nice))
+            out.close()
         log.info("started %s (pid %d)", self.name, self.proc.pid)
 
     def alive(self) -> bool:

@@ -5,7 +5,9 @@ processes, in the order that loses nothing (each waits for the liveliness token 
 sends to), counts the budget from when every actor is producing (so `--updates U` means U
 updates with every actor contributing, however slowly a busy machine starts them), shows one
 live view, restarts a crashed role with back-off, stops everything in order at the end of the
-budget or on Ctrl-C, and writes `summary.json` in the run folder.
+budget or on Ctrl-C, and writes `summary.json` in the run folder. The roles that compute with
+torch are forked from one fork server that imported their modules once (`deploy.forkserver`;
+`--no-fork`: each its own interpreter).
 """
 from __future__ import annotations
 
@@ -30,7 +32,9 @@ from risnoma.bus.roles import read_status, read_toml
 from risnoma.bus.secure import identity_files
 from risnoma.bus.session import BusConfig, BusConnectError, BusSecurity, open_session
 from risnoma.deploy.summary import build_summary, print_summary
+from risnoma.deploy.cli import COMMANDS
 from risnoma.deploy.fleet import Fleet
+from risnoma.deploy.forkserver import ForkServer
 from risnoma.deploy.snapshot import ChildState, Guest, RunSnapshot
 from risnoma.bus.role import Every
 from risnoma.deploy.supervisor import Child, Supervisor, pss_mb
@@ -39,6 +43,7 @@ from risnoma.deploy.view import LiveView
 
 log = logging.getLogger("risnoma.up")
 DEFAULT_CONFIG = Path(__file__).with_name("local.toml")
+FORKED_ROLES = ("replay", "learner", "actor", "predictor")  # the roles that import torch
 
 
 def up_command(config: Path, run: str, out: Path, *flags: str, port: int = 0) -> list[str]:
@@ -82,6 +87,10 @@ class UpConfig:
     """CPU niceness of actors: the learner and replay get the cores first, actors use the rest."""
     startup_timeout_s: float = 120.0
     """How long each role may take to come up (torch imports are slow on a busy machine)."""
+    fork: bool = True
+    """Fork replay, learner, actors and predictor from one process that imported torch and their
+    modules once (shared pages: less memory per role, each starts in ~0.1 s); --no-fork: each role
+    starts its own interpreter."""
     view: bool = True
     """Show the live view (a line every few seconds when the output is not a terminal)."""
     ray: str | None = None
@@ -120,6 +129,7 @@ class Up:
         self.port = cfg.port or _free_port()
         self.endpoint = self._endpoint(cfg.router_host or "127.0.0.1")
         self.launcher: Any = None  # deploy.ray_placement.RayLauncher with --ray
+        self.forks: ForkServer | None = None  # what forks the torch roles (not with --ray or --no-fork)
         if cfg.ray:  # roles run elsewhere: every path they are given must mean the same there
             self.out = self.out.resolve()
             cfg.config = Path(cfg.config).resolve()
@@ -132,6 +142,8 @@ class Up:
         self.status_dir = self.out / "status"
         self.sup = Supervisor(self.status_dir)
         self.started = time.monotonic()
+        self.launched = self.started
+        self.startup_s = 0.0
         self.at_budget_start: dict[str, int] = {}
         self.at_budget_end: dict[str, int] = {}
         self.budget_s = 0.0
@@ -180,16 +192,18 @@ class Up:
             return [Child("recorder", "0", argv, logs, status=False, command="record")]
         if role == "replay":
             return [Child("replay", "0", [*self._common("0"), "--checkpoint-dir", str(self.out / "replay")], logs,
-                          launcher=self.launcher)]
+                          launcher=self.launcher, forks=self.forks)]
         if role == "learner":
-            return [Child("learner", "0", [*self._common("0"), "--out", str(self.out)], logs, launcher=self.launcher)]
+            return [Child("learner", "0", [*self._common("0"), "--out", str(self.out)], logs, launcher=self.launcher,
+                          forks=self.forks)]
         if role == "predictor":
             argv = [*self._common("0"), "--out", str(self.out / "endpoints.json"), *shlex.split(cfg.predictor_flags)]
-            return [Child("predictor", "0", argv, logs, status=False, launcher=self.launcher)]
+            return [Child("predictor", "0", argv, logs, status=False, launcher=self.launcher, forks=self.forks)]
         actors = []
         for i in range(cfg.actors):
             argv = [*self._common(str(i)), *self.actor_flags] + (["--envs", str(cfg.envs)] if cfg.envs else [])
-            actors.append(Child("actor", str(i), argv, logs, nice=cfg.actor_nice, launcher=self.launcher))
+            actors.append(Child("actor", str(i), argv, logs, nice=cfg.actor_nice, launcher=self.launcher,
+                                forks=self.forks))
         return actors
 
     def start(self, session) -> None:
@@ -261,15 +275,19 @@ class Up:
                            problems=tuple(self.sup.problems()), budget_s=self.budget_s,
                            at_budget_start=dict(self.at_budget_start), at_budget_end=dict(self.at_budget_end),
                            replay_queue_max=self.replay_queue_max, backlog_at_stop=self.backlog_at_stop,
-                           guests=guests, joined=joined, pss_mb={k: round(v, 1) for k, v in self.pss.items()})
+                           guests=guests, joined=joined, pss_mb={k: round(v, 1) for k, v in self.pss.items()},
+                           startup_s=self.startup_s)
 
     def sample_memory(self) -> None:
-        """Each local child's PSS now, kept as its peak (placed roles run on other hosts: not read)."""
-        for c in self.sup.children:
-            if c.launcher is None and c.alive():
-                value = pss_mb(c.proc.pid)
-                if value is not None:
-                    self.pss[c.name] = max(value, self.pss.get(c.name, 0.0))
+        """Each local child's PSS now, kept as its peak (placed roles run on other hosts: not read),
+        and the fork server's (what the roles forked from it share is split among them and it)."""
+        pids = {c.name: c.proc.pid for c in self.sup.children if c.launcher is None and c.alive()}
+        if self.forks is not None and self.forks.pid is not None:
+            pids["fork-server"] = self.forks.pid
+        for name, pid in pids.items():
+            value = pss_mb(pid)
+            if value is not None:
+                self.pss[name] = max(value, self.pss.get(name, 0.0))
 
     def progress(self) -> dict[str, int]:
         """What the status files say now (up to half a second old): learner updates, transitions
@@ -377,6 +395,10 @@ class Up:
                 return 1
             self.endpoint = self._endpoint(self.cfg.router_host or self.launcher.node_ip)
         self.write_run_record()
+        if self.cfg.fork and self.launcher is None:  # its imports run while the router starts
+            self.forks = ForkServer()
+            self.forks.start([COMMANDS[role][0].partition(":")[0] for role in dict.fromkeys(self.roles())
+                              if role in FORKED_ROLES], title=f"risnoma fork-server --run {self.run}")
         router = self.sup.add(Child("router", "0", ["--listen", self.endpoint, *self._secure()], self.out / "logs", threads=0,
                                     status=False))
         view = LiveView(self.snapshot, enabled=self.cfg.view)
@@ -394,6 +416,7 @@ class Up:
                 with view.starting():
                     self.start(session)
                 self.started = time.monotonic()  # the budget counts from when everything is up
+                self.startup_s = self.started - self.launched
                 self.at_budget_start = self.progress()
                 memory = Every(5.0, now=0.0)
                 with view.live():
@@ -422,6 +445,8 @@ class Up:
             self._stop(["router"])
             if self.launcher is not None:
                 self.launcher.close()
+            if self.forks is not None:
+                self.forks.close()
         optimal = self.find_optimal_pair() if code == 0 else None
         summary = build_summary(self.snapshot(), failed_start=code != 0, optimal=optimal)
         (self.out / "summary.json").write_text(json.dumps(summary, indent=2))

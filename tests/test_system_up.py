@@ -120,9 +120,13 @@ def test_up_accounts_for_every_transition(tmp_path):
     assert summary["ok"] and summary["problems"] == [], summary["problems"]
     assert not any(summary["restarts"].values()), summary["restarts"]
     _assert_stopped_cleanly(summary)
-    # Every local role's memory is in the summary; the byte movers load no torch (~700 MB each).
-    assert set(summary["pss_mb"]) == set(summary["stops"]), summary["pss_mb"]
-    assert summary["pss_mb"]["router-0"] < 100 and summary["pss_mb"]["recorder-0"] < 150, summary["pss_mb"]
+    # Every local role's memory is in the summary, and the fork server's; the byte movers load no
+    # torch (~700 MB each); the roles forked from the server share its torch instead of a copy each.
+    pss = summary["pss_mb"]
+    assert set(pss) == set(summary["stops"]) | {"fork-server"}, pss
+    assert pss["router-0"] < 100 and pss["recorder-0"] < 150, pss
+    assert pss["actor-0"] < 300 and pss["actor-1"] < 300, pss
+    assert summary["startup_s"] > 0
     # The replay's checkpoint at stop is there and loads, holding what the replay stored.
     from risnoma.actors.room import RoomConfig
     from risnoma.replay.buffer import PrioritizedReplay
@@ -250,7 +254,8 @@ def test_the_system_runs_under_secure_and_an_actor_certificate_cannot_send_weigh
     run, port = f"secure{os.getpid()}", free_port()
     capture = tmp_path / "secure.mcap"
     proc = _up(tmp_path, run, "--actors", "1", "--updates", "150", "--no-predictor", "--no-view", "--capture",
-               str(capture), "--capture-exclude", "replay/batches/**", "--secure", str(certs), port=port)
+               str(capture), "--capture-exclude", "replay/batches/**", "--secure", str(certs), "--no-fork",
+               port=port)  # and each role its own interpreter (the other system tests fork them)
     status = tmp_path / run / "status"
 
     def script() -> None:
@@ -270,6 +275,7 @@ def test_the_system_runs_under_secure_and_an_actor_certificate_cannot_send_weigh
     assert actor["sent"] > 0 and actor["sent"] == actor["received"] and len(actor["weights_versions"]) >= 2, actor
     assert _counter(status, "actor-0.1", "weights_rejected") == 0  # the forged put never reached it
     assert summary["transitions"]["rejected_messages"] == 1
+    assert "fork-server" not in summary["pss_mb"] and summary["pss_mb"]["actor-0"] > 300  # a torch of its own
     topics = _assert_capture_sound(capture)  # the recorder read everything under its certificate
     assert f"risnoma/{run}/weights" in topics and f"risnoma/{run}/transitions/0" in topics
     _assert_stopped_cleanly(summary)
@@ -323,7 +329,7 @@ def test_the_run_goes_on_when_the_learner_predictor_and_recorder_are_killed(tmp_
         _wait_for(proc, "a capture of some size", lambda: capture.exists() and capture.stat().st_size > 1_000_000)
         def command_pids(command: bytes) -> list[int]:  # recorder and predictor keep no status file
             return [pid for pid in _processes_with(run)
-                    if command in Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")[2:4]]
+                    if command in Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").split()[2:4]]
 
         for pid in command_pids(b"record") + command_pids(b"predictor"):
             os.kill(pid, signal.SIGKILL)

@@ -1,0 +1,28 @@
+"""What the fork server (`risnoma.deploy.forkserver`) imports before it forks any role.
+
+Imported only there, after the modules of the roles it will fork (`ForkServer.start`): it loads
+torch, tensordict and torchrl, so that their pages are shared by every role of the host; then it
+freezes the garbage collector's view of them (`gc.freeze`: a collection in a role never writes to
+those objects, so their pages stay shared), and makes the server ignore SIGTERM: a stop signal
+to `up`'s process group is `up`'s to hand on, one role at a time (a server that died of it would
+send every role its parent-death SIGTERM at once, on top of `up`'s own).
+
+Nothing here starts a thread, opens a session or touches CUDA: a fork must find only the main thread.
+"""
+from __future__ import annotations
+
+import gc
+import os
+import signal
+
+import setproctitle
+import torch  # noqa: F401
+import tensordict  # noqa: F401
+import torchrl  # noqa: F401
+
+from risnoma.deploy.forkserver import TITLE
+
+signal.signal(signal.SIGTERM, signal.SIG_IGN)
+setproctitle.setproctitle(os.environ.pop(TITLE, "risnoma fork-server"))
+gc.collect()
+gc.freeze()

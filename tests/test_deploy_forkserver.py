@@ -1,0 +1,149 @@
+"""Roles forked from the fork server (`deploy.forkserver`) behave as the processes `up` started
+before it: the command's exit status, output in the log, one SIGTERM stops them cleanly, the server
+survives a stop signal meant for `up`, nothing outlives a SIGKILLed `up`; and what they import is
+shared with the server, not copied."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+
+from risnoma.deploy.forkserver import ForkServer
+from risnoma.deploy.supervisor import Child, Supervisor
+
+
+def _port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _wait_for(condition, what: str, timeout: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not condition():
+        assert time.monotonic() < deadline, what
+        time.sleep(0.05)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+def _smaps_kb(pid: int, field: str) -> int:
+    with open(f"/proc/{pid}/smaps_rollup") as f:
+        for line in f:
+            if line.startswith(field + ":"):
+                return int(line.split()[1])
+    raise AssertionError(f"no {field} in /proc/{pid}/smaps_rollup")
+
+
+@pytest.fixture(scope="module")
+def server():
+    forks = ForkServer()
+    forks.start(["risnoma.actors.actor"], title="risnoma fork-server --run test")
+    yield forks
+    pid = forks.pid
+    forks.close()
+    assert not _alive(pid)
+
+
+def _router(tmp_path: Path, forks: ForkServer) -> Child:
+    return Child("router", "0", ["--listen", f"tcp/127.0.0.1:{_port()}"], tmp_path / "logs", threads=0,
+                 status=False, forks=forks)
+
+
+def test_a_forked_command_exits_with_its_status_and_logs_its_output(tmp_path: Path, server: ForkServer) -> None:
+    sup = Supervisor(tmp_path / "status")
+    bad = sup.add(Child("train", "0", ["--no-such-flag"], tmp_path / "logs", status=False, restart=False, forks=server))
+    good = sup.add(Child("version", "0", [], tmp_path / "logs", status=False, restart=False, command="--version",
+                         forks=server))
+    assert bad.proc.wait(60) == 2  # argparse's usage error, as `risnoma train --no-such-flag` exits
+    assert "--no-such-flag" in bad.log_path.read_text()
+    assert good.proc.wait(60) == 0
+    assert "risnoma" in good.log_path.read_text().split("=== start", 1)[1]
+
+
+def test_one_sigterm_stops_a_forked_role_cleanly(tmp_path: Path, server: ForkServer) -> None:
+    sup = Supervisor(tmp_path / "status")
+    router = sup.add(_router(tmp_path, server))
+    _wait_for(lambda: "listening on" in router.log_path.read_text(), "the forked router did not start")
+    assert os.getpgid(router.proc.pid) == router.proc.pid  # its own process group, as a Popen child
+    # `ps` shows the role's command line, and the server's title
+    assert b"risnoma.deploy.cli router --listen" in Path(f"/proc/{router.proc.pid}/cmdline").read_bytes()
+    assert Path(f"/proc/{server.pid}/cmdline").read_bytes().startswith(b"risnoma fork-server --run test")
+    sup.stop(["router"], timeout_s=30)
+    assert router.stop_record == {"exit": 0, "clean": True, "why": "stopped cleanly"}
+    assert sup.problems() == []
+
+
+def test_the_server_outlives_a_sigterm_meant_for_up(tmp_path: Path, server: ForkServer) -> None:
+    """A stop signal to `up`'s process group reaches the server too: it must not die of it (its
+    death would SIGTERM every role at once, on top of the one `up` sends each)."""
+    sup = Supervisor(tmp_path / "status")
+    router = sup.add(_router(tmp_path, server))
+    _wait_for(lambda: "listening on" in router.log_path.read_text(), "the forked router did not start")
+    os.kill(server.pid, signal.SIGTERM)
+    time.sleep(1.0)
+    assert _alive(server.pid) and router.alive()
+    sup.stop(["router"], timeout_s=30)
+    assert router.stop_record["clean"], router.stop_record
+
+
+def test_what_a_role_imported_is_shared_with_the_server(tmp_path: Path, server: ForkServer) -> None:
+    """torch and the role's modules are in the server's memory; a forked role maps the same pages
+    (shared, dirty: only a fork shares anonymous memory) instead of a copy of its own."""
+    sup = Supervisor(tmp_path / "status")
+    router = sup.add(_router(tmp_path, server))
+    _wait_for(lambda: "listening on" in router.log_path.read_text(), "the forked router did not start")
+    try:
+        shared_mb = _smaps_kb(router.proc.pid, "Shared_Dirty") / 1024
+        assert shared_mb > 150, f"only {shared_mb:.0f} MB shared with the fork server"
+        assert "torch" in open(f"/proc/{router.proc.pid}/maps").read()
+    finally:
+        sup.stop(["router"], timeout_s=30)
+
+
+LAUNCHER = textwrap.dedent("""
+    import json, socket, sys
+    from pathlib import Path
+    from risnoma.deploy.forkserver import ForkServer
+    from risnoma.deploy.supervisor import Child, Supervisor
+    forks = ForkServer()
+    forks.start([])
+    logs = Path(sys.argv[1])
+    sup = Supervisor(logs / "status")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0)); port = s.getsockname()[1]
+    router = sup.add(Child("router", "0", ["--listen", f"tcp/127.0.0.1:{port}"], logs, threads=0, status=False,
+                           forks=forks))
+    print(json.dumps({"server": forks.pid, "router": router.proc.pid}), flush=True)
+    import time
+    time.sleep(600)
+""")
+
+
+def test_nothing_outlives_a_sigkilled_launcher(tmp_path: Path) -> None:
+    launcher = subprocess.Popen([sys.executable, "-c", LAUNCHER, str(tmp_path)], stdout=subprocess.PIPE, text=True)
+    try:
+        pids = json.loads(launcher.stdout.readline())
+        log = tmp_path / "router-0.log"
+        _wait_for(lambda: log.exists() and "listening on" in log.read_text(), "the forked router did not start")
+    finally:
+        launcher.kill()
+        launcher.wait()
+    # the server's pipe from the launcher closes: it exits, and the router gets its parent-death SIGTERM
+    _wait_for(lambda: not _alive(pids["server"]) and not _alive(pids["router"]),
+              f"left behind: {[p for p in pids.values() if _alive(p)]}")
+    assert "SIGTERM received" in log.read_text()
