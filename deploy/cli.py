@@ -20,6 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "reproduce": ("risnoma.experiments.reproduce:main", "every results figure of the paper from trained agents, REPORT.md"),
     "router": ("risnoma.bus.cli:router_main", "a Zenoh router-mode session every other process connects to"),
     "actor": ("risnoma.actors.actor:main", "the actor role: steps rooms, publishes transitions"),
+    "actors": ("risnoma.deploy.actor_host:main", "the actors of one host (--count N), forked from one fork server, watched"),
     "replay": ("risnoma.replay.service:main", "the prioritized replay service"),
     "learner": ("risnoma.learner.service:main", "the learner role: trains on replay batches, publishes weights"),
     "predictor": ("risnoma.predictor.service:main", "the LSTM-ARIMA endpoint predictor service (`predictor report`)"),

@@ -119,7 +119,7 @@ class Child:
             return
         if self.forks is not None:
             out.close()
-            self.proc = self.forks.launch(cmd[3:], self.log_path, env, self.nice)
+            self.proc = self.forks.launch([self.command or self.role, *argv], self.log_path, env, self.nice)
         else:
             self.proc = GroupPopen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env, preexec_fn=child_setup(self.nice))
             out.close()

@@ -59,33 +59,68 @@ def _start(ns: str, *args: str, log: Path) -> subprocess.Popen:
                             stdout=open(log, "wb"), stderr=subprocess.STDOUT)
 
 
+ENDPOINT = f"tcp/{ROUTER_IP}:7447"
+COMMON = ["--connect", ENDPOINT, "--run", "hosts", "--no-shared-memory", "--connect-timeout-s", "60"]
+SMALL_ACTOR = ["--envs", "4", "--batch", "32", "--max-steps", "40", "--weights-timeout-s", "0"]  # 160 transitions
+
+
+def _router_and_replay(host: str, tmp_path: Path, procs: list) -> None:
+    procs.append(_start(host, "router", "--listen", ENDPOINT, log=tmp_path / "router.log"))
+    procs.append(_start(host, "replay", *COMMON, "--status-file", str(tmp_path / "replay.json"),
+                        log=tmp_path / "replay.log"))
+    deadline = time.monotonic() + 120
+    while not (tmp_path / "replay.json").exists():
+        assert time.monotonic() < deadline, (tmp_path / "replay.log").read_text()
+        time.sleep(0.5)
+
+
+def _replay_once_it_has(tmp_path: Path, transitions: int) -> dict:
+    deadline = time.monotonic() + 30
+    while True:
+        replay = json.loads((tmp_path / "replay.json").read_text())["counters"]
+        if replay["inserts"] >= transitions or time.monotonic() > deadline:
+            return replay
+        time.sleep(0.3)
+
+
 def test_actor_on_another_host_fills_the_replay(two_hosts, tmp_path):
     host_a, host_b = two_hosts
-    endpoint = f"tcp/{ROUTER_IP}:7447"
-    common = ["--connect", endpoint, "--run", "hosts", "--no-shared-memory", "--connect-timeout-s", "60"]
     procs = []
     try:
-        procs.append(_start(host_a, "router", "--listen", endpoint, log=tmp_path / "router.log"))
-        procs.append(_start(host_a, "replay", *common, "--status-file", str(tmp_path / "replay.json"),
-                            log=tmp_path / "replay.log"))
-        deadline = time.monotonic() + 120
-        while not (tmp_path / "replay.json").exists():
-            assert time.monotonic() < deadline, (tmp_path / "replay.log").read_text()
-            time.sleep(0.5)
-        actor = _start(host_b, "actor", *common, "--envs", "4", "--batch", "32", "--max-steps", "40",
-                       "--weights-timeout-s", "0", "--status-file", str(tmp_path / "actor.json"),
+        _router_and_replay(host_a, tmp_path, procs)
+        actor = _start(host_b, "actor", *COMMON, *SMALL_ACTOR, "--status-file", str(tmp_path / "actor.json"),
                        log=tmp_path / "actor.log")
         procs.append(actor)
         assert actor.wait(180) == 0, (tmp_path / "actor.log").read_text()
         sent = json.loads((tmp_path / "actor.json").read_text())["counters"]["sent_transitions"]
         assert sent == 160
-        deadline = time.monotonic() + 30
-        while True:
-            replay = json.loads((tmp_path / "replay.json").read_text())["counters"]
-            if replay["inserts"] >= sent or time.monotonic() > deadline:
-                break
-            time.sleep(0.3)
+        replay = _replay_once_it_has(tmp_path, sent)
         assert replay["accepted_by_actor"] == {"0": sent}
+        assert replay["rejected"] == 0
+    finally:
+        for p in reversed(procs):
+            stop_process(p, timeout=30)
+
+
+def test_an_actor_host_forks_its_actors_and_each_fills_the_replay(two_hosts, tmp_path):
+    """`risnoma actors --count 2` on the actor host: both forked from one fork server there, each
+    with a free id, every transition in the replay, a clean stop, memory reported."""
+    host_a, host_b = two_hosts
+    procs = []
+    try:
+        _router_and_replay(host_a, tmp_path, procs)
+        actors = _start(host_b, "actors", "--count", "2", "--logs", str(tmp_path / "actors"), *COMMON, *SMALL_ACTOR,
+                        log=tmp_path / "actors.log")
+        procs.append(actors)
+        assert actors.wait(240) == 0, (tmp_path / "actors.log").read_text()
+        summary = json.loads((tmp_path / "actors" / "summary.json").read_text())
+        assert summary["ok"] and summary["problems"] == [], summary
+        assert sorted(i for row in summary["actors"] for i in row["ids"]) == ["0", "1"]  # free ids, one each
+        assert [row["sent"] for row in summary["actors"]] == [160, 160]
+        assert all(row["stop"]["clean"] for row in summary["actors"]), summary["actors"]
+        assert {"actor-0", "actor-1", "fork-server"} <= set(summary["pss_mb"]), summary["pss_mb"]
+        replay = _replay_once_it_has(tmp_path, 320)
+        assert replay["accepted_by_actor"] == {"0": 160, "1": 160}
         assert replay["rejected"] == 0
     finally:
         for p in reversed(procs):

@@ -9,7 +9,8 @@ import pytest
 
 
 @pytest.mark.parametrize("module", ["risnoma.bus.router", "risnoma.bus.capture", "risnoma.bus.play",
-                                    "risnoma.bus.wire", "risnoma.deploy.up", "risnoma.deploy.fleet"])
+                                    "risnoma.bus.wire", "risnoma.deploy.up", "risnoma.deploy.fleet",
+                                    "risnoma.deploy.actor_host"])
 def test_module_loads_without_torch(module: str) -> None:
     code = (f"import sys, importlib; importlib.import_module({module!r}); "
             "bad = sorted(m for m in ('torch', 'tensordict', 'torchrl') if m in sys.modules); "
