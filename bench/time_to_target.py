@@ -161,7 +161,7 @@ def main() -> int:
     p.add_argument("--also", type=float, nargs="*", default=[0.5, 0.7, 0.8], help="more fractions to report")
     p.add_argument("--score-only", action="store_true", help="report from the curves of an earlier run in --out")
     p.add_argument("--sets", type=int, default=10, help="held-out endpoint sets")
-    p.add_argument("--snapshot-every-s", type=float, default=10.0)
+    p.add_argument("--snapshot-every-s", type=float, default=5.0)
     p.add_argument("--out", type=Path, default=ROOT / "runs" / "time_to_target")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="change deploy/local.toml for every run (repeatable), e.g. replay.samples_per_insert=4")
