@@ -44,10 +44,13 @@ def _run_role(command_line: list[str], log_path: str, env: dict[str, str], nice:
     if server._forkserver_alive_fd is not None:  # noqa: SLF001 (multiprocessing has no public way)
         os.close(server._forkserver_alive_fd)
         server._forkserver_alive_fd = None
+    parent = os.getppid()
     try:
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
     except OSError:
         pass
+    if os.getppid() != parent:  # the server died before the parent-death signal was set: it will never come
+        sys.exit(1)
     os.setpgrp()
     if nice:
         os.nice(nice)
@@ -67,34 +70,55 @@ def _run_role(command_line: list[str], log_path: str, env: dict[str, str], nice:
     sys.exit(main(command_line))
 
 
+def _start_time(pid: int) -> str | None:
+    """The process's start time (clock ticks after boot), None when no live process has this pid:
+    with the pid, what names one process whatever pid is reused later."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return None if fields[0] == "Z" else fields[19]
+
+
 class ForkedProcess:
     """A forked role as `Supervisor` sees a child: `subprocess.Popen`'s poll/wait/returncode/pid,
-    and `signal_group` (the role leads its own process group)."""
+    and `signal_group` (the role leads its own process group).
+
+    Its exit status comes from the server (the role is the server's child, not ours). A server
+    that died leaves `multiprocessing` with 255 for every role it forked, even one still stopping
+    on its parent-death SIGTERM: such a role counts as running until its process is gone."""
 
     def __init__(self, process: multiprocessing.process.BaseProcess, command_line: list[str]) -> None:
         self._process = process
         self.pid: int = process.pid
         self.args = command_line
+        self._started = _start_time(self.pid)
 
     @property
     def returncode(self) -> int | None:
-        return self._process.exitcode
+        return self.poll()
 
     def poll(self) -> int | None:
-        return self._process.exitcode
+        code = self._process.exitcode
+        if code is not None and self._started is not None and _start_time(self.pid) == self._started:
+            return None  # the server is gone, the role is not (yet)
+        return code
 
     def wait(self, timeout: float | None = None) -> int:
+        deadline = None if timeout is None else time.monotonic() + timeout
         self._process.join(timeout)
-        code = self._process.exitcode
-        if code is None:
-            raise subprocess.TimeoutExpired(self.args, timeout or 0.0)
+        while (code := self.poll()) is None:
+            if deadline is not None and time.monotonic() > deadline:
+                raise subprocess.TimeoutExpired(self.args, timeout or 0.0)
+            time.sleep(0.05)
         return code
 
     def signal_group(self, sig: int) -> None:
         try:
             os.killpg(self.pid, sig)
         except ProcessLookupError:  # not yet its own group leader (just forked): the process alone
-            if self._process.exitcode is None:
+            if self.poll() is None:
                 try:
                     os.kill(self.pid, sig)
                 except ProcessLookupError:
@@ -107,12 +131,23 @@ class ForkServer:
 
     def __init__(self) -> None:
         self._context = multiprocessing.get_context("forkserver")
+        self._title = "risnoma fork-server"
 
     def start(self, modules: list[str], title: str = "risnoma fork-server") -> None:
         """Spawn the server; it imports `modules` (the roles' own) and `PRELOAD` in the background
         (the first `launch` waits for them). `title`: its command line in `ps`."""
         self._context.set_forkserver_preload([*modules, PRELOAD])
-        server_env = {**ONE_THREAD, TITLE: title}
+        self._title = title
+        self._ensure_running()
+
+    def restart(self) -> None:
+        """A new server where this one died (its imports run in the background, as at `start`)."""
+        self._ensure_running()
+
+    def _ensure_running(self) -> None:
+        """Start the server, or a new one where it died (`multiprocessing` would start one itself,
+        without this environment)."""
+        server_env = {**ONE_THREAD, TITLE: self._title}
         saved = {k: os.environ.get(k) for k in server_env}
         os.environ.update(server_env)
         try:
@@ -128,8 +163,20 @@ class ForkServer:
     def pid(self) -> int | None:
         return multiprocessing.forkserver._forkserver._forkserver_pid  # noqa: SLF001
 
+    def alive(self) -> bool:
+        """Whether the server still runs (when it dies, every role forked from it gets SIGTERM)."""
+        pid = self.pid
+        if pid is None:
+            return False
+        try:  # not waitpid: reaping it here would break multiprocessing's own check before the next fork
+            with open(f"/proc/{pid}/stat") as f:
+                return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+        except OSError:
+            return False
+
     def launch(self, command_line: list[str], log_path: Path, env: dict[str, str], nice: int = 0) -> ForkedProcess:
         """Fork `risnoma <command_line>` with its output appended to `log_path`."""
+        self._ensure_running()
         process = self._context.Process(target=_run_role, args=(command_line, str(log_path), env, nice),
                                         name=" ".join(command_line[:1]), daemon=True)
         process.start()

@@ -201,6 +201,7 @@ class Supervisor:
         self.status_dir = status_dir
         self.max_backoff_s = max_backoff_s
         self.events: list[str] = []
+        self.failures: list[str] = []  # what went wrong outside any one child (the fork server died)
 
     def add(self, child: Child) -> Child:
         self.children.append(child)
@@ -250,8 +251,9 @@ class Supervisor:
             log.info("%s: %s (%s)", c.name, record["why"], record["exit"])
 
     def problems(self) -> list[str]:
-        """What makes the run a failed one: every restart (with why) and every unclean stop."""
-        out = []
+        """What makes the run a failed one: every restart (with why), every unclean stop, and
+        `failures`."""
+        out = list(self.failures)
         for c in self.children:
             for k, crash in enumerate(c.crashes, 1):
                 out.append(f"{c.name} crashed ({crash}); " + ("restarted" if k <= c.restarts else "not restarted")

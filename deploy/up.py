@@ -289,6 +289,18 @@ class Up:
             if value is not None:
                 self.pss[name] = max(value, self.pss.get(name, 0.0))
 
+    def check_fork_server(self) -> None:
+        """A fork server that died took its roles with it (each stops on its parent-death SIGTERM;
+        the supervisor sees exit 255 once it is gone and restarts it): say why, once, in the
+        problems of the run, and start a new server now (its imports run during the back-off)."""
+        if self.forks is None or self.forks.pid is None or self.forks.alive():
+            return
+        why = f"the fork server (pid {self.forks.pid}) died: every role forked from it stopped"
+        log.error("%s", why)
+        self.sup.failures.append(why)
+        self.sup.events.append(why)
+        self.forks.restart()
+
     def progress(self) -> dict[str, int]:
         """What the status files say now (up to half a second old): learner updates, transitions
         sent (every actor incarnation) and received, env steps, and the replay's queue of
@@ -427,6 +439,7 @@ class Up:
                         self.replay_queue_max = max(self.replay_queue_max, now["replay_queue"])
                         if self.budget_reached(now):
                             break
+                        self.check_fork_server()
                         self.sup.poll()
                         view.refresh()
                         stop.wait(0.5)

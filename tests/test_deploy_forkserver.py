@@ -147,3 +147,54 @@ def test_nothing_outlives_a_sigkilled_launcher(tmp_path: Path) -> None:
     _wait_for(lambda: not _alive(pids["server"]) and not _alive(pids["router"]),
               f"left behind: {[p for p in pids.values() if _alive(p)]}")
     assert "SIGTERM received" in log.read_text()
+
+
+def test_a_role_whose_server_died_counts_as_running_until_its_process_is_gone() -> None:
+    """`multiprocessing` answers 255 for every role of a dead server at once, even one still
+    stopping; `up` must not start a second copy beside it."""
+    from types import SimpleNamespace
+
+    from risnoma.deploy.forkserver import ForkedProcess
+
+    role = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        forked = ForkedProcess(SimpleNamespace(pid=role.pid, exitcode=None, join=lambda timeout=None: None), ["x"])
+        forked._process.exitcode = 255  # the server is gone
+        assert forked.poll() is None and forked.returncode is None
+        with pytest.raises(subprocess.TimeoutExpired):
+            forked.wait(0.3)
+    finally:
+        role.kill()
+        role.wait()
+    assert forked.poll() == 255 and forked.wait(1) == 255
+
+
+def test_a_dead_fork_server_fails_the_run_and_its_roles_restart_from_a_new_one(tmp_path: Path,
+                                                                                server: ForkServer) -> None:
+    """Its roles stop on their parent-death SIGTERM: each counts as running until it is gone (no
+    second copy started beside one still stopping), then as a crash (exit 255: its status died
+    with the server) that is restarted, from a new server; the run names the server's death."""
+    from risnoma.deploy.up import Up, UpConfig
+
+    up = Up(UpConfig(out=tmp_path / "run", port=1))
+    up.forks = server
+    router = up.sup.add(_router(tmp_path, server))
+    listening = lambda n: router.log_path.read_text().count("listening on") >= n  # noqa: E731
+    _wait_for(lambda: listening(1), "the forked router did not start")
+    old, pid = server.pid, router.proc.pid
+    os.kill(old, signal.SIGKILL)
+    _wait_for(lambda: not server.alive(), "the fork server did not die")
+    up.check_fork_server()
+    up.check_fork_server()  # once per death
+    assert len(up.sup.failures) == 1 and f"fork server (pid {old}) died" in up.sup.failures[0]
+    assert server.pid not in (None, old) and server.alive()
+    _wait_for(lambda: router.proc.poll() is not None, "the router did not stop on its parent-death SIGTERM")
+    assert not _alive(pid) and router.proc.returncode == 255
+    assert "SIGTERM received" in router.log_path.read_text()
+    _wait_for(lambda: (up.sup.poll(), router.restarts == 1)[1], "the router was not restarted")
+    _wait_for(lambda: listening(2), "the router did not start again")
+    up.sup.stop(["router"], timeout_s=30)
+    assert router.stop_record["clean"], router.stop_record
+    problems = up.sup.problems()
+    assert problems[0] == up.sup.failures[0]
+    assert any(p.startswith("router-0 crashed (exited with 255") for p in problems), problems
