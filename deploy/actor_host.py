@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import sys
 import time
 from pathlib import Path
@@ -26,7 +27,9 @@ from risnoma.deploy.supervisor import Child, Supervisor, pss_mb
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="risnoma actors", description=__doc__.split("\n")[0],
+    p = argparse.ArgumentParser(prog="risnoma actors",
+                                description="The actors of one host, forked from one fork server, watched and "
+                                            "restarted; a line per actor and its memory at the end.",
                                 epilog="Any other flag is an actor's (risnoma actor --help), given to each actor.")
     p.add_argument("--count", type=int, default=2, help="actors on this host (default 2)")
     p.add_argument("--logs", type=Path, default=None,
@@ -53,6 +56,8 @@ def main(argv: list[str]) -> int:
               "free id; status files go under --logs)", file=sys.stderr)
         return 2
     stop = setup_process("actors", "0", threads=0)
+    logging.getLogger().setLevel(logging.WARNING)
+    logging.getLogger("risnoma.up").setLevel(logging.ERROR)  # the supervisor's events are printed below, a line each
     logs = args.logs or Path("runs") / time.strftime("actors-%Y%m%d-%H%M%S")
     status_dir = logs / "status"
     forks = None
@@ -76,8 +81,12 @@ def main(argv: list[str]) -> int:
             sup.add(Child("actor", str(i), list(actor_argv), logs, forks=forks))
         print(f"{args.count} actors started (logs in {logs}); Ctrl-C stops them", flush=True)
         progress, memory = Every(args.every_s), Every(5.0, now=0.0)
+        told = 0
         while not stop.is_set():
             sup.poll()
+            for event in sup.events[told:]:  # a crash (with its error and log) and each restart
+                print(event, flush=True)
+            told = len(sup.events)
             if memory.due():
                 sample()
             running = [c for c in sup.children if c.alive()]
@@ -110,7 +119,9 @@ def main(argv: list[str]) -> int:
     if peak:
         print("memory (peak PSS, MB): " + ", ".join(f"{k} {v:.0f}" for k, v in peak.items())
               + f"; all {sum(peak.values()):.0f}")
-    print("OK: no actor restarted, every actor stopped cleanly" if not problems else
-          "FAILED: " + "; ".join(problems))
+    if problems:
+        print(f"FAILED ({len(problems)} problem(s)):\n" + "\n".join(f"  - {p}" for p in problems))
+    else:
+        print("OK: no actor restarted, every actor stopped cleanly")
     print(f"summary: {logs / 'summary.json'}")
     return 0 if not problems else 1

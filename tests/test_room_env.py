@@ -247,7 +247,7 @@ def test_an_explicit_device_steps_like_the_default_and_keeps_everything_on_it(fa
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     a, b = RoomEnv(config, batch_size=[6], seed=4), RoomEnv(config, batch_size=[6], seed=4, device=device)
     assert b.device == device and b.model.device == device
-    ga, gb = torch.Generator().manual_seed(1), torch.Generator(device=device).manual_seed(1)
+    ga = torch.Generator().manual_seed(1)  # one draw of actions for both: b gets a's, moved
     ta, tb = a.reset(), b.reset()
     for _ in range(25):
         ta["action"] = one_hot_action(masked_uniform(ta["action_mask"], config.nvec, ga), config.nvec)
