@@ -6,7 +6,7 @@ Runs `risnoma up` (router, recorder, predictor with a small fit, replay, learner
 --seconds of budget, alternately with the fork server (the default) and with `--no-fork`, --rounds
 times each, and reads every run's summary.json: each role's peak PSS (proportional set size: a
 page shared by k processes counts 1/k in each, so the sum over processes is what the host
-holds), their sum, the start-up (launch until every actor produced its first batch) and the
+holds; the sum of their peaks bounds it), that sum, the start-up (launch until every actor produced its first batch) and the
 learner's updates/s in the budget window. Prints the medians per mode and the ratios fork/no-fork;
 the last line reads `role memory fork/no-fork: R` (R: the sum over processes).
 """

@@ -118,7 +118,7 @@ def main(argv: list[str]) -> int:
               f"{r['acknowledged']}, restarts {r['restarts']}, {r['stop']['why'] if r['stop'] else 'not stopped'}")
     if peak:
         print("memory (peak PSS, MB): " + ", ".join(f"{k} {v:.0f}" for k, v in peak.items())
-              + f"; all {sum(peak.values()):.0f}")
+              + f"; sum of peaks {sum(peak.values()):.0f}")
     if problems:
         print(f"FAILED ({len(problems)} problem(s)):\n" + "\n".join(f"  - {p}" for p in problems))
     else:

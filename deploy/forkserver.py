@@ -5,8 +5,8 @@ before any role code runs; tensordict, torchrl and the roles' modules add ~200 M
 `risnoma up` therefore starts, next to the router, one fork server (`multiprocessing`'s
 "forkserver" context) that imports them all once (`risnoma.deploy.preload`); replay, learner,
 actors and the predictor are forked from it. Their imported pages stay shared copy-on-write, so
-a role costs the host its own work plus a share of one torch, and starts in ~0.1 s instead of
-~5 s (both measured in `bench/README.md`).
+a role costs the host its own work plus a share of one torch, and skips the imports at start:
+`up` is running in ~11 s instead of ~17 (both measured by `bench/role_memory.py`).
 
 A forked role is what `python -m risnoma.deploy.cli <command> ...` would be: the same `main(argv)`,
 its output in its log file, its own process group, SIGTERM when its parent (the server) dies, the

@@ -146,7 +146,7 @@ def print_summary(summary: dict[str, Any], out: Path) -> None:
     if summary.get("pss_mb"):
         pss = summary["pss_mb"]
         console.print("memory (peak PSS, MB): " + ", ".join(f"{k} {v:.0f}" for k, v in pss.items())
-                      + f"; all {sum(pss.values()):.0f}")
+                      + f"; sum of peaks {sum(pss.values()):.0f}")
     restarts = {k: v for k, v in summary["restarts"].items() if v}
     if restarts:
         console.print(f"[red]restarts: {restarts}[/red]")

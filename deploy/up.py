@@ -89,8 +89,8 @@ class UpConfig:
     """How long each role may take to come up (torch imports are slow on a busy machine)."""
     fork: bool = True
     """Fork replay, learner, actors and predictor from one process that imported torch and their
-    modules once (shared pages: less memory per role, each starts in ~0.1 s); --no-fork: each role
-    starts its own interpreter."""
+    modules once (shared pages: a third of the memory per role; no imports at each start); --no-fork:
+    each role starts its own interpreter."""
     view: bool = True
     """Show the live view (a line every few seconds when the output is not a terminal)."""
     ray: str | None = None
