@@ -165,14 +165,8 @@ class ForkServer:
 
     def alive(self) -> bool:
         """Whether the server still runs (when it dies, every role forked from it gets SIGTERM)."""
-        pid = self.pid
-        if pid is None:
-            return False
-        try:  # not waitpid: reaping it here would break multiprocessing's own check before the next fork
-            with open(f"/proc/{pid}/stat") as f:
-                return f.read().rsplit(")", 1)[1].split()[0] != "Z"
-        except OSError:
-            return False
+        pid = self.pid  # /proc, not waitpid: reaping it here would break multiprocessing's check before a fork
+        return pid is not None and _start_time(pid) is not None
 
     def launch(self, command_line: list[str], log_path: Path, env: dict[str, str], nice: int = 0) -> ForkedProcess:
         """Fork `risnoma <command_line>` with its output appended to `log_path`."""
