@@ -21,9 +21,9 @@ from pathlib import Path
 
 from risnoma.bus.process import STOP_DEADLINE_S, STOP_GRACE_S, setup_process
 from risnoma.bus.role import Every
-from risnoma.bus.roles import read_status
 from risnoma.deploy.forkserver import ForkServer
-from risnoma.deploy.supervisor import Child, Supervisor, pss_mb
+from risnoma.deploy.summary import memory_line
+from risnoma.deploy.supervisor import Child, Supervisor
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -37,12 +37,6 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--every-s", type=float, default=10.0, help="seconds between progress lines (default 10)")
     p.add_argument("--no-fork", action="store_true", help="each actor its own interpreter (no fork server)")
     return p
-
-
-def _statuses(status_dir: Path, child: Child) -> list[dict]:
-    """The status file of each of the child's incarnations (oldest first; those not written yet left out)."""
-    docs = [read_status(status_dir / f"{child.name}.{k}.json") for k in range(1, child.incarnation + 1)]
-    return [d for d in docs if d]
 
 
 def main(argv: list[str]) -> int:
@@ -66,15 +60,6 @@ def main(argv: list[str]) -> int:
         forks.start(["risnoma.actors.actor"], title=f"risnoma fork-server (actors, logs {logs})")
     sup = Supervisor(status_dir)
     peak: dict[str, float] = {}
-
-    def sample() -> None:
-        pids = {c.name: c.proc.pid for c in sup.children if c.alive()}
-        if forks is not None and forks.pid is not None:
-            pids["fork-server"] = forks.pid
-        for name, pid in pids.items():
-            if (mb := pss_mb(pid)) is not None:
-                peak[name] = max(mb, peak.get(name, 0.0))
-
     started = time.monotonic()
     try:
         for i in range(args.count):
@@ -88,13 +73,13 @@ def main(argv: list[str]) -> int:
                 print(event, flush=True)
             told = len(sup.events)
             if memory.due():
-                sample()
+                sup.sample_memory(peak, forks)
             running = [c for c in sup.children if c.alive()]
             if not running and all(c.proc is not None and c.proc.poll() == 0 for c in sup.children):
                 break  # every actor finished its work (--max-steps)
             if progress.due():
                 sent = sum(d.get("counters", {}).get("sent_transitions", 0)
-                           for c in sup.children for d in _statuses(status_dir, c))
+                           for c in sup.children for d in c.statuses(status_dir))
                 print(f"{time.monotonic() - started:6.0f} s: {len(running)}/{args.count} actors running, "
                       f"{sent} transitions sent, {sum(c.restarts for c in sup.children)} restarts", flush=True)
             stop.wait(0.5)
@@ -104,7 +89,7 @@ def main(argv: list[str]) -> int:
             forks.close()
     rows = []
     for c in sup.children:
-        docs = _statuses(status_dir, c)
+        docs = c.statuses(status_dir)
         rows.append({"actor": c.name, "ids": [d.get("id") for d in docs], "restarts": c.restarts,
                      "sent": sum(d.get("counters", {}).get("sent_transitions", 0) for d in docs),
                      "acknowledged": sum(d.get("counters", {}).get("acked_transitions", 0) for d in docs),
@@ -117,8 +102,7 @@ def main(argv: list[str]) -> int:
         print(f"{r['actor']}: bus id {'/'.join(map(str, r['ids'])) or '-'}, sent {r['sent']}, acknowledged "
               f"{r['acknowledged']}, restarts {r['restarts']}, {r['stop']['why'] if r['stop'] else 'not stopped'}")
     if peak:
-        print("memory (peak PSS, MB): " + ", ".join(f"{k} {v:.0f}" for k, v in peak.items())
-              + f"; sum of peaks {sum(peak.values()):.0f}")
+        print(memory_line(peak))
     if problems:
         print(f"FAILED ({len(problems)} problem(s)):\n" + "\n".join(f"  - {p}" for p in problems))
     else:

@@ -16,7 +16,6 @@ its own interpreter instead.
 """
 from __future__ import annotations
 
-import ctypes
 import multiprocessing
 import multiprocessing.forkserver
 import os
@@ -44,16 +43,9 @@ def _run_role(command_line: list[str], log_path: str, env: dict[str, str], nice:
     if server._forkserver_alive_fd is not None:  # noqa: SLF001 (multiprocessing has no public way)
         os.close(server._forkserver_alive_fd)
         server._forkserver_alive_fd = None
-    parent = os.getppid()
-    try:
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except OSError:
-        pass
-    if os.getppid() != parent:  # the server died before the parent-death signal was set: it will never come
-        sys.exit(1)
-    os.setpgrp()
-    if nice:
-        os.nice(nice)
+    from risnoma.deploy.supervisor import child_setup
+
+    child_setup(nice)()  # parent-death SIGTERM, its own process group, niceness: as a Popen child
     fd = os.open(log_path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
     os.dup2(fd, 1)
     os.dup2(fd, 2)

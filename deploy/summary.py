@@ -108,6 +108,12 @@ def build_summary(snap: RunSnapshot, failed_start: bool = False, optimal: dict[s
     }
 
 
+def memory_line(pss_mb: dict[str, float]) -> str:
+    """`memory (peak PSS, MB): router-0 62, ...; sum of peaks N` (what `up` and `actors` print)."""
+    return ("memory (peak PSS, MB): " + ", ".join(f"{k} {v:.0f}" for k, v in pss_mb.items())
+            + f"; sum of peaks {sum(pss_mb.values()):.0f}")
+
+
 def print_summary(summary: dict[str, Any], out: Path) -> None:
     console = Console()
     table = Table(title=f"run {summary['run']}: per actor")
@@ -144,9 +150,7 @@ def print_summary(summary: dict[str, Any], out: Path) -> None:
     if summary.get("startup_s"):
         console.print(f"started in {summary['startup_s']:.1f} s (until every actor was producing)")
     if summary.get("pss_mb"):
-        pss = summary["pss_mb"]
-        console.print("memory (peak PSS, MB): " + ", ".join(f"{k} {v:.0f}" for k, v in pss.items())
-                      + f"; sum of peaks {sum(pss.values()):.0f}")
+        console.print(memory_line(summary["pss_mb"]))
     restarts = {k: v for k, v in summary["restarts"].items() if v}
     if restarts:
         console.print(f"[red]restarts: {restarts}[/red]")

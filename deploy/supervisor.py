@@ -18,6 +18,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from risnoma.bus.roles import read_status
+
 log = logging.getLogger("risnoma.up")
 
 
@@ -45,11 +47,14 @@ class GroupPopen(subprocess.Popen):
 
 
 def child_setup(nice: int):
-    def setup() -> None:  # runs in the child between fork and exec
+    def setup() -> None:  # runs in the child after the fork (before exec, or before the forked role)
+        parent = os.getppid()
         try:
             ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
         except OSError:
             pass
+        if os.getppid() != parent:  # the parent died before the parent-death signal was set: it will never come
+            os._exit(1)
         os.setpgrp()
         if nice:
             os.nice(nice)
@@ -88,8 +93,14 @@ class Child:
     def name(self) -> str:
         return f"{self.role}-{self.ident}"
 
-    def status_path(self, status_dir: Path) -> Path:
-        return status_dir / f"{self.name}.{self.incarnation}.json"
+    def status_path(self, status_dir: Path, incarnation: int = 0) -> Path:
+        """Its status file (of this incarnation, or of `incarnation`)."""
+        return status_dir / f"{self.name}.{incarnation or self.incarnation}.json"
+
+    def statuses(self, status_dir: Path) -> list[dict]:
+        """The status file of each incarnation, oldest first (those not written yet left out)."""
+        docs = [read_status(self.status_path(status_dir, k)) for k in range(1, self.incarnation + 1)]
+        return [d for d in docs if d]
 
     @property
     def log_path(self) -> Path:
@@ -236,6 +247,18 @@ class Supervisor:
                 c.restart_at = None
                 c.start(self.status_dir)
                 self.events.append(f"{c.name} restarted (restart {c.restarts})")
+
+    def sample_memory(self, peaks: dict[str, float], forks: Any = None) -> None:
+        """Each local child's PSS now into `peaks` (name -> MB, the highest seen), and the fork
+        server's as "fork-server" (what its roles share is split among them and it). Children
+        placed on other hosts are not read."""
+        pids = {c.name: c.proc.pid for c in self.children if c.launcher is None and c.alive()}
+        if forks is not None and forks.pid is not None:
+            pids["fork-server"] = forks.pid
+        for name, pid in pids.items():
+            value = pss_mb(pid)
+            if value is not None:
+                peaks[name] = max(value, peaks.get(name, 0.0))
 
     def by_role(self, role: str) -> list[Child]:
         return [c for c in self.children if c.role == role]

@@ -37,7 +37,7 @@ from risnoma.deploy.fleet import Fleet
 from risnoma.deploy.forkserver import ForkServer
 from risnoma.deploy.snapshot import ChildState, Guest, RunSnapshot
 from risnoma.bus.role import Every
-from risnoma.deploy.supervisor import Child, Supervisor, pss_mb
+from risnoma.deploy.supervisor import Child, Supervisor
 from risnoma.learner.optimal import describe
 from risnoma.deploy.view import LiveView
 
@@ -230,7 +230,7 @@ class Up:
         while waiting:
             self._check_interrupted()
             for child in list(waiting):
-                doc = read_status(self.status_dir / f"{child.name}.{child.incarnation}.json") or {}
+                doc = read_status(child.status_path(self.status_dir)) or {}
                 if doc.get("counters", {}).get("sent_batches", 0) > 0:
                     waiting.remove(child)  # producing: what happens to it later is the supervisor's
                 elif not child.alive():
@@ -248,8 +248,7 @@ class Up:
         for c in self.sup.children:
             if c.launcher is not None and c.proc is not None:
                 c.proc.poll()  # a placed role's status file and log are copied back here (at most once a second)
-            docs = [read_status(self.status_dir / f"{c.name}.{k}.json") for k in range(1, c.incarnation + 1)]
-            out[c.name] = [d for d in docs if d]
+            out[c.name] = c.statuses(self.status_dir)
         return out
 
     def snapshot(self) -> RunSnapshot:
@@ -277,17 +276,6 @@ class Up:
                            replay_queue_max=self.replay_queue_max, backlog_at_stop=self.backlog_at_stop,
                            guests=guests, joined=joined, pss_mb={k: round(v, 1) for k, v in self.pss.items()},
                            startup_s=self.startup_s)
-
-    def sample_memory(self) -> None:
-        """Each local child's PSS now, kept as its peak (placed roles run on other hosts: not read),
-        and the fork server's (what the roles forked from it share is split among them and it)."""
-        pids = {c.name: c.proc.pid for c in self.sup.children if c.launcher is None and c.alive()}
-        if self.forks is not None and self.forks.pid is not None:
-            pids["fork-server"] = self.forks.pid
-        for name, pid in pids.items():
-            value = pss_mb(pid)
-            if value is not None:
-                self.pss[name] = max(value, self.pss.get(name, 0.0))
 
     def check_fork_server(self) -> None:
         """A fork server that died took its roles with it (each stops on its parent-death SIGTERM;
@@ -434,7 +422,7 @@ class Up:
                 with view.live():
                     while not stop.is_set():
                         if memory.due():
-                            self.sample_memory()
+                            self.sup.sample_memory(self.pss, self.forks)
                         now = self.progress()
                         self.replay_queue_max = max(self.replay_queue_max, now["replay_queue"])
                         if self.budget_reached(now):
