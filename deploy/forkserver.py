@@ -34,7 +34,7 @@ ONE_THREAD = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THRE
 TITLE = "RISNOMA_FORK_SERVER_TITLE"  # the server's command line in `ps` (PRELOAD sets it)
 
 
-def _run_role(command_line: list[str], log_path: str, env: dict[str, str], nice: int) -> None:
+def _run_role(command_line: list[str], log_path: str, env: dict[str, str], nice: int, idle: bool) -> None:
     """In the forked child: become a role process like a fresh one, then run the command."""
     signal.signal(signal.SIGTERM, signal.SIG_DFL)  # the server ignores it (preload); a role starts with the default
     # The server passes every child the write end of `up`'s "alive" pipe; a child that kept it would
@@ -45,7 +45,7 @@ def _run_role(command_line: list[str], log_path: str, env: dict[str, str], nice:
         server._forkserver_alive_fd = None
     from risnoma.deploy.supervisor import child_setup
 
-    child_setup(nice)()  # parent-death SIGTERM, its own process group, niceness: as a Popen child
+    child_setup(nice, idle)()  # parent-death SIGTERM, its own process group, CPU share: as a Popen child
     fd = os.open(log_path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
     os.dup2(fd, 1)
     os.dup2(fd, 2)
@@ -160,10 +160,11 @@ class ForkServer:
         pid = self.pid  # /proc, not waitpid: reaping it here would break multiprocessing's check before a fork
         return pid is not None and _start_time(pid) is not None
 
-    def launch(self, command_line: list[str], log_path: Path, env: dict[str, str], nice: int = 0) -> ForkedProcess:
+    def launch(self, command_line: list[str], log_path: Path, env: dict[str, str], nice: int = 0,
+               idle: bool = False) -> ForkedProcess:
         """Fork `risnoma <command_line>` with its output appended to `log_path`."""
         self._ensure_running()
-        process = self._context.Process(target=_run_role, args=(command_line, str(log_path), env, nice),
+        process = self._context.Process(target=_run_role, args=(command_line, str(log_path), env, nice, idle),
                                         name=" ".join(command_line[:1]), daemon=True)
         process.start()
         return ForkedProcess(process, command_line)

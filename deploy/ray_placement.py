@@ -44,7 +44,7 @@ class _RoleProcess:
     """Runs one role's command on its node (the body of the Ray actor)."""
 
     def start(self, cmd: list[str], env: dict[str, str], files: dict[str, bytes], name: str, run: str,
-              nice: int) -> tuple[int, str]:
+              nice: int, idle: bool) -> tuple[int, str]:
         import tempfile
 
         import ray
@@ -65,7 +65,7 @@ class _RoleProcess:
         out = open(self.log, "ab")
         cmd = [sys.executable, *cmd[1:]]  # this node's Python, not the driver's path to its own
         self.proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env={**os.environ, **env},
-                                     cwd=self.dir, preexec_fn=child_setup(nice))
+                                     cwd=self.dir, preexec_fn=child_setup(nice, idle))
         out.close()
         return self.proc.pid, ray.util.get_node_ip_address()
 
@@ -230,7 +230,7 @@ class RayLauncher:
             files["--config"] = Path(cmd[cmd.index("--config") + 1]).read_bytes()
         actor = self._cls.options(name=None, **self.placement(child.role)).remote()
         pid, node_ip = ray.get(actor.start.remote(cmd, env, files, f"{child.name}.{child.incarnation}", self.run,
-                                                  child.nice), timeout=300)
+                                                  child.nice, child.idle), timeout=300)
         child.node = node_ip
         log.info("placed %s on %s (pid %d there)", child.name, node_ip, pid)
         return RayProcess(actor, pid, node_ip, child.log_path, status_path)

@@ -46,7 +46,11 @@ class GroupPopen(subprocess.Popen):
             pass
 
 
-def child_setup(nice: int):
+def child_setup(nice: int, idle: bool = False):
+    """What a role's process does first, before exec or before the forked role runs: die with its
+    parent (SIGTERM), lead its own process group, take its CPU share (`nice`; `idle`: SCHED_IDLE,
+    run only on CPU time no other process wants)."""
+
     def setup() -> None:  # runs in the child after the fork (before exec, or before the forked role)
         parent = os.getppid()
         try:
@@ -58,6 +62,8 @@ def child_setup(nice: int):
         os.setpgrp()
         if nice:
             os.nice(nice)
+        if idle:
+            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
     return setup
 
 
@@ -74,6 +80,7 @@ class Child:
     status: bool = True  # the role takes --status-file
     command: str = ""  # the `risnoma` sub-command, when it is not the role's name
     nice: int = 0  # CPU niceness: actors yield the cores to the learner and the replay
+    idle: bool = False  # SCHED_IDLE: only CPU time no other process wants (actors beside a learner)
     proc: subprocess.Popen | None = None
     incarnation: int = 0
     restarts: int = 0
@@ -130,9 +137,9 @@ class Child:
             return
         if self.forks is not None:
             out.close()
-            self.proc = self.forks.launch([self.command or self.role, *argv], self.log_path, env, self.nice)
+            self.proc = self.forks.launch([self.command or self.role, *argv], self.log_path, env, self.nice, self.idle)
         else:
-            self.proc = GroupPopen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env, preexec_fn=child_setup(self.nice))
+            self.proc = GroupPopen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env, preexec_fn=child_setup(self.nice, self.idle))
             out.close()
         log.info("started %s (pid %d)", self.name, self.proc.pid)
 
@@ -219,8 +226,24 @@ class Supervisor:
         child.start(self.status_dir)
         return child
 
+    def check_fork_servers(self) -> None:
+        """A fork server that died took its roles with it (each stops on its parent-death SIGTERM;
+        `poll` sees exit 255 once it is gone and restarts it): say why, once, in the problems of
+        the run, and start a new server now (its imports run during the back-off)."""
+        servers = {id(c.forks): c.forks for c in self.children if c.forks is not None}
+        for forks in servers.values():
+            if forks.pid is None or forks.alive():
+                continue
+            why = f"the fork server (pid {forks.pid}) died: every role forked from it stopped"
+            log.error("%s", why)
+            self.failures.append(why)
+            self.events.append(why)
+            forks.restart()
+
     def poll(self) -> None:
-        """Restart crashed children whose back-off has passed; note what happened."""
+        """Restart crashed children whose back-off has passed (and a dead fork server at once);
+        note what happened."""
+        self.check_fork_servers()
         now = time.monotonic()
         for c in self.children:
             if c.stopping or c.proc is None or not c.restart:

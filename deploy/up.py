@@ -85,6 +85,10 @@ class UpConfig:
     """Rooms per actor (0: the [actor] table's value)."""
     actor_nice: int = 10
     """CPU niceness of actors: the learner and replay get the cores first, actors use the rest."""
+    actor_idle: bool = True
+    """Run actors under SCHED_IDLE as well: only on CPU time no other process wants, so the learner
+    keeps its core (niceness alone still lets actors preempt it: 135 against 124 updates/s with
+    2 actors of 64 rooms here)."""
     startup_timeout_s: float = 120.0
     """How long each role may take to come up (torch imports are slow on a busy machine)."""
     fork: bool = True
@@ -202,8 +206,8 @@ class Up:
         actors = []
         for i in range(cfg.actors):
             argv = [*self._common(str(i)), *self.actor_flags] + (["--envs", str(cfg.envs)] if cfg.envs else [])
-            actors.append(Child("actor", str(i), argv, logs, nice=cfg.actor_nice, launcher=self.launcher,
-                                forks=self.forks))
+            actors.append(Child("actor", str(i), argv, logs, nice=cfg.actor_nice, idle=cfg.actor_idle,
+                                launcher=self.launcher, forks=self.forks))
         return actors
 
     def start(self, session) -> None:
@@ -276,18 +280,6 @@ class Up:
                            replay_queue_max=self.replay_queue_max, backlog_at_stop=self.backlog_at_stop,
                            guests=guests, joined=joined, pss_mb={k: round(v, 1) for k, v in self.pss.items()},
                            startup_s=self.startup_s)
-
-    def check_fork_server(self) -> None:
-        """A fork server that died took its roles with it (each stops on its parent-death SIGTERM;
-        the supervisor sees exit 255 once it is gone and restarts it): say why, once, in the
-        problems of the run, and start a new server now (its imports run during the back-off)."""
-        if self.forks is None or self.forks.pid is None or self.forks.alive():
-            return
-        why = f"the fork server (pid {self.forks.pid}) died: every role forked from it stopped"
-        log.error("%s", why)
-        self.sup.failures.append(why)
-        self.sup.events.append(why)
-        self.forks.restart()
 
     def progress(self) -> dict[str, int]:
         """What the status files say now (up to half a second old): learner updates, transitions
@@ -427,7 +419,6 @@ class Up:
                         self.replay_queue_max = max(self.replay_queue_max, now["replay_queue"])
                         if self.budget_reached(now):
                             break
-                        self.check_fork_server()
                         self.sup.poll()
                         view.refresh()
                         stop.wait(0.5)

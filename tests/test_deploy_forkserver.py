@@ -88,6 +88,27 @@ def test_one_sigterm_stops_a_forked_role_cleanly(tmp_path: Path, server: ForkSer
     assert sup.problems() == []
 
 
+@pytest.mark.parametrize("forked", [True, False], ids=["forked", "own-interpreter"])
+def test_a_role_runs_at_its_cpu_share(tmp_path: Path, server: ForkServer, forked: bool) -> None:
+    """`up` starts actors niced and under SCHED_IDLE (the learner keeps its core): both ways of
+    starting a role give it both; a role without them keeps the normal policy."""
+    sup = Supervisor(tmp_path / "status")
+    forks = server if forked else None
+    idle = sup.add(Child("router", "0", ["--listen", f"tcp/127.0.0.1:{_port()}"], tmp_path / "logs", threads=0,
+                         status=False, forks=forks, nice=7, idle=True))
+    plain = sup.add(Child("router", "1", ["--listen", f"tcp/127.0.0.1:{_port()}"], tmp_path / "logs", threads=0,
+                          status=False, forks=forks))
+    for child in (idle, plain):
+        _wait_for(lambda: "listening on" in child.log_path.read_text(), f"{child.name} did not start")
+    assert os.sched_getscheduler(idle.proc.pid) == os.SCHED_IDLE
+    ours = os.getpriority(os.PRIO_PROCESS, 0)  # niceness adds to what the launcher has
+    assert os.getpriority(os.PRIO_PROCESS, idle.proc.pid) == min(ours + 7, 19)
+    assert os.sched_getscheduler(plain.proc.pid) == os.SCHED_OTHER
+    assert os.getpriority(os.PRIO_PROCESS, plain.proc.pid) == ours
+    sup.stop(["router"], timeout_s=30)
+    assert sup.problems() == []
+
+
 def test_the_server_outlives_a_sigterm_meant_for_up(tmp_path: Path, server: ForkServer) -> None:
     """A stop signal to `up`'s process group reaches the server too: it must not die of it (its
     death would SIGTERM every role at once, on top of the one `up` sends each)."""
@@ -173,28 +194,27 @@ def test_a_dead_fork_server_fails_the_run_and_its_roles_restart_from_a_new_one(t
                                                                                 server: ForkServer) -> None:
     """Its roles stop on their parent-death SIGTERM: each counts as running until it is gone (no
     second copy started beside one still stopping), then as a crash (exit 255: its status died
-    with the server) that is restarted, from a new server; the run names the server's death."""
-    from risnoma.deploy.up import Up, UpConfig
-
-    up = Up(UpConfig(out=tmp_path / "run", port=1))
-    up.forks = server
-    router = up.sup.add(_router(tmp_path, server))
+    with the server) that is restarted, from a new server; the run names the server's death (the
+    supervisor's poll does, so `up` and `risnoma actors` both say it)."""
+    sup = Supervisor(tmp_path / "status")
+    router = sup.add(_router(tmp_path, server))
     listening = lambda n: router.log_path.read_text().count("listening on") >= n  # noqa: E731
     _wait_for(lambda: listening(1), "the forked router did not start")
     old, pid = server.pid, router.proc.pid
     os.kill(old, signal.SIGKILL)
     _wait_for(lambda: not server.alive(), "the fork server did not die")
-    up.check_fork_server()
-    up.check_fork_server()  # once per death
-    assert len(up.sup.failures) == 1 and f"fork server (pid {old}) died" in up.sup.failures[0]
+    sup.poll()
+    sup.poll()  # once per death
+    assert len(sup.failures) == 1 and f"fork server (pid {old}) died" in sup.failures[0]
+    assert sup.events[0] == sup.failures[0]
     assert server.pid not in (None, old) and server.alive()
     _wait_for(lambda: router.proc.poll() is not None, "the router did not stop on its parent-death SIGTERM")
     assert not _alive(pid) and router.proc.returncode == 255
     assert "SIGTERM received" in router.log_path.read_text()
-    _wait_for(lambda: (up.sup.poll(), router.restarts == 1)[1], "the router was not restarted")
+    _wait_for(lambda: (sup.poll(), router.restarts == 1)[1], "the router was not restarted")
     _wait_for(lambda: listening(2), "the router did not start again")
-    up.sup.stop(["router"], timeout_s=30)
+    sup.stop(["router"], timeout_s=30)
     assert router.stop_record["clean"], router.stop_record
-    problems = up.sup.problems()
-    assert problems[0] == up.sup.failures[0]
+    problems = sup.problems()
+    assert problems[0] == sup.failures[0]
     assert any(p.startswith("router-0 crashed (exited with 255") for p in problems), problems

@@ -4,10 +4,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from torchrl.envs.utils import check_env_specs
 
 from risnoma.actors.room import ConfigError, RoomConfig, RoomEnv, endpoint_sets, run_episodes
-from risnoma.actors.room.geometry import STAY
+from risnoma.actors.room.geometry import STAY, UNREACHABLE, Geometry, _wavefront
 from risnoma.actors.room.policies import RandomPolicy, greedy_policy, masked_uniform, one_hot_action, shortest_policy
 
 
@@ -262,3 +264,45 @@ def test_an_explicit_device_steps_like_the_default_and_keeps_everything_on_it(fa
         assert tensor.device == device, name
     with pytest.raises(ValueError, match="the room model is on"):
         RoomEnv(config, model=b.model, device="meta")
+
+
+def _bfs(free: np.ndarray, goal: int) -> np.ndarray:
+    """Distances from `goal` over free cells, 4 neighbours, searched cell by cell (the oracle)."""
+    from collections import deque
+
+    nx, ny = free.shape
+    dist = np.full(nx * ny, UNREACHABLE, dtype=np.int64)
+    dist[goal] = 0
+    queue = deque([goal])
+    while queue:
+        c = queue.popleft()
+        x, y = divmod(c, ny)
+        for tx, ty in ((x + 1, y), (x - 1, y), (x, y + 1), (x, y - 1)):
+            if 0 <= tx < nx and 0 <= ty < ny and free[tx, ty] and dist[tx * ny + ty] == UNREACHABLE:
+                dist[tx * ny + ty] = dist[c] + 1
+                queue.append(tx * ny + ty)
+    return dist
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(1, 9), st.integers(1, 9), st.data())
+def test_geodesic_maps_on_any_grid(nx, ny, data):
+    """Walls that cut the grid in parts, single cells, rows of one: the maps are the plain BFS's
+    (UNREACHABLE behind walls and in obstacle cells)."""
+    cells = data.draw(st.lists(st.booleans(), min_size=nx * ny, max_size=nx * ny))
+    free = np.array(cells, dtype=bool).reshape(nx, ny)
+    free.flat[data.draw(st.integers(0, nx * ny - 1))] = True
+    goals = np.flatnonzero(free)
+    maps = _wavefront(free, goals)
+    assert maps.shape == (len(goals), nx * ny) and maps.dtype == np.int64
+    for row, goal in zip(maps, goals):
+        np.testing.assert_array_equal(row, _bfs(free, int(goal)))
+
+
+def test_default_room_geodesics_match_the_per_goal_search():
+    geo = Geometry(RoomConfig())
+    maps = geo.all_geodesics()
+    assert maps.shape == (len(geo.goal_cells), geo.n_cells)
+    for k in range(0, len(geo.goal_cells), 29):
+        np.testing.assert_array_equal(maps[k], geo.geodesic(int(geo.goal_cells[k])))
+    assert (maps[:, ~geo.free.reshape(-1)] == UNREACHABLE).all()

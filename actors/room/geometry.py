@@ -4,6 +4,8 @@ from __future__ import annotations
 from collections import deque
 
 import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import shortest_path
 
 from risnoma.actors.room.config import RoomConfig, in_band
 
@@ -53,27 +55,23 @@ def segments_blocked(p: np.ndarray, q: np.ndarray, boxes: np.ndarray, eps: float
 _GEODESIC_CACHE: dict[tuple, np.ndarray] = {}
 
 
-def _wavefront(free: np.ndarray, goals: np.ndarray, ny: int) -> np.ndarray:
-    """4-neighbour BFS distances from each goal (flat index) over the free cells: (G, nx * ny)."""
-    g = len(goals)
-    nx = free.shape[0]
-    dist = np.full((g, nx, ny), UNREACHABLE, dtype=np.int64)
-    frontier = np.zeros((g, nx, ny), dtype=bool)
-    frontier[np.arange(g), goals // ny, goals % ny] = True
-    visited = frontier.copy()
-    dist[frontier] = 0
-    level = 0
-    while frontier.any():
-        level += 1
-        grown = np.zeros_like(frontier)
-        grown[:, 1:, :] |= frontier[:, :-1, :]
-        grown[:, :-1, :] |= frontier[:, 1:, :]
-        grown[:, :, 1:] |= frontier[:, :, :-1]
-        grown[:, :, :-1] |= frontier[:, :, 1:]
-        frontier = grown & free[None] & ~visited
-        visited |= frontier
-        dist[frontier] = level
-    return dist.reshape(g, nx * ny)
+def _wavefront(free: np.ndarray, goals: np.ndarray) -> np.ndarray:
+    """4-neighbour BFS distances from each goal (flat index) over the free cells: (G, nx * ny) int64,
+    UNREACHABLE where no path of free cells leads (obstacle cells included).
+
+    scipy's breadth-first shortest paths (`csgraph.shortest_path`, unweighted) on the grid graph of
+    free cells: 0.1 s for the default room's 580 goal cells, where a numpy wavefront took 0.9 s in
+    every process that built a room (statsmodels already brings scipy).
+    """
+    nx, ny = free.shape
+    cell = np.arange(nx * ny).reshape(nx, ny)
+    right = free[:-1, :] & free[1:, :]  # free neighbours along x, then along y
+    up = free[:, :-1] & free[:, 1:]
+    a = np.concatenate([cell[:-1, :][right], cell[:, :-1][up]])
+    b = np.concatenate([cell[1:, :][right], cell[:, 1:][up]])
+    graph = coo_matrix((np.ones(len(a)), (a, b)), shape=(nx * ny, nx * ny)).tocsr()
+    dist = shortest_path(graph, directed=False, unweighted=True, indices=np.asarray(goals, dtype=np.int64))
+    return np.where(np.isfinite(dist), dist, UNREACHABLE).astype(np.int64).reshape(len(goals), nx * ny)
 
 
 class Geometry:
@@ -154,12 +152,13 @@ class Geometry:
     def all_geodesics(self) -> np.ndarray:
         """Distance maps from every goal-band cell: (n_goal_cells, n_cells), row k for goal_cells[k].
 
-        One wavefront for all goals at once (a multi-source BFS on the grid, vectorised over
-        goals); cached per room layout, since every env of a process needs the same maps.
+        One breadth-first search per goal on the grid graph (`_wavefront`; `geodesic` is the same
+        distance for one goal, searched cell by cell); cached per room layout, since every env of
+        a process needs the same maps.
         """
         key = (self.nx, self.ny, self.boxes.tobytes(), self.goal_cells.tobytes())
         if key not in _GEODESIC_CACHE:
-            _GEODESIC_CACHE[key] = _wavefront(self.free, self.goal_cells, self.ny)
+            _GEODESIC_CACHE[key] = _wavefront(self.free, self.goal_cells)
         return _GEODESIC_CACHE[key]
 
     # ---- blockage ---------------------------------------------------------------------
