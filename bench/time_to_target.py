@@ -2,7 +2,7 @@
 
     python bench/time_to_target.py [--seeds 3 4 5] [--actors 1 2] [--max-minutes 4]
                                    [--target rate-aware|shortest|greedy|NUMBER] [--fraction 0.6] [--sets 10]
-                                   [--set replay.samples_per_insert=4 ...] [--no-single]
+                                   [--set replay.samples_per_insert=4 ...] [--no-single] [--smooth K]
 
 Each run is a real command line, timed from its launch to when it is stopped (SIGINT at
 --max-minutes, or at its own end): `risnoma train --frames 140000` (one process, one thread:
@@ -16,6 +16,9 @@ the target: 0.6 of the `rate-aware` planner's on those sets by default, with 0.5
 it reported beside (`shortest` is no bar here: an untrained network's masked greedy already
 matches it). Sample efficiency is reported too: updates and transitions at the target. The curves
 are kept (<out>/<run>.json): `--score-only` reports other targets from them without running again.
+A greedy curve jumps by up to ~100 between snapshots, so the first snapshot at a target is partly
+luck: `--smooth K` scores the mean of K consecutive snapshots instead (a target held for K - 1
+intervals; its time is the window's last snapshot).
 
 Prints one row per run, then per target and configuration the median and range over seeds, and
 the ratios up/single of the medians; the last line reads `time-to-target up/single: R` (R for the
@@ -143,11 +146,13 @@ def curve(run: dict, room, sets) -> list[dict]:  # type: ignore[no-untyped-def]
     return points
 
 
-def at_target(record: dict, target: float, cap_s: float) -> dict:
-    """The first point of a run's curve at or above `target`; not reached: the cap, marked."""
-    for p in record["curve"]:
-        if p["sum_rate"] >= target:
-            return {**p, "reached": True}
+def at_target(record: dict, target: float, cap_s: float, smooth: int = 1) -> dict:
+    """The first point of a run's curve at or above `target` (with `smooth` > 1: the first whose
+    mean with the `smooth` - 1 points before it is); not reached: the cap, marked."""
+    curve = record["curve"]
+    for i in range(smooth - 1, len(curve)):
+        if statistics.fmean(p["sum_rate"] for p in curve[i - smooth + 1:i + 1]) >= target:
+            return {**curve[i], "reached": True}
     return {"seconds": cap_s, "updates": None, "transitions": None, "reached": False}
 
 
@@ -166,7 +171,12 @@ def main() -> int:
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="change deploy/local.toml for every run (repeatable), e.g. replay.samples_per_insert=4")
     p.add_argument("--no-single", action="store_true", help="only the `up` runs")
+    p.add_argument("--smooth", type=int, default=1, metavar="K",
+                   help="score the mean of K consecutive snapshots (a target held, not one lucky snapshot); "
+                        "1: the first snapshot at the target")
     args = p.parse_args()
+    if args.smooth < 1:
+        p.error(f"--smooth {args.smooth}: needs K >= 1")
     for setting in args.set:
         _override({}, setting)  # a malformed --set fails before any run
     import torch
@@ -184,8 +194,8 @@ def main() -> int:
     what = f"{args.fraction:g} x {args.target}" if args.target in planners else "given"
     print(f"held-out sets: {args.sets} (seed {HELD_OUT_SEED}); planners' sum-rate on them: "
           + ", ".join(f"{k} {v:.1f}" for k, v in planners.items()) + f"; target {target:.1f} ({what})")
-    print(f"each run capped at {args.max_minutes:g} min from its launch; snapshots every {args.snapshot_every_s:g} s",
-          flush=True)
+    print(f"each run capped at {args.max_minutes:g} min from its launch; snapshots every {args.snapshot_every_s:g} s"
+          + (f"; scored on the mean of {args.smooth} consecutive snapshots" if args.smooth > 1 else ""), flush=True)
     args.out.mkdir(parents=True, exist_ok=True)
     if args.set:
         print("settings changed from deploy/local.toml: " + ", ".join(args.set))
@@ -219,7 +229,7 @@ def main() -> int:
         print(f"{'config':>8} {'reached':>8} {'median s':>9} {'range s':>15} {'updates':>9} {'transitions':>12}")
         for kind, n in plan:
             label = "single" if kind == "single" else f"up {n}"
-            hits = [at_target(r, target, cap) for r in records if r["kind"] == kind and r["actors"] == n]
+            hits = [at_target(r, target, cap, args.smooth) for r in records if r["kind"] == kind and r["actors"] == n]
             if not hits:
                 continue
             secs = [h["seconds"] for h in hits]
