@@ -63,7 +63,10 @@ def child_setup(nice: int, idle: bool = False):
         if nice:
             os.nice(nice)
         if idle:
-            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+            try:
+                os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+            except OSError:  # a sandbox that refuses it: the role runs at its niceness alone
+                pass
     return setup
 
 
