@@ -59,9 +59,9 @@ def server():
     assert not _alive(pid)
 
 
-def _router(tmp_path: Path, forks: ForkServer) -> Child:
-    return Child("router", "0", ["--listen", f"tcp/127.0.0.1:{_port()}"], tmp_path / "logs", threads=0,
-                 status=False, forks=forks)
+def _router(tmp_path: Path, forks: ForkServer | None, ident: str = "0", **child: object) -> Child:
+    return Child("router", ident, ["--listen", f"tcp/127.0.0.1:{_port()}"], tmp_path / "logs", threads=0,
+                 status=False, forks=forks, **child)
 
 
 def test_a_forked_command_exits_with_its_status_and_logs_its_output(tmp_path: Path, server: ForkServer) -> None:
@@ -94,10 +94,8 @@ def test_a_role_runs_at_its_cpu_share(tmp_path: Path, server: ForkServer, forked
     starting a role give it both; a role without them keeps the normal policy."""
     sup = Supervisor(tmp_path / "status")
     forks = server if forked else None
-    idle = sup.add(Child("router", "0", ["--listen", f"tcp/127.0.0.1:{_port()}"], tmp_path / "logs", threads=0,
-                         status=False, forks=forks, nice=7, idle=True))
-    plain = sup.add(Child("router", "1", ["--listen", f"tcp/127.0.0.1:{_port()}"], tmp_path / "logs", threads=0,
-                          status=False, forks=forks))
+    idle = sup.add(_router(tmp_path, forks, nice=7, idle=True))
+    plain = sup.add(_router(tmp_path, forks, "1"))
     for child in (idle, plain):
         _wait_for(lambda: "listening on" in child.log_path.read_text(), f"{child.name} did not start")
     assert os.sched_getscheduler(idle.proc.pid) == os.SCHED_IDLE

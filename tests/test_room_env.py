@@ -304,5 +304,7 @@ def test_default_room_geodesics_match_the_per_goal_search():
     maps = geo.all_geodesics()
     assert maps.shape == (len(geo.goal_cells), geo.n_cells)
     for k in range(0, len(geo.goal_cells), 29):
-        np.testing.assert_array_equal(maps[k], geo.geodesic(int(geo.goal_cells[k])))
+        goal = int(geo.goal_cells[k])
+        np.testing.assert_array_equal(maps[k], _bfs(geo.free, goal))
+        np.testing.assert_array_equal(geo.geodesic(goal), maps[k])
     assert (maps[:, ~geo.free.reshape(-1)] == UNREACHABLE).all()

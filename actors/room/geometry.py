@@ -1,8 +1,6 @@
 """Geometry of the room: cells, free cells, geodesic distances and link blockage (room.md 1-2)."""
 from __future__ import annotations
 
-from collections import deque
-
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import shortest_path
@@ -134,27 +132,15 @@ class Geometry:
 
         Obstacle cells and unreachable cells get UNREACHABLE. Results are cached per goal.
         """
-        if goal in self._distance_cache:
-            return self._distance_cache[goal]
-        free = self.free.reshape(-1)
-        dist = np.full(self.n_cells, UNREACHABLE, dtype=np.int64)
-        dist[goal] = 0
-        queue = deque([goal])
-        while queue:
-            c = queue.popleft()
-            for n in self.neighbours[c]:
-                if n >= 0 and free[n] and dist[n] == UNREACHABLE:
-                    dist[n] = dist[c] + 1
-                    queue.append(n)
-        self._distance_cache[goal] = dist
-        return dist
+        if goal not in self._distance_cache:
+            self._distance_cache[goal] = _wavefront(self.free, np.array([goal]))[0]
+        return self._distance_cache[goal]
 
     def all_geodesics(self) -> np.ndarray:
         """Distance maps from every goal-band cell: (n_goal_cells, n_cells), row k for goal_cells[k].
 
-        One breadth-first search per goal on the grid graph (`_wavefront`; `geodesic` is the same
-        distance for one goal, searched cell by cell); cached per room layout, since every env of
-        a process needs the same maps.
+        One breadth-first search per goal on the grid graph (`_wavefront`, as `geodesic` for one
+        goal); cached per room layout, since every env of a process needs the same maps.
         """
         key = (self.nx, self.ny, self.boxes.tobytes(), self.goal_cells.tobytes())
         if key not in _GEODESIC_CACHE:
