@@ -3,13 +3,15 @@
     python bench/time_to_target.py [--seeds 3 4 5] [--actors 1 2] [--max-minutes 4]
                                    [--target rate-aware|shortest|greedy|NUMBER] [--fraction 0.6] [--sets 10]
                                    [--set replay.samples_per_insert=4 ...] [--no-single] [--smooth K]
+                                   [--snapshot-every-s 2] [--greedy-net target|online]
 
 Each run is a real command line, timed from its launch to when it is stopped (SIGINT at
 --max-minutes, or at its own end): `risnoma train --frames 140000` (one process, one thread:
 acting and learning take turns) and `risnoma up --actors N --no-predictor` (router, replay,
 learner, N actors on both cores), all on `deploy/local.toml`, seeded alike. The learner of each
-writes its online network to snapshots/ every --snapshot-every-s (a millisecond each; no
-evaluation inside the timed run). Afterwards every snapshot is rolled out greedily on the same
+writes its networks to snapshots/ every --snapshot-every-s (a millisecond each; no evaluation
+inside the timed run). Afterwards every snapshot is rolled out greedily (by the network
+`[learner] greedy_net` names: the target network by default; --greedy-net to choose) on the same
 --sets held-out endpoint sets (drawn with a seed no run trains or evaluates on), and a run's time
 to target is the launch-relative time of its first snapshot whose mean trajectory sum-rate reaches
 the target: 0.6 of the `rate-aware` planner's on those sets by default, with 0.5, 0.7 and 0.8 of
@@ -127,7 +129,7 @@ def run_one(kind: str, seed: int, actors: int, args: argparse.Namespace, out: Pa
             "launched": launched, "wall_s": wall, "exit": proc.returncode, "inserts": series}
 
 
-def curve(run: dict, room, sets) -> list[dict]:  # type: ignore[no-untyped-def]
+def curve(run: dict, room, sets, greedy_net: str | None = None) -> list[dict]:  # type: ignore[no-untyped-def]
     """Every snapshot of the run rolled out greedily on `sets`: launch-relative time, updates,
     transitions (the trainer's frames, or the replay's inserts at that moment) and sum-rate."""
     from risnoma.learner.checkpoint import learner_from_snapshot, read_snapshots
@@ -135,7 +137,7 @@ def curve(run: dict, room, sets) -> list[dict]:  # type: ignore[no-untyped-def]
 
     points = []
     for meta, tensors in read_snapshots(run["folder"]):  # both write <out>/snapshots/
-        rate = summarise(evaluate_policy(room, "learned", sets, learner_from_snapshot(meta, tensors)))["mean"]
+        rate = summarise(evaluate_policy(room, "learned", sets, learner_from_snapshot(meta, tensors, greedy_net)))["mean"]
         if "frames" in meta:
             transitions = meta["frames"]
         else:
@@ -166,7 +168,9 @@ def main() -> int:
     p.add_argument("--also", type=float, nargs="*", default=[0.5, 0.7, 0.8], help="more fractions to report")
     p.add_argument("--score-only", action="store_true", help="report from the curves of an earlier run in --out")
     p.add_argument("--sets", type=int, default=10, help="held-out endpoint sets")
-    p.add_argument("--snapshot-every-s", type=float, default=5.0)
+    p.add_argument("--snapshot-every-s", type=float, default=2.0)
+    p.add_argument("--greedy-net", choices=["target", "online"], default=None,
+                   help="the network each snapshot acts with (default: the run's [learner] greedy_net)")
     p.add_argument("--out", type=Path, default=ROOT / "runs" / "time_to_target")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="change deploy/local.toml for every run (repeatable), e.g. replay.samples_per_insert=4")
@@ -212,7 +216,7 @@ def main() -> int:
                 continue
             run = run_one(kind, seed, n, args, args.out)
             record = {k: run[k] for k in ("name", "kind", "actors", "seed", "wall_s", "exit")}
-            record["curve"] = curve(run, room, sets)
+            record["curve"] = curve(run, room, sets, args.greedy_net)
             path.write_text(json.dumps(record, indent=1))
             records.append(record)
             best = max((p["sum_rate"] for p in record["curve"]), default=float("nan"))

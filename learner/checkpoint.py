@@ -130,19 +130,19 @@ def load_checkpoint(path: str | Path, cfg: LearnerConfig | None = None,
     return learner, state
 
 
-# ---- snapshots: the online network now and then, for measuring learning over wall time ----------
+# ---- snapshots: the networks now and then, for measuring learning over wall time ----------------
 SNAPSHOTS = "snapshots"
 
 
 def write_snapshot(out: str | Path, learner: Learner, meta: dict[str, Any]) -> Path:
-    """The online network's parameters (safetensors) and `meta` (JSON: time, updates, frames...) as
-    `<out>/snapshots/<updates>.safetensors` + `.json`; a few hundred KB, about a millisecond.
-    `bench/time_to_target.py` evaluates them after a run, so the run itself pays no evaluation."""
+    """The online and target networks' parameters (safetensors, `Learner.network_tensors`) and
+    `meta` (JSON: time, updates, frames...) as `<out>/snapshots/<updates>.safetensors` + `.json`;
+    under a MB, about a millisecond. `bench/time_to_target.py` evaluates them after a run, so
+    the run itself pays no evaluation."""
     folder = Path(out) / SNAPSHOTS
     folder.mkdir(parents=True, exist_ok=True)
     stem = folder / f"{learner.updates:09d}"
-    save_file({k: v.detach().to("cpu").contiguous() for k, v in learner.net.state_dict().items()},
-              str(stem.with_suffix(".safetensors")))
+    save_file(learner.network_tensors(), str(stem.with_suffix(".safetensors")))
     doc = {"updates": learner.updates, "obs_dim": learner.obs_dim, "nvec": list(learner.nvec),
            "learner": _jsonable(learner.cfg), **meta}
     stem.with_suffix(".json").write_text(json.dumps(doc))
@@ -160,9 +160,12 @@ def read_snapshots(out: str | Path) -> list[tuple[dict[str, Any], Path]]:
     return found
 
 
-def learner_from_snapshot(meta: dict[str, Any], tensors: Path) -> Learner:
-    """A `Learner` whose online network holds a snapshot's parameters (to act greedily with)."""
+def learner_from_snapshot(meta: dict[str, Any], tensors: Path, greedy_net: str | None = None) -> Learner:
+    """A `Learner` holding a snapshot's networks, to act greedily with: by the snapshot's
+    `greedy_net`, or `greedy_net` ("target", "online") when given."""
     cfg = learner_config_from_state({"learner": meta["learner"]})
+    if greedy_net is not None:
+        cfg = dataclasses.replace(cfg, greedy_net=greedy_net)
     learner = Learner(cfg, meta["obs_dim"], tuple(meta["nvec"]))
-    learner.net.load_state_dict(load_file(str(tensors)), strict=True)
+    learner.load_networks(load_file(str(tensors)))
     return learner

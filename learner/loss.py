@@ -104,6 +104,8 @@ class Learner:
         # (the updaters change those in place), so a step needs no parameter swap.
         self._target_net = copy.deepcopy(self.net).requires_grad_(False)
         self.loss.target_value_network_params["module", "0", "module"].to_module(self._target_net)
+        # The greedy policy (`act`): the target network's by default (`LearnerConfig.greedy_net`).
+        self._greedy = make_q_policy(self._target_net, self.spec) if cfg.greedy_net == "target" else self.policy
         self._argmax = BranchArgmax(self.nvec)
         self._gamma = self.loss.value_estimator.gamma
         self.updates = 0
@@ -114,10 +116,11 @@ class Learner:
 
     @torch.no_grad()
     def act(self, td: TensorDictBase) -> TensorDictBase:
-        """Greedy masked action for the states in `td` (writes "action", on `td`'s device)."""
+        """Greedy masked action for the states in `td` (writes "action", on `td`'s device), by the
+        network `LearnerConfig.greedy_net` names."""
         if self.device.type == "cpu":
-            return self.policy(td)
-        td.set("action", self.policy(self._here(td))["action"].to(td.device))
+            return self._greedy(td)
+        td.set("action", self._greedy(self._here(td))["action"].to(td.device))
         return td
 
     def chosen_and_target(self, batch: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
@@ -197,8 +200,13 @@ class Learner:
         counter = getattr(self.target_updater, "counter", None)
         return {"updates": self.updates, "param_groups": groups, "hard_counter": counter}
 
-    def load_state(self, tensors: dict[str, torch.Tensor], meta: dict[str, Any]) -> None:
-        """Restore what `state_tensors` / `state_meta` returned."""
+    def network_tensors(self) -> dict[str, torch.Tensor]:
+        """Online and target parameters (`state_tensors` without the optimiser), on the CPU."""
+        return {k: v.detach().to("cpu").contiguous() for k, v in self.state_tensors().items()
+                if not k.startswith("optim.")}
+
+    def load_networks(self, tensors: dict[str, torch.Tensor]) -> None:
+        """Restore the online and target parameters of `state_tensors` / `network_tensors`."""
         online = {k[len("online."):]: v for k, v in tensors.items() if k.startswith("online.")}
         missing, unexpected = self.net.load_state_dict(online, strict=False)
         if missing or unexpected:
@@ -209,6 +217,10 @@ class Learner:
             if key not in tensors:
                 raise ValueError(f"checkpoint lacks the target parameter {name!r}")
             value.data.copy_(tensors[key])
+
+    def load_state(self, tensors: dict[str, torch.Tensor], meta: dict[str, Any]) -> None:
+        """Restore what `state_tensors` / `state_meta` returned."""
+        self.load_networks(tensors)
         state: dict[int, dict[str, torch.Tensor]] = {}
         for key, value in tensors.items():
             if key.startswith("optim."):

@@ -57,7 +57,7 @@ class LearnerServiceConfig:
     checkpoint_every_s: float = 30.0
     """Checkpoint this often (and at the end); a restarted learner resumes from the latest."""
     snapshot_every_s: float = 0.0
-    """Write the online network to <out>/snapshots/ this often (0: never), for bench/time_to_target.py."""
+    """Write the online and target networks to <out>/snapshots/ this often (0: never), for bench/time_to_target.py."""
     out: Path | None = None
     """Run folder: checkpoint/, eval.json and the final trajectory figure go here."""
     resume: Path | None = None

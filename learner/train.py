@@ -88,7 +88,7 @@ class TrainConfig:
     checkpoint_minutes: float = 3.0
     """minutes between checkpoints (one is always written at the end)"""
     snapshot_every_s: float = 0.0
-    """write the online network to <out>/snapshots/ this often (0: never), for bench/time_to_target.py"""
+    """write the online and target networks to <out>/snapshots/ this often (0: never), for bench/time_to_target.py"""
     eval_episodes: int = 10
     """episodes per policy of the final evaluation (0 skips it)"""
     eval_seed: int = 1234

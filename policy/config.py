@@ -43,6 +43,10 @@ class LearnerConfig:
     """soft update rate: target <- (1 - tau) target + tau online, every update"""
     hard_interval: int = 500
     """hard update: copy the online network every this many updates"""
+    greedy_net: Literal["target", "online"] = "target"
+    """the network the greedy policy acts with (evaluations, snapshots, checkpoints' policy): the
+    target (with soft updates a Polyak average of the online one over ~1/tau updates: the same
+    level, half the jumps between evaluations), or the online one. Actors explore with the online one."""
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
@@ -51,6 +55,8 @@ class LearnerConfig:
             raise ValueError(f"gamma must lie in (0, 1), got {self.gamma}")
         if not self.hidden:
             raise ValueError("hidden must name at least one trunk layer")
+        if self.greedy_net not in ("target", "online"):
+            raise ValueError(f"greedy_net must be 'target' or 'online', got {self.greedy_net!r}")
 
     @property
     def dueling(self) -> bool:

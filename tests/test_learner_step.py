@@ -155,3 +155,48 @@ def test_update_trains_like_the_reference_step() -> None:
     want = ref.loss.target_value_network_params.flatten_keys(".")
     for key in got.keys():
         assert torch.allclose(got[key], want[key], rtol=1e-4, atol=1e-6), key
+
+
+def _greedy_of(net: torch.nn.Module, batch) -> torch.Tensor:  # type: ignore[no-untyped-def]
+    """The per-branch argmax of `net`'s masked values: what a greedy policy by `net` picks."""
+    from risnoma.policy.network import BranchArgmax
+
+    return BranchArgmax(net.nvec)(net(batch["observation"], batch["action_mask"]))
+
+
+@pytest.mark.parametrize("greedy_net", ["target", "online"])
+def test_the_greedy_policy_acts_with_the_network_named(greedy_net: str) -> None:
+    """`Learner.act` picks by the target network (the default) or the online one; after updates
+    the two disagree on some states, so acting with the other network fails this."""
+    nvec = (4, 3, 3)
+    learner = Learner(LearnerConfig(hidden=(16,), tau=0.05, lr=5e-2, greedy_net=greedy_net), OBS, nvec, seed=0)
+    for i in range(30):
+        learner.update(_batch(nvec, 10 + i, weights=False, dead_branch=False))
+    states = _batch(nvec, 999, weights=False, dead_branch=True).select("observation", "action_mask")
+    acted = learner.act(states.clone())["action"]
+    by_target, by_online = _greedy_of(learner._target_net, states), _greedy_of(learner.net, states)
+    assert not torch.equal(by_target, by_online)  # the two networks differ here: the test can tell
+    assert torch.equal(acted, by_target if greedy_net == "target" else by_online)
+
+
+def test_a_snapshot_holds_both_networks(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """A snapshot read back acts as the learner that wrote it did, by either network."""
+    from risnoma.learner.checkpoint import learner_from_snapshot, read_snapshots, write_snapshot
+
+    nvec = (4, 3)
+    learner = Learner(LearnerConfig(hidden=(16,), tau=0.05, lr=5e-2), OBS, nvec, seed=0)
+    for i in range(20):
+        learner.update(_batch(nvec, 10 + i, weights=False, dead_branch=False))
+    write_snapshot(tmp_path, learner, {"time": 1.0})
+    [(meta, tensors)] = read_snapshots(tmp_path)
+    assert meta["updates"] == 20 and meta["time"] == 1.0
+    states = _batch(nvec, 999, weights=False, dead_branch=True).select("observation", "action_mask")
+    for which, net in (("target", learner._target_net), ("online", learner.net)):
+        back = learner_from_snapshot(meta, tensors, greedy_net=which)
+        assert torch.equal(back.act(states.clone())["action"], _greedy_of(net, states)), which
+    assert learner_from_snapshot(meta, tensors).cfg.greedy_net == "target"  # the writer's choice by default
+
+
+def test_greedy_net_is_checked() -> None:
+    with pytest.raises(ValueError, match="greedy_net"):
+        LearnerConfig(greedy_net="average")  # type: ignore[arg-type]
