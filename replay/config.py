@@ -29,6 +29,9 @@ class ReplayConfig:
     """Rate limiter: how many sampled transitions the ratio may run ahead of samples_per_insert * inserts."""
     max_credits: int = 1024
     """Credits kept per learner at most (a restarted learner re-asking cannot pile up unbounded debt)."""
+    ack_every_s: float = 1.0
+    """Acknowledgements are repeated this often even when nothing changed (late joiners); an actor's
+    liveliness token appearing is acknowledged at once (it waits for an ack before it numbers a batch)."""
     checkpoint_dir: Path | None = None
     """Where the buffer is checkpointed (and restored from at start); none: no checkpoints."""
     checkpoint_every_s: float = 180.0
@@ -69,5 +72,7 @@ class ReplayConfig:
                              f"beta_start={self.beta_start}, beta_end={self.beta_end})")
         if self.samples_per_insert <= 0 or self.error_buffer < 0 or self.min_size < 0:
             raise ValueError("samples_per_insert must be > 0, error_buffer and min_size >= 0")
+        if not self.ack_every_s > 0:
+            raise ValueError(f"ack_every_s must be > 0, got {self.ack_every_s}")
         if self.checkpoint_dir is not None:
             self.checkpoint_dir = Path(self.checkpoint_dir)

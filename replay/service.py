@@ -48,7 +48,7 @@ log = logging.getLogger("risnoma.replay")
 _DRAIN = 256  # messages handled per pass before serving learners again
 _BATCHES_PER_PASS = 16  # sample batches sent per pass before reading the inbox again
 _LOG_EVERY_S = 10.0
-_ACK_EVERY_S = 1.0  # acknowledgements are repeated this often even when nothing changed (late joiners)
+_ACK_SOON_S = 0.05  # an actor's token appearing is acknowledged within this (a flood of tokens: 20 acks/s at most)
 _ACK_ACTORS_SEEN_S = 600.0  # acknowledgements name the actors heard from in the last ten minutes only
 _MAX_ACTORS = 4096  # actor ids acknowledged at most (what an Ack may carry)
 _CHECKPOINT_RETRY_S = 60.0  # after a failed checkpoint, the log's size does not force another for this long
@@ -103,6 +103,8 @@ class ReplayService:
         self._replaying = False
         self._log_bytes = 0  # appended since the last checkpoint
         self._ack_pub: zenoh.Publisher | None = None
+        self._actors_up: Any = None  # actors' liveliness tokens (a new one is acknowledged at once)
+        self._ack_soon = False
         self._synced = time.monotonic()
         self._acked_at = 0.0
         self._acked: dict[str, list[list[int]]] = {}
@@ -177,7 +179,8 @@ class ReplayService:
         return n
 
     def subscribe(self) -> None:
-        """Declare the three subscribers; their callbacks only enqueue the bytes."""
+        """Declare the three subscribers (their callbacks only enqueue the bytes) and the watch on
+        actors' tokens."""
         def handler(kind: str):
             def enqueue(sample: zenoh.Sample) -> None:
                 self._inbox.offer((kind, str(sample.key_expr), sample.payload.to_bytes()))
@@ -186,6 +189,8 @@ class ReplayService:
         for kind, key in (("transitions", self.keys.transitions_all()), ("demand", self.keys.demand_all()),
                           ("priorities", self.keys.priorities())):
             self._subs.append(self.role.subscriber(kind, key, handler(kind)))
+        # Before the replay's own token: an actor that sees it and starts is acknowledged at once.
+        self._actors_up = self.role.watch_alive("actor", zenoh.handlers.RingChannel(1))  # never blocks Zenoh
 
     # ---- handling ------------------------------------------------------------------
     def _reject(self, source: str, exc: Exception, control: bool) -> None:
@@ -253,7 +258,11 @@ class ReplayService:
         if self.log is None or not self.log.unsynced:  # everything appended is on disk (or no log: in memory)
             recent = {a for a, t in self._seen.items() if now - t < _ACK_ACTORS_SEEN_S}
             self.durable = {a: rs for a, rs in self.held.last().items() if a in recent}
-        if self._ack_pub is not None and (self.durable != self._acked or now - self._acked_at >= _ACK_EVERY_S):
+        if self._actors_up is not None and self._actors_up.try_recv() is not None:
+            self._ack_soon = True  # an actor's token came (or went): one (re)starting waits for an ack
+        due = now - self._acked_at >= (_ACK_SOON_S if self._ack_soon else self.cfg.ack_every_s)
+        if self._ack_pub is not None and (self.durable != self._acked or due):
+            self._ack_soon = False
             refused = {a: rs for a, rs in self.refused.last().items() if a in self._seen}
             self._ack_pub.put(encode(Ack(f"replay{self.ident}", dict(self.durable), refused)))
             self._acked, self._acked_at = dict(self.durable), now

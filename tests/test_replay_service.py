@@ -17,7 +17,7 @@ import zenoh
 
 from risnoma.bus.codec import decode, encode
 from risnoma.bus.keys import Keys, qos
-from risnoma.bus.messages import Demand, PriorityUpdate, RunDims, SampleBatch
+from risnoma.bus.messages import Ack, Demand, PriorityUpdate, RunDims, SampleBatch
 from risnoma.bus.roles import read_status
 from risnoma.bus.session import BusConfig, open_session
 from risnoma.bus.testing import free_port, transition_batch
@@ -57,12 +57,12 @@ class Replay:
         self.status_file = tmp / "replay.json"
         self.ckpt = tmp / "ckpt"
 
-    def start(self, session: zenoh.Session) -> subprocess.Popen[str]:
+    def start(self, session: zenoh.Session, *flags: str) -> subprocess.Popen[str]:
         self.status_file.unlink(missing_ok=True)
         cmd = [sys.executable, "-m", "risnoma.deploy.cli", "replay", "--connect", self.endpoint, "--run", RUN,
                "--status-file", str(self.status_file), "--checkpoint-dir", str(self.ckpt),
                "--min-size", "32", "--batch-size", "16", "--samples-per-insert", "4", "--error-buffer", "64",
-               "--capacity", "1000", "--seed", "0"]
+               "--capacity", "1000", "--seed", "0", *flags]
         log = open(self.tmp / f"replay-{len(self.procs)}.log", "w")
         proc = subprocess.Popen(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, text=True)
         self.procs.append(proc)
@@ -184,7 +184,6 @@ def test_a_killed_replay_loses_nothing_it_acknowledged(bus: tuple[str, zenoh.Ses
     and a priority set before a kill, and the limiter's counters, come back from the log."""
     import random
 
-    from risnoma.bus.messages import Ack
     from risnoma.replay.buffer import PrioritizedReplay
     from risnoma.replay.config import ReplayConfig
 
@@ -260,3 +259,18 @@ def test_a_refused_batch_is_acknowledged_as_refused(bus: tuple[str, zenoh.Sessio
     pub.put(encode(transition_batch(4, RunDims(obs_dim=5), actor_id="b", seq=seq + 1)))  # refused: wrong shapes
     ack = _wait(lambda: next((a for a in reversed(last) if a.refused.get("b")), None), what="an ack naming the refusal")
     assert ack.acked["b"] == [[seq, seq]] and ack.refused["b"] == [[seq + 1, seq + 1]]
+
+
+def test_an_actor_that_appears_is_acknowledged_at_once(bus: tuple[str, zenoh.Session], replay: Replay) -> None:
+    """An actor waits for one acknowledgement before it numbers its first batch: the replay sends
+    one when an actor's liveliness token appears, not only on its periodic repeat (an hour here)."""
+    _, client = bus
+    acks: list[Ack] = []
+    client.declare_subscriber(KEYS.acks(), lambda s: acks.append(decode(s.payload.to_bytes(), expected=Ack)))
+    proc = replay.start(client, "--ack-every-s", "3600")
+    _wait(lambda: acks, what="the replay's first acknowledgement")
+    quiet = len(acks)  # nothing changes from here on but the token
+    token = client.liveliness().declare_token(KEYS.alive("actor", "7"))
+    _wait(lambda: len(acks) > quiet, what="an acknowledgement for the new actor's token")
+    token.undeclare()
+    replay.stop(proc)
