@@ -170,7 +170,8 @@ def main() -> int:
     p.add_argument("--sets", type=int, default=10, help="held-out endpoint sets")
     p.add_argument("--snapshot-every-s", type=float, default=2.0)
     p.add_argument("--greedy-net", choices=["target", "online"], default=None,
-                   help="the network each snapshot acts with (default: the run's [learner] greedy_net)")
+                   help="the network each snapshot acts with (default: the run's [learner] greedy_net); "
+                        "with --score-only, the kept snapshots are rolled out again by it")
     p.add_argument("--out", type=Path, default=ROOT / "runs" / "time_to_target")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="change deploy/local.toml for every run (repeatable), e.g. replay.samples_per_insert=4")
@@ -212,10 +213,14 @@ def main() -> int:
                 if not path.exists():
                     print(f"{path.name}: missing (run without --score-only first)")
                     continue
-                records.append(json.loads(path.read_text()))
+                record = json.loads(path.read_text())
+                if args.greedy_net is not None:  # the same runs' snapshots, rolled out by the other network
+                    run = {**record, "folder": args.out / record["name"]}
+                    record["curve"] = curve(run, room, sets, args.greedy_net)
+                records.append(record)
                 continue
             run = run_one(kind, seed, n, args, args.out)
-            record = {k: run[k] for k in ("name", "kind", "actors", "seed", "wall_s", "exit")}
+            record = {k: run[k] for k in ("name", "kind", "actors", "seed", "wall_s", "exit", "launched", "inserts")}
             record["curve"] = curve(run, room, sets, args.greedy_net)
             path.write_text(json.dumps(record, indent=1))
             records.append(record)
