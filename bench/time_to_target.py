@@ -1,6 +1,6 @@
 """Wall seconds to a target return: the single-process trainer against `risnoma up`, same two cores.
 
-    python bench/time_to_target.py [--seeds 3 4 5] [--actors 1 2] [--max-minutes 4]
+    python bench/time_to_target.py [--seeds 3 4 5 6 7 8] [--actors 1 2] [--max-minutes 1.5]
                                    [--target rate-aware|shortest|greedy|NUMBER] [--fraction 0.6] [--sets 10]
                                    [--set replay.samples_per_insert=4 ...] [--no-single] [--smooth K]
                                    [--snapshot-every-s 2] [--greedy-net target|online]
@@ -160,9 +160,11 @@ def at_target(record: dict, target: float, cap_s: float, smooth: int = 1) -> dic
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--seeds", type=int, nargs="+", default=[3, 4, 5])
+    p.add_argument("--seeds", type=int, nargs="+", default=[3, 4, 5, 6, 7, 8],
+                   help="one run of each configuration per seed (three seeds moved the 0.6 x ratio from 0.49 to 1.53)")
     p.add_argument("--actors", type=int, nargs="+", default=[1, 2])
-    p.add_argument("--max-minutes", type=float, default=4.0, help="wall cap of each run from its launch")
+    p.add_argument("--max-minutes", type=float, default=1.5,
+                   help="wall cap of each run from its launch (0.5-0.7 x are reached within it; 0.8 x is not in 4)")
     p.add_argument("--target", default="rate-aware", help="a planner (shortest, greedy, rate-aware) or a sum-rate")
     p.add_argument("--fraction", type=float, default=0.6, help="of the planner's sum-rate that is the target")
     p.add_argument("--also", type=float, nargs="*", default=[0.5, 0.7, 0.8], help="more fractions to report")
