@@ -4,8 +4,9 @@ Imported only there, after the modules of the roles it will fork (`ForkServer.st
 torch, tensordict and torchrl, so that their pages are shared by every role of the host; it
 computes the default room's distance maps (`Geometry.all_geodesics`, cached per layout, ~0.25 s),
 which the learner's evaluator and every actor would otherwise each compute on `up`'s critical
-path (a room of another layout computes its own, as before); then it freezes the garbage collector's view of them (`gc.freeze`: a collection in a role never writes to
-those objects, so their pages stay shared), and makes the server ignore SIGTERM: a stop signal
+path (a room of another layout computes its own, as before); then it freezes the garbage
+collector's view of them (`gc.freeze`: a collection in a role never writes to those objects, so
+their pages stay shared), and makes the server ignore SIGTERM: a stop signal
 to `up`'s process group is `up`'s to hand on, one role at a time (a server that died of it would
 send every role its parent-death SIGTERM at once, on top of `up`'s own).
 

@@ -45,8 +45,9 @@ class LearnerConfig:
     """hard update: copy the online network every this many updates"""
     greedy_net: Literal["target", "online"] = "target"
     """the network the greedy policy acts with (evaluations, snapshots, checkpoints' policy): the
-    target (with soft updates a Polyak average of the online one over ~1/tau updates: the same
-    level, half the jumps between evaluations), or the online one. Actors explore with the online one."""
+    target (with soft updates a Polyak average of the online one over ~1/tau updates: measured a
+    higher greedy sum-rate and ~0.6 x the jumps between evaluations, bench/results/greedy_net.txt),
+    or the online one. Actors explore with the online one."""
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
