@@ -337,8 +337,10 @@ class Actor:
             self.weights_sub = role.subscriber("weights", keys.weights(), zenoh.handlers.RingChannel(1))
             self.endpoints_sub = role.subscriber("endpoints", keys.endpoints(), zenoh.handlers.RingChannel(1))
             self.publisher = role.publisher("transitions", keys.transitions(self.ident))
-            self.learner_up = role.watch_alive("learner", zenoh.handlers.FifoChannel(16))
-            self.replay_up = role.watch_alive("replay", zenoh.handlers.FifoChannel(16))
+            # Ring channels: a flood of tokens drops the oldest instead of holding up Zenoh (a full
+            # FifoChannel blocks the thread that delivers to this process).
+            self.learner_up = role.watch_alive("learner", zenoh.handlers.RingChannel(16))
+            self.replay_up = role.watch_alive("replay", zenoh.handlers.RingChannel(16))
             self.acks_sub = role.subscriber("acks", keys.acks(), zenoh.handlers.RingChannel(1))
             role.alive()  # after subscribing: the replay acknowledges a new token at once
             log.info("actor %s: %d rooms, epsilon %.4g, gamma %g, batch %d, network %s (%s)", self.ident, cfg.envs,

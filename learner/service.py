@@ -182,7 +182,7 @@ class LearnerRole:
         self._queries: queue.Queue = queue.Queue()
         role.queryable("weights", self.keys.weights(), self._queries.put)
         # A replay that (re)starts has no credits of ours: ask again when its token appears.
-        self._replay_up = role.watch_alive("replay", zenoh.handlers.FifoChannel(16))
+        self._replay_up = role.watch_alive("replay", zenoh.handlers.RingChannel(16))  # a flood drops, never blocks
         self._endpoints = role.subscriber("endpoints", self.keys.endpoints(), zenoh.handlers.RingChannel(1))
         self._recent: deque[tuple[float, int]] = deque(maxlen=64)
         self.evaluator = _Evaluator(self.room, self.cfg.eval_episodes, self.cfg.eval_seed)
