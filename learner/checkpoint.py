@@ -47,6 +47,11 @@ def _jsonable(value: Any) -> Any:
     return value
 
 
+def _on_host(tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """Detached, contiguous CPU tensors: what safetensors writes."""
+    return {k: v.detach().contiguous().cpu() for k, v in tensors.items()}
+
+
 def save_checkpoint(
     path: str | Path,
     learner: Learner,
@@ -60,8 +65,7 @@ def save_checkpoint(
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
-    tensors = {k: v.detach().contiguous().cpu() for k, v in learner.state_tensors().items()}
-    save_file(tensors, str(tmp / TENSORS))
+    save_file(_on_host(learner.state_tensors()), str(tmp / TENSORS))
     state = {
         "format": FORMAT,
         "version": VERSION,
@@ -142,7 +146,7 @@ def write_snapshot(out: str | Path, learner: Learner, meta: dict[str, Any]) -> P
     folder = Path(out) / SNAPSHOTS
     folder.mkdir(parents=True, exist_ok=True)
     stem = folder / f"{learner.updates:09d}"
-    save_file(learner.network_tensors(), str(stem.with_suffix(".safetensors")))
+    save_file(_on_host(learner.network_tensors()), str(stem.with_suffix(".safetensors")))
     doc = {"updates": learner.updates, "obs_dim": learner.obs_dim, "nvec": list(learner.nvec),
            "learner": _jsonable(learner.cfg), **meta}
     stem.with_suffix(".json").write_text(json.dumps(doc))

@@ -184,11 +184,7 @@ class Learner:
 
     def state_tensors(self) -> dict[str, torch.Tensor]:
         """Online and target parameters and the flattened Adam state, as named tensors."""
-        out: dict[str, torch.Tensor] = {}
-        for name, value in self.net.state_dict().items():
-            out[f"online.{name}"] = value
-        for name, value in self.loss.target_value_network_params.flatten_keys(".").items():
-            out[f"target.{name}"] = value.data
+        out = self.network_tensors()
         for i, state in self.optimizer.state_dict()["state"].items():
             for key, value in state.items():
                 out[f"optim.{i}.{key}"] = torch.as_tensor(value)
@@ -201,9 +197,13 @@ class Learner:
         return {"updates": self.updates, "param_groups": groups, "hard_counter": counter}
 
     def network_tensors(self) -> dict[str, torch.Tensor]:
-        """Online and target parameters (`state_tensors` without the optimiser), on the CPU."""
-        return {k: v.detach().to("cpu").contiguous() for k, v in self.state_tensors().items()
-                if not k.startswith("optim.")}
+        """Online and target parameters as named tensors (`state_tensors` without the optimiser)."""
+        out: dict[str, torch.Tensor] = {}
+        for name, value in self.net.state_dict().items():
+            out[f"online.{name}"] = value
+        for name, value in self.loss.target_value_network_params.flatten_keys(".").items():
+            out[f"target.{name}"] = value.data
+        return out
 
     def load_networks(self, tensors: dict[str, torch.Tensor]) -> None:
         """Restore the online and target parameters of `state_tensors` / `network_tensors`."""
