@@ -27,6 +27,7 @@ figures: $(STAMP)
 	$(BIN)/risnoma reproduce --full --out experiments/results
 
 bench: $(STAMP)
+	$(BIN)/python -m pip install -q -e '.[profile]'
 	for b in bench/*.py; do $(BIN)/python $$b || exit 1; done
 
 clean:

@@ -8,7 +8,6 @@ index ranges and finiteness, and raises :class:`BusDecodeError` on the first pro
 """
 from __future__ import annotations
 
-import dataclasses
 import json
 from collections.abc import Mapping
 
@@ -18,12 +17,11 @@ from safetensors import SafetensorError
 from torch import Tensor
 
 from risnoma.bus import validate as v
-from risnoma.bus.messages import (BINARY_TYPES, JSON_TYPES, MESSAGE_TYPES, Ack, Demand, Endpoints, Message, Metrics, PriorityUpdate,
-                          RunDims, SampleBatch, TransitionBatch, Weights)
+from risnoma.bus.control import build_control, check_control, encode_control
+from risnoma.bus.messages import JSON_TYPES, Message, PriorityUpdate, RunDims, SampleBatch, TransitionBatch, Weights
 from risnoma.bus.transition import FIELDS_BY_NAME, from_flat, to_flat
-from risnoma.bus.wire import BusDecodeError, _check_header, _peek, schema_of  # noqa: F401  (re-exported)
+from risnoma.bus.wire import DEFAULT_MAX_BYTES, BusDecodeError, _check_header, open_envelope, schema_of  # noqa: F401  (re-exported)
 
-DEFAULT_MAX_BYTES = 64 << 20
 _TRANSITION_NAMES = tuple(FIELDS_BY_NAME)
 _TORCH_TO_ST = {torch.float64: "F64", torch.float32: "F32", torch.float16: "F16", torch.bfloat16: "BF16",
                 torch.int64: "I64", torch.int32: "I32", torch.int16: "I16", torch.int8: "I8", torch.uint8: "U8",
@@ -69,8 +67,7 @@ def encode(msg: Message, validate: bool = False) -> bytes:
         except v.Invalid as exc:
             raise ValueError(f"cannot encode {type(msg).__name__}: {exc}") from None
     if isinstance(msg, JSON_TYPES):
-        body = {"schema": msg.SCHEMA, "version": msg.VERSION, **dataclasses.asdict(msg)}
-        return json.dumps(body, allow_nan=False, separators=(",", ":")).encode()
+        return encode_control(msg)
     meta = _meta(msg)
     if isinstance(msg, TransitionBatch):
         meta.update(actor_id=msg.actor_id, seq=str(msg.seq))
@@ -108,14 +105,8 @@ def _check(msg: Message, dims: RunDims | None, reference: Mapping[str, Tensor] |
         v.check_priorities(msg)
     elif isinstance(msg, Weights):
         v.check_weights(msg, reference)
-    elif isinstance(msg, Demand):
-        v.check_demand(msg)
-    elif isinstance(msg, Endpoints):
-        v.check_endpoints(msg)
-    elif isinstance(msg, Metrics):
-        v.check_metrics(msg)
-    elif isinstance(msg, Ack):
-        v.check_ack(msg)
+    elif isinstance(msg, JSON_TYPES):
+        check_control(msg)
     else:
         raise TypeError(f"not a bus message: {type(msg).__name__}")
 
@@ -151,12 +142,7 @@ def _build(schema: str, data: bytes, header: dict[str, object] | None, body: dic
     """The message; transitions are validated on their flat tensors here, before a TensorDict is
     built of them (cheaper, and nothing unchecked is ever nested)."""
     if body is not None:
-        cls = MESSAGE_TYPES[schema]
-        fields = {f.name for f in dataclasses.fields(cls)}
-        given = set(body) - {"schema", "version"}
-        if given != fields:
-            raise v.Invalid(f"fields missing {sorted(fields - given)}, unexpected {sorted(given - fields)}")
-        return cls(**{k: body[k] for k in fields})
+        return build_control(schema, body)
     assert header is not None
     meta = header["__metadata__"]
     assert isinstance(meta, dict)
@@ -201,19 +187,8 @@ def decode(data: bytes, expected: type | None = None, dims: RunDims | None = Non
     """
     where = source or "<bytes>"
     try:
-        if not isinstance(data, (bytes, bytearray, memoryview)):
-            raise v.Invalid(f"payload is {type(data).__name__}, not bytes")
-        if len(data) > max_bytes:
-            raise v.Invalid(f"message of {len(data)} bytes exceeds the limit of {max_bytes} bytes")
-        schema, version, header, body = _peek(data)
-        cls = MESSAGE_TYPES[schema]
-        if expected is not None and cls is not expected:
-            raise v.Invalid(f"schema {schema}, expected {expected.SCHEMA}")
-        if version != cls.VERSION:
-            raise v.Invalid(f"{schema} version {version} is not supported (this build reads {cls.VERSION})")
-        if (header is None) == (cls in BINARY_TYPES):
-            raise v.Invalid(f"{schema} arrived in the wrong encoding")
-        msg = _build(schema, data, header, body, dims)
+        cls, header, body = open_envelope(data, expected, max_bytes)
+        msg = _build(cls.SCHEMA, data, header, body, dims)
         if not isinstance(msg, (TransitionBatch, SampleBatch)):  # those were checked while built
             _check(msg, dims, reference)
     except v.Invalid as exc:

@@ -173,12 +173,12 @@ class MetricsPublisher:
     def publish(self, values: dict[str, Any]) -> None:
         import math
 
-        from risnoma.bus.codec import encode
+        from risnoma.bus.control import encode_control
         from risnoma.bus.messages import Metrics
 
         clean = {k: (v if not (isinstance(v, float) and not math.isfinite(v)) else None) for k, v in values.items()}
         clean = {k: v for k, v in clean.items() if v is not None}
-        self.publisher.put(encode(Metrics(self.role, self.ident, time.time(), clean)))
+        self.publisher.put(encode_control(Metrics(self.role, self.ident, time.time(), clean)))
 
     def close(self) -> None:
         self.publisher.undeclare()

@@ -1,12 +1,12 @@
 """Checks applied to every message before it is trusted (on decode) or sent (on encode).
 
 Each check raises :class:`Invalid` with a one-line reason; ``bus.codec`` adds where the bytes
-came from and turns it into ``BusDecodeError``.
+came from and turns it into ``BusDecodeError``. The JSON control messages' checks need no torch and
+live in ``bus.control``.
 """
 from __future__ import annotations
 
 import functools
-import math
 from collections.abc import Mapping
 
 import numpy as np
@@ -15,7 +15,8 @@ from torch import Tensor
 
 from tensordict import TensorDictBase
 
-from risnoma.bus.messages import Ack, Demand, Endpoints, Metrics, PriorityUpdate, RunDims, SampleBatch, TransitionBatch, Weights
+from risnoma.bus.control import _count, _ident
+from risnoma.bus.messages import PriorityUpdate, RunDims, SampleBatch, TransitionBatch, Weights
 from risnoma.bus.transition import FIELDS_BY_NAME, TRANSITION_FIELDS
 from risnoma.bus.wire import Invalid  # defined torch-free (bus.wire reads envelopes without torch)
 
@@ -64,16 +65,6 @@ _TRANSITION_NAMES = frozenset(FIELDS_BY_NAME)
 
 def _wire_name(key: object) -> str:
     return ".".join(key) if isinstance(key, tuple) else str(key)
-
-
-def _ident(name: str, value: object) -> None:
-    if not isinstance(value, str) or not value or len(value) > 200:
-        raise Invalid(f"{name} must be a non-empty string of at most 200 characters, got {value!r}")
-
-
-def _count(name: str, value: object) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-        raise Invalid(f"{name} must be an integer >= 0, got {value!r}")
 
 
 def check_transition_tensors(t: Mapping[str, Tensor], dims: RunDims | None, where: str = "") -> int:
@@ -189,84 +180,3 @@ def check_weights(w: Weights, reference: Mapping[str, Tensor] | None = None) -> 
             if tuple(got.shape) != tuple(ref.shape) or got.dtype != ref.dtype:
                 raise Invalid(f"state[{name!r}] is {got.dtype}{list(got.shape)}, "
                               f"the model has {ref.dtype}{list(ref.shape)}")
-
-
-def _number(name: str, value: object) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise Invalid(f"{name} must be a finite number, got {value!r}")
-    return float(value)
-
-
-def check_demand(d: Demand) -> None:
-    """Check a Demand: a learner id and credits >= 0."""
-    _ident("learner_id", d.learner_id)
-    _count("credits", d.credits)
-
-
-def check_ack(a: Ack) -> None:
-    """Check an Ack: a replay id, and at most 4096 actor ids each with at most 64 ranges [lo, hi]
-    of seqs, 0 <= lo <= hi."""
-    _ident("replay_id", a.replay_id)
-    for name, table in (("acked", a.acked), ("refused", a.refused)):
-        if not isinstance(table, dict) or len(table) > 4096:
-            raise Invalid(f"{name} must be an object of at most 4096 actor ids")
-        for actor_id, ranges in table.items():
-            _ident(f"{name} actor id", actor_id)
-            if not isinstance(ranges, list) or len(ranges) > 64:
-                raise Invalid(f"{name}[{actor_id!r}] must be a list of at most 64 ranges")
-            for r in ranges:
-                if not isinstance(r, list) or len(r) != 2:
-                    raise Invalid(f"{name}[{actor_id!r}]: a range must be [lo, hi], got {r!r}")
-                _count(f"{name}[{actor_id!r}] lo", r[0])
-                _count(f"{name}[{actor_id!r}] hi", r[1])
-                if r[0] > r[1]:
-                    raise Invalid(f"{name}[{actor_id!r}]: range {r} has lo > hi")
-
-
-def check_endpoints(e: Endpoints) -> None:
-    """Check Endpoints: S >= 1 sets of the same X >= 1 robots, each [x0, y0, x1, y1] finite."""
-    if not isinstance(e.sets, list) or not e.sets:
-        raise Invalid("sets must be a non-empty list")
-    robots: int | None = None
-    for s, one in enumerate(e.sets):
-        if not isinstance(one, list) or not one:
-            raise Invalid(f"sets[{s}] must be a non-empty list of robots")
-        if robots is not None and len(one) != robots:
-            raise Invalid(f"sets[{s}] has {len(one)} robots, sets[0] has {robots}")
-        robots = len(one)
-        for r, coords in enumerate(one):
-            if not isinstance(coords, list) or len(coords) != 4:
-                raise Invalid(f"sets[{s}][{r}] must be [x0, y0, x1, y1]")
-            for c in coords:
-                _number(f"sets[{s}][{r}]", c)
-    if not isinstance(e.report, dict):
-        raise Invalid(f"report must be an object, got {type(e.report).__name__}")
-    _finite_json("report", e.report)
-
-
-def _finite_json(where: str, value: object, depth: int = 0) -> None:
-    """Every number inside a JSON value is finite (json reads 1e400 as inf); nesting is bounded."""
-    if depth > 32:
-        raise Invalid(f"{where}: nested more than 32 levels")
-    if isinstance(value, dict):
-        for key, item in value.items():
-            _finite_json(f"{where}.{key}", item, depth + 1)
-    elif isinstance(value, list):
-        for i, item in enumerate(value):
-            _finite_json(f"{where}[{i}]", item, depth + 1)
-    elif isinstance(value, float) and not math.isfinite(value):
-        raise Invalid(f"{where} is {value}, not a finite number")
-
-
-def check_metrics(m: Metrics) -> None:
-    """Check Metrics: role, id, a finite time and values that are finite numbers, bools or strings."""
-    _ident("role", m.role)
-    _ident("ident", m.ident)
-    _number("time", m.time)
-    if not isinstance(m.values, dict):
-        raise Invalid(f"values must be an object, got {type(m.values).__name__}")
-    for key, value in m.values.items():
-        if not isinstance(key, str) or not key:
-            raise Invalid(f"metric name {key!r} must be a non-empty string")
-        if not isinstance(value, (str, bool)):
-            _number(f"values[{key!r}]", value)

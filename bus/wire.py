@@ -6,8 +6,9 @@ from __future__ import annotations
 
 import json
 
-from risnoma.bus.messages import MESSAGE_TYPES
+from risnoma.bus.messages import BINARY_TYPES, MESSAGE_TYPES
 
+DEFAULT_MAX_BYTES = 64 << 20
 _ST_DTYPES = {"F64", "F32", "F16", "BF16", "I64", "I32", "I16", "I8", "U8", "BOOL"}
 
 
@@ -71,6 +72,26 @@ def _peek(data: bytes) -> tuple[str, int, dict[str, object] | None, dict[str, ob
     return schema, version, header, body
 
 
+def open_envelope(data: bytes, expected: type | None, max_bytes: int
+                  ) -> tuple[type, dict[str, object] | None, dict[str, object] | None]:
+    """The first checks of every decode: bytes, size, schema (the one ``expected``, if given),
+    version and encoding. Returns (message class, safetensors header or None, JSON body or None);
+    raises Invalid."""
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise Invalid(f"payload is {type(data).__name__}, not bytes")
+    if len(data) > max_bytes:
+        raise Invalid(f"message of {len(data)} bytes exceeds the limit of {max_bytes} bytes")
+    schema, version, header, body = _peek(data)
+    cls = MESSAGE_TYPES[schema]
+    if expected is not None and cls is not expected:
+        raise Invalid(f"schema {schema}, expected {expected.SCHEMA}")
+    if version != cls.VERSION:
+        raise Invalid(f"{schema} version {version} is not supported (this build reads {cls.VERSION})")
+    if (header is None) == (cls in BINARY_TYPES):
+        raise Invalid(f"{schema} arrived in the wrong encoding")
+    return cls, header, body
+
+
 def schema_of(data: bytes, source: str = "") -> tuple[str, int]:
     """Cheaply read a message's ``(schema name, version)`` without decoding its tensors."""
     try:
@@ -112,4 +133,4 @@ def _check_header(header: dict[str, object], size: int) -> None:
 
 
 
-__all__ = ["Invalid", "BusDecodeError", "batch_identity", "schema_of"]
+__all__ = ["Invalid", "BusDecodeError", "batch_identity", "open_envelope", "schema_of"]

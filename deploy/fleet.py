@@ -75,7 +75,7 @@ class Fleet:
                 m.alive, m.left = False, time.time()
 
     def _on_metrics(self, sample: zenoh.Sample) -> None:
-        from risnoma.bus.codec import decode
+        from risnoma.bus.control import decode_control  # torch-free: `up` and `status` never load torch
         from risnoma.bus.messages import Metrics
 
         key = str(sample.key_expr)
@@ -83,7 +83,7 @@ class Fleet:
         try:
             if who is None:
                 raise ValueError(f"not a metrics key of run {self.keys.run}")
-            msg = decode(sample.payload.to_bytes(), Metrics, max_bytes=METRICS_MAX_BYTES, source=key)
+            msg = decode_control(sample.payload.to_bytes(), Metrics, max_bytes=METRICS_MAX_BYTES, source=key)
         except Exception as exc:  # a forged or cut message: counted, never fatal
             self.rejected += 1
             if self.rejected <= 3:

@@ -3,13 +3,14 @@ importing it costs a process ~700 MB here, most of a small host's memory for act
 from __future__ import annotations
 
 import subprocess
+import textwrap
 import sys
 
 import pytest
 
 
 @pytest.mark.parametrize("module", ["risnoma.bus.router", "risnoma.bus.capture", "risnoma.bus.play",
-                                    "risnoma.bus.wire", "risnoma.deploy.up", "risnoma.deploy.fleet",
+                                    "risnoma.bus.wire", "risnoma.bus.control", "risnoma.deploy.up", "risnoma.deploy.fleet",
                                     "risnoma.deploy.actor_host"])
 def test_module_loads_without_torch(module: str) -> None:
     code = (f"import sys, importlib; importlib.import_module({module!r}); "
@@ -29,3 +30,31 @@ def test_envelope_reads_what_the_codec_writes() -> None:
     assert schema_of(encode(transition_batch(4)))[0] == "risnoma.TransitionBatch"
     with pytest.raises(BusDecodeError):
         schema_of(b"\x00garbage")
+
+
+def test_up_reads_every_roles_metrics_without_torch() -> None:
+    """`up` and `status` decode every role's metrics as they arrive. That decode once went through
+    `bus.codec`, which imports torch: `up` loaded torch (and sympy) on the first metrics of a run,
+    ~0.5 of a core for seconds while the learner raced (bench/role_profile.py found it)."""
+    code = textwrap.dedent("""
+        import sys, time
+        from risnoma.bus.control import encode_control
+        from risnoma.bus.keys import Keys
+        from risnoma.bus.messages import Metrics
+        from risnoma.bus.session import BusConfig, open_session
+        from risnoma.deploy.fleet import Fleet
+        session = open_session(BusConfig(mode="peer", connect=[], listen=[]))
+        keys = Keys("torchfree")
+        fleet = Fleet(session, keys)
+        session.put(keys.metrics("learner", "0"), encode_control(Metrics("learner", "0", time.time(), {"updates": 7})))
+        session.put(keys.metrics("actor", "1"), b'{"schema":"risnoma.Metrics","version":1}')  # forged: refused
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline and not (fleet.rejected and fleet.members()):
+            time.sleep(0.05)
+        got = {(m.role, m.ident): m.metrics for m in fleet.members()}
+        session.close()
+        print(got, fleet.rejected, sorted(m for m in ("torch", "tensordict", "torchrl") if m in sys.modules))
+    """)
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.strip().splitlines()[-1] == "{('learner', '0'): {'updates': 7}} 1 []", proc.stdout
