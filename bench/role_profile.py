@@ -1,18 +1,23 @@
 """Where the time goes in each role: py-spy profiles of `risnoma up` and of `risnoma train`, one after the other.
 
-    python bench/role_profile.py [--seconds 20] [--start-s 10] [--actors 2] [--rate 50] [--out DIR]
+    python bench/role_profile.py [--seconds 20] [--start-s 10] [--actors 2] [--rate 20] [--out DIR]
 
-Runs `risnoma up --actors N --no-predictor` (router, replay, learner, N actors on `deploy/local.toml`)
-and then the single-process trainer `risnoma train` on the same file, and from --start-s after each
-launch records every process for --seconds with py-spy (sampling at --rate Hz without pausing the
-process) and reads its CPU time from /proc. Prints per process:
-- CPU: the share of one core it used in the window (/proc: every thread, native ones included, such
-  as Zenoh's), and "python": the share of samples in which one of its Python threads was running;
+Runs `risnoma up --actors N --no-predictor` (`up` itself, its fork server, router, replay, learner,
+N actors on `deploy/local.toml`) and then the single-process trainer `risnoma train` on the same
+file; from --start-s after each launch it records every process for --seconds with py-spy
+(sampling at --rate Hz without pausing the process) and reads CPU times from /proc. Prints the
+machine's busy and idle cores and py-spy's own CPU in the window, then per process:
+- CPU: the share of one core it used (/proc: every thread, native ones included, such as Zenoh's);
+- python: the share of samples in which one of its Python threads was not idle (running, or
+  runnable and waiting for a core: py-spy cannot tell those apart);
 - "ours": each sample charged to the deepest frame in risnoma's own code (so a torch call is
   charged to the risnoma function that made it), the top entries with their share of the window;
-- "leaf": each sample charged to the package of its innermost frame (torch, tensordict, zenoh, ...).
-The learner's updates/s in the window comes from its status file; the single process's from its
-metrics. Profiles are kept in --out (py-spy's raw collapsed stacks, one file per process: load them
+- "leaf": each sample charged to the package of its innermost Python frame (torch, tensordict,
+  zenoh, python for the standard library, ...). py-spy sees Python frames only: a torch kernel
+  called straight from a risnoma line counts as risnoma there, and a Rust thread (Zenoh's) not at
+  all, which is what the CPU column adds.
+The learner's updates/s are `up`'s budget window (its summary.json) and the single process's last
+metrics row. Profiles are kept in --out (py-spy's raw collapsed stacks, one file per process: load them
 into speedscope or flamegraph.pl to look closer). Needs py-spy (`pip install -e '.[profile]'`) and
 permission to trace the processes (root, or ptrace_scope 0).
 """
@@ -207,7 +212,7 @@ def profile(launch: list[str], expect: set[str], args: argparse.Namespace, folde
     return result, rc
 
 
-def _updates_per_s_up(folder: Path, seconds: float) -> float | None:
+def _updates_per_s_up(folder: Path) -> float | None:
     """The learner's updates over the run's budget window, from its summary."""
     try:
         b = json.loads((folder / "summary.json").read_text())["budget"]
@@ -240,7 +245,7 @@ def main() -> int:
     p.add_argument("--seconds", type=int, default=20, help="profiled window of each run (whole seconds: py-spy's --duration)")
     p.add_argument("--start-s", type=float, default=10.0, help="the window opens this long after the launch")
     p.add_argument("--actors", type=int, default=2)
-    p.add_argument("--rate", type=int, default=50, help="py-spy samples per second")
+    p.add_argument("--rate", type=int, default=20, help="py-spy samples per second (20: py-spy itself ~0.1 core for 7 processes)")
     p.add_argument("--out", type=Path, default=ROOT / "runs" / "role_profile")
     p.add_argument("--no-single", action="store_true", help="profile `up` only")
     args = p.parse_args()
@@ -261,7 +266,7 @@ def main() -> int:
           f"profiles in {args.out}", flush=True)
     up, up_rc = profile(up_cmd, expect, args, up_folder)
     report(f"risnoma up --actors {args.actors} --no-predictor (exit {up_rc})", up,
-           _updates_per_s_up(up_folder, args.seconds))
+           _updates_per_s_up(up_folder))
     if not args.no_single:
         single_folder = args.out / f"single-{stamp}"
         single_cmd = [sys.executable, "-m", "risnoma.deploy.cli", "train", "--config", str(DEPLOY), "--frames",

@@ -25,7 +25,10 @@ intervals; its time is the window's last snapshot).
 Prints one row per run, then per target and configuration the median and range over seeds, and
 the ratios up/single of the medians; the last line reads `time-to-target up/single: R` (R for the
 most actors, at the default target), so a script can read it. A run that never reaches the target
-counts as the cap (--max-minutes), marked `>=`.
+counts as the cap (--max-minutes), marked `>=`. Before that line, "where the time goes" splits each
+configuration's time to the default target into start-up (its first update, extrapolated from the
+snapshots' update counts) and updates / updates-per-second, and gives the ratio `up` would have at
+the single process's number of updates: what start-up and update rate alone allow.
 
 Tuning: `--set SECTION.KEY=VALUE` (repeatable; VALUE in TOML syntax) changes deploy/local.toml for
 every run of this invocation, and `--no-single` skips the single-process runs (compare against an
@@ -158,6 +161,45 @@ def at_target(record: dict, target: float, cap_s: float, smooth: int = 1) -> dic
     return {"seconds": cap_s, "updates": None, "transitions": None, "reached": False}
 
 
+def learning_clock(curve: list[dict], within_s: float = 40.0) -> tuple[float, float] | None:
+    """(seconds after launch at which the learner's first update fell, updates per second after
+    it): a least-squares line through the snapshots' update counts in the first `within_s`
+    seconds. None with fewer than two snapshots that hold updates."""
+    points = [(p["seconds"], p["updates"]) for p in curve if p["updates"] > 0 and p["seconds"] <= within_s]
+    if len(points) < 2:
+        return None
+    slope, intercept = statistics.linear_regression(*zip(*points))
+    return (-intercept / slope, slope) if slope > 0 else None
+
+
+def where_time_goes(records: list[dict], plan: list[tuple[str, int]], target: float, cap: float, smooth: int) -> None:
+    """Each configuration's time to `target` as start-up + updates / rate (medians over seeds), and
+    what `up` would take with the single process's number of updates: the ratio its start and
+    update rate give; below it only by needing fewer updates than the single process."""
+    rows = {}
+    for kind, n in plan:
+        label = "single" if kind == "single" else f"up {n}"
+        mine = [r for r in records if r["kind"] == kind and r["actors"] == n]
+        clocks = [c for c in (learning_clock(r["curve"]) for r in mine) if c is not None]
+        reached = [h["updates"] for h in (at_target(r, target, cap, smooth) for r in mine) if h["reached"]]
+        if clocks and reached:
+            rows[label] = (statistics.median(c[0] for c in clocks), statistics.median(c[1] for c in clocks),
+                           statistics.median(reached))
+    if not rows:
+        return
+    print(f"\nwhere the time goes to {target:.1f} (medians; the first update extrapolated from the snapshots' counts)")
+    print(f"{'config':>8} {'learns from s':>14} {'updates/s':>10} {'updates':>8} {'start + updates / rate':>23}")
+    for label, (start, rate, updates) in rows.items():
+        print(f"{label:>8} {start:>14.1f} {rate:>10.0f} {updates:>8.0f} {start + updates / rate:>21.1f} s")
+    if "single" in rows:
+        s_start, s_rate, s_updates = rows["single"]
+        for label, (start, rate, _) in rows.items():
+            if label != "single":
+                ratio = (start + s_updates / rate) / (s_start + s_updates / s_rate)
+                print(f"{label} with the single process's {s_updates:.0f} updates: {start:.1f} + {s_updates:.0f} / {rate:.0f}"
+                      f" = {start + s_updates / rate:.1f} s: {ratio:.2f} x the single process's time at equal updates")
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--seeds", type=int, nargs="+", default=[3, 4, 5, 6, 7, 8],
@@ -255,6 +297,7 @@ def main() -> int:
         for n in sorted(args.actors):
             if (fraction, f"up {n}") in medians and (fraction, "single") in medians:
                 print(f"time-to-target up {n}/single: {medians[(fraction, f'up {n}')] / medians[(fraction, 'single')]:.2f}")
+    where_time_goes(records, plan, args.fraction * base if base is not None else float(args.target), cap, args.smooth)
     print("\n(a run that never reaches the target counts as the cap, "
           f"{cap:.0f} s: a median marked >= is a lower bound)")
     n = max(args.actors)
