@@ -7,7 +7,8 @@ target), `double` (double-DQN target), `dueling` (dueling heads), `d3qn` (both; 
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+import typing
+from dataclasses import dataclass, fields
 from typing import Literal
 
 Algo = Literal["d3qn", "double", "dueling", "dqn"]
@@ -50,14 +51,15 @@ class LearnerConfig:
     or the online one. Actors explore with the online one."""
 
     def __post_init__(self) -> None:
-        if self.algo not in ALGOS:
-            raise ValueError(f"unknown algo {self.algo!r}; choose one of {sorted(ALGOS)}")
+        hints = typing.get_type_hints(type(self))
+        for f in fields(self):  # every Literal field, whether it came from a flag, a file or code
+            choices = typing.get_args(hints[f.name]) if typing.get_origin(hints[f.name]) is Literal else ()
+            if choices and getattr(self, f.name) not in choices:
+                raise ValueError(f"{f.name} must be one of {', '.join(map(repr, choices))}; got {getattr(self, f.name)!r}")
         if not 0.0 < self.gamma < 1.0:
             raise ValueError(f"gamma must lie in (0, 1), got {self.gamma}")
         if not self.hidden:
             raise ValueError("hidden must name at least one trunk layer")
-        if self.greedy_net not in ("target", "online"):
-            raise ValueError(f"greedy_net must be 'target' or 'online', got {self.greedy_net!r}")
 
     @property
     def dueling(self) -> bool:

@@ -197,6 +197,8 @@ def test_a_snapshot_holds_both_networks(tmp_path) -> None:  # type: ignore[no-un
     assert learner_from_snapshot(meta, tensors).cfg.greedy_net == "target"  # the writer's choice by default
 
 
-def test_greedy_net_is_checked() -> None:
-    with pytest.raises(ValueError, match="greedy_net"):
-        LearnerConfig(greedy_net="average")  # type: ignore[arg-type]
+@pytest.mark.parametrize("field", ["algo", "loss_function", "target_update", "greedy_net"])
+def test_every_choice_field_is_checked_where_the_config_is_built(field: str) -> None:
+    """A [learner] table or code that builds the config gets the command line's check too."""
+    with pytest.raises(ValueError, match=f"{field} must be one of .*; got 'average'"):
+        LearnerConfig(**{field: "average"})
