@@ -13,15 +13,16 @@ from risnoma.bus.messages import JSON_TYPES, MESSAGE_TYPES, Ack, Demand, Endpoin
 from risnoma.bus.wire import DEFAULT_MAX_BYTES, BusDecodeError, Invalid, open_envelope
 
 
-def _ident(name: str, value: object) -> None:
+def check_ident(name: str, value: object) -> None:
+    """An id on the wire: a non-empty string of at most 200 characters."""
     if not isinstance(value, str) or not value or len(value) > 200:
         raise Invalid(f"{name} must be a non-empty string of at most 200 characters, got {value!r}")
 
 
-def _count(name: str, value: object) -> None:
+def check_count(name: str, value: object) -> None:
+    """A count or sequence number on the wire: an integer >= 0 (not a bool)."""
     if isinstance(value, bool) or not isinstance(value, int) or value < 0:
         raise Invalid(f"{name} must be an integer >= 0, got {value!r}")
-
 
 
 def _number(name: str, value: object) -> float:
@@ -32,26 +33,26 @@ def _number(name: str, value: object) -> float:
 
 def check_demand(d: Demand) -> None:
     """Check a Demand: a learner id and credits >= 0."""
-    _ident("learner_id", d.learner_id)
-    _count("credits", d.credits)
+    check_ident("learner_id", d.learner_id)
+    check_count("credits", d.credits)
 
 
 def check_ack(a: Ack) -> None:
     """Check an Ack: a replay id, and at most 4096 actor ids each with at most 64 ranges [lo, hi]
     of seqs, 0 <= lo <= hi."""
-    _ident("replay_id", a.replay_id)
+    check_ident("replay_id", a.replay_id)
     for name, table in (("acked", a.acked), ("refused", a.refused)):
         if not isinstance(table, dict) or len(table) > 4096:
             raise Invalid(f"{name} must be an object of at most 4096 actor ids")
         for actor_id, ranges in table.items():
-            _ident(f"{name} actor id", actor_id)
+            check_ident(f"{name} actor id", actor_id)
             if not isinstance(ranges, list) or len(ranges) > 64:
                 raise Invalid(f"{name}[{actor_id!r}] must be a list of at most 64 ranges")
             for r in ranges:
                 if not isinstance(r, list) or len(r) != 2:
                     raise Invalid(f"{name}[{actor_id!r}]: a range must be [lo, hi], got {r!r}")
-                _count(f"{name}[{actor_id!r}] lo", r[0])
-                _count(f"{name}[{actor_id!r}] hi", r[1])
+                check_count(f"{name}[{actor_id!r}] lo", r[0])
+                check_count(f"{name}[{actor_id!r}] hi", r[1])
                 if r[0] > r[1]:
                     raise Invalid(f"{name}[{actor_id!r}]: range {r} has lo > hi")
 
@@ -93,8 +94,8 @@ def _finite_json(where: str, value: object, depth: int = 0) -> None:
 
 def check_metrics(m: Metrics) -> None:
     """Check Metrics: role, id, a finite time and values that are finite numbers, bools or strings."""
-    _ident("role", m.role)
-    _ident("ident", m.ident)
+    check_ident("role", m.role)
+    check_ident("ident", m.ident)
     _number("time", m.time)
     if not isinstance(m.values, dict):
         raise Invalid(f"values must be an object, got {type(m.values).__name__}")
@@ -157,4 +158,4 @@ def decode_control(data: bytes, expected: type | None = None, max_bytes: int = D
     return msg
 
 
-__all__ = ["build_control", "check_control", "decode_control", "encode_control"]
+__all__ = ["build_control", "check_control", "check_count", "check_ident", "decode_control", "encode_control"]

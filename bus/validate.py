@@ -15,7 +15,7 @@ from torch import Tensor
 
 from tensordict import TensorDictBase
 
-from risnoma.bus.control import _count, _ident
+from risnoma.bus.control import check_count, check_ident
 from risnoma.bus.messages import PriorityUpdate, RunDims, SampleBatch, TransitionBatch, Weights
 from risnoma.bus.transition import FIELDS_BY_NAME, TRANSITION_FIELDS
 from risnoma.bus.wire import Invalid  # defined torch-free (bus.wire reads envelopes without torch)
@@ -119,8 +119,8 @@ def check_transitions(tb: TransitionBatch, dims: RunDims | None, where: str = ""
 
 def check_ident_seq(actor_id: object, seq: object, where: str = "") -> None:
     """A batch's actor id (one plain string) and its sequence number (an integer >= 0)."""
-    _ident(where + "actor_id", actor_id)
-    _count(where + "seq", seq)
+    check_ident(where + "actor_id", actor_id)
+    check_count(where + "seq", seq)
 
 
 def check_sample(sb: SampleBatch, dims: RunDims | None) -> None:
@@ -139,8 +139,8 @@ def check_sample_fields(sb: SampleBatch, batch: int) -> None:
     _finite("priority_weight", sb.priority_weight)
     if (_np(sb.priority_weight) < 0).any():
         raise Invalid("priority_weight must be >= 0")
-    _ident("learner_id", sb.learner_id)
-    _count("seq", sb.seq)
+    check_ident("learner_id", sb.learner_id)
+    check_count("seq", sb.seq)
 
 
 def check_priorities(pu: PriorityUpdate) -> None:
@@ -154,13 +154,13 @@ def check_priorities(pu: PriorityUpdate) -> None:
     _finite("priority", pu.priority)
     if bool((pu.priority <= 0).any()):
         raise Invalid("priority must be > 0")
-    _ident("learner_id", pu.learner_id)
+    check_ident("learner_id", pu.learner_id)
 
 
 def check_weights(w: Weights, reference: Mapping[str, Tensor] | None = None) -> None:
     """Check a Weights message: finite floats; names, shapes and dtypes if a reference is given."""
-    _count("version", w.version)
-    _ident("learner_id", w.learner_id)
+    check_count("version", w.version)
+    check_ident("learner_id", w.learner_id)
     if not w.state:
         raise Invalid("state is empty")
     for name, t in w.state.items():

@@ -58,3 +58,20 @@ def test_up_reads_every_roles_metrics_without_torch() -> None:
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert proc.stdout.strip().splitlines()[-1] == "{('learner', '0'): {'updates': 7}} 1 []", proc.stdout
+
+
+def test_control_decode_agrees_with_the_codec_and_refuses_binary_messages() -> None:
+    from risnoma.bus.codec import decode, encode
+    from risnoma.bus.control import decode_control
+    from risnoma.bus.messages import Ack, Demand, Metrics
+    from risnoma.bus.testing import transition_batch
+    from risnoma.bus.wire import BusDecodeError
+
+    for msg in (Demand("0", 3), Ack("0", {"a": [[0, 4]]}, {}), Metrics("actor", "1", 5.0, {"x": 1.5, "ok": True})):
+        assert decode_control(encode(msg)) == decode(encode(msg)) == msg
+    with pytest.raises(BusDecodeError, match="binary message"):
+        decode_control(encode(transition_batch(4)), source="k")
+    with pytest.raises(BusDecodeError, match="expected risnoma.Metrics"):
+        decode_control(encode(Demand("0", 3)), Metrics)
+    with pytest.raises(BusDecodeError, match="credits must be an integer"):
+        decode_control(b'{"schema":"risnoma.Demand","version":1,"learner_id":"0","credits":-1}')
