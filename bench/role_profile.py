@@ -231,13 +231,16 @@ def _updates_per_s_single(folder: Path) -> float | None:
 
 def report(title: str, result: dict, updates_per_s: float | None) -> None:
     print(f"\n== {title}" + (f"; learner {updates_per_s:.1f} updates/s" if updates_per_s else ""))
-    print(f"{'process':>10} {'CPU':>6} {'python':>7}   where its Python threads were (share of the window)")
+    print(f"{'process':>14} {'CPU':>6} {'python':>7}   where its Python threads were (share of the window)")
     for name, r in result.items():
+        if name.startswith("("):  # the machine's busy and idle time, py-spy's own CPU
+            print(f"{name:>14} {r['cpu']:>6.0%}")
+            continue
         leaf = ", ".join(f"{k} {v:.0%}" for k, v in r["leaf"] if v >= 0.01)
-        print(f"{name:>10} {r['cpu']:>6.0%} {r['python']:>7.0%}   leaf: {leaf}")
+        print(f"{name:>14} {r['cpu']:>6.0%} {r['python']:>7.0%}   leaf: {leaf}")
         for site, share in r["ours"]:
             if share >= 0.01:
-                print(f"{'':>27}{share:>5.0%}  {site}")
+                print(f"{'':>31}{share:>5.0%}  {site}")
 
 
 def main() -> int:
