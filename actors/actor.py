@@ -8,8 +8,9 @@ One process, one loop:
   (`weights_rejected`) and logged; the actor keeps acting with the weights it had.
 - endpoints: the predictor's candidate sets (a `get` at start, then a subscription) go to
   `RoomEnv.set_endpoints`; until some arrive, rooms draw endpoints uniformly (logged once).
-- acting: epsilon-greedy over the masked branches (torchrl `EGreedyModule`) with the Ape-X
-  per-actor epsilon; each transition's initial priority is |TD error| under the acting network.
+- acting: epsilon-greedy over the masked branches with the Ape-X per-actor epsilon, joint
+  (torchrl `EGreedyModule`: the whole action) or per branch (`explore = "branch"`); each
+  transition's initial priority is |TD error| under the acting network.
 - output: `TransitionBatch`es of exactly `batch` transitions on `transitions/<id>`; every
   transition carries the weights version that chose it (-1 = random initial weights). Metrics go
   to `metrics/actor/<id>`, counters to the status file after every publish.
@@ -17,6 +18,7 @@ One process, one loop:
   final metrics and status are written, everything is undeclared, and the session lingers briefly
   so queued messages leave before it closes.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -24,26 +26,27 @@ import logging
 import math
 import threading
 import time
+from typing import Annotated
 
 import torch
+import tyro
 import zenoh
 
 from risnoma.actors.actor_core import EpisodeStats, Outbox, TransitionAccumulator
-from risnoma.bus.claim import IdTaken, claim_id
-from risnoma.policy.priorities import apex_epsilon, initial_priorities
 from risnoma.actors.room import ConfigError, RoomConfig, RoomEnv
+from risnoma.bus.claim import IdTaken, claim_id
 from risnoma.bus.codec import BusDecodeError, decode, encode
 from risnoma.bus.keys import Keys
 from risnoma.bus.messages import Ack, Endpoints, TransitionBatch, Weights
 from risnoma.bus.process import STOP_DEADLINE_S, setup_process
 from risnoma.bus.role import Every, Rejects, Role
-from risnoma.bus.roles import (ConfigFileError, RoleOptions, from_table, parse_role_args,
-                       read_toml)
+from risnoma.bus.roles import ConfigFileError, RoleOptions, from_table, parse_role_args, read_toml
 from risnoma.bus.session import open_session_or_log
 from risnoma.bus.transition import STEP_FIELDS, as_transitions
 from risnoma.policy.config import LearnerConfig
 from risnoma.policy.device import resolve_device
-from risnoma.policy.network import BranchingQNet, make_explore_policy, make_q_policy
+from risnoma.policy.network import EXPLORE_MODES, BranchingQNet, ExploreMode, make_explore_policy, make_q_policy
+from risnoma.policy.priorities import apex_epsilon, initial_priorities
 
 log = logging.getLogger("risnoma.actor")
 _LOUD_REJECTS = 5  # log the first few rejected messages, then every 100th
@@ -62,10 +65,17 @@ class ActorConfig:
     """Ape-X base exploration rate: actor i explores with epsilon ** (1 + alpha_eps * min(i, M - 1) / (M - 1))"""
     alpha_eps: float = 7.0
     """Ape-X epsilon exponent spread (alpha)"""
+    explore: ExploreMode = "joint"
+    """epsilon-greedy over the whole joint action (joint) or over each branch on its own (branch)"""
+    uniform_share: float = 0.0
+    """once the predictor's candidate sets arrived, the share of episodes that still draw uniform
+    endpoints (a mix, so that the policy also meets sets the predictor never proposed)"""
     batch: int = 256
     """transitions per published TransitionBatch"""
-    gamma: float | None = None
-    """discount for the initial priorities (None: the [learner] table's gamma, 0.9 by default)"""
+    gamma: Annotated[
+        float | None, tyro.conf.arg(help_behavior_hint="(default: the [learner] table's gamma, 0.9 unless set)")
+    ] = None
+    """discount for the initial priorities"""
     weights_timeout_s: float = 30.0
     """how long to wait for the first weights before acting (0: start with random weights at once)"""
     max_version_jump: int = 100_000
@@ -92,10 +102,14 @@ class ActorConfig:
     """send a batch again when the replay has not acknowledged it this long after (it acknowledges
     within a fraction of a second: the batch was lost on the way, e.g. while a replay restarted)"""
     device: str = "cpu"
-    """where the rooms and the network run: cpu, cuda, cuda:N or auto (CUDA when present). cpu by
-    default: 16 rooms are too few to fill a GPU, and actors on one host would share it"""
+    """where the rooms and the network run: cpu, cuda, cuda:N or auto (CUDA when present); not a GPU
+    unless asked: 16 rooms are too few to fill one, and actors on one host would share it"""
 
     def __post_init__(self) -> None:
+        if not 0.0 <= self.uniform_share <= 1.0:
+            raise ValueError(f"uniform_share must lie in [0, 1], got {self.uniform_share}")
+        if self.explore not in EXPLORE_MODES:
+            raise ValueError(f"explore must be one of {', '.join(map(repr, EXPLORE_MODES))}; got {self.explore!r}")
         if min(self.envs, self.batch, self.max_actors, self.sync_every_steps, self.outbox_batches) < 1:
             raise ValueError("envs, batch, max_actors, sync_every_steps and outbox_batches must be >= 1")
         if self.gamma is not None and not 0.0 <= self.gamma < 1.0:
@@ -109,17 +123,24 @@ class Args(RoleOptions):
     """An actor: steps a batch of rooms with its copy of the Q-network, publishes transitions.
     Example: risnoma actor --config deploy/hosts.toml   (joins a running system with a free id)"""
 
-    id: str = ""
-    """this actor's id (0, 1, ...; it sets the Ape-X epsilon); empty: the lowest id no live actor of
-    the run holds, claimed through liveliness (two actors starting at once never get the same one)"""
+    id: Annotated[str, tyro.conf.arg(help_behavior_hint="(default: the lowest id no live actor of the run holds)")] = ""
+    """this actor's id (0, 1, ...; it sets the Ape-X epsilon); a free one is claimed through liveliness
+    (two actors starting at once never get the same one)"""
     actor: ActorConfig = dataclasses.field(default_factory=ActorConfig)
 
 
 class Actor:
     """One actor's state and loop; `run()` returns the process exit status."""
 
-    def __init__(self, args: Args, room: RoomConfig, lcfg: LearnerConfig, index: int,
-                 session: zenoh.Session, stop: threading.Event) -> None:
+    def __init__(
+        self,
+        args: Args,
+        room: RoomConfig,
+        lcfg: LearnerConfig,
+        index: int,
+        session: zenoh.Session,
+        stop: threading.Event,
+    ) -> None:
         self.args, self.cfg, self.room, self.session, self.stop = args, args.actor, room, session, stop
         self.ident = args.id
         self.keys = Keys(args.bus.run)
@@ -130,9 +151,11 @@ class Actor:
         self.net = BranchingQNet(room.obs_dim, self.nvec, lcfg.hidden, dueling=lcfg.dueling).to(self.device)
         self.reference = {k: v.detach().to("cpu", copy=True) for k, v in self.net.state_dict().items()}
         self.env = RoomEnv(room, batch_size=[self.cfg.envs], seed=self.cfg.seed + index, device=self.device)
+        self.env.uniform_share = self.cfg.uniform_share
         self.epsilon = apex_epsilon(self.cfg.epsilon, index, self.cfg.max_actors, self.cfg.alpha_eps)
-        self.policy, _ = make_explore_policy(make_q_policy(self.net), self.env.action_spec,
-                                             self.epsilon, self.epsilon, 1)
+        self.policy, _ = make_explore_policy(
+            make_q_policy(self.net), self.env.action_spec, self.epsilon, self.epsilon, 1, mode=self.cfg.explore
+        )
         self.version = -1
         self.versions: set[int] = set()
         self.acc = TransitionAccumulator(self.cfg.batch)
@@ -142,9 +165,19 @@ class Actor:
         self.outbox = Outbox(self.cfg.outbox_batches)
         self.resend_check = Every(1.0)
         self.episodes = EpisodeStats(self.cfg.envs)
-        self.counts = {"sent_transitions": 0, "sent_batches": 0, "env_steps": 0, "weights_stale": 0,
-                       "dropped_transitions": 0, "acked_transitions": 0, "acked_batches": 0, "resent_batches": 0,
-                       "outbox_waits": 0, "refused_batches": 0, "refused_transitions": 0}
+        self.counts = {
+            "sent_transitions": 0,
+            "sent_batches": 0,
+            "env_steps": 0,
+            "weights_stale": 0,
+            "dropped_transitions": 0,
+            "acked_transitions": 0,
+            "acked_batches": 0,
+            "resent_batches": 0,
+            "outbox_waits": 0,
+            "refused_batches": 0,
+            "refused_transitions": 0,
+        }
         self._acks_seen = False
         self.outbox_wait_s = 0.0
         self.endpoints_source = "uniform"
@@ -167,8 +200,10 @@ class Actor:
                 self.counts["weights_stale"] += 1
                 return
             if msg.version > max(floor, 0) + self.cfg.max_version_jump:
-                raise ValueError(f"weights version {msg.version} is more than {self.cfg.max_version_jump} ahead of "
-                                 f"the held version {self.version} (forged, or from another run?)")
+                raise ValueError(
+                    f"weights version {msg.version} is more than {self.cfg.max_version_jump} ahead of "
+                    f"the held version {self.version} (forged, or from another run?)"
+                )
             self.net.load_state_dict(msg.state, strict=True)
         except (BusDecodeError, RuntimeError, ValueError) as exc:
             self.rejects("weights", source, exc)
@@ -207,8 +242,13 @@ class Actor:
             self.counts["acked_transitions"] += transitions
             if self.counts["sent_batches"] == 0 and self.outbox.highest_acked >= self.seq0:
                 # This id's earlier batches are numbered past our start (a clock set back): go on above them.
-                log.warning("the replay holds batches of actor %s numbered up to %d, past this start (%d): "
-                            "numbering from there", self.ident, self.outbox.highest_acked, self.seq0)
+                log.warning(
+                    "the replay holds batches of actor %s numbered up to %d, past this start (%d): "
+                    "numbering from there",
+                    self.ident,
+                    self.outbox.highest_acked,
+                    self.seq0,
+                )
                 self.seq0 = self.outbox.highest_acked + 1
         refused = msg.refused.get(self.ident)
         if refused:
@@ -226,8 +266,9 @@ class Actor:
         while (token := self.replay_up.try_recv()) is not None:
             pending = self.outbox.pending()
             if token.kind == zenoh.SampleKind.PUT and pending:
-                log.info("replay %s is up: re-sending the %d batch(es) it has not acknowledged", token.key_expr,
-                         len(pending))
+                log.info(
+                    "replay %s is up: re-sending the %d batch(es) it has not acknowledged", token.key_expr, len(pending)
+                )
                 for _, _, payload in pending:
                     self.publisher.put(payload)
                 self.counts["resent_batches"] += len(pending)
@@ -278,20 +319,31 @@ class Actor:
             if self.version < 0:
                 self.stop.wait(min(0.2, max(0.0, deadline - time.monotonic())))
         if self.version < 0:
-            log.warning("no weights within %g s: acting with random initial weights (version -1) "
-                        "until the learner publishes some", timeout)
+            log.warning(
+                "no weights within %g s: acting with random initial weights (version -1) "
+                "until the learner publishes some",
+                timeout,
+            )
 
     # ---- output ----------------------------------------------------------------------------
     def counters(self) -> dict[str, object]:
         """Everything the status file holds."""
         rate = self.episodes.recent_mean()
-        return {**self.counts, "weights_rejected": self.rejects.by_what["weights"],
-                "endpoints_rejected": self.rejects.by_what["endpoints"],
-                "episodes": self.episodes.episodes, "weights_version": self.version,
-                "weights_versions": sorted(self.versions), "recent_sum_rate": None if math.isnan(rate) else rate,
-                "steps_per_s": self.steps_per_s, "epsilon": self.epsilon, "endpoints_source": self.endpoints_source,
-                "acks_rejected": self.rejects.by_what["acks"], "outbox": len(self.outbox),
-                "outbox_wait_s": round(self.outbox_wait_s, 3)}
+        return {
+            **self.counts,
+            "weights_rejected": self.rejects.by_what["weights"],
+            "endpoints_rejected": self.rejects.by_what["endpoints"],
+            "episodes": self.episodes.episodes,
+            "weights_version": self.version,
+            "weights_versions": sorted(self.versions),
+            "recent_sum_rate": None if math.isnan(rate) else rate,
+            "steps_per_s": self.steps_per_s,
+            "epsilon": self.epsilon,
+            "endpoints_source": self.endpoints_source,
+            "acks_rejected": self.rejects.by_what["acks"],
+            "outbox": len(self.outbox),
+            "outbox_wait_s": round(self.outbox_wait_s, 3),
+        }
 
     def _metrics(self) -> None:
         values = self.counters()
@@ -319,8 +371,12 @@ class Actor:
         b = self.cfg.envs
         # The step's TensorDict, cut to a transition's keys (bus.transition), is what travels.
         step = as_transitions(out, STEP_FIELDS)
-        step.set("priority", initial_priorities(out["action_value"], out["action"], nxt["reward"],
-                                                nxt["terminated"], next_values, self.nvec, self.gamma))
+        step.set(
+            "priority",
+            initial_priorities(
+                out["action_value"], out["action"], nxt["reward"], nxt["terminated"], next_values, self.nvec, self.gamma
+            ),
+        )
         step.set("weights_version", torch.full((b,), self.version, dtype=torch.int64, device=self.device))
         self.acc.add(step.to("cpu"))  # what travels is encoded from host memory (a no-op on the CPU)
         self.versions.add(self.version)
@@ -343,9 +399,17 @@ class Actor:
             self.replay_up = role.watch_alive("replay", zenoh.handlers.RingChannel(16))
             self.acks_sub = role.subscriber("acks", keys.acks(), zenoh.handlers.RingChannel(1))
             role.alive()  # after subscribing: the replay acknowledges a new token at once
-            log.info("actor %s: %d rooms, epsilon %.4g, gamma %g, batch %d, network %s (%s)", self.ident, cfg.envs,
-                     self.epsilon, self.gamma, cfg.batch, list(self.net.nvec),
-                     "dueling" if self.net.dueling else "plain")
+            log.info(
+                "actor %s: %d rooms, epsilon %.4g (%s), gamma %g, batch %d, network %s (%s)",
+                self.ident,
+                cfg.envs,
+                self.epsilon,
+                cfg.explore,
+                self.gamma,
+                cfg.batch,
+                list(self.net.nvec),
+                "dueling" if self.net.dueling else "plain",
+            )
             role.fetch("endpoints", keys.endpoints(), cfg.endpoints_timeout_s, self._take_endpoints)
             if self.endpoints_source == "uniform":
                 log.info("no endpoints from the predictor: drawing endpoints uniformly in the bands")
@@ -374,10 +438,17 @@ class Actor:
             if len(self.outbox):
                 log.warning("stopping with %d batch(es) the replay has not acknowledged", len(self.outbox))
             why = "stop signal" if self.stop.is_set() else f"max_steps={cfg.max_steps}"
-            log.info("stopping (%s): sent %d transitions in %d batches, dropped %d unfinished, %d episodes, "
-                     "weights versions %s, recent sum-rate %.4g", why, self.counts["sent_transitions"],
-                     self.counts["sent_batches"], self.acc.pending, self.episodes.episodes, sorted(self.versions),
-                     self.episodes.recent_mean())
+            log.info(
+                "stopping (%s): sent %d transitions in %d batches, dropped %d unfinished, %d episodes, "
+                "weights versions %s, recent sum-rate %.4g",
+                why,
+                self.counts["sent_transitions"],
+                self.counts["sent_batches"],
+                self.acc.pending,
+                self.episodes.episodes,
+                sorted(self.versions),
+                self.episodes.recent_mean(),
+            )
             self._metrics()
             role.write_status(self.counters(), final=True)
             time.sleep(cfg.linger_s)
@@ -390,8 +461,11 @@ def main(argv: list[str]) -> int:
     args = parse_role_args(Args, argv, prog="risnoma actor", section="actor")
     stop = setup_process("actor", args.id or "?", args.threads, stop_deadline_s=STOP_DEADLINE_S["actor"])
     if args.id and not (args.id.isascii() and args.id.isdigit() and str(int(args.id)) == args.id):
-        log.error("actor id %r must be a non-negative integer without leading zeros (it sets the Ape-X epsilon); "
-                  "leave --id out to take a free one", args.id)
+        log.error(
+            "actor id %r must be a non-negative integer without leading zeros (it sets the Ape-X epsilon); "
+            "leave --id out to take a free one",
+            args.id,
+        )
         return 2
     try:
         data = read_toml(args.config)
@@ -412,8 +486,12 @@ def main(argv: list[str]) -> int:
             return 2
         index = int(args.id)
         if index >= args.actor.max_actors:
-            log.warning("actor id %d >= max_actors %d: it explores like actor %d (the smallest epsilon)", index,
-                        args.actor.max_actors, args.actor.max_actors - 1)
+            log.warning(
+                "actor id %d >= max_actors %d: it explores like actor %d (the smallest epsilon)",
+                index,
+                args.actor.max_actors,
+                args.actor.max_actors - 1,
+            )
         return Actor(args, room, lcfg, index, session, stop).run()
     finally:
         session.close()

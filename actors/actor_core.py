@@ -2,6 +2,7 @@
 and episode statistics (the Ape-X epsilon and the initial priorities are the policy's:
 `policy.priorities`).
 """
+
 from __future__ import annotations
 
 from collections import deque
@@ -37,7 +38,7 @@ class TransitionAccumulator:
         whole = torch.cat(self._parts) if len(self._parts) > 1 else self._parts[0]
         start = 0
         while self.pending - start >= self.size:
-            ready.append(whole[start:start + self.size].contiguous())
+            ready.append(whole[start : start + self.size].contiguous())
             start += self.size
         self._parts = [whole[start:].clone()] if start < self.pending else []
         self.pending -= start

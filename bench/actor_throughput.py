@@ -8,6 +8,7 @@ next state's values and Ape-X initial priorities, batching, safetensors encoding
 a Zenoh put) on a session of its own that reaches no one, so the bus costs only the put. Prints
 both rates and the ratio actor/raw per number of rooms (the goal is >= 0.5).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -27,7 +28,7 @@ def raw_rate(rooms: int, seconds: float) -> float:
 
 
 def actor_rate(rooms: int, seconds: float) -> float:
-    from risnoma.actors.actor import ActorConfig, Actor, Args
+    from risnoma.actors.actor import Actor, ActorConfig, Args
     from risnoma.actors.room import RoomConfig
     from risnoma.policy.config import LearnerConfig
 

@@ -10,6 +10,7 @@ Goals (issue 4): bus >= 50% of raw; capture >= 90% of bus.
 
 Usage: python bench/bus_throughput.py [--n 3000] [--batch 256]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -56,8 +57,9 @@ def _case(mode: str, endpoint: str, n: int, batch: int, record: bool) -> float:
         recorder = None
         if record:
             out = os.path.join(tempfile.mkdtemp(), "bench.mcap")
-            recorder = subprocess.Popen(CLI + ["record", "--connect", endpoint, "--run", run, "--out", out],
-                                        stderr=subprocess.DEVNULL)
+            recorder = subprocess.Popen(
+                CLI + ["record", "--connect", endpoint, "--run", run, "--out", out], stderr=subprocess.DEVNULL
+            )
         child = subprocess.Popen([sys.executable, __file__, "--child", mode, run, endpoint, str(n)])
         try:
             assert str(control.recv().key_expr).endswith("/ready")
@@ -104,14 +106,19 @@ def main() -> int:
         open_session(BusConfig(connect=[endpoint], connect_timeout_s=30)).close()
         _case("raw", endpoint, min(args.n, 300), args.batch, False)  # warm-up
         results = {}
-        for name, mode, record in (("raw zenoh", "raw", False), ("through the bus", "bus", False),
-                                   ("bus + recorder", "bus", True)):
+        for name, mode, record in (
+            ("raw zenoh", "raw", False),
+            ("through the bus", "bus", False),
+            ("bus + recorder", "bus", True),
+        ):
             results[name] = _case(mode, endpoint, args.n, args.batch, record)
     finally:
         router.terminate()
         router.wait(timeout=30)
-    print(f"payload: TransitionBatch of {args.batch} transitions = {size} bytes; {args.n} messages per case; "
-          f"{os.cpu_count()} CPUs")
+    print(
+        f"payload: TransitionBatch of {args.batch} transitions = {size} bytes; {args.n} messages per case; "
+        f"{os.cpu_count()} CPUs"
+    )
     rates = {}
     for name, seconds in results.items():
         rates[name] = args.n / seconds

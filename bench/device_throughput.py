@@ -9,6 +9,7 @@ from the replay does. The rooms: `RoomEnv(device=...)` stepped with masked rando
 on the same device, as an actor with `device = "cuda"` does. Prints a table per part and the
 CUDA/CPU ratios, or says that no GPU was there.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -28,10 +29,23 @@ def batch(room: RoomConfig, n: int) -> TensorDict:
     choice = torch.stack([torch.randint(k, (n,)) for k in nvec], 1)
     action = torch.cat([torch.nn.functional.one_hot(choice[:, i], k) for i, k in enumerate(nvec)], 1).bool()
     mask = torch.ones(n, sum(nvec), dtype=torch.bool)
-    nxt = {"observation": torch.randn(n, room.obs_dim), "action_mask": mask, "reward": torch.randn(n, 1),
-           "done": torch.zeros(n, 1, dtype=torch.bool), "terminated": torch.zeros(n, 1, dtype=torch.bool)}
-    return TensorDict({"observation": torch.randn(n, room.obs_dim), "action_mask": mask, "action": action,
-                       "next": nxt, "priority_weight": torch.ones(n)}, batch_size=[n])
+    nxt = {
+        "observation": torch.randn(n, room.obs_dim),
+        "action_mask": mask,
+        "reward": torch.randn(n, 1),
+        "done": torch.zeros(n, 1, dtype=torch.bool),
+        "terminated": torch.zeros(n, 1, dtype=torch.bool),
+    }
+    return TensorDict(
+        {
+            "observation": torch.randn(n, room.obs_dim),
+            "action_mask": mask,
+            "action": action,
+            "next": nxt,
+            "priority_weight": torch.ones(n),
+        },
+        batch_size=[n],
+    )
 
 
 def updates_per_s(device: str, n: int, seconds: float) -> float:
@@ -87,14 +101,19 @@ def main() -> None:
     args = p.parse_args()
     torch.set_num_threads(1)
     cuda = torch.cuda.is_available()
-    print(f"torch {torch.__version__}; CUDA: {torch.cuda.get_device_name(0) if cuda else 'not available on this machine'}")
+    print(
+        f"torch {torch.__version__}; CUDA: {torch.cuda.get_device_name(0) if cuda else 'not available on this machine'}"
+    )
     print(f"{'batch':>6} {'cpu upd/s':>12} {'cuda upd/s':>12} {'cuda/cpu':>9}")
     for n in args.batches:
         print(_row(n, updates_per_s("cpu", n, args.seconds), updates_per_s("cuda", n, args.seconds) if cuda else None))
     print(f"{'rooms':>6} {'cpu steps/s':>12} {'cuda steps/s':>12} {'cuda/cpu':>9}")
     for n in args.rooms:
-        print(_row(n, room_steps_per_s("cpu", n, args.seconds),
-                   room_steps_per_s("cuda", n, args.seconds) if cuda else None))
+        print(
+            _row(
+                n, room_steps_per_s("cpu", n, args.seconds), room_steps_per_s("cuda", n, args.seconds) if cuda else None
+            )
+        )
     if not cuda:
         print("no GPU here: only the CPU column was measured (run this on a machine with CUDA for the ratio)")
 

@@ -9,6 +9,7 @@ budget window (from when every actor produces), learner updates/s and transition
 replay, the log's bytes written, and the ratios on/off of the medians; the last line reads
 `durable log on/off updates: R` (the issue's goal is >= 0.9).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -33,16 +34,20 @@ def run(durable: bool, seconds: float, actors: int, out: Path) -> dict[str, floa
     config = out / f"system-{'on' if durable else 'off'}.toml"
     config.write_bytes(tomli_w.dumps(data).encode())
     name = f"log{'on' if durable else 'off'}-{int(time.time() * 1000) % 10**8}"
-    cmd = up_command(config, name, out / name, "--actors", str(actors), "--minutes", str(seconds / 60),
-                     "--no-predictor", "--no-view")
+    cmd = up_command(
+        config, name, out / name, "--actors", str(actors), "--minutes", str(seconds / 60), "--no-predictor", "--no-view"
+    )
     subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
     summary = json.loads((out / name / "summary.json").read_text())
     b = summary["budget"]
     start, end, t = b["at_start"], b["at_end"], max(b["seconds"], 1e-9)
     status = json.loads(sorted((out / name / "status").glob("replay-0.*.json"))[-1].read_text())["counters"]
-    return {"updates_per_s": (end["updates"] - start["updates"]) / t,
-            "transitions_per_s": (end["received"] - start["received"]) / t,
-            "lost": summary["transitions"]["lost"], "log_mb_at_stop": status.get("log_bytes", 0) / 1e6}
+    return {
+        "updates_per_s": (end["updates"] - start["updates"]) / t,
+        "transitions_per_s": (end["received"] - start["received"]) / t,
+        "lost": summary["transitions"]["lost"],
+        "log_mb_at_stop": status.get("log_bytes", 0) / 1e6,
+    }
 
 
 def main() -> int:
@@ -54,11 +59,14 @@ def main() -> int:
     rows: dict[bool, list[dict[str, float]]] = {True: [], False: []}
     with tempfile.TemporaryDirectory(prefix="risnoma-bench-log-") as tmp:
         for r in range(args.rounds):
-            for durable in ((True, False) if r % 2 == 0 else (False, True)):
+            for durable in (True, False) if r % 2 == 0 else (False, True):
                 row = run(durable, args.seconds, args.actors, Path(tmp))
                 rows[durable].append(row)
-                print(f"round {r + 1}, log {'on ' if durable else 'off'}: {row['updates_per_s']:.1f} updates/s, "
-                      f"{row['transitions_per_s']:.0f} transitions/s, lost {row['lost']}", flush=True)
+                print(
+                    f"round {r + 1}, log {'on ' if durable else 'off'}: {row['updates_per_s']:.1f} updates/s, "
+                    f"{row['transitions_per_s']:.0f} transitions/s, lost {row['lost']}",
+                    flush=True,
+                )
     med = {d: {k: statistics.median(x[k] for x in rows[d]) for k in rows[d][0]} for d in rows}
     print(f"\n{'':>8} {'updates/s':>10} {'transitions/s':>14}")
     for d, label in ((False, "log off"), (True, "log on")):

@@ -6,6 +6,7 @@ Both step the same rooms with masked random actions: the batched env through tor
 `EnvBase.step` (specs, masks, rewards, partial resets), the loop through `RoomReference` (the
 numpy single-room model) room by room. Prints a table and the ratios.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -45,9 +46,14 @@ def per_room_loop(config: RoomConfig, b: int, seconds: float) -> float:
     def reset(r: int) -> dict:
         cells = [(geo.cell_of(s[0], s[1]), geo.cell_of(s[2], s[3])) for s in starts[r]]
         dists = [geo.geodesic(g) for _, g in cells]
-        d = max(dist[s] for (s, _), dist in zip(cells, dists))
-        return {"pos": np.array([s for s, _ in cells]), "goal": np.array([g for _, g in cells]),
-                "dist": dists, "t": 0, "n": d + int(np.ceil(config.horizon_slack * d))}
+        d = max(dist[s] for (s, _), dist in zip(cells, dists, strict=True))
+        return {
+            "pos": np.array([s for s, _ in cells]),
+            "goal": np.array([g for _, g in cells]),
+            "dist": dists,
+            "t": 0,
+            "n": d + int(np.ceil(config.horizon_slack * d)),
+        }
 
     rooms = [reset(r) for r in range(b)]
     steps, start = 0, time.perf_counter()
@@ -65,10 +71,14 @@ def per_room_loop(config: RoomConfig, b: int, seconds: float) -> float:
             target = geo.neighbours[pos, moves]
             refused = np.array([moves[i] != STAY and (target[i] in np.delete(target, i)) for i in range(x)])
             room["pos"] = pos = np.where(refused, pos, target)
-            res = ref.evaluate_cells(pos, rng.integers(0, config.n_phases, config.n_sub),
-                                     rng.integers(0, config.power_levels, x))
-            _ = res.sum_rate - config.qos_penalty * sum(max(0.0, config.qos - v) for v in res.rates) \
+            res = ref.evaluate_cells(
+                pos, rng.integers(0, config.n_phases, config.n_sub), rng.integers(0, config.power_levels, x)
+            )
+            _ = (
+                res.sum_rate
+                - config.qos_penalty * sum(max(0.0, config.qos - v) for v in res.rates)
                 - config.refused_penalty * refused.sum()
+            )
             room["t"] += 1
             if (pos == room["goal"]).all() or room["t"] >= room["n"]:
                 rooms[r] = reset(r)
@@ -91,8 +101,10 @@ def main() -> None:
         for b in args.batches:
             rates[b].append(batched(config, b, args.seconds))
     loop = float(np.median(loops))
-    print(f"per-room numpy loop: {loop:,.0f} room-steps/s (median of {args.rounds}; walked over 64 rooms: a "
-          f"loop's cost per room-step does not depend on how many rooms it walks, so it is the baseline for every B)\n")
+    print(
+        f"per-room numpy loop: {loop:,.0f} room-steps/s (median of {args.rounds}; walked over 64 rooms: a "
+        f"loop's cost per room-step does not depend on how many rooms it walks, so it is the baseline for every B)\n"
+    )
     print(f"{'B':>6} {'batched room-steps/s':>22} {'x loop':>8}")
     for b in args.batches:
         rate = float(np.median(rates[b]))

@@ -14,6 +14,7 @@ learner's updates before and after, restarts, and each role's peak memory (PSS) 
 Valid-but-hostile messages (a well-formed network with the next version) are not rejected by
 validation: that is access control's job (Zenoh mTLS + ACL).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -42,7 +43,7 @@ CONFIG = small_system_config(connect_timeout_s=120.0)
 
 def _st_parts(data: bytes) -> tuple[int, dict, bytes]:
     n = int.from_bytes(data[:8], "little")
-    return n, json.loads(data[8:8 + n]), data[8 + n:]
+    return n, json.loads(data[8 : 8 + n]), data[8 + n :]
 
 
 def _st_join(header: dict, body: bytes) -> bytes:
@@ -63,7 +64,7 @@ def binary_mutations(seed: bytes, rng: random.Random, finite_field: str | None) 
     def huge() -> bytes:
         h = json.loads(json.dumps(header))
         name = next(k for k in h if k != "__metadata__")
-        h[name]["shape"] = [10 ** 12] + h[name]["shape"][1:]
+        h[name]["shape"] = [10**12] + h[name]["shape"][1:]
         return _st_join(h, body)
 
     def flip_envelope() -> bytes:
@@ -76,15 +77,17 @@ def binary_mutations(seed: bytes, rng: random.Random, finite_field: str | None) 
         h = header[finite_field]
         start, end = h["data_offsets"]
         data = bytearray(body)
-        data[start:start + 4] = torch.tensor([float("nan")], dtype=torch.float32).numpy().tobytes()
+        data[start : start + 4] = torch.tensor([float("nan")], dtype=torch.float32).numpy().tobytes()
         return _st_join(header, bytes(data))
 
-    out = [lambda: rng.randbytes(rng.randrange(0, 512)),
-           lambda: seed[:rng.randrange(1, len(seed))],
-           flip_envelope,
-           lambda: meta(schema="risnoma.Nope"),
-           lambda: meta(version="999"),
-           huge]
+    out = [
+        lambda: rng.randbytes(rng.randrange(0, 512)),
+        lambda: seed[: rng.randrange(1, len(seed))],
+        flip_envelope,
+        lambda: meta(schema="risnoma.Nope"),
+        lambda: meta(version="999"),
+        huge,
+    ]
     if finite_field:
         out.append(non_finite)
     return out
@@ -92,11 +95,13 @@ def binary_mutations(seed: bytes, rng: random.Random, finite_field: str | None) 
 
 def json_mutations(seed: bytes, rng: random.Random, bad_fields: list[dict]) -> list:
     doc = json.loads(seed)
-    out = [lambda: rng.randbytes(rng.randrange(0, 256)),
-           lambda: seed[:rng.randrange(1, len(seed))],
-           lambda: json.dumps({**doc, "schema": "risnoma.Nope"}).encode(),
-           lambda: json.dumps({**doc, "version": 999}).encode(),
-           lambda: seed.replace(b"}", b', "x": NaN}', 1)]
+    out = [
+        lambda: rng.randbytes(rng.randrange(0, 256)),
+        lambda: seed[: rng.randrange(1, len(seed))],
+        lambda: json.dumps({**doc, "schema": "risnoma.Nope"}).encode(),
+        lambda: json.dumps({**doc, "version": 999}).encode(),
+        lambda: seed.replace(b"}", b', "x": NaN}', 1),
+    ]
     out += [(lambda f=f: json.dumps({**doc, **f}).encode()) for f in bad_fields]
     return out
 
@@ -111,26 +116,51 @@ def seeds(run: str, rng: random.Random) -> dict[str, tuple[str, list, list[str]]
     sample = SampleBatch(batch=batch, index=torch.arange(8), priority_weight=torch.ones(8), learner_id="0", seq=0)
     wrong_dims = transition_batch(8, RunDims(5, (8, 5)), actor_id="fuzz")
     tiny = Weights(5, {"trunk.0.weight": torch.zeros(2, 2)}, "0")  # not this network: refused by shape
-    prio = PriorityUpdate(torch.tensor([10 ** 9, -3]), torch.tensor([1.0, 1.0]), "0")  # indices out of range
+    prio = PriorityUpdate(torch.tensor([10**9, -3]), torch.tensor([1.0, 1.0]), "0")  # indices out of range
     out = {
-        keys.transitions("fuzz"): ("transitions", binary_mutations(encode(batch), rng, "observation")
-                                   + [lambda: encode(wrong_dims)], ["replay-0:rejected+inbox_dropped"]),
-        keys.batches("0"): ("sample batches", binary_mutations(encode(sample), rng, "observation"),
-                            ["learner-0:batches_rejected+batches_dropped"]),
-        keys.weights(): ("weights", binary_mutations(encode(tiny), rng, None) + [lambda: encode(tiny)],
-                         ["~actor-0:weights_rejected"]),
-        keys.priorities(): ("priorities", binary_mutations(encode(prio), rng, "priority") + [lambda: encode(prio)],
-                            ["replay-0:rejected_control"]),
-        keys.demand("fuzz"): ("demand", json_mutations(encode(Demand("fuzz", 2)), rng,
-                                                       [{"credits": -5}, {"credits": 2.5}, {"learner_id": "a/b"}]),
-                              ["replay-0:rejected_control"]),
-        keys.endpoints(): ("endpoints", json_mutations(encode(Endpoints([[[1.0, 5.5, 2.0, 0.5]] * 3], {})), rng,
-                                                       [{"sets": []}, {"sets": [[[1e9, 5.5, 2.0, 0.5]] * 3]}]),
-                           ["~actor-0:endpoints_rejected", "~learner-0:endpoints_rejected"]),
-        keys.acks(): ("acks", json_mutations(encode(Ack("0", {"0": [[0, 1]]}, {})), rng,
-                                             [{"acked": {"0": [[5, 2]]}}, {"acked": {"0": [7]}}, {"refused": []},
-                                              {"acked": {"0": [[-1, 3]]}}]),
-                      ["~actor-0:acks_rejected"]),
+        keys.transitions("fuzz"): (
+            "transitions",
+            binary_mutations(encode(batch), rng, "observation") + [lambda: encode(wrong_dims)],
+            ["replay-0:rejected+inbox_dropped"],
+        ),
+        keys.batches("0"): (
+            "sample batches",
+            binary_mutations(encode(sample), rng, "observation"),
+            ["learner-0:batches_rejected+batches_dropped"],
+        ),
+        keys.weights(): (
+            "weights",
+            binary_mutations(encode(tiny), rng, None) + [lambda: encode(tiny)],
+            ["~actor-0:weights_rejected"],
+        ),
+        keys.priorities(): (
+            "priorities",
+            binary_mutations(encode(prio), rng, "priority") + [lambda: encode(prio)],
+            ["replay-0:rejected_control"],
+        ),
+        keys.demand("fuzz"): (
+            "demand",
+            json_mutations(encode(Demand("fuzz", 2)), rng, [{"credits": -5}, {"credits": 2.5}, {"learner_id": "a/b"}]),
+            ["replay-0:rejected_control"],
+        ),
+        keys.endpoints(): (
+            "endpoints",
+            json_mutations(
+                encode(Endpoints([[[1.0, 5.5, 2.0, 0.5]] * 3], {})),
+                rng,
+                [{"sets": []}, {"sets": [[[1e9, 5.5, 2.0, 0.5]] * 3]}],
+            ),
+            ["~actor-0:endpoints_rejected", "~learner-0:endpoints_rejected"],
+        ),
+        keys.acks(): (
+            "acks",
+            json_mutations(
+                encode(Ack("0", {"0": [[0, 1]]}, {})),
+                rng,
+                [{"acked": {"0": [[5, 2]]}}, {"acked": {"0": [7]}}, {"refused": []}, {"acked": {"0": [[-1, 3]]}}],
+            ),
+            ["~actor-0:acks_rejected"],
+        ),
     }
     return out
 
@@ -158,9 +188,22 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     (out / "fuzz.toml").write_text(CONFIG)
     run, port = f"fuzz{os.getpid()}", free_port()
-    up = subprocess.Popen(up_command(out / "fuzz.toml", run, out / run, "--actors", "1", "--minutes", "60",
-                                     "--no-predictor", "--no-view", port=port),
-                          stdout=open(out / "up.log", "w"), stderr=subprocess.STDOUT)
+    up = subprocess.Popen(
+        up_command(
+            out / "fuzz.toml",
+            run,
+            out / run,
+            "--actors",
+            "1",
+            "--minutes",
+            "60",
+            "--no-predictor",
+            "--no-view",
+            port=port,
+        ),
+        stdout=open(out / "up.log", "w"),
+        stderr=subprocess.STDOUT,
+    )
     status = out / run / "status"
     try:
         deadline = time.monotonic() + 300
@@ -191,14 +234,18 @@ def main() -> None:
                 if args.verbose:
                     time.sleep(3)
                     now = counters(status)
-                    print("   ", {r: now.get(r.lstrip("~").split(":")[0], {}).get(r.split(":")[1]) for r in receivers},
-                          flush=True)
+                    print(
+                        "   ",
+                        {r: now.get(r.lstrip("~").split(":")[0], {}).get(r.split(":")[1]) for r in receivers},
+                        flush=True,
+                    )
         fuzz_s = time.monotonic() - started
         expected = {}
-        for key, (what, _, receivers) in seeds(run, random.Random(0)).items():
+        for key, (_what, _, receivers) in seeds(run, random.Random(0)).items():
             for r in receivers:
                 expected.setdefault(r, 0)
                 expected[r] += sent[key]
+
         def rejected(snapshot: dict, receiver: str) -> int:
             role, names = receiver.lstrip("~").split(":")  # a+b: rejected, or dropped and counted when full
             return sum(snapshot.get(role, {}).get(c, 0) - before.get(role, {}).get(c, 0) for c in names.split("+"))
@@ -215,8 +262,10 @@ def main() -> None:
         up.send_signal(signal.SIGINT)
         up.wait(300)
     summary = json.loads((out / run / "summary.json").read_text())
-    print(f"\n{sum(sent.values()):,} hostile messages in {fuzz_s:.0f} s "
-          f"({sum(sent.values()) / fuzz_s:,.0f}/s) onto {len(sent)} keys")
+    print(
+        f"\n{sum(sent.values()):,} hostile messages in {fuzz_s:.0f} s "
+        f"({sum(sent.values()) / fuzz_s:,.0f}/s) onto {len(sent)} keys"
+    )
     print(f"{'receiver:counter':>32} {'sent':>10} {'rejected':>10}  (~: latest-value subscriber, sees the newest only)")
     ok = True
     for r, n in expected.items():
@@ -227,8 +276,10 @@ def main() -> None:
     ok &= va > vb
     print(f"actor weights version: {vb} before, {va} after (it kept following the learner: {va > vb})")
     lb, la = before["learner-0"]["updates"], after["learner-0"]["updates"]
-    print(f"learner updates: {lb} before, {la} after, {summary['learner']['updates']} at the end (training went on: "
-          f"{la > lb})")
+    print(
+        f"learner updates: {lb} before, {la} after, {summary['learner']['updates']} at the end (training went on: "
+        f"{la > lb})"
+    )
     print(f"restarts: {summary['restarts']}; run ok: {summary['ok']}; problems: {summary['problems']}")
     print("peak memory (PSS, MB): " + ", ".join(f"{k} {v:.0f}" for k, v in summary.get("pss_mb", {}).items()))
     print(f"every hostile message rejected and counted: {ok}; run folder {out / run}")

@@ -15,11 +15,12 @@ plain/full >= 0.8. `--profile` prints the top of a cProfile of the full update.
 
     .venv/bin/python bench/learner_step.py [--iters 300] [--profile]
 """
+
 from __future__ import annotations
 
 import argparse
-import cProfile
 import copy
+import cProfile
 import pstats
 import time
 
@@ -28,9 +29,9 @@ import torch.nn.functional as F
 from tensordict import TensorDict
 from torchrl.objectives import SoftUpdate
 
-from risnoma.policy.config import LearnerConfig
 from risnoma.learner.loss import Learner
 from risnoma.learner.synthetic import NVEC_DEFAULT, OBS_DIM_DEFAULT, random_batch
+from risnoma.policy.config import LearnerConfig
 from risnoma.policy.network import BranchingQNet
 from risnoma.replay.buffer import make_buffer
 from risnoma.replay.config import ReplayConfig
@@ -51,7 +52,9 @@ class PlainDoubleDQN:
         return (values * choice).sum(-1)
 
     def _greedy(self, values: torch.Tensor) -> torch.Tensor:
-        return torch.cat([F.one_hot(v.argmax(-1), v.shape[-1]) for v in values.split(self.nvec, -1)], -1).to(values.dtype)
+        return torch.cat([F.one_hot(v.argmax(-1), v.shape[-1]) for v in values.split(self.nvec, -1)], -1).to(
+            values.dtype
+        )
 
     def step(self, b: dict[str, torch.Tensor]) -> torch.Tensor:
         pred = self._pick(self.net(b["obs"], b["mask"]), b["action"])
@@ -91,9 +94,13 @@ class TorchrlStep:
 
 def _plain_batch(td: TensorDict) -> dict[str, torch.Tensor]:
     return {
-        "obs": td["observation"], "mask": td["action_mask"], "action": td["action"].float(),
-        "next_obs": td["next", "observation"], "next_mask": td["next", "action_mask"],
-        "reward": td["next", "reward"].squeeze(-1), "terminated": td["next", "terminated"].squeeze(-1).float(),
+        "obs": td["observation"],
+        "mask": td["action_mask"],
+        "action": td["action"].float(),
+        "next_obs": td["next", "observation"],
+        "next_mask": td["next", "action_mask"],
+        "reward": td["next", "reward"].squeeze(-1),
+        "terminated": td["next", "terminated"].squeeze(-1).float(),
         "weight": td["priority_weight"],
     }
 
@@ -169,7 +176,9 @@ def _print_profile(prof: cProfile.Profile, batch_size: int, iters: int) -> None:
         key = _where(filename, name)
         groups[key] = groups.get(key, 0.0) + tottime
     total = sum(groups.values())
-    print(f"--- full update, batch {batch_size}: own time by layer (under cProfile, {total / iters * 1e3:.2f} ms/update) ---")
+    print(
+        f"--- full update, batch {batch_size}: own time by layer (under cProfile, {total / iters * 1e3:.2f} ms/update) ---"
+    )
     for key, value in sorted(groups.items(), key=lambda kv: -kv[1]):
         print(f"  {key:<36} {value / iters * 1e3:7.3f} ms  {100 * value / total:5.1f}%")
     stats.sort_stats("tottime").print_stats(12)
@@ -184,13 +193,24 @@ def main() -> int:
     torch.set_num_threads(1)
     print(f"learner step, one thread, torch {torch.__version__}; ms per update (updates/s = 1000 / ms)")
     names = ["plain", "torchrl", "step", "full-torchrl", "full"]
-    print(f"{'batch':>6} " + " ".join(f"{n:>12}" for n in names) + "   plain/x: " + " ".join(f"{n:>12}" for n in names[1:]))
+    print(
+        f"{'batch':>6} "
+        + " ".join(f"{n:>12}" for n in names)
+        + "   plain/x: "
+        + " ".join(f"{n:>12}" for n in names[1:])
+    )
     for batch_size in args.batches:
         r = bench(batch_size, args.iters, args.profile)
-        print(f"{batch_size:>6} " + " ".join(f"{r[n]:>12.2f}" for n in names)
-              + "            " + " ".join(f"{r['plain'] / r[n]:>12.2f}" for n in names[1:]))
-    print("plain/full = updates/s of the D3QN update as training runs it (sample, step, priorities) over a "
-          "hand-written torch step on a fixed batch (goal >= 0.8); plain/full-torchrl is the same before")
+        print(
+            f"{batch_size:>6} "
+            + " ".join(f"{r[n]:>12.2f}" for n in names)
+            + "            "
+            + " ".join(f"{r['plain'] / r[n]:>12.2f}" for n in names[1:])
+        )
+    print(
+        "plain/full = updates/s of the D3QN update as training runs it (sample, step, priorities) over a "
+        "hand-written torch step on a fixed batch (goal >= 0.8); plain/full-torchrl is the same before"
+    )
     return 0
 
 

@@ -10,6 +10,7 @@ Measures (on one torch and one OpenBLAS thread):
 
 Goal (issue 6): the whole fit under 60 s on one thread. Run: `.venv/bin/python bench/predictor_fit.py`.
 """
+
 from __future__ import annotations
 
 import json
@@ -65,13 +66,18 @@ def fit_times() -> tuple[dict[str, float], object]:
     _, arima_s = _timed(lambda: arima.fit_arima(train, cfg.arima), "arima_fit_cpu_s")
     _, lstm_s = _timed(lambda: lstm.fit_lstm(train, cfg.lstm, seed=0), "lstm_fit_cpu_s")
     drift, drift_s = _timed(lambda: fit(history, cfg, seed=0, generator="drift"), "loop_drift_cpu_s")
-    uniform, uniform_s = _timed(lambda: fit(generate("uniform", N, seed=0), cfg, seed=0, generator="uniform"),
-                                "loop_uniform_cpu_s")
+    uniform, uniform_s = _timed(
+        lambda: fit(generate("uniform", N, seed=0), cfg, seed=0, generator="uniform"), "loop_uniform_cpu_s"
+    )
     _, cand_s = _timed(drift.candidates, "candidates_cpu_s")
-    return {**CPU,
-        "arima_fit_s": arima_s, "lstm_fit_s": lstm_s,
-        "loop_drift_s": drift_s, "loop_drift_attempts": len(drift.info["attempts"]),
-        "loop_uniform_s": uniform_s, "loop_uniform_attempts": len(uniform.info["attempts"]),
+    return {
+        **CPU,
+        "arima_fit_s": arima_s,
+        "lstm_fit_s": lstm_s,
+        "loop_drift_s": drift_s,
+        "loop_drift_attempts": len(drift.info["attempts"]),
+        "loop_uniform_s": uniform_s,
+        "loop_uniform_attempts": len(uniform.info["attempts"]),
         "candidates_s": cand_s,
     }, drift
 
@@ -83,9 +89,23 @@ def get_latency(model) -> dict[str, float]:
     with tempfile.TemporaryDirectory() as tmp:
         save(model, Path(tmp) / "model")
         router = open_session(BusConfig(mode="router", listen=[endpoint], connect=[]))
-        proc = subprocess.Popen([sys.executable, "-m", "risnoma.deploy.cli", "predictor", "--connect", endpoint,
-                                 "--run", run, "--model", str(Path(tmp) / "model")], cwd=ROOT,
-                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "risnoma.deploy.cli",
+                "predictor",
+                "--connect",
+                endpoint,
+                "--run",
+                run,
+                "--model",
+                str(Path(tmp) / "model"),
+            ],
+            cwd=ROOT,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
         client = open_session(BusConfig(mode="client", connect=[endpoint], run=run))
         try:
             deadline = time.monotonic() + 120
@@ -108,8 +128,11 @@ def get_latency(model) -> dict[str, float]:
             stop_process(proc)
             router.close()
     times.sort()
-    return {"get_median_ms": statistics.median(times), "get_p90_ms": times[int(0.9 * len(times))],
-            "get_payload_kib": size / 1024}
+    return {
+        "get_median_ms": statistics.median(times),
+        "get_p90_ms": times[int(0.9 * len(times))],
+        "get_payload_kib": size / 1024,
+    }
 
 
 def main() -> int:
@@ -120,9 +143,11 @@ def main() -> int:
     times["load_avg_1min"] = (load_before + os.getloadavg()[0]) / 2
     print(json.dumps({k: round(v, 3) if isinstance(v, float) else v for k, v in times.items()}, indent=1))
     worst = max(times["loop_drift_s"], times["loop_uniform_s"])
-    print(f"whole fit at N={N}: {times['loop_drift_s']:.1f} s (drift), {times['loop_uniform_s']:.1f} s "
-          f"(uniform, {times['loop_uniform_attempts']} attempts); goal < 60 s: {'met' if worst < 60 else 'MISSED'}",
-          file=sys.stderr)
+    print(
+        f"whole fit at N={N}: {times['loop_drift_s']:.1f} s (drift), {times['loop_uniform_s']:.1f} s "
+        f"(uniform, {times['loop_uniform_attempts']} attempts); goal < 60 s: {'met' if worst < 60 else 'MISSED'}",
+        file=sys.stderr,
+    )
     return 0
 
 

@@ -10,6 +10,7 @@ holds; the sum of their peaks bounds it), that sum, the start-up (launch until e
 learner's updates/s in the budget window. Prints the medians per mode and the ratios fork/no-fork;
 the last line reads `role memory fork/no-fork: R` (R: the sum over processes).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -30,10 +31,22 @@ def one_run(fork: bool, seconds: float, actors: int, out: Path) -> dict:
 
     name = f"{'fork' if fork else 'nofork'}-{int(time.time() * 1000)}"
     folder = out / name
-    cmd = up_command(DEPLOY, f"mem-{name}-{os.getpid()}", folder, "--actors", str(actors),
-                     "--minutes", str(seconds / 60), "--capture", str(folder / "run.mcap"), "--capture-exclude",
-                     "replay/batches/**", "--predictor-flags=--n 20 --p 1 --d 0 --q 0 --epochs 10", "--no-view",
-                     *([] if fork else ["--no-fork"]))
+    cmd = up_command(
+        DEPLOY,
+        f"mem-{name}-{os.getpid()}",
+        folder,
+        "--actors",
+        str(actors),
+        "--minutes",
+        str(seconds / 60),
+        "--capture",
+        str(folder / "run.mcap"),
+        "--capture-exclude",
+        "replay/batches/**",
+        "--predictor-flags=--n 20 --p 1 --d 0 --q 0 --epochs 10",
+        "--no-view",
+        *([] if fork else ["--no-fork"]),
+    )
     launched = time.monotonic()
     proc = subprocess.run(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, timeout=900)
     wall = time.monotonic() - launched
@@ -42,8 +55,14 @@ def one_run(fork: bool, seconds: float, actors: int, out: Path) -> dict:
         raise SystemExit(f"{name}: up exited {proc.returncode}; problems {summary['problems']}\n{proc.stdout[-3000:]}")
     b = summary["budget"]
     updates_per_s = (b["at_end"]["updates"] - b["at_start"]["updates"]) / max(b["seconds"], 1e-9)
-    return {"fork": fork, "pss": summary["pss_mb"], "all": sum(summary["pss_mb"].values()),
-            "startup_s": summary["startup_s"], "updates_per_s": updates_per_s, "wall_s": wall}
+    return {
+        "fork": fork,
+        "pss": summary["pss_mb"],
+        "all": sum(summary["pss_mb"].values()),
+        "startup_s": summary["startup_s"],
+        "updates_per_s": updates_per_s,
+        "wall_s": wall,
+    }
 
 
 def _roles(pss: dict[str, float]) -> dict[str, float]:
@@ -66,17 +85,22 @@ def main() -> None:
             for fork in (True, False):
                 r = one_run(fork, args.seconds, args.actors, Path(tmp))
                 runs.append(r)
-                print(f"round {k + 1} {'fork   ' if fork else 'no-fork'}: all {r['all']:6.0f} MB, start-up "
-                      f"{r['startup_s']:5.1f} s, {r['updates_per_s']:5.1f} updates/s; "
-                      + ", ".join(f"{n} {v:.0f}" for n, v in r["pss"].items()), flush=True)
+                print(
+                    f"round {k + 1} {'fork   ' if fork else 'no-fork'}: all {r['all']:6.0f} MB, start-up "
+                    f"{r['startup_s']:5.1f} s, {r['updates_per_s']:5.1f} updates/s; "
+                    + ", ".join(f"{n} {v:.0f}" for n, v in r["pss"].items()),
+                    flush=True,
+                )
     med = {}
     for fork in (True, False):
         mine = [r for r in runs if r["fork"] == fork]
         roles = [_roles(r["pss"]) for r in mine]
-        med[fork] = {"all": statistics.median(r["all"] for r in mine),
-                     "startup_s": statistics.median(r["startup_s"] for r in mine),
-                     "updates_per_s": statistics.median(r["updates_per_s"] for r in mine),
-                     "roles": {role: statistics.median(x.get(role, 0.0) for x in roles) for role in roles[0]}}
+        med[fork] = {
+            "all": statistics.median(r["all"] for r in mine),
+            "startup_s": statistics.median(r["startup_s"] for r in mine),
+            "updates_per_s": statistics.median(r["updates_per_s"] for r in mine),
+            "roles": {role: statistics.median(x.get(role, 0.0) for x in roles) for role in roles[0]},
+        }
     names = list(dict.fromkeys([*med[True]["roles"], *med[False]["roles"]]))
     print(f"\nmedians over {args.rounds} rounds ({args.actors} actors; peak PSS in MB, an actor: the mean of them)")
     print(f"  {'':14s} {'fork':>8s} {'no-fork':>8s} {'ratio':>6s}")

@@ -21,6 +21,7 @@ metrics row. Profiles are kept in --out (py-spy's raw collapsed stacks, one file
 into speedscope or flamegraph.pl to look closer). Needs py-spy (`pip install -e '.[profile]'`) and
 permission to trace the processes (root, or ptrace_scope 0).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -100,10 +101,12 @@ def summarise(stacks: list[tuple[str, list[str], int]], seconds: float, rate: fl
         sites[own_site(frames)] += count
         leaves[leaf_package(frames)] += count
         threads[thread.split(": ", 1)[-1]] += count
-    return {"python": sum(threads.values()) / window,
-            "threads": {k: v / window for k, v in threads.most_common()},
-            "ours": [(k, v / window) for k, v in sites.most_common(top)],
-            "leaf": [(k, v / window) for k, v in leaves.most_common()]}
+    return {
+        "python": sum(threads.values()) / window,
+        "threads": {k: v / window for k, v in threads.most_common()},
+        "ours": [(k, v / window) for k, v in sites.most_common(top)],
+        "leaf": [(k, v / window) for k, v in leaves.most_common()],
+    }
 
 
 def _cpu_s(pid: int) -> float:
@@ -180,11 +183,30 @@ def profile(launch: list[str], expect: set[str], args: argparse.Namespace, folde
         cpu0 = {name: _cpu_s(pid) for name, pid in found.items()}
         machine0 = _machine()
         spent0 = resource.getrusage(resource.RUSAGE_CHILDREN)  # only py-spy's children end in the window
-        spies = {name: subprocess.Popen([args.py_spy, "record", "--pid", str(pid), "--duration", str(args.seconds),
-                                         "--rate", str(args.rate), "--format", "raw", "--threads", "--nonblocking",
-                                         "--output", str(folder / f"{name}.txt")],
-                                        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-                 for name, pid in found.items()}
+        spies = {
+            name: subprocess.Popen(
+                [
+                    args.py_spy,
+                    "record",
+                    "--pid",
+                    str(pid),
+                    "--duration",
+                    str(args.seconds),
+                    "--rate",
+                    str(args.rate),
+                    "--format",
+                    "raw",
+                    "--threads",
+                    "--nonblocking",
+                    "--output",
+                    str(folder / f"{name}.txt"),
+                ],
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.PIPE,
+                text=True,
+            )
+            for name, pid in found.items()
+        }
         begun = time.monotonic()
         errors = {name: spy.communicate(timeout=args.seconds + 60)[1] for name, spy in spies.items()}
         window = time.monotonic() - begun
@@ -202,8 +224,10 @@ def profile(launch: list[str], expect: set[str], args: argparse.Namespace, folde
             os.killpg(proc.pid, signal.SIGKILL)
             rc = proc.wait()
         log.close()
-    result = {k: {"cpu": cpu[k], "python": 0.0, "threads": {}, "ours": [], "leaf": []}
-              for k in ("(machine busy)", "(machine idle)", "(py-spy)")}
+    result = {
+        k: {"cpu": cpu[k], "python": 0.0, "threads": {}, "ours": [], "leaf": []}
+        for k in ("(machine busy)", "(machine idle)", "(py-spy)")
+    }
     for name in sorted(found):
         raw = folder / f"{name}.txt"
         if not raw.exists():
@@ -245,10 +269,14 @@ def report(title: str, result: dict, updates_per_s: float | None) -> None:
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--seconds", type=int, default=20, help="profiled window of each run (whole seconds: py-spy's --duration)")
+    p.add_argument(
+        "--seconds", type=int, default=20, help="profiled window of each run (whole seconds: py-spy's --duration)"
+    )
     p.add_argument("--start-s", type=float, default=10.0, help="the window opens this long after the launch")
     p.add_argument("--actors", type=int, default=2)
-    p.add_argument("--rate", type=int, default=20, help="py-spy samples per second (20: py-spy itself ~0.1 core for 7 processes)")
+    p.add_argument(
+        "--rate", type=int, default=20, help="py-spy samples per second (20: py-spy itself ~0.1 core for 7 processes)"
+    )
     p.add_argument("--out", type=Path, default=ROOT / "runs" / "role_profile")
     p.add_argument("--no-single", action="store_true", help="profile `up` only")
     args = p.parse_args()
@@ -262,23 +290,49 @@ def main() -> int:
     stamp = time.strftime("%Y%m%d-%H%M%S")
     up_folder = args.out / f"up-{stamp}"
     minutes = (args.start_s + args.seconds + 30) / 60  # SIGINT ends it sooner
-    up_cmd = up_command(DEPLOY, f"profile-{stamp}-{os.getpid()}", up_folder, "--actors", str(args.actors),
-                        "--minutes", f"{minutes:.2f}", "--no-predictor", "--no-view")
+    up_cmd = up_command(
+        DEPLOY,
+        f"profile-{stamp}-{os.getpid()}",
+        up_folder,
+        "--actors",
+        str(args.actors),
+        "--minutes",
+        f"{minutes:.2f}",
+        "--no-predictor",
+        "--no-view",
+    )
     expect = {"up", "fork-server", "router", "replay-0", "learner-0", *(f"actor-{i}" for i in range(args.actors))}
-    print(f"py-spy at {args.rate} Hz, window {args.seconds:g} s from {args.start_s:g} s after each launch; "
-          f"profiles in {args.out}", flush=True)
+    print(
+        f"py-spy at {args.rate} Hz, window {args.seconds:g} s from {args.start_s:g} s after each launch; "
+        f"profiles in {args.out}",
+        flush=True,
+    )
     up, up_rc = profile(up_cmd, expect, args, up_folder)
-    report(f"risnoma up --actors {args.actors} --no-predictor (exit {up_rc})", up,
-           _updates_per_s_up(up_folder))
+    report(f"risnoma up --actors {args.actors} --no-predictor (exit {up_rc})", up, _updates_per_s_up(up_folder))
     if not args.no_single:
         single_folder = args.out / f"single-{stamp}"
-        single_cmd = [sys.executable, "-m", "risnoma.deploy.cli", "train", "--config", str(DEPLOY), "--frames",
-                      "140000", "--out", str(single_folder), "--eval-episodes", "0", "--no-progress"]
+        single_cmd = [
+            sys.executable,
+            "-m",
+            "risnoma.deploy.cli",
+            "train",
+            "--config",
+            str(DEPLOY),
+            "--frames",
+            "140000",
+            "--out",
+            str(single_folder),
+            "--eval-episodes",
+            "0",
+            "--no-progress",
+        ]
         single, single_rc = profile(single_cmd, {"train"}, args, single_folder)
         report(f"risnoma train (the single process, exit {single_rc})", single, _updates_per_s_single(single_folder))
     total = sum(r["cpu"] for name, r in up.items() if not name.startswith("("))
-    print(f"\nup: CPU of all its processes {total:.2f} cores of {os.cpu_count()}; "
-          f"learner {up['learner-0']['cpu']:.0%} of a core, its Python {up['learner-0']['python']:.0%} busy")
+    print(
+        f"\nup: CPU of all its processes {total:.2f} cores of {os.cpu_count()}; "
+        f"learner {up['learner-0']['cpu']:.0%} of a core, its Python {up['learner-0']['python']:.0%} busy"
+    )
     return 0 if up_rc == 0 and (args.no_single or single_rc == 0) else 1
 
 

@@ -9,6 +9,7 @@ replay's backlog (sent - received when the budget ends, before the drain) and th
 queued in the replay unhandled, with ratios to the reference. Rates of `risnoma up` are measured
 over its budget's window only (from when every actor is producing), from its summary.json.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -30,8 +31,7 @@ def single_process(seconds: float, out: Path) -> dict[str, float]:
 
     torch.set_num_threads(1)
     stop = threading.Event()
-    cfg = TrainConfig(single_process=True, frames=10**9, out=out, progress=False, eval_episodes=0,
-                      warmup_frames=1000)
+    cfg = TrainConfig(single_process=True, frames=10**9, out=out, progress=False, eval_episodes=0, warmup_frames=1000)
     timer = threading.Timer(seconds, stop.set)
     started = time.monotonic()
     timer.start()
@@ -39,16 +39,22 @@ def single_process(seconds: float, out: Path) -> dict[str, float]:
     elapsed = time.monotonic() - started
     timer.cancel()
     c = result.counters
-    return {"env_steps_per_s": c["frames"] / elapsed, "transitions_per_s": c["frames"] / elapsed,
-            "updates_per_s": c["updates"] / elapsed, "backlog": 0, "queue_max": 0}
+    return {
+        "env_steps_per_s": c["frames"] / elapsed,
+        "transitions_per_s": c["frames"] / elapsed,
+        "updates_per_s": c["updates"] / elapsed,
+        "backlog": 0,
+        "queue_max": 0,
+    }
 
 
 def distributed(actors: int, seconds: float, out: Path) -> dict[str, float]:
     run = f"bench{actors}-{int(time.time())}"
     from risnoma.deploy.up import up_command
 
-    cmd = up_command(DEPLOY, run, out / run, "--actors", str(actors), "--minutes", str(seconds / 60), "--no-predictor",
-                     "--no-view")
+    cmd = up_command(
+        DEPLOY, run, out / run, "--actors", str(actors), "--minutes", str(seconds / 60), "--no-predictor", "--no-view"
+    )
     subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
     b = json.loads((out / run / "summary.json").read_text())["budget"]
     start, end, t = b["at_start"], b["at_end"], max(b["seconds"], 1e-9)  # the budget's window only
@@ -56,9 +62,13 @@ def distributed(actors: int, seconds: float, out: Path) -> dict[str, float]:
     def rate(key: str) -> float:
         return (end[key] - start[key]) / t
 
-    return {"env_steps_per_s": rate("env_steps"), "transitions_per_s": rate("received"),
-            "updates_per_s": rate("updates"), "backlog": end["sent"] - end["received"],
-            "queue_max": b["replay_queue_max"]}
+    return {
+        "env_steps_per_s": rate("env_steps"),
+        "transitions_per_s": rate("received"),
+        "updates_per_s": rate("updates"),
+        "backlog": end["sent"] - end["received"],
+        "queue_max": b["replay_queue_max"],
+    }
 
 
 def main() -> None:
@@ -71,15 +81,21 @@ def main() -> None:
         for n in (1, 2):
             rows[f"up, {n} actor{'s' * (n > 1)}"] = distributed(n, args.seconds, out)
     ref = rows["single process"]
-    print(f"\n{'configuration':<16} {'env steps/s':>12} {'transitions/s':>14} {'updates/s':>10} "
-          f"{'x ref upd':>9} {'backlog':>8} {'queue max':>9}")
+    print(
+        f"\n{'configuration':<16} {'env steps/s':>12} {'transitions/s':>14} {'updates/s':>10} "
+        f"{'x ref upd':>9} {'backlog':>8} {'queue max':>9}"
+    )
     for name, r in rows.items():
-        print(f"{name:<16} {r['env_steps_per_s']:>12.0f} {r['transitions_per_s']:>14.0f} {r['updates_per_s']:>10.1f} "
-              f"{r['updates_per_s'] / max(ref['updates_per_s'], 1e-9):>9.2f} {r['backlog']:>8.0f} "
-              f"{r['queue_max']:>9.0f}")
-    print("backlog: transitions sent - received when the budget ends, as the status files say (they lag by up to\n"
-          "half a second); queue max: the most messages the replay had received but not yet handled, sampled\n"
-          "every half second over the run (a few: it keeps up; it grows when the replay falls behind).")
+        print(
+            f"{name:<16} {r['env_steps_per_s']:>12.0f} {r['transitions_per_s']:>14.0f} {r['updates_per_s']:>10.1f} "
+            f"{r['updates_per_s'] / max(ref['updates_per_s'], 1e-9):>9.2f} {r['backlog']:>8.0f} "
+            f"{r['queue_max']:>9.0f}"
+        )
+    print(
+        "backlog: transitions sent - received when the budget ends, as the status files say (they lag by up to\n"
+        "half a second); queue max: the most messages the replay had received but not yet handled, sampled\n"
+        "every half second over the run (a few: it keeps up; it grows when the replay falls behind)."
+    )
 
 
 if __name__ == "__main__":

@@ -34,53 +34,30 @@ Tuning: `--set SECTION.KEY=VALUE` (repeatable; VALUE in TOML syntax) changes dep
 every run of this invocation, and `--no-single` skips the single-process runs (compare against an
 earlier run's with `--score-only`, or keep them in the same --out).
 """
+
 from __future__ import annotations
 
 import argparse
 import json
 import os
-import signal
 import statistics
-import subprocess
 import sys
 import threading
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-DEPLOY = ROOT / "deploy" / "local.toml"
+from harness import DEPLOY, ROOT, override, run_capped, stop_on_signals, write_config
+
 HELD_OUT_SEED = 987_654
-
-
-def _override(data: dict, setting: str) -> None:
-    """Apply one `SECTION.KEY=VALUE` (VALUE in TOML syntax; a bare word is a string) to `data`."""
-    import tomllib
-
-    name, sep, raw = setting.partition("=")
-    section, dot, key = name.strip().rpartition(".")
-    if not sep or not dot or not key:
-        raise SystemExit(f"--set {setting!r}: expected SECTION.KEY=VALUE, e.g. replay.samples_per_insert=4")
-    try:
-        value = tomllib.loads(f"v = {raw.strip()}")["v"]
-    except tomllib.TOMLDecodeError:
-        value = raw.strip()
-    data.setdefault(section, {})[key] = value
 
 
 def _config(out: Path, seed: int, snapshot_s: float, settings: list[str]) -> Path:
     """deploy/local.toml with --set applied, this run's seeds, snapshots on, no periodic evaluation."""
-    import tomllib
-
-    import tomli_w
-
-    data = tomllib.loads(DEPLOY.read_text())
-    for setting in settings:
-        _override(data, setting)
-    data.setdefault("learner_service", {}).update({"seed": seed, "snapshot_every_s": snapshot_s, "eval_every_s": 0})
-    data.setdefault("actor", {})["seed"] = seed
-    path = out / f"system-{seed}.toml"
-    path.write_bytes(tomli_w.dumps(data).encode())
-    return path
+    return write_config(
+        out / f"system-{seed}.toml",
+        settings,
+        {"learner_service": {"seed": seed, "snapshot_every_s": snapshot_s, "eval_every_s": 0}, "actor": {"seed": seed}},
+    )
 
 
 def _watch_inserts(status: Path, series: list[tuple[float, int]], done: threading.Event) -> None:
@@ -100,36 +77,60 @@ def run_one(kind: str, seed: int, actors: int, args: argparse.Namespace, out: Pa
     folder = out / name
     config = _config(out, seed, args.snapshot_every_s, args.set)
     if kind == "single":
-        cmd = [sys.executable, "-m", "risnoma.deploy.cli", "train", "--config", str(config), "--frames", "140000",
-               "--seed", str(seed), "--out", str(folder), "--snapshot-every-s", str(args.snapshot_every_s),
-               "--eval-episodes", "0", "--no-progress"]
+        cmd = [
+            sys.executable,
+            "-m",
+            "risnoma.deploy.cli",
+            "train",
+            "--config",
+            str(config),
+            "--frames",
+            "140000",
+            "--seed",
+            str(seed),
+            "--out",
+            str(folder),
+            "--snapshot-every-s",
+            str(args.snapshot_every_s),
+            "--eval-episodes",
+            "0",
+            "--no-progress",
+        ]
     else:
         from risnoma.deploy.up import up_command
 
-        cmd = up_command(config, f"ttt-{name}-{os.getpid()}", folder, "--actors", str(actors), "--minutes",
-                         str(args.max_minutes), "--no-predictor", "--no-view")
+        cmd = up_command(
+            config,
+            f"ttt-{name}-{os.getpid()}",
+            folder,
+            "--actors",
+            str(actors),
+            "--minutes",
+            str(args.max_minutes),
+            "--no-predictor",
+            "--no-view",
+        )
     series: list[tuple[float, int]] = []
     done = threading.Event()
     watcher = threading.Thread(target=_watch_inserts, args=(folder / "status", series, done), daemon=True)
-    log = open(out / f"{name}.log", "w")
     launched = time.time()
-    proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
     watcher.start()
     try:
-        proc.wait(timeout=args.max_minutes * 60)
-    except subprocess.TimeoutExpired:
-        proc.send_signal(signal.SIGINT)  # a clean stop, as a person would
-        try:
-            proc.wait(timeout=180)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
+        with open(out / f"{name}.log", "w") as log:  # SIGINT at the cap (a clean stop); Ctrl-C stops it too
+            code, wall = run_capped(cmd, log, cap_s=args.max_minutes * 60)
     finally:
         done.set()
-        log.close()
-    wall = time.time() - launched
-    return {"name": name, "kind": kind, "actors": actors if kind == "up" else 0, "seed": seed, "folder": folder,
-            "launched": launched, "wall_s": wall, "exit": proc.returncode, "inserts": series}
+    return {
+        "name": name,
+        "kind": kind,
+        "actors": actors if kind == "up" else 0,
+        "seed": seed,
+        "folder": folder,
+        "launched": launched,
+        "wall_s": wall,
+        "exit": code,
+        "inserts": series,
+    }
 
 
 def curve(run: dict, room, sets, greedy_net: str | None = None) -> list[dict]:  # type: ignore[no-untyped-def]
@@ -140,14 +141,22 @@ def curve(run: dict, room, sets, greedy_net: str | None = None) -> list[dict]:  
 
     points = []
     for meta, tensors in read_snapshots(run["folder"]):  # both write <out>/snapshots/
-        rate = summarise(evaluate_policy(room, "learned", sets, learner_from_snapshot(meta, tensors, greedy_net)))["mean"]
+        rate = summarise(evaluate_policy(room, "learned", sets, learner_from_snapshot(meta, tensors, greedy_net)))[
+            "mean"
+        ]
         if "frames" in meta:
             transitions = meta["frames"]
         else:
             before = [n for t, n in run["inserts"] if t <= meta["time"]]
             transitions = before[-1] if before else 0
-        points.append({"seconds": meta["time"] - run["launched"], "updates": meta["updates"],
-                       "transitions": transitions, "sum_rate": float(rate["sum_rate"])})
+        points.append(
+            {
+                "seconds": meta["time"] - run["launched"],
+                "updates": meta["updates"],
+                "transitions": transitions,
+                "sum_rate": float(rate["sum_rate"]),
+            }
+        )
     return points
 
 
@@ -156,7 +165,7 @@ def at_target(record: dict, target: float, cap_s: float, smooth: int = 1) -> dic
     mean with the `smooth` - 1 points before it is); not reached: the cap, marked."""
     curve = record["curve"]
     for i in range(smooth - 1, len(curve)):
-        if statistics.fmean(p["sum_rate"] for p in curve[i - smooth + 1:i + 1]) >= target:
+        if statistics.fmean(p["sum_rate"] for p in curve[i - smooth + 1 : i + 1]) >= target:
             return {**curve[i], "reached": True}
     return {"seconds": cap_s, "updates": None, "transitions": None, "reached": False}
 
@@ -168,7 +177,7 @@ def learning_clock(curve: list[dict], within_s: float = 40.0) -> tuple[float, fl
     points = [(p["seconds"], p["updates"]) for p in curve if p["updates"] > 0 and p["seconds"] <= within_s]
     if len(points) < 2:
         return None
-    slope, intercept = statistics.linear_regression(*zip(*points))
+    slope, intercept = statistics.linear_regression(*zip(*points, strict=True))
     return (-intercept / slope, slope) if slope > 0 else None
 
 
@@ -183,8 +192,11 @@ def where_time_goes(records: list[dict], plan: list[tuple[str, int]], target: fl
         clocks = [c for c in (learning_clock(r["curve"]) for r in mine) if c is not None]
         reached = [h["updates"] for h in (at_target(r, target, cap, smooth) for r in mine) if h["reached"]]
         if clocks and reached:
-            rows[label] = (statistics.median(c[0] for c in clocks), statistics.median(c[1] for c in clocks),
-                           statistics.median(reached))
+            rows[label] = (
+                statistics.median(c[0] for c in clocks),
+                statistics.median(c[1] for c in clocks),
+                statistics.median(reached),
+            )
     if not rows:
         return
     print(f"\nwhere the time goes to {target:.1f} (medians; the first update extrapolated from the snapshots' counts)")
@@ -196,38 +208,64 @@ def where_time_goes(records: list[dict], plan: list[tuple[str, int]], target: fl
         for label, (start, rate, _) in rows.items():
             if label != "single":
                 ratio = (start + s_updates / rate) / (s_start + s_updates / s_rate)
-                print(f"{label} with the single process's {s_updates:.0f} updates: {start:.1f} + {s_updates:.0f} / {rate:.0f}"
-                      f" = {start + s_updates / rate:.1f} s: {ratio:.2f} x the single process's time at equal updates")
+                print(
+                    f"{label} with the single process's {s_updates:.0f} updates: {start:.1f} + {s_updates:.0f} / {rate:.0f}"
+                    f" = {start + s_updates / rate:.1f} s: {ratio:.2f} x the single process's time at equal updates"
+                )
 
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--seeds", type=int, nargs="+", default=[3, 4, 5, 6, 7, 8],
-                   help="one run of each configuration per seed (three seeds moved the 0.6 x ratio from 0.49 to 1.53)")
+    p.add_argument(
+        "--seeds",
+        type=int,
+        nargs="+",
+        default=[3, 4, 5, 6, 7, 8],
+        help="one run of each configuration per seed (three seeds moved the 0.6 x ratio from 0.49 to 1.53)",
+    )
     p.add_argument("--actors", type=int, nargs="+", default=[1, 2])
-    p.add_argument("--max-minutes", type=float, default=1.5,
-                   help="wall cap of each run from its launch (0.5-0.7 x are reached within it; 0.8 x is not in 4)")
+    p.add_argument(
+        "--max-minutes",
+        type=float,
+        default=1.5,
+        help="wall cap of each run from its launch (0.5-0.7 x are reached within it; 0.8 x is not in 4)",
+    )
     p.add_argument("--target", default="rate-aware", help="a planner (shortest, greedy, rate-aware) or a sum-rate")
     p.add_argument("--fraction", type=float, default=0.6, help="of the planner's sum-rate that is the target")
     p.add_argument("--also", type=float, nargs="*", default=[0.5, 0.7, 0.8], help="more fractions to report")
     p.add_argument("--score-only", action="store_true", help="report from the curves of an earlier run in --out")
     p.add_argument("--sets", type=int, default=10, help="held-out endpoint sets")
     p.add_argument("--snapshot-every-s", type=float, default=2.0)
-    p.add_argument("--greedy-net", choices=["target", "online"], default=None,
-                   help="the network each snapshot acts with (default: the run's [learner] greedy_net); "
-                        "with --score-only, the kept snapshots are rolled out again by it")
+    p.add_argument(
+        "--greedy-net",
+        choices=["target", "online"],
+        default=None,
+        help="the network each snapshot acts with (default: the run's [learner] greedy_net); "
+        "with --score-only, the kept snapshots are rolled out again by it",
+    )
     p.add_argument("--out", type=Path, default=ROOT / "runs" / "time_to_target")
-    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
-                   help="change deploy/local.toml for every run (repeatable), e.g. replay.samples_per_insert=4")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
+        help="change deploy/local.toml for every run (repeatable), e.g. replay.samples_per_insert=4",
+    )
     p.add_argument("--no-single", action="store_true", help="only the `up` runs")
-    p.add_argument("--smooth", type=int, default=1, metavar="K",
-                   help="score the mean of K consecutive snapshots (a target held, not one lucky snapshot); "
-                        "1: the first snapshot at the target")
+    p.add_argument(
+        "--smooth",
+        type=int,
+        default=1,
+        metavar="K",
+        help="score the mean of K consecutive snapshots (a target held, not one lucky snapshot); "
+        "1: the first snapshot at the target",
+    )
     args = p.parse_args()
     if args.smooth < 1:
         p.error(f"--smooth {args.smooth}: needs K >= 1")
     for setting in args.set:
-        _override({}, setting)  # a malformed --set fails before any run
+        override({}, setting)  # a malformed --set fails before any run
+    stop_on_signals()
     import torch
 
     torch.set_num_threads(1)
@@ -237,14 +275,22 @@ def main() -> int:
 
     room = RoomConfig.from_dict(read_toml(DEPLOY).get("room", {}))
     sets = RoomEnv(room, batch_size=[1], seed=HELD_OUT_SEED).draw_endpoint_sets(args.sets)
-    planners = {name: float(summarise(evaluate_policy(room, name, sets))["mean"]["sum_rate"])
-                for name in ("shortest", "greedy", "rate-aware")}
+    planners = {
+        name: float(summarise(evaluate_policy(room, name, sets))["mean"]["sum_rate"])
+        for name in ("shortest", "greedy", "rate-aware")
+    }
     target = args.fraction * planners[args.target] if args.target in planners else float(args.target)
     what = f"{args.fraction:g} x {args.target}" if args.target in planners else "given"
-    print(f"held-out sets: {args.sets} (seed {HELD_OUT_SEED}); planners' sum-rate on them: "
-          + ", ".join(f"{k} {v:.1f}" for k, v in planners.items()) + f"; target {target:.1f} ({what})")
-    print(f"each run capped at {args.max_minutes:g} min from its launch; snapshots every {args.snapshot_every_s:g} s"
-          + (f"; scored on the mean of {args.smooth} consecutive snapshots" if args.smooth > 1 else ""), flush=True)
+    print(
+        f"held-out sets: {args.sets} (seed {HELD_OUT_SEED}); planners' sum-rate on them: "
+        + ", ".join(f"{k} {v:.1f}" for k, v in planners.items())
+        + f"; target {target:.1f} ({what})"
+    )
+    print(
+        f"each run capped at {args.max_minutes:g} min from its launch; snapshots every {args.snapshot_every_s:g} s"
+        + (f"; scored on the mean of {args.smooth} consecutive snapshots" if args.smooth > 1 else ""),
+        flush=True,
+    )
     args.out.mkdir(parents=True, exist_ok=True)
     if args.set:
         print("settings changed from deploy/local.toml: " + ", ".join(args.set))
@@ -270,8 +316,11 @@ def main() -> int:
             records.append(record)
             best = max((p["sum_rate"] for p in record["curve"]), default=float("nan"))
             last = record["curve"][-1]["sum_rate"] if record["curve"] else float("nan")
-            print(f"{record['name']:>10}: exit {record['exit']}, wall {record['wall_s']:6.1f} s, "
-                  f"{len(record['curve'])} snapshots, sum-rate best {best:.1f}, last {last:.1f}", flush=True)
+            print(
+                f"{record['name']:>10}: exit {record['exit']}, wall {record['wall_s']:6.1f} s, "
+                f"{len(record['curve'])} snapshots, sum-rate best {best:.1f}, last {last:.1f}",
+                flush=True,
+            )
     cap = args.max_minutes * 60
     fractions = sorted({*args.also, args.fraction})
     base = planners.get(args.target)
@@ -292,17 +341,24 @@ def main() -> int:
             upd = statistics.median([h["updates"] for h in reached]) if reached else float("nan")
             tr = statistics.median([h["transitions"] for h in reached]) if reached else float("nan")
             mark = "" if len(reached) == len(hits) else ">="
-            print(f"{label:>8} {len(reached):>5}/{len(hits):<2} {mark:>2}{med:>7.1f} {min(secs):>7.1f}-{max(secs):<7.1f} "
-                  f"{upd:>9.0f} {tr:>12.0f}")
+            print(
+                f"{label:>8} {len(reached):>5}/{len(hits):<2} {mark:>2}{med:>7.1f} {min(secs):>7.1f}-{max(secs):<7.1f} "
+                f"{upd:>9.0f} {tr:>12.0f}"
+            )
         for n in sorted(args.actors):
             if (fraction, f"up {n}") in medians and (fraction, "single") in medians:
-                print(f"time-to-target up {n}/single: {medians[(fraction, f'up {n}')] / medians[(fraction, 'single')]:.2f}")
+                print(
+                    f"time-to-target up {n}/single: {medians[(fraction, f'up {n}')] / medians[(fraction, 'single')]:.2f}"
+                )
     where_time_goes(records, plan, args.fraction * base if base is not None else float(args.target), cap, args.smooth)
-    print("\n(a run that never reaches the target counts as the cap, "
-          f"{cap:.0f} s: a median marked >= is a lower bound)")
+    print(
+        f"\n(a run that never reaches the target counts as the cap, {cap:.0f} s: a median marked >= is a lower bound)"
+    )
     n = max(args.actors)
     if (args.fraction, f"up {n}") in medians and (args.fraction, "single") in medians:
-        print(f"time-to-target up/single: {medians[(args.fraction, f'up {n}')] / medians[(args.fraction, 'single')]:.2f}")
+        print(
+            f"time-to-target up/single: {medians[(args.fraction, f'up {n}')] / medians[(args.fraction, 'single')]:.2f}"
+        )
     return 0
 
 

@@ -16,6 +16,7 @@ Long runs: mcap's Writer keeps one chunk index per chunk in memory until the fil
 into parts of at most ``split_bytes`` (1 GiB by default): ``run.mcap``, ``run.2.mcap``, ... Each
 part is a complete MCAP file with its own channels and schemas; ``parts`` lists them.
 """
+
 from __future__ import annotations
 
 import collections
@@ -27,10 +28,10 @@ from pathlib import Path
 import zenoh
 from mcap.writer import CompressionType, Writer
 
-from risnoma.bus.wire import BusDecodeError, schema_of
 from risnoma.bus.keys import KEY_SPECS, Keys, kind_of_key
 from risnoma.bus.schemas import schema_record
 from risnoma.bus.session import sample_times
+from risnoma.bus.wire import BusDecodeError, schema_of
 
 log = logging.getLogger(__name__)
 
@@ -46,9 +47,18 @@ def _pattern(keys: Keys, pattern: str) -> zenoh.KeyExpr:
 class Recorder:
     """Capture ``keys.everything()`` of a session into ``path`` (start, then stop to finish the file)."""
 
-    def __init__(self, session: zenoh.Session, keys: Keys, path: str | Path, *, chunk_bytes: int = 256 << 10,
-                 chunk_age_s: float = 1.0, max_queue_bytes: int = 256 << 20, exclude: tuple[str, ...] = (),
-                 split_bytes: int = 1 << 30) -> None:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: Keys,
+        path: str | Path,
+        *,
+        chunk_bytes: int = 256 << 10,
+        chunk_age_s: float = 1.0,
+        max_queue_bytes: int = 256 << 20,
+        exclude: tuple[str, ...] = (),
+        split_bytes: int = 1 << 30,
+    ) -> None:
         """`exclude`: key expressions under the run's prefix (e.g. ``replay/batches/**``) to leave out.
 
         Raises:
@@ -110,8 +120,11 @@ class Recorder:
         else:
             self._subscriber = subscribe(self._on_sample)
         if self.parts[0] != self.path:
-            log.warning("%s exists (a recorder before this one?): recording to %s, leaving it as it is",
-                        self.path, self.parts[0])
+            log.warning(
+                "%s exists (a recorder before this one?): recording to %s, leaving it as it is",
+                self.path,
+                self.parts[0],
+            )
         log.info("recording %s to %s", self.keys.everything(), self.parts[0])
         return self
 
@@ -126,8 +139,14 @@ class Recorder:
             self._thread.join()
             self._thread = None
             self._finish_part()
-            log.info("wrote %d messages (%.1f MB) to %s; dropped %d, excluded %d", self.written,
-                     self.written_bytes / 1e6, ", ".join(str(p) for p in self.parts), self.dropped, self.excluded)
+            log.info(
+                "wrote %d messages (%.1f MB) to %s; dropped %d, excluded %d",
+                self.written,
+                self.written_bytes / 1e6,
+                ", ".join(str(p) for p in self.parts),
+                self.dropped,
+                self.excluded,
+            )
 
     # ---- parts ----------------------------------------------------------------------
     def _part_path(self, n: int) -> Path:
@@ -149,10 +168,16 @@ class Recorder:
         self.parts.append(path)
 
     def _finish_part(self) -> None:
-        self._writer.add_metadata("recorder", {"dropped": str(self.dropped), "untimed": str(self.untimed),
-                                               "excluded": str(self.excluded),
-                                               "exclude": " ".join(str(p) for p in self.exclude),
-                                               "part": str(len(self.parts))})
+        self._writer.add_metadata(
+            "recorder",
+            {
+                "dropped": str(self.dropped),
+                "untimed": str(self.untimed),
+                "excluded": str(self.excluded),
+                "exclude": " ".join(str(p) for p in self.exclude),
+                "part": str(len(self.parts)),
+            },
+        )
         self._writer.finish()
         self._file.close()
 
@@ -191,8 +216,9 @@ class Recorder:
             self.untimed += 1
         seq = self._sequence.get(key, 0)  # per key, continued across parts
         self._sequence[key] = seq + 1
-        self._writer.add_message(channel, log_time=arrival, data=data,
-                                 publish_time=arrival if published is None else published, sequence=seq)
+        self._writer.add_message(
+            channel, log_time=arrival, data=data, publish_time=arrival if published is None else published, sequence=seq
+        )
         self.written += 1
         self.written_bytes += len(data)
 

@@ -15,6 +15,7 @@ the same way but not contested: if another live process holds it, `claim_id` wai
 `wait_s` for that claim to go (a restarted process whose old session is still closing) and then
 raises `IdTaken`.
 """
+
 from __future__ import annotations
 
 import logging
@@ -55,8 +56,16 @@ def _rivals(session: zenoh.Session, keys: Keys, role: str, ident: str, timeout: 
     return {n for _, n in _ids_and_nonces(session, keys.claims(role, ident), 4, timeout)}
 
 
-def claim_id(session: zenoh.Session, keys: Keys, role: str, ident: str | None = None, settle_s: float = 0.5,
-             wait_s: float = 10.0, timeout: float = 1.0, attempts: int = 50) -> tuple[str, zenoh.LivelinessToken]:
+def claim_id(
+    session: zenoh.Session,
+    keys: Keys,
+    role: str,
+    ident: str | None = None,
+    settle_s: float = 0.5,
+    wait_s: float = 10.0,
+    timeout: float = 1.0,
+    attempts: int = 50,
+) -> tuple[str, zenoh.LivelinessToken]:
     """Claim `ident` (or, when None, the lowest free integer id) for `role`; returns the id and the
     token that holds it (keep it referenced; undeclare it, or close the session, to give the id back).
 
@@ -69,8 +78,10 @@ def claim_id(session: zenoh.Session, keys: Keys, role: str, ident: str | None = 
         deadline = time.monotonic() + wait_s
         while ident in held_ids(session, keys, role, timeout):
             if time.monotonic() > deadline:
-                raise IdTaken(f"{role} id {ident} is held by another live {role} of run {keys.run!r}; "
-                              f"choose another id or leave --id out to take a free one")
+                raise IdTaken(
+                    f"{role} id {ident} is held by another live {role} of run {keys.run!r}; "
+                    f"choose another id or leave --id out to take a free one"
+                )
             time.sleep(0.25)
         return ident, session.liveliness().declare_token(keys.claim(role, ident, nonce))
     for _ in range(attempts):

@@ -1,4 +1,5 @@
 """Command-line entry points of the bus: `risnoma router | record | inspect | play`."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -6,6 +7,7 @@ import json
 import logging
 import sys
 from pathlib import Path
+from typing import Annotated
 
 import tyro
 
@@ -19,6 +21,7 @@ def router_main(argv: list[str]) -> int:
     """`risnoma router [--listen tcp/0.0.0.0:7447] ...`: run a router until SIGINT/SIGTERM."""
     from risnoma.bus.process import STOP_DEADLINE_S, setup_process
     from risnoma.bus.router import RouterConfig, run_router
+
     cfg = tyro.cli(RouterConfig, args=argv, prog="risnoma router", config=_FLAT)
     stop = setup_process("router", "0", threads=0, stop_deadline_s=STOP_DEADLINE_S["router"])
     try:
@@ -52,7 +55,7 @@ class RecordArgs:
     writer's memory: it keeps an index entry per chunk until a part is finished)."""
     exclude: list[str] = dataclasses.field(default_factory=list)
     """Key expressions under the run's prefix to leave out, e.g. replay/batches/** (the replay's
-    sample batches: two thirds of a capture's bytes)."""
+    sample batches: most of a capture's bytes)."""
 
 
 def record_main(argv: list[str]) -> int:
@@ -62,6 +65,7 @@ def record_main(argv: list[str]) -> int:
     from risnoma.bus.process import STOP_DEADLINE_S, setup_process
     from risnoma.bus.role import Role
     from risnoma.bus.session import open_session_or_log
+
     args = tyro.cli(RecordArgs, args=argv, prog="risnoma record", config=_FLAT)
     stop = setup_process("recorder", args.bus.run, threads=0, stop_deadline_s=STOP_DEADLINE_S["recorder"])  # no torch
     session = open_session_or_log(args.bus, log, "recorder")
@@ -70,9 +74,16 @@ def record_main(argv: list[str]) -> int:
     keys = Keys(args.bus.run)
     with session, Role("recorder", "0", session, keys, metrics=False) as role:
         try:
-            recorder = Recorder(session, keys, args.out, chunk_bytes=args.chunk_kib << 10,
-                                chunk_age_s=args.chunk_age_s, max_queue_bytes=args.max_queue_mib << 20,
-                                exclude=tuple(args.exclude), split_bytes=args.split_mib << 20)
+            recorder = Recorder(
+                session,
+                keys,
+                args.out,
+                chunk_bytes=args.chunk_kib << 10,
+                chunk_age_s=args.chunk_age_s,
+                max_queue_bytes=args.max_queue_mib << 20,
+                exclude=tuple(args.exclude),
+                split_bytes=args.split_mib << 20,
+            )
             recorder.start(subscribe=role.subscribe_everything, unsubscribe=role.undeclare)
         except ValueError as exc:
             log.error("%s", exc)
@@ -85,7 +96,8 @@ def record_main(argv: list[str]) -> int:
 
 @dataclasses.dataclass
 class InspectArgs:
-    """Summarise, decode or export an MCAP capture. Example: risnoma inspect run.mcap --topic 'risnoma/*/weights' --show 1"""
+    """Summarise, decode or export an MCAP capture.
+    Example: risnoma inspect run.mcap --topic 'risnoma/*/weights' --show 1"""
 
     path: tyro.conf.Positional[Path]
     """The MCAP file."""
@@ -97,8 +109,10 @@ class InspectArgs:
     """With --topic: how many messages to decode."""
     export: Path | None = None
     """Write metrics to CSV, JSON messages to .jsonl and tensors to .npz in this folder."""
-    obs_dim: int | None = None
-    """Validate against this observation size (with --nvec); default: shapes checked for consistency only."""
+    obs_dim: Annotated[
+        int | None, tyro.conf.arg(help_behavior_hint="(default: shapes checked for consistency only)")
+    ] = None
+    """Validate against this observation size (with --nvec)."""
     nvec: tuple[int, ...] | None = None
     """Branch sizes to validate actions against (with --obs-dim)."""
 
@@ -108,13 +122,16 @@ def inspect_main(argv: list[str]) -> int:
     from risnoma.bus import inspect
     from risnoma.bus.messages import RunDims
     from risnoma.bus.reading import check_patterns
+
     args = tyro.cli(InspectArgs, args=argv, prog="risnoma inspect")
     if not args.path.is_file():
         print(f"risnoma inspect: no such file {args.path}", file=sys.stderr)
         return 2
     if (args.obs_dim is None) != (args.nvec is None):
-        print("risnoma inspect: --obs-dim and --nvec go together (the run's observation size and branch sizes)",
-              file=sys.stderr)
+        print(
+            "risnoma inspect: --obs-dim and --nvec go together (the run's observation size and branch sizes)",
+            file=sys.stderr,
+        )
         return 2
     try:
         check_patterns([args.topic] if args.topic else [])
@@ -170,8 +187,10 @@ class PlayArgs:
     """Speed factor on the original timing."""
     fast: bool = False
     """Publish as fast as possible, ignoring the timing."""
-    topics: list[str] = dataclasses.field(default_factory=list)
-    """Only these keys or key expressions (default: all)."""
+    topics: Annotated[list[str], tyro.conf.arg(help_behavior_hint="(default: all)")] = dataclasses.field(
+        default_factory=list
+    )
+    """Only these keys or key expressions."""
     to_run: str | None = None
     """Publish under risnoma/<to-run>/ instead of the captured run's prefix."""
     wait_s: float = 2.0
@@ -184,6 +203,7 @@ def play_main(argv: list[str]) -> int:
     from risnoma.bus.process import setup_process
     from risnoma.bus.reading import check_patterns
     from risnoma.bus.session import open_session_or_log
+
     args = tyro.cli(PlayArgs, args=argv, prog="risnoma play", config=_FLAT)
     stop = setup_process("play", args.bus.run, threads=0)  # bytes only: no torch
     if not args.path.is_file():
@@ -198,8 +218,16 @@ def play_main(argv: list[str]) -> int:
     if session is None:
         return 1
     with session:
-        play(session, args.path, rate=args.rate, fast=args.fast, topics=args.topics, to_run=args.to_run,
-             wait_s=args.wait_s, stop=stop)
+        play(
+            session,
+            args.path,
+            rate=args.rate,
+            fast=args.fast,
+            topics=args.topics,
+            to_run=args.to_run,
+            wait_s=args.wait_s,
+            stop=stop,
+        )
     return 0
 
 
@@ -224,9 +252,12 @@ class SecureInitArgs:
 def secure_main(argv: list[str]) -> int:
     """`risnoma secure init DIR [--host H ...]`: certificates and the router's access rules."""
     from risnoma.bus.secure import IDENTITIES, init
+
     if not argv or argv[0] in ("-h", "--help"):
-        print("usage: risnoma secure init DIR [--host H ...] [--days N] [--listen tls/0.0.0.0:7447] [--force]\n"
-              "  (risnoma secure init --help for the options)")
+        print(
+            "usage: risnoma secure init DIR [--host H ...] [--days N] [--listen tls/0.0.0.0:7447] [--force]\n"
+            "  (risnoma secure init --help for the options)"
+        )
         return 0 if argv else 2
     if argv[0] != "init":
         print(f"risnoma secure: unknown sub-command {argv[0]!r} (only `init`)", file=sys.stderr)
@@ -237,10 +268,12 @@ def secure_main(argv: list[str]) -> int:
     except (FileExistsError, ValueError, OSError) as exc:
         print(f"risnoma secure init: {exc}", file=sys.stderr)
         return 2
-    print(f"wrote {len(written)} files to {args.folder}: ca.pem (+ ca.key: keep it off the hosts), certificates "
-          f"for {', '.join(IDENTITIES)}, router.json5 (mutual TLS, default deny, rules from the key table).\n"
-          f"  risnoma router --secure {args.folder}      (or: zenohd -c {args.folder}/router.json5)\n"
-          f"  risnoma up --secure {args.folder}           (every role with its own certificate)\n"
-          f"  risnoma actor --secure {args.folder} --connect tls/ROUTER:7447   (on another host: copy ca.pem, "
-          "actor.pem, actor.key)")
+    print(
+        f"wrote {len(written)} files to {args.folder}: ca.pem (+ ca.key: keep it off the hosts), certificates "
+        f"for {', '.join(IDENTITIES)}, router.json5 (mutual TLS, default deny, rules from the key table).\n"
+        f"  risnoma router --secure {args.folder}      (or: zenohd -c {args.folder}/router.json5)\n"
+        f"  risnoma up --secure {args.folder}           (every role with its own certificate)\n"
+        f"  risnoma actor --secure {args.folder} --connect tls/ROUTER:7447   (on another host: copy ca.pem, "
+        "actor.pem, actor.key)"
+    )
     return 0

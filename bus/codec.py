@@ -6,14 +6,15 @@ then raw tensor data. Control messages are UTF-8 JSON objects with ``schema`` an
 Nothing is pickled. :func:`decode` checks size, header, schema, version, keys, dtypes, shapes,
 index ranges and finiteness, and raises :class:`BusDecodeError` on the first problem.
 """
+
 from __future__ import annotations
 
 import json
 from collections.abc import Mapping
 
-from safetensors.torch import load as load_safetensors  # bytes -> tensors; never a pickle
 import torch
 from safetensors import SafetensorError
+from safetensors.torch import load as load_safetensors  # bytes -> tensors; never a pickle
 from torch import Tensor
 
 from risnoma.bus import validate as v
@@ -23,9 +24,18 @@ from risnoma.bus.transition import FIELDS_BY_NAME, from_flat, to_flat
 from risnoma.bus.wire import DEFAULT_MAX_BYTES, BusDecodeError, _check_header, open_envelope, schema_of  # noqa: F401  (re-exported)
 
 _TRANSITION_NAMES = tuple(FIELDS_BY_NAME)
-_TORCH_TO_ST = {torch.float64: "F64", torch.float32: "F32", torch.float16: "F16", torch.bfloat16: "BF16",
-                torch.int64: "I64", torch.int32: "I32", torch.int16: "I16", torch.int8: "I8", torch.uint8: "U8",
-                torch.bool: "BOOL"}
+_TORCH_TO_ST = {
+    torch.float64: "F64",
+    torch.float32: "F32",
+    torch.float16: "F16",
+    torch.bfloat16: "BF16",
+    torch.int64: "I64",
+    torch.int32: "I32",
+    torch.int16: "I16",
+    torch.int8: "I8",
+    torch.uint8: "U8",
+    torch.bool: "BOOL",
+}
 
 
 def _st_save(tensors: dict[str, Tensor], metadata: dict[str, str]) -> bytes:
@@ -40,8 +50,11 @@ def _st_save(tensors: dict[str, Tensor], metadata: dict[str, str]) -> bytes:
         if t.dtype not in _TORCH_TO_ST:
             raise ValueError(f"cannot encode tensor {name!r} of dtype {t.dtype}")
         flat = t.detach().cpu().contiguous().reshape(-1).view(torch.uint8)
-        header[name] = {"dtype": _TORCH_TO_ST[t.dtype], "shape": list(t.shape),
-                        "data_offsets": [offset, offset + flat.numel()]}
+        header[name] = {
+            "dtype": _TORCH_TO_ST[t.dtype],
+            "shape": list(t.shape),
+            "data_offsets": [offset, offset + flat.numel()],
+        }
         offset += flat.numel()
         chunks.append(memoryview(flat.numpy()))
     text = json.dumps(header, separators=(",", ":")).encode()
@@ -72,8 +85,9 @@ def encode(msg: Message, validate: bool = False) -> bytes:
     if isinstance(msg, TransitionBatch):
         meta.update(actor_id=msg.actor_id, seq=str(msg.seq))
     elif isinstance(msg, SampleBatch):
-        meta.update(learner_id=msg.learner_id, seq=str(msg.seq), actor_id=msg.batch.actor_id,
-                    batch_seq=str(msg.batch.seq))
+        meta.update(
+            learner_id=msg.learner_id, seq=str(msg.seq), actor_id=msg.batch.actor_id, batch_seq=str(msg.batch.seq)
+        )
     elif isinstance(msg, PriorityUpdate):
         meta.update(learner_id=msg.learner_id)
     elif isinstance(msg, Weights):
@@ -137,8 +151,9 @@ def _tensors(data: bytes, header: dict[str, object], names: tuple[str, ...] | No
         raise v.Invalid(f"safetensors payload rejected: {str(exc).splitlines()[0][:200]}") from None
 
 
-def _build(schema: str, data: bytes, header: dict[str, object] | None, body: dict[str, object] | None,
-           dims: RunDims | None) -> Message:
+def _build(
+    schema: str, data: bytes, header: dict[str, object] | None, body: dict[str, object] | None, dims: RunDims | None
+) -> Message:
     """The message; transitions are validated on their flat tensors here, before a TensorDict is
     built of them (cheaper, and nothing unchecked is ever nested)."""
     if body is not None:
@@ -169,9 +184,14 @@ def _build(schema: str, data: bytes, header: dict[str, object] | None, body: dic
     return Weights(_int_meta(meta, "weights_version"), t, _str_meta(meta, "learner_id"))
 
 
-def decode(data: bytes, expected: type | None = None, dims: RunDims | None = None,
-           max_bytes: int = DEFAULT_MAX_BYTES, source: str = "",
-           reference: Mapping[str, Tensor] | None = None) -> Message:
+def decode(
+    data: bytes,
+    expected: type | None = None,
+    dims: RunDims | None = None,
+    max_bytes: int = DEFAULT_MAX_BYTES,
+    source: str = "",
+    reference: Mapping[str, Tensor] | None = None,
+) -> Message:
     """Validate and decode one message.
 
     Args:

@@ -3,6 +3,7 @@ without torch. `up`, `status` and the fleet table read every role's metrics with
 torch-free (importing torch costs a process ~4 s of CPU and ~360 MB); ``bus.codec`` hands the JSON
 half of its encode and decode here, so both paths run the same checks.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -138,8 +139,9 @@ def build_control(schema: str, body: dict[str, object]) -> Message:
     return cls(**{k: body[k] for k in fields})
 
 
-def decode_control(data: bytes, expected: type | None = None, max_bytes: int = DEFAULT_MAX_BYTES,
-                   source: str = "") -> Message:
+def decode_control(
+    data: bytes, expected: type | None = None, max_bytes: int = DEFAULT_MAX_BYTES, source: str = ""
+) -> Message:
     """Validate and decode one JSON message, as ``bus.codec.decode`` does, without torch.
 
     Raises:

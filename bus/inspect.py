@@ -1,4 +1,5 @@
 """`risnoma inspect`: summarise, decode and export an MCAP capture."""
+
 from __future__ import annotations
 
 import csv
@@ -53,18 +54,23 @@ def summarise(path: str | Path, dims: RunDims | None = None) -> dict[str, object
     first = min((s.first_ns for s in stats.values()), default=0)
     last = max((s.last_ns for s in stats.values()), default=0)
     return {
-        "path": str(path), "file_bytes": Path(path).stat().st_size,
-        "complete": not capture.truncated, "stop_reason": capture.stop_reason,
-        "messages": sum(s.count for s in stats.values()), "bytes": sum(s.bytes for s in stats.values()),
+        "path": str(path),
+        "file_bytes": Path(path).stat().st_size,
+        "complete": not capture.truncated,
+        "stop_reason": capture.stop_reason,
+        "messages": sum(s.count for s in stats.values()),
+        "bytes": sum(s.bytes for s in stats.values()),
         "invalid": sum(s.invalid for s in stats.values()),
-        "start_ns": first, "end_ns": last, "duration_s": (last - first) / 1e9,
+        "start_ns": first,
+        "end_ns": last,
+        "duration_s": (last - first) / 1e9,
         "recorder": capture.metadata.get("recorder", {}),
         "channels": [dict(dataclasses.asdict(s), rate_hz=round(s.rate(), 3)) for s in stats.values()],
     }
 
 
 def _when(ns: int) -> str:
-    return datetime.datetime.fromtimestamp(ns / 1e9, datetime.timezone.utc).strftime("%Y-%m-%d %H:%M:%S.%f")[:-3]
+    return datetime.datetime.fromtimestamp(ns / 1e9, datetime.UTC).strftime("%Y-%m-%d %H:%M:%S.%f")[:-3]
 
 
 def _size(n: float) -> str:
@@ -78,18 +84,27 @@ def _size(n: float) -> str:
 def format_summary(s: dict[str, object]) -> str:
     """The summary as text a person reads at a glance."""
     state = "complete" if s["complete"] else f"CUT SHORT, read up to its last complete chunk ({s['stop_reason']})"
-    lines = [f"{s['path']}: {_size(s['file_bytes'])} on disk, {state}",
-             f"{s['messages']} messages, {_size(s['bytes'])}, {len(s['channels'])} channels, "
-             f"{s['duration_s']:.2f} s" + (f" ({_when(s['start_ns'])} .. {_when(s['end_ns'])} UTC)" if s["messages"] else ""),
-             f"invalid: {s['invalid']}" + (f"   recorder: {s['recorder']}" if s["recorder"] else ""), ""]
+    lines = [
+        f"{s['path']}: {_size(s['file_bytes'])} on disk, {state}",
+        f"{s['messages']} messages, {_size(s['bytes'])}, {len(s['channels'])} channels, "
+        f"{s['duration_s']:.2f} s"
+        + (f" ({_when(s['start_ns'])} .. {_when(s['end_ns'])} UTC)" if s["messages"] else ""),
+        f"invalid: {s['invalid']}" + (f"   recorder: {s['recorder']}" if s["recorder"] else ""),
+        "",
+    ]
     chans = s["channels"]
     width = max([len(c["topic"]) for c in chans] + [7])
     lines.append(f"{'channel':<{width}}  {'schema':<24} {'count':>8} {'bytes':>10} {'rate/s':>9} {'invalid':>7}")
     for c in chans:
-        lines.append(f"{c['topic']:<{width}}  {c['schema'] or '-':<24} {c['count']:>8} {_size(c['bytes']):>10} "
-                     f"{c['rate_hz']:>9.2f} {c['invalid']:>7}")
-    lines += [f"  {c['first_error']}" if c["first_error"].startswith(c["topic"]) else f"  {c['topic']}: {c['first_error']}"
-              for c in chans if c["first_error"]]  # a decode error names its key already
+        lines.append(
+            f"{c['topic']:<{width}}  {c['schema'] or '-':<24} {c['count']:>8} {_size(c['bytes']):>10} "
+            f"{c['rate_hz']:>9.2f} {c['invalid']:>7}"
+        )
+    lines += [
+        f"  {c['first_error']}" if c["first_error"].startswith(c["topic"]) else f"  {c['topic']}: {c['first_error']}"
+        for c in chans
+        if c["first_error"]
+    ]  # a decode error names its key already
     return "\n".join(lines)
 
 
@@ -97,8 +112,9 @@ def describe(msg: Message) -> str:
     """Tensor names, shapes, dtypes and min/mean/max; JSON messages pretty-printed."""
     if isinstance(msg, JSON_TYPES):
         return json.dumps({"schema": msg.SCHEMA, **dataclasses.asdict(msg)}, indent=2)
-    scalars = {f.name: getattr(msg, f.name) for f in dataclasses.fields(msg)
-               if isinstance(getattr(msg, f.name), (str, int))}
+    scalars = {
+        f.name: getattr(msg, f.name) for f in dataclasses.fields(msg) if isinstance(getattr(msg, f.name), (str, int))
+    }
     lines = [f"{msg.SCHEMA} {scalars}"]
     for name, t in tensors_of(msg).items():
         stats = ""
@@ -146,8 +162,16 @@ def export(path: str | Path, out_dir: str | Path) -> list[Path]:
                 written.append(out / f"{_safe(rec.topic)}.jsonl")
             jsonl[rec.topic].write(rec.data.decode() + "\n")  # type: ignore[attr-defined]
             if isinstance(msg, Metrics):
-                rows[rec.topic].append({"log_time_ns": rec.log_time, "publish_time_ns": rec.publish_time,
-                                        "time": msg.time, "role": msg.role, "ident": msg.ident, **msg.values})
+                rows[rec.topic].append(
+                    {
+                        "log_time_ns": rec.log_time,
+                        "publish_time_ns": rec.publish_time,
+                        "time": msg.time,
+                        "role": msg.role,
+                        "ident": msg.ident,
+                        **msg.values,
+                    }
+                )
         elif isinstance(msg, Weights):
             file = out / f"{_safe(rec.topic)}__v{msg.version}.npz"
             np.savez(file, **{k: t.numpy() for k, t in msg.state.items()})

@@ -4,6 +4,7 @@ All traffic of a run lives under ``risnoma/<run>/`` so one wildcard subscriber (
 sees it all. Roles build keys through :class:`Keys` and take their QoS from :func:`qos`, so the
 choices below are made once.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -58,32 +59,116 @@ class KeySpec:
 
 
 KEY_TABLE: tuple[KeySpec, ...] = (
-    KeySpec("transitions", "transitions/<actor>", ("actor",), ("replay", "recorder"),
-            "risnoma.TransitionBatch", reliable=True, block=True, express=False, order="subscribers first"),
-    KeySpec("demand", "replay/demand/<learner>", ("learner",), ("replay", "recorder"),
-            "risnoma.Demand", reliable=True, block=True, express=True, order="subscribers first"),
+    KeySpec(
+        "transitions",
+        "transitions/<actor>",
+        ("actor",),
+        ("replay", "recorder"),
+        "risnoma.TransitionBatch",
+        reliable=True,
+        block=True,
+        express=False,
+        order="subscribers first",
+    ),
+    KeySpec(
+        "demand",
+        "replay/demand/<learner>",
+        ("learner",),
+        ("replay", "recorder"),
+        "risnoma.Demand",
+        reliable=True,
+        block=True,
+        express=True,
+        order="subscribers first",
+    ),
     # Batches go out only against a learner's demand: no start order needed.
-    KeySpec("batches", "replay/batches/<learner>", ("replay",), ("learner", "recorder"),
-            "risnoma.SampleBatch", reliable=True, block=True, express=False),
-    KeySpec("priorities", "replay/priorities", ("learner",), ("replay", "recorder"),
-            "risnoma.PriorityUpdate", reliable=True, block=True, express=False, order="subscribers first"),
+    KeySpec(
+        "batches",
+        "replay/batches/<learner>",
+        ("replay",),
+        ("learner", "recorder"),
+        "risnoma.SampleBatch",
+        reliable=True,
+        block=True,
+        express=False,
+    ),
+    KeySpec(
+        "priorities",
+        "replay/priorities",
+        ("learner",),
+        ("replay", "recorder"),
+        "risnoma.PriorityUpdate",
+        reliable=True,
+        block=True,
+        express=False,
+        order="subscribers first",
+    ),
     # Weights: latest wins. Under congestion an old version is dropped, never queued.
-    KeySpec("weights", "weights", ("learner",), ("actor", "recorder"),
-            "risnoma.Weights", reliable=True, block=False, express=False, order="publishers first"),
+    KeySpec(
+        "weights",
+        "weights",
+        ("learner",),
+        ("actor", "recorder"),
+        "risnoma.Weights",
+        reliable=True,
+        block=False,
+        express=False,
+        order="publishers first",
+    ),
     # Endpoints: actors draw uniformly until the predictor (minutes of fitting) publishes.
-    KeySpec("endpoints", "predictor/endpoints", ("predictor",), ("actor", "learner", "recorder"),
-            "risnoma.Endpoints", reliable=True, block=True, express=False),
+    KeySpec(
+        "endpoints",
+        "predictor/endpoints",
+        ("predictor",),
+        ("actor", "learner", "recorder"),
+        "risnoma.Endpoints",
+        reliable=True,
+        block=True,
+        express=False,
+    ),
     # What the replay holds on disk, per actor (repeated: latest wins); actors re-send the rest.
     # BLOCK: small and at most ten a second, and every actor reads them through a ring of one.
-    KeySpec("acks", "replay/acks", ("replay",), ("actor", "recorder"),
-            "risnoma.Ack", reliable=True, block=True, express=True),
-    KeySpec("metrics", "metrics/<role>/<id>", ("*",), ("recorder",),
-            "risnoma.Metrics", reliable=False, block=False, express=False),
-    KeySpec("alive", "alive/<role>/<id>", ("*",), ("*",),
-            "liveliness token (no payload)", reliable=True, block=True, express=False),
+    KeySpec(
+        "acks",
+        "replay/acks",
+        ("replay",),
+        ("actor", "recorder"),
+        "risnoma.Ack",
+        reliable=True,
+        block=True,
+        express=True,
+    ),
+    KeySpec(
+        "metrics",
+        "metrics/<role>/<id>",
+        ("*",),
+        ("recorder",),
+        "risnoma.Metrics",
+        reliable=False,
+        block=False,
+        express=False,
+    ),
+    KeySpec(
+        "alive",
+        "alive/<role>/<id>",
+        ("*",),
+        ("*",),
+        "liveliness token (no payload)",
+        reliable=True,
+        block=True,
+        express=False,
+    ),
     # An id held (or being claimed) by a process for its whole life: `bus.claim` hands out free ids.
-    KeySpec("claims", "claim/<role>/<id>/<nonce>", ("*",), ("*",),
-            "liveliness token (no payload)", reliable=True, block=True, express=False),
+    KeySpec(
+        "claims",
+        "claim/<role>/<id>/<nonce>",
+        ("*",),
+        ("*",),
+        "liveliness token (no payload)",
+        reliable=True,
+        block=True,
+        express=False,
+    ),
 )
 KEY_SPECS: dict[str, KeySpec] = {spec.kind: spec for spec in KEY_TABLE}
 ORDERS = ("subscribers first", "publishers first", "")
@@ -99,8 +184,11 @@ def _before(roles: set[str]) -> dict[str, set[str]]:
             raise ValueError(f"key kind {spec.kind}: unknown order {spec.order!r}")
         if not spec.order:
             continue
-        first, then = ((spec.subscribers, spec.publishers) if spec.order == "subscribers first"
-                       else (spec.publishers, spec.subscribers))
+        first, then = (
+            (spec.subscribers, spec.publishers)
+            if spec.order == "subscribers first"
+            else (spec.publishers, spec.subscribers)
+        )
         for late in then:
             for early in first:
                 if late in roles and early in roles and early != late and late not in everywhere:
@@ -241,7 +329,7 @@ class Keys:
         prefix = self.prefix + "/"
         if not key.startswith(prefix):
             return None
-        return kind_of_suffix(key[len(prefix):])
+        return kind_of_suffix(key[len(prefix) :])
 
 
 def kind_of_suffix(suffix: str) -> str | None:
@@ -249,7 +337,7 @@ def kind_of_suffix(suffix: str) -> str | None:
     parts = suffix.split("/")
     for spec in KEY_TABLE:
         pattern = spec.pattern.split("/")
-        if len(pattern) == len(parts) and all(p.startswith("<") or p == q for p, q in zip(pattern, parts)):
+        if len(pattern) == len(parts) and all(p.startswith("<") or p == q for p, q in zip(pattern, parts, strict=True)):
             return spec.kind
     return None
 

@@ -5,16 +5,17 @@ Binary messages (:class:`TransitionBatch`, :class:`SampleBatch`, :class:`Priorit
 scalar fields; control messages (:class:`Demand`, :class:`Endpoints`, :class:`Metrics`) travel as
 JSON objects with ``schema`` and ``version`` fields. See ``bus.codec`` for the wire format.
 """
+
 from __future__ import annotations
 
 import dataclasses
-from typing import TYPE_CHECKING, ClassVar, Union
+from typing import TYPE_CHECKING, ClassVar
 
 if TYPE_CHECKING:  # annotations only: the recorder and other byte-only tools load this without torch
     from tensordict import TensorDictBase
     from torch import Tensor
 
-MetricValue = Union[float, int, str, bool]
+MetricValue = float | int | str | bool
 
 DEFAULT_OBS_DIM = 23
 DEFAULT_NVEC: tuple[int, ...] = (8, 8, 8, 8, 5, 5, 5, 4, 4, 4)
@@ -193,4 +194,4 @@ class Ack:
 BINARY_TYPES: tuple[type, ...] = (TransitionBatch, SampleBatch, PriorityUpdate, Weights)
 JSON_TYPES: tuple[type, ...] = (Demand, Endpoints, Metrics, Ack)
 MESSAGE_TYPES: dict[str, type] = {cls.SCHEMA: cls for cls in BINARY_TYPES + JSON_TYPES}
-Message = Union[TransitionBatch, SampleBatch, PriorityUpdate, Weights, Demand, Endpoints, Metrics]
+Message = TransitionBatch | SampleBatch | PriorityUpdate | Weights | Demand | Endpoints | Metrics

@@ -3,6 +3,7 @@
 Every message is put with RELIABLE + BLOCK whatever its original QoS, so a fast replay (into a
 replay service, say) loses nothing. Publish times are the replay's; the bytes are the captured ones.
 """
+
 from __future__ import annotations
 
 import logging
@@ -25,9 +26,18 @@ def _retarget(topic: str, to_run: str | None) -> str:
     return "/".join((PREFIX, to_run, parts[2])) if len(parts) == 3 and parts[0] == PREFIX else topic
 
 
-def play(session: zenoh.Session, path: str | Path, *, rate: float = 1.0, fast: bool = False,
-         topics: list[str] | None = None, to_run: str | None = None, wait_s: float = 2.0,
-         stop: threading.Event | None = None, linger_s: float = 0.5) -> int:
+def play(
+    session: zenoh.Session,
+    path: str | Path,
+    *,
+    rate: float = 1.0,
+    fast: bool = False,
+    topics: list[str] | None = None,
+    to_run: str | None = None,
+    wait_s: float = 2.0,
+    stop: threading.Event | None = None,
+    linger_s: float = 0.5,
+) -> int:
     """Publish the messages of ``path``; returns how many were put.
 
     Args:
@@ -49,8 +59,10 @@ def play(session: zenoh.Session, path: str | Path, *, rate: float = 1.0, fast: b
         if topics and not topic_matches(topic, topics):
             continue
         publishers[topic] = session.declare_publisher(
-            _retarget(topic, to_run), congestion_control=zenoh.CongestionControl.BLOCK,
-            reliability=zenoh.Reliability.RELIABLE)
+            _retarget(topic, to_run),
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            reliability=zenoh.Reliability.RELIABLE,
+        )
     deadline = time.monotonic() + wait_s
     while time.monotonic() < deadline and not all(p.matching_status.matching for p in publishers.values()):
         time.sleep(0.02)
@@ -78,4 +90,3 @@ def play(session: zenoh.Session, path: str | Path, *, rate: float = 1.0, fast: b
         log.warning("capture was cut short: played up to its last complete chunk")
     log.info("played %d messages from %s in %.2f s", sent, path, time.monotonic() - start_wall)
     return sent
-

@@ -1,4 +1,5 @@
 """What every role process does first: threads, logging with its role and id, stop signals."""
+
 from __future__ import annotations
 
 import faulthandler
@@ -14,8 +15,14 @@ log = logging.getLogger(__name__)
 # Each role's promise to stop: seconds from its first SIGINT/SIGTERM until, still running, it
 # writes every thread's stack to its log and exits 1. `risnoma up` waits this long plus
 # STOP_GRACE_S before it SIGKILLs a child (the learner's includes its final evaluation).
-STOP_DEADLINE_S: dict[str, float] = {"router": 10.0, "recorder": 25.0, "actor": 25.0, "predictor": 45.0,
-                                     "replay": 45.0, "learner": 150.0}
+STOP_DEADLINE_S: dict[str, float] = {
+    "router": 10.0,
+    "recorder": 25.0,
+    "actor": 25.0,
+    "predictor": 45.0,
+    "replay": 45.0,
+    "learner": 150.0,
+}
 STOP_GRACE_S = 15.0
 
 

@@ -3,6 +3,7 @@
 A finished file is read through its index; a file without a summary is read linearly with
 chunk CRCs checked, up to its last complete chunk, and :attr:`Capture.truncated` says so.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -77,8 +78,9 @@ class Capture:
                 return
             f.seek(0)
             try:
-                yield from self._wrap(NonSeekingReader(f, validate_crcs=True).iter_messages(log_time_order=False),
-                                      patterns)
+                yield from self._wrap(
+                    NonSeekingReader(f, validate_crcs=True).iter_messages(log_time_order=False), patterns
+                )
             except (McapError, struct.error, ValueError) as exc:
                 self.truncated = True
                 self.stop_reason = f"{type(exc).__name__}: {exc}".strip(": ")
@@ -94,8 +96,15 @@ class Capture:
             if keep is None:
                 keep = matched[channel.id] = topic_matches(channel.topic, patterns)
             if keep:
-                yield Record(channel.topic, schema.name if schema else "", channel.message_encoding,
-                             message.log_time, message.publish_time, message.sequence, bytes(message.data))
+                yield Record(
+                    channel.topic,
+                    schema.name if schema else "",
+                    channel.message_encoding,
+                    message.log_time,
+                    message.publish_time,
+                    message.sequence,
+                    bytes(message.data),
+                )
 
     def topics(self) -> list[str]:
         """The topics present, in order of first appearance."""

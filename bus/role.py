@@ -16,6 +16,7 @@ ordered shutdown. A role writes only what it does.
 `Role.publisher` / `subscriber` / `queryable` / `get` refuse (`WiringError`, at start) a key the
 key table (`bus.keys.KEY_TABLE`) does not give that role, so the table is the wiring, not a comment.
 """
+
 from __future__ import annotations
 
 import logging
@@ -148,8 +149,15 @@ class Inbox(queue.Queue):
 class Role:
     """One role process's presence on the bus (see the module docstring)."""
 
-    def __init__(self, name: str, ident: str, session: zenoh.Session, keys: Keys,
-                 status_file: Path | None = None, metrics: bool = True) -> None:
+    def __init__(
+        self,
+        name: str,
+        ident: str,
+        session: zenoh.Session,
+        keys: Keys,
+        status_file: Path | None = None,
+        metrics: bool = True,
+    ) -> None:
         self.name, self.ident, self.session, self.keys = name, ident, session, keys
         self.status = StatusFile(status_file, name, ident)
         self._declared: list[Any] = []
@@ -161,8 +169,9 @@ class Role:
         if kind not in KEY_SPECS:
             raise WiringError(f"{self.name}: unknown key kind {kind!r}")
         if not allowed:
-            raise WiringError(f"{self.name} may not {what} {key} ({kind}): bus/keys.py's table does not give it "
-                              f"to {self.name}")
+            raise WiringError(
+                f"{self.name} may not {what} {key} ({kind}): bus/keys.py's table does not give it to {self.name}"
+            )
         if self.keys.kind_of(key) != kind:
             raise WiringError(f"{self.name}: {key} is not a {kind} key")
 

@@ -10,6 +10,7 @@ and the role's own table, e.g. `[replay]`), then lets flags override it:
 `StatusFile` is how a role leaves its counters for `risnoma up` and for people: a small JSON file
 rewritten atomically (write + rename), so a reader never sees half a file, even after SIGKILL.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -141,8 +142,15 @@ class StatusFile:
         if not (final or force) and now - self._last < self.min_interval_s:
             return
         self._last = now
-        doc = {"role": self.role, "id": self.ident, "pid": os.getpid(), "started": self.started,
-               "time": time.time(), "final": final, "counters": counters}
+        doc = {
+            "role": self.role,
+            "id": self.ident,
+            "pid": os.getpid(),
+            "started": self.started,
+            "time": time.time(),
+            "final": final,
+            "counters": counters,
+        }
         self.path.parent.mkdir(parents=True, exist_ok=True)
         tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
         tmp.write_text(json.dumps(doc, indent=1, sort_keys=True))
@@ -157,8 +165,16 @@ def read_status(path: Path) -> dict[str, Any] | None:
         return None
 
 
-__all__ = ["RoleOptions", "ConfigFileError", "parse_role_args", "read_toml", "from_table", "room_table",
-           "StatusFile", "read_status"]
+__all__ = [
+    "RoleOptions",
+    "ConfigFileError",
+    "parse_role_args",
+    "read_toml",
+    "from_table",
+    "room_table",
+    "StatusFile",
+    "read_status",
+]
 
 
 class MetricsPublisher:

@@ -3,6 +3,7 @@
 `--zenoh-config FILE` starts from any Zenoh JSON5 router config (the one `risnoma secure init`
 writes, or one `zenohd -c FILE` runs); `--secure DIR` is `--zenoh-config DIR/router.json5`.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -10,6 +11,9 @@ import json
 import logging
 import threading
 from pathlib import Path
+from typing import Annotated
+
+import tyro
 
 from risnoma.bus.session import BusConfig, BusSecurity, make_zenoh_config, open_session
 
@@ -20,14 +24,22 @@ log = logging.getLogger(__name__)
 class RouterConfig:
     """A Zenoh router every process of a run connects to. Example: risnoma router --listen tcp/0.0.0.0:7447"""
 
-    listen: list[str] = dataclasses.field(default_factory=list)
-    """Endpoints to listen on (clients connect here); empty: tcp/0.0.0.0:7447, or the endpoints of
-    --zenoh-config's file. With --secure, tcp/ endpoints become tls/ ones."""
-    zenoh_config: Path | None = None
-    """A Zenoh JSON5 config file to start from (mode router); the flags given here are written over
-    it. Default with --secure: DIR/router.json5 (mutual TLS and the access rules)."""
-    connect: list[str] = dataclasses.field(default_factory=list)
-    """Other routers to connect to (a mesh across hosts); empty for one router."""
+    listen: Annotated[
+        list[str],
+        tyro.conf.arg(help_behavior_hint="(default: tcp/0.0.0.0:7447, or the endpoints of --zenoh-config's file)"),
+    ] = dataclasses.field(default_factory=list)
+    """Endpoints to listen on (clients connect here). With --secure, tcp/ endpoints become tls/ ones."""
+    zenoh_config: Annotated[
+        Path | None,
+        tyro.conf.arg(
+            help_behavior_hint="(default: none; with --secure, DIR/router.json5: mutual TLS and the access rules)"
+        ),
+    ] = None
+    """A Zenoh JSON5 config file to start from (mode router); the flags given here are written over it."""
+    connect: Annotated[list[str], tyro.conf.arg(help_behavior_hint="(default: none, one router)")] = dataclasses.field(
+        default_factory=list
+    )
+    """Other routers to connect to (a mesh across hosts)."""
     multicast_scouting: bool = False
     """Answer UDP multicast scouting (off: clients use explicit endpoints)."""
     shared_memory: bool = True
@@ -45,9 +57,14 @@ class RouterConfig:
     def bus(self) -> BusConfig:
         """The session configuration of the router itself."""
         listen = list(self.listen) or ([] if self.base() else ["tcp/0.0.0.0:7447"])
-        return BusConfig(mode="router", connect=list(self.connect), listen=listen,
-                         multicast_scouting=self.multicast_scouting, shared_memory=self.shared_memory,
-                         security=self.security)
+        return BusConfig(
+            mode="router",
+            connect=list(self.connect),
+            listen=listen,
+            multicast_scouting=self.multicast_scouting,
+            shared_memory=self.shared_memory,
+            security=self.security,
+        )
 
 
 def run_router(cfg: RouterConfig, stop: threading.Event) -> int:
@@ -58,12 +75,20 @@ def run_router(cfg: RouterConfig, stop: threading.Event) -> int:
     listening = json.loads(make_zenoh_config(cfg.bus(), "router", base).get_json("listen/endpoints"))
     session = open_session(cfg.bus(), "router", base)
     try:
-        log.info("router %s listening on %s%s", session.info.zid(), json.dumps(listening),
-                 f" (config {base})" if base else "")
+        log.info(
+            "router %s listening on %s%s",
+            session.info.zid(),
+            json.dumps(listening),
+            f" (config {base})" if base else "",
+        )
         while not stop.wait(cfg.status_every_s if cfg.status_every_s > 0 else 3600.0):
             if cfg.status_every_s > 0:
-                log.info("connected: %d routers, %d peers, %d transports", len(session.info.routers_zid()),
-                         len(session.info.peers_zid()), len(session.info.transports()))
+                log.info(
+                    "connected: %d routers, %d peers, %d transports",
+                    len(session.info.routers_zid()),
+                    len(session.info.peers_zid()),
+                    len(session.info.transports()),
+                )
     finally:
         session.close()
         log.info("router stopped")

@@ -16,6 +16,7 @@ identity of `risnoma up`'s own session and of `risnoma status`) read everything 
 `player` (`risnoma play`) may put any key of any run: it is an operator's credential. The router's
 identity may do everything, for router-to-router links of a mesh.
 """
+
 from __future__ import annotations
 
 import datetime
@@ -60,8 +61,15 @@ def rules_for(identity: str) -> list[dict[str, Any]]:
     """The allow rules of one identity (ids prefixed with it), from the key table."""
     everything = f"{PREFIX}/**"
     if identity == "router":
-        return [{"id": "router-all", "permission": "allow", "flows": ["ingress", "egress"],
-                 "messages": list(_ALL_MSGS), "key_exprs": [everything]}]
+        return [
+            {
+                "id": "router-all",
+                "permission": "allow",
+                "flows": ["ingress", "egress"],
+                "messages": list(_ALL_MSGS),
+                "key_exprs": [everything],
+            }
+        ]
     sends: dict[str, set[str]] = {}  # message -> key expressions, client to router (ingress)
     gets: dict[str, set[str]] = {}  # message -> key expressions, router to client (egress)
 
@@ -94,8 +102,15 @@ def rules_for(identity: str) -> list[dict[str, Any]]:
         for message, keys in table.items():
             by_keys.setdefault(tuple(sorted(keys)), []).append(message)
         for n, (keys, messages) in enumerate(sorted(by_keys.items())):
-            rules.append({"id": f"{identity}-{flow}-{n}", "permission": "allow", "flows": [flow],
-                          "messages": sorted(messages), "key_exprs": list(keys)})
+            rules.append(
+                {
+                    "id": f"{identity}-{flow}-{n}",
+                    "permission": "allow",
+                    "flows": [flow],
+                    "messages": sorted(messages),
+                    "key_exprs": list(keys),
+                }
+            )
     return rules
 
 
@@ -108,21 +123,31 @@ def access_control() -> dict[str, Any]:
         rules += mine
         subjects.append({"id": identity, "cert_common_names": [identity]})
         policies.append({"id": identity, "rules": [r["id"] for r in mine], "subjects": [identity]})
-    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
-            "policies": policies}
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 
 def router_config(folder: Path, listen: list[str]) -> dict[str, Any]:
     """A complete Zenoh router config for the certificates in `folder` (absolute paths, so that
     `zenohd -c router.json5` reads it from anywhere)."""
     folder = folder.resolve()
-    tls = {"root_ca_certificate": str(folder / "ca.pem"), "enable_mtls": True,
-           "listen_certificate": str(folder / "router.pem"), "listen_private_key": str(folder / "router.key"),
-           "connect_certificate": str(folder / "router.pem"), "connect_private_key": str(folder / "router.key"),
-           "verify_name_on_connect": True}
-    return {"mode": "router", "listen": {"endpoints": list(listen)}, "connect": {"endpoints": []},
-            "scouting": {"multicast": {"enabled": False}}, "timestamping": {"enabled": True},
-            "transport": {"link": {"tls": tls}}, "access_control": access_control()}
+    tls = {
+        "root_ca_certificate": str(folder / "ca.pem"),
+        "enable_mtls": True,
+        "listen_certificate": str(folder / "router.pem"),
+        "listen_private_key": str(folder / "router.key"),
+        "connect_certificate": str(folder / "router.pem"),
+        "connect_private_key": str(folder / "router.key"),
+        "verify_name_on_connect": True,
+    }
+    return {
+        "mode": "router",
+        "listen": {"endpoints": list(listen)},
+        "connect": {"endpoints": []},
+        "scouting": {"multicast": {"enabled": False}},
+        "timestamping": {"enabled": True},
+        "transport": {"link": {"tls": tls}},
+        "access_control": access_control(),
+    }
 
 
 # ---- certificates ------------------------------------------------------------------------------
@@ -146,8 +171,9 @@ def _write_private(path: Path, data: bytes) -> None:
     os.chmod(path, 0o600)
 
 
-def init(folder: Path, hosts: list[str] | None = None, days: int = 365, listen: str = "tls/0.0.0.0:7447",
-         force: bool = False) -> list[Path]:
+def init(
+    folder: Path, hosts: list[str] | None = None, days: int = 365, listen: str = "tls/0.0.0.0:7447", force: bool = False
+) -> list[Path]:
     """Write the CA, a certificate per identity and router.json5 into `folder`; returns the files.
 
     Args:
@@ -173,11 +199,13 @@ def init(folder: Path, hosts: list[str] | None = None, days: int = 365, listen: 
         raise ValueError(f"--listen {listen!r}: the secure router listens on a tls/ endpoint")
     folder = Path(folder)
     if (folder / "ca.pem").exists() and not force:
-        raise FileExistsError(f"{folder / 'ca.pem'} exists: this folder already holds a CA (--force replaces "
-                              "every file, and certificates of the old CA stop working)")
+        raise FileExistsError(
+            f"{folder / 'ca.pem'} exists: this folder already holds a CA (--force replaces "
+            "every file, and certificates of the old CA stop working)"
+        )
     folder.mkdir(parents=True, exist_ok=True)
     os.chmod(folder, 0o700)
-    now = datetime.datetime.now(datetime.timezone.utc)
+    now = datetime.datetime.now(datetime.UTC)
     start, end = now - datetime.timedelta(minutes=5), now + datetime.timedelta(days=days)
     pem = serialization.Encoding.PEM
 
@@ -185,18 +213,37 @@ def init(folder: Path, hosts: list[str] | None = None, days: int = 365, listen: 
         return key.private_bytes(pem, serialization.PrivateFormat.PKCS8, serialization.NoEncryption())
 
     def name(cn: str) -> Any:
-        return x509.Name([x509.NameAttribute(NameOID.ORGANIZATION_NAME, "risnoma"),
-                          x509.NameAttribute(NameOID.COMMON_NAME, cn)])
+        return x509.Name(
+            [x509.NameAttribute(NameOID.ORGANIZATION_NAME, "risnoma"), x509.NameAttribute(NameOID.COMMON_NAME, cn)]
+        )
 
     ca_key = ec.generate_private_key(ec.SECP256R1())
     ca_name = name("risnoma CA")
-    ca = (x509.CertificateBuilder().subject_name(ca_name).issuer_name(ca_name).public_key(ca_key.public_key())
-          .serial_number(x509.random_serial_number()).not_valid_before(start).not_valid_after(end)
-          .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
-          .add_extension(x509.KeyUsage(digital_signature=False, content_commitment=False, key_encipherment=False,
-                                       data_encipherment=False, key_agreement=False, key_cert_sign=True,
-                                       crl_sign=True, encipher_only=False, decipher_only=False), critical=True)
-          .sign(ca_key, hashes.SHA256()))
+    ca = (
+        x509.CertificateBuilder()
+        .subject_name(ca_name)
+        .issuer_name(ca_name)
+        .public_key(ca_key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(start)
+        .not_valid_after(end)
+        .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+        .add_extension(
+            x509.KeyUsage(
+                digital_signature=False,
+                content_commitment=False,
+                key_encipherment=False,
+                data_encipherment=False,
+                key_agreement=False,
+                key_cert_sign=True,
+                crl_sign=True,
+                encipher_only=False,
+                decipher_only=False,
+            ),
+            critical=True,
+        )
+        .sign(ca_key, hashes.SHA256())
+    )
     written = [folder / "ca.pem", folder / "ca.key"]
     written[0].write_bytes(ca.public_bytes(pem))
     _write_private(written[1], key_bytes(ca_key))
@@ -204,12 +251,19 @@ def init(folder: Path, hosts: list[str] | None = None, days: int = 365, listen: 
     usage = x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH])
     for identity in IDENTITIES:
         key = ec.generate_private_key(ec.SECP256R1())
-        cert = (x509.CertificateBuilder().subject_name(name(identity)).issuer_name(ca_name)
-                .public_key(key.public_key()).serial_number(x509.random_serial_number())
-                .not_valid_before(start).not_valid_after(end)
-                .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-                .add_extension(alt, critical=False).add_extension(usage, critical=False)
-                .sign(ca_key, hashes.SHA256()))
+        cert = (
+            x509.CertificateBuilder()
+            .subject_name(name(identity))
+            .issuer_name(ca_name)
+            .public_key(key.public_key())
+            .serial_number(x509.random_serial_number())
+            .not_valid_before(start)
+            .not_valid_after(end)
+            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+            .add_extension(alt, critical=False)
+            .add_extension(usage, critical=False)
+            .sign(ca_key, hashes.SHA256())
+        )
         (folder / f"{identity}.pem").write_bytes(cert.public_bytes(pem))
         _write_private(folder / f"{identity}.key", key_bytes(key))
         written += [folder / f"{identity}.pem", folder / f"{identity}.key"]
@@ -227,8 +281,11 @@ def identity_files(folder: Path, identity: str) -> dict[str, str]:
     """
     if identity not in IDENTITIES:
         raise ValueError(f"no certificate for {identity!r} in a secure folder: one of {', '.join(IDENTITIES)}")
-    files = {"root_ca": Path(folder) / "ca.pem", "cert": Path(folder) / f"{identity}.pem",
-             "key": Path(folder) / f"{identity}.key"}
+    files = {
+        "root_ca": Path(folder) / "ca.pem",
+        "cert": Path(folder) / f"{identity}.pem",
+        "key": Path(folder) / f"{identity}.key",
+    }
     for path in files.values():
         if not path.is_file():
             raise ValueError(f"--secure {folder}: {path.name} is missing (made by `risnoma secure init {folder}`?)")
@@ -240,5 +297,14 @@ def tls_endpoints(endpoints: list[str]) -> list[str]:
     return ["tls/" + e[4:] if e.startswith("tcp/") else e for e in endpoints]
 
 
-__all__ = ["IDENTITIES", "ROLES", "READ_ALL", "access_control", "identity_files", "init", "router_config",
-           "rules_for", "tls_endpoints"]
+__all__ = [
+    "IDENTITIES",
+    "ROLES",
+    "READ_ALL",
+    "access_control",
+    "identity_files",
+    "init",
+    "router_config",
+    "rules_for",
+    "tls_endpoints",
+]

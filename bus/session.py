@@ -8,6 +8,7 @@ Publish time: every session has ``timestamping/enabled`` on, so each put carries
 HLC timestamp (``sample.timestamp``, Unix-epoch NTP64); the recorder stores it as MCAP
 ``publish_time``. No attachment is needed.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -78,8 +79,12 @@ class BusSecurity:
         from risnoma.bus.secure import identity_files
 
         files = identity_files(Path(self.secure), identity)
-        return dataclasses.replace(self, root_ca=self.root_ca or files["root_ca"], cert=self.cert or files["cert"],
-                                   key=self.key or files["key"])
+        return dataclasses.replace(
+            self,
+            root_ca=self.root_ca or files["root_ca"],
+            cert=self.cert or files["cert"],
+            key=self.key or files["key"],
+        )
 
     def check(self, mode: str) -> None:
         """Raise ValueError naming the option when the combination cannot work or a file is missing."""
@@ -92,8 +97,10 @@ class BusSecurity:
         if bool(self.cert) != bool(self.key):
             raise ValueError("TLS needs both cert and key")
         if bool(self.user) != bool(self.password()):
-            raise ValueError(f"user/password authentication needs both a user and a password "
-                             f"(security.password_file or ${PASSWORD_ENV})")
+            raise ValueError(
+                f"user/password authentication needs both a user and a password "
+                f"(security.password_file or ${PASSWORD_ENV})"
+            )
         if self.users_file:
             if mode == "client":
                 raise ValueError("security.users_file is for a router or a listening peer, not a client")
@@ -106,8 +113,10 @@ class BusSecurity:
                 if line.strip() and not (user and password):
                     raise ValueError(f"security.users_file: {self.users_file}:{n}: expected user:password")
         elif mode == "router" and self.user:
-            raise ValueError("a router with user/password but no security.users_file refuses every session "
-                             "(zenoh checks what others present against the users file)")
+            raise ValueError(
+                "a router with user/password but no security.users_file refuses every session "
+                "(zenoh checks what others present against the users file)"
+            )
 
     def apply(self, conf: zenoh.Config) -> None:
         """Write these options into a zenoh.Config."""
@@ -230,12 +239,18 @@ def open_session(cfg: BusConfig, identity: str = "observer", base: Path | None =
             session.close()
             last_error = "connected to nothing"
         if time.monotonic() >= deadline:
-            hint = (f" (or did it refuse this session's TLS certificate or credentials? identity {identity!r}; "
-                    "with a tls/ endpoint the router's certificate must name the host connected to: "
-                    "`risnoma secure init --host`)" if cfg.security.enabled or where.startswith("tls/") else "")
-            raise BusConnectError(f"could not reach a zenoh router or peer at {where} within "
-                                  f"{cfg.connect_timeout_s:g} s ({last_error}); is `risnoma router` running "
-                                  f"there?{hint}")
+            hint = (
+                f" (or did it refuse this session's TLS certificate or credentials? identity {identity!r}; "
+                "with a tls/ endpoint the router's certificate must name the host connected to: "
+                "`risnoma secure init --host`)"
+                if cfg.security.enabled or where.startswith("tls/")
+                else ""
+            )
+            raise BusConnectError(
+                f"could not reach a zenoh router or peer at {where} within "
+                f"{cfg.connect_timeout_s:g} s ({last_error}); is `risnoma router` running "
+                f"there?{hint}"
+            )
         time.sleep(0.2)
 
 

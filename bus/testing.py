@@ -1,4 +1,5 @@
 """Helpers for tests and benchmarks: one valid message of every type, free ports, equality."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -8,8 +9,18 @@ import subprocess
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from risnoma.bus.messages import (Ack, Demand, Endpoints, Message, Metrics, PriorityUpdate, RunDims, SampleBatch,
-                          TransitionBatch, Weights)
+from risnoma.bus.messages import (
+    Ack,
+    Demand,
+    Endpoints,
+    Message,
+    Metrics,
+    PriorityUpdate,
+    RunDims,
+    SampleBatch,
+    TransitionBatch,
+    Weights,
+)
 
 
 def stop_process(proc: subprocess.Popen, timeout: float = 15.0) -> None:
@@ -31,8 +42,9 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def transition_batch(batch: int = 8, dims: RunDims | None = None, seed: int = 0, actor_id: str = "a0",
-                     seq: int = 0) -> TransitionBatch:
+def transition_batch(
+    batch: int = 8, dims: RunDims | None = None, seed: int = 0, actor_id: str = "a0", seq: int = 0
+) -> TransitionBatch:
     """A valid random TransitionBatch (actions allowed by their masks, one choice per branch)."""
     dims = dims or RunDims()
     g = torch.Generator().manual_seed(seed)
@@ -43,17 +55,25 @@ def transition_batch(batch: int = 8, dims: RunDims | None = None, seed: int = 0,
         parts.append(part)
         choice.append(torch.multinomial(part.float(), 1, generator=g).squeeze(-1))
     mask = torch.cat(parts, -1)
-    action = torch.cat([torch.nn.functional.one_hot(c, n) for c, n in zip(choice, dims.nvec)], -1).bool()
+    action = torch.cat([torch.nn.functional.one_hot(c, n) for c, n in zip(choice, dims.nvec, strict=True)], -1).bool()
     done = torch.rand(batch, 1, generator=g) < 0.2
-    data = TensorDict({
-        "observation": torch.randn(batch, dims.obs_dim, generator=g), "action_mask": mask, "action": action,
-        "next": {"observation": torch.randn(batch, dims.obs_dim, generator=g),
-                 "action_mask": torch.rand(batch, dims.mask_dim, generator=g) < 0.9,
-                 "reward": torch.randn(batch, 1, generator=g), "done": done,
-                 "terminated": done & (torch.rand(batch, 1, generator=g) < 0.5)},
-        "priority": torch.rand(batch, generator=g) + 0.1,
-        "weights_version": torch.full((batch,), 3, dtype=torch.int64),
-    }, batch_size=[batch])
+    data = TensorDict(
+        {
+            "observation": torch.randn(batch, dims.obs_dim, generator=g),
+            "action_mask": mask,
+            "action": action,
+            "next": {
+                "observation": torch.randn(batch, dims.obs_dim, generator=g),
+                "action_mask": torch.rand(batch, dims.mask_dim, generator=g) < 0.9,
+                "reward": torch.randn(batch, 1, generator=g),
+                "done": done,
+                "terminated": done & (torch.rand(batch, 1, generator=g) < 0.5),
+            },
+            "priority": torch.rand(batch, generator=g) + 0.1,
+            "weights_version": torch.full((batch,), 3, dtype=torch.int64),
+        },
+        batch_size=[batch],
+    )
     return TransitionBatch(data, actor_id=actor_id, seq=seq)
 
 
@@ -63,14 +83,21 @@ def sample_messages(dims: RunDims | None = None, batch: int = 8) -> list[Message
     net = torch.nn.Sequential(torch.nn.Linear(4, 3), torch.nn.BatchNorm1d(3))
     return [
         tb,
-        SampleBatch(transition_batch(batch, dims, seed=1, actor_id="replay"), torch.arange(batch) * 7,
-                    torch.rand(batch) + 0.01, "l0", 5),
+        SampleBatch(
+            transition_batch(batch, dims, seed=1, actor_id="replay"),
+            torch.arange(batch) * 7,
+            torch.rand(batch) + 0.01,
+            "l0",
+            5,
+        ),
         PriorityUpdate(torch.arange(batch), torch.rand(batch) + 0.5, "l0"),
         Weights(12, {k: v.clone() for k, v in net.state_dict().items()}, "l0"),
         Demand("l0", 4),
         Ack("replay0", {"0": [[0, 12]], "1": [[3, 3], [7, 9]]}, {"1": [[4, 6]]}),
-        Endpoints([[[0.5, 1.0, 4.5, 3.0], [1.0, 1.0, 2.0, 2.0]], [[0.1, 0.2, 0.3, 0.4], [1.5, 2.5, 3.5, 4.5]]],
-                  {"model": "lstm-arima", "rmse": 0.12}),
+        Endpoints(
+            [[[0.5, 1.0, 4.5, 3.0], [1.0, 1.0, 2.0, 2.0]], [[0.1, 0.2, 0.3, 0.4], [1.5, 2.5, 3.5, 4.5]]],
+            {"model": "lstm-arima", "rmse": 0.12},
+        ),
         Metrics("actor", "0", 1797070191.25, {"steps": 1000, "rate": 512.5, "phase": "explore", "ok": True}),
     ]
 
@@ -89,7 +116,7 @@ def messages_equal(a: object, b: object) -> bool:
     if isinstance(a, dict):
         return a.keys() == b.keys() and all(messages_equal(a[k], b[k]) for k in a)  # type: ignore[union-attr]
     if isinstance(a, (list, tuple)):
-        return len(a) == len(b) and all(messages_equal(x, y) for x, y in zip(a, b))  # type: ignore[arg-type]
+        return len(a) == len(b) and all(messages_equal(x, y) for x, y in zip(a, b, strict=True))  # type: ignore[arg-type]
     return a == b
 
 
@@ -99,7 +126,7 @@ def small_system_config(connect_timeout_s: float = 90.0, shared_memory: bool = T
     return f"""
 [bus]
 connect_timeout_s = {connect_timeout_s}
-shared_memory = {'true' if shared_memory else 'false'}
+shared_memory = {"true" if shared_memory else "false"}
 [room]
 elements = 20
 [actor]

@@ -23,10 +23,11 @@ checkpoint, the MCAP schema description, the single-process trainer's buffer) re
 `MultiOneHot` spec is int64, eight times the bytes for the same bits (`DQNLoss` casts it to float).
 A test holds this table against `RoomEnv`'s specs.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Union
+from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:  # torch and tensordict load when a function runs: the declaration alone needs neither
     import torch
@@ -34,7 +35,7 @@ if TYPE_CHECKING:  # torch and tensordict load when a function runs: the declara
 
     from risnoma.bus.messages import RunDims
 
-NestedKey = Union[str, tuple[str, ...]]
+NestedKey = str | tuple[str, ...]
 
 
 @dataclass(frozen=True)
@@ -114,5 +115,15 @@ def from_flat(tensors: dict[str, torch.Tensor], batch: int) -> TensorDict:
     return TensorDict(nested, batch_size=[batch])
 
 
-__all__ = ["PRIORITY_KEY", "Field", "STEP_FIELDS", "TRANSITION_FIELDS", "STEP_KEYS", "TRANSITION_KEYS", "FIELDS_BY_NAME",
-           "as_transitions", "to_flat", "from_flat"]
+__all__ = [
+    "PRIORITY_KEY",
+    "Field",
+    "STEP_FIELDS",
+    "TRANSITION_FIELDS",
+    "STEP_KEYS",
+    "TRANSITION_KEYS",
+    "FIELDS_BY_NAME",
+    "as_transitions",
+    "to_flat",
+    "from_flat",
+]

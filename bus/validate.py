@@ -4,6 +4,7 @@ Each check raises :class:`Invalid` with a one-line reason; ``bus.codec`` adds wh
 came from and turns it into ``BusDecodeError``. The JSON control messages' checks need no torch and
 live in ``bus.control``.
 """
+
 from __future__ import annotations
 
 import functools
@@ -11,9 +12,8 @@ from collections.abc import Mapping
 
 import numpy as np
 import torch
-from torch import Tensor
-
 from tensordict import TensorDictBase
+from torch import Tensor
 
 from risnoma.bus.control import check_count, check_ident
 from risnoma.bus.messages import PriorityUpdate, RunDims, SampleBatch, TransitionBatch, Weights
@@ -30,7 +30,7 @@ def _dtype(name: str, t: Tensor, want: torch.dtype) -> None:
 
 def _shape(name: str, t: Tensor, want: tuple[int | None, ...]) -> None:
     got = tuple(t.shape)
-    if len(got) != len(want) or any(w is not None and g != w for g, w in zip(got, want)):
+    if len(got) != len(want) or any(w is not None and g != w for g, w in zip(got, want, strict=True)):
         shown = "x".join("?" if w is None else str(w) for w in want)
         raise Invalid(f"{name} has shape {list(got)}, expected [{shown}]")
 
@@ -55,7 +55,7 @@ def _membership(nvec: tuple[int, ...]) -> np.ndarray:
     member = np.zeros((sum(nvec), len(nvec)), dtype=np.float32)
     start = 0
     for d, n in enumerate(nvec):
-        member[start:start + n, d] = 1.0
+        member[start : start + n, d] = 1.0
         start += n
     return member
 
@@ -82,8 +82,10 @@ def check_transition_tensors(t: Mapping[str, Tensor], dims: RunDims | None, wher
     batch = int(obs.shape[0]) if obs.dim() >= 1 else 0
     if batch == 0:
         raise Invalid(f"{where}observation is empty or not a batch (shape {list(obs.shape)})")
-    known = {"obs_dim": dims.obs_dim if dims else (int(obs.shape[1]) if obs.dim() == 2 else None),
-             "mask_dim": dims.mask_dim if dims else (int(mask.shape[1]) if mask.dim() == 2 else None)}
+    known = {
+        "obs_dim": dims.obs_dim if dims else (int(obs.shape[1]) if obs.dim() == 2 else None),
+        "mask_dim": dims.mask_dim if dims else (int(mask.shape[1]) if mask.dim() == 2 else None),
+    }
     for f in TRANSITION_FIELDS:
         x = t[f.name]
         _dtype(where + f.name, x, f.dtype)
@@ -100,8 +102,10 @@ def check_transition_tensors(t: Mapping[str, Tensor], dims: RunDims | None, wher
         bad = counts != 1
         if bad.any():
             row, branch = (int(i) for i in np.argwhere(bad)[0])
-            raise Invalid(f"{where}action[{row}] has {int(round(counts[row, branch]))} choices in branch {branch} "
-                          f"(of size {dims.nvec[branch]}); exactly one per branch")
+            raise Invalid(
+                f"{where}action[{row}] has {int(round(counts[row, branch]))} choices in branch {branch} "
+                f"(of size {dims.nvec[branch]}); exactly one per branch"
+            )
     return batch
 
 
@@ -173,10 +177,12 @@ def check_weights(w: Weights, reference: Mapping[str, Tensor] | None = None) -> 
     if reference is not None:
         missing, extra = set(reference) - set(w.state), set(w.state) - set(reference)
         if missing or extra:
-            raise Invalid(f"state names differ from the model: missing {sorted(missing)[:5]}, "
-                          f"unexpected {sorted(extra)[:5]}")
+            raise Invalid(
+                f"state names differ from the model: missing {sorted(missing)[:5]}, unexpected {sorted(extra)[:5]}"
+            )
         for name, ref in reference.items():
             got = w.state[name]
             if tuple(got.shape) != tuple(ref.shape) or got.dtype != ref.dtype:
-                raise Invalid(f"state[{name!r}] is {got.dtype}{list(got.shape)}, "
-                              f"the model has {ref.dtype}{list(ref.shape)}")
+                raise Invalid(
+                    f"state[{name!r}] is {got.dtype}{list(got.shape)}, the model has {ref.dtype}{list(ref.shape)}"
+                )

@@ -2,6 +2,7 @@
 and whether their safetensors header or JSON body is well formed. The recorder, which stores
 bytes as they travelled, needs no more than this (`bus.codec` decodes the tensors).
 """
+
 from __future__ import annotations
 
 import json
@@ -28,7 +29,7 @@ def _st_header(data: bytes) -> dict[str, object] | None:
     if n > len(data) - 8 or data[8:9] != b"{":
         return None
     try:
-        header = json.loads(bytes(data[8:8 + n]))
+        header = json.loads(bytes(data[8 : 8 + n]))
     except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
         raise Invalid(f"unreadable safetensors header ({exc.__class__.__name__})") from None
     if not isinstance(header, dict):
@@ -39,6 +40,7 @@ def _st_header(data: bytes) -> dict[str, object] | None:
 def _json_body(data: bytes) -> dict[str, object]:
     def _no_constant(token: str) -> object:
         raise Invalid(f"JSON holds {token}, which is not a finite number")
+
     try:
         body = json.loads(bytes(data).decode("utf-8"), parse_constant=_no_constant)
     except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
@@ -72,8 +74,9 @@ def _peek(data: bytes) -> tuple[str, int, dict[str, object] | None, dict[str, ob
     return schema, version, header, body
 
 
-def open_envelope(data: bytes, expected: type | None, max_bytes: int
-                  ) -> tuple[type, dict[str, object] | None, dict[str, object] | None]:
+def open_envelope(
+    data: bytes, expected: type | None, max_bytes: int
+) -> tuple[type, dict[str, object] | None, dict[str, object] | None]:
     """The first checks of every decode: bytes, size, schema (the one ``expected``, if given),
     version and encoding. Returns (message class, safetensors header or None, JSON body or None);
     raises Invalid."""
@@ -127,10 +130,13 @@ def _check_header(header: dict[str, object], size: int) -> None:
         shape, offsets = entry.get("shape"), entry.get("data_offsets")
         if not isinstance(shape, list) or any(isinstance(d, bool) or not isinstance(d, int) or d < 0 for d in shape):
             raise Invalid(f"tensor {name!r} has a bad shape {shape!r}")
-        if (not isinstance(offsets, list) or len(offsets) != 2
-                or not all(isinstance(o, int) and 0 <= o <= size for o in offsets) or offsets[0] > offsets[1]):
+        if (
+            not isinstance(offsets, list)
+            or len(offsets) != 2
+            or not all(isinstance(o, int) and 0 <= o <= size for o in offsets)
+            or offsets[0] > offsets[1]
+        ):
             raise Invalid(f"tensor {name!r} has data offsets outside the message (truncated?)")
-
 
 
 __all__ = ["Invalid", "BusDecodeError", "batch_identity", "open_envelope", "schema_of"]

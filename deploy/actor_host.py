@@ -10,6 +10,7 @@ Exit status 1 when an actor was restarted or did not stop cleanly (a failed run)
 
     risnoma actors --count 4 --config hosts.toml --envs 64
 """
+
 from __future__ import annotations
 
 import argparse
@@ -27,13 +28,19 @@ from risnoma.deploy.supervisor import Child, Supervisor
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="risnoma actors",
-                                description="The actors of one host, forked from one fork server, watched and "
-                                            "restarted; a line per actor and its memory at the end.",
-                                epilog="Any other flag is an actor's (risnoma actor --help), given to each actor.")
+    p = argparse.ArgumentParser(
+        prog="risnoma actors",
+        description="The actors of one host, forked from one fork server, watched and "
+        "restarted; a line per actor and its memory at the end.",
+        epilog="Any other flag is an actor's (risnoma actor --help), given to each actor.",
+    )
     p.add_argument("--count", type=int, default=2, help="actors on this host (default 2)")
-    p.add_argument("--logs", type=Path, default=None,
-                   help="folder of the actors' logs and status files (default runs/actors-<date>-<time>)")
+    p.add_argument(
+        "--logs",
+        type=Path,
+        default=None,
+        help="folder of the actors' logs and status files (default runs/actors-<date>-<time>)",
+    )
     p.add_argument("--every-s", type=float, default=10.0, help="seconds between progress lines (default 10)")
     p.add_argument("--no-fork", action="store_true", help="each actor its own interpreter (no fork server)")
     return p
@@ -46,8 +53,11 @@ def main(argv: list[str]) -> int:
         return 2
     taken = [flag for flag in ("--id", "--status-file") for a in actor_argv if a == flag or a.startswith(flag + "=")]
     if taken:
-        print(f"risnoma actors: {', '.join(dict.fromkeys(taken))} is set per actor by this command (each takes a "
-              "free id; status files go under --logs)", file=sys.stderr)
+        print(
+            f"risnoma actors: {', '.join(dict.fromkeys(taken))} is set per actor by this command (each takes a "
+            "free id; status files go under --logs)",
+            file=sys.stderr,
+        )
         return 2
     stop = setup_process("actors", "0", threads=0)
     logging.getLogger().setLevel(logging.WARNING)
@@ -78,10 +88,16 @@ def main(argv: list[str]) -> int:
             if not running and all(c.proc is not None and c.proc.poll() == 0 for c in sup.children):
                 break  # every actor finished its work (--max-steps)
             if progress.due():
-                sent = sum(d.get("counters", {}).get("sent_transitions", 0)
-                           for c in sup.children for d in c.statuses(status_dir))
-                print(f"{time.monotonic() - started:6.0f} s: {len(running)}/{args.count} actors running, "
-                      f"{sent} transitions sent, {sum(c.restarts for c in sup.children)} restarts", flush=True)
+                sent = sum(
+                    d.get("counters", {}).get("sent_transitions", 0)
+                    for c in sup.children
+                    for d in c.statuses(status_dir)
+                )
+                print(
+                    f"{time.monotonic() - started:6.0f} s: {len(running)}/{args.count} actors running, "
+                    f"{sent} transitions sent, {sum(c.restarts for c in sup.children)} restarts",
+                    flush=True,
+                )
             stop.wait(0.5)
     finally:
         sup.stop(["actor"], timeout_s=STOP_DEADLINE_S["actor"] + STOP_GRACE_S)
@@ -90,17 +106,30 @@ def main(argv: list[str]) -> int:
     rows = []
     for c in sup.children:
         docs = c.statuses(status_dir)
-        rows.append({"actor": c.name, "ids": [d.get("id") for d in docs], "restarts": c.restarts,
-                     "sent": sum(d.get("counters", {}).get("sent_transitions", 0) for d in docs),
-                     "acknowledged": sum(d.get("counters", {}).get("acked_transitions", 0) for d in docs),
-                     "stop": c.stop_record, "pss_mb": round(peak.get(c.name, 0.0), 1)})
+        rows.append(
+            {
+                "actor": c.name,
+                "ids": [d.get("id") for d in docs],
+                "restarts": c.restarts,
+                "sent": sum(d.get("counters", {}).get("sent_transitions", 0) for d in docs),
+                "acknowledged": sum(d.get("counters", {}).get("acked_transitions", 0) for d in docs),
+                "stop": c.stop_record,
+                "pss_mb": round(peak.get(c.name, 0.0), 1),
+            }
+        )
     problems = sup.problems()
-    summary = {"ok": not problems, "problems": problems, "actors": rows,
-               "pss_mb": {k: round(v, 1) for k, v in peak.items()}}
+    summary = {
+        "ok": not problems,
+        "problems": problems,
+        "actors": rows,
+        "pss_mb": {k: round(v, 1) for k, v in peak.items()},
+    }
     (logs / "summary.json").write_text(json.dumps(summary, indent=1))
     for r in rows:
-        print(f"{r['actor']}: bus id {'/'.join(map(str, r['ids'])) or '-'}, sent {r['sent']}, acknowledged "
-              f"{r['acknowledged']}, restarts {r['restarts']}, {r['stop']['why'] if r['stop'] else 'not stopped'}")
+        print(
+            f"{r['actor']}: bus id {'/'.join(map(str, r['ids'])) or '-'}, sent {r['sent']}, acknowledged "
+            f"{r['acknowledged']}, restarts {r['restarts']}, {r['stop']['why'] if r['stop'] else 'not stopped'}"
+        )
     if peak:
         print(memory_line(peak))
     if problems:

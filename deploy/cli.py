@@ -4,6 +4,7 @@ Each sub-command lives with the code it runs and is imported only when used, so
 `risnoma --help` is instant and a role's dependencies load only in that role's process.
 Every target is a function `main(argv: list[str]) -> int` that parses its own flags.
 """
+
 from __future__ import annotations
 
 import importlib
@@ -17,24 +18,36 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "evaluate": ("risnoma.learner.evaluate:main", "roll out a learned or baseline policy on fixed endpoints"),
     "up": ("risnoma.deploy.up:main", "start router, replay, learner, predictor, actors and recorder on this machine"),
     "status": ("risnoma.deploy.fleet:main", "every live process of a run on any host, from the bus"),
-    "reproduce": ("risnoma.experiments.reproduce:main", "every results figure of the paper from trained agents, REPORT.md"),
+    "reproduce": (
+        "risnoma.experiments.reproduce:main",
+        "every results figure of the paper from trained agents, REPORT.md",
+    ),
     "router": ("risnoma.bus.cli:router_main", "a Zenoh router-mode session every other process connects to"),
     "actor": ("risnoma.actors.actor:main", "the actor role: steps rooms, publishes transitions"),
-    "actors": ("risnoma.deploy.actor_host:main", "the actors of one host (--count N), forked from one fork server, watched"),
+    "actors": (
+        "risnoma.deploy.actor_host:main",
+        "the actors of one host (--count N), forked from one fork server, watched",
+    ),
     "replay": ("risnoma.replay.service:main", "the prioritized replay service"),
     "learner": ("risnoma.learner.service:main", "the learner role: trains on replay batches, publishes weights"),
     "predictor": ("risnoma.predictor.service:main", "the LSTM-ARIMA endpoint predictor service (`predictor report`)"),
     "record": ("risnoma.bus.cli:record_main", "capture every message of a run to an MCAP file"),
     "inspect": ("risnoma.bus.cli:inspect_main", "summarise, decode or export an MCAP capture"),
     "play": ("risnoma.bus.cli:play_main", "publish an MCAP capture back onto Zenoh"),
-    "secure": ("risnoma.bus.cli:secure_main", "`secure init DIR`: a CA, a certificate per role, the router's access rules"),
+    "secure": (
+        "risnoma.bus.cli:secure_main",
+        "`secure init DIR`: a CA, a certificate per role, the router's access rules",
+    ),
 }
 
 
 def _usage() -> str:
     width = max(map(len, COMMANDS))
-    lines = ["usage: risnoma <command> [options]   (risnoma <command> --help for its options; risnoma --version)",
-             "", "commands:"]
+    lines = [
+        "usage: risnoma <command> [options]   (risnoma <command> --help for its options; risnoma --version)",
+        "",
+        "commands:",
+    ]
     lines += [f"  {name:<{width}}  {help_}" for name, (_, help_) in COMMANDS.items()]
     return "\n".join(lines)
 

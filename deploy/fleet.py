@@ -6,6 +6,7 @@ wherever it runs. `risnoma status` prints it; `risnoma up` shows the processes i
     risnoma status --connect tcp/10.0.0.5:7447 --run myrun --watch    # refreshed every 2 s
     risnoma status --connect tcp/10.0.0.5:7447 --run myrun --json     # for scripts
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -38,9 +39,15 @@ class Member:
     metrics_time: float | None = None  # Unix time of its latest metrics (as seen here)
 
     def row(self, now: float) -> dict[str, Any]:
-        return {"role": self.role, "id": self.ident, "alive": self.alive, "joined": self.joined, "left": self.left,
-                "metrics_age_s": None if self.metrics_time is None else round(now - self.metrics_time, 1),
-                "metrics": self.metrics}
+        return {
+            "role": self.role,
+            "id": self.ident,
+            "alive": self.alive,
+            "joined": self.joined,
+            "left": self.left,
+            "metrics_age_s": None if self.metrics_time is None else round(now - self.metrics_time, 1),
+            "metrics": self.metrics,
+        }
 
 
 class Fleet:
@@ -96,8 +103,10 @@ class Fleet:
     def members(self) -> list[Member]:
         """Every process seen, live or gone, by role then id."""
         with self._lock:
-            return [dataclasses.replace(m, metrics=dict(m.metrics)) for m in
-                    sorted(self._members.values(), key=lambda m: (m.role, _num(m.ident)))]
+            return [
+                dataclasses.replace(m, metrics=dict(m.metrics))
+                for m in sorted(self._members.values(), key=lambda m: (m.role, _num(m.ident)))
+            ]
 
     def ever(self, role: str) -> list[str]:
         """Ids of every process of `role` that was ever alive while watched."""
@@ -143,7 +152,9 @@ def _table(members: list[Member], run: str) -> Any:
     for col in ("role", "id", "state", "metrics age", "what it does"):
         table.add_column(col)
     for m in members:
-        state = Text("alive", style="green") if m.alive else Text(f"gone {now - (m.left or now):.0f} s ago", style="dim")
+        state = (
+            Text("alive", style="green") if m.alive else Text(f"gone {now - (m.left or now):.0f} s ago", style="dim")
+        )
         age = "-" if m.metrics_time is None else f"{now - m.metrics_time:.1f} s"
         table.add_row(m.role, m.ident, state, age, describe(m.role, m.metrics))
     return table
@@ -152,10 +163,10 @@ def _table(members: list[Member], run: str) -> Any:
 def main(argv: list[str]) -> int:
     """Entry point of `risnoma status ...`."""
     import tyro
-    from rich.console import Console
 
     from risnoma.bus.process import setup_process
     from risnoma.bus.session import BusConnectError, open_session
+    from risnoma.deploy.summary import output_console
 
     args = tyro.cli(StatusArgs, args=argv, prog="risnoma status", config=(tyro.conf.OmitArgPrefixes,))
     run = args.bus.run
@@ -173,15 +184,17 @@ def main(argv: list[str]) -> int:
     except (BusConnectError, ValueError) as exc:
         print(f"risnoma status: {exc}", file=sys.stderr)
         return 1
-    console = Console()
+    console = output_console()  # off a terminal, the table whole rather than cut at 80 columns
     fleet = Fleet(session, keys)
     try:
         stop.wait(args.wait_s)
         while True:
             members = fleet.members()
             if args.json:
-                print(json.dumps({"run": run, "time": time.time(),
-                                  "members": [m.row(time.time()) for m in members]}), flush=True)
+                print(
+                    json.dumps({"run": run, "time": time.time(), "members": [m.row(time.time()) for m in members]}),
+                    flush=True,
+                )
             else:
                 console.print(_table(members, run))
             if not args.watch or stop.wait(args.interval_s):

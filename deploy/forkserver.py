@@ -14,6 +14,7 @@ environment `up` gives it. The server dies with `up` (even a SIGKILLed one: its 
 closes), and with it every forked role (parent-death signal). `--no-fork` starts each role as
 its own interpreter instead.
 """
+
 from __future__ import annotations
 
 import multiprocessing
@@ -160,12 +161,17 @@ class ForkServer:
         pid = self.pid  # /proc, not waitpid: reaping it here would break multiprocessing's check before a fork
         return pid is not None and _start_time(pid) is not None
 
-    def launch(self, command_line: list[str], log_path: Path, env: dict[str, str], nice: int = 0,
-               idle: bool = False) -> ForkedProcess:
+    def launch(
+        self, command_line: list[str], log_path: Path, env: dict[str, str], nice: int = 0, idle: bool = False
+    ) -> ForkedProcess:
         """Fork `risnoma <command_line>` with its output appended to `log_path`."""
         self._ensure_running()
-        process = self._context.Process(target=_run_role, args=(command_line, str(log_path), env, nice, idle),
-                                        name=" ".join(command_line[:1]), daemon=True)
+        process = self._context.Process(
+            target=_run_role,
+            args=(command_line, str(log_path), env, nice, idle),
+            name=" ".join(command_line[:1]),
+            daemon=True,
+        )
         process.start()
         return ForkedProcess(process, command_line)
 

@@ -12,6 +12,7 @@ send every role its parent-death SIGTERM at once, on top of `up`'s own).
 
 Nothing here starts a thread, opens a session or touches CUDA: a fork must find only the main thread.
 """
+
 from __future__ import annotations
 
 import gc
@@ -19,8 +20,8 @@ import os
 import signal
 
 import setproctitle
-import torch  # noqa: F401
 import tensordict  # noqa: F401
+import torch  # noqa: F401
 import torchrl  # noqa: F401
 
 from risnoma.actors.room import RoomConfig

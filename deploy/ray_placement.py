@@ -17,6 +17,7 @@ shipped to the node, and the role's log and status file are copied back into the
 once a second (and at its exit), so the live view and the summary read the same files as on one
 machine. A learner placed on another node keeps its checkpoint there (its `--out` path).
 """
+
 from __future__ import annotations
 
 import logging
@@ -43,8 +44,9 @@ def _ray() -> Any:
 class _RoleProcess:
     """Runs one role's command on its node (the body of the Ray actor)."""
 
-    def start(self, cmd: list[str], env: dict[str, str], files: dict[str, bytes], name: str, run: str,
-              nice: int, idle: bool) -> tuple[int, str]:
+    def start(
+        self, cmd: list[str], env: dict[str, str], files: dict[str, bytes], name: str, run: str, nice: int, idle: bool
+    ) -> tuple[int, str]:
         import tempfile
 
         import ray
@@ -64,8 +66,14 @@ class _RoleProcess:
         self.log = self.dir / "role.log"
         out = open(self.log, "ab")
         cmd = [sys.executable, *cmd[1:]]  # this node's Python, not the driver's path to its own
-        self.proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env={**os.environ, **env},
-                                     cwd=self.dir, preexec_fn=child_setup(nice, idle))
+        self.proc = subprocess.Popen(
+            cmd,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            env={**os.environ, **env},
+            cwd=self.dir,
+            preexec_fn=child_setup(nice, idle),
+        )
         out.close()
         return self.proc.pid, ray.util.get_node_ip_address()
 
@@ -192,8 +200,10 @@ class RayLauncher:
         if home_ip:
             home = next((n for n in alive if n["NodeManagerAddress"] == home_ip), None)
             if home is None:
-                raise RuntimeError(f"no node of the Ray cluster has the address {home_ip} (--router-host); "
-                                   f"its nodes: {sorted(n['NodeManagerAddress'] for n in alive)}")
+                raise RuntimeError(
+                    f"no node of the Ray cluster has the address {home_ip} (--router-host); "
+                    f"its nodes: {sorted(n['NodeManagerAddress'] for n in alive)}"
+                )
             self.node_id, self.node_ip = home["NodeID"], home_ip
         else:
             self.node_id = ray.get_runtime_context().get_node_id()
@@ -201,12 +211,15 @@ class RayLauncher:
         resources = ray.cluster_resources()
         self.gpus = int(resources.get("GPU", 0))
         if actor_resource and resources.get(actor_resource, 0) < 1:
-            raise RuntimeError(f"no node of the Ray cluster offers the resource {actor_resource!r} "
-                               f"(--ray-actor-resource); the cluster has {sorted(resources)}")
+            raise RuntimeError(
+                f"no node of the Ray cluster offers the resource {actor_resource!r} "
+                f"(--ray-actor-resource); the cluster has {sorted(resources)}"
+            )
         self.nodes = [n["NodeManagerAddress"] for n in alive]
         self._cls = ray.remote(num_cpus=0, max_restarts=0)(_RoleProcess)
-        log.info("Ray: %d node(s) %s, %d GPU(s), connected in %.1f s", len(self.nodes), self.nodes, self.gpus,
-                 self.connect_s)
+        log.info(
+            "Ray: %d node(s) %s, %d GPU(s), connected in %.1f s", len(self.nodes), self.nodes, self.gpus, self.connect_s
+        )
 
     def placement(self, role: str) -> dict[str, Any]:
         """The Ray options of one role's wrapper."""
@@ -229,8 +242,10 @@ class RayLauncher:
         if "--config" in cmd:
             files["--config"] = Path(cmd[cmd.index("--config") + 1]).read_bytes()
         actor = self._cls.options(name=None, **self.placement(child.role)).remote()
-        pid, node_ip = ray.get(actor.start.remote(cmd, env, files, f"{child.name}.{child.incarnation}", self.run,
-                                                  child.nice, child.idle), timeout=300)
+        pid, node_ip = ray.get(
+            actor.start.remote(cmd, env, files, f"{child.name}.{child.incarnation}", self.run, child.nice, child.idle),
+            timeout=300,
+        )
         child.node = node_ip
         log.info("placed %s on %s (pid %d there)", child.name, node_ip, pid)
         return RayProcess(actor, pid, node_ip, child.log_path, status_path)

@@ -5,6 +5,7 @@ actors and the recorder, for a few minutes; then the summary, the final greedy e
 trajectory figure, the optimal endpoint pair among the predictor's candidates, and the MCAP
 capture of every message, all under `runs/<run>/`.
 """
+
 from __future__ import annotations
 
 import time
@@ -33,10 +34,26 @@ def main(argv: list[str]) -> int:
 
     run = time.strftime("run-%Y%m%d-%H%M%S")
     out = Path("runs") / run
-    code = up.main(["--minutes", str(args.minutes), "--actors", str(args.actors), "--port", str(args.port),
-                    "--run", run, "--out", str(out), "--capture", str(out / "capture.mcap")])
+    code = up.main(
+        [
+            "--minutes",
+            str(args.minutes),
+            "--actors",
+            str(args.actors),
+            "--port",
+            str(args.port),
+            "--run",
+            run,
+            "--out",
+            str(out),
+            "--capture",
+            str(out / "capture.mcap"),
+        ]
+    )
     if code == 0:
         print(f"\nlook inside the capture:  .venv/bin/risnoma inspect {out / 'capture.mcap'}")
-        print(f"evaluate the policy:      .venv/bin/risnoma evaluate --checkpoint {out / 'checkpoint'} "
-              f"--policy all --out {out / 'evaluation'}")
+        print(
+            f"evaluate the policy:      .venv/bin/risnoma evaluate --checkpoint {out / 'checkpoint'} "
+            f"--policy all --out {out / 'evaluation'}"
+        )
     return code

@@ -1,6 +1,7 @@
 """What `risnoma up` knows at one moment, as plain data: the live view draws it and the summary is
 built from it, so both read in one direction (up -> snapshot -> view / summary) and neither
 reaches into `Up` or the supervisor."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field

@@ -1,9 +1,10 @@
 """The end of a `risnoma up` run: `summary.json` and the readable summary printed after it."""
+
 from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any
+from typing import Any, TextIO
 
 from rich.console import Console
 from rich.table import Table
@@ -11,13 +12,26 @@ from rich.table import Table
 from risnoma.deploy.snapshot import RunSnapshot
 from risnoma.deploy.versions import versions as package_versions
 
+# Off a terminal (a log file, a pipe) rich would lay tables and lines out in 80 columns and cut the
+# headers ("weigh…", "recei…"); this wide, each is printed whole (a table is as wide as its content).
+LOG_WIDTH = 400
+
+
+def output_console(file: TextIO | None = None) -> Console:
+    """A console for a run's readable output: a terminal's own width, or off a terminal one wide
+    enough that no table or line is cut or wrapped."""
+    console = Console(file=file)
+    return console if console.is_terminal else Console(file=file, width=LOG_WIDTH)
+
 
 def _id_order(ident: str) -> tuple[int, str]:
     """Numeric ids in numeric order ("2" before "10")."""
     return len(ident), ident
 
 
-def build_summary(snap: RunSnapshot, failed_start: bool = False, optimal: dict[str, Any] | None = None) -> dict[str, Any]:
+def build_summary(
+    snap: RunSnapshot, failed_start: bool = False, optimal: dict[str, Any] | None = None
+) -> dict[str, Any]:
     """Counters of every role, summed over restarts, and whether they add up; how every child
     stopped, and what (restarts, unclean stops) makes the run a failed one."""
     actors: dict[str, Any] = {}
@@ -49,16 +63,22 @@ def build_summary(snap: RunSnapshot, failed_start: bool = False, optimal: dict[s
     guests = {g.ident: g for g in snap.guests if g.role == "actor"}
     for ident in sorted(set(accepted) - set(actors), key=_id_order):
         metrics = guests[ident].metrics if ident in guests else {}
-        external[ident] = {"received": accepted[ident], "sent_last_reported": metrics.get("sent_transitions"),
-                           "epsilon": metrics.get("epsilon")}
+        external[ident] = {
+            "received": accepted[ident],
+            "sent_last_reported": metrics.get("sent_transitions"),
+            "epsilon": metrics.get("epsilon"),
+        }
     joined = sorted(set(actors) | set(external) | set(snap.joined.get("actor", ())), key=_id_order)
     lc = learner.counters if learner else {}
     eval_path = snap.out / "eval.json"
     evaluation = json.loads(eval_path.read_text()) if eval_path.exists() else None
     sent = sum(a["sent"] for a in actors.values())
     problems = list(snap.problems)
-    problems += [f"actor-{ident} lost {a['lost']} acknowledged transitions (the replay never stored them)"
-                 for ident, a in actors.items() if a["lost"]]
+    problems += [
+        f"actor-{ident} lost {a['lost']} acknowledged transitions (the replay never stored them)"
+        for ident, a in actors.items()
+        if a["lost"]
+    ]
     if failed_start:
         problems.insert(0, "the run did not start or was interrupted while starting")
     if optimal and "failed" in optimal:
@@ -89,10 +109,18 @@ def build_summary(snap: RunSnapshot, failed_start: bool = False, optimal: dict[s
             "backlog_at_stop": snap.backlog_at_stop,
         },
         # the budget's window: counters when every actor was producing and when the budget ended
-        "budget": {"seconds": round(snap.budget_s, 2), "at_start": snap.at_budget_start,
-                   "at_end": snap.at_budget_end, "replay_queue_max": snap.replay_queue_max},
-        "learner": {"updates": lc.get("updates", 0), "weights_version": lc.get("weights_version", 0),
-                    "updates_per_s": lc.get("updates_per_s"), "loss": lc.get("loss")},
+        "budget": {
+            "seconds": round(snap.budget_s, 2),
+            "at_start": snap.at_budget_start,
+            "at_end": snap.at_budget_end,
+            "replay_queue_max": snap.replay_queue_max,
+        },
+        "learner": {
+            "updates": lc.get("updates", 0),
+            "weights_version": lc.get("weights_version", 0),
+            "updates_per_s": lc.get("updates_per_s"),
+            "loss": lc.get("loss"),
+        },
         "restarts": {c.name: c.restarts for c in snap.children},
         "placement": {c.name: c.node or "local" for c in snap.children},
         # peak proportional set size of each local child (MB): what each role costs its host
@@ -110,43 +138,63 @@ def build_summary(snap: RunSnapshot, failed_start: bool = False, optimal: dict[s
 
 def memory_line(pss_mb: dict[str, float]) -> str:
     """`memory (peak PSS, MB): router-0 62, ...; sum of peaks N` (what `up` and `actors` print)."""
-    return ("memory (peak PSS, MB): " + ", ".join(f"{k} {v:.0f}" for k, v in pss_mb.items())
-            + f"; sum of peaks {sum(pss_mb.values()):.0f}")
+    return (
+        "memory (peak PSS, MB): "
+        + ", ".join(f"{k} {v:.0f}" for k, v in pss_mb.items())
+        + f"; sum of peaks {sum(pss_mb.values()):.0f}"
+    )
 
 
-def print_summary(summary: dict[str, Any], out: Path) -> None:
-    console = Console()
+def print_summary(summary: dict[str, Any], out: Path, console: Console | None = None) -> None:
+    """The readable end of a run: the per-actor table, then a line per role and the verdict."""
+    console = console or output_console()
     table = Table(title=f"run {summary['run']}: per actor")
     for col in ("actor", "sent", "acked", "received", "lost", "env steps", "episodes", "weights versions", "restarts"):
         table.add_column(col, justify="right")
     for ident, a in summary["actors"].items():
         v = a["weights_versions"]
         versions = f"{len(v)} ({v[0]}..{v[-1]})" if v else "0"
-        table.add_row(ident, str(a["sent"]), str(a["acknowledged"]), str(a["received"]), str(a["lost"]),
-                      str(a["env_steps"]), str(a["episodes"]), versions, str(a["restarts"]))
+        table.add_row(
+            ident,
+            str(a["sent"]),
+            str(a["acknowledged"]),
+            str(a["received"]),
+            str(a["lost"]),
+            str(a["env_steps"]),
+            str(a["episodes"]),
+            versions,
+            str(a["restarts"]),
+        )
     for ident, a in summary.get("external_actors", {}).items():  # joined from elsewhere: the replay's count
-        table.add_row(f"{ident} (joined)", str(a["sent_last_reported"] or "-"), "-", str(a["received"]), "-", "-", "-",
-                      "-", "-")
+        table.add_row(
+            f"{ident} (joined)", str(a["sent_last_reported"] or "-"), "-", str(a["received"]), "-", "-", "-", "-", "-"
+        )
     console.print(table)
     if len(summary.get("actors_joined", [])) > len(summary["actors"]):
         console.print(f"actors that joined the run: {', '.join(summary['actors_joined'])}")
     t = summary["transitions"]
     ok = "[green]add up[/green]" if t["adds_up"] else "[red]do NOT add up[/red]"
-    console.print(f"transitions: sent {t['sent']}, received {t['received']} ({ok}), rejected messages "
-                  f"{t['rejected_messages']}, stored {t['stored']}, sampled {t['sampled']}; acknowledged "
-                  f"{t['acknowledged']}, lost {t['lost']}, evicted by capacity {t['evicted']}")
+    console.print(
+        f"transitions: sent {t['sent']}, received {t['received']} ({ok}), rejected messages "
+        f"{t['rejected_messages']}, stored {t['stored']}, sampled {t['sampled']}; acknowledged "
+        f"{t['acknowledged']}, lost {t['lost']}, evicted by capacity {t['evicted']}"
+    )
     lr, b = summary["learner"], summary["budget"]
     console.print(f"learner: {lr['updates']} updates, weights version {lr['weights_version']}")
     if b["at_end"]:
         t_b = max(b["seconds"], 1e-9)
-        console.print(f"budget window ({b['seconds']:.0f} s from when every actor was producing): "
-                      f"{(b['at_end']['updates'] - b['at_start']['updates']) / t_b:.1f} updates/s, "
-                      f"{(b['at_end']['received'] - b['at_start']['received']) / t_b:.0f} transitions/s into the "
-                      f"replay, replay queue at most {b['replay_queue_max']} messages")
+        console.print(
+            f"budget window ({b['seconds']:.0f} s from when every actor was producing): "
+            f"{(b['at_end']['updates'] - b['at_start']['updates']) / t_b:.1f} updates/s, "
+            f"{(b['at_end']['received'] - b['at_start']['received']) / t_b:.0f} transitions/s into the "
+            f"replay, replay queue at most {b['replay_queue_max']} messages"
+        )
     ev = summary["final_evaluation"]
     if ev:
-        console.print(f"final greedy evaluation: sum-rate {ev['sum_rate']:.2f} bit/s/Hz, return "
-                      f"{ev['episode_return']:.2f}, arrived {ev['arrived']:.0%}, steps {ev['steps']:.1f}")
+        console.print(
+            f"final greedy evaluation: sum-rate {ev['sum_rate']:.2f} bit/s/Hz, return "
+            f"{ev['episode_return']:.2f}, arrived {ev['arrived']:.0%}, steps {ev['steps']:.1f}"
+        )
     if summary.get("startup_s"):
         console.print(f"started in {summary['startup_s']:.1f} s (until every actor was producing)")
     if summary.get("pss_mb"):

@@ -5,6 +5,7 @@ fork server, `deploy.forkserver`) in its own process group, with its output in a
 torch/OpenMP thread unless told otherwise, and a parent-death signal (Linux `PR_SET_PDEATHSIG`),
 so that even a launcher killed with SIGKILL leaves no process behind.
 """
+
 from __future__ import annotations
 
 import ctypes
@@ -67,6 +68,7 @@ def child_setup(nice: int, idle: bool = False):
                 os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
             except OSError:  # a sandbox that refuses it: the role runs at its niceness alone
                 pass
+
     return setup
 
 
@@ -126,8 +128,13 @@ class Child:
         self.term_sent = False
         self.stop_record = None
         argv = [*self.argv, "--status-file", str(self.status_path(status_dir))] if self.status else list(self.argv)
-        env = dict(os.environ, OMP_NUM_THREADS=str(self.threads), MKL_NUM_THREADS=str(self.threads),
-                   OPENBLAS_NUM_THREADS=str(self.threads), PYTHONUNBUFFERED="1")
+        env = dict(
+            os.environ,
+            OMP_NUM_THREADS=str(self.threads),
+            MKL_NUM_THREADS=str(self.threads),
+            OPENBLAS_NUM_THREADS=str(self.threads),
+            PYTHONUNBUFFERED="1",
+        )
         self.log_dir.mkdir(parents=True, exist_ok=True)
         out = open(self.log_path, "ab")
         cmd = self.cmdline(argv)
@@ -135,14 +142,18 @@ class Child:
         out.flush()
         if self.launcher is not None:
             out.close()
-            threads = {k: env[k] for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "PYTHONUNBUFFERED")}
+            threads = {
+                k: env[k] for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "PYTHONUNBUFFERED")
+            }
             self.proc = self.launcher.launch(self, cmd, threads, self.status_path(status_dir) if self.status else None)
             return
         if self.forks is not None:
             out.close()
             self.proc = self.forks.launch([self.command or self.role, *argv], self.log_path, env, self.nice, self.idle)
         else:
-            self.proc = GroupPopen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env, preexec_fn=child_setup(self.nice, self.idle))
+            self.proc = GroupPopen(
+                cmd, stdout=out, stderr=subprocess.STDOUT, env=env, preexec_fn=child_setup(self.nice, self.idle)
+            )
             out.close()
         log.info("started %s (pid %d)", self.name, self.proc.pid)
 
@@ -264,8 +275,10 @@ class Supervisor:
                 how = f"killed by {signal.Signals(-code).name}" if code < 0 else f"exited with {code}"
                 error = c.last_error() if code > 0 else ""
                 c.crashes.append(f"{how}{': ' + error if error else ''}")
-                self.events.append(f"{c.name} {how}{' (' + error + ')' if error else ''}; log {c.log_path}; "
-                                   f"restart in {c.backoff_s:.0f} s")
+                self.events.append(
+                    f"{c.name} {how}{' (' + error + ')' if error else ''}; log {c.log_path}; "
+                    f"restart in {c.backoff_s:.0f} s"
+                )
                 log.warning("%s %s; restarting in %.0f s", c.name, how, c.backoff_s)
             elif now >= c.restart_at:
                 c.restarts += 1
@@ -305,8 +318,11 @@ class Supervisor:
         out = list(self.failures)
         for c in self.children:
             for k, crash in enumerate(c.crashes, 1):
-                out.append(f"{c.name} crashed ({crash}); " + ("restarted" if k <= c.restarts else "not restarted")
-                           + f"; log {c.log_path}")
+                out.append(
+                    f"{c.name} crashed ({crash}); "
+                    + ("restarted" if k <= c.restarts else "not restarted")
+                    + f"; log {c.log_path}"
+                )
             record = c.stop_record
             crash_listed = c.restart_at is not None  # it crashed and waited for its restart: listed above
             if record is not None and not record["clean"] and not crash_listed:

@@ -9,6 +9,7 @@ budget or on Ctrl-C, and writes `summary.json` in the run folder. The roles that
 torch are forked from one fork server that imported their modules once (`deploy.forkserver`;
 `--no-fork`: each its own interpreter).
 """
+
 from __future__ import annotations
 
 import json
@@ -22,24 +23,24 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import tyro
 
 from risnoma.bus.keys import Keys, start_order, waited_for
 from risnoma.bus.process import STOP_DEADLINE_S, STOP_GRACE_S, setup_process
+from risnoma.bus.role import Every
 from risnoma.bus.roles import read_status, read_toml
 from risnoma.bus.secure import identity_files
 from risnoma.bus.session import BusConfig, BusConnectError, BusSecurity, open_session
-from risnoma.deploy.summary import build_summary, print_summary
 from risnoma.deploy.cli import COMMANDS
 from risnoma.deploy.fleet import Fleet
 from risnoma.deploy.forkserver import ForkServer
 from risnoma.deploy.snapshot import ChildState, Guest, RunSnapshot
-from risnoma.bus.role import Every
+from risnoma.deploy.summary import build_summary, print_summary
 from risnoma.deploy.supervisor import Child, Supervisor
-from risnoma.learner.optimal import describe
 from risnoma.deploy.view import LiveView
+from risnoma.learner.optimal import describe
 
 log = logging.getLogger("risnoma.up")
 DEFAULT_CONFIG = Path(__file__).with_name("local.toml")
@@ -49,8 +50,21 @@ FORKED_ROLES = ("replay", "learner", "actor", "predictor")  # the roles that imp
 def up_command(config: Path, run: str, out: Path, *flags: str, port: int = 0) -> list[str]:
     """The command line of `risnoma up` on `config` with this interpreter, its run folder `out`, on
     a free port unless `port` (what benchmarks and system tests launch)."""
-    return [sys.executable, "-m", "risnoma.deploy.cli", "up", "--config", str(config), "--run", run,
-            "--out", str(out), "--port", str(port), *flags]
+    return [
+        sys.executable,
+        "-m",
+        "risnoma.deploy.cli",
+        "up",
+        "--config",
+        str(config),
+        "--run",
+        run,
+        "--out",
+        str(out),
+        "--port",
+        str(port),
+        *flags,
+    ]
 
 
 @dataclass
@@ -70,11 +84,11 @@ class UpConfig:
     """Record every message of the run to this MCAP file."""
     capture_exclude: list[str] = field(default_factory=list)
     """Keys the capture leaves out, under the run's prefix: e.g. replay/batches/** (the replay's
-    sample batches, two thirds of a capture's bytes; weights are another fifth)."""
-    out: Path | None = None
-    """Run folder (default runs/<run name>)."""
-    run: str = ""
-    """Run name, the key prefix risnoma/<run>/; empty: up-<date>-<time>."""
+    sample batches, most of a capture's bytes)."""
+    out: Annotated[Path | None, tyro.conf.arg(help_behavior_hint="(default: runs/<run name>)")] = None
+    """Run folder."""
+    run: Annotated[str, tyro.conf.arg(help_behavior_hint="(default: up-<date>-<time>)")] = ""
+    """Run name, the key prefix risnoma/<run>/."""
     port: int = 7447
     """TCP port of the router on 127.0.0.1 (0: any free port)."""
     predictor: bool = True
@@ -87,14 +101,13 @@ class UpConfig:
     """CPU niceness of actors: the learner and replay get the cores first, actors use the rest."""
     actor_idle: bool = True
     """Run actors under SCHED_IDLE as well: only on CPU time no other process wants, so the learner
-    keeps its core (niceness alone still lets actors preempt it: 135 against 124 updates/s with
-    2 actors of 64 rooms here)."""
+    keeps its core (niceness alone still lets actors preempt it)."""
     startup_timeout_s: float = 120.0
     """How long each role may take to come up (torch imports are slow on a busy machine)."""
     fork: bool = True
     """Fork replay, learner, actors and predictor from one process that imported torch and their
-    modules once (shared pages: a third of the memory per role; no imports at each start); --no-fork:
-    each role starts its own interpreter."""
+    modules once (shared pages: less memory per role, bench/results/role_memory.txt; no imports at each
+    start); --no-fork: each role starts its own interpreter."""
     view: bool = True
     """Show the live view (a line every few seconds when the output is not a terminal)."""
     ray: str | None = None
@@ -104,9 +117,10 @@ class UpConfig:
     ray_actor_resource: str | None = None
     """With --ray: place actors only on nodes offering this custom resource (one unit each), e.g.
     the nodes started with ray start --resources '{"actor_host": 8}'."""
-    router_host: str = ""
-    """Address the router listens on and every role connects to (default 127.0.0.1; with --ray,
-    this node's address in the cluster)."""
+    router_host: Annotated[
+        str, tyro.conf.arg(help_behavior_hint="(default: 127.0.0.1; with --ray, this node's address in the cluster)")
+    ] = ""
+    """Address the router listens on and every role connects to."""
     secure: Path | None = None
     """A folder made by `risnoma secure init`: the router runs with mutual TLS and its access rules,
     every role with its own certificate (tls/ endpoints)."""
@@ -125,9 +139,13 @@ class Up:
 
     def __init__(self, cfg: UpConfig) -> None:
         self.cfg = cfg
-        planned = read_toml(cfg.config).get("actor", {}).get("max_actors")  # a bad file fails here, before anything starts
+        planned = (
+            read_toml(cfg.config).get("actor", {}).get("max_actors")
+        )  # a bad file fails here, before anything starts
         # The Ape-X schedule spans [actor] max_actors ids; more actors than that widen it for this run.
-        self.actor_flags = ["--max-actors", str(cfg.actors)] if isinstance(planned, int) and cfg.actors > planned else []
+        self.actor_flags = (
+            ["--max-actors", str(cfg.actors)] if isinstance(planned, int) and cfg.actors > planned else []
+        )
         self.run = cfg.run or time.strftime("up-%Y%m%d-%H%M%S")
         self.out = cfg.out or Path("runs") / self.run
         self.port = cfg.port or _free_port()
@@ -166,16 +184,27 @@ class Up:
         return ["--secure", str(self.cfg.secure)] if self.cfg.secure else []
 
     def _common(self, ident: str) -> list[str]:
-        return ["--config", str(self.cfg.config), "--connect", self.endpoint, "--run", self.run, "--id", ident,
-                *self._secure()]
+        return [
+            "--config",
+            str(self.cfg.config),
+            "--connect",
+            self.endpoint,
+            "--run",
+            self.run,
+            "--id",
+            ident,
+            *self._secure(),
+        ]
 
     def _wait_alive(self, session, role: str, ident: str, child: Child) -> None:
         deadline = time.monotonic() + self.cfg.startup_timeout_s
         while time.monotonic() < deadline:
             self._check_interrupted()
             if not child.alive():
-                raise RuntimeError(f"{child.name} exited with {child.proc.returncode if child.proc else '?'} "
-                                   f"while starting; see {self.out / 'logs' / (child.name + '.log')}")
+                raise RuntimeError(
+                    f"{child.name} exited with {child.proc.returncode if child.proc else '?'} "
+                    f"while starting; see {self.out / 'logs' / (child.name + '.log')}"
+                )
             replies = list(session.liveliness().get(self.keys.alive(role, ident), timeout=1.0))
             if any(r.ok is not None for r in replies):
                 return
@@ -184,7 +213,9 @@ class Up:
 
     def roles(self) -> list[str]:
         """The roles of this run (the router aside)."""
-        return ["replay", "learner", "actor"] + ["recorder"] * bool(self.cfg.capture) + ["predictor"] * self.cfg.predictor
+        return (
+            ["replay", "learner", "actor"] + ["recorder"] * bool(self.cfg.capture) + ["predictor"] * self.cfg.predictor
+        )
 
     def _children(self, role: str) -> list[Child]:
         """The processes of one role, with their command lines."""
@@ -195,19 +226,45 @@ class Up:
                 argv += ["--exclude", *cfg.capture_exclude]
             return [Child("recorder", "0", argv, logs, status=False, command="record")]
         if role == "replay":
-            return [Child("replay", "0", [*self._common("0"), "--checkpoint-dir", str(self.out / "replay")], logs,
-                          launcher=self.launcher, forks=self.forks)]
+            return [
+                Child(
+                    "replay",
+                    "0",
+                    [*self._common("0"), "--checkpoint-dir", str(self.out / "replay")],
+                    logs,
+                    launcher=self.launcher,
+                    forks=self.forks,
+                )
+            ]
         if role == "learner":
-            return [Child("learner", "0", [*self._common("0"), "--out", str(self.out)], logs, launcher=self.launcher,
-                          forks=self.forks)]
+            return [
+                Child(
+                    "learner",
+                    "0",
+                    [*self._common("0"), "--out", str(self.out)],
+                    logs,
+                    launcher=self.launcher,
+                    forks=self.forks,
+                )
+            ]
         if role == "predictor":
             argv = [*self._common("0"), "--out", str(self.out / "endpoints.json"), *shlex.split(cfg.predictor_flags)]
             return [Child("predictor", "0", argv, logs, status=False, launcher=self.launcher, forks=self.forks)]
         actors = []
         for i in range(cfg.actors):
             argv = [*self._common(str(i)), *self.actor_flags] + (["--envs", str(cfg.envs)] if cfg.envs else [])
-            actors.append(Child("actor", str(i), argv, logs, nice=cfg.actor_nice, idle=cfg.actor_idle,
-                                launcher=self.launcher, forks=self.forks))
+            actors.append(
+                Child(
+                    "actor",
+                    str(i),
+                    argv,
+                    logs,
+                    nice=cfg.actor_nice,
+                    idle=cfg.actor_idle,
+                    launcher=self.launcher,
+                    forks=self.forks,
+                )
+            )
         return actors
 
     def start(self, session) -> None:
@@ -238,11 +295,15 @@ class Up:
                 if doc.get("counters", {}).get("sent_batches", 0) > 0:
                     waiting.remove(child)  # producing: what happens to it later is the supervisor's
                 elif not child.alive():
-                    raise RuntimeError(f"{child.name} exited with {child.proc.returncode if child.proc else '?'} "
-                                       f"while starting; see {self.out / 'logs' / (child.name + '.log')}")
+                    raise RuntimeError(
+                        f"{child.name} exited with {child.proc.returncode if child.proc else '?'} "
+                        f"while starting; see {self.out / 'logs' / (child.name + '.log')}"
+                    )
             if waiting and time.monotonic() > deadline:
-                raise RuntimeError(f"{', '.join(c.name for c in waiting)} sent nothing within "
-                                   f"{self.cfg.startup_timeout_s:.0f} s; see {self.out / 'logs'}")
+                raise RuntimeError(
+                    f"{', '.join(c.name for c in waiting)} sent nothing within "
+                    f"{self.cfg.startup_timeout_s:.0f} s; see {self.out / 'logs'}"
+                )
             time.sleep(0.2)
 
     # ---- running ------------------------------------------------------------------------
@@ -259,27 +320,52 @@ class Up:
         """The run as plain data, for the live view and the summary."""
         st = self.statuses()
         now = time.monotonic()
-        children = tuple(ChildState(
-            name=c.name, role=c.role, ident=c.ident, pid=c.proc.pid if c.proc else None, alive=c.alive(),
-            returncode=c.proc.returncode if c.proc else None,
-            restart_in_s=max(0.0, c.restart_at - now) if c.restart_at is not None else None,
-            restarts=c.restarts, crashes=tuple(c.crashes), log_path=c.log_path, stop=c.stop_record, node=c.node,
-            docs=tuple(st.get(c.name, []))) for c in self.sup.children)
+        children = tuple(
+            ChildState(
+                name=c.name,
+                role=c.role,
+                ident=c.ident,
+                pid=c.proc.pid if c.proc else None,
+                alive=c.alive(),
+                returncode=c.proc.returncode if c.proc else None,
+                restart_in_s=max(0.0, c.restart_at - now) if c.restart_at is not None else None,
+                restarts=c.restarts,
+                crashes=tuple(c.crashes),
+                log_path=c.log_path,
+                stop=c.stop_record,
+                node=c.node,
+                docs=tuple(st.get(c.name, [])),
+            )
+            for c in self.sup.children
+        )
         budget = f"{self.cfg.updates} updates" if self.cfg.updates else f"{self.cfg.minutes:g} min"
         if self.fleet is not None:  # what the bus shows (kept once the session is closed)
             members = self.fleet.members()
             own = {(c.role, c.ident) for c in self.sup.children}
-            self.bus_view = (tuple(Guest(m.role, m.ident, m.alive, m.metrics) for m in members
-                                   if (m.role, m.ident) not in own),
-                             {role: tuple(self.fleet.ever(role)) for role in {m.role for m in members}})
+            self.bus_view = (
+                tuple(Guest(m.role, m.ident, m.alive, m.metrics) for m in members if (m.role, m.ident) not in own),
+                {role: tuple(self.fleet.ever(role)) for role in {m.role for m in members}},
+            )
         guests, joined = self.bus_view
-        return RunSnapshot(run=self.run, out=self.out, capture=self.cfg.capture, budget=budget,
-                           elapsed_s=now - self.started, children=children, events=tuple(self.sup.events),
-                           problems=tuple(self.sup.problems()), budget_s=self.budget_s,
-                           at_budget_start=dict(self.at_budget_start), at_budget_end=dict(self.at_budget_end),
-                           replay_queue_max=self.replay_queue_max, backlog_at_stop=self.backlog_at_stop,
-                           guests=guests, joined=joined, pss_mb={k: round(v, 1) for k, v in self.pss.items()},
-                           startup_s=self.startup_s)
+        return RunSnapshot(
+            run=self.run,
+            out=self.out,
+            capture=self.cfg.capture,
+            budget=budget,
+            elapsed_s=now - self.started,
+            children=children,
+            events=tuple(self.sup.events),
+            problems=tuple(self.sup.problems()),
+            budget_s=self.budget_s,
+            at_budget_start=dict(self.at_budget_start),
+            at_budget_end=dict(self.at_budget_end),
+            replay_queue_max=self.replay_queue_max,
+            backlog_at_stop=self.backlog_at_stop,
+            guests=guests,
+            joined=joined,
+            pss_mb={k: round(v, 1) for k, v in self.pss.items()},
+            startup_s=self.startup_s,
+        )
 
     def progress(self) -> dict[str, int]:
         """What the status files say now (up to half a second old): learner updates, transitions
@@ -292,11 +378,13 @@ class Up:
             return (st.get(name) or [{}])[-1].get("counters", {})
 
         replay = newest("replay-0")
-        return {"updates": int(newest("learner-0").get("updates", 0)),
-                "sent": sum(c.get("sent_transitions", 0) for c in actor_docs),
-                "received": int(replay.get("inserts", 0)),
-                "env_steps": sum(c.get("env_steps", 0) for c in actor_docs),
-                "replay_queue": int(replay.get("backlog", 0))}
+        return {
+            "updates": int(newest("learner-0").get("updates", 0)),
+            "sent": sum(c.get("sent_transitions", 0) for c in actor_docs),
+            "received": int(replay.get("inserts", 0)),
+            "env_steps": sum(c.get("env_steps", 0) for c in actor_docs),
+            "replay_queue": int(replay.get("backlog", 0)),
+        }
 
     def budget_reached(self, now: dict[str, int]) -> bool:
         if self.cfg.updates:
@@ -335,11 +423,20 @@ class Up:
         from risnoma.deploy.versions import versions
 
         flags = {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(self.cfg).items()}
-        record = {"run": self.run, "config_file": str(self.cfg.config), "config": read_toml(self.cfg.config),
-                  "up": flags, "router": self.endpoint, "versions": versions()}
+        record = {
+            "run": self.run,
+            "config_file": str(self.cfg.config),
+            "config": read_toml(self.cfg.config),
+            "up": flags,
+            "router": self.endpoint,
+            "versions": versions(),
+        }
         if self.launcher is not None:
-            record["ray"] = {"nodes": self.launcher.nodes, "gpus": self.launcher.gpus,
-                             "connect_s": round(self.launcher.connect_s, 2)}
+            record["ray"] = {
+                "nodes": self.launcher.nodes,
+                "gpus": self.launcher.gpus,
+                "connect_s": round(self.launcher.connect_s, 2),
+            }
         (self.out / "run.json").write_text(json.dumps(record, indent=1, default=str))
 
     def find_optimal_pair(self) -> dict[str, Any]:
@@ -354,23 +451,48 @@ class Up:
         if not checkpoint.is_dir():
             return {"skipped": "the learner left no checkpoint"}
         out, log_path = self.out / "optimal", self.out / "logs" / "optimal.log"
-        cmd = [sys.executable, "-m", "risnoma.deploy.cli", "evaluate", "--checkpoint", str(checkpoint),
-               "--endpoints", str(candidates), "--out", str(out), "--policy", "learned"]
-        print("ranking the predictor's candidate sets with the learned policy (Algorithm 2's optimal pair) ...",
-              flush=True)
+        cmd = [
+            sys.executable,
+            "-m",
+            "risnoma.deploy.cli",
+            "evaluate",
+            "--checkpoint",
+            str(checkpoint),
+            "--endpoints",
+            str(candidates),
+            "--out",
+            str(out),
+            "--policy",
+            "learned",
+        ]
+        print(
+            "ranking the predictor's candidate sets with the learned policy (Algorithm 2's optimal pair) ...",
+            flush=True,
+        )
         with open(log_path, "w") as log_file:
             try:
-                code = subprocess.run(cmd, stdout=log_file, stderr=subprocess.STDOUT, timeout=900,
-                                      env=dict(os.environ, OMP_NUM_THREADS="2")).returncode
+                code = subprocess.run(
+                    cmd,
+                    stdout=log_file,
+                    stderr=subprocess.STDOUT,
+                    timeout=900,
+                    env=dict(os.environ, OMP_NUM_THREADS="2"),
+                ).returncode
             except subprocess.TimeoutExpired:
                 return {"failed": f"the ranking took over 900 s (see {log_path})"}
         if code != 0 or not (out / "optimal_endpoints.json").exists():
             return {"failed": f"`risnoma evaluate --endpoints` exited with {code} (see {log_path})"}
         shutil.copy(out / "optimal_endpoints.json", self.out / "optimal_endpoints.json")
         doc = json.loads((out / "optimal_endpoints.json").read_text())
-        return {"file": str(self.out / "optimal_endpoints.json"), "figure": doc.get("figure"),
-                "line": describe(doc), "chosen": doc["chosen"], "candidates": doc["candidates"],
-                "arrived_count": doc["arrived_count"], "rule": doc["rule"]}
+        return {
+            "file": str(self.out / "optimal_endpoints.json"),
+            "figure": doc.get("figure"),
+            "line": describe(doc),
+            "chosen": doc["chosen"],
+            "candidates": doc["candidates"],
+            "arrived_count": doc["arrived_count"],
+            "rule": doc["rule"],
+        }
 
     def main(self, stop) -> int:
         self.interrupted = stop
@@ -380,8 +502,9 @@ class Up:
             from risnoma.deploy.ray_placement import RayLauncher
 
             try:
-                self.launcher = RayLauncher(self.cfg.ray, self.run, self.cfg.ray_actor_resource,
-                                            home_ip=self.cfg.router_host)
+                self.launcher = RayLauncher(
+                    self.cfg.ray, self.run, self.cfg.ray_actor_resource, home_ip=self.cfg.router_host
+                )
             except Exception as exc:  # no Ray, no cluster at that address, a missing resource
                 print(f"risnoma up: --ray {self.cfg.ray}: {exc}", file=sys.stderr)
                 return 1
@@ -389,14 +512,26 @@ class Up:
         self.write_run_record()
         if self.cfg.fork and self.launcher is None:  # its imports run while the router starts
             self.forks = ForkServer()
-            self.forks.start([COMMANDS[role][0].partition(":")[0] for role in dict.fromkeys(self.roles())
-                              if role in FORKED_ROLES], title=f"risnoma fork-server --run {self.run}")
-        router = self.sup.add(Child("router", "0", ["--listen", self.endpoint, *self._secure()], self.out / "logs", threads=0,
-                                    status=False))
+            self.forks.start(
+                [COMMANDS[role][0].partition(":")[0] for role in dict.fromkeys(self.roles()) if role in FORKED_ROLES],
+                title=f"risnoma fork-server --run {self.run}",
+            )
+        router = self.sup.add(
+            Child(
+                "router", "0", ["--listen", self.endpoint, *self._secure()], self.out / "logs", threads=0, status=False
+            )
+        )
         view = LiveView(self.snapshot, enabled=self.cfg.view)
         try:
-            session = open_session(BusConfig(connect=[self.endpoint], run=self.run, security=self.security,
-                                             connect_timeout_s=self.cfg.startup_timeout_s), "observer")
+            session = open_session(
+                BusConfig(
+                    connect=[self.endpoint],
+                    run=self.run,
+                    security=self.security,
+                    connect_timeout_s=self.cfg.startup_timeout_s,
+                ),
+                "observer",
+            )
         except BusConnectError as exc:
             print(f"risnoma up: the router did not start: {exc}", file=sys.stderr)
             router.stop(STOP_DEADLINE_S["router"] + STOP_GRACE_S)

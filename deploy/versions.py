@@ -1,5 +1,6 @@
 """What made a run: risnoma's version, the libraries it stands on, and the git commit of the code
 (read from package metadata and git, without importing torch)."""
+
 from __future__ import annotations
 
 import subprocess
@@ -20,8 +21,9 @@ def versions() -> dict[str, str | None]:
     """{"risnoma": ..., "torch": ..., ..., "git_commit": ...} (None where unknown)."""
     out = {"risnoma": _version("risnoma"), **{lib: _version(lib) for lib in LIBRARIES}}
     try:
-        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent, capture_output=True,
-                                text=True, timeout=5)
+        commit = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent, capture_output=True, text=True, timeout=5
+        )
         out["git_commit"] = commit.stdout.strip() if commit.returncode == 0 else None
     except (OSError, subprocess.TimeoutExpired):
         out["git_commit"] = None

@@ -2,11 +2,13 @@
 
 On a terminal it is a rich `Live` table; elsewhere (logs, CI) a one-line digest every 10 s.
 """
+
 from __future__ import annotations
 
 import contextlib
 import time
-from typing import Any, Callable, Iterator
+from collections.abc import Callable, Iterator
+from typing import Any
 
 from rich.console import Console, Group
 from rich.live import Live
@@ -27,17 +29,23 @@ def _fmt(value: Any, spec: str = "") -> str:
 def describe(role: str, c: dict[str, Any]) -> str:
     """The few numbers that matter for one role, from its status counters."""
     if role == "actor":
-        return (f"{_fmt(c.get('steps_per_s'), '.0f')} steps/s  sent {_fmt(c.get('sent_transitions'))}  "
-                f"weights v{_fmt(c.get('weights_version'))}  sum-rate {_fmt(c.get('recent_sum_rate'))}  "
-                f"eps {_fmt(c.get('epsilon'), '.3f')}  endpoints {_fmt(c.get('endpoints_source'))}")
+        return (
+            f"{_fmt(c.get('steps_per_s'), '.0f')} steps/s  sent {_fmt(c.get('sent_transitions'))}  "
+            f"weights v{_fmt(c.get('weights_version'))}  sum-rate {_fmt(c.get('recent_sum_rate'))}  "
+            f"eps {_fmt(c.get('epsilon'), '.3f')}  endpoints {_fmt(c.get('endpoints_source'))}"
+        )
     if role == "replay":
-        return (f"size {_fmt(c.get('size'))}  in {_fmt(c.get('inserts_per_s'), '.0f')}/s  "
-                f"out {_fmt(c.get('samples_per_s'), '.0f')}/s  ratio {_fmt(c.get('ratio'))}  "
-                f"rejected {_fmt(c.get('rejected'))}")
+        return (
+            f"size {_fmt(c.get('size'))}  in {_fmt(c.get('inserts_per_s'), '.0f')}/s  "
+            f"out {_fmt(c.get('samples_per_s'), '.0f')}/s  ratio {_fmt(c.get('ratio'))}  "
+            f"rejected {_fmt(c.get('rejected'))}"
+        )
     if role == "learner":
-        return (f"updates {_fmt(c.get('updates'))}  {_fmt(c.get('updates_per_s'), '.1f')}/s  "
-                f"loss {_fmt(c.get('loss'), '.4f')}  weights v{_fmt(c.get('weights_version'))}  "
-                f"eval sum-rate {_fmt(c.get('eval_sum_rate'))}")
+        return (
+            f"updates {_fmt(c.get('updates'))}  {_fmt(c.get('updates_per_s'), '.1f')}/s  "
+            f"loss {_fmt(c.get('loss'), '.4f')}  weights v{_fmt(c.get('weights_version'))}  "
+            f"eval sum-rate {_fmt(c.get('eval_sum_rate'))}"
+        )
     return ""
 
 
@@ -50,11 +58,13 @@ def compact_line(snap: RunSnapshot) -> str:
     steps = "+".join(_fmt(a.get("steps_per_s"), ".0f") for a in actors)
     sent = sum(a.get("sent_transitions", 0) for a in actors)
     restarts = sum(c.restarts for c in snap.children)
-    return (f"[{snap.elapsed_s:5.0f} s] learner {_fmt(learner.get('updates'))} updates "
-            f"({_fmt(learner.get('updates_per_s'), '.0f')}/s) eval {_fmt(learner.get('eval_sum_rate'), '.1f')} | "
-            f"replay {_fmt(replay.get('size'))} in {_fmt(replay.get('inserts_per_s'), '.0f')}/s "
-            f"out {_fmt(replay.get('samples_per_s'), '.0f')}/s | actors {steps} steps/s, sent {sent}"
-            + (f" | RESTARTS {restarts}" if restarts else ""))
+    return (
+        f"[{snap.elapsed_s:5.0f} s] learner {_fmt(learner.get('updates'))} updates "
+        f"({_fmt(learner.get('updates_per_s'), '.0f')}/s) eval {_fmt(learner.get('eval_sum_rate'), '.1f')} | "
+        f"replay {_fmt(replay.get('size'))} in {_fmt(replay.get('inserts_per_s'), '.0f')}/s "
+        f"out {_fmt(replay.get('samples_per_s'), '.0f')}/s | actors {steps} steps/s, sent {sent}"
+        + (f" | RESTARTS {restarts}" if restarts else "")
+    )
 
 
 class LiveView:
@@ -71,8 +81,11 @@ class LiveView:
     @staticmethod
     def crashed(snap: RunSnapshot) -> list[Text]:
         """One red line per role that crashed: how often, why the last time, where its log is."""
-        return [Text(f"RESTARTED {c.name} x{len(c.crashes)}: last {c.crashes[-1]}; log {c.log_path}", style="bold red")
-                for c in snap.children if c.crashes]
+        return [
+            Text(f"RESTARTED {c.name} x{len(c.crashes)}: last {c.crashes[-1]}; log {c.log_path}", style="bold red")
+            for c in snap.children
+            if c.crashes
+        ]
 
     def table(self, snap: RunSnapshot) -> Group:
         table = Table(title=f"risnoma up: run {snap.run}  ({snap.elapsed_s:.0f} s, budget {snap.budget})", expand=True)
@@ -98,7 +111,7 @@ class LiveView:
         if self._live is not None:
             self._live.update(self.table(snap))
             return
-        for event in snap.events[self._events_shown:]:  # at once, not at the next tick
+        for event in snap.events[self._events_shown :]:  # at once, not at the next tick
             self.console.print(f"[{snap.elapsed_s:5.0f} s] {event}", style="bold red", highlight=False)
         self._events_shown = len(snap.events)
         if time.monotonic() - self._last_line >= 10:

@@ -12,6 +12,7 @@ evaluation rolls each trained network out greedily on the same fixed endpoint se
 `algorithms.png`; prints a table. On this 2-core machine one algorithm at 60k frames takes about
 80 s.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -30,9 +31,9 @@ from rich.console import Console  # noqa: E402
 from rich.table import Table  # noqa: E402
 
 from risnoma.actors.room import RoomConfig, endpoint_sets, mean_report  # noqa: E402
-from risnoma.policy.config import ALGOS, LearnerConfig  # noqa: E402
 from risnoma.learner.evaluate import evaluate_policy  # noqa: E402
 from risnoma.learner.train import TrainConfig, train  # noqa: E402
+from risnoma.policy.config import ALGOS, LearnerConfig  # noqa: E402
 
 LABELS = {"d3qn": "D$^3$QN", "double": "Double DQN", "dueling": "Dueling DQN", "dqn": "DQN"}
 
@@ -54,8 +55,9 @@ def smooth(values: np.ndarray, window: int) -> np.ndarray:
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__.splitlines()[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--algos", nargs="+", default=list(ALGOS), choices=list(ALGOS))
     p.add_argument("--frames", type=int, default=60_000, help="training frames per algorithm and seed")
     p.add_argument("--seeds", type=int, nargs="+", default=[0], help="training seeds (curves are averaged)")
@@ -78,9 +80,16 @@ def main() -> None:
     for algo in args.algos:
         per_seed, evals, t0 = [], [], time.monotonic()
         for seed in args.seeds:
-            cfg = TrainConfig(single_process=True, learner=LearnerConfig(algo=algo), frames=args.frames,
-                              envs=args.envs, seed=seed, out=args.out / "algorithms" / f"{algo}-seed{seed}",
-                              progress=False, eval_episodes=0)
+            cfg = TrainConfig(
+                single_process=True,
+                learner=LearnerConfig(algo=algo),
+                frames=args.frames,
+                envs=args.envs,
+                seed=seed,
+                out=args.out / "algorithms" / f"{algo}-seed{seed}",
+                progress=False,
+                eval_episodes=0,
+            )
             console.print(f"[bold]{algo}[/] seed {seed}: training {args.frames:,} frames ...")
             result = train(cfg, room)
             frames, returns, _ = read_episodes(result.out / "episodes.csv")
@@ -93,18 +102,32 @@ def main() -> None:
             warnings.simplefilter("ignore", RuntimeWarning)
             curves[algo] = np.nanmean(np.stack(per_seed), axis=0)
         last = float(curves[algo][-1])
-        results[algo] = {**mean_report(evals), "train_s": round(time.monotonic() - t0, 1),
-                         "final_smoothed_return": last if np.isfinite(last) else None}
-    results["shortest"] = {**mean_report(evaluate_policy(room, "shortest", sets)), "train_s": 0.0,
-                           "final_smoothed_return": None}
+        results[algo] = {
+            **mean_report(evals),
+            "train_s": round(time.monotonic() - t0, 1),
+            "final_smoothed_return": last if np.isfinite(last) else None,
+        }
+    results["shortest"] = {
+        **mean_report(evaluate_policy(room, "shortest", sets)),
+        "train_s": 0.0,
+        "final_smoothed_return": None,
+    }
 
     with open(args.out / "algorithms.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["frames", *args.algos])
         for i, fr in enumerate(grid):
             w.writerow([int(fr), *[f"{curves[a][i]:.4f}" for a in args.algos]])
-    meta = {"frames": args.frames, "seeds": args.seeds, "envs": args.envs, "eval_episodes": args.eval_episodes,
-            "eval_seed": args.eval_seed, "reward": room.reward, "scheme": room.scheme, "results": results}
+    meta = {
+        "frames": args.frames,
+        "seeds": args.seeds,
+        "envs": args.envs,
+        "eval_episodes": args.eval_episodes,
+        "eval_seed": args.eval_seed,
+        "reward": room.reward,
+        "scheme": room.scheme,
+        "results": results,
+    }
     (args.out / "algorithms.json").write_text(json.dumps(meta, indent=2))
 
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(12, 4.5), gridspec_kw={"width_ratios": [2, 1]})
@@ -116,8 +139,11 @@ def main() -> None:
     ax.grid(alpha=0.3)
     ax.legend()
     names = [*args.algos, "shortest"]
-    bars = bx.bar([LABELS.get(n, n) for n in names], [results[n]["sum_rate"] for n in names],
-                  color=[f"C{i}" for i in range(len(args.algos))] + ["0.6"])
+    bars = bx.bar(
+        [LABELS.get(n, n) for n in names],
+        [results[n]["sum_rate"] for n in names],
+        color=[f"C{i}" for i in range(len(args.algos))] + ["0.6"],
+    )
     bx.bar_label(bars, fmt="%.1f", fontsize=8)
     bx.set_ylabel("trajectory sum-rate (bit/s/Hz)")
     bx.set_title(f"greedy evaluation, {args.eval_episodes} endpoint sets")
@@ -131,9 +157,15 @@ def main() -> None:
         table.add_column(col, justify="right" if col else "left")
     for n in names:
         r = results[n]
-        table.add_row(LABELS.get(n, n).replace("$^3$", "3"), f"{r['sum_rate']:.1f}", f"{r['steps']:.1f}",
-                      f"{100 * r['arrived']:.0f}%", f"{r['qos_violations']:.1f}", f"{r['refused']:.1f}",
-                      f"{r['train_s']:.0f}")
+        table.add_row(
+            LABELS.get(n, n).replace("$^3$", "3"),
+            f"{r['sum_rate']:.1f}",
+            f"{r['steps']:.1f}",
+            f"{100 * r['arrived']:.0f}%",
+            f"{r['qos_violations']:.1f}",
+            f"{r['refused']:.1f}",
+            f"{r['train_s']:.0f}",
+        )
     console.print(table)
     console.print(f"wrote {args.out / 'algorithms.csv'}, {args.out / 'algorithms.json'}, {args.out / 'algorithms.png'}")
 

@@ -10,6 +10,7 @@ figure shows what the channel, the RIS and NOMA give a good planner (the learned
 for one K come from `risnoma evaluate --policy all`). Writes `elements-<vary>.csv`, `.json` and
 `.png`.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -24,7 +25,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
 
-from risnoma.actors.room import POLICIES, RoomConfig, SCHEMES, endpoint_sets, mean_report, run_episodes  # noqa: E402
+from risnoma.actors.room import POLICIES, SCHEMES, RoomConfig, endpoint_sets, mean_report, run_episodes  # noqa: E402
 
 ORDERS = ("optimal", "random", "fixed")
 
@@ -54,18 +55,31 @@ def main() -> None:
             config = RoomConfig(elements=k, **overrides)
             started = time.perf_counter()
             mean = mean_report(run_episodes(config, POLICIES[args.policy](config), sets, seed=args.seed))
-            rows.append({"curve": label, "elements": k, "sum_rate": mean["sum_rate"],
-                         "path_length": sum(mean["path_length"]), "arrived": mean["arrived"],
-                         "qos_violations": mean["qos_violations"]})
-            print(f"{label:<28} K={k:>3}: sum-rate {mean['sum_rate']:8.2f}  total path "
-                  f"{sum(mean['path_length']):6.2f} m  ({time.perf_counter() - started:.0f} s)", flush=True)
+            rows.append(
+                {
+                    "curve": label,
+                    "elements": k,
+                    "sum_rate": mean["sum_rate"],
+                    "path_length": sum(mean["path_length"]),
+                    "arrived": mean["arrived"],
+                    "qos_violations": mean["qos_violations"],
+                }
+            )
+            print(
+                f"{label:<28} K={k:>3}: sum-rate {mean['sum_rate']:8.2f}  total path "
+                f"{sum(mean['path_length']):6.2f} m  ({time.perf_counter() - started:.0f} s)",
+                flush=True,
+            )
     name = f"elements-{args.vary}"
     with open(args.out / f"{name}.csv", "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
-    (args.out / f"{name}.json").write_text(json.dumps({"policy": args.policy, "episodes": args.episodes,
-                                                       "endpoints": sets.tolist(), "rows": rows}, indent=2))
+    (args.out / f"{name}.json").write_text(
+        json.dumps(
+            {"policy": args.policy, "episodes": args.episodes, "endpoints": sets.tolist(), "rows": rows}, indent=2
+        )
+    )
     fig, ax = plt.subplots(figsize=(7.5, 5), constrained_layout=True)
     for label, _ in points(args.vary):
         curve = [r for r in rows if r["curve"] == label]

@@ -19,6 +19,7 @@ JSON-able result. The kinds:
 Every learned point keeps its evaluation (`report.json`, `trajectories.json`, figures) under
 `<out>/runs/<point>/eval*/`, which the figures read back.
 """
+
 from __future__ import annotations
 
 import csv
@@ -86,8 +87,11 @@ def _fresh(folder: Path) -> Path:
 
 def _with_totals(mean: dict[str, Any], per_set: list[float]) -> dict[str, Any]:
     """A policy's means plus the robots' total path and each set's sum-rate (what the figures read)."""
-    return {**mean, "total_path_length": float(sum(mean["path_length"])),
-            "per_set_sum_rate": [float(v) for v in per_set]}
+    return {
+        **mean,
+        "total_path_length": float(sum(mean["path_length"])),
+        "per_set_sum_rate": [float(v) for v in per_set],
+    }
 
 
 def _mean(reports: list[Any]) -> dict[str, Any]:
@@ -98,19 +102,30 @@ def _mean(reports: list[Any]) -> dict[str, Any]:
 
 def run_candidates(p: dict[str, Any], out: Path, log: Path) -> dict[str, Any]:
     """Fit the predictor once and write its candidate sets to `out/candidates.json`."""
-    cmd = [sys.executable, "-m", "risnoma.deploy.cli", "predictor", "--no-serve", "--out", str(out / "candidates.json"),
-           *p["flags"]]
+    cmd = [
+        sys.executable,
+        "-m",
+        "risnoma.deploy.cli",
+        "predictor",
+        "--no-serve",
+        "--out",
+        str(out / "candidates.json"),
+        *p["flags"],
+    ]
     with open(log, "w") as f:
         proc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, timeout=1800)
     if proc.returncode != 0:
         raise RuntimeError(f"the predictor exited {proc.returncode}: see {log}")
     doc = json.loads((out / "candidates.json").read_text())
     sets = np.asarray(doc["sets"] if isinstance(doc, dict) else doc)
-    return {"sets": int(len(sets)), "file": str(out / "candidates.json"),
-            "starts_min": sets[:, :, :2].reshape(-1, 2).min(0).tolist(),
-            "starts_max": sets[:, :, :2].reshape(-1, 2).max(0).tolist(),
-            "goals_min": sets[:, :, 2:].reshape(-1, 2).min(0).tolist(),
-            "goals_max": sets[:, :, 2:].reshape(-1, 2).max(0).tolist()}
+    return {
+        "sets": int(len(sets)),
+        "file": str(out / "candidates.json"),
+        "starts_min": sets[:, :, :2].reshape(-1, 2).min(0).tolist(),
+        "starts_max": sets[:, :, :2].reshape(-1, 2).max(0).tolist(),
+        "goals_min": sets[:, :, 2:].reshape(-1, 2).min(0).tolist(),
+        "goals_max": sets[:, :, 2:].reshape(-1, 2).max(0).tolist(),
+    }
 
 
 def run_prediction(p: dict[str, Any], out: Path, log: Path) -> dict[str, Any]:
@@ -122,8 +137,9 @@ def run_prediction(p: dict[str, Any], out: Path, log: Path) -> dict[str, Any]:
     from risnoma.predictor.report import ReportConfig, run_report
 
     logging.getLogger("predictor.model").setLevel(logging.ERROR)
-    rows = run_report(ReportConfig(n=(p["n"],), generator=p["generator"], seeds=p["seeds"]),
-                      Console(file=open(os.devnull, "w")))
+    rows = run_report(
+        ReportConfig(n=(p["n"],), generator=p["generator"], seeds=p["seeds"]), Console(file=open(os.devnull, "w"))
+    )
     return rows[0]
 
 
@@ -159,22 +175,35 @@ def run_train(p: dict[str, Any], out: Path, log: Path) -> dict[str, Any]:
     from risnoma.learner.train import TrainConfig, train
     from risnoma.policy.config import LearnerConfig
 
-    logging.basicConfig(filename=log, level=logging.INFO, force=True,
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        filename=log, level=logging.INFO, force=True, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+    )
     room = _room(p["scheme"], p["elements"])
     folder = _fresh(out / "runs" / p["_id"])
     started = time.monotonic()
-    cfg = TrainConfig(learner=LearnerConfig(algo=p["algo"]), frames=p["frames"], seed=p["seed"], out=folder,
-                      progress=False, eval_episodes=0)
+    cfg = TrainConfig(
+        learner=LearnerConfig(algo=p["algo"]),
+        frames=p["frames"],
+        seed=p["seed"],
+        out=folder,
+        progress=False,
+        eval_episodes=0,
+    )
     result = train(cfg, room)
     train_s = time.monotonic() - started
     with open(folder / "episodes.csv", newline="") as f:
         episodes = list(csv.DictReader(f))
     evaluation = _evaluate_learned(folder / "checkpoint", room, read_sets(out, p["sets"]), folder / "eval")
-    return {"train_s": round(train_s, 1), "counters": result.counters, "learned": evaluation,
-            "curve": {"episode": [int(e["episode"]) for e in episodes],
-                      "return": [round(float(e["return"]), 4) for e in episodes],
-                      "sum_rate": [round(float(e["sum_rate"]), 3) for e in episodes]}}
+    return {
+        "train_s": round(train_s, 1),
+        "counters": result.counters,
+        "learned": evaluation,
+        "curve": {
+            "episode": [int(e["episode"]) for e in episodes],
+            "return": [round(float(e["return"]), 4) for e in episodes],
+            "sum_rate": [round(float(e["sum_rate"]), 3) for e in episodes],
+        },
+    }
 
 
 def _up_config(p: dict[str, Any], path: Path) -> Path:
@@ -217,19 +246,33 @@ def run_up(p: dict[str, Any], out: Path, log: Path) -> dict[str, Any]:
         raise RuntimeError(f"risnoma up failed ({problems}): see {log}")
     room = _room(p["scheme"], p["elements"])
     sets = read_sets(out, p["sets"])
-    result: dict[str, Any] = {"wall_s": round(wall_s, 1), "learner": summary.get("learner"),
-                              "transitions": summary.get("transitions"), "restarts": summary.get("restarts"),
-                              "optimal_pair": (summary.get("optimal_pair") or {}).get("chosen"),
-                              "learned": _evaluate_learned(folder / "checkpoint", room, sets, folder / "eval")}
+    result: dict[str, Any] = {
+        "wall_s": round(wall_s, 1),
+        "learner": summary.get("learner"),
+        "transitions": summary.get("transitions"),
+        "restarts": summary.get("restarts"),
+        "optimal_pair": (summary.get("optimal_pair") or {}).get("chosen"),
+        "learned": _evaluate_learned(folder / "checkpoint", room, sets, folder / "eval"),
+    }
     if room.access == "noma" and p.get("orders"):
-        result["orders"] = {o: _evaluate_learned(folder / "checkpoint", _room(p["scheme"], p["elements"], o), sets,
-                                                 folder / f"eval-{o}") for o in ORDERS if o != "optimal"}
+        result["orders"] = {
+            o: _evaluate_learned(
+                folder / "checkpoint", _room(p["scheme"], p["elements"], o), sets, folder / f"eval-{o}"
+            )
+            for o in ORDERS
+            if o != "optimal"
+        }
         result["orders"]["optimal"] = result["learned"]
     return result
 
 
-RUNNERS = {"candidates": run_candidates, "prediction": run_prediction, "planners": run_planners,
-           "train": run_train, "up": run_up}
+RUNNERS = {
+    "candidates": run_candidates,
+    "prediction": run_prediction,
+    "planners": run_planners,
+    "train": run_train,
+    "up": run_up,
+}
 
 
 def run_point(point: Point, out: Path) -> dict[str, Any]:
@@ -237,8 +280,13 @@ def run_point(point: Point, out: Path) -> dict[str, Any]:
     (out / "logs").mkdir(parents=True, exist_ok=True)
     started = time.monotonic()
     result = RUNNERS[point.kind]({**point.params, "_id": point.id}, out, out / "logs" / f"{point.id}.log")
-    return {"id": point.id, **point.spec(), "result": result, "wall_s": round(time.monotonic() - started, 1),
-            "finished": time.strftime("%Y-%m-%dT%H:%M:%S")}
+    return {
+        "id": point.id,
+        **point.spec(),
+        "result": result,
+        "wall_s": round(time.monotonic() - started, 1),
+        "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
+    }
 
 
 def worker_init() -> None:

@@ -6,6 +6,7 @@ interrupted run resumes where it stopped), two one-core points at a time and eac
 alone (it uses both cores), then draws the figures and writes `<out>/REPORT.md`
 (experiments/report.py).
 """
+
 from __future__ import annotations
 
 import json
@@ -16,7 +17,7 @@ import sys
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import tyro
 from rich.console import Console
@@ -25,8 +26,16 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, Ti
 from risnoma.experiments.points import ORDERS, Point, as_dict, run_in_worker, run_point, worker_init
 
 ALGOS = ("d3qn", "double", "dueling", "dqn")
-SCHEMES = ("RIS-NOMA", "RIS-NOMA-2bit", "RIS-NOMA-1bit", "RIS-Random-NOMA", "RIS-Fix-NOMA", "RIS-OMA",
-           "Without-RIS-NOMA", "Without-RIS-OMA")
+SCHEMES = (
+    "RIS-NOMA",
+    "RIS-NOMA-2bit",
+    "RIS-NOMA-1bit",
+    "RIS-Random-NOMA",
+    "RIS-Fix-NOMA",
+    "RIS-OMA",
+    "Without-RIS-NOMA",
+    "Without-RIS-OMA",
+)
 K_DEFAULT = 20  # the paper's default number of RIS elements
 
 
@@ -57,21 +66,63 @@ class Profile:
 
 
 PROFILES = {
-    "smoke": Profile("smoke", prediction_n=(50,), prediction_seeds=1, generators=("drift",),
-                     candidates_flags=("--n", "20", "--epochs", "5"), eval_sets=2, seeds=(0,), frames=2_500,
-                     algo_elements=(), elements=(10, 30), up_points=(("RIS-NOMA", 30),),
-                     up_budget=("--updates", "60", "--no-predictor"), up_actors=1, up_estimate_s=60),
-    "quick": Profile("quick", prediction_n=(50, 70, 90), prediction_seeds=1, generators=("drift",),
-                     candidates_flags=(), eval_sets=10, seeds=(0,), frames=20_000, algo_elements=(),
-                     elements=(10, 30, 50), up_points=(("RIS-NOMA", 30), ("RIS-OMA", 30)),
-                     up_budget=("--minutes", "1.5"), up_estimate_s=150),
-    "full": Profile("full", prediction_n=(50, 60, 70, 80, 90, 100), prediction_seeds=5, generators=("drift", "uniform"),
-                    candidates_flags=(), eval_sets=30, seeds=(0, 1, 2, 3, 4), frames=100_000,
-                    algo_elements=(10, 30, 50), elements=(10, 20, 30, 40, 50),
-                    up_points=(("RIS-NOMA", 10), ("RIS-NOMA", 20), ("RIS-NOMA", 30), ("RIS-NOMA", 40), ("RIS-NOMA", 50),
-                               ("RIS-OMA", 10), ("RIS-OMA", 30), ("RIS-OMA", 50), ("Without-RIS-NOMA", K_DEFAULT),
-                               ("Without-RIS-OMA", K_DEFAULT)),
-                    up_budget=("--minutes", "3"), up_estimate_s=260),
+    "smoke": Profile(
+        "smoke",
+        prediction_n=(50,),
+        prediction_seeds=1,
+        generators=("drift",),
+        candidates_flags=("--n", "20", "--epochs", "5"),
+        eval_sets=2,
+        seeds=(0,),
+        frames=2_500,
+        algo_elements=(),
+        elements=(10, 30),
+        up_points=(("RIS-NOMA", 30),),
+        up_budget=("--updates", "60", "--no-predictor"),
+        up_actors=1,
+        up_estimate_s=60,
+    ),
+    "quick": Profile(
+        "quick",
+        prediction_n=(50, 70, 90),
+        prediction_seeds=1,
+        generators=("drift",),
+        candidates_flags=(),
+        eval_sets=10,
+        seeds=(0,),
+        frames=20_000,
+        algo_elements=(),
+        elements=(10, 30, 50),
+        up_points=(("RIS-NOMA", 30), ("RIS-OMA", 30)),
+        up_budget=("--minutes", "1.5"),
+        up_estimate_s=150,
+    ),
+    "full": Profile(
+        "full",
+        prediction_n=(50, 60, 70, 80, 90, 100),
+        prediction_seeds=5,
+        generators=("drift", "uniform"),
+        candidates_flags=(),
+        eval_sets=30,
+        seeds=(0, 1, 2, 3, 4),
+        frames=100_000,
+        algo_elements=(10, 30, 50),
+        elements=(10, 20, 30, 40, 50),
+        up_points=(
+            ("RIS-NOMA", 10),
+            ("RIS-NOMA", 20),
+            ("RIS-NOMA", 30),
+            ("RIS-NOMA", 40),
+            ("RIS-NOMA", 50),
+            ("RIS-OMA", 10),
+            ("RIS-OMA", 30),
+            ("RIS-OMA", 50),
+            ("Without-RIS-NOMA", K_DEFAULT),
+            ("Without-RIS-OMA", K_DEFAULT),
+        ),
+        up_budget=("--minutes", "3"),
+        up_estimate_s=260,
+    ),
 }
 
 
@@ -83,16 +134,18 @@ class ReproduceConfig:
     numbers. Resumable: a point already done is read back.
     Example: risnoma reproduce --quick --out runs/repro-quick   (make figures: the --full one)"""
 
-    quick: bool = False
-    """tiny budgets (under 20 minutes here): shows the pipeline works (the default profile)."""
+    quick: Annotated[bool, tyro.conf.arg(help_behavior_hint="(the profile when none is given)")] = False
+    """tiny budgets (under 20 minutes here): shows the pipeline works."""
     full: bool = False
     """the real reproduction (about 1.5-2 hours on a 2-core machine; `make figures`)."""
     smoke: bool = False
     """smaller still than --quick (a few minutes; what the tests run)."""
-    out: Path | None = None
-    """output folder (default runs/reproduce-<profile>); points/, runs/, logs/, figures, REPORT.md."""
-    seeds: tuple[int, ...] = ()
-    """training seeds of the convergence comparison (default: the profile's; --full uses 0 1 2 3 4)."""
+    out: Annotated[Path | None, tyro.conf.arg(help_behavior_hint="(default: runs/reproduce-<profile>)")] = None
+    """output folder: points/, runs/, logs/, figures, REPORT.md."""
+    seeds: Annotated[
+        tuple[int, ...], tyro.conf.arg(help_behavior_hint="(default: the profile's; --full: 0 1 2 3 4)")
+    ] = ()
+    """training seeds of the convergence comparison."""
     jobs: int = 2
     """one-core points run at once (each `risnoma up` point runs alone: it uses every core)."""
     report_only: bool = False
@@ -107,30 +160,80 @@ def plan_points(profile: Profile) -> list[Point]:
     pts = [Point("candidates", {"flags": list(profile.candidates_flags)}, estimate_s=40)]
     for g in profile.generators:
         for n in profile.prediction_n:
-            pts.append(Point("prediction", {"generator": g, "n": n, "seeds": profile.prediction_seeds},
-                             estimate_s=8.0 * profile.prediction_seeds * n / 70))
+            pts.append(
+                Point(
+                    "prediction",
+                    {"generator": g, "n": n, "seeds": profile.prediction_seeds},
+                    estimate_s=8.0 * profile.prediction_seeds * n / 70,
+                )
+            )
     per_frame = 1 / 750  # seconds per room step of the single-process trainer (one core, measured here)
     for algo in ALGOS if profile.name != "smoke" else ("d3qn", "dqn"):
         for seed in profile.seeds:
-            pts.append(Point("train", {"algo": algo, "scheme": "RIS-NOMA", "elements": K_DEFAULT, "seed": seed,
-                                       "frames": profile.frames, "sets": e}, estimate_s=profile.frames * per_frame + 10))
+            pts.append(
+                Point(
+                    "train",
+                    {
+                        "algo": algo,
+                        "scheme": "RIS-NOMA",
+                        "elements": K_DEFAULT,
+                        "seed": seed,
+                        "frames": profile.frames,
+                        "sets": e,
+                    },
+                    estimate_s=profile.frames * per_frame + 10,
+                )
+            )
         for k in profile.algo_elements:
             if k != K_DEFAULT:
-                pts.append(Point("train", {"algo": algo, "scheme": "RIS-NOMA", "elements": k, "seed": 0,
-                                           "frames": profile.frames, "sets": e},
-                                 estimate_s=profile.frames * per_frame + 10))
+                pts.append(
+                    Point(
+                        "train",
+                        {
+                            "algo": algo,
+                            "scheme": "RIS-NOMA",
+                            "elements": k,
+                            "seed": 0,
+                            "frames": profile.frames,
+                            "sets": e,
+                        },
+                        estimate_s=profile.frames * per_frame + 10,
+                    )
+                )
     for scheme in SCHEMES:
         for k in profile.elements:
-            pts.append(Point("planners", {"scheme": scheme, "elements": k, "order": "optimal", "sets": e},
-                             estimate_s=0.6 * e * (1 + k / 25)))
+            pts.append(
+                Point(
+                    "planners",
+                    {"scheme": scheme, "elements": k, "order": "optimal", "sets": e},
+                    estimate_s=0.6 * e * (1 + k / 25),
+                )
+            )
     for order in ORDERS[1:]:
         for k in profile.elements:
-            pts.append(Point("planners", {"scheme": "RIS-NOMA", "elements": k, "order": order, "sets": e},
-                             estimate_s=0.6 * e * (1 + k / 25)))
+            pts.append(
+                Point(
+                    "planners",
+                    {"scheme": "RIS-NOMA", "elements": k, "order": order, "sets": e},
+                    estimate_s=0.6 * e * (1 + k / 25),
+                )
+            )
     for scheme, k in profile.up_points:
-        pts.append(Point("up", {"scheme": scheme, "elements": k, "actors": profile.up_actors,
-                                "budget": list(profile.up_budget), "sets": e, "orders": scheme == "RIS-NOMA"},
-                         cores=2, estimate_s=profile.up_estimate_s))
+        pts.append(
+            Point(
+                "up",
+                {
+                    "scheme": scheme,
+                    "elements": k,
+                    "actors": profile.up_actors,
+                    "budget": list(profile.up_budget),
+                    "sets": e,
+                    "orders": scheme == "RIS-NOMA",
+                },
+                cores=2,
+                estimate_s=profile.up_estimate_s,
+            )
+        )
     return pts
 
 
@@ -163,7 +266,9 @@ class Store:
 
 def _fmt_s(seconds: float) -> str:
     seconds = int(round(seconds))
-    return f"{seconds // 3600}h{seconds % 3600 // 60:02d}m" if seconds >= 3600 else f"{seconds // 60}m{seconds % 60:02d}s"
+    return (
+        f"{seconds // 3600}h{seconds % 3600 // 60:02d}m" if seconds >= 3600 else f"{seconds // 60}m{seconds % 60:02d}s"
+    )
 
 
 def _result_line(record: dict[str, Any]) -> str:
@@ -173,7 +278,8 @@ def _result_line(record: dict[str, Any]) -> str:
     if record["kind"] == "planners":
         return f"rate-aware {r['rate-aware']['sum_rate']:.1f}, shortest {r['shortest']['sum_rate']:.1f}"
     if record["kind"] == "prediction":
-        return f"RMSE fusion {r['fusion_critic']['rmse']:.4f}, LSTM {r['lstm']['rmse']:.4f}, ARIMA {r['arima']['rmse']:.4f}"
+        rmse = {m: r[m]["rmse"] for m in ("fusion_critic", "lstm", "arima")}
+        return f"RMSE fusion {rmse['fusion_critic']:.4f}, LSTM {rmse['lstm']:.4f}, ARIMA {rmse['arima']:.4f}"
     return f"{r['sets']} candidate sets"
 
 
@@ -194,8 +300,14 @@ class Runner:
             return
         work = sum(p.estimate_s / (self.jobs if p.cores == 1 else 1) for p in todo)
         self.console.print(f"{len(todo)} points to run, about {_fmt_s(work)} on this machine")
-        columns = (TextColumn("{task.description}"), BarColumn(), TextColumn("{task.fields[count]}"),
-                   TimeElapsedColumn(), TextColumn("left about"), TimeRemainingColumn())
+        columns = (
+            TextColumn("{task.description}"),
+            BarColumn(),
+            TextColumn("{task.fields[count]}"),
+            TimeElapsedColumn(),
+            TextColumn("left about"),
+            TimeRemainingColumn(),
+        )
         with Progress(*columns, console=self.console, transient=True) as progress:
             self.progress = progress
             self.task = progress.add_task("reproduce", total=work, count=f"0/{len(todo)}")
@@ -240,8 +352,9 @@ class Runner:
 
     def _finish(self, p: Point, record: dict[str, Any] | None, error: str | None) -> None:
         self.n_done += 1
-        self.progress.update(self.task, advance=p.estimate_s / (self.jobs if p.cores == 1 else 1),
-                             count=f"{self.n_done}/{self.n_todo}")
+        self.progress.update(
+            self.task, advance=p.estimate_s / (self.jobs if p.cores == 1 else 1), count=f"{self.n_done}/{self.n_todo}"
+        )
         if record is None:
             self.failed.append(p.id)
             self.console.print(f"[red]FAILED[/] {p.id}: {error} (log: {self.out / 'logs' / (p.id + '.log')})")
@@ -285,8 +398,9 @@ def main(argv: list[str]) -> int:
             state = "done" if store.get(p) else f"~{_fmt_s(p.estimate_s)}"
             console.print(f"{p.id:<70} {state}")
         return 0
-    (out / "profile.json").write_text(json.dumps({"profile": profile.__dict__, "points": [p.id for p in points]},
-                                                 indent=1, default=list))
+    (out / "profile.json").write_text(
+        json.dumps({"profile": profile.__dict__, "points": [p.id for p in points]}, indent=1, default=list)
+    )
 
     def stop(signum: int, frame: Any) -> None:
         raise KeyboardInterrupt
@@ -305,8 +419,10 @@ def main(argv: list[str]) -> int:
     report = write_report(out, profile, points, console)
     console.print(f"wrote {report} ({_fmt_s(time.monotonic() - started)} this time)")
     if runner.failed:
-        console.print(f"[red]{len(runner.failed)} point(s) failed[/]: {', '.join(runner.failed)}; "
-                      f"their logs are in {out / 'logs'}; run the same command again to retry them")
+        console.print(
+            f"[red]{len(runner.failed)} point(s) failed[/]: {', '.join(runner.failed)}; "
+            f"their logs are in {out / 'logs'}; run the same command again to retry them"
+        )
         return 1
     return 0
 

@@ -8,6 +8,7 @@ A checkpoint is a folder holding
 It is written to a temporary sibling folder first and renamed, so a crash never leaves half a
 checkpoint behind.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -21,8 +22,8 @@ from typing import Any
 import torch
 from safetensors.torch import load_file, save_file
 
-from risnoma.policy.config import LearnerConfig
 from risnoma.learner.loss import Learner
+from risnoma.policy.config import LearnerConfig
 
 log = logging.getLogger("risnoma.learner")
 
@@ -115,8 +116,9 @@ def learner_config_from_state(state: dict[str, Any]) -> LearnerConfig:
     return LearnerConfig(**values)
 
 
-def load_checkpoint(path: str | Path, cfg: LearnerConfig | None = None,
-                    device: Any = "cpu") -> tuple[Learner, dict[str, Any]]:
+def load_checkpoint(
+    path: str | Path, cfg: LearnerConfig | None = None, device: Any = "cpu"
+) -> tuple[Learner, dict[str, Any]]:
     """Rebuild the `Learner` saved in `path` on `device` (tensors are stored from the CPU, so a
     checkpoint loads on either device); returns it and the checkpoint's JSON state.
 
@@ -147,8 +149,13 @@ def write_snapshot(out: str | Path, learner: Learner, meta: dict[str, Any]) -> P
     folder.mkdir(parents=True, exist_ok=True)
     stem = folder / f"{learner.updates:09d}"
     save_file(_on_host(learner.network_tensors()), str(stem.with_suffix(".safetensors")))
-    doc = {"updates": learner.updates, "obs_dim": learner.obs_dim, "nvec": list(learner.nvec),
-           "learner": _jsonable(learner.cfg), **meta}
+    doc = {
+        "updates": learner.updates,
+        "obs_dim": learner.obs_dim,
+        "nvec": list(learner.nvec),
+        "learner": _jsonable(learner.cfg),
+        **meta,
+    }
     stem.with_suffix(".json").write_text(json.dumps(doc))
     return stem
 

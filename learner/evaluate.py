@@ -4,8 +4,10 @@ room.md section 8 per episode and on average; optionally the figures.
 Python entry points: `learned_policy(learner)` (greedy masked policy over a trained network),
 `evaluate_policy(room, name, ...)` (one policy, one list of `EpisodeReport`) and `evaluate_run(...)`
 (the learned policy against every baseline on the same endpoints, what `risnoma train` and
-`risnoma run` call after training).
+`risnoma run` call after training; with `diagnose`, where the learned rate is lost:
+`learner.diagnose`).
 """
+
 from __future__ import annotations
 
 import json
@@ -13,7 +15,7 @@ import logging
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 import numpy as np
 import torch
@@ -66,8 +68,9 @@ def load_endpoint_file(path: str | Path) -> np.ndarray:
     return arr
 
 
-def evaluate_policy(room: RoomConfig, name: str, sets: np.ndarray, learner: Learner | None = None, seed: int = 0,
-                    env: Any = None) -> list[Any]:
+def evaluate_policy(
+    room: RoomConfig, name: str, sets: np.ndarray, learner: Learner | None = None, seed: int = 0, env: Any = None
+) -> list[Any]:
     """Roll out the policy `name` once on each endpoint set; returns one `EpisodeReport` each.
 
     `env`: a `RoomEnv` of batch len(sets) to reuse (building one computes the room's geodesics)."""
@@ -121,9 +124,15 @@ def write_figures(room: RoomConfig, reports: dict[str, list[Any]], out: Path, ep
     from risnoma.learner.plots import rates_figure, trajectory_figure
 
     out.mkdir(parents=True, exist_ok=True)
-    paths = [trajectory_figure(room, reps[episode], out / f"trajectory_{name}.png",
-                               f"{name}: sum-rate {reps[episode].sum_rate:.1f} bit/s/Hz, {reps[episode].steps} steps")
-             for name, reps in reports.items()]
+    paths = [
+        trajectory_figure(
+            room,
+            reps[episode],
+            out / f"trajectory_{name}.png",
+            f"{name}: sum-rate {reps[episode].sum_rate:.1f} bit/s/Hz, {reps[episode].steps} steps",
+        )
+        for name, reps in reports.items()
+    ]
     paths.append(rates_figure({n: r[episode] for n, r in reports.items()}, out / "rates.png", room.robots))
     return paths
 
@@ -131,16 +140,27 @@ def write_figures(room: RoomConfig, reports: dict[str, list[Any]], out: Path, ep
 STEP_FIELDS = ("positions", "phases", "powers", "order", "rates")
 
 
-def evaluate_run(checkpoint: str | Path | None, room: RoomConfig, episodes: int = 10, seed: int = 1234,
-                 out: str | Path | None = None, policies: tuple[str, ...] = POLICY_NAMES,
-                 sets: np.ndarray | None = None, console: Console | None = None,
-                 per_episode: bool = False, rank: str | None = None, rank_out: Path | None = None,
-                 source: str = "") -> dict[str, dict[str, Any]]:
+def evaluate_run(
+    checkpoint: str | Path | None,
+    room: RoomConfig,
+    episodes: int = 10,
+    seed: int = 1234,
+    out: str | Path | None = None,
+    policies: tuple[str, ...] = POLICY_NAMES,
+    sets: np.ndarray | None = None,
+    console: Console | None = None,
+    per_episode: bool = False,
+    rank: str | None = None,
+    rank_out: Path | None = None,
+    source: str = "",
+    diagnose: bool = False,
+) -> dict[str, dict[str, Any]]:
     """Every policy in `policies` on the same endpoint sets; prints the mean table (and with
     `per_episode` one table per policy), writes `report.json` (per-episode scalars and means),
     `trajectories.json` (every step's positions, phases, powers, order, rates) and the figures
     under `out`; with `rank`, that policy's rollouts ranked into `rank_out`/optimal_endpoints.json
-    (returned under "optimal").
+    (returned under "optimal"); with `diagnose` (needs `checkpoint`), `learner.diagnose.diagnose` on
+    the same sets, printed and returned (and in report.json) under "diagnosis".
     Returns {policy: {"episodes": [...], "mean": {...}}}."""
     from risnoma.actors.room import RoomEnv
 
@@ -149,7 +169,10 @@ def evaluate_run(checkpoint: str | Path | None, room: RoomConfig, episodes: int 
         sets = env.draw_endpoint_sets(episodes)
     else:
         env = RoomEnv(room, batch_size=[len(sets)], seed=seed)
-    learner = load_checkpoint(checkpoint)[0] if checkpoint is not None and "learned" in policies else None
+    if diagnose and checkpoint is None:
+        raise ValueError("--diagnose needs --checkpoint PATH")
+    wanted = diagnose or "learned" in policies
+    learner = load_checkpoint(checkpoint)[0] if checkpoint is not None and wanted else None
     reports = {}
     for name in policies:
         if name == "learned" and learner is None:
@@ -169,11 +192,22 @@ def evaluate_run(checkpoint: str | Path | None, room: RoomConfig, episodes: int 
     if bound is not None:
         rows["upper bound"] = {"sum_rate": float(np.mean(bound))}
     print_table(f"mean over {len(sets)} episodes (same endpoints)", rows, console)
+    diagnosis = None
+    if diagnose:
+        from risnoma.learner.diagnose import diagnose as diagnose_rate
+        from risnoma.learner.diagnose import print_diagnosis
+
+        assert learner is not None
+        diagnosis = diagnose_rate(room, learner, sets, seed=seed, env=env)
+        print_diagnosis(diagnosis, console)
+        log.info("diagnosed the learned policy on %d endpoint sets", len(sets))
     if out is not None:
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
-        (out / "report.json").write_text(json.dumps({"endpoints": sets.tolist(), "policies": summary,
-                                                     "upper_bound_sum_rate": bound}, indent=2))
+        doc = {"endpoints": sets.tolist(), "policies": summary, "upper_bound_sum_rate": bound}
+        if diagnosis is not None:
+            doc["diagnosis"] = diagnosis
+        (out / "report.json").write_text(json.dumps(doc, indent=2))
         # room.md section 8 per step: positions (incl. start), phases, power levels, decoding order, rates
         steps = {name: [{k: getattr(r, k) for k in STEP_FIELDS} for r in reps] for name, reps in reports.items()}
         (out / "trajectories.json").write_text(json.dumps({"endpoints": sets.tolist(), "policies": steps}))
@@ -184,6 +218,8 @@ def evaluate_run(checkpoint: str | Path | None, room: RoomConfig, episodes: int 
 
         doc = write_optimal(room, sets, reports[rank], rank, Path(rank_out or out or "."), source, bound)
         summary["optimal"] = doc
+    if diagnosis is not None:  # added last: report.json keeps it beside "policies", not among them
+        summary["diagnosis"] = diagnosis
     return summary
 
 
@@ -210,24 +246,32 @@ class EvaluateConfig:
     """number of random endpoint sets when --endpoints is not given"""
     seed: int = 1234
     """seed of the random endpoint sets and of the random policy"""
-    config: Path | None = None
-    """TOML room configuration (default: the checkpoint's room, else the defaults)"""
+    config: Annotated[
+        Path | None, tyro.conf.arg(help_behavior_hint="(default: the checkpoint's room, else the defaults)")
+    ] = None
+    """TOML room configuration"""
     scheme: str | None = None
     """override the room's scheme"""
     json: bool = False
     """print the report as JSON instead of tables"""
     out: Path | None = None
     """folder for report.json, trajectories.json (every step) and the trajectory and rate figures (PNG)"""
+    diagnose: bool = False
+    """say where the learned rate is lost against rate-aware (needs --checkpoint): the learned moves
+    with the planners' phases and powers, the planner's moves with the learned ones, QoS and
+    refused moves, Q against the returns received by step of the episode"""
 
 
 def main(argv: list[str]) -> int:
     """Entry point of `risnoma evaluate`."""
     from risnoma.actors.room import RoomConfig
-
     from risnoma.bus.process import setup_process
 
     cfg = tyro.cli(EvaluateConfig, args=argv, prog="risnoma evaluate")
     setup_process("evaluate", "0", 1)
+    if cfg.diagnose and cfg.checkpoint is None:
+        print("risnoma evaluate: --diagnose needs --checkpoint PATH", file=sys.stderr)
+        return 2
     policies = POLICY_NAMES if cfg.policy == "all" else (cfg.policy,)
     if "learned" in policies and cfg.checkpoint is None:
         if cfg.policy == "all":
@@ -266,9 +310,21 @@ def main(argv: list[str]) -> int:
         else:
             rank_out = Path(".")
     try:
-        summary = evaluate_run(cfg.checkpoint, room, episodes=cfg.episodes, seed=cfg.seed, out=cfg.out,
-                               policies=policies, sets=sets, console=console, per_episode=True, rank=ranked,
-                               rank_out=rank_out, source=cfg.endpoints or "")
+        summary = evaluate_run(
+            cfg.checkpoint,
+            room,
+            episodes=cfg.episodes,
+            seed=cfg.seed,
+            out=cfg.out,
+            policies=policies,
+            sets=sets,
+            console=console,
+            per_episode=True,
+            rank=ranked,
+            rank_out=rank_out,
+            source=cfg.endpoints or "",
+            diagnose=cfg.diagnose,
+        )
     except (OSError, ValueError) as exc:  # endpoint sets that break the room's rules, a network that does not fit
         print(f"risnoma evaluate: {exc}", file=sys.stderr)
         return 2

@@ -24,6 +24,7 @@ against `self.loss(batch)` for every algo, loss function, with and without weigh
 masks and terminal steps, and after soft and hard target updates. Adam is the fused kernel and
 the soft update one foreach lerp over the same tensors torchrl's `SoftUpdate` lerps.
 """
+
 from __future__ import annotations
 
 import copy
@@ -74,8 +75,9 @@ class Learner:
         seed: seeds the network's initial weights.
     """
 
-    def __init__(self, cfg: LearnerConfig, obs_dim: int, nvec: tuple[int, ...], seed: int = 0,
-                 device: torch.device | str = "cpu") -> None:
+    def __init__(
+        self, cfg: LearnerConfig, obs_dim: int, nvec: tuple[int, ...], seed: int = 0, device: torch.device | str = "cpu"
+    ) -> None:
         self.cfg = cfg
         self.device = torch.device(device)
         self.obs_dim, self.nvec = int(obs_dim), tuple(int(n) for n in nvec)
@@ -207,7 +209,7 @@ class Learner:
 
     def load_networks(self, tensors: dict[str, torch.Tensor]) -> None:
         """Restore the online and target parameters of `state_tensors` / `network_tensors`."""
-        online = {k[len("online."):]: v for k, v in tensors.items() if k.startswith("online.")}
+        online = {k[len("online.") :]: v for k, v in tensors.items() if k.startswith("online.")}
         missing, unexpected = self.net.load_state_dict(online, strict=False)
         if missing or unexpected:
             raise ValueError(f"checkpoint does not fit this network: missing {missing}, unexpected {unexpected}")

@@ -1,4 +1,5 @@
 """Figures of one evaluated episode: the trajectory over the room and the per-step rates (PNG)."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -24,9 +25,16 @@ def trajectory_figure(room: Any, report: Any, path: Path, title: str = "") -> Pa
     fig, ax = plt.subplots(figsize=(10.6, 6.4))
     rates = best_single_rates(room)
     finite = rates[np.isfinite(rates)]
-    image = ax.imshow(rates.T, origin="lower", extent=(0, room.room_x, 0, room.room_y), cmap="Greys",
-                      norm=LogNorm(vmin=max(float(finite.min()), 1e-4), vmax=float(finite.max())),
-                      interpolation="nearest", zorder=0, alpha=0.55)
+    image = ax.imshow(
+        rates.T,
+        origin="lower",
+        extent=(0, room.room_x, 0, room.room_y),
+        cmap="Greys",
+        norm=LogNorm(vmin=max(float(finite.min()), 1e-4), vmax=float(finite.max())),
+        interpolation="nearest",
+        zorder=0,
+        alpha=0.55,
+    )
     fig.colorbar(image, ax=ax, fraction=0.03, pad=0.01, label="best single-robot rate (bit/s/Hz)")
     draw_room(ax, room)
     positions = report.positions  # per step: X x (x, y)
@@ -55,8 +63,12 @@ def rates_figure(reports: dict[str, Any], path: Path, robots: int) -> Path:
     top.legend(fontsize=8)
     first_name, first = next(iter(reports.items()))
     for i in range(robots):
-        bottom.plot(range(1, len(first.rates) + 1), [r[i] for r in first.rates],
-                    color=_COLOURS[i % len(_COLOURS)], label=f"robot {i}")
+        bottom.plot(
+            range(1, len(first.rates) + 1),
+            [r[i] for r in first.rates],
+            color=_COLOURS[i % len(_COLOURS)],
+            label=f"robot {i}",
+        )
     bottom.set_xlabel("step")
     bottom.set_ylabel(f"rate, {first_name} (bit/s/Hz)")
     bottom.legend(fontsize=8)

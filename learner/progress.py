@@ -1,4 +1,5 @@
 """The trainer's progress bar (rich): frames, episodes, updates/s, recent episode sum-rate."""
+
 from __future__ import annotations
 
 import math
@@ -32,7 +33,9 @@ class TrainProgress:
             self._progress.start()
         return self
 
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None) -> None:
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
         if self._progress is not None:
             self._progress.stop()
 
@@ -41,8 +44,10 @@ class TrainProgress:
         if self._progress is None:
             return
         rate = row.get("recent_sum_rate", math.nan)
-        info = (f"{row['frames']} frames  {row['episodes']} ep  {row['updates']} upd  "
-                f"{row['updates_per_s']:.0f} upd/s  eps {row['eps']:.2f}  "
-                f"sum-rate {'-' if math.isnan(rate) else f'{rate:.1f}'}")
+        info = (
+            f"{row['frames']} frames  {row['episodes']} ep  {row['updates']} upd  "
+            f"{row['updates_per_s']:.0f} upd/s  eps {row['eps']:.2f}  "
+            f"sum-rate {'-' if math.isnan(rate) else f'{rate:.1f}'}"
+        )
         done = row["episodes"] if self.by_episodes else row["frames"]
         self._progress.update(self._task, completed=min(done, self.total or done), info=info)

@@ -7,6 +7,7 @@ that it never waits on the network. After every update it returns the new priori
 for late joiners); it checkpoints, and now and then evaluates the greedy policy on fixed
 endpoint sets and publishes the result.
 """
+
 from __future__ import annotations
 
 import json
@@ -16,8 +17,9 @@ import time
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
+import tyro
 import zenoh
 from tensordict import TensorDictBase
 
@@ -29,9 +31,10 @@ from risnoma.bus.role import Every, Inbox, Rejects, Role
 from risnoma.bus.roles import RoleOptions, parse_role_args, room_table
 from risnoma.bus.session import open_session_or_log
 from risnoma.learner.checkpoint import load_checkpoint, save_checkpoint, write_snapshot
-from risnoma.policy.device import resolve_device
-from risnoma.policy.config import LearnerConfig
 from risnoma.learner.loss import Learner
+from risnoma.learner.metrics import close_loggers, tensorboard_logger
+from risnoma.policy.config import LearnerConfig
+from risnoma.policy.device import resolve_device
 
 log = logging.getLogger("risnoma.learner.service")
 _REASK_S = 10.0  # no sample batch for this long: ask the replay again (lost credits)
@@ -60,8 +63,10 @@ class LearnerServiceConfig:
     """Write the online and target networks to <out>/snapshots/ this often (0: never), for bench/time_to_target.py."""
     out: Path | None = None
     """Run folder: checkpoint/, eval.json and the final trajectory figure go here."""
-    resume: Path | None = None
-    """Resume from this checkpoint folder (default: <out>/checkpoint when it exists, e.g. after a crash)."""
+    resume: Annotated[Path | None, tyro.conf.arg(help_behavior_hint="(default: <out>/checkpoint when it exists)")] = (
+        None
+    )
+    """Resume from this checkpoint folder (a learner restarted after a crash goes on from its own)."""
     metrics_every_s: float = 1.0
     """Publish metrics this often."""
     seed: int = 0
@@ -121,21 +126,15 @@ class _Evaluator:
 
 
 def _curves(out):  # type: ignore[no-untyped-def]
-    """torchrl's loggers for the learner's curves under <out>/learner/: CSV always (scalars/<name>.csv,
-    "step,value" by update), TensorBoard as well when it is installed; none without --out."""
+    """torchrl's loggers for the learner's curves by update: CSV always (<out>/learner/scalars/<name>.csv,
+    "step,value"), TensorBoard as well when it is installed (<out>/tensorboard/learner/); none without --out."""
     if not out:
         return []
     from torchrl.record.loggers import CSVLogger
 
     loggers = [CSVLogger("learner", log_dir=str(out))]
-    try:
-        import tensorboard  # noqa: F401
-        from torchrl.record.loggers import TensorboardLogger
-
-        loggers.append(TensorboardLogger("learner", log_dir=str(Path(out) / "tensorboard")))
-    except ImportError:
-        pass
-    return loggers
+    board = tensorboard_logger("learner", Path(out) / "tensorboard")
+    return loggers if board is None else [*loggers, board]
 
 
 class LearnerRole:
@@ -165,17 +164,28 @@ class LearnerRole:
         log.info("learner on %s", self.device)
         self.keys = Keys(args.bus.run)
         self.rejects = Rejects(log)
-        self.counters = {"updates": self.learner.updates, "batches_received": 0, "reasked": 0,
-                         "weights_version": self.version, "loss": 0.0, "updates_per_s": 0.0, "eval_sum_rate": None,
-                         "eval_arrived": None, "evaluations": 0}
+        self.counters = {
+            "updates": self.learner.updates,
+            "batches_received": 0,
+            "reasked": 0,
+            "weights_version": self.version,
+            "loss": 0.0,
+            "updates_per_s": 0.0,
+            "eval_sum_rate": None,
+            "eval_arrived": None,
+            "evaluations": 0,
+        }
         self.role = role = Role("learner", self.ident, session, self.keys, args.status_file)
         self._latest_weights: bytes = b""
         # Batches come against credits (a few in flight), so a legitimate replay never fills this;
         # what does not fit is dropped and counted, never waited for (a blocked receive path would
         # stall the router towards this process): a flood on this key cannot hold the learner up.
         self._batch_inbox = Inbox(max_bytes=_MAX_BATCH_INBOX_BYTES, size=lambda item: len(item[1]) + 64)
-        self._batches = role.subscriber("batches", self.keys.batches(self.ident),
-                                        lambda s: self._batch_inbox.offer((str(s.key_expr), s.payload.to_bytes())))
+        self._batches = role.subscriber(
+            "batches",
+            self.keys.batches(self.ident),
+            lambda s: self._batch_inbox.offer((str(s.key_expr), s.payload.to_bytes())),
+        )
         self._demand = role.publisher("demand", self.keys.demand(self.ident))
         self._priorities = role.publisher("priorities", self.keys.priorities())
         self._weights = role.publisher("weights", self.keys.weights())
@@ -258,35 +268,58 @@ class LearnerRole:
         self.counters["eval_arrived"] = mean["arrived"]
         self.counters["evaluations"] += 1
         self._log_curves("eval_sum_rate", "eval_arrived")
-        log.info("evaluation at %d updates: sum-rate %.2f, arrived %.0f%% (%.1f s)", self.learner.updates,
-                 mean["sum_rate"], 100 * mean["arrived"], time.monotonic() - started)
+        log.info(
+            "evaluation at %d updates: sum-rate %.2f, arrived %.0f%% (%.1f s)",
+            self.learner.updates,
+            mean["sum_rate"],
+            100 * mean["arrived"],
+            time.monotonic() - started,
+        )
         if self.cfg.out:
             out = Path(self.cfg.out)
             out.mkdir(parents=True, exist_ok=True)
-            doc = {"updates": self.learner.updates, "weights_version": self.version, "time": time.time(),
-                   "endpoints_source": self.evaluator.source, "mean": mean,
-                   "endpoints": self.evaluator.sets.tolist(), "episodes": [r.summary() for r in reports]}
+            doc = {
+                "updates": self.learner.updates,
+                "weights_version": self.version,
+                "time": time.time(),
+                "endpoints_source": self.evaluator.source,
+                "mean": mean,
+                "endpoints": self.evaluator.sets.tolist(),
+                "episodes": [r.summary() for r in reports],
+            }
             (out / "eval.json").write_text(json.dumps(doc, indent=2))  # the latest
             with open(out / "eval.jsonl", "a") as history:  # every evaluation, one line each
-                history.write(json.dumps({k: doc[k] for k in ("updates", "weights_version", "time",
-                                                               "endpoints_source", "mean")}) + "\n")
+                history.write(
+                    json.dumps({k: doc[k] for k in ("updates", "weights_version", "time", "endpoints_source", "mean")})
+                    + "\n"
+                )
             if final:
                 from risnoma.learner.plots import trajectory_figure
 
-                trajectory_figure(self.room, reports[0], out / "trajectory.png",
-                                  title=f"learned policy after {self.learner.updates} updates")
+                trajectory_figure(
+                    self.room,
+                    reports[0],
+                    out / "trajectory.png",
+                    title=f"learned policy after {self.learner.updates} updates",
+                )
 
     def checkpoint(self) -> None:
         if self.cfg.out:
-            save_checkpoint(Path(self.cfg.out) / "checkpoint", self.learner,
-                            counters={"updates": self.learner.updates, "weights_version": self.version},
-                            room=self.room)
+            save_checkpoint(
+                Path(self.cfg.out) / "checkpoint",
+                self.learner,
+                counters={"updates": self.learner.updates, "weights_version": self.version},
+                room=self.room,
+            )
 
     def report(self) -> dict[str, Any]:
         """The counters as status files and metrics carry them (rejections counted by `Rejects`)."""
-        return {**self.counters, "batches_rejected": self.rejects.by_what["sample batch"],
-                "batches_dropped": sum(self._batch_inbox.dropped.values()),
-                "endpoints_rejected": self.rejects.by_what["endpoints"]}
+        return {
+            **self.counters,
+            "batches_rejected": self.rejects.by_what["sample batch"],
+            "batches_dropped": sum(self._batch_inbox.dropped.values()),
+            "endpoints_rejected": self.rejects.by_what["endpoints"],
+        }
 
     def _log_curves(self, *names: str) -> None:
         for logger in self.curves:
@@ -355,6 +388,7 @@ class LearnerRole:
         self._rates()
         self.role.publish_metrics(self.report())
         self.role.write_status(self.report(), final=True)
+        close_loggers(self.curves)
         time.sleep(0.3)  # let the last puts leave before the session closes
 
 

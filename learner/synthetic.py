@@ -1,5 +1,6 @@
 """Random but valid learner inputs (masks with at least one choice per branch, actions inside
 their masks), for tests and benchmarks that run without the simulator."""
+
 from __future__ import annotations
 
 from collections.abc import Sequence
@@ -11,7 +12,9 @@ NVEC_DEFAULT: tuple[int, ...] = (8, 8, 8, 8, 5, 5, 5, 4, 4, 4)
 OBS_DIM_DEFAULT = 23
 
 
-def random_mask(batch: int, nvec: Sequence[int], p: float = 0.6, generator: torch.Generator | None = None) -> torch.Tensor:
+def random_mask(
+    batch: int, nvec: Sequence[int], p: float = 0.6, generator: torch.Generator | None = None
+) -> torch.Tensor:
     """Bool [batch, sum(nvec)]: each entry allowed with probability p, one forced per branch."""
     parts = []
     for n in nvec:

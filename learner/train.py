@@ -6,8 +6,10 @@ the masked network; the transitions go into the prioritized buffer; after `warmu
 `updates_per_batch` updates follow each batch (sample, `Learner.update`, priorities written
 back, beta annealed). Metrics go to `<out>/metrics.csv` and `<out>/episodes.csv`; a checkpoint to
 `<out>/checkpoint` every `checkpoint_minutes` and at the end; then the learned policy is
-evaluated against the baselines on fixed endpoints.
+evaluated against the baselines on fixed endpoints. Rooms draw their endpoints uniformly in the
+bands, or (`--endpoints FILE`) from the candidate sets in FILE, as the actors do from the predictor's.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -24,24 +26,59 @@ import tyro
 
 from risnoma.bus.roles import from_table, read_toml
 from risnoma.bus.transition import STEP_FIELDS, as_transitions
-from risnoma.learner.checkpoint import learner_config_from_state, load_checkpoint, read_state, save_checkpoint, write_snapshot
-from risnoma.policy.config import LearnerConfig
+from risnoma.learner.checkpoint import (
+    learner_config_from_state,
+    load_checkpoint,
+    read_state,
+    save_checkpoint,
+    write_snapshot,
+)
 from risnoma.learner.loss import Learner
-from risnoma.learner.metrics import CsvLog, EpisodeTracker
-from risnoma.policy.network import make_explore_policy
+from risnoma.learner.metrics import CsvLog, EpisodeTracker, close_loggers, log_scalars, tensorboard_logger
 from risnoma.learner.progress import TrainProgress
+from risnoma.policy.config import LearnerConfig
+from risnoma.policy.network import ExploreMode, make_explore_policy
 from risnoma.replay.buffer import make_buffer
 from risnoma.replay.config import ReplayConfig
 
 if TYPE_CHECKING:  # the simulator is imported lazily: `risnoma train --help` stays fast
+    import numpy as np
+
     from risnoma.actors.room import RoomConfig
 
 log = logging.getLogger("risnoma.learner")
 
 DEFAULT_FRAMES = 100_000
-METRIC_FIELDS = ["time_s", "frames", "episodes", "updates", "eps", "beta", "loss", "td_abs", "grad_norm",
-                 "recent_return", "recent_sum_rate", "frames_per_s", "updates_per_s"]
+METRIC_FIELDS = [
+    "time_s",
+    "frames",
+    "episodes",
+    "updates",
+    "eps",
+    "beta",
+    "loss",
+    "td_abs",
+    "grad_norm",
+    "recent_return",
+    "recent_sum_rate",
+    "frames_per_s",
+    "updates_per_s",
+]
 EPISODE_FIELDS = ["episode", "frames", "return", "sum_rate", "steps", "refused", "qos_violations", "arrived"]
+# The metrics.csv columns that are also TensorBoard scalars (<out>/tensorboard/train/, by update count)
+CURVE_FIELDS = [
+    "loss",
+    "td_abs",
+    "grad_norm",
+    "eps",
+    "beta",
+    "recent_return",
+    "recent_sum_rate",
+    "frames_per_s",
+    "updates_per_s",
+]
+# The final evaluation of the learned policy, TensorBoard scalars at the last update count: name -> its mean's key
+EVAL_FIELDS = {"eval_sum_rate": "sum_rate", "eval_return": "episode_return", "eval_arrived": "arrived"}
 
 
 @dataclass
@@ -55,10 +92,12 @@ class TrainConfig:
     learner: Annotated[LearnerConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=LearnerConfig)
     replay: ReplayConfig = field(default_factory=ReplayConfig)
     """the prioritized buffer, as the replay service's ([replay] table; --replay.batch-size, ...)"""
-    scheme: str | None = None
-    """room scheme (RIS-NOMA, RIS-OMA, Without-RIS-NOMA, ...); default: the config file's"""
-    frames: int | None = None
-    """stop after this many room steps in total (default 100000 when --episodes is not given)"""
+    scheme: Annotated[str | None, tyro.conf.arg(help_behavior_hint="(default: the config file's)")] = None
+    """room scheme (RIS-NOMA, RIS-OMA, Without-RIS-NOMA, ...)"""
+    frames: Annotated[
+        int | None, tyro.conf.arg(help_behavior_hint="(default: 100000 when --episodes is not given)")
+    ] = None
+    """stop after this many room steps in total"""
     episodes: int | None = None
     """stop after this many finished episodes"""
     envs: int = 16
@@ -66,7 +105,7 @@ class TrainConfig:
     seed: int = 0
     """seed of the network, the rooms and the buffer"""
     out: Path = Path("runs/single")
-    """run folder: metrics CSVs, checkpoint, evaluation"""
+    """run folder: metrics CSVs (and TensorBoard event files, with risnoma[tensorboard]), checkpoint, evaluation"""
     resume: Path | None = None
     """continue from this checkpoint folder (network, optimiser, counters; the buffer starts empty)"""
     config: Path | None = None
@@ -85,6 +124,15 @@ class TrainConfig:
     """exploration rate after the annealing"""
     explore_fraction: float = 0.4
     """share of the planned frames over which eps anneals (beta anneals over all of them)"""
+    explore: ExploreMode = "joint"
+    """epsilon-greedy over the whole joint action (joint) or over each branch on its own (branch)"""
+    endpoints: Annotated[
+        Path | None, tyro.conf.arg(help_behavior_hint="(default: endpoints drawn uniformly in the bands)")
+    ] = None
+    """train on the candidate endpoint sets in this JSON file (the predictor's {"sets": [S][X][4]} in
+    metres, or a plain list)"""
+    uniform_share: float = 0.0
+    """with --endpoints: the share of episodes that draw uniform endpoints all the same (a mix)"""
     checkpoint_minutes: float = 3.0
     """minutes between checkpoints (one is always written at the end)"""
     snapshot_every_s: float = 0.0
@@ -95,6 +143,23 @@ class TrainConfig:
     """seed of the final evaluation's endpoint sets"""
     progress: bool = True
     """show a progress bar"""
+
+
+class EndpointsFileError(ValueError):
+    """The --endpoints file is unreadable or holds sets that do not fit the room (the message names the file)."""
+
+
+def _load_endpoints(path: Path) -> np.ndarray:
+    """The endpoint sets of `path` (`learner.evaluate.load_endpoint_file`); errors name the file."""
+    from risnoma.learner.evaluate import load_endpoint_file
+
+    try:
+        return load_endpoint_file(path)
+    except OSError as exc:
+        reason = exc.strerror or str(exc)
+    except (ValueError, TypeError) as exc:  # not JSON, or not [S][X][4] numbers
+        reason = str(exc).removeprefix(f"{path}: ")
+    raise EndpointsFileError(f"--endpoints {path}: {reason}")
 
 
 @dataclass
@@ -119,14 +184,16 @@ def planned_frames(cfg: TrainConfig, room: RoomConfig) -> int:
 
 def train(cfg: TrainConfig, room: RoomConfig, stop: threading.Event | None = None) -> TrainResult:
     """Run the single-process training loop on rooms of `room` (a `RoomConfig`)."""
-    from risnoma.actors.room import RoomEnv
     from torchrl.collectors import Collector
+
+    from risnoma.actors.room import RoomEnv
 
     stop = stop or threading.Event()
     torch.set_num_threads(max(1, cfg.threads))
     frames_goal = cfg.frames if (cfg.frames is not None or cfg.episodes is not None) else DEFAULT_FRAMES
     planned = planned_frames(cfg, room)
     anneal = max(1, int(cfg.explore_fraction * planned))
+    sets = _load_endpoints(cfg.endpoints) if cfg.endpoints is not None else None
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     counters = {"frames": 0, "episodes": 0, "updates": 0, "batches": 0}
@@ -137,16 +204,34 @@ def train(cfg: TrainConfig, room: RoomConfig, stop: threading.Event | None = Non
     else:
         learner = Learner(cfg.learner, room.obs_dim, room.nvec, seed=cfg.seed)
     if learner.nvec != tuple(room.nvec) or learner.obs_dim != room.obs_dim:
-        raise ValueError(f"network (obs {learner.obs_dim}, nvec {learner.nvec}) does not fit the room "
-                         f"(obs {room.obs_dim}, nvec {tuple(room.nvec)})")
+        raise ValueError(
+            f"network (obs {learner.obs_dim}, nvec {learner.nvec}) does not fit the room "
+            f"(obs {room.obs_dim}, nvec {tuple(room.nvec)})"
+        )
     torch.manual_seed(cfg.seed + counters["frames"])
     env = RoomEnv(room, batch_size=[cfg.envs], seed=cfg.seed + counters["episodes"])
-    explore, egreedy = make_explore_policy(learner.policy, env.action_spec, cfg.eps_start, cfg.eps_end, anneal)
+    if sets is not None:
+        try:
+            env.set_endpoints(sets)  # checked against the room: bands, obstacles, separation
+        except ValueError as exc:
+            raise EndpointsFileError(f"--endpoints {cfg.endpoints}: {exc}") from None
+        env.uniform_share = cfg.uniform_share
+        log.info("endpoints: %d candidate sets from %s (uniform share %g)", len(sets), cfg.endpoints, cfg.uniform_share)
+    explore, egreedy = make_explore_policy(
+        learner.policy, env.action_spec, cfg.eps_start, cfg.eps_end, anneal, mode=cfg.explore
+    )
     buffer = make_buffer(cfg.replay, seed=cfg.seed + counters["updates"])
-    collector = Collector(env, explore, frames_per_batch=cfg.envs * cfg.steps_per_batch, total_frames=-1,
-                          auto_register_policy_transforms=False)
+    collector = Collector(
+        env,
+        explore,
+        frames_per_batch=cfg.envs * cfg.steps_per_batch,
+        total_frames=-1,
+        auto_register_policy_transforms=False,
+    )
     tracker = EpisodeTracker(cfg.envs)
     metrics_csv, episodes_csv = CsvLog(out / "metrics.csv", METRIC_FIELDS), CsvLog(out / "episodes.csv", EPISODE_FIELDS)
+    board = tensorboard_logger("train", out / "tensorboard")
+    board_step = -1
     last_ckpt = last_log = last_snap = t0 = time.monotonic()
     frames0, updates0 = counters["frames"], counters["updates"]
     metrics: dict[str, float] = {}
@@ -158,8 +243,21 @@ def train(cfg: TrainConfig, room: RoomConfig, stop: threading.Event | None = Non
             return True
         return frames_goal is not None and counters["frames"] >= frames_goal
 
+    def write_metrics(row: dict) -> None:
+        nonlocal board_step
+        metrics_csv.write(row)
+        if board is not None and counters["updates"] > board_step:  # one point per update count
+            log_scalars(board, row, CURVE_FIELDS, step=counters["updates"])
+            board_step = counters["updates"]
+
     def checkpoint() -> None:
-        save_checkpoint(out / "checkpoint", learner, counters, room=room, extra={"seed": cfg.seed, "replay": dataclasses.asdict(cfg.replay)})
+        save_checkpoint(
+            out / "checkpoint",
+            learner,
+            counters,
+            room=room,
+            extra={"seed": cfg.seed, "replay": dataclasses.asdict(cfg.replay)},
+        )
 
     progress = TrainProgress(enabled=cfg.progress, frames=frames_goal, episodes=cfg.episodes)
     try:
@@ -174,7 +272,9 @@ def train(cfg: TrainConfig, room: RoomConfig, stop: threading.Event | None = Non
                 buffer.extend(batch)
                 counters["frames"] += batch.numel()
                 counters["batches"] += 1
-                egreedy.eps.fill_(cfg.eps_end + (cfg.eps_start - cfg.eps_end) * max(0.0, 1 - counters["frames"] / anneal))
+                egreedy.eps.fill_(
+                    cfg.eps_end + (cfg.eps_start - cfg.eps_end) * max(0.0, 1 - counters["frames"] / anneal)
+                )
                 if len(buffer) >= max(cfg.warmup_frames, cfg.replay.batch_size):
                     buffer.sampler.beta = cfg.replay.beta_at(counters["frames"] / planned)
                     for _ in range(cfg.updates_per_batch):
@@ -183,18 +283,31 @@ def train(cfg: TrainConfig, room: RoomConfig, stop: threading.Event | None = Non
                         buffer.update_priority(sample["index"], sample["priority"])
                     counters["updates"] = learner.updates
                 elapsed = max(time.monotonic() - t0, 1e-9)
-                row = {"time_s": elapsed, **counters, "eps": float(egreedy.eps), "beta": buffer.sampler.beta, **metrics,
-                       "recent_return": tracker.recent_mean("return"), "recent_sum_rate": tracker.recent_mean("sum_rate"),
-                       "frames_per_s": (counters["frames"] - frames0) / elapsed,
-                       "updates_per_s": (counters["updates"] - updates0) / elapsed}
+                row = {
+                    "time_s": elapsed,
+                    **counters,
+                    "eps": float(egreedy.eps),
+                    "beta": buffer.sampler.beta,
+                    **metrics,
+                    "recent_return": tracker.recent_mean("return"),
+                    "recent_sum_rate": tracker.recent_mean("sum_rate"),
+                    "frames_per_s": (counters["frames"] - frames0) / elapsed,
+                    "updates_per_s": (counters["updates"] - updates0) / elapsed,
+                }
                 if counters["batches"] % 10 == 0:
-                    metrics_csv.write(row)
+                    write_metrics(row)
                 progress.update(row)
                 if time.monotonic() - last_log > 30:
                     last_log = time.monotonic()
-                    log.info("%d frames, %d episodes, %d updates (%.0f upd/s), eps %.2f, recent sum-rate %.1f",
-                             counters["frames"], counters["episodes"], counters["updates"], row["updates_per_s"],
-                             row["eps"], row["recent_sum_rate"])
+                    log.info(
+                        "%d frames, %d episodes, %d updates (%.0f upd/s), eps %.2f, recent sum-rate %.1f",
+                        counters["frames"],
+                        counters["episodes"],
+                        counters["updates"],
+                        row["updates_per_s"],
+                        row["eps"],
+                        row["recent_sum_rate"],
+                    )
                 if cfg.snapshot_every_s > 0 and time.monotonic() - last_snap >= cfg.snapshot_every_s:
                     write_snapshot(out, learner, {"time": time.time(), "frames": counters["frames"]})
                     last_snap = time.monotonic()
@@ -202,17 +315,24 @@ def train(cfg: TrainConfig, room: RoomConfig, stop: threading.Event | None = Non
                     checkpoint()
                     last_ckpt = time.monotonic()
                 if done():
-                    metrics_csv.write(row)
+                    write_metrics(row)
                     break
     finally:
         collector.shutdown()
         metrics_csv.close()
         episodes_csv.close()
+        close_loggers([board] if board is not None else [])
     checkpoint()
     result = TrainResult(learner, dict(counters), out, tracker.recent_mean("return"), tracker.recent_mean("sum_rate"))
-    log.info("trained: %d frames, %d episodes, %d updates in %.0f s; recent return %.2f, sum-rate %.2f",
-             counters["frames"], counters["episodes"], counters["updates"], time.monotonic() - t0,
-             result.recent_return, result.recent_sum_rate)
+    log.info(
+        "trained: %d frames, %d episodes, %d updates in %.0f s; recent return %.2f, sum-rate %.2f",
+        counters["frames"],
+        counters["episodes"],
+        counters["updates"],
+        time.monotonic() - t0,
+        result.recent_return,
+        result.recent_sum_rate,
+    )
     return result
 
 
@@ -262,9 +382,25 @@ def main(argv: list[str]) -> int:
     except ValueError as exc:
         log.error("bad room configuration: %s", exc)
         return 2
-    result = train(cfg, room, stop)
+    try:
+        result = train(cfg, room, stop)
+    except EndpointsFileError as exc:  # raised before the first step
+        print(f"risnoma train: {exc}", file=sys.stderr)
+        return 2
     if cfg.eval_episodes > 0 and not stop.is_set():
         from risnoma.learner.evaluate import evaluate_run
 
-        evaluate_run(result.out / "checkpoint", room, episodes=cfg.eval_episodes, seed=cfg.eval_seed, out=result.out / "eval")
+        summary = evaluate_run(
+            result.out / "checkpoint", room, episodes=cfg.eval_episodes, seed=cfg.eval_seed, out=result.out / "eval"
+        )
+        board = tensorboard_logger("train", result.out / "tensorboard")
+        if board is not None and "learned" in summary:
+            mean = summary["learned"]["mean"]
+            log_scalars(
+                board,
+                {name: mean[key] for name, key in EVAL_FIELDS.items()},
+                EVAL_FIELDS,
+                step=result.counters["updates"],
+            )
+            close_loggers([board])
     return 0

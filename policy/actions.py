@@ -7,6 +7,7 @@ Q-values give through torchrl's `QValueModule`) is an error, not an index nobody
 
 Branch order: M phase branches, X move branches, X power branches (`RoomConfig.nvec`).
 """
+
 from __future__ import annotations
 
 from collections.abc import Sequence
@@ -21,8 +22,11 @@ class ActionError(ValueError):
 
 def branch_names(n_sub: int, robots: int) -> list[str]:
     """Readable names of the branches in action order: phase of sub-surface m, move and power of robot x."""
-    return ([f"phase of sub-surface {m}" for m in range(n_sub)] + [f"move of robot {x}" for x in range(robots)]
-            + [f"power of robot {x}" for x in range(robots)])
+    return (
+        [f"phase of sub-surface {m}" for m in range(n_sub)]
+        + [f"move of robot {x}" for x in range(robots)]
+        + [f"power of robot {x}" for x in range(robots)]
+    )
 
 
 def _name(names: Sequence[str] | None, d: int) -> str:
@@ -48,8 +52,10 @@ def indices_from_one_hot(action: torch.Tensor, nvec: Sequence[int], names: Seque
         bad = count != 1
         if bool(bad.any()):
             worst = int(count[bad].flatten()[0])
-            raise ActionError(f"{_name(names, d)}: {int(bad.sum())} row(s) choose {worst} of its {nvec[d]} "
-                              f"entries; an action takes exactly one choice per branch")
+            raise ActionError(
+                f"{_name(names, d)}: {int(bad.sum())} row(s) choose {worst} of its {nvec[d]} "
+                f"entries; an action takes exactly one choice per branch"
+            )
         out.append(part.argmax(-1))
     return torch.stack(out, -1)
 

@@ -5,6 +5,7 @@ shared policy, not in a role).
 The paper's four algorithms are switches of the same code (`algo`): `dqn` (plain heads, max
 target), `double` (double-DQN target), `dueling` (dueling heads), `d3qn` (both; the default).
 """
+
 from __future__ import annotations
 
 import typing
@@ -46,16 +47,17 @@ class LearnerConfig:
     """hard update: copy the online network every this many updates"""
     greedy_net: Literal["target", "online"] = "target"
     """the network the greedy policy acts with (evaluations, snapshots, checkpoints' policy): the
-    target (with soft updates a Polyak average of the online one over ~1/tau updates: measured a
-    higher greedy sum-rate and ~0.6 x the jumps between evaluations, bench/results/greedy_net.txt),
-    or the online one. Actors explore with the online one."""
+    target (with soft updates a Polyak average of the online one over ~1/tau updates; the two compared
+    in bench/results/greedy_net.txt), or the online one. Actors explore with the online one."""
 
     def __post_init__(self) -> None:
         hints = typing.get_type_hints(type(self))
         for f in fields(self):  # every Literal field, whether it came from a flag, a file or code
             choices = typing.get_args(hints[f.name]) if typing.get_origin(hints[f.name]) is Literal else ()
             if choices and getattr(self, f.name) not in choices:
-                raise ValueError(f"{f.name} must be one of {', '.join(map(repr, choices))}; got {getattr(self, f.name)!r}")
+                raise ValueError(
+                    f"{f.name} must be one of {', '.join(map(repr, choices))}; got {getattr(self, f.name)!r}"
+                )
         if not 0.0 < self.gamma < 1.0:
             raise ValueError(f"gamma must lie in (0, 1), got {self.gamma}")
         if not self.hidden:

@@ -1,4 +1,5 @@
 """Where the networks run: `--device auto|cpu|cuda` (auto: CUDA when present)."""
+
 from __future__ import annotations
 
 from typing import Literal
@@ -17,8 +18,10 @@ def resolve_device(name: str) -> torch.device:
         return torch.device("cpu")
     if name == "cuda" or name.startswith("cuda:"):
         if not torch.cuda.is_available():
-            raise ValueError(f"--device {name}: this machine has no CUDA device (torch {torch.__version__}); "
-                             "use --device cpu or auto")
+            raise ValueError(
+                f"--device {name}: this machine has no CUDA device (torch {torch.__version__}); "
+                "use --device cpu or auto"
+            )
         device = torch.device(name)
         if device.index is not None and device.index >= torch.cuda.device_count():
             raise ValueError(f"--device {name}: only {torch.cuda.device_count()} CUDA device(s)")

@@ -23,12 +23,14 @@ target all honour them. A branch with no allowed entry (should never happen) is 
 allowed rather than producing a degenerate argmax.
 
 Ties. `BranchGreedy` (the policy's argmax) takes exactly one entry per branch, the lowest of
-tied ones; the explore policy draws under the same "allowed" mask, so every action is one valid
-choice per branch.
+tied ones; the explore policy (joint or per-branch, `make_explore_policy`) draws under the same
+"allowed" mask, so every action is one valid choice per branch.
 """
+
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Literal, get_args
 
 import torch
 from tensordict.nn import TensorDictModule, TensorDictSequential
@@ -37,6 +39,10 @@ from torchrl.data import MultiOneHot
 from torchrl.modules import EGreedyModule, QValueModule
 
 from risnoma.policy.actions import allowed
+from risnoma.policy.explore import BranchEGreedyModule
+
+ExploreMode = Literal["joint", "branch"]
+EXPLORE_MODES: tuple[str, ...] = get_args(ExploreMode)
 
 # Finite (not -inf / finfo.min) so that masked_value * 0 stays 0 and sums stay finite.
 MASKED_VALUE = -1.0e9
@@ -64,7 +70,9 @@ class BranchingQNet(nn.Module):
         dueling: with a V head and centred advantages (else plain per-branch Q heads).
     """
 
-    def __init__(self, obs_dim: int, nvec: Sequence[int], hidden: Sequence[int] = (256, 256), dueling: bool = True) -> None:
+    def __init__(
+        self, obs_dim: int, nvec: Sequence[int], hidden: Sequence[int] = (256, 256), dueling: bool = True
+    ) -> None:
         super().__init__()
         if obs_dim < 1 or not nvec or min(nvec) < 1:
             raise ValueError(f"bad network shape: obs_dim={obs_dim}, nvec={tuple(nvec)}")
@@ -163,23 +171,34 @@ def make_explore_policy(
     eps_init: float = 1.0,
     eps_end: float = 0.05,
     annealing_num_steps: int = 10_000,
-) -> tuple[TensorDictSequential, EGreedyModule]:
-    """Epsilon-greedy on top of `q_policy`: with probability eps the whole joint action is replaced
-    by one drawn uniformly over the masked choices of every branch (torchrl's `EGreedyModule` with
-    `action_mask_key`, which calls `spec.update_mask` before `spec.rand()`). It draws under
-    "explore_mask", the mask with a fully masked branch opened (as the network treats it):
-    `spec.rand()` cannot draw from a branch with nothing allowed.
+    mode: ExploreMode = "joint",
+) -> tuple[TensorDictSequential, EGreedyModule | BranchEGreedyModule]:
+    """Epsilon-greedy on top of `q_policy`, drawing under "explore_mask": the mask with a fully
+    masked branch opened (as the network treats it; `spec.rand()` cannot draw from a branch with
+    nothing allowed).
 
-    Returns the policy and the exploration module (call `.step(frames)` to anneal eps).
+    mode "joint": with probability eps the whole joint action is replaced by one drawn uniformly
+    over the masked choices of every branch (torchrl's `EGreedyModule` with `action_mask_key`,
+    which calls `spec.update_mask` before `spec.rand()`). mode "branch": each branch on its own,
+    with probability eps, is re-drawn uniformly among its allowed entries, the others keeping
+    their greedy choice (`policy.explore.BranchEGreedyModule`).
+
+    Returns the policy and the exploration module (its `eps` buffer; `.step(frames)` anneals it).
     """
-    egreedy = EGreedyModule(
-        spec=spec.clone(),
+    if mode not in EXPLORE_MODES:
+        raise ValueError(f"explore mode must be one of {', '.join(map(repr, EXPLORE_MODES))}; got {mode!r}")
+    kwargs = dict(
         eps_init=eps_init,
         eps_end=eps_end,
         annealing_num_steps=max(1, int(annealing_num_steps)),
         action_key="action",
         action_mask_key="explore_mask",
     )
+    egreedy: EGreedyModule | BranchEGreedyModule
+    if mode == "joint":
+        egreedy = EGreedyModule(spec=spec.clone(), **kwargs)
+    else:
+        egreedy = BranchEGreedyModule(spec.clone(), device=spec.device, **kwargs)
     nvec = list(spec.nvec)
     opened = TensorDictModule(lambda mask: allowed(mask, nvec), in_keys=["action_mask"], out_keys=["explore_mask"])
     return TensorDictSequential(q_policy, opened, egreedy), egreedy

@@ -1,5 +1,6 @@
 """What an actor computes from its own copy of the network besides the action: its Ape-X
 exploration rate and each transition's initial priority (Horgan et al. 2018)."""
+
 from __future__ import annotations
 
 from collections.abc import Sequence
@@ -32,8 +33,15 @@ def _branch_max(values: Tensor, nvec: Sequence[int]) -> Tensor:
     return torch.stack([part.max(-1).values for part in values.split(list(nvec), -1)], -1).sum(-1)
 
 
-def initial_priorities(action_value: Tensor, action: Tensor, reward: Tensor, terminated: Tensor,
-                       next_values: Tensor, nvec: Sequence[int], gamma: float) -> Tensor:
+def initial_priorities(
+    action_value: Tensor,
+    action: Tensor,
+    reward: Tensor,
+    terminated: Tensor,
+    next_values: Tensor,
+    nvec: Sequence[int],
+    gamma: float,
+) -> Tensor:
     """Ape-X initial priorities |r + gamma (1 - terminated) max_a' Q(s', a') - Q(s, a)|, >= 1e-6.
 
     Args:

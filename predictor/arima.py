@@ -6,6 +6,7 @@ with the fitted parameters held fixed: the model is re-created on the longer ser
 ``ARIMA(series, order).filter(params)`` (what ``results.apply`` does), never refitted, and that is
 also how a saved model is loaded back.
 """
+
 from __future__ import annotations
 
 import itertools
@@ -43,7 +44,7 @@ class SeriesFit:
 
     def coefficients(self) -> dict[str, float]:
         """Parameters by statsmodels name (``ar.L1``, ``ma.L1``, ``const``, ``sigma2``)."""
-        return dict(zip(self.param_names, map(float, self.params)))
+        return dict(zip(self.param_names, map(float, self.params), strict=True))
 
 
 def _trend(d: int) -> str:
@@ -57,8 +58,13 @@ def fit_series(series: np.ndarray, order: tuple[int, int, int]) -> SeriesFit:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # convergence chatter on short series; AIC judges the fit
         res = ARIMA(series, order=order, trend=trend).fit()
-    return SeriesFit(order=order, trend=trend, params=np.asarray(res.params, dtype=np.float64),
-                     param_names=list(res.param_names), aic=float(res.aic))
+    return SeriesFit(
+        order=order,
+        trend=trend,
+        params=np.asarray(res.params, dtype=np.float64),
+        param_names=list(res.param_names),
+        aic=float(res.aic),
+    )
 
 
 def select_order(series: np.ndarray, cfg: ARIMAConfig) -> SeriesFit:

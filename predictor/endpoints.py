@@ -4,6 +4,7 @@
 model's report. ``endpoints_to_tensordict`` is what an actor (or the evaluator) calls on a decoded
 ``bus.messages.Endpoints``: it depends on ``bus`` and torch only.
 """
+
 from __future__ import annotations
 
 import math

@@ -10,6 +10,7 @@ with sigma_j the standard deviation of column j and r_jk the Pearson correlation
 "Dynamic" weights are recomputed for every predicted pair from the window of the ``window``
 one-step errors known before it (Algorithm 1, line 11).
 """
+
 from __future__ import annotations
 
 from typing import Literal

@@ -18,6 +18,7 @@ Generators (predictor.md, "Data"):
   (non-stationary), the period-7 term is what a model can learn, and its amplitude depends
   non-linearly on the wandering mean.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass

@@ -5,6 +5,7 @@ goes through an LSTM, and a linear output layer predicts the next pair. The outp
 the L2 regularisation the paper names (weight decay on that layer only); early stopping watches a
 held-out chronological tail of the training part.
 """
+
 from __future__ import annotations
 
 import copy
@@ -104,7 +105,7 @@ def fit_lstm(train: np.ndarray, cfg: LSTMConfig, seed: int) -> tuple[LSTMNet, di
     )
     loss_fn = nn.MSELoss()
     best, best_state, stale, epoch = float("inf"), copy.deepcopy(net.state_dict()), 0, 0
-    for epoch in range(1, cfg.epochs + 1):
+    for epoch in range(1, cfg.epochs + 1):  # noqa: B007 (read after the loop: the epochs run)
         net.train()
         order = rng.permutation(len(x_tr))
         for start in range(0, len(order), cfg.batch):

@@ -6,6 +6,7 @@ LSTM with a new seed while I > threshold, at most ``retries`` times, keeping the
 ``Predictor.evaluate`` and ``Predictor.candidates`` are pure functions of the stored history and
 parameters, so a saved and loaded model gives identical predictions.
 """
+
 from __future__ import annotations
 
 import logging
@@ -87,10 +88,12 @@ class Predictor:
         start = self.config.lstm.window
         if "arima_one_step" not in self.cache:
             self.cache["arima_one_step"] = arima.one_step(self.fits, z, start=start)
-        preds = np.stack([
-            lstm.one_step(self.net, z, start=start, window=self.config.lstm.window),
-            self.cache["arima_one_step"],
-        ])  # (2, 6N + 1 - start, F): row r predicts z[start + r]
+        preds = np.stack(
+            [
+                lstm.one_step(self.net, z, start=start, window=self.config.lstm.window),
+                self.cache["arima_one_step"],
+            ]
+        )  # (2, 6N + 1 - start, F): row r predicts z[start + r]
         errors = np.full((2, len(z), z.shape[1]), np.nan)
         errors[:, start:] = preds[:, :-1] - z[start:]
         return preds, errors, start
@@ -134,24 +137,35 @@ class Predictor:
         """
         n, z = self.n, self.normalised()
         _, errors, _ = self._one_step()
-        w = dynamic_weights(errors, np.array([len(z)]), self.config.fusion_window,
-                            self.config.weighting, self.config.critic_normalise)[0]
-        preds = np.stack([
-            lstm.forecast(self.net, z, self.config.lstm.window, n),
-            arima.forecast(self.fits, z, n),
-        ])
+        w = dynamic_weights(
+            errors, np.array([len(z)]), self.config.fusion_window, self.config.weighting, self.config.critic_normalise
+        )[0]
+        preds = np.stack(
+            [
+                lstm.forecast(self.net, z, self.config.lstm.window, n),
+                arima.forecast(self.fits, z, n),
+            ]
+        )
         fused = fuse(preds, w)
         return self.scaler.inverse(fused).reshape(n, self.robots, 4)
 
     def report(self) -> dict[str, Any]:
         """The model's report: per-model RMSE and I, weights, ARIMA orders, training time, seed."""
-        return {**self.info, "metrics": self.evaluate(), "arima_orders": [list(f.order) for f in self.fits],
-                "lstm": {"window": self.config.lstm.window, "hidden": self.config.lstm.hidden,
-                         "layers": self.config.lstm.layers}}
+        return {
+            **self.info,
+            "metrics": self.evaluate(),
+            "arima_orders": [list(f.order) for f in self.fits],
+            "lstm": {
+                "window": self.config.lstm.window,
+                "hidden": self.config.lstm.hidden,
+                "layers": self.config.lstm.layers,
+            },
+        }
 
 
-def fit(history: np.ndarray, config: ModelConfig | None = None, seed: int = 0,
-        generator: str = "unknown", progress=None) -> Predictor:
+def fit(
+    history: np.ndarray, config: ModelConfig | None = None, seed: int = 0, generator: str = "unknown", progress=None
+) -> Predictor:
     """Fit the LSTM-ARIMA model on a (6N, X, 4) history with the acceptance loop of Algorithm 1.
 
     Args:
@@ -183,8 +197,14 @@ def fit(history: np.ndarray, config: ModelConfig | None = None, seed: int = 0,
         net, summary = lstm.fit_lstm(train, config.lstm, attempt_seed)
         candidate = Predictor(config, history, scaler, net, fits, attempt_seed, cache=cache)
         value = candidate.evaluate()[f"fusion_{config.weighting}"]["indicator"]
-        attempts.append({"seed": attempt_seed, "indicator": value, "lstm_s": time.perf_counter() - t1,
-                         "epochs": int(summary["epochs"])})
+        attempts.append(
+            {
+                "seed": attempt_seed,
+                "indicator": value,
+                "lstm_s": time.perf_counter() - t1,
+                "epochs": int(summary["epochs"]),
+            }
+        )
         if best is None or value < best.info["indicator"]:
             best = candidate
             best.info = {"indicator": value}
@@ -193,12 +213,23 @@ def fit(history: np.ndarray, config: ModelConfig | None = None, seed: int = 0,
     assert best is not None
     accepted = best.info["indicator"] <= config.threshold
     if not accepted:
-        log.warning("no attempt reached I <= %.3f after %d retries; keeping the best (I = %.3f)",
-                    config.threshold, config.retries, best.info["indicator"])
+        log.warning(
+            "no attempt reached I <= %.3f after %d retries; keeping the best (I = %.3f)",
+            config.threshold,
+            config.retries,
+            best.info["indicator"],
+        )
     best.info = {
-        "generator": generator, "n": parts.n, "robots": history.shape[1], "seed": best.seed,
-        "accepted": accepted, "indicator": best.info["indicator"], "threshold": config.threshold,
-        "weighting": config.weighting, "attempts": attempts,
-        "train_s": time.perf_counter() - t0, "arima_s": arima_s,
+        "generator": generator,
+        "n": parts.n,
+        "robots": history.shape[1],
+        "seed": best.seed,
+        "accepted": accepted,
+        "indicator": best.info["indicator"],
+        "threshold": config.threshold,
+        "weighting": config.weighting,
+        "attempts": attempts,
+        "train_s": time.perf_counter() - t0,
+        "arima_s": arima_s,
     }
     return best

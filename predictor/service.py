@@ -16,6 +16,7 @@ flags; flags override the file, and ``--room FILE`` overrides the ``[room]`` tab
 `risnoma up` runs it as ``risnoma predictor --config <file> --connect <router> --run <run> --id 0``
 (``main(argv)``), or in-process as ``serve(Args(...), stop_event)``.
 """
+
 from __future__ import annotations
 
 import logging
@@ -23,8 +24,9 @@ import threading
 import time
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
+import tyro
 import zenoh
 
 from risnoma.bus.codec import encode
@@ -86,13 +88,13 @@ class PredictorConfig(ModelConfig):
 
 @dataclass
 class Args(RoleOptions):
-    """The LSTM-ARIMA endpoint predictor: fits, then serves candidate endpoint sets (`predictor report`: its RMSE table).
+    """The LSTM-ARIMA endpoint predictor: fits, then serves candidate endpoint sets (RMSE table: `predictor report`).
     Example: risnoma predictor --config deploy/local.toml   (or: risnoma predictor --out cands.json --no-serve)"""
 
-    room: Path | None = None
-    """room TOML whose free cells, bands, robots and separation the candidates snap to (its [room]
-    table or top-level fields); overrides the [room] table of --config (default: that table, or
-    the default room)."""
+    room: Annotated[
+        Path | None, tyro.conf.arg(help_behavior_hint="(default: the [room] table of --config, or the default room)")
+    ] = None
+    """room TOML ([room] table or top-level fields): the cells, bands, robots and separation candidates snap to."""
     predictor: PredictorConfig = field(default_factory=PredictorConfig)
     """the predictor's settings (the [predictor] table)."""
 
@@ -149,8 +151,14 @@ def _prepare(cfg: PredictorConfig, room_cfg, state: _State) -> None:
             log.info("loaded model %s (generator %s, N %d)", cfg.model, model.info.get("generator"), model.n)
         else:
             log.info("fitting on %s history, N=%d, seed %d", cfg.generator, cfg.n, cfg.seed)
-            history = generate(cfg.generator, cfg.n, robots=room_cfg.robots, seed=cfg.seed,
-                               start_band=room_cfg.start_band, goal_band=room_cfg.goal_band)
+            history = generate(
+                cfg.generator,
+                cfg.n,
+                robots=room_cfg.robots,
+                seed=cfg.seed,
+                start_band=room_cfg.start_band,
+                goal_band=room_cfg.goal_band,
+            )
             model = fit(history, cfg.model_config(), seed=cfg.seed, generator=cfg.generator, progress=log.info)
         if cfg.save is not None:
             from risnoma.predictor.store import save
@@ -163,9 +171,16 @@ def _prepare(cfg: PredictorConfig, room_cfg, state: _State) -> None:
             log.info("candidate sets written to %s", cfg.out)
         state.message, state.payload = msg, encode(msg)
         m = msg.report["metrics"]
-        log.info("ready: %d sets; test RMSE lstm %.4f arima %.4f fusion %.4f (I %.3f, accepted %s) in %.1f s",
-                 len(msg.sets), m["lstm"]["rmse"], m["arima"]["rmse"], m["fusion_critic"]["rmse"],
-                 msg.report["indicator"], msg.report["accepted"], msg.report.get("train_s", 0.0))
+        log.info(
+            "ready: %d sets; test RMSE lstm %.4f arima %.4f fusion %.4f (I %.3f, accepted %s) in %.1f s",
+            len(msg.sets),
+            m["lstm"]["rmse"],
+            m["arima"]["rmse"],
+            m["fusion_critic"]["rmse"],
+            msg.report["indicator"],
+            msg.report["accepted"],
+            msg.report.get("train_s", 0.0),
+        )
     except Exception as exc:  # noqa: BLE001  (any failure of the fit is reported, not raised in a thread)
         state.error = f"{type(exc).__name__}: {exc}"
         log.error("predictor failed: %s", state.error)
@@ -221,13 +236,21 @@ def _serve_queries(queryable: zenoh.Queryable, state: _State, key: str, counters
 
 
 def _metrics(state: _State, counters: dict[str, int], started: float) -> dict[str, Any]:
-    values: dict[str, Any] = {"ready": state.payload is not None, "failed": state.error is not None,
-                              "uptime_s": time.time() - started, **counters}
+    values: dict[str, Any] = {
+        "ready": state.payload is not None,
+        "failed": state.error is not None,
+        "uptime_s": time.time() - started,
+        **counters,
+    }
     if state.message is not None:
         rep = state.message.report
-        values.update(sets=len(state.message.sets), train_s=float(rep.get("train_s") or 0.0),
-                      indicator=float(rep["indicator"]), accepted=bool(rep["accepted"]),
-                      rmse_fusion=float(rep["metrics"][f"fusion_{rep['weighting']}"]["rmse"]))
+        values.update(
+            sets=len(state.message.sets),
+            train_s=float(rep.get("train_s") or 0.0),
+            indicator=float(rep["indicator"]),
+            accepted=bool(rep["accepted"]),
+            rmse_fusion=float(rep["metrics"][f"fusion_{rep['weighting']}"]["rmse"]),
+        )
     return values
 
 
@@ -252,8 +275,12 @@ def serve(args: Args, stop: threading.Event, room_cfg=None) -> int:
         publisher = role.publisher("endpoints", keys.endpoints())
         worker = threading.Thread(target=_prepare, args=(cfg, room_cfg, state), name="predictor-fit", daemon=True)
         worker.start()
-        answering = threading.Thread(target=_serve_queries, args=(queryable, state, keys.endpoints(), counters),
-                                     name="predictor-queries", daemon=True)
+        answering = threading.Thread(
+            target=_serve_queries,
+            args=(queryable, state, keys.endpoints(), counters),
+            name="predictor-queries",
+            daemon=True,
+        )
         answering.start()
         metrics = Every(cfg.metrics_every_s, now=0.0)  # the first at once
         while not stop.is_set():

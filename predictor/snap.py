@@ -6,6 +6,7 @@ end; robots are placed in index order, so a robot too close to an earlier one mo
 cell that satisfies the rule. The core takes the free mask and bands as plain arguments;
 ``snap_for_room`` reads them from the simulator's ``RoomConfig``.
 """
+
 from __future__ import annotations
 
 from typing import TYPE_CHECKING
@@ -41,15 +42,17 @@ def _place(points: np.ndarray, allowed: np.ndarray, cell: float, min_separation:
     nx, ny = allowed.shape
     centres_x = (np.arange(nx) + 0.5) * cell
     centres_y = (np.arange(ny) + 0.5) * cell
-    dist = (centres_x[:, None, None] - points[None, None, :, 0]) ** 2 \
-        + (centres_y[None, :, None] - points[None, None, :, 1]) ** 2  # (nx, ny, X)
+    dist = (centres_x[:, None, None] - points[None, None, :, 0]) ** 2 + (
+        centres_y[None, :, None] - points[None, None, :, 1]
+    ) ** 2  # (nx, ny, X)
     ix_grid, iy_grid = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
     ok = allowed.copy()
     cells = np.empty((len(points), 2), dtype=np.int64)
     for robot in range(len(points)):
         if not ok.any():
-            raise ValueError(f"no free cell left in the band for robot {robot} "
-                             f"at >= {min_separation} cells from the others")
+            raise ValueError(
+                f"no free cell left in the band for robot {robot} at >= {min_separation} cells from the others"
+            )
         flat = np.argmin(np.where(ok, dist[:, :, robot], np.inf))
         ix, iy = divmod(int(flat), ny)
         cells[robot] = ix, iy
@@ -96,8 +99,9 @@ def cell_centres(cells: np.ndarray, cell: float) -> np.ndarray:
     return (np.asarray(cells, dtype=np.float64) + 0.5) * cell
 
 
-def snap(sets: np.ndarray, free: np.ndarray, cell: float, start_band: Band, goal_band: Band,
-         min_separation: int = 2) -> np.ndarray:
+def snap(
+    sets: np.ndarray, free: np.ndarray, cell: float, start_band: Band, goal_band: Band, min_separation: int = 2
+) -> np.ndarray:
     """Snap (S, X, 4) pairs in metres to the centres (metres) of free, separated cells in the bands."""
     return cell_centres(snap_cells(sets, free, cell, start_band, goal_band, min_separation), cell)
 
@@ -108,12 +112,12 @@ def snap_for_room(sets: np.ndarray, cfg: RoomConfig | None = None) -> np.ndarray
 
     cfg = cfg or RoomConfig()
     geo = Geometry(cfg)
-    return snap(sets, geo.free, cfg.cell, cfg.start_band, cfg.goal_band,
-                getattr(cfg, "min_separation", 2))
+    return snap(sets, geo.free, cfg.cell, cfg.start_band, cfg.goal_band, getattr(cfg, "min_separation", 2))
 
 
-def check(cells: np.ndarray, free: np.ndarray, cell: float, start_band: Band, goal_band: Band,
-          min_separation: int = 2) -> list[str]:
+def check(
+    cells: np.ndarray, free: np.ndarray, cell: float, start_band: Band, goal_band: Band, min_separation: int = 2
+) -> list[str]:
     """Every broken rule of snapped (S, X, 4) cell indices, as readable lines (empty: all good)."""
     problems = []
     start_ok = free & band_mask(free.shape, cell, start_band, closed_top=False)

@@ -6,6 +6,7 @@ ARIMA orders and parameter names, seed, report). ``load`` re-creates the ARIMA m
 orders and parameters (``ARIMA(series, order).filter(params)`` when predicting), so loaded
 predictions are identical to the saved model's.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -51,10 +52,13 @@ def save(model: Predictor, path: str | Path) -> tuple[Path, Path]:
     tensors.update({f"arima.{c}": torch.as_tensor(f.params, dtype=torch.float64) for c, f in enumerate(model.fits)})
     save_file(tensors, str(tensors_path), metadata={"format": FORMAT, "version": str(VERSION)})
     meta = {
-        "format": FORMAT, "version": VERSION, "seed": model.seed,
+        "format": FORMAT,
+        "version": VERSION,
+        "seed": model.seed,
         "config": dataclasses.asdict(model.config),
-        "arima": [{"order": list(f.order), "trend": f.trend, "param_names": f.param_names, "aic": f.aic}
-                  for f in model.fits],
+        "arima": [
+            {"order": list(f.order), "trend": f.trend, "param_names": f.param_names, "aic": f.aic} for f in model.fits
+        ],
         "info": model.info,
     }
     json_path.write_text(json.dumps(_json_safe(meta), indent=1))
@@ -82,8 +86,10 @@ def load(path: str | Path) -> Predictor:
     except (OSError, json.JSONDecodeError, SafetensorError) as exc:
         raise ModelFileError(f"cannot read predictor model {tensors_path.with_suffix('')}: {exc}") from None
     if meta.get("format") != FORMAT or meta.get("version") != VERSION:
-        raise ModelFileError(f"{json_path}: not a {FORMAT} v{VERSION} model "
-                             f"(format {meta.get('format')!r}, version {meta.get('version')!r})")
+        raise ModelFileError(
+            f"{json_path}: not a {FORMAT} v{VERSION} model "
+            f"(format {meta.get('format')!r}, version {meta.get('version')!r})"
+        )
     try:
         config = _config(meta["config"])
         history = tensors["history"].numpy()
@@ -91,9 +97,16 @@ def load(path: str | Path) -> Predictor:
         net = lstm.LSTMNet(history.shape[1] * 4, config.lstm.hidden, config.lstm.layers, config.lstm.centre)
         net.load_state_dict({k[5:]: v for k, v in tensors.items() if k.startswith("lstm.")})
         net.eval()
-        fits = [arima.SeriesFit(order=tuple(a["order"]), trend=a["trend"], params=tensors[f"arima.{c}"].numpy(),
-                                param_names=list(a["param_names"]), aic=float(a["aic"] or np.nan))
-                for c, a in enumerate(meta["arima"])]
+        fits = [
+            arima.SeriesFit(
+                order=tuple(a["order"]),
+                trend=a["trend"],
+                params=tensors[f"arima.{c}"].numpy(),
+                param_names=list(a["param_names"]),
+                aic=float(a["aic"] or np.nan),
+            )
+            for c, a in enumerate(meta["arima"])
+        ]
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:
         raise ModelFileError(f"{tensors_path}: inconsistent predictor model ({exc})") from None
     if len(fits) != history.shape[1] * 4:

@@ -5,6 +5,7 @@ other processes on the same two cores, order selection measured 10x slower than 
 (19 s against 2 s for three series). ``torch.set_num_threads`` does not reach numpy's or scipy's
 OpenBLAS; threadpoolctl does.
 """
+
 from __future__ import annotations
 
 import logging

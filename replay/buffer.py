@@ -23,6 +23,7 @@ i.e. exact sampling priorities) and `state.json` (format, counters,
 cursor, alpha, the data file's sha256). It is written to a temporary folder and renamed into
 place; torchrl's own `dumps` is not used because it writes the whole capacity and a pickle.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -34,8 +35,8 @@ from pathlib import Path
 from typing import Any
 
 import safetensors.torch
-from safetensors.torch import load as load_safetensors  # bytes -> tensors; never a pickle
 import torch
+from safetensors.torch import load as load_safetensors  # bytes -> tensors; never a pickle
 from torchrl.data import LazyTensorStorage, TensorDictPrioritizedReplayBuffer
 
 from risnoma.bus.messages import PriorityUpdate, RunDims, SampleBatch, TransitionBatch
@@ -52,6 +53,8 @@ _DATA = "transitions.safetensors"
 _STATE = "state.json"
 _TREE = "_sum_tree"
 _KEYS = "_item_key"
+
+
 class CheckpointError(RuntimeError):
     """A replay checkpoint that cannot be read or does not fit this buffer; the text says why."""
 
@@ -61,8 +64,13 @@ def make_buffer(cfg: ReplayConfig, seed: int | None = None) -> TensorDictPriorit
     sampling `cfg.batch_size` by (p + eps) ** alpha with importance weights under "priority_weight"
     (the key `DQNLoss` reads); priorities come from the "priority" key. The one builder: the replay
     service and the single-process trainer both use it."""
-    rb = TensorDictPrioritizedReplayBuffer(alpha=cfg.alpha, beta=cfg.beta_start, storage=LazyTensorStorage(cfg.capacity),
-                                           batch_size=cfg.batch_size, priority_key=PRIORITY_KEY)
+    rb = TensorDictPrioritizedReplayBuffer(
+        alpha=cfg.alpha,
+        beta=cfg.beta_start,
+        storage=LazyTensorStorage(cfg.capacity),
+        batch_size=cfg.batch_size,
+        priority_key=PRIORITY_KEY,
+    )
     if seed is not None:
         rb.set_rng(torch.Generator().manual_seed(seed))
     return rb
@@ -151,8 +159,14 @@ class PrioritizedReplay:
         self.stale_updates += int((good & known & (slots < 0)).sum())
         if bad:
             self.ignored_indices += bad
-            log.warning("ignored %d priority update(s) from %s naming an item key never handed out (< %d) or "
-                        "with a bad priority (%d so far)", bad, msg.learner_id, self.inserted, self.ignored_indices)
+            log.warning(
+                "ignored %d priority update(s) from %s naming an item key never handed out (< %d) or "
+                "with a bad priority (%d so far)",
+                bad,
+                msg.learner_id,
+                self.inserted,
+                self.ignored_indices,
+            )
         if ok.any():
             self.rb.update_priority(slots[ok], priority[ok])
         return int(ok.sum())
@@ -173,12 +187,20 @@ class PrioritizedReplay:
         tmp.mkdir(parents=True)
         data = safetensors.torch.save(tensors, metadata={"format": FORMAT})
         (tmp / _DATA).write_bytes(data)
-        state = {"format": FORMAT, "version": FORMAT_VERSION, "size": n, "capacity": self.cfg.capacity,
-                 "cursor": writer_cursor(self.rb), "alpha": self.cfg.alpha,
-                 "obs_dim": self.dims.obs_dim, "nvec": list(self.dims.nvec),
-                 "sampled_batches": self.sampled_batches, "inserted": self.inserted,
-                 "sha256": hashlib.sha256(data).hexdigest(),
-                 "extra": extra or {}}
+        state = {
+            "format": FORMAT,
+            "version": FORMAT_VERSION,
+            "size": n,
+            "capacity": self.cfg.capacity,
+            "cursor": writer_cursor(self.rb),
+            "alpha": self.cfg.alpha,
+            "obs_dim": self.dims.obs_dim,
+            "nvec": list(self.dims.nvec),
+            "sampled_batches": self.sampled_batches,
+            "inserted": self.inserted,
+            "sha256": hashlib.sha256(data).hexdigest(),
+            "extra": extra or {},
+        }
         (tmp / _STATE).write_text(json.dumps(state, indent=1))
         old = path.with_name(f".{path.name}.old-{os.getpid()}")
         if path.exists():
@@ -209,11 +231,15 @@ class PrioritizedReplay:
             raise CheckpointError(f"{path}: {_DATA} is not valid safetensors ({exc})") from None
         n = int(state.get("size", -1))
         if [state.get("obs_dim"), state.get("nvec")] != [self.dims.obs_dim, list(self.dims.nvec)]:
-            raise CheckpointError(f"{path}: written for obs_dim={state.get('obs_dim')} nvec={state.get('nvec')}, "
-                                  f"this run has obs_dim={self.dims.obs_dim} nvec={list(self.dims.nvec)}")
+            raise CheckpointError(
+                f"{path}: written for obs_dim={state.get('obs_dim')} nvec={state.get('nvec')}, "
+                f"this run has obs_dim={self.dims.obs_dim} nvec={list(self.dims.nvec)}"
+            )
         if state.get("capacity") != self.cfg.capacity:
-            raise CheckpointError(f"{path}: written with capacity {state.get('capacity')}, this replay has "
-                                  f"{self.cfg.capacity} (item keys map to slots by capacity)")
+            raise CheckpointError(
+                f"{path}: written with capacity {state.get('capacity')}, this replay has "
+                f"{self.cfg.capacity} (item keys map to slots by capacity)"
+            )
         if not 0 <= n <= self.cfg.capacity:
             raise CheckpointError(f"{path}: holds {n} transitions, capacity is {self.cfg.capacity}")
         self._check_tensors(path, tensors, n)

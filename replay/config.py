@@ -1,8 +1,12 @@
 """Settings of the replay role (`[replay]` table of the system config, or `risnoma replay` flags)."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Annotated
+
+import tyro
 
 
 @dataclass
@@ -32,8 +36,8 @@ class ReplayConfig:
     ack_every_s: float = 1.0
     """Acknowledgements are repeated this often even when nothing changed (late joiners); an actor's
     liveliness token appearing is acknowledged at once (it waits for an ack before it numbers a batch)."""
-    checkpoint_dir: Path | None = None
-    """Where the buffer is checkpointed (and restored from at start); none: no checkpoints."""
+    checkpoint_dir: Annotated[Path | None, tyro.conf.arg(help_behavior_hint="(default: none, no checkpoints)")] = None
+    """Where the buffer is checkpointed (and restored from at start)."""
     checkpoint_every_s: float = 180.0
     """Seconds between checkpoints (one is also written at shutdown)."""
     max_message_bytes: int = 16 << 20
@@ -54,8 +58,8 @@ class ReplayConfig:
     (actors re-send unacknowledged batches; the learner asks again for batches it waits for)."""
     metrics_every_s: float = 1.0
     """Seconds between metrics messages."""
-    seed: int | None = None
-    """Seed of the sampler's random generator (none: nondeterministic)."""
+    seed: Annotated[int | None, tyro.conf.arg(help_behavior_hint="(default: none, nondeterministic)")] = None
+    """Seed of the sampler's random generator."""
 
     def beta_at(self, progress: float) -> float:
         """The importance-sampling exponent at `progress` in [0, 1] of its schedule: linear from
@@ -68,8 +72,10 @@ class ReplayConfig:
         if self.capacity <= 0 or self.batch_size <= 0:
             raise ValueError(f"capacity ({self.capacity}) and batch_size ({self.batch_size}) must be > 0")
         if not 0.0 <= self.alpha or not 0.0 <= self.beta_start <= 1.0 or not 0.0 <= self.beta_end <= 1.0:
-            raise ValueError(f"need alpha >= 0 and betas in [0, 1] (alpha={self.alpha}, "
-                             f"beta_start={self.beta_start}, beta_end={self.beta_end})")
+            raise ValueError(
+                f"need alpha >= 0 and betas in [0, 1] (alpha={self.alpha}, "
+                f"beta_start={self.beta_start}, beta_end={self.beta_end})"
+            )
         if self.samples_per_insert <= 0 or self.error_buffer < 0 or self.min_size < 0:
             raise ValueError("samples_per_insert must be > 0, error_buffer and min_size >= 0")
         if not self.ack_every_s > 0:

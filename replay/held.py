@@ -7,6 +7,7 @@ batches may already be arriving, so holes get filled out of order. A batch whose
 range is a duplicate; acknowledgements carry the last few ranges, and an actor forgets every
 batch they cover.
 """
+
 from __future__ import annotations
 
 import bisect

@@ -9,6 +9,7 @@ and it would leave actors hanging in a blocking `put` at shutdown. When learners
 `samples_per_insert` asks for, the ratio simply falls below its target; `ratio_ok` in the metrics
 says whether it is inside [spi - error_buffer / inserts, spi + error_buffer / inserts].
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass

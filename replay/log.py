@@ -12,6 +12,7 @@ which the replay checkpoints early). No pickle: the records are the bus's own me
 A record cut by a crash (short, or its CRC does not match) ends the segment it is in: what comes
 before it is replayed, the rest of that file is cut off (counted in `torn`).
 """
+
 from __future__ import annotations
 
 import logging
@@ -126,8 +127,9 @@ class DurableLog:
 
     def _tear(self, path: Path, good: int, what: str) -> None:
         self.torn += 1
-        log.warning("%s: %s at byte %d (a crash while writing): replaying what came before, cutting the rest",
-                    path, what, good)
+        log.warning(
+            "%s: %s at byte %d (a crash while writing): replaying what came before, cutting the rest", path, what, good
+        )
         if path != self._path(self.index):
             os.truncate(path, good)
 

@@ -16,6 +16,7 @@ acknowledged and re-send it when a (restarted) replay's liveliness token appears
 last checkpoint, then replays the log since it: buffer, priorities, the limiter's counters and the
 duplicate filter come back as they were at the last fsync.
 """
+
 from __future__ import annotations
 
 import logging
@@ -30,17 +31,17 @@ from typing import Any
 import zenoh
 
 from risnoma.bus.codec import BusDecodeError, decode, encode
-from risnoma.bus.wire import batch_identity
 from risnoma.bus.keys import Keys
 from risnoma.bus.messages import Ack, Demand, PriorityUpdate, RunDims, TransitionBatch
 from risnoma.bus.process import STOP_DEADLINE_S, setup_process
 from risnoma.bus.role import Every, Inbox, Rejects, Role
 from risnoma.bus.roles import RoleOptions, parse_role_args, room_table
 from risnoma.bus.session import open_session_or_log
+from risnoma.bus.wire import batch_identity
 from risnoma.replay.buffer import CheckpointError, PrioritizedReplay, find_checkpoint
 from risnoma.replay.config import ReplayConfig
-from risnoma.replay.limiter import RateLimiter
 from risnoma.replay.held import HeldSeqs
+from risnoma.replay.limiter import RateLimiter
 from risnoma.replay.log import DurableLog
 
 log = logging.getLogger("risnoma.replay")
@@ -85,8 +86,9 @@ class ReplayService:
         self.counters: Counter[str] = Counter()
         self.restored = 0
         # (kind, key, bytes) from the subscribers' callbacks, bounded by the bytes it holds
-        self._inbox = Inbox(max_bytes=self.cfg.max_inbox_mib << 20, size=lambda item: len(item[2]) + 64,
-                            kind=lambda item: item[0])
+        self._inbox = Inbox(
+            max_bytes=self.cfg.max_inbox_mib << 20, size=lambda item: len(item[2]) + 64, kind=lambda item: item[0]
+        )
         self._batch_pubs: dict[str, zenoh.Publisher] = {}
         self._rate_mark = (time.monotonic(), 0, 0)
         self._rates = {"inserts_per_s": 0.0, "samples_per_s": 0.0}
@@ -133,8 +135,14 @@ class ReplayService:
         self.accepted_by_actor.update({str(k): int(v) for k, v in extra.get("accepted_by_actor", {}).items()})
         self.duplicates.update({str(k): int(v) for k, v in extra.get("duplicates", {}).items()})
         self.restored = len(self.buffer)
-        log.info("restored %d transitions from %s (limiter: %d inserted, %d sampled; %d batches sampled)",
-                 self.restored, found, self.limiter.inserts, self.limiter.samples, self.buffer.sampled_batches)
+        log.info(
+            "restored %d transitions from %s (limiter: %d inserted, %d sampled; %d batches sampled)",
+            self.restored,
+            found,
+            self.limiter.inserts,
+            self.limiter.samples,
+            self.buffer.sampled_batches,
+        )
         self._log_from = int(extra.get("log_from", 0))
 
     def replay_log(self) -> int:
@@ -174,20 +182,30 @@ class ReplayService:
         self.durable = self.held.last()
         self.counters["log_replayed"] = n
         if n:
-            log.info("replayed %d log records from segment %d on: %d transitions stored, streams of %d actor(s)",
-                     n, start, len(self.buffer), len(self.held.ranges))
+            log.info(
+                "replayed %d log records from segment %d on: %d transitions stored, streams of %d actor(s)",
+                n,
+                start,
+                len(self.buffer),
+                len(self.held.ranges),
+            )
         return n
 
     def subscribe(self) -> None:
         """Declare the three subscribers (their callbacks only enqueue the bytes) and the watch on
         actors' tokens."""
+
         def handler(kind: str):
             def enqueue(sample: zenoh.Sample) -> None:
                 self._inbox.offer((kind, str(sample.key_expr), sample.payload.to_bytes()))
+
             return enqueue
 
-        for kind, key in (("transitions", self.keys.transitions_all()), ("demand", self.keys.demand_all()),
-                          ("priorities", self.keys.priorities())):
+        for kind, key in (
+            ("transitions", self.keys.transitions_all()),
+            ("demand", self.keys.demand_all()),
+            ("priorities", self.keys.priorities()),
+        ):
             self._subs.append(self.role.subscriber(kind, key, handler(kind)))
         # Before the replay's own token: an actor that sees it and starts is acknowledged at once.
         self._actors_up = self.role.watch_alive("actor", zenoh.handlers.RingChannel(1))  # never blocks Zenoh
@@ -200,13 +218,16 @@ class ReplayService:
         """Validate and apply one received message."""
         try:
             if kind == "transitions":
-                msg = decode(data, expected=TransitionBatch, dims=self.dims, max_bytes=self.cfg.max_message_bytes,
-                             source=source)
+                msg = decode(
+                    data, expected=TransitionBatch, dims=self.dims, max_bytes=self.cfg.max_message_bytes, source=source
+                )
                 if source != "log" and source.rsplit("/", 1)[-1] != msg.actor_id:
                     raise ValueError(f"a batch of actor {msg.actor_id!r} on another actor's key")
                 if source != "log" and msg.seq > time.time() * 1e6 + _SEQ_SKEW_US:
-                    raise ValueError(f"batch seq {msg.seq} lies in the future (actors number batches from "
-                                     "their start time in microseconds)")
+                    raise ValueError(
+                        f"batch seq {msg.seq} lies in the future (actors number batches from "
+                        "their start time in microseconds)"
+                    )
                 if msg.actor_id in self._seen or len(self._seen) < _MAX_ACTORS:
                     self._seen[msg.actor_id] = time.monotonic()
                 if (msg.actor_id, msg.seq) in self.held:  # a re-sent batch this replay holds
@@ -238,8 +259,11 @@ class ReplayService:
             self._reject(source, exc, control=kind != "transitions")
             if kind == "transitions" and source != "log":  # say so to its sender, who would keep it otherwise
                 ident = batch_identity(data)
-                if (ident is not None and source.rsplit("/", 1)[-1] == ident[0]
-                        and (ident[0] in self._seen or len(self._seen) < _MAX_ACTORS)):
+                if (
+                    ident is not None
+                    and source.rsplit("/", 1)[-1] == ident[0]
+                    and (ident[0] in self._seen or len(self._seen) < _MAX_ACTORS)
+                ):
                     self.refused.add(*ident)
                     self._seen[ident[0]] = time.monotonic()
 
@@ -251,8 +275,15 @@ class ReplayService:
     def sync(self, force: bool = False) -> None:
         """fsync the log when due (then what it holds is durable) and acknowledge per actor."""
         now = time.monotonic()
-        if self.log is not None and self.log.unsynced and (force or self.log.unsynced >= self.cfg.log_sync_every_n
-                                                            or now - self._synced >= self.cfg.log_sync_every_s):
+        if (
+            self.log is not None
+            and self.log.unsynced
+            and (
+                force
+                or self.log.unsynced >= self.cfg.log_sync_every_n
+                or now - self._synced >= self.cfg.log_sync_every_s
+            )
+        ):
             self.log.sync()
             self._synced = now
         if self.log is None or not self.log.unsynced:  # everything appended is on disk (or no log: in memory)
@@ -308,34 +339,59 @@ class ReplayService:
         now = time.monotonic()
         t0, i0, s0 = self._rate_mark
         if now - t0 >= 0.5:
-            self._rates = {"inserts_per_s": (self.counters["inserts"] - i0) / (now - t0),
-                           "samples_per_s": (self.limiter.samples - s0) / (now - t0)}
+            self._rates = {
+                "inserts_per_s": (self.counters["inserts"] - i0) / (now - t0),
+                "samples_per_s": (self.limiter.samples - s0) / (now - t0),
+            }
             self._rate_mark = (now, self.counters["inserts"], self.limiter.samples)
 
     def snapshot(self) -> dict[str, Any]:
         """The flat counters (metrics and status share them)."""
         self._update_rates()
         c = self.counters
-        return {"size": len(self.buffer), "stored": len(self.buffer), "capacity": self.cfg.capacity,
-                "inserts": c["inserts"], "messages": c["messages"], **self._rates,
-                "samples": self.limiter.samples - self._samples_at_start, "batches_sent": c["batches_sent"],
-                "rejected": self.rejects.by_what["message"], "rejected_control": self.rejects.by_what["control message"],
-                "ratio": self.limiter.ratio, "ratio_ok": self.limiter.ratio_ok,
-                "limiter_inserts": self.limiter.inserts, "limiter_samples": self.limiter.samples,
-                "priority_updates": c["priority_updates"], "priority_ignored": self.buffer.ignored_indices,
-                "priority_stale": self.buffer.stale_updates,
-                "credits": sum(self.credits.values()), "backlog": len(self._inbox), "inbox_bytes": self._inbox.bytes,
-                "inbox_dropped": sum(self._inbox.dropped.values()), "beta": self.buffer.beta,
-                "restored": self.restored,
-                "checkpoints": c["checkpoints"], "duplicates": sum(self.duplicates.values()), "log_replayed": c["log_replayed"], "log_bad": c["log_bad"],
-                "log_torn": self.log.torn if self.log is not None else 0, "log_bytes": self._log_bytes}
+        return {
+            "size": len(self.buffer),
+            "stored": len(self.buffer),
+            "capacity": self.cfg.capacity,
+            "inserts": c["inserts"],
+            "messages": c["messages"],
+            **self._rates,
+            "samples": self.limiter.samples - self._samples_at_start,
+            "batches_sent": c["batches_sent"],
+            "rejected": self.rejects.by_what["message"],
+            "rejected_control": self.rejects.by_what["control message"],
+            "ratio": self.limiter.ratio,
+            "ratio_ok": self.limiter.ratio_ok,
+            "limiter_inserts": self.limiter.inserts,
+            "limiter_samples": self.limiter.samples,
+            "priority_updates": c["priority_updates"],
+            "priority_ignored": self.buffer.ignored_indices,
+            "priority_stale": self.buffer.stale_updates,
+            "credits": sum(self.credits.values()),
+            "backlog": len(self._inbox),
+            "inbox_bytes": self._inbox.bytes,
+            "inbox_dropped": sum(self._inbox.dropped.values()),
+            "beta": self.buffer.beta,
+            "restored": self.restored,
+            "checkpoints": c["checkpoints"],
+            "duplicates": sum(self.duplicates.values()),
+            "log_replayed": c["log_replayed"],
+            "log_bad": c["log_bad"],
+            "log_torn": self.log.torn if self.log is not None else 0,
+            "log_bytes": self._log_bytes,
+        }
 
     def status(self) -> dict[str, Any]:
         """Counters for the status file: the snapshot plus per-actor and per-source tables."""
-        return {**self.snapshot(), "accepted_by_actor": dict(self.accepted_by_actor),
-                "inbox_dropped_by_kind": dict(self._inbox.dropped),
-                "duplicates_by_actor": dict(self.duplicates), "acked_by_actor": dict(self.durable),
-                "rejected_by_source": dict(self.rejects.by_source), "credits_by_learner": dict(self.credits)}
+        return {
+            **self.snapshot(),
+            "accepted_by_actor": dict(self.accepted_by_actor),
+            "inbox_dropped_by_kind": dict(self._inbox.dropped),
+            "duplicates_by_actor": dict(self.duplicates),
+            "acked_by_actor": dict(self.durable),
+            "rejected_by_source": dict(self.rejects.by_source),
+            "credits_by_learner": dict(self.credits),
+        }
 
     def metrics(self) -> dict[str, Any]:
         """Flat metrics: the snapshot plus `accepted.<actor_id>`."""
@@ -347,8 +403,13 @@ class ReplayService:
             return
         started = time.monotonic()
         log_from = self.log.roll() if self.log is not None else 0  # what comes next goes past the checkpoint
-        extra = {"limiter": self.limiter.state(), "held": self.held.state(), "accepted_by_actor": dict(self.accepted_by_actor),
-                 "duplicates": dict(self.duplicates), "log_from": log_from}
+        extra = {
+            "limiter": self.limiter.state(),
+            "held": self.held.state(),
+            "accepted_by_actor": dict(self.accepted_by_actor),
+            "duplicates": dict(self.duplicates),
+            "log_from": log_from,
+        }
         try:
             self.buffer.save(self.cfg.checkpoint_dir, extra=extra)
         except OSError as exc:
@@ -359,8 +420,12 @@ class ReplayService:
             self.log.drop_before(log_from)
             self._log_bytes = 0
         self.counters["checkpoints"] += 1
-        log.info("checkpointed %d transitions to %s (%.2f s)", len(self.buffer), self.cfg.checkpoint_dir,
-                 time.monotonic() - started)
+        log.info(
+            "checkpointed %d transitions to %s (%.2f s)",
+            len(self.buffer),
+            self.cfg.checkpoint_dir,
+            time.monotonic() - started,
+        )
 
     # ---- loop ----------------------------------------------------------------------
     def run(self, stop: threading.Event) -> None:
@@ -378,8 +443,10 @@ class ReplayService:
                 role.write_status(self.status())
             if metrics.due():
                 role.publish_metrics(self.metrics())
-            if checkpoint.due() or (self._log_bytes > self.cfg.max_log_mib << 20
-                                    and time.monotonic() - self._checkpoint_failed > _CHECKPOINT_RETRY_S):
+            if checkpoint.due() or (
+                self._log_bytes > self.cfg.max_log_mib << 20
+                and time.monotonic() - self._checkpoint_failed > _CHECKPOINT_RETRY_S
+            ):
                 self.checkpoint()
                 checkpoint.last = time.monotonic()
         # What has arrived is applied and checkpointed before anything of Zenoh is torn down, so a
@@ -403,9 +470,15 @@ class ReplayService:
         final = self.status()
         role.write_status(final, final=True)
         role.publish_metrics(self.metrics())
-        log.info("stopped: %d stored, %d inserted from %d actor(s), %d rejected, %d batches sent, ratio %.2f",
-                 final["stored"], final["inserts"], len(self.accepted_by_actor), final["rejected"],
-                 final["batches_sent"], final["ratio"])
+        log.info(
+            "stopped: %d stored, %d inserted from %d actor(s), %d rejected, %d batches sent, ratio %.2f",
+            final["stored"],
+            final["inserts"],
+            len(self.accepted_by_actor),
+            final["rejected"],
+            final["batches_sent"],
+            final["ratio"],
+        )
 
 
 def run_dims(args: Args) -> RunDims:
@@ -436,8 +509,13 @@ def main(argv: list[str]) -> int:
             service.replay_log()
             service.subscribe()
             service.role.alive()  # after subscribing: "ready"
-            log.info("replay up: capacity %d, min size %d, %g samples per insert, batch %d, run %s",
-                     args.replay.capacity, args.replay.min_size, args.replay.samples_per_insert,
-                     args.replay.batch_size, args.bus.run)
+            log.info(
+                "replay up: capacity %d, min size %d, %g samples per insert, batch %d, run %s",
+                args.replay.capacity,
+                args.replay.min_size,
+                args.replay.samples_per_insert,
+                args.replay.batch_size,
+                args.bus.run,
+            )
             service.run(stop)
     return 0

@@ -9,6 +9,7 @@ writer's cursor (the FIFO overwrite order of a full buffer after a restore); its
 `tests/test_replay_torchrl_state.py` checks each against torchrl's observable behaviour, so an
 upgrade that changes them fails there, loudly, and not in a checkpoint.
 """
+
 from __future__ import annotations
 
 import torch

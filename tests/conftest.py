@@ -1,4 +1,5 @@
 """Shared test set-up: one torch thread per test process (two cores are shared by everything)."""
+
 from __future__ import annotations
 
 import os

@@ -5,6 +5,7 @@ fully masked branches, and every producer: greedy, epsilon-greedy, the baselines
 conversions name the branch of an invalid action instead of failing in a gather; the loss's
 double-DQN target takes one action per branch when the next state's values tie.
 """
+
 from __future__ import annotations
 
 import pytest
@@ -15,12 +16,12 @@ from tensordict import TensorDict
 
 from risnoma.actors.room import RoomConfig, RoomEnv, greedy_policy, random_policy, shortest_policy
 from risnoma.actors.room.policies import rate_aware_policy
-from risnoma.policy.actions import ActionError, allowed, indices_from_one_hot, one_hot_from_indices
-from risnoma.policy.config import LearnerConfig
 from risnoma.learner.loss import Learner
-from risnoma.policy.network import MASKED_VALUE, BranchingQNet, make_explore_policy, make_q_policy
 from risnoma.learner.synthetic import NVEC_DEFAULT as NVEC
 from risnoma.learner.synthetic import OBS_DIM_DEFAULT as OBS
+from risnoma.policy.actions import ActionError, allowed, indices_from_one_hot, one_hot_from_indices
+from risnoma.policy.config import LearnerConfig
+from risnoma.policy.network import MASKED_VALUE, BranchingQNet, make_explore_policy, make_q_policy
 
 NETS = ("zero", "equal_advantages", "huge", "random")
 
@@ -55,7 +56,9 @@ def _masks(n: int, seed: int, p_empty: float) -> torch.Tensor:
 
 def _assert_valid(action: torch.Tensor, mask: torch.Tensor) -> None:
     assert set(action.unique().tolist()) <= {0, 1}
-    for d, (part, m) in enumerate(zip(action.split(list(NVEC), -1), allowed(mask, NVEC).split(list(NVEC), -1))):
+    for d, (part, m) in enumerate(
+        zip(action.split(list(NVEC), -1), allowed(mask, NVEC).split(list(NVEC), -1), strict=True)
+    ):
         assert bool((part.sum(-1) == 1).all()), f"branch {d} without exactly one choice"
         assert not bool((part.bool() & ~m).any()), f"branch {d}: a masked choice taken"
     index = indices_from_one_hot(action, NVEC)
@@ -63,13 +66,19 @@ def _assert_valid(action: torch.Tensor, mask: torch.Tensor) -> None:
 
 
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(kind=st.sampled_from(NETS), seed=st.integers(0, 10_000), p_empty=st.sampled_from([0.0, 0.2, 1.0]),
-       eps=st.sampled_from([0.0, 0.5, 1.0]), dueling=st.booleans())
+@given(
+    kind=st.sampled_from(NETS),
+    seed=st.integers(0, 10_000),
+    p_empty=st.sampled_from([0.0, 0.2, 1.0]),
+    eps=st.sampled_from([0.0, 0.5, 1.0]),
+    dueling=st.booleans(),
+)
 def test_every_learned_action_is_one_valid_choice_per_branch(kind, seed, p_empty, eps, dueling) -> None:
     n = 64
     mask = _masks(n, seed, p_empty)
-    td = TensorDict(observation=torch.randn(n, OBS, generator=torch.Generator().manual_seed(seed)),
-                    action_mask=mask, batch_size=[n])
+    td = TensorDict(
+        observation=torch.randn(n, OBS, generator=torch.Generator().manual_seed(seed)), action_mask=mask, batch_size=[n]
+    )
     q_policy = make_q_policy(_net(kind, seed, dueling))
     greedy = q_policy(td.clone())
     _assert_valid(greedy["action"], mask)
@@ -102,12 +111,21 @@ def test_double_dqn_target_takes_one_action_when_next_values_tie() -> None:
         learner.net.value.bias.fill_(2.0)  # every q_d = 2 / D, joint Q = 2
     learner.loss.target_value_network_params.update_(learner.loss.value_network_params.data)
     mask = torch.ones(n, sum(NVEC), dtype=torch.bool)
-    batch = TensorDict({
-        "observation": torch.randn(n, OBS), "action_mask": mask,
-        "action": one_hot_from_indices(torch.zeros(n, len(NVEC), dtype=torch.long), NVEC),
-        "next": {"observation": torch.randn(n, OBS), "action_mask": mask, "reward": torch.ones(n, 1),
-                 "done": torch.zeros(n, 1, dtype=torch.bool), "terminated": torch.zeros(n, 1, dtype=torch.bool)},
-    }, batch_size=[n])
+    batch = TensorDict(
+        {
+            "observation": torch.randn(n, OBS),
+            "action_mask": mask,
+            "action": one_hot_from_indices(torch.zeros(n, len(NVEC), dtype=torch.long), NVEC),
+            "next": {
+                "observation": torch.randn(n, OBS),
+                "action_mask": mask,
+                "reward": torch.ones(n, 1),
+                "done": torch.zeros(n, 1, dtype=torch.bool),
+                "terminated": torch.zeros(n, 1, dtype=torch.bool),
+            },
+        },
+        batch_size=[n],
+    )
     prio = learner.priorities(batch)
     # target = 1 + 0.9 * 2 = 2.8, Q(s, a) = 2: |TD| = 0.8 (the summed ties would give far more)
     assert torch.allclose(prio, torch.full((n,), 0.8), atol=1e-5), prio
@@ -152,9 +170,9 @@ def test_env_names_the_branch_of_an_invalid_action() -> None:
 def test_vectorised_branch_argmax_and_mask_opening_match_the_branch_loops() -> None:
     """BranchGreedy's one-pass argmax and the network's matmul mask opening give exactly what the
     per-branch loops give (torchrl's split/argmax/cat and `policy.actions.allowed`), ties included."""
-    from risnoma.policy.actions import allowed
     from torchrl.data import MultiOneHot
 
+    from risnoma.policy.actions import allowed
     from risnoma.policy.network import BranchGreedy, BranchingQNet
 
     nvec = (8, 8, 5, 4, 1, 3)

@@ -1,5 +1,6 @@
 """The actor as a real process on a router-mode session: weights by get and by put, garbage weights
 rejected, every batch decodes, and the count received equals the status file's sent_transitions."""
+
 from __future__ import annotations
 
 import signal
@@ -23,6 +24,8 @@ from risnoma.bus.testing import free_port
 from risnoma.policy.config import LearnerConfig
 from risnoma.policy.network import BranchingQNet
 
+pytestmark = pytest.mark.xdist_group("processes")  # starts processes: all such tests share one worker
+
 DIMS = RunDims(23, (8, 8, 8, 8, 5, 5, 5, 4, 4, 4))
 RUN = "actortest"
 KEYS = Keys(RUN)
@@ -40,8 +43,25 @@ class Bus:
 
     def actor(self, tmp: Path, *flags: str) -> tuple[subprocess.Popen[bytes], Path]:
         status = tmp / "actor.json"
-        cmd = [sys.executable, "-m", "risnoma.deploy.cli", "actor", "--connect", f"tcp/127.0.0.1:{self.port}", "--run", RUN,
-               "--status-file", str(status), "--envs", "4", "--batch", "32", "--connect-timeout-s", "10", *flags]
+        cmd = [
+            sys.executable,
+            "-m",
+            "risnoma.deploy.cli",
+            "actor",
+            "--connect",
+            f"tcp/127.0.0.1:{self.port}",
+            "--run",
+            RUN,
+            "--status-file",
+            str(status),
+            "--envs",
+            "4",
+            "--batch",
+            "32",
+            "--connect-timeout-s",
+            "10",
+            *flags,
+        ]
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
         self.procs.append(proc)
         return proc, status
@@ -83,8 +103,9 @@ def _weights(version: int, seed: int) -> bytes:
 
 
 def _decoded(samples: list[zenoh.Sample]) -> list[TransitionBatch]:
-    return [decode(s.payload.to_bytes(), expected=TransitionBatch, dims=DIMS, source=str(s.key_expr))
-            for s in list(samples)]
+    return [
+        decode(s.payload.to_bytes(), expected=TransitionBatch, dims=DIMS, source=str(s.key_expr)) for s in list(samples)
+    ]
 
 
 def _serve(session: zenoh.Session, key: str, payload: bytes, stop: threading.Event) -> zenoh.Queryable:
@@ -99,6 +120,7 @@ def _serve(session: zenoh.Session, key: str, payload: bytes, stop: threading.Eve
                 continue
             query.reply(key, payload)
             query.drop()
+
     threading.Thread(target=loop, daemon=True).start()
     return queryable
 
@@ -106,39 +128,79 @@ def _serve(session: zenoh.Session, key: str, payload: bytes, stop: threading.Eve
 def test_actor_follows_weights_rejects_garbage_and_counts_exactly(bus: Bus, tmp_path: Path) -> None:
     stop = threading.Event()
     from risnoma.actors.room import RoomConfig, RoomEnv
+
     sets = RoomEnv(RoomConfig.from_dict({}), batch_size=[1]).draw_endpoint_sets(3).tolist()
-    queryables = [_serve(bus.session, KEYS.weights(), _weights(1, 1), stop),
-                  _serve(bus.session, KEYS.endpoints(), encode(Endpoints(sets, {"model": "test"})), stop)]
+    queryables = [
+        _serve(bus.session, KEYS.weights(), _weights(1, 1), stop),
+        _serve(bus.session, KEYS.endpoints(), encode(Endpoints(sets, {"model": "test"})), stop),
+    ]
     try:
         proc, status = bus.actor(tmp_path, "--max-steps", "1000000", "--weights-timeout-s", "20")
+
         def acting_with_v1() -> bool:
             c = _counters(status)
             return c.get("weights_version") == 1 and c.get("sent_batches", 0) >= 2
+
         assert _wait(acting_with_v1, 40, proc), f"actor never acted with version 1: {_counters(status)}"
         put = dict(**qos("weights", for_put=True))
         bad_shape = encode(Weights(5, {"heads.weight": torch.zeros(3, 3)}, "testlearner"))
         for garbage in (b"not a weights message", bad_shape):
             n = _counters(status).get("weights_rejected", 0)
-            assert _wait(lambda: (bus.session.put(KEYS.weights(), garbage, **put), time.sleep(0.3),
-                                  _counters(status)["weights_rejected"] > n)[-1], 20, proc), "garbage not rejected"
+            assert _wait(
+                lambda garbage=garbage, n=n: (
+                    bus.session.put(KEYS.weights(), garbage, **put),
+                    time.sleep(0.3),
+                    _counters(status)["weights_rejected"] > n,
+                )[-1],
+                20,
+                proc,
+            ), "garbage not rejected"
         after_garbage = _counters(status)
         assert after_garbage["weights_version"] == 1
         assert _wait(lambda: _counters(status)["sent_batches"] > after_garbage["sent_batches"] + 2, 20, proc)
-        assert _wait(lambda: (bus.session.put(KEYS.weights(), _weights(2, 2), **put), time.sleep(0.3),
-                              _counters(status)["weights_version"] == 2)[-1], 20, proc), "version 2 not taken"
+        assert _wait(
+            lambda: (
+                bus.session.put(KEYS.weights(), _weights(2, 2), **put),
+                time.sleep(0.3),
+                _counters(status)["weights_version"] == 2,
+            )[-1],
+            20,
+            proc,
+        ), "version 2 not taken"
         assert _wait(lambda: 2 in {int(v) for b in _decoded(bus.samples) for v in b.data["weights_version"]}, 20, proc)
         # An outsider's weights with a version far ahead (the freeze attack): refused, counted.
         n = _counters(status)["weights_rejected"]
-        assert _wait(lambda: (bus.session.put(KEYS.weights(), _weights(10**9, 9), **put), time.sleep(0.3),
-                              _counters(status)["weights_rejected"] > n)[-1], 20, proc), "forged version taken"
+        assert _wait(
+            lambda: (
+                bus.session.put(KEYS.weights(), _weights(10**9, 9), **put),
+                time.sleep(0.3),
+                _counters(status)["weights_rejected"] > n,
+            )[-1],
+            20,
+            proc,
+        ), "forged version taken"
         assert _counters(status)["weights_version"] == 2
-        assert _wait(lambda: (bus.session.put(KEYS.weights(), _weights(3, 3), **put), time.sleep(0.3),
-                              _counters(status)["weights_version"] == 3)[-1], 20, proc), "real version 3 not taken"
+        assert _wait(
+            lambda: (
+                bus.session.put(KEYS.weights(), _weights(3, 3), **put),
+                time.sleep(0.3),
+                _counters(status)["weights_version"] == 3,
+            )[-1],
+            20,
+            proc,
+        ), "real version 3 not taken"
         # A learner that restarts from an older checkpoint (its token appears again): followed.
         token = bus.session.liveliness().declare_token(KEYS.alive("learner", "0"))
         try:
-            assert _wait(lambda: (bus.session.put(KEYS.weights(), _weights(1, 4), **put), time.sleep(0.3),
-                                  _counters(status)["weights_version"] == 1)[-1], 20, proc), "restarted learner ignored"
+            assert _wait(
+                lambda: (
+                    bus.session.put(KEYS.weights(), _weights(1, 4), **put),
+                    time.sleep(0.3),
+                    _counters(status)["weights_version"] == 1,
+                )[-1],
+                20,
+                proc,
+            ), "restarted learner ignored"
         finally:
             token.undeclare()
         proc.send_signal(signal.SIGINT)
@@ -169,8 +231,19 @@ def test_actor_follows_weights_rejects_garbage_and_counts_exactly(bus: Bus, tmp_
 
 
 def test_actor_without_learner_or_predictor_runs_to_max_steps(bus: Bus, tmp_path: Path) -> None:
-    proc, status = bus.actor(tmp_path, "--max-steps", "50", "--weights-timeout-s", "0", "--id", "2",
-                             "--max-actors", "3", "--endpoints-timeout-s", "0.2")
+    proc, status = bus.actor(
+        tmp_path,
+        "--max-steps",
+        "50",
+        "--weights-timeout-s",
+        "0",
+        "--id",
+        "2",
+        "--max-actors",
+        "3",
+        "--endpoints-timeout-s",
+        "0.2",
+    )
     out = proc.communicate(timeout=60)[0].decode()
     assert proc.returncode == 0, out
     c = read_status(status)["counters"]  # type: ignore[index]
@@ -180,19 +253,22 @@ def test_actor_without_learner_or_predictor_runs_to_max_steps(bus: Bus, tmp_path
     assert sum(len(b) for b in batches) == 192
     assert all(bool((b.data["weights_version"] == -1).all()) for b in batches)
     assert c["weights_versions"] == [-1] and c["endpoints_source"] == "uniform"
-    assert c["epsilon"] == pytest.approx(0.4 ** 8)
+    assert c["epsilon"] == pytest.approx(0.4**8)
     assert out.count("drawing endpoints uniformly") == 1 and "random initial weights" in out
 
 
 def test_actor_builds_the_network_of_the_learner_table(bus: Bus, tmp_path: Path) -> None:
     config = tmp_path / "system.toml"
-    config.write_text('[actor]\nenvs = 2\nbatch = 8\nmax_steps = 20\nweights_timeout_s = 20.0\n'
-                      '[learner]\nalgo = "dqn"\nhidden = [32]\n')
+    config.write_text(
+        "[actor]\nenvs = 2\nbatch = 8\nmax_steps = 20\nweights_timeout_s = 20.0\n"
+        '[learner]\nalgo = "dqn"\nhidden = [32]\n'
+    )
     torch.manual_seed(3)
     net = BranchingQNet(DIMS.obs_dim, DIMS.nvec, (32,), dueling=False)
     stop = threading.Event()
-    queryable = _serve(bus.session, KEYS.weights(),
-                       encode(Weights(7, {k: v.clone() for k, v in net.state_dict().items()}, "l0")), stop)
+    queryable = _serve(
+        bus.session, KEYS.weights(), encode(Weights(7, {k: v.clone() for k, v in net.state_dict().items()}, "l0")), stop
+    )
     try:
         proc, status = bus.actor(tmp_path, "--config", str(config), "--envs", "2", "--batch", "8")
         out = proc.communicate(timeout=60)[0].decode()
@@ -209,19 +285,37 @@ def test_actor_builds_the_network_of_the_learner_table(bus: Bus, tmp_path: Path)
 
 def test_actor_exits_1_when_the_bus_is_unreachable(tmp_path: Path) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    proc = subprocess.run([sys.executable, "-m", "risnoma.deploy.cli", "actor", "--connect", endpoint,
-                           "--connect-timeout-s", "0.5", "--id", "1"], capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "risnoma.deploy.cli",
+            "actor",
+            "--connect",
+            endpoint,
+            "--connect-timeout-s",
+            "0.5",
+            "--id",
+            "1",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert proc.returncode == 1
     assert f"could not reach a zenoh router or peer at {endpoint}" in proc.stderr and "actor/1" in proc.stderr
 
 
 def test_two_actors_started_at_once_without_ids_take_distinct_ones(bus: Bus, tmp_path: Path) -> None:
-    started = [bus.actor(tmp_path / name, "--max-steps", "20", "--weights-timeout-s", "0", "--endpoints-timeout-s",
-                         "0.2") for name in ("a", "b") if (tmp_path / name).mkdir() is None]
+    started = [
+        bus.actor(tmp_path / name, "--max-steps", "20", "--weights-timeout-s", "0", "--endpoints-timeout-s", "0.2")
+        for name in ("a", "b")
+        if (tmp_path / name).mkdir() is None
+    ]
     outs = [proc.communicate(timeout=90)[0].decode() for proc, _ in started]
     assert all(proc.returncode == 0 for proc, _ in started), outs
     counters = [read_status(status)["counters"] for _, status in started]  # type: ignore[index]
-    assert sorted(c["epsilon"] for c in counters) == pytest.approx([0.4 ** 2, 0.4])  # ids 0 and 1 of M = 8
+    assert sorted(c["epsilon"] for c in counters) == pytest.approx([0.4**2, 0.4])  # ids 0 and 1 of M = 8
     assert _wait(lambda: len(bus.samples) >= sum(c["sent_batches"] for c in counters), 10)
     assert {str(s.key_expr) for s in bus.samples} == {KEYS.transitions("0"), KEYS.transitions("1")}
 
@@ -236,6 +330,10 @@ def test_actor_refuses_an_id_another_live_actor_holds(bus: Bus, tmp_path: Path) 
 
 @pytest.mark.parametrize("ident", ["-1", "07", "²", "a"])
 def test_actor_refuses_an_id_that_is_not_a_plain_number(ident: str) -> None:
-    proc = subprocess.run([sys.executable, "-m", "risnoma.deploy.cli", "actor", "--id", ident,
-                           "--connect-timeout-s", "1"], capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-m", "risnoma.deploy.cli", "actor", "--id", ident, "--connect-timeout-s", "1"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 2 and "must be a non-negative integer" in proc.stdout + proc.stderr

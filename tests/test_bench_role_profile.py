@@ -1,5 +1,6 @@
 """bench/role_profile.py's reading of py-spy's collapsed stacks: which of our functions a sample
 is charged to, and which package it was in."""
+
 from __future__ import annotations
 
 import importlib.util
@@ -25,8 +26,12 @@ def test_samples_are_charged_to_our_deepest_function_and_the_leaf_package() -> N
     stacks = role_profile.parse_raw(RAW)
     assert len(stacks) == 5  # the malformed line is skipped
     s = role_profile.summarise(stacks, seconds=1.0, rate=100.0)
-    assert dict(s["ours"]) == {"learner/loss.py Learner.update": 0.30, "policy/network.py BranchingQNet.q_values": 0.15,
-                               "bus/codec.py decode": 0.05, "(outside risnoma)": 0.10}
+    assert dict(s["ours"]) == {
+        "learner/loss.py Learner.update": 0.30,
+        "policy/network.py BranchingQNet.q_values": 0.15,
+        "bus/codec.py decode": 0.05,
+        "(outside risnoma)": 0.10,
+    }
     assert dict(s["leaf"]) == {"torch": 0.45, "risnoma": 0.05, "python": 0.10}
     assert s["python"] == pytest.approx(0.60)  # the thread-only line has no Python frame: not running Python
     assert s["threads"] == {"MainThread": 0.50, "Thread-1 (pyo3-closure)": 0.10}

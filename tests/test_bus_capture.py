@@ -1,4 +1,5 @@
 """Capture: record a known stream, read it back byte-identical; a killed recorder; inspect; play."""
+
 from __future__ import annotations
 
 import json
@@ -24,17 +25,32 @@ from risnoma.bus.reading import Capture
 from risnoma.bus.session import BusConfig, open_session
 from risnoma.bus.testing import free_port, sample_messages, stop_process, transition_batch
 
+pytestmark = pytest.mark.xdist_group("processes")  # starts processes: all such tests share one worker
+
 CLI = [sys.executable, "-m", "risnoma.deploy.cli"]
-KIND_KEY = {"risnoma.TransitionBatch": "transitions", "risnoma.SampleBatch": "batches",
-            "risnoma.PriorityUpdate": "priorities", "risnoma.Weights": "weights", "risnoma.Demand": "demand",
-            "risnoma.Endpoints": "endpoints", "risnoma.Metrics": "metrics", "risnoma.Ack": "acks"}
+KIND_KEY = {
+    "risnoma.TransitionBatch": "transitions",
+    "risnoma.SampleBatch": "batches",
+    "risnoma.PriorityUpdate": "priorities",
+    "risnoma.Weights": "weights",
+    "risnoma.Demand": "demand",
+    "risnoma.Endpoints": "endpoints",
+    "risnoma.Metrics": "metrics",
+    "risnoma.Ack": "acks",
+}
 
 
 def _key(keys: Keys, schema: str, i: int = 0) -> str:
-    return {"transitions": keys.transitions(f"a{i % 2}"), "batches": keys.batches("l0"),
-            "priorities": keys.priorities(), "weights": keys.weights(), "demand": keys.demand("l0"),
-            "endpoints": keys.endpoints(), "metrics": keys.metrics("actor", str(i % 2)),
-            "acks": keys.acks()}[KIND_KEY[schema]]
+    return {
+        "transitions": keys.transitions(f"a{i % 2}"),
+        "batches": keys.batches("l0"),
+        "priorities": keys.priorities(),
+        "weights": keys.weights(),
+        "demand": keys.demand("l0"),
+        "endpoints": keys.endpoints(),
+        "metrics": keys.metrics("actor", str(i % 2)),
+        "acks": keys.acks(),
+    }[KIND_KEY[schema]]
 
 
 def _stop(proc: subprocess.Popen[bytes]) -> None:
@@ -114,8 +130,9 @@ def test_round_trip_with_plain_mcap_reader(recorded: tuple[str, Path, list[tuple
         for schema, channel, message in reader.iter_messages(log_time_order=False):
             got[channel.topic].append(message.data)
             assert schema is not None and schema.name == {
-                "transitions": "risnoma.TransitionBatch", "metrics": "risnoma.Metrics"}.get(
-                    kind_of_key(channel.topic) or "", schema.name)
+                "transitions": "risnoma.TransitionBatch",
+                "metrics": "risnoma.Metrics",
+            }.get(kind_of_key(channel.topic) or "", schema.name)
             assert message.publish_time > 0 and message.log_time >= message.publish_time - 10**9
             if schema.name == "risnoma.Metrics":
                 assert channel.message_encoding == "json" and schema.encoding == "jsonschema"
@@ -123,8 +140,9 @@ def test_round_trip_with_plain_mcap_reader(recorded: tuple[str, Path, list[tuple
     assert got == sent  # byte-identical, on the right channel, in order
 
 
-def test_inspect_summary_show_export(recorded: tuple[str, Path, list[tuple[str, bytes]]], tmp_path: Path,
-                                     capsys: pytest.CaptureFixture[str]) -> None:
+def test_inspect_summary_show_export(
+    recorded: tuple[str, Path, list[tuple[str, bytes]]], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     _, path, stream = recorded
     assert inspect_main([str(path)]) == 0
     text = capsys.readouterr().out
@@ -169,12 +187,15 @@ def test_inspect_counts_invalid_messages(endpoint: str, tmp_path: Path, capsys: 
     assert "is not an MCAP file" in capsys.readouterr().err
 
 
-def test_killed_recorder_leaves_readable_prefix_then_play(endpoint: str, tmp_path: Path,
-                                                          capsys: pytest.CaptureFixture[str]) -> None:
+def test_killed_recorder_leaves_readable_prefix_then_play(
+    endpoint: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     keys, path = Keys("kill"), tmp_path / "killed.mcap"
     stream = [(keys.transitions(f"a{i % 2}"), encode(transition_batch(8, seed=i, seq=i))) for i in range(300)]
-    rec = subprocess.Popen(CLI + ["record", "--connect", endpoint, "--run", "kill", "--out", str(path),
-                                  "--chunk-kib", "16"], stderr=subprocess.DEVNULL)
+    rec = subprocess.Popen(
+        CLI + ["record", "--connect", endpoint, "--run", "kill", "--out", str(path), "--chunk-kib", "16"],
+        stderr=subprocess.DEVNULL,
+    )
     try:
         with _session(endpoint, "kill") as ps:
             _publish(ps, stream)
@@ -197,9 +218,14 @@ def test_killed_recorder_leaves_readable_prefix_then_play(endpoint: str, tmp_pat
         received: list[tuple[str, bytes]] = []
         # A trivial callback keeps up with a fast replay (a bounded channel left undrained would not).
         sub = sub_session.declare_subscriber(
-            keys.everything(), lambda s: received.append((str(s.key_expr), s.payload.to_bytes())))
-        play = subprocess.run(CLI + ["play", str(path), "--fast", "--connect", endpoint, "--run", "kill"],
-                              capture_output=True, text=True, timeout=60)
+            keys.everything(), lambda s: received.append((str(s.key_expr), s.payload.to_bytes()))
+        )
+        play = subprocess.run(
+            CLI + ["play", str(path), "--fast", "--connect", endpoint, "--run", "kill"],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
         assert play.returncode == 0, play.stderr
         assert f"played {len(prefix)} messages" in play.stderr
 
@@ -214,9 +240,27 @@ def test_play_with_timing_and_topic_filter(recorded: tuple[str, Path, list[tuple
     want = [(k, d) for k, d in stream if k == keys.demand("l0")]
     with _session(endpoint, "rt") as s:
         got: list[tuple[str, bytes]] = []
-        sub = s.declare_subscriber(keys.everything(), lambda smp: got.append((str(smp.key_expr), smp.payload.to_bytes())))
-        play = subprocess.run(CLI + ["play", str(path), "--rate", "50", "--connect", endpoint, "--topics",
-                                     keys.demand_all(), "--to-run", "rt"], capture_output=True, text=True, timeout=60)
+        sub = s.declare_subscriber(
+            keys.everything(), lambda smp: got.append((str(smp.key_expr), smp.payload.to_bytes()))
+        )
+        play = subprocess.run(
+            CLI
+            + [
+                "play",
+                str(path),
+                "--rate",
+                "50",
+                "--connect",
+                endpoint,
+                "--topics",
+                keys.demand_all(),
+                "--to-run",
+                "rt",
+            ],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
         assert play.returncode == 0, play.stderr
         assert _wait(lambda: len(got) >= len(want))
         sub.undeclare()

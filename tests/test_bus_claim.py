@@ -1,6 +1,7 @@
 """Free ids through liveliness (`bus.claim`) and the fleet view from the bus (`deploy.fleet`,
 `risnoma status`): processes starting at once get distinct ids, a freed id is reused, a held id is
 refused; the fleet lists who is alive with their latest metrics and shrugs off forged messages."""
+
 from __future__ import annotations
 
 import json
@@ -21,6 +22,8 @@ from risnoma.bus.messages import Metrics
 from risnoma.bus.session import BusConfig, open_session
 from risnoma.bus.testing import free_port
 from risnoma.deploy.fleet import Fleet
+
+pytestmark = pytest.mark.xdist_group("processes")  # starts processes: all such tests share one worker
 
 RUN = "claimtest"
 KEYS = Keys(RUN)
@@ -106,7 +109,9 @@ def test_fleet_lists_members_with_metrics_and_counts_forged_messages(router: Rou
     assert _wait(lambda: any(r.ok for r in watcher.liveliness().get(KEYS.alive_all(), timeout=1.0)), 5)
     fleet = Fleet(watcher, KEYS)
     late = member.liveliness().declare_token(KEYS.alive("actor", "5"))
-    assert _wait(lambda: {(m.role, m.ident) for m in fleet.members() if m.alive} == {("replay", "0"), ("actor", "5")}, 5)
+    assert _wait(
+        lambda: {(m.role, m.ident) for m in fleet.members() if m.alive} == {("replay", "0"), ("actor", "5")}, 5
+    )
     good = encode(Metrics("actor", "5", time.time(), {"steps_per_s": 123.0, "sent_transitions": 4096}))
     forged_who = encode(Metrics("learner", "0", time.time(), {"updates": 10**9}))  # claims to be someone else
     outsider.put(KEYS.metrics("actor", "5"), good)
@@ -114,7 +119,9 @@ def test_fleet_lists_members_with_metrics_and_counts_forged_messages(router: Rou
     outsider.put(KEYS.metrics("actor", "5"), b"\x00garbage")
     outsider.put(KEYS.metrics("actor", "5"), b"x" * (1 << 20))
     outsider.put(KEYS.metrics("actor", "5"), good)
-    assert _wait(lambda: fleet.rejected >= 2 and any(m.metrics.get("sent_transitions") == 4096 for m in fleet.members()), 5)
+    assert _wait(
+        lambda: fleet.rejected >= 2 and any(m.metrics.get("sent_transitions") == 4096 for m in fleet.members()), 5
+    )
     assert ("learner", "0") not in {(m.role, m.ident) for m in fleet.members()}
     late.undeclare()
     assert _wait(lambda: not next(m for m in fleet.members() if m.role == "actor").alive, 5)
@@ -127,13 +134,33 @@ def test_status_command_prints_the_fleet_as_json(router: Router, tmp_path: Path)
     member = router.client()
     token = member.liveliness().declare_token(KEYS.alive("learner", "0"))
     member.put(KEYS.metrics("learner", "0"), encode(Metrics("learner", "0", time.time(), {"updates": 7})))
-    proc = subprocess.run([sys.executable, "-m", "risnoma.deploy.cli", "status", "--connect", router.endpoint,
-                           "--run", RUN, "--json", "--wait-s", "1"], capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "risnoma.deploy.cli",
+            "status",
+            "--connect",
+            router.endpoint,
+            "--run",
+            RUN,
+            "--json",
+            "--wait-s",
+            "1",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert proc.returncode == 0, proc.stderr[-2000:]
     doc = json.loads(proc.stdout.strip().splitlines()[-1])
     assert doc["run"] == RUN
     assert [(m["role"], m["id"], m["alive"]) for m in doc["members"]] == [("learner", "0", True)]
     token.undeclare()
-    bad = subprocess.run([sys.executable, "-m", "risnoma.deploy.cli", "status", "--connect", router.endpoint,
-                          "--run", "bad/run"], capture_output=True, text=True, timeout=60)
+    bad = subprocess.run(
+        [sys.executable, "-m", "risnoma.deploy.cli", "status", "--connect", router.endpoint, "--run", "bad/run"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert bad.returncode == 2 and bad.stderr.startswith("risnoma status:")

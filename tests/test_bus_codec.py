@@ -1,4 +1,5 @@
 """Codec: every message type round-trips; every kind of bad input is rejected with its own reason."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -12,7 +13,7 @@ from hypothesis import strategies as st
 
 from risnoma.bus.codec import BusDecodeError, decode, encode, schema_of
 from risnoma.bus.keys import KEY_SPECS, KEY_TABLE, Keys, kind_of_key, qos
-from risnoma.bus.messages import (Demand, Metrics, PriorityUpdate, RunDims, SampleBatch, TransitionBatch, Weights)
+from risnoma.bus.messages import Demand, Metrics, PriorityUpdate, RunDims, SampleBatch, TransitionBatch, Weights
 from risnoma.bus.schemas import JSON_SCHEMAS, schema_record
 from risnoma.bus.testing import messages_equal, sample_messages, transition_batch
 
@@ -46,7 +47,7 @@ def test_round_trip_of_views_sharing_storage() -> None:
 def _retensor(data: bytes, changes: dict[str, torch.Tensor | None]) -> bytes:
     """Re-pack a safetensors message with some tensors replaced or (None) removed."""
     n = int.from_bytes(data[:8], "little")
-    meta = json.loads(data[8:8 + n])["__metadata__"]
+    meta = json.loads(data[8 : 8 + n])["__metadata__"]
     tensors = safetensors.torch.load(data)
     for k, t in changes.items():
         if t is None:
@@ -58,7 +59,7 @@ def _retensor(data: bytes, changes: dict[str, torch.Tensor | None]) -> bytes:
 
 def _remeta(data: bytes, **meta: str) -> bytes:
     n = int.from_bytes(data[:8], "little")
-    old = json.loads(data[8:8 + n])["__metadata__"]
+    old = json.loads(data[8 : 8 + n])["__metadata__"]
     return safetensors.torch.save(safetensors.torch.load(data), metadata={**old, **meta})
 
 
@@ -66,9 +67,9 @@ TB = encode(MESSAGES[0])
 B = len(MESSAGES[0])
 ACTION = MESSAGES[0].data["action"]
 TWO_CHOICES = ACTION.clone()
-TWO_CHOICES[2, sum(DIMS.nvec[:4]):sum(DIMS.nvec[:5])] = True  # branch 4: every choice at once (a tie)
+TWO_CHOICES[2, sum(DIMS.nvec[:4]) : sum(DIMS.nvec[:5])] = True  # branch 4: every choice at once (a tie)
 NO_CHOICE = ACTION.clone()
-NO_CHOICE[2, sum(DIMS.nvec[:4]):sum(DIMS.nvec[:5])] = False
+NO_CHOICE[2, sum(DIMS.nvec[:4]) : sum(DIMS.nvec[:5])] = False
 
 INVALID = {
     "corrupted": (b"\x13" * 40 + TB[40:], "neither safetensors nor JSON"),
@@ -78,37 +79,63 @@ INVALID = {
     "wrong_schema": (_remeta(TB, schema="risnoma.Nope"), "unknown schema 'risnoma.Nope'"),
     "wrong_version": (_remeta(TB, version="1"), "version 1 is not supported"),
     "missing_key": (_retensor(TB, {"next.reward": None}), "tensors missing ['next.reward']"),
-    "renamed_key": (_retensor(TB, {"next.reward": None, "reward": torch.zeros(B, 1)}),
-                    "tensors missing ['next.reward'], unexpected ['reward']"),
+    "renamed_key": (
+        _retensor(TB, {"next.reward": None, "reward": torch.zeros(B, 1)}),
+        "tensors missing ['next.reward'], unexpected ['reward']",
+    ),
     "missing_meta": (_remeta(TB, seq="x"), "metadata 'seq' is not an integer"),
     "wrong_dtype": (_retensor(TB, {"action": ACTION.int()}), "action has dtype torch.int32"),
     "inconsistent_shapes": (_retensor(TB, {"next.reward": torch.zeros(B + 1, 1)}), "next.reward has shape [9, 1]"),
-    "wrong_obs_dim": (_retensor(TB, {"observation": torch.zeros(B, 5), "next.observation": torch.zeros(B, 5)}),
-                      "observation has shape [8, 5]"),
+    "wrong_obs_dim": (
+        _retensor(TB, {"observation": torch.zeros(B, 5), "next.observation": torch.zeros(B, 5)}),
+        "observation has shape [8, 5]",
+    ),
     "nan": (_retensor(TB, {"next.reward": torch.full((B, 1), float("nan"))}), "next.reward holds NaN"),
-    "two_choices_in_a_branch": (_retensor(TB, {"action": TWO_CHOICES}),
-                                "action[2] has 5 choices in branch 4 (of size 5); exactly one per branch"),
+    "two_choices_in_a_branch": (
+        _retensor(TB, {"action": TWO_CHOICES}),
+        "action[2] has 5 choices in branch 4 (of size 5); exactly one per branch",
+    ),
     "no_choice_in_a_branch": (_retensor(TB, {"action": NO_CHOICE}), "action[2] has 0 choices in branch 4"),
     "zero_priority": (_retensor(TB, {"priority": torch.zeros(B)}), "priority must be > 0"),
-    "terminated_not_done": (_retensor(TB, {"next.terminated": torch.ones(B, 1, dtype=torch.bool),
-                                           "next.done": torch.zeros(B, 1, dtype=torch.bool)}),
-                            "next.terminated is set where next.done is not"),
-    "json_nan": (b'{"schema":"risnoma.Metrics","version":1,"role":"a","ident":"0","time":NaN,"values":{}}',
-                 "NaN, which is not a finite number"),
+    "terminated_not_done": (
+        _retensor(
+            TB,
+            {"next.terminated": torch.ones(B, 1, dtype=torch.bool), "next.done": torch.zeros(B, 1, dtype=torch.bool)},
+        ),
+        "next.terminated is set where next.done is not",
+    ),
+    "json_nan": (
+        b'{"schema":"risnoma.Metrics","version":1,"role":"a","ident":"0","time":NaN,"values":{}}',
+        "NaN, which is not a finite number",
+    ),
     "json_missing": (b'{"schema":"risnoma.Demand","version":1,"learner_id":"l0"}', "fields missing ['credits']"),
-    "json_negative_credits": (b'{"schema":"risnoma.Demand","version":1,"learner_id":"l0","credits":-1}',
-                              "credits must be an integer >= 0"),
-    "json_wrong_version": (b'{"schema":"risnoma.Demand","version":7,"learner_id":"l0","credits":1}',
-                           "version 7 is not supported"),
+    "json_negative_credits": (
+        b'{"schema":"risnoma.Demand","version":1,"learner_id":"l0","credits":-1}',
+        "credits must be an integer >= 0",
+    ),
+    "json_wrong_version": (
+        b'{"schema":"risnoma.Demand","version":7,"learner_id":"l0","credits":1}',
+        "version 7 is not supported",
+    ),
     "json_not_object": (b"[1, 2]", "neither safetensors nor JSON"),
-    "ack_range_backwards": (b'{"schema":"risnoma.Ack","version":1,"replay_id":"r0","acked":{"0":[[5,2]]},"refused":{}}',
-                            "has lo > hi"),
-    "ack_negative": (b'{"schema":"risnoma.Ack","version":1,"replay_id":"r0","acked":{"0":[[-1,2]]},"refused":{}}',
-                     "lo must be an integer >= 0"),
-    "ack_not_a_range": (b'{"schema":"risnoma.Ack","version":1,"replay_id":"r0","acked":{"0":[7]},"refused":{}}',
-                        "a range must be [lo, hi]"),
-    "ack_too_many_ranges": (b'{"schema":"risnoma.Ack","version":1,"replay_id":"r0","acked":{"0":['
-                            + b",".join([b"[1,1]"] * 65) + b"]},\"refused\":{}}", "at most 64 ranges"),
+    "ack_range_backwards": (
+        b'{"schema":"risnoma.Ack","version":1,"replay_id":"r0","acked":{"0":[[5,2]]},"refused":{}}',
+        "has lo > hi",
+    ),
+    "ack_negative": (
+        b'{"schema":"risnoma.Ack","version":1,"replay_id":"r0","acked":{"0":[[-1,2]]},"refused":{}}',
+        "lo must be an integer >= 0",
+    ),
+    "ack_not_a_range": (
+        b'{"schema":"risnoma.Ack","version":1,"replay_id":"r0","acked":{"0":[7]},"refused":{}}',
+        "a range must be [lo, hi]",
+    ),
+    "ack_too_many_ranges": (
+        b'{"schema":"risnoma.Ack","version":1,"replay_id":"r0","acked":{"0":['
+        + b",".join([b"[1,1]"] * 65)
+        + b']},"refused":{}}',
+        "at most 64 ranges",
+    ),
 }
 
 
@@ -193,12 +220,21 @@ SEEDS = [encode(m) for m in MESSAGES]
 
 
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(seed=st.sampled_from(SEEDS), pos=st.integers(0, 10**6), junk=st.binary(min_size=1, max_size=16),
-       cut=st.integers(0, 10**6), mode=st.sampled_from(["flip", "insert", "truncate", "splice"]))
+@given(
+    seed=st.sampled_from(SEEDS),
+    pos=st.integers(0, 10**6),
+    junk=st.binary(min_size=1, max_size=16),
+    cut=st.integers(0, 10**6),
+    mode=st.sampled_from(["flip", "insert", "truncate", "splice"]),
+)
 def test_fuzz_mutated_messages(seed: bytes, pos: int, junk: bytes, cut: int, mode: str) -> None:
     i = pos % len(seed)
-    data = {"flip": seed[:i] + junk + seed[i + len(junk):], "insert": seed[:i] + junk + seed[i:],
-            "truncate": seed[: cut % len(seed)], "splice": seed[:i] + seed[cut % len(seed):]}[mode]
+    data = {
+        "flip": seed[:i] + junk + seed[i + len(junk) :],
+        "insert": seed[:i] + junk + seed[i:],
+        "truncate": seed[: cut % len(seed)],
+        "splice": seed[:i] + seed[cut % len(seed) :],
+    }[mode]
     try:
         decode(data, dims=DIMS, source="fuzz")
     except BusDecodeError:
@@ -215,15 +251,22 @@ def test_fuzz_random_bytes(data: bytes) -> None:
         pass
 
 
-JSONISH = st.recursive(st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=8),
-                       lambda c: st.lists(c, max_size=4) | st.dictionaries(st.text(max_size=8), c, max_size=4),
-                       max_leaves=20)
+JSONISH = st.recursive(
+    st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=8),
+    lambda c: st.lists(c, max_size=4) | st.dictionaries(st.text(max_size=8), c, max_size=4),
+    max_leaves=20,
+)
 
 
 @settings(max_examples=300, deadline=None)
-@given(schema=st.sampled_from(["risnoma.Demand", "risnoma.Endpoints", "risnoma.Metrics", "x"]),
-       fields=st.dictionaries(st.sampled_from(["learner_id", "credits", "sets", "report", "role", "ident", "time",
-                                               "values", "version"]), JSONISH, max_size=8))
+@given(
+    schema=st.sampled_from(["risnoma.Demand", "risnoma.Endpoints", "risnoma.Metrics", "x"]),
+    fields=st.dictionaries(
+        st.sampled_from(["learner_id", "credits", "sets", "report", "role", "ident", "time", "values", "version"]),
+        JSONISH,
+        max_size=8,
+    ),
+)
 def test_fuzz_json_messages(schema: str, fields: dict[str, object]) -> None:
     body = {"schema": schema, "version": 1, **fields}
     try:

@@ -1,5 +1,6 @@
 """The role skeleton and the key table as wiring: declarations the table does not give a role are
 refused at start, `up`'s start and stop order comes from the table, timers and reject counting."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -14,6 +15,8 @@ from risnoma.bus.role import Every, Rejects, Role, WiringError
 from risnoma.deploy.snapshot import ChildState, RunSnapshot
 from risnoma.deploy.summary import build_summary
 from risnoma.deploy.view import LiveView
+
+pytestmark = pytest.mark.xdist_group("processes")  # starts processes: all such tests share one worker
 
 KEYS = Keys("wiring")
 
@@ -109,17 +112,33 @@ def test_rejects_count_by_what_and_source_and_log_the_first_few(caplog: pytest.L
 
 def _child(name: str, crashes: tuple[str, ...] = (), stop: dict | None = None) -> ChildState:
     role, ident = name.split("-")
-    return ChildState(name=name, role=role, ident=ident, pid=None, alive=False, returncode=0, restart_in_s=None,
-                      restarts=len(crashes), crashes=crashes, log_path=Path(f"/logs/{name}.log"),
-                      stop=stop or {"exit": 0, "clean": True, "why": "stopped cleanly"},
-                      docs=({"counters": {"sent_transitions": 64, "env_steps": 64}},))
+    return ChildState(
+        name=name,
+        role=role,
+        ident=ident,
+        pid=None,
+        alive=False,
+        returncode=0,
+        restart_in_s=None,
+        restarts=len(crashes),
+        crashes=crashes,
+        log_path=Path(f"/logs/{name}.log"),
+        stop=stop or {"exit": 0, "clean": True, "why": "stopped cleanly"},
+        docs=({"counters": {"sent_transitions": 64, "env_steps": 64}},),
+    )
 
 
 def test_the_view_and_the_summary_read_a_snapshot(tmp_path: Path) -> None:
-    snap = RunSnapshot(run="r", out=tmp_path, capture=None, budget="3 min", elapsed_s=12.0,
-                       children=(_child("actor-0", crashes=("killed by SIGKILL",)), _child("replay-0")),
-                       events=("actor-0 killed by SIGKILL; log /logs/actor-0.log; restart in 1 s",),
-                       problems=("actor-0 crashed (killed by SIGKILL); restarted; log /logs/actor-0.log",))
+    snap = RunSnapshot(
+        run="r",
+        out=tmp_path,
+        capture=None,
+        budget="3 min",
+        elapsed_s=12.0,
+        children=(_child("actor-0", crashes=("killed by SIGKILL",)), _child("replay-0")),
+        events=("actor-0 killed by SIGKILL; log /logs/actor-0.log; restart in 1 s",),
+        problems=("actor-0 crashed (killed by SIGKILL); restarted; log /logs/actor-0.log",),
+    )
     summary = build_summary(snap)
     assert not summary["ok"] and summary["problems"] == list(snap.problems)
     assert summary["actors"]["0"]["sent"] == 64 and summary["restarts"] == {"actor-0": 1, "replay-0": 0}

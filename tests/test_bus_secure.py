@@ -4,6 +4,7 @@ The router is the real `risnoma router --secure DIR` process; the clients are pl
 of this process holding one role's certificate each (or none, or another CA's), as an outsider's
 client would.
 """
+
 from __future__ import annotations
 
 import json
@@ -21,7 +22,7 @@ from risnoma.bus.secure import IDENTITIES, ROLES, init, rules_for
 from risnoma.bus.session import BusConfig, BusConnectError, BusSecurity, open_session
 from risnoma.bus.testing import free_port, stop_process
 
-pytestmark = pytest.mark.timeout(180)
+pytestmark = [pytest.mark.timeout(180), pytest.mark.xdist_group("processes")]
 RUN = "sec"
 
 
@@ -36,9 +37,21 @@ def folder(tmp_path_factory) -> Path:
 def router(folder):  # type: ignore[no-untyped-def]
     """`risnoma router --secure DIR` on a free loopback port; yields its tls/ endpoint."""
     port = free_port()
-    proc = subprocess.Popen([sys.executable, "-m", "risnoma.deploy.cli", "router", "--secure", str(folder),
-                             "--listen", f"tcp/127.0.0.1:{port}"], stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "risnoma.deploy.cli",
+            "router",
+            "--secure",
+            str(folder),
+            "--listen",
+            f"tcp/127.0.0.1:{port}",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     endpoint = f"tls/127.0.0.1:{port}"
     try:
         open_session(_bus(folder, endpoint, timeout=60.0), "observer").close()  # up and answering
@@ -48,12 +61,17 @@ def router(folder):  # type: ignore[no-untyped-def]
 
 
 def _bus(folder: Path | None, endpoint: str, timeout: float = 5.0, **security: str) -> BusConfig:
-    return BusConfig(connect=[endpoint], connect_timeout_s=timeout, run=RUN,
-                     security=BusSecurity(secure=str(folder) if folder else None, **security))
+    return BusConfig(
+        connect=[endpoint],
+        connect_timeout_s=timeout,
+        run=RUN,
+        security=BusSecurity(secure=str(folder) if folder else None, **security),
+    )
 
 
-def _delivered(pub: zenoh.Session, sub: zenoh.Session, key: str, sub_key: str | None = None,
-               wait_s: float = 2.0) -> bool:
+def _delivered(
+    pub: zenoh.Session, sub: zenoh.Session, key: str, sub_key: str | None = None, wait_s: float = 2.0
+) -> bool:
     """Whether a put of `pub` on `key` reaches a subscriber of `sub` (declared on `sub_key`)."""
     got: list[bytes] = []
     subscriber = sub.declare_subscriber(sub_key or key, lambda s: got.append(s.payload.to_bytes()))
@@ -70,27 +88,40 @@ def _delivered(pub: zenoh.Session, sub: zenoh.Session, key: str, sub_key: str | 
 
 def test_init_writes_a_ca_a_certificate_per_role_and_private_keys_0600(folder) -> None:
     assert {p.name for p in folder.iterdir()} == (
-        {"ca.pem", "ca.key", "router.json5"} | {f"{i}.{ext}" for i in IDENTITIES for ext in ("pem", "key")})
+        {"ca.pem", "ca.key", "router.json5"} | {f"{i}.{ext}" for i in IDENTITIES for ext in ("pem", "key")}
+    )
     for key in folder.glob("*.key"):
         assert stat.S_IMODE(key.stat().st_mode) == 0o600, key
     config = zenoh.Config.from_file(str(folder / "router.json5"))  # what zenohd -c reads
     acl = json.loads(config.get_json("access_control"))
     assert acl["enabled"] and acl["default_permission"] == "deny"
     assert {s["cert_common_names"][0] for s in acl["subjects"]} == set(IDENTITIES)
-    proc = subprocess.run([sys.executable, "-m", "risnoma.deploy.cli", "secure", "init", str(folder)],
-                          capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        [sys.executable, "-m", "risnoma.deploy.cli", "secure", "init", str(folder)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert proc.returncode == 2 and "already holds a CA" in proc.stderr  # nothing overwritten by accident
 
 
 def test_rules_follow_the_key_table() -> None:
     """Each role may put exactly the kinds it publishes (its own metrics and tokens only)."""
+
     def puts(identity: str) -> set[str]:
-        return {k for r in rules_for(identity) if "put" in r["messages"] and r["flows"] == ["ingress"]
-                for k in r["key_exprs"]}
+        return {
+            k
+            for r in rules_for(identity)
+            if "put" in r["messages"] and r["flows"] == ["ingress"]
+            for k in r["key_exprs"]
+        }
 
     for role in ROLES:
-        published = {spec.kind for spec in KEY_TABLE if not spec.liveliness
-                     and (role in spec.publishers or "*" in spec.publishers)}
+        published = {
+            spec.kind
+            for spec in KEY_TABLE
+            if not spec.liveliness and (role in spec.publishers or "*" in spec.publishers)
+        }
         allowed = puts(role)
         assert len(allowed) == len(published), (role, allowed)
         assert f"risnoma/*/metrics/{role}/*" in allowed
@@ -125,8 +156,15 @@ def test_a_client_without_a_certificate_or_from_another_ca_is_refused(folder, ro
     other = tmp_path / "other"
     init(other)
     with pytest.raises(BusConnectError):  # a certificate of the same name from another CA
-        open_session(_bus(None, router, root_ca=str(folder / "ca.pem"), cert=str(other / "learner.pem"),
-                          key=str(other / "learner.key")))
+        open_session(
+            _bus(
+                None,
+                router,
+                root_ca=str(folder / "ca.pem"),
+                cert=str(other / "learner.pem"),
+                key=str(other / "learner.key"),
+            )
+        )
 
 
 def test_secure_options_name_what_is_wrong(tmp_path, folder) -> None:
@@ -137,6 +175,10 @@ def test_secure_options_name_what_is_wrong(tmp_path, folder) -> None:
     (partial / "ca.pem").write_bytes((folder / "ca.pem").read_bytes())
     with pytest.raises(ValueError, match="actor.pem is missing"):
         open_session(_bus(partial, "tls/127.0.0.1:9"), "actor")
-    proc = subprocess.run([sys.executable, "-m", "risnoma.deploy.cli", "router", "--zenoh-config",
-                           str(tmp_path / "nope.json5")], capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        [sys.executable, "-m", "risnoma.deploy.cli", "router", "--zenoh-config", str(tmp_path / "nope.json5")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert proc.returncode == 2 and "nope.json5: no such file" in proc.stderr, proc.stderr

@@ -3,14 +3,15 @@
 Certificates are made here (a throw-away CA and a server certificate for localhost/127.0.0.1);
 the router is the real `risnoma router` process, the clients are this process's sessions.
 """
+
 from __future__ import annotations
 
 import datetime
 import ipaddress
 import os
-import tempfile
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -19,7 +20,7 @@ import pytest
 from risnoma.bus.session import BusConfig, BusConnectError, BusSecurity, open_session
 from risnoma.bus.testing import free_port, stop_process
 
-pytestmark = pytest.mark.timeout(120)
+pytestmark = [pytest.mark.timeout(120), pytest.mark.xdist_group("processes")]
 
 
 def _certificates(folder: Path) -> dict[str, str]:
@@ -28,28 +29,45 @@ def _certificates(folder: Path) -> dict[str, str]:
     from cryptography.hazmat.primitives.asymmetric import ec
     from cryptography.x509.oid import NameOID
 
-    now = datetime.datetime.now(datetime.timezone.utc)
-    valid = {"not_valid_before": now - datetime.timedelta(minutes=5), "not_valid_after": now + datetime.timedelta(days=1)}
+    now = datetime.datetime.now(datetime.UTC)
+    valid = {
+        "not_valid_before": now - datetime.timedelta(minutes=5),
+        "not_valid_after": now + datetime.timedelta(days=1),
+    }
 
     def cert(subject: str, issuer: str, key, signer, ca: bool, serial: int):  # type: ignore[no-untyped-def]
-        b = (x509.CertificateBuilder().subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, subject)]))
-             .issuer_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, issuer)])).public_key(key.public_key())
-             .serial_number(serial).not_valid_before(valid["not_valid_before"])
-             .not_valid_after(valid["not_valid_after"])
-             .add_extension(x509.BasicConstraints(ca=ca, path_length=None), critical=True))
+        b = (
+            x509.CertificateBuilder()
+            .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, subject)]))
+            .issuer_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, issuer)]))
+            .public_key(key.public_key())
+            .serial_number(serial)
+            .not_valid_before(valid["not_valid_before"])
+            .not_valid_after(valid["not_valid_after"])
+            .add_extension(x509.BasicConstraints(ca=ca, path_length=None), critical=True)
+        )
         if not ca:
-            b = b.add_extension(x509.SubjectAlternativeName(
-                [x509.DNSName("localhost"), x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]), critical=False)
+            b = b.add_extension(
+                x509.SubjectAlternativeName(
+                    [x509.DNSName("localhost"), x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]
+                ),
+                critical=False,
+            )
         return b.sign(signer, hashes.SHA256())
 
     ca_key, srv_key = ec.generate_private_key(ec.SECP256R1()), ec.generate_private_key(ec.SECP256R1())
     files = {"root_ca": folder / "ca.pem", "cert": folder / "router.pem", "key": folder / "router.key"}
-    files["root_ca"].write_bytes(cert("risnoma test CA", "risnoma test CA", ca_key, ca_key, True, 1)
-                                 .public_bytes(serialization.Encoding.PEM))
-    files["cert"].write_bytes(cert("localhost", "risnoma test CA", srv_key, ca_key, False, 2)
-                              .public_bytes(serialization.Encoding.PEM))
-    files["key"].write_bytes(srv_key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
-                                                   serialization.NoEncryption()))
+    files["root_ca"].write_bytes(
+        cert("risnoma test CA", "risnoma test CA", ca_key, ca_key, True, 1).public_bytes(serialization.Encoding.PEM)
+    )
+    files["cert"].write_bytes(
+        cert("localhost", "risnoma test CA", srv_key, ca_key, False, 2).public_bytes(serialization.Encoding.PEM)
+    )
+    files["key"].write_bytes(
+        srv_key.private_bytes(
+            serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()
+        )
+    )
     return {k: str(v) for k, v in files.items()}
 
 
@@ -60,9 +78,27 @@ def tls_router(tmp_path):  # type: ignore[no-untyped-def]
     users = tmp_path / "users.txt"
     users.write_text("alice:secret\nbob:hunter2\n")
     endpoint = f"tls/localhost:{free_port()}"
-    proc = subprocess.Popen([sys.executable, "-m", "risnoma.deploy.cli", "router", "--listen", endpoint,
-                             "--root-ca", files["root_ca"], "--cert", files["cert"], "--key", files["key"],
-                             "--users-file", str(users)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "risnoma.deploy.cli",
+            "router",
+            "--listen",
+            endpoint,
+            "--root-ca",
+            files["root_ca"],
+            "--cert",
+            files["cert"],
+            "--key",
+            files["key"],
+            "--users-file",
+            str(users),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     yield endpoint, files["root_ca"]
     stop_process(proc, timeout=20)
 
@@ -96,12 +132,16 @@ def test_tls_and_credentials_let_messages_through(tls_router) -> None:
         b.close()
 
 
-@pytest.mark.parametrize("security", [
-    {"user": "alice", "password": "secret"},                     # no CA: cannot verify the router
-    {"root_ca": "CA", "user": "alice", "password": "wrong"},     # wrong password
-    {"root_ca": "CA", "user": "mallory", "password": "secret"},  # unknown user
-    {"root_ca": "CA"},                                           # no credentials
-], ids=["no-ca", "wrong-password", "unknown-user", "no-credentials"])
+@pytest.mark.parametrize(
+    "security",
+    [
+        {"user": "alice", "password": "secret"},  # no CA: cannot verify the router
+        {"root_ca": "CA", "user": "alice", "password": "wrong"},  # wrong password
+        {"root_ca": "CA", "user": "mallory", "password": "secret"},  # unknown user
+        {"root_ca": "CA"},  # no credentials
+    ],
+    ids=["no-ca", "wrong-password", "unknown-user", "no-credentials"],
+)
 def test_router_refuses_what_it_should(tls_router, security) -> None:
     endpoint, ca = tls_router
     open_session(_client(endpoint, 60.0, root_ca=ca, user="alice", password="secret")).close()  # the router is up
@@ -112,8 +152,12 @@ def test_router_refuses_what_it_should(tls_router, security) -> None:
 
 def test_bad_security_options_name_what_is_wrong(tmp_path) -> None:
     def router(*flags: str) -> subprocess.CompletedProcess:
-        return subprocess.run([sys.executable, "-m", "risnoma.deploy.cli", "router", "--listen",
-                               f"tcp/127.0.0.1:{free_port()}", *flags], capture_output=True, text=True, timeout=60)
+        return subprocess.run(
+            [sys.executable, "-m", "risnoma.deploy.cli", "router", "--listen", f"tcp/127.0.0.1:{free_port()}", *flags],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
 
     secret = tmp_path / "pw"
     secret.write_text("p\n")

@@ -1,4 +1,5 @@
 """Sessions: a router-mode session and two clients on localhost exchange every message type."""
+
 from __future__ import annotations
 
 import subprocess
@@ -12,15 +13,30 @@ import zenoh
 from risnoma.bus.codec import decode, encode
 from risnoma.bus.keys import Keys, qos
 from risnoma.bus.messages import Ack, Demand, Endpoints, Metrics, PriorityUpdate, SampleBatch, TransitionBatch, Weights
-from risnoma.bus.session import (BusConfig, BusConnectError, BusSecurity, declare_alive, make_zenoh_config, open_session,
-                         sample_times)
+from risnoma.bus.session import (
+    BusConfig,
+    BusConnectError,
+    BusSecurity,
+    declare_alive,
+    make_zenoh_config,
+    open_session,
+    sample_times,
+)
 from risnoma.bus.testing import free_port, messages_equal, sample_messages
 
+pytestmark = pytest.mark.xdist_group("processes")  # starts processes: all such tests share one worker
+
 KEYS = Keys("t")
-KEY_OF = {TransitionBatch: ("transitions", KEYS.transitions("a0")), SampleBatch: ("batches", KEYS.batches("l0")),
-          PriorityUpdate: ("priorities", KEYS.priorities()), Weights: ("weights", KEYS.weights()),
-          Demand: ("demand", KEYS.demand("l0")), Endpoints: ("endpoints", KEYS.endpoints()),
-          Metrics: ("metrics", KEYS.metrics("actor", "0")), Ack: ("acks", KEYS.acks())}
+KEY_OF = {
+    TransitionBatch: ("transitions", KEYS.transitions("a0")),
+    SampleBatch: ("batches", KEYS.batches("l0")),
+    PriorityUpdate: ("priorities", KEYS.priorities()),
+    Weights: ("weights", KEYS.weights()),
+    Demand: ("demand", KEYS.demand("l0")),
+    Endpoints: ("endpoints", KEYS.endpoints()),
+    Metrics: ("metrics", KEYS.metrics("actor", "0")),
+    Ack: ("acks", KEYS.acks()),
+}
 
 
 @pytest.fixture
@@ -54,7 +70,7 @@ def test_clients_exchange_every_message_type(bus: tuple[zenoh.Session, zenoh.Ses
     got = []
     assert _wait(lambda: got.append(s) if (s := sub.try_recv()) is not None else len(got) >= len(messages))
     assert len(got) == len(messages)
-    for sample, sent in zip(got, messages):
+    for sample, sent in zip(got, messages, strict=True):
         assert str(sample.key_expr) == KEY_OF[type(sent)][1]
         msg = decode(sample.payload.to_bytes(), expected=type(sent), source=str(sample.key_expr))
         assert messages_equal(msg, sent)
@@ -81,6 +97,7 @@ def test_liveliness_tokens(bus: tuple[zenoh.Session, zenoh.Session]) -> None:
     def alive() -> bool:
         replies[:] = [str(r.ok.key_expr) for r in b.liveliness().get(KEYS.alive_all(), timeout=1.0) if r.ok]
         return bool(replies)
+
     assert _wait(alive)
     assert replies == [KEYS.alive("actor", "3")]
     token.undeclare()
@@ -94,9 +111,23 @@ def test_dead_endpoint_raises_clear_error() -> None:
 
 def test_dead_endpoint_cli_exits_with_message(tmp_path: object) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    proc = subprocess.run([sys.executable, "-m", "risnoma.deploy.cli", "record", "--connect", endpoint,
-                           "--connect-timeout-s", "0.5", "--out", f"{tmp_path}/x.mcap"],
-                          capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "risnoma.deploy.cli",
+            "record",
+            "--connect",
+            endpoint,
+            "--connect-timeout-s",
+            "0.5",
+            "--out",
+            f"{tmp_path}/x.mcap",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert proc.returncode == 1
     assert f"could not reach a zenoh router or peer at {endpoint}" in proc.stderr
     assert "recorder/default" in proc.stderr
@@ -105,8 +136,13 @@ def test_dead_endpoint_cli_exits_with_message(tmp_path: object) -> None:
 def test_config_options(tmp_path) -> None:
     for name in ("ca.pem", "c.pem", "k.pem", "pw"):
         (tmp_path / name).write_text("-")
-    sec = BusSecurity(user="u", password_file=str(tmp_path / "pw"), root_ca=str(tmp_path / "ca.pem"), cert=str(tmp_path / "c.pem"),
-                      key=str(tmp_path / "k.pem"))
+    sec = BusSecurity(
+        user="u",
+        password_file=str(tmp_path / "pw"),
+        root_ca=str(tmp_path / "ca.pem"),
+        cert=str(tmp_path / "c.pem"),
+        key=str(tmp_path / "k.pem"),
+    )
     conf = make_zenoh_config(BusConfig(mode="peer", listen=["tcp/127.0.0.1:0"], shared_memory=False, security=sec))
     assert '"peer"' in conf.get_json("mode")
     assert "false" in conf.get_json("transport/shared_memory/enabled")
@@ -120,10 +156,12 @@ def test_config_options(tmp_path) -> None:
 
 
 def test_setup_process_signals_and_log_format() -> None:
-    code = ("import sys; from bus.process import setup_process; import logging, torch\n"
-            "stop = setup_process('actor', '7', threads=1)\n"
-            "logging.getLogger('x').info('ready threads=%d', torch.get_num_threads()); sys.stderr.flush()\n"
-            "print('stopped' if stop.wait(30) else 'timeout', flush=True)\n")
+    code = (
+        "import sys; from bus.process import setup_process; import logging, torch\n"
+        "stop = setup_process('actor', '7', threads=1)\n"
+        "logging.getLogger('x').info('ready threads=%d', torch.get_num_threads()); sys.stderr.flush()\n"
+        "print('stopped' if stop.wait(30) else 'timeout', flush=True)\n"
+    )
     proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         line = proc.stderr.readline()  # type: ignore[union-attr]
@@ -140,13 +178,15 @@ def test_setup_process_signals_and_log_format() -> None:
 
 def test_stop_deadline_dumps_stacks_and_exits() -> None:
     """A service stuck after SIGTERM does not hang on: past its deadline it shows where it is and exits."""
-    code = ("import sys, time; from bus.process import setup_process\n"
-            "stop = setup_process('replay', '0', threads=0, stop_deadline_s=1.0)\n"
-            "print('ready', flush=True)\n"
-            "stop.wait(30)\n"
-            "def stuck_in_teardown():\n"
-            "    time.sleep(60)\n"
-            "stuck_in_teardown()\n")
+    code = (
+        "import sys, time; from bus.process import setup_process\n"
+        "stop = setup_process('replay', '0', threads=0, stop_deadline_s=1.0)\n"
+        "print('ready', flush=True)\n"
+        "stop.wait(30)\n"
+        "def stuck_in_teardown():\n"
+        "    time.sleep(60)\n"
+        "stuck_in_teardown()\n"
+    )
     proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         assert proc.stdout.readline().strip() == "ready"  # type: ignore[union-attr]

@@ -2,6 +2,7 @@
 before it: the command's exit status, output in the log, one SIGTERM stops them cleanly, the server
 survives a stop signal meant for `up`, nothing outlives a SIGKILLed `up`; and what they import is
 shared with the server, not copied."""
+
 from __future__ import annotations
 
 import json
@@ -18,6 +19,8 @@ import pytest
 
 from risnoma.deploy.forkserver import ForkServer
 from risnoma.deploy.supervisor import Child, Supervisor
+
+pytestmark = pytest.mark.xdist_group("processes")  # starts processes: all such tests share one worker
 
 
 def _port() -> int:
@@ -60,15 +63,24 @@ def server():
 
 
 def _router(tmp_path: Path, forks: ForkServer | None, ident: str = "0", **child: object) -> Child:
-    return Child("router", ident, ["--listen", f"tcp/127.0.0.1:{_port()}"], tmp_path / "logs", threads=0,
-                 status=False, forks=forks, **child)
+    return Child(
+        "router",
+        ident,
+        ["--listen", f"tcp/127.0.0.1:{_port()}"],
+        tmp_path / "logs",
+        threads=0,
+        status=False,
+        forks=forks,
+        **child,
+    )
 
 
 def test_a_forked_command_exits_with_its_status_and_logs_its_output(tmp_path: Path, server: ForkServer) -> None:
     sup = Supervisor(tmp_path / "status")
     bad = sup.add(Child("train", "0", ["--no-such-flag"], tmp_path / "logs", status=False, restart=False, forks=server))
-    good = sup.add(Child("version", "0", [], tmp_path / "logs", status=False, restart=False, command="--version",
-                         forks=server))
+    good = sup.add(
+        Child("version", "0", [], tmp_path / "logs", status=False, restart=False, command="--version", forks=server)
+    )
     assert bad.proc.wait(60) == 2  # argparse's usage error, as `risnoma train --no-such-flag` exits
     assert "--no-such-flag" in bad.log_path.read_text()
     assert good.proc.wait(60) == 0
@@ -97,7 +109,7 @@ def test_a_role_runs_at_its_cpu_share(tmp_path: Path, server: ForkServer, forked
     idle = sup.add(_router(tmp_path, forks, nice=7, idle=True))
     plain = sup.add(_router(tmp_path, forks, "1"))
     for child in (idle, plain):
-        _wait_for(lambda: "listening on" in child.log_path.read_text(), f"{child.name} did not start")
+        _wait_for(lambda child=child: "listening on" in child.log_path.read_text(), f"{child.name} did not start")
     assert os.sched_getscheduler(idle.proc.pid) == os.SCHED_IDLE
     ours = os.getpriority(os.PRIO_PROCESS, 0)  # niceness adds to what the launcher has
     assert os.getpriority(os.PRIO_PROCESS, idle.proc.pid) == min(ours + 7, 19)
@@ -163,8 +175,10 @@ def test_nothing_outlives_a_sigkilled_launcher(tmp_path: Path) -> None:
         launcher.kill()
         launcher.wait()
     # the server's pipe from the launcher closes: it exits, and the router gets its parent-death SIGTERM
-    _wait_for(lambda: not _alive(pids["server"]) and not _alive(pids["router"]),
-              f"left behind: {[p for p in pids.values() if _alive(p)]}")
+    _wait_for(
+        lambda: not _alive(pids["server"]) and not _alive(pids["router"]),
+        f"left behind: {[p for p in pids.values() if _alive(p)]}",
+    )
     assert "SIGTERM received" in log.read_text()
 
 
@@ -188,8 +202,9 @@ def test_a_role_whose_server_died_counts_as_running_until_its_process_is_gone() 
     assert forked.poll() == 255 and forked.wait(1) == 255
 
 
-def test_a_dead_fork_server_fails_the_run_and_its_roles_restart_from_a_new_one(tmp_path: Path,
-                                                                                server: ForkServer) -> None:
+def test_a_dead_fork_server_fails_the_run_and_its_roles_restart_from_a_new_one(
+    tmp_path: Path, server: ForkServer
+) -> None:
     """Its roles stop on their parent-death SIGTERM: each counts as running until it is gone (no
     second copy started beside one still stopping), then as a crash (exit 255: its status died
     with the server) that is restarted, from a new server; the run names the server's death (the

@@ -1,6 +1,7 @@
 """The supervisor of `risnoma up` with fake children (real processes): exactly one SIGTERM per
 child at stop, how each child stopped recorded, and restarts and unclean stops reported as the
 problems that make a run fail."""
+
 from __future__ import annotations
 
 import sys
@@ -8,7 +9,11 @@ import textwrap
 import time
 from pathlib import Path
 
+import pytest
+
 from risnoma.deploy.supervisor import Child, Supervisor
+
+pytestmark = pytest.mark.xdist_group("processes")  # starts processes: all such tests share one worker
 
 # A child that counts the SIGTERMs it gets (one line per signal in its count file) and takes
 # half a second to stop, so that a second signal sent on the heels of the first is counted.
@@ -26,8 +31,14 @@ COUNTING = textwrap.dedent("""
     time.sleep(0.5)
     sys.exit(0)
 """)
-IGNORES_TERM = "import signal, time\nsignal.signal(signal.SIGTERM, signal.SIG_IGN)\nprint('up and ' + 'running', flush=True)\ntime.sleep(60)\n"
-CRASHES = "import sys\nprint('up and ' + 'running', flush=True)\nraise RuntimeError('index 5 is out of bounds for dimension 2 with size 5')\n"
+IGNORES_TERM = (
+    "import signal, time\nsignal.signal(signal.SIGTERM, signal.SIG_IGN)\n"
+    "print('up and ' + 'running', flush=True)\ntime.sleep(60)\n"
+)
+CRASHES = (
+    "import sys\nprint('up and ' + 'running', flush=True)\n"
+    "raise RuntimeError('index 5 is out of bounds for dimension 2 with size 5')\n"
+)
 
 
 class FakeChild(Child):
@@ -56,7 +67,7 @@ def test_every_child_gets_exactly_one_sigterm(tmp_path: Path) -> None:
         _wait_ready(c)
     sup.stop([c.role for c in children], timeout_s=20)
     sup.stop([c.role for c in children], timeout_s=20)  # a second stop (up's clean-up) sends nothing
-    for c, count in zip(children, counts):
+    for c, count in zip(children, counts, strict=True):
         assert count.read_text().splitlines() == ["TERM"], c.name
         assert c.stop_record == {"exit": 0, "clean": True, "why": "stopped cleanly"}
     assert sup.problems() == []

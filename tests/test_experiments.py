@@ -1,4 +1,5 @@
 """The figure scripts of experiments/ run end to end on tiny settings and write what they promise."""
+
 from __future__ import annotations
 
 import json
@@ -9,17 +10,30 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-pytestmark = pytest.mark.timeout(300)
+pytestmark = [pytest.mark.timeout(300), pytest.mark.xdist_group("processes")]
 
 
 def _script(name: str, *args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, str(ROOT / "experiments" / name), *args], cwd=ROOT, capture_output=True,
-                          text=True, timeout=280)
+    return subprocess.run(
+        [sys.executable, str(ROOT / "experiments" / name), *args], cwd=ROOT, capture_output=True, text=True, timeout=280
+    )
 
 
 def test_algorithms_trains_each_algorithm_and_evaluates_it(tmp_path) -> None:
-    proc = _script("algorithms.py", "--algos", "dqn", "d3qn", "--frames", "1500", "--eval-episodes", "1",
-                   "--window", "5", "--out", str(tmp_path))
+    proc = _script(
+        "algorithms.py",
+        "--algos",
+        "dqn",
+        "d3qn",
+        "--frames",
+        "1500",
+        "--eval-episodes",
+        "1",
+        "--window",
+        "5",
+        "--out",
+        str(tmp_path),
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     meta = json.loads((tmp_path / "algorithms.json").read_text())
     assert set(meta["results"]) == {"dqn", "d3qn", "shortest"}
@@ -31,12 +45,14 @@ def test_algorithms_trains_each_algorithm_and_evaluates_it(tmp_path) -> None:
 
 
 def test_elements_writes_one_row_per_curve_and_k(tmp_path) -> None:
-    proc = _script("elements.py", "--elements", "10", "20", "--episodes", "1", "--vary", "order", "--out",
-                   str(tmp_path))
+    proc = _script(
+        "elements.py", "--elements", "10", "20", "--episodes", "1", "--vary", "order", "--out", str(tmp_path)
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     rows = json.loads((tmp_path / "elements-order.json").read_text())["rows"]
     assert sorted((r["curve"], r["elements"]) for r in rows) == sorted(
-        (f"RIS-NOMA, {o} order", k) for o in ("optimal", "random", "fixed") for k in (10, 20))
+        (f"RIS-NOMA, {o} order", k) for o in ("optimal", "random", "fixed") for k in (10, 20)
+    )
     by = {(r["curve"], r["elements"]): r["sum_rate"] for r in rows}
     assert by[("RIS-NOMA, optimal order", 20)] >= by[("RIS-NOMA, fixed order", 20)]  # the optimum is an optimum
 

@@ -1,5 +1,6 @@
 """`--device` (learner and actor): auto picks CUDA only when present, a missing GPU is a clear error, and the learner's
 update, priorities, greedy action and checkpoint round trip are unchanged on the CPU path."""
+
 from __future__ import annotations
 
 import subprocess
@@ -14,6 +15,8 @@ from risnoma.learner.loss import Learner
 from risnoma.policy.config import LearnerConfig
 from risnoma.policy.device import resolve_device
 
+pytestmark = pytest.mark.xdist_group("processes")  # starts processes: all such tests share one worker
+
 NVEC = (4, 3)
 
 
@@ -22,10 +25,17 @@ def _batch(n: int = 16, obs: int = 6) -> TensorDict:
     choice = torch.stack([torch.randint(k, (n,), generator=g) for k in NVEC], 1)
     action = torch.cat([torch.nn.functional.one_hot(choice[:, i], k) for i, k in enumerate(NVEC)], 1).bool()
     mask = torch.ones(n, sum(NVEC), dtype=torch.bool)
-    nxt = {"observation": torch.randn(n, obs, generator=g), "action_mask": mask, "reward": torch.randn(n, 1, generator=g),
-           "done": torch.zeros(n, 1, dtype=torch.bool), "terminated": torch.zeros(n, 1, dtype=torch.bool)}
-    return TensorDict({"observation": torch.randn(n, obs, generator=g), "action_mask": mask, "action": action,
-                       "next": nxt}, batch_size=[n])
+    nxt = {
+        "observation": torch.randn(n, obs, generator=g),
+        "action_mask": mask,
+        "reward": torch.randn(n, 1, generator=g),
+        "done": torch.zeros(n, 1, dtype=torch.bool),
+        "terminated": torch.zeros(n, 1, dtype=torch.bool),
+    }
+    return TensorDict(
+        {"observation": torch.randn(n, obs, generator=g), "action_mask": mask, "action": action, "next": nxt},
+        batch_size=[n],
+    )
 
 
 def test_resolve_device() -> None:
@@ -52,13 +62,21 @@ def test_learner_on_an_explicit_cpu_device_matches_the_default(tmp_path) -> None
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has a GPU: the error cannot be shown")
 def test_learner_role_refuses_cuda_without_a_gpu() -> None:
-    proc = subprocess.run([sys.executable, "-m", "risnoma.deploy.cli", "learner", "--device", "cuda"],
-                          capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-m", "risnoma.deploy.cli", "learner", "--device", "cuda"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 2 and "no CUDA device" in proc.stdout + proc.stderr
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has a GPU: the error cannot be shown")
 def test_actor_refuses_cuda_without_a_gpu_before_it_touches_the_bus() -> None:
-    proc = subprocess.run([sys.executable, "-m", "risnoma.deploy.cli", "actor", "--device", "cuda",
-                           "--connect", "tcp/127.0.0.1:9"], capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-m", "risnoma.deploy.cli", "actor", "--device", "cuda", "--connect", "tcp/127.0.0.1:9"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 2 and "no CUDA device" in proc.stdout + proc.stderr

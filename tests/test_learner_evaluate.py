@@ -1,4 +1,5 @@
 """Evaluation: every policy reports arrival for every episode; the CLIs of train and evaluate."""
+
 from __future__ import annotations
 
 import json
@@ -12,6 +13,8 @@ import pytest
 from risnoma.actors.room import RoomConfig
 from risnoma.learner import evaluate as ev
 from risnoma.learner import train as tr
+
+pytestmark = pytest.mark.xdist_group("learner_evaluate")  # the module's fixtures run once: its tests stay on one worker
 
 ROOM_TOML = """
 [room]
@@ -41,9 +44,26 @@ def run(_restore_signals: None, tmp_path_factory: pytest.TempPathFactory) -> Pat
     """`risnoma train --single-process` on the small room from a config file (no final evaluation)."""
     folder = tmp_path_factory.mktemp("cli")
     (folder / "room.toml").write_text(ROOM_TOML)
-    code = tr.main(["--single-process", "--config", str(folder / "room.toml"), "--frames", "600", "--envs", "4",
-                    "--warmup-frames", "200", "--out", str(folder / "run"), "--no-progress", "--eval-episodes", "0",
-                    "--lr", "0.002"])
+    code = tr.main(
+        [
+            "--single-process",
+            "--config",
+            str(folder / "room.toml"),
+            "--frames",
+            "600",
+            "--envs",
+            "4",
+            "--warmup-frames",
+            "200",
+            "--out",
+            str(folder / "run"),
+            "--no-progress",
+            "--eval-episodes",
+            "0",
+            "--lr",
+            "0.002",
+        ]
+    )
     assert code == 0
     return folder
 
@@ -59,8 +79,24 @@ def test_train_cli_applies_file_and_flags(run: Path) -> None:
 
 def test_plain_train_trains(tmp_path: Path) -> None:
     """`risnoma train` is the one-process trainer with or without --single-process (kept as a no-op)."""
-    assert tr.main(["--frames", "64", "--envs", "4", "--warmup-frames", "32", "--out", str(tmp_path / "plain"),
-                    "--no-progress", "--eval-episodes", "0"]) == 0
+    assert (
+        tr.main(
+            [
+                "--frames",
+                "64",
+                "--envs",
+                "4",
+                "--warmup-frames",
+                "32",
+                "--out",
+                str(tmp_path / "plain"),
+                "--no-progress",
+                "--eval-episodes",
+                "0",
+            ]
+        )
+        == 0
+    )
     assert (tmp_path / "plain" / "checkpoint" / "state.json").exists()
 
 
@@ -78,7 +114,7 @@ def test_every_policy_reports_arrival_for_every_episode(run: Path, tmp_path: Pat
     assert np.asarray(report["endpoints"]).shape == (3, room.robots, 4)
     steps = json.loads((tmp_path / "trajectories.json").read_text())["policies"]
     for name in ev.POLICY_NAMES:
-        for episode, trace in zip(summary[name]["episodes"], steps[name]):
+        for episode, trace in zip(summary[name]["episodes"], steps[name], strict=True):
             n = episode["steps"]
             assert len(trace["positions"]) == n + 1 and np.asarray(trace["positions"]).shape[1:] == (room.robots, 2)
             assert len(trace["phases"]) == len(trace["powers"]) == len(trace["order"]) == len(trace["rates"]) == n
@@ -92,8 +128,17 @@ def test_every_policy_reports_arrival_for_every_episode(run: Path, tmp_path: Pat
 def test_evaluate_cli_json_and_endpoint_file(run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     sets = [[[1.25, 1.35, 1.45, 0.35], [2.25, 1.25, 2.05, 0.45], [3.05, 1.15, 3.45, 0.25]]]
     (tmp_path / "sets.json").write_text(json.dumps({"sets": sets}))
-    code = ev.main(["--checkpoint", str(run / "run" / "checkpoint"), "--policy", "shortest",
-                    "--endpoints", str(tmp_path / "sets.json"), "--json"])
+    code = ev.main(
+        [
+            "--checkpoint",
+            str(run / "run" / "checkpoint"),
+            "--policy",
+            "shortest",
+            "--endpoints",
+            str(tmp_path / "sets.json"),
+            "--json",
+        ]
+    )
     assert code == 0
     out = json.loads(capsys.readouterr().out)
     assert list(out) == ["shortest", "optimal"] and isinstance(out["shortest"]["episodes"][0]["arrived"], bool)
@@ -114,15 +159,19 @@ def test_bad_endpoint_file(tmp_path: Path) -> None:
 GOOD_SET = [[1.05, 5.45, 2.05, 0.55], [4.05, 5.45, 4.05, 0.55], [6.05, 5.45, 6.05, 0.55]]
 
 
-@pytest.mark.parametrize(("robot", "row", "message"), [
-    (1, [1.05, 5.45, 4.05, 0.55], "endpoint set 1: the starts of robots 0 and 1 are 0 cell(s) apart"),
-    (2, [6.05, 4.95, 6.05, 0.55], "endpoint set 1, robot 2: start (6.05, 4.95) is not in the start band"),
-    (0, [1.5, 2.0, 2.05, 0.55], "endpoint set 1, robot 0: start position (1.5, 2.0) is inside an obstacle"),
-    (1, [4.05, 5.45, 4.05, 1.25], "endpoint set 1, robot 1: goal (4.05, 1.25) is not in the goal band"),
-    (2, [6.05, 5.45, 4.15, 0.55], "endpoint set 1: the goals of robots 1 and 2 are 1 cell(s) apart"),
-])
-def test_evaluate_cli_rejects_bad_endpoint_sets(tmp_path: Path, capsys: pytest.CaptureFixture[str], robot: int,
-                                                row: list[float], message: str) -> None:
+@pytest.mark.parametrize(
+    ("robot", "row", "message"),
+    [
+        (1, [1.05, 5.45, 4.05, 0.55], "endpoint set 1: the starts of robots 0 and 1 are 0 cell(s) apart"),
+        (2, [6.05, 4.95, 6.05, 0.55], "endpoint set 1, robot 2: start (6.05, 4.95) is not in the start band"),
+        (0, [1.5, 2.0, 2.05, 0.55], "endpoint set 1, robot 0: start position (1.5, 2.0) is inside an obstacle"),
+        (1, [4.05, 5.45, 4.05, 1.25], "endpoint set 1, robot 1: goal (4.05, 1.25) is not in the goal band"),
+        (2, [6.05, 5.45, 4.15, 0.55], "endpoint set 1: the goals of robots 1 and 2 are 1 cell(s) apart"),
+    ],
+)
+def test_evaluate_cli_rejects_bad_endpoint_sets(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], robot: int, row: list[float], message: str
+) -> None:
     bad = [list(r) for r in GOOD_SET]
     bad[robot] = row
     (tmp_path / "sets.json").write_text(json.dumps([GOOD_SET, bad]))
@@ -143,9 +192,26 @@ def test_learned_policy_checks_the_room(run: Path) -> None:
 
 def test_train_cli_resume_keeps_the_checkpoint_network(run: Path, tmp_path: Path) -> None:
     before = json.loads((run / "run" / "checkpoint" / "state.json").read_text())
-    code = tr.main(["--single-process", "--resume", str(run / "run" / "checkpoint"), "--config", str(run / "room.toml"),
-                    "--frames", str(before["counters"]["frames"] + 300), "--envs", "4", "--warmup-frames", "100",
-                    "--out", str(tmp_path), "--no-progress", "--eval-episodes", "0"])
+    code = tr.main(
+        [
+            "--single-process",
+            "--resume",
+            str(run / "run" / "checkpoint"),
+            "--config",
+            str(run / "room.toml"),
+            "--frames",
+            str(before["counters"]["frames"] + 300),
+            "--envs",
+            "4",
+            "--warmup-frames",
+            "100",
+            "--out",
+            str(tmp_path),
+            "--no-progress",
+            "--eval-episodes",
+            "0",
+        ]
+    )
     assert code == 0
     after = json.loads((tmp_path / "checkpoint" / "state.json").read_text())
     assert after["learner"]["hidden"] == [64, 64]  # taken from the checkpoint, no flag needed

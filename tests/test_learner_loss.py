@@ -1,12 +1,13 @@
 """The D3QN loss equals its formula on a hand-computed batch; the network's sums are the joint Q."""
+
 from __future__ import annotations
 
 import pytest
 import torch
 from tensordict import TensorDict
 
-from risnoma.policy.config import LearnerConfig
 from risnoma.learner.loss import Learner
+from risnoma.policy.config import LearnerConfig
 from risnoma.policy.network import BranchingQNet
 
 NVEC = (3, 2)
@@ -54,11 +55,14 @@ def _q(net: BranchingQNet, params: dict[str, torch.Tensor], obs: torch.Tensor) -
 def _pick(q: torch.Tensor, index: list[int]) -> float:
     """Sum over branches of the entry chosen in each branch."""
     parts = q.split(list(NVEC), -1)
-    return float(sum(part[i] for part, i in zip(parts, index)))
+    return float(sum(part[i] for part, i in zip(parts, index, strict=True)))
 
 
 def _masked_argmax(q: torch.Tensor, mask: torch.Tensor) -> list[int]:
-    return [int(torch.where(m, p, -torch.inf).argmax()) for p, m in zip(q.split(list(NVEC)), mask.split(list(NVEC)))]
+    return [
+        int(torch.where(m, p, -torch.inf).argmax())
+        for p, m in zip(q.split(list(NVEC)), mask.split(list(NVEC)), strict=True)
+    ]
 
 
 @pytest.mark.parametrize("algo", ["d3qn", "double", "dueling", "dqn"])
@@ -82,7 +86,7 @@ def test_loss_matches_hand_computation(algo: str) -> None:
         done = bool(batch["next", "terminated"][i])
         y = float(batch["next", "reward"][i]) + 0.9 * (0.0 if done else bootstrap)
         losses.append((pred - y) ** 2)
-    expected = sum(w * l for w, l in zip(weights, losses)) / sum(weights)
+    expected = sum(w * sq for w, sq in zip(weights, losses, strict=True)) / sum(weights)
     assert loss == pytest.approx(expected, rel=1e-5)
 
 
@@ -127,5 +131,9 @@ def test_hard_update_copies_every_interval(interval: int) -> None:
     for _ in range(6):
         before = target.clone()
         learner.update(_two_transitions())
-        copies.append(not all(torch.equal(a, b) for a, b in zip(before.values(True, True), target.values(True, True))))
+        copies.append(
+            not all(
+                torch.equal(a, b) for a, b in zip(before.values(True, True), target.values(True, True), strict=True)
+            )
+        )
     assert copies == [(k + 1) % interval == 0 for k in range(6)]

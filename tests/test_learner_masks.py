@@ -1,4 +1,5 @@
 """Masked choices are never taken: greedy, epsilon-greedy, and the loss's target argmax."""
+
 from __future__ import annotations
 
 import pytest
@@ -7,12 +8,12 @@ from tensordict import TensorDictBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import QValueModule
 
-from risnoma.policy.config import LearnerConfig
 from risnoma.learner.loss import Learner
-from risnoma.policy.actions import indices_from_one_hot as branch_indices
-from risnoma.policy.network import BranchingQNet, make_explore_policy, make_q_policy
 from risnoma.learner.synthetic import NVEC_DEFAULT as NVEC
 from risnoma.learner.synthetic import random_batch, random_mask
+from risnoma.policy.actions import indices_from_one_hot as branch_indices
+from risnoma.policy.config import LearnerConfig
+from risnoma.policy.network import BranchingQNet, make_explore_policy, make_q_policy
 
 N_STATES = 4000
 

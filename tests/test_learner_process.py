@@ -2,6 +2,7 @@
 another room's shapes and a message of another schema on its batches key are counted and
 dropped, every good batch is trained on and its priorities come back, and it stops cleanly on
 SIGTERM."""
+
 from __future__ import annotations
 
 import signal
@@ -21,6 +22,8 @@ from risnoma.bus.messages import PriorityUpdate, RunDims, SampleBatch
 from risnoma.bus.roles import read_status
 from risnoma.bus.session import BusConfig, open_session
 from risnoma.bus.testing import free_port, transition_batch
+
+pytestmark = pytest.mark.xdist_group("processes")  # starts processes: all such tests share one worker
 
 DIMS = RunDims(23, (8, 8, 8, 8, 5, 5, 5, 4, 4, 4))
 RUN = "learnertest"
@@ -56,17 +59,38 @@ def _sample_batch(seq: int, dims: RunDims = DIMS) -> bytes:
 def test_the_learner_trains_on_good_batches_and_drops_the_rest(router, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
     port, session = router
     priorities: list[PriorityUpdate] = []
-    session.declare_subscriber(KEYS.priorities(), lambda s: priorities.append(decode(s.payload.to_bytes(),
-                                                                                     expected=PriorityUpdate)))
+    session.declare_subscriber(
+        KEYS.priorities(), lambda s: priorities.append(decode(s.payload.to_bytes(), expected=PriorityUpdate))
+    )
     status = tmp_path / "learner.json"
-    proc = subprocess.Popen([sys.executable, "-m", "risnoma.deploy.cli", "learner", "--connect", f"tcp/127.0.0.1:{port}",
-                             "--run", RUN, "--status-file", str(status), "--out", str(tmp_path / "out"),
-                             "--eval-episodes", "1"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "risnoma.deploy.cli",
+            "learner",
+            "--connect",
+            f"tcp/127.0.0.1:{port}",
+            "--run",
+            RUN,
+            "--status-file",
+            str(status),
+            "--out",
+            str(tmp_path / "out"),
+            "--eval-episodes",
+            "1",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+    )
     try:
         _wait(lambda: any(r.ok for r in session.liveliness().get(KEYS.alive("learner", "0"), timeout=1.0)), proc)
         key = KEYS.batches("0")
-        bad = [b"not a message at all", _sample_batch(90, RunDims(5, (3, 2))),  # shapes of another room
-               encode(transition_batch(16, DIMS))]  # a valid message of another schema
+        bad = [
+            b"not a message at all",
+            _sample_batch(90, RunDims(5, (3, 2))),  # shapes of another room
+            encode(transition_batch(16, DIMS)),
+        ]  # a valid message of another schema
         for payload in bad:
             session.put(key, payload)
         for seq in range(6):

@@ -2,6 +2,7 @@
 on the same batch (every algo, loss function, with and without importance weights, on ties, zero
 networks, fully masked branches and terminal steps), and the same targets after soft and hard
 target updates."""
+
 from __future__ import annotations
 
 import copy
@@ -53,7 +54,7 @@ def _assert_same(learner: Learner, batch) -> None:
     assert torch.allclose(loss, ref_loss, rtol=1e-6, atol=1e-7), (float(loss), float(ref_loss))
     assert td.shape == ref_td.shape
     assert torch.allclose(td, ref_td, rtol=1e-6, atol=1e-6)
-    for g, ref in zip(grads, ref_grads):
+    for g, ref in zip(grads, ref_grads, strict=True):
         assert torch.allclose(g, ref, rtol=1e-5, atol=1e-7)
 
 
@@ -149,7 +150,7 @@ def test_update_trains_like_the_reference_step() -> None:
         torch.nn.utils.clip_grad_norm_(ref._params, cfg.grad_clip)
         ref_opt.step()
         ref_soft.step()
-    for a, b in zip(fast.net.parameters(), ref.net.parameters()):
+    for a, b in zip(fast.net.parameters(), ref.net.parameters(), strict=True):
         assert torch.allclose(a, b, rtol=1e-4, atol=1e-6)
     got = fast.loss.target_value_network_params.flatten_keys(".")
     want = ref.loss.target_value_network_params.flatten_keys(".")

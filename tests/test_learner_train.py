@@ -1,8 +1,12 @@
 """Single-process training on a small fixed instance: it learns, every algo runs, checkpoints
 round-trip and resume continues the counters."""
+
 from __future__ import annotations
 
 import csv
+import json
+import signal
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -11,26 +15,49 @@ import torch
 
 from risnoma.actors.room import RoomConfig, RoomEnv
 from risnoma.learner.checkpoint import load_checkpoint, read_state
-from risnoma.policy.config import LearnerConfig
-from risnoma.replay.config import ReplayConfig
 from risnoma.learner.evaluate import evaluate_policy
 from risnoma.learner.synthetic import random_mask
 from risnoma.learner.train import TrainConfig, TrainResult, train
+from risnoma.learner.train import main as tr_main
+from risnoma.policy.config import LearnerConfig
+from risnoma.replay.config import ReplayConfig
+
+pytestmark = pytest.mark.xdist_group("learner_train")  # the module's fixtures run once: its tests stay on one worker
 
 # Three robots near the AP, K = 10 (M = 2), fixed endpoints, horizon 15: small and fast.
 ENDPOINTS = ((1.25, 1.35, 1.45, 0.35), (2.25, 1.25, 2.05, 0.45), (3.05, 1.15, 3.45, 0.25))
+ROOM_TOML = """
+[room]
+elements = 10
+start_band = [[1.0, 3.5], [1.0, 1.4]]
+goal_band = [[1.0, 3.5], [0.0, 0.5]]
+
+[learner]
+hidden = [32]
+"""
 
 
 @pytest.fixture(scope="module")
 def room() -> RoomConfig:
-    return RoomConfig(elements=10, start_band=((1.0, 3.5), (1.0, 1.4)), goal_band=((1.0, 3.5), (0.0, 0.5)),
-                      endpoints=ENDPOINTS)
+    return RoomConfig(
+        elements=10, start_band=((1.0, 3.5), (1.0, 1.4)), goal_band=((1.0, 3.5), (0.0, 0.5)), endpoints=ENDPOINTS
+    )
 
 
 def _cfg(out: Path, frames: int, algo: str = "d3qn", seed: int = 0, **kw: object) -> TrainConfig:
     learner = LearnerConfig(algo=algo, hidden=(128, 128), lr=1e-3)
-    return TrainConfig(single_process=True, learner=learner, replay=ReplayConfig(batch_size=64), frames=frames, envs=8, warmup_frames=500,
-                       out=out, progress=False, seed=seed, **kw)
+    return TrainConfig(
+        single_process=True,
+        learner=learner,
+        replay=ReplayConfig(batch_size=64),
+        frames=frames,
+        envs=8,
+        warmup_frames=500,
+        out=out,
+        progress=False,
+        seed=seed,
+        **kw,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -41,8 +68,9 @@ def trained(room: RoomConfig, tmp_path_factory: pytest.TempPathFactory) -> Train
 
 def test_training_beats_random_on_the_same_endpoints(room: RoomConfig, trained: TrainResult) -> None:
     sets = np.array([ENDPOINTS] * 16)
-    random_returns = [r.episode_return for r in evaluate_policy(room, "random", sets, seed=5,
-                                                                env=RoomEnv(room, batch_size=[16]))]
+    random_returns = [
+        r.episode_return for r in evaluate_policy(room, "random", sets, seed=5, env=RoomEnv(room, batch_size=[16]))
+    ]
     learned = evaluate_policy(room, "learned", sets[:1], trained.learner)[0]
     assert learned.arrived
     assert learned.episode_return > max(random_returns)
@@ -75,8 +103,11 @@ def test_checkpoint_gives_identical_greedy_actions(room: RoomConfig, trained: Tr
     gen = torch.Generator().manual_seed(0)
     from tensordict import TensorDict
 
-    td = TensorDict(observation=torch.rand(500, room.obs_dim, generator=gen),
-                    action_mask=random_mask(500, room.nvec, generator=gen), batch_size=[500])
+    td = TensorDict(
+        observation=torch.rand(500, room.obs_dim, generator=gen),
+        action_mask=random_mask(500, room.nvec, generator=gen),
+        batch_size=[500],
+    )
     a = trained.learner.act(td.clone())
     b = loaded.act(td.clone())
     assert torch.equal(a["action"], b["action"])
@@ -95,3 +126,97 @@ def test_resume_continues_counters(room: RoomConfig, trained: TrainResult, tmp_p
     assert after["frames"] >= before["frames"] + 800
     assert after["updates"] > before["updates"] and after["episodes"] > before["episodes"]
     assert read_state(tmp_path / "checkpoint")["counters"]["updates"] == after["updates"]
+
+
+# Two candidate sets unlike the room's fixed ENDPOINTS (its robots permuted): the file must win.
+CANDIDATES = [[ENDPOINTS[1], ENDPOINTS[2], ENDPOINTS[0]], [ENDPOINTS[2], ENDPOINTS[0], ENDPOINTS[1]]]
+
+
+@pytest.fixture
+def restore_signals() -> Iterator[None]:
+    """`main` installs SIGINT/SIGTERM handlers (bus.process); give pytest its own back."""
+    saved = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    yield
+    for sig, handler in saved.items():
+        signal.signal(sig, handler)
+
+
+@pytest.mark.parametrize("explore", ["joint", "branch"])
+def test_episodes_start_at_the_endpoint_file_sets(
+    room: RoomConfig, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, explore: str
+) -> None:
+    drawn: list[tuple[RoomEnv, torch.Tensor, torch.Tensor]] = []
+    draw = RoomEnv._draw_endpoints
+
+    def spy(self: RoomEnv, which: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        starts, goals = draw(self, which)
+        drawn.append((self, starts, goals))
+        return starts, goals
+
+    monkeypatch.setattr(RoomEnv, "_draw_endpoints", spy)
+    (tmp_path / "sets.json").write_text(json.dumps({"sets": CANDIDATES}))
+    result = train(_cfg(tmp_path / "run", frames=400, endpoints=tmp_path / "sets.json", explore=explore), room)
+    assert result.counters["episodes"] > 10
+    geo = drawn[0][0].geometry
+    cells = [tuple((geo.cell_of(*r[:2]), geo.cell_of(*r[2:])) for r in s) for s in CANDIDATES]
+    seen = [
+        tuple(zip(s.tolist(), g.tolist(), strict=True))
+        for _, starts, goals in drawn
+        for s, g in zip(starts, goals, strict=True)
+    ]
+    assert len(seen) > result.counters["episodes"] and set(seen) == set(cells)  # every episode, both sets
+
+
+@pytest.mark.parametrize(
+    "content, message",
+    [
+        (None, "No such file or directory"),
+        ("{not json", "Expecting property name"),
+        (json.dumps({"sets": [[1.0, 2.0]]}), "expected endpoint sets of shape [S, X, 4]"),
+        (
+            json.dumps([CANDIDATES[0], [[1.25, 0.35, 1.45, 0.35], *CANDIDATES[0][1:]]]),
+            "endpoint set 1, robot 0: start (1.25, 0.35) is not in the start band",
+        ),
+    ],
+)
+def test_train_cli_refuses_a_bad_endpoints_file(
+    room: RoomConfig,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    restore_signals: None,
+    content: str | None,
+    message: str,
+) -> None:
+    (tmp_path / "room.toml").write_text(ROOM_TOML)
+    path = tmp_path / "sets.json"
+    if content is not None:
+        path.write_text(content)
+    code = tr_main(
+        [
+            "--config",
+            str(tmp_path / "room.toml"),
+            "--endpoints",
+            str(path),
+            "--frames",
+            "64",
+            "--envs",
+            "4",
+            "--warmup-frames",
+            "32",
+            "--out",
+            str(tmp_path / "run"),
+            "--no-progress",
+            "--eval-episodes",
+            "0",
+        ]
+    )
+    err = capsys.readouterr().err
+    assert code == 2
+    assert f"risnoma train: --endpoints {path}: " in err and message in err and "Traceback" not in err
+    assert not (tmp_path / "run" / "checkpoint").exists()  # refused before training
+
+
+def test_explore_flag_is_checked(tmp_path: Path, restore_signals: None, capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exc:
+        tr_main(["--explore", "greedy", "--out", str(tmp_path / "run")])
+    assert exc.value.code == 2 and "greedy" in capsys.readouterr().err

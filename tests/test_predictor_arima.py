@@ -1,4 +1,5 @@
 """ARIMA: a synthetic AR(2) series gives back its coefficients; order selection and one-step."""
+
 from __future__ import annotations
 
 import numpy as np

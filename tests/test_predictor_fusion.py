@@ -1,4 +1,5 @@
 """CRITIC and inverse-error weights on small hand-computed examples; eq. (F)."""
+
 from __future__ import annotations
 
 import numpy as np

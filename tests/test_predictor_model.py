@@ -1,4 +1,5 @@
 """The fitted model on both generators, the acceptance loop, and save/load."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -11,6 +12,8 @@ from risnoma.predictor.history import MinMax, generate, split
 from risnoma.predictor.model import MODELS, ModelConfig, Predictor, fit
 from risnoma.predictor.store import ModelFileError, load, save
 from risnoma.predictor.threads import limit_threads
+
+pytestmark = pytest.mark.xdist_group("predictor_model")  # the module's fixtures run once: its tests stay on one worker
 
 N = 50
 # A smaller order grid keeps the suite fast; the default grid is exercised by the benchmark.
@@ -34,7 +37,9 @@ def test_generators_are_seeded_and_in_range() -> None:
         assert a.shape == (60, 3, 4)
         assert not np.array_equal(a, generate(gen, 10, seed=6))
         assert (a[..., 0] >= 1).all() and (a[..., 0] <= 7).all() and (a[..., 1] >= 5).all() and (a[..., 1] <= 6).all()
-        assert (a[..., 2] >= 1.1).all() and (a[..., 2] <= 6.9).all() and (a[..., 3] >= 0).all() and (a[..., 3] <= 1).all()
+        assert (
+            (a[..., 2] >= 1.1).all() and (a[..., 2] <= 6.9).all() and (a[..., 3] >= 0).all() and (a[..., 3] <= 1).all()
+        )
 
 
 def test_split_and_normalisation() -> None:

@@ -6,6 +6,7 @@ keep running, declare its liveliness token and publish metrics. Like every role 
 system configuration file (`--config`: [bus], [predictor], [room]) with flags overriding it, and
 exits 2 on a bad configuration, 1 when the bus is unreachable.
 """
+
 from __future__ import annotations
 
 import signal
@@ -28,12 +29,30 @@ from risnoma.bus.testing import free_port, stop_process
 from risnoma.predictor.endpoints import endpoints_to_tensordict
 from risnoma.predictor.snap import check
 
+pytestmark = pytest.mark.xdist_group("processes")  # starts processes: all such tests share one worker
+
 ROOT = Path(__file__).resolve().parents[1]
 RUN = "predtest"
 KEYS = Keys(RUN)
 N = 20
-FAST_FLAGS = ["--n", str(N), "--seed", "1", "--retries", "0", "--p", "1", "--d", "0", "--q", "0",
-              "--epochs", "15", "--metrics-every-s", "0.3"]
+FAST_FLAGS = [
+    "--n",
+    str(N),
+    "--seed",
+    "1",
+    "--retries",
+    "0",
+    "--p",
+    "1",
+    "--d",
+    "0",
+    "--q",
+    "0",
+    "--epochs",
+    "15",
+    "--metrics-every-s",
+    "0.3",
+]
 
 
 @pytest.fixture()
@@ -63,8 +82,15 @@ def start_service(router: str, tmp_path: Path) -> Iterator[Callable[[], subproce
     def start(*argv: str) -> subprocess.Popen:
         """The service with `argv` (default: the router, the run and FAST_FLAGS)."""
         argv = argv or ("--connect", router, "--run", RUN, *FAST_FLAGS)
-        procs.append(subprocess.Popen([sys.executable, "-m", "risnoma.deploy.cli", "predictor", *argv],
-                                      cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, text=True))
+        procs.append(
+            subprocess.Popen(
+                [sys.executable, "-m", "risnoma.deploy.cli", "predictor", *argv],
+                cwd=ROOT,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                text=True,
+            )
+        )
         return procs[-1]
 
     yield start
@@ -92,7 +118,8 @@ def _get_ok(session: zenoh.Session, proc: subprocess.Popen, deadline_s: float = 
 
 
 def test_service_answers_get_and_survives_malformed_requests(
-        client: zenoh.Session, start_service: Callable[..., subprocess.Popen]) -> None:
+    client: zenoh.Session, start_service: Callable[..., subprocess.Popen]
+) -> None:
     published: list[bytes] = []
     metrics: list[bytes] = []
     # Callbacks stay trivial: append the bytes, decode later.
@@ -106,14 +133,17 @@ def test_service_answers_get_and_survives_malformed_requests(
     assert msg.report["n"] == N and "metrics" in msg.report and msg.report["generator"] == "drift"
     td = endpoints_to_tensordict(msg)
     from risnoma.actors.room import Geometry, RoomConfig
+
     cfg = RoomConfig()
     cells = np.concatenate([td["start_cell"].numpy(), td["goal_cell"].numpy()], axis=-1)
     assert check(cells, Geometry(cfg).free, cfg.cell, cfg.start_band, cfg.goal_band) == []
 
     # Malformed requests: a payload, an unknown parameter, a bad count. Each gets an error reply.
-    for selector, payload, words in ((KEYS.endpoints(), b"\x00garbage", "no payload"),
-                                     (KEYS.endpoints() + "?colour=red", None, "unknown parameter"),
-                                     (KEYS.endpoints() + "?sets=abc", None, "positive integer")):
+    for selector, payload, words in (
+        (KEYS.endpoints(), b"\x00garbage", "no payload"),
+        (KEYS.endpoints() + "?colour=red", None, "unknown parameter"),
+        (KEYS.endpoints() + "?sets=abc", None, "positive integer"),
+    ):
         replies = _get(client, selector, payload)
         assert len(replies) == 1 and replies[0].err is not None, selector
         assert words in replies[0].err.payload.to_string()
@@ -152,12 +182,14 @@ def _write_config(path: Path, text: str) -> Path:
 
 
 def test_service_reads_the_system_config_and_flags_override_it(
-        router: str, client: zenoh.Session, start_service: Callable[..., subprocess.Popen],
-        tmp_path: Path) -> None:
+    router: str, client: zenoh.Session, start_service: Callable[..., subprocess.Popen], tmp_path: Path
+) -> None:
     """[bus] (endpoints, run), [predictor] (n, seed, ...), [predictor.lstm] and [predictor.arima]
     come from --config; --hidden on the command line beats the file's; --id names the process."""
     n = 16
-    config = _write_config(tmp_path / "system.toml", f"""
+    config = _write_config(
+        tmp_path / "system.toml",
+        f"""
         [bus]
         mode = "client"
         connect = ["{router}"]
@@ -181,7 +213,8 @@ def test_service_reads_the_system_config_and_flags_override_it(
         p = [1]
         d = [0]
         q = [0]
-        """)
+        """,
+    )
     service = start_service("--config", str(config), "--hidden", "8", "--id", "7")
     msg = _get_ok(client, service)
     assert np.array(msg.sets).shape == (n, 3, 4)
@@ -198,7 +231,9 @@ def test_config_file_fills_bus_security_and_predictor_tables(tmp_path: Path) -> 
     from risnoma.predictor.model import ModelConfig
     from risnoma.predictor.service import Args, resolve_room
 
-    config = _write_config(tmp_path / "system.toml", """
+    config = _write_config(
+        tmp_path / "system.toml",
+        """
         [bus]
         connect = ["tls/10.0.0.5:7447"]
         connect_timeout_s = 3.0
@@ -214,12 +249,15 @@ def test_config_file_fills_bus_security_and_predictor_tables(tmp_path: Path) -> 
         threshold = 0.5
         [predictor.arima]
         p = [1, 2]
-        """)
-    args = parse_role_args(Args, ["--config", str(config), "--n", "40", "--id", "2"], "risnoma predictor",
-                           "predictor")
+        """,
+    )
+    args = parse_role_args(Args, ["--config", str(config), "--n", "40", "--id", "2"], "risnoma predictor", "predictor")
     assert args.id == "2" and args.bus.connect == ["tls/10.0.0.5:7447"] and args.bus.connect_timeout_s == 3.0
-    assert (args.bus.security.root_ca, args.bus.security.user, args.bus.security.password_file) == \
-        ("ca.pem", "alice", "pw.txt")
+    assert (args.bus.security.root_ca, args.bus.security.user, args.bus.security.password_file) == (
+        "ca.pem",
+        "alice",
+        "pw.txt",
+    )
     assert args.predictor.n == 40 and args.predictor.generator == "uniform"  # the flag beats the file
     model = args.predictor.model_config()
     assert type(model) is ModelConfig and model.threshold == 0.5 and model.arima.p == (1, 2)
@@ -229,13 +267,17 @@ def test_config_file_fills_bus_security_and_predictor_tables(tmp_path: Path) -> 
     assert resolve_room(args).elements == 10  # --room overrides the [room] table
 
 
-@pytest.mark.parametrize(("table", "words"), [
-    ("[predictor]\nbogus = 1\n", "[predictor]: unknown field(s) bogus"),
-    ("[predictor.lstm]\nepoch = 5\n", "[predictor.lstm]: unknown field(s) epoch"),
-    ("[predictor]\nn = 5\n", "n must be >= 10"),
-])
-def test_bad_predictor_table_exits_2_naming_it(tmp_path: Path, capsys: pytest.CaptureFixture[str],
-                                               table: str, words: str) -> None:
+@pytest.mark.parametrize(
+    ("table", "words"),
+    [
+        ("[predictor]\nbogus = 1\n", "[predictor]: unknown field(s) bogus"),
+        ("[predictor.lstm]\nepoch = 5\n", "[predictor.lstm]: unknown field(s) epoch"),
+        ("[predictor]\nn = 5\n", "n must be >= 10"),
+    ],
+)
+def test_bad_predictor_table_exits_2_naming_it(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], table: str, words: str
+) -> None:
     from risnoma.predictor.service import main
 
     config = _write_config(tmp_path / "bad.toml", table)
@@ -248,19 +290,31 @@ def test_bad_predictor_table_exits_2_naming_it(tmp_path: Path, capsys: pytest.Ca
 def test_cli_exit_codes_bad_key_bad_room_and_unreachable_bus(tmp_path: Path) -> None:
     """Through `risnoma predictor`: 2 on a bad [predictor] key or [room] table (the message names
     it), 1 when no router answers."""
+
     def run(config: Path) -> subprocess.CompletedProcess:
-        return subprocess.run([sys.executable, "-m", "risnoma.deploy.cli", "predictor", "--config", str(config)],
-                              cwd=ROOT, capture_output=True, text=True, timeout=120, check=False)
+        return subprocess.run(
+            [sys.executable, "-m", "risnoma.deploy.cli", "predictor", "--config", str(config)],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=120,
+            check=False,
+        )
 
     bad_key = run(_write_config(tmp_path / "key.toml", "[predictor]\nnn = 30\n"))
     assert bad_key.returncode == 2 and "unknown field(s) nn" in bad_key.stderr
     bad_room = run(_write_config(tmp_path / "room.toml", "[room]\nbogus = 5\n"))
     assert bad_room.returncode == 2 and "bogus" in bad_room.stderr
-    nobody = run(_write_config(tmp_path / "bus.toml", f"""
+    nobody = run(
+        _write_config(
+            tmp_path / "bus.toml",
+            f"""
         [bus]
         connect = ["tcp/127.0.0.1:{free_port()}"]
         connect_timeout_s = 1.0
-        """))
+        """,
+        )
+    )
     assert nobody.returncode == 1 and "could not reach" in nobody.stderr
 
 
@@ -281,8 +335,12 @@ def test_report_table_shows_rmse_and_indicator_of_every_model() -> None:
     for k, (g, n) in enumerate((("drift", 50), ("uniform", 100))):
         row = {"generator": g, "n": n, "seeds": 3, "accepted": 2 - k, "train_s": 1.5}
         for j, m in enumerate(MODELS):
-            row[m] = {"rmse": 0.1 + 0.01 * j + 0.1 * k, "rmse_std": 0.0, "rmse_m": 0.0,
-                      "indicator": 0.3 + 0.01 * j + 0.1 * k}
+            row[m] = {
+                "rmse": 0.1 + 0.01 * j + 0.1 * k,
+                "rmse_std": 0.0,
+                "rmse_m": 0.0,
+                "indicator": 0.3 + 0.01 * j + 0.1 * k,
+            }
         rows.append(row)
     console = Console(width=100, record=True, force_terminal=False)
     render(rows, console)

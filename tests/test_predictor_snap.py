@@ -1,4 +1,5 @@
 """Snapped endpoints are free cells inside their bands, robots at least 2 cells apart."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -11,8 +12,15 @@ CELL = 0.1
 START = ((1.0, 7.0), (5.0, 6.0))
 GOAL = ((1.1, 6.9), (0.0, 1.0))
 # room.md section 1: (x0, x1, y0, y1) of the pillars, parterres and fountain.
-OBSTACLES = [(1, 2, 1.5, 2.5), (1, 2, 3.5, 4.5), (6, 7, 1.5, 2.5), (6, 7, 3.5, 4.5),
-             (2, 3, 2.5, 3.5), (5, 6, 2.5, 3.5), (3.25, 4.75, 2.25, 3.75)]
+OBSTACLES = [
+    (1, 2, 1.5, 2.5),
+    (1, 2, 3.5, 4.5),
+    (6, 7, 1.5, 2.5),
+    (6, 7, 3.5, 4.5),
+    (2, 3, 2.5, 3.5),
+    (5, 6, 2.5, 3.5),
+    (3.25, 4.75, 2.25, 3.75),
+]
 
 
 def free_mask(extra: list[tuple[float, float, float, float]] = ()) -> np.ndarray:
@@ -72,8 +80,9 @@ def test_snap_for_room_matches_plain_arguments() -> None:
 
 
 def test_endpoints_message_to_tensordict() -> None:
-    sets = snap(np.array([[[3.0, 5.5, 3.0, 0.5], [5.0, 5.5, 5.0, 0.5], [6.0, 5.2, 2.0, 0.2]]]),
-                free_mask(), CELL, START, GOAL)
+    sets = snap(
+        np.array([[[3.0, 5.5, 3.0, 0.5], [5.0, 5.5, 5.0, 0.5], [6.0, 5.2, 2.0, 0.2]]]), free_mask(), CELL, START, GOAL
+    )
     msg = make_endpoints(sets, {"rmse": np.float64(0.1), "bad": float("nan")})
     assert msg.report == {"rmse": 0.1, "bad": None}
     td = endpoints_to_tensordict(msg, CELL)

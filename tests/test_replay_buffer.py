@@ -1,4 +1,5 @@
 """The replay's prioritized buffer: initial priorities, updates, importance weights, checkpoints."""
+
 from __future__ import annotations
 
 import json
@@ -78,8 +79,9 @@ def test_updates_for_overwritten_transitions_are_stale() -> None:
 
 def test_importance_weights_in_unit_interval_with_max_one() -> None:
     buf = _filled(beta_start=0.5)
-    buf.update(PriorityUpdate(torch.arange(64), torch.rand(64, generator=torch.Generator().manual_seed(1)) * 10 + 0.01,
-                              "l0"))
+    buf.update(
+        PriorityUpdate(torch.arange(64), torch.rand(64, generator=torch.Generator().manual_seed(1)) * 10 + 0.01, "l0")
+    )
     weights = torch.cat([buf.sample(64, "l0", i).priority_weight for i in range(30)])
     assert (weights > 0).all() and (weights <= 1.0 + 1e-6).all()
     # (p_i / p_min) ** -beta: the lowest-priority entry has weight exactly 1
@@ -89,7 +91,7 @@ def test_importance_weights_in_unit_interval_with_max_one() -> None:
     only.add(tb)
     sb = only.sample(256, "l0", 0)
     assert sb.priority_weight[sb.index == 0].allclose(torch.tensor(1.0))
-    assert sb.priority_weight[sb.index == 1].allclose(torch.tensor(4.0 ** 0.6) ** -0.4)
+    assert sb.priority_weight[sb.index == 1].allclose(torch.tensor(4.0**0.6) ** -0.4)
 
 
 def test_beta_anneals_linearly() -> None:
@@ -165,9 +167,14 @@ def _wrong_dims(path: Path) -> None:
     (path / "state.json").write_text(json.dumps(state))
 
 
-@pytest.mark.parametrize("damage,message", [(_corrupt_data, "does not match its checksum"),
-                                            (_corrupt_state, "cannot read the checkpoint"),
-                                            (_wrong_dims, "written for obs_dim=5")])
+@pytest.mark.parametrize(
+    "damage,message",
+    [
+        (_corrupt_data, "does not match its checksum"),
+        (_corrupt_state, "cannot read the checkpoint"),
+        (_wrong_dims, "written for obs_dim=5"),
+    ],
+)
 def test_corrupt_checkpoint_is_refused_and_buffer_stays_usable(tmp_path: Path, damage: object, message: str) -> None:
     _filled(n_batches=2).save(tmp_path / "ckpt")
     damage(tmp_path / "ckpt")  # type: ignore[operator]

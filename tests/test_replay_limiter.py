@@ -1,4 +1,5 @@
 """The replay's rate limiter: MinSize and SampleToInsertRatio bounds, never blocking inserts."""
+
 from __future__ import annotations
 
 import pytest

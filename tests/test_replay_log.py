@@ -1,5 +1,6 @@
 """The replay's write-ahead log, its record of what each actor's stream holds, and the actor's
 outbox: the parts of at-least-once delivery that need no bus."""
+
 from __future__ import annotations
 
 import os

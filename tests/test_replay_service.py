@@ -1,5 +1,6 @@
 """`risnoma replay` as a real process behind a router-mode session: ingest, reject, demand, priorities,
 shutdown checkpoint and restore."""
+
 from __future__ import annotations
 
 import json
@@ -21,6 +22,8 @@ from risnoma.bus.messages import Ack, Demand, PriorityUpdate, RunDims, SampleBat
 from risnoma.bus.roles import read_status
 from risnoma.bus.session import BusConfig, open_session
 from risnoma.bus.testing import free_port, transition_batch
+
+pytestmark = pytest.mark.xdist_group("processes")  # starts processes: all such tests share one worker
 
 ROOT = Path(__file__).resolve().parents[1]
 RUN = "rt"
@@ -59,10 +62,33 @@ class Replay:
 
     def start(self, session: zenoh.Session, *flags: str) -> subprocess.Popen[str]:
         self.status_file.unlink(missing_ok=True)
-        cmd = [sys.executable, "-m", "risnoma.deploy.cli", "replay", "--connect", self.endpoint, "--run", RUN,
-               "--status-file", str(self.status_file), "--checkpoint-dir", str(self.ckpt),
-               "--min-size", "32", "--batch-size", "16", "--samples-per-insert", "4", "--error-buffer", "64",
-               "--capacity", "1000", "--seed", "0", *flags]
+        cmd = [
+            sys.executable,
+            "-m",
+            "risnoma.deploy.cli",
+            "replay",
+            "--connect",
+            self.endpoint,
+            "--run",
+            RUN,
+            "--status-file",
+            str(self.status_file),
+            "--checkpoint-dir",
+            str(self.ckpt),
+            "--min-size",
+            "32",
+            "--batch-size",
+            "16",
+            "--samples-per-insert",
+            "4",
+            "--error-buffer",
+            "64",
+            "--capacity",
+            "1000",
+            "--seed",
+            "0",
+            *flags,
+        ]
         log = open(self.tmp / f"replay-{len(self.procs)}.log", "w")
         proc = subprocess.Popen(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, text=True)
         self.procs.append(proc)
@@ -70,6 +96,7 @@ class Replay:
         def alive() -> bool:
             assert proc.poll() is None, f"replay exited early: {self.log(proc)}"
             return any(r.ok for r in session.liveliness().get(KEYS.alive("replay", "0"), timeout=1.0))
+
         _wait(alive, what="the replay's liveliness token")
         return proc
 
@@ -125,8 +152,10 @@ def test_replay_process(bus: tuple[str, zenoh.Session], replay: Replay) -> None:
     garbage = [b"\x00garbage", b'{"schema": "risnoma.TransitionBatch", "version": 1}', encode(bad_dims)]
     for data in garbage:
         pubs["x"].put(data)
-    status = _wait(lambda: (s := replay.status()).get("rejected") == len(garbage)
-                   and s.get("inserts") == sum(sent.values()) and s, what="all transitions counted")
+    status = _wait(
+        lambda: (s := replay.status()).get("rejected") == len(garbage) and s.get("inserts") == sum(sent.values()) and s,
+        what="all transitions counted",
+    )
     assert status["accepted_by_actor"] == sent
     assert status["rejected_by_source"] == {KEYS.transitions("x"): len(garbage)}
     assert status["stored"] == status["size"] == 120 and status["batches_sent"] == 0
@@ -233,7 +262,9 @@ def test_a_killed_replay_loses_nothing_it_acknowledged(bus: tuple[str, zenoh.Ses
         for seq in range(base, base + 3):  # and batches acknowledged long ago, as if their ack was missed
             pub.put(encode(transition_batch(8, DIMS, seed=seq - base, actor_id="a", seq=seq)))
         _wait(lambda: (forget_acked(), not outbox)[1], what="every batch acknowledged after the restart")
-    status = _wait(lambda: (s := replay.status()).get("inserts") == 8 * sent and s, what="the status after the last restart")
+    status = _wait(
+        lambda: (s := replay.status()).get("inserts") == 8 * sent and s, what="the status after the last restart"
+    )
     assert status["accepted_by_actor"] == {"a": 8 * sent} and status["stored"] == 8 * sent, status
     assert status["limiter_inserts"] == 8 * sent and status["limiter_samples"] == 2 * 16
     assert status["duplicates_by_actor"]["a"] >= 9 and status["log_replayed"] > 0

@@ -1,5 +1,6 @@
 """torchrl's private buffer state, as `replay.torchrl_state` reads and writes it, still behaves as
 the replay relies on: a torchrl upgrade that changes it fails here, by name."""
+
 from __future__ import annotations
 
 import torch
@@ -12,15 +13,21 @@ ALPHA = 0.6
 
 
 def _buffer(capacity: int = 8) -> TensorDictPrioritizedReplayBuffer:
-    rb = TensorDictPrioritizedReplayBuffer(alpha=ALPHA, beta=0.4, storage=LazyTensorStorage(capacity),
-                                           priority_key="priority")
+    rb = TensorDictPrioritizedReplayBuffer(
+        alpha=ALPHA, beta=0.4, storage=LazyTensorStorage(capacity), priority_key="priority"
+    )
     rb.set_rng(torch.Generator().manual_seed(0))
     return rb
 
 
 def _td(n: int, start: int = 0) -> TensorDict:
-    return TensorDict({"x": torch.arange(start, start + n, dtype=torch.float32),
-                       "priority": torch.arange(1, n + 1, dtype=torch.float32)}, [n])
+    return TensorDict(
+        {
+            "x": torch.arange(start, start + n, dtype=torch.float32),
+            "priority": torch.arange(1, n + 1, dtype=torch.float32),
+        },
+        [n],
+    )
 
 
 def test_tree_values_are_the_priorities_raised_to_alpha() -> None:

@@ -1,5 +1,6 @@
 """`risnoma reproduce`: the whole pipeline on the smoke profile (real processes, `risnoma up` included),
 stopped and resumed; the report and its figures; the convergence criterion; bad flags."""
+
 from __future__ import annotations
 
 import json
@@ -18,13 +19,21 @@ from risnoma.experiments.points import Point
 from risnoma.experiments.report import convergence_episode
 from risnoma.experiments.reproduce import PROFILES, Store, plan_points
 
+pytestmark = pytest.mark.xdist_group("processes")  # starts processes: all such tests share one worker
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def _start(out: Path, mark: str, *flags: str) -> subprocess.Popen:
     env = {**os.environ, "RISNOMA_TEST_MARK": mark}
-    return subprocess.Popen([sys.executable, "-m", "risnoma.deploy.cli", "reproduce", "--smoke", "--out", str(out),
-                             *flags], cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    return subprocess.Popen(
+        [sys.executable, "-m", "risnoma.deploy.cli", "reproduce", "--smoke", "--out", str(out), *flags],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
 
 
 def _marked(mark: str) -> list[int]:
@@ -70,14 +79,30 @@ def test_smoke_reproduction_stops_resumes_and_reports(tmp_path) -> None:
     assert proc.returncode == 0, text[-4000:]
     assert f"{len(kept)} of {len(points)} points already done" in text
     assert {p.id for p in points} <= {p.stem for p in (out / "points").glob("*.json")}
-    for figure in ("prediction.png", "convergence.png", "sum_rate_vs_k.png", "path_length_vs_k.png", "orders.png",
-                   "algorithms_vs_k.png", "trajectory_RIS-NOMA_K30.png", "rate_vs_path_K30.png"):
+    for figure in (
+        "prediction.png",
+        "convergence.png",
+        "sum_rate_vs_k.png",
+        "path_length_vs_k.png",
+        "orders.png",
+        "algorithms_vs_k.png",
+        "trajectory_RIS-NOMA_K30.png",
+        "rate_vs_path_K30.png",
+    ):
         assert (out / figure).stat().st_size > 10_000, figure
     for data in ("prediction.csv", "convergence.csv", "convergence.json", "sum_rate_vs_k.csv", "rate_vs_path_K30.csv"):
         assert (out / data).stat().st_size > 50, data
     report = (out / "REPORT.md").read_text()
-    for section in ("## Prediction", "## Convergence", "## Sum-rate against K", "## Path length", "## Decoding orders",
-                    "## Trajectories at K = 30", "## Where we agree with the paper", "## Simulation parameters"):
+    for section in (
+        "## Prediction",
+        "## Convergence",
+        "## Sum-rate against K",
+        "## Path length",
+        "## Decoding orders",
+        "## Trajectories at K = 30",
+        "## Where we agree with the paper",
+        "## Simulation parameters",
+    ):
         assert section in report, section
     assert "Missing points" not in report
     assert "6.44 dB" in report and "618" in report
@@ -127,12 +152,18 @@ def test_convergence_criterion() -> None:
     assert convergence_episode(late, window=50) == episode
 
 
-@pytest.mark.parametrize("flags, message", [(["--quick", "--full"], "choose one of"),
-                                            (["--seeds", "1", "1"], "--seeds"),
-                                            (["--jobs", "0"], "--jobs")])
+@pytest.mark.parametrize(
+    "flags, message",
+    [(["--quick", "--full"], "choose one of"), (["--seeds", "1", "1"], "--seeds"), (["--jobs", "0"], "--jobs")],
+)
 def test_bad_flags_are_refused(tmp_path, flags, message) -> None:
-    proc = subprocess.run([sys.executable, "-m", "risnoma.deploy.cli", "reproduce", "--out", str(tmp_path), *flags],
-                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-m", "risnoma.deploy.cli", "reproduce", "--out", str(tmp_path), *flags],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 2 and message in proc.stderr and proc.stderr.startswith("risnoma reproduce:")
     assert not (tmp_path / "points").exists()
 

@@ -1,5 +1,6 @@
 """The trajectory sum-rate upper bound (`actors.room.bound`): no rollout of any policy exceeds it,
 on several schemes, and every step's sum-rate stays under the best single-robot capacity."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -11,8 +12,8 @@ from risnoma.actors.room.bound import best_single_capacity, trajectory_upper_bou
 from risnoma.actors.room.env import RoomEnv
 from risnoma.actors.room.policies import POLICIES
 from risnoma.learner.evaluate import learned_policy
-from risnoma.policy.config import LearnerConfig
 from risnoma.learner.loss import Learner
+from risnoma.policy.config import LearnerConfig
 
 
 @pytest.mark.parametrize("scheme", ["RIS-NOMA", "RIS-OMA", "RIS-Random-NOMA", "Without-RIS-NOMA"])
@@ -30,7 +31,7 @@ def test_no_rollout_exceeds_the_bound(scheme: str) -> None:
         for k, r in enumerate(reports):
             assert r.sum_rate <= bound[k] + 1e-6, (scheme, name, k, r.sum_rate, bound[k])
             best[k] = max(best[k], r.sum_rate)
-            for pos, rates in zip(r.positions[1:], r.rates):  # every step: sum-rate <= max_i C(cell_i)
+            for pos, rates in zip(r.positions[1:], r.rates, strict=True):  # every step: sum-rate <= max_i C(cell_i)
                 cells = [geo.cell_of(x, y) for x, y in pos]
                 assert sum(rates) <= max(capacity[c] for c in cells) + 1e-6, (scheme, name, k)
     assert np.all(np.isfinite(bound)) and np.all(bound >= best)
@@ -61,4 +62,4 @@ def test_rate_aware_arrives_and_collects_more_rate_than_shortest() -> None:
     shortest = run_episodes(room, POLICIES["shortest"](room), sets, seed=0)
     assert all(r.arrived for r in aware)
     assert sum(r.sum_rate for r in aware) > 1.5 * sum(r.sum_rate for r in shortest)
-    assert all(r.sum_rate <= b for r, b in zip(aware, trajectory_upper_bound(room, sets)))
+    assert all(r.sum_rate <= b for r, b in zip(aware, trajectory_upper_bound(room, sets), strict=True))

@@ -1,4 +1,5 @@
 """The batched env: specs, masks as properties over many rooms, resets, schemes, configuration."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -29,8 +30,9 @@ def _random_rollout(config: RoomConfig, b: int, seed: int):
         live = ~finished
         pos = env.pos[live]
         assert free[pos].all(), "a robot entered an obstacle"
-        assert (pos[:, :, None] != pos[:, None, :]).sum((1, 2)).eq(pos.shape[1] * (pos.shape[1] - 1)).all(), \
+        assert (pos[:, :, None] != pos[:, None, :]).sum((1, 2)).eq(pos.shape[1] * (pos.shape[1] - 1)).all(), (
             "two robots share a cell"
+        )
         done = out["done"].squeeze(1)
         arrived |= done & out["terminated"].squeeze(1) & live
         assert (env.t[live] <= env.horizon[live]).all()
@@ -96,6 +98,69 @@ def test_auto_reset_observations_match_the_state():
     assert resets > 0
 
 
+@pytest.mark.parametrize("observation", ["routing", "channel"])
+def test_extended_observations_match_the_state_and_the_specs(observation):
+    config = RoomConfig(observation=observation)
+    env = RoomEnv(config, batch_size=[8], seed=5)
+    check_env_specs(env)
+    td = env.reset()
+    policy = RandomPolicy(config, 5)
+    for _ in range(40):
+        out, td = env.step_and_maybe_reset(policy(td))
+        obs = td["observation"]
+        assert obs.shape == (8, config.obs_dim) and torch.isfinite(obs).all()
+        assert torch.equal(obs, env._observation())
+    base = 6 * config.robots + config.n_sub + 1
+    # routing: slack (steps left - geodesic distance to the goal) / 50 per robot, then steps left / 100
+    left = (env.horizon - env.t).float()
+    slack = (left[:, None] - env.distance_to_goal().float()) / 50.0
+    assert torch.allclose(obs[:, base : base + config.robots], slack)
+    assert torch.allclose(obs[:, base + config.robots], left / 100.0)
+    assert RoomConfig(observation=observation).obs_dim == base + config.robots + 1 + (
+        5 * config.robots * (2 * config.n_sub + 2) if observation == "channel" else 0
+    )
+
+
+def test_channel_features_give_each_sub_surface_its_aligning_phase():
+    # For a robot alone at a cell, the codebook phase nearest the feature's angle is the one that
+    # adds that sub-surface's cascade most coherently to the direct path.
+    config = RoomConfig(observation="channel")
+    env = RoomEnv(config, batch_size=[1], seed=0)
+    model, table = env.model, env._cell_features
+    free = torch.nonzero(torch.as_tensor(env.geometry.free.reshape(-1))).squeeze(1)
+    for cell in free[:: len(free) // 25].tolist():
+        cos, sin = table[cell, 2 : 2 + config.n_sub], table[cell, 2 + config.n_sub :]
+        angle = torch.atan2(sin, cos).double()
+        for m in range(config.n_sub):
+            phasors = model.phasors  # e^{j 2 pi n / 2^B0}
+            total = (model.cascade[cell, m] * phasors + model.direct[cell]).abs()
+            nearest = torch.remainder(torch.round(angle[m] / (2 * np.pi / config.n_phases)), config.n_phases).long()
+            assert total[nearest] >= total.max() - 1e-12 * total.max()
+        assert 0.0 <= table[cell, 1] <= 1.0 and table[cell, 0] >= 0.0
+    # a move out of the room or into an obstacle sees zeros
+    env.pos[:] = torch.as_tensor(
+        [env.geometry.cell_of(0.05, 5.45), env.geometry.cell_of(4.05, 5.45), env.geometry.cell_of(6.95, 5.45)]
+    )
+    feats = env._observation()[0, 6 * config.robots + config.n_sub + 1 + config.robots + 1 :].view(config.robots, 5, -1)
+    outside = env.neighbour_cells()[0] < 0
+    assert outside.any() and (feats[outside] == 0).all() and (feats[~outside] != 0).any()
+
+
+@pytest.mark.parametrize("share", [0.0, 0.5, 1.0])
+def test_uniform_share_mixes_candidate_and_uniform_endpoints(share):
+    config = RoomConfig()
+    env = RoomEnv(config, batch_size=[400], seed=2)
+    sets = env.draw_endpoint_sets(3)
+    env.set_endpoints(sets)
+    env.uniform_share = share
+    env.reset()
+    cells = torch.stack([env.start, env.goal], -1)  # (B, X, 2)
+    from_sets = (cells[:, None] == env._candidates[None]).all(-1).all(-1).any(1)  # (B,)
+    uniform = float((~from_sets).float().mean())
+    assert abs(uniform - share) < 0.08
+    assert env._separated(env.start).all() and env._separated(env.goal).all()
+
+
 def test_seeded_and_reproducible():
     config = RoomConfig()
 
@@ -110,8 +175,9 @@ def test_seeded_and_reproducible():
 
 
 def test_fixed_phase_scheme_ignores_phase_branches():
-    config = RoomConfig(scheme="RIS-Fix-NOMA", endpoints=((1.05, 5.45, 2.05, 0.55), (4.05, 5.45, 4.05, 0.55),
-                                                           (6.95, 5.45, 6.05, 0.55)))
+    config = RoomConfig(
+        scheme="RIS-Fix-NOMA", endpoints=((1.05, 5.45, 2.05, 0.55), (4.05, 5.45, 4.05, 0.55), (6.95, 5.45, 6.05, 0.55))
+    )
     rewards = []
     for phase in (0, 5):
         env = RoomEnv(config, batch_size=[1], seed=0)
@@ -155,13 +221,17 @@ def test_evaluation_reports_arrival_and_path():
         assert r.sum_rate == pytest.approx(sum(sum(step) for step in r.rates), rel=1e-5)
 
 
-@pytest.mark.parametrize(("field", "change"), [
-    ("elements", dict(elements=22)),
-    ("room_x", dict(room_x=-1.0)),
-    ("robots", dict(robots=0)),
-    ("endpoints", dict(endpoints=((1.05, 2.45, 2.05, 0.55),) * 3)),
-    ("scheme", dict(scheme="RIS-QUANTUM")),
-])
+@pytest.mark.parametrize(
+    ("field", "change"),
+    [
+        ("elements", dict(elements=22)),
+        ("room_x", dict(room_x=-1.0)),
+        ("robots", dict(robots=0)),
+        ("endpoints", dict(endpoints=((1.05, 2.45, 2.05, 0.55),) * 3)),
+        ("scheme", dict(scheme="RIS-QUANTUM")),
+        ("observation", dict(observation="everything")),
+    ],
+)
 def test_bad_configuration_names_the_field(field, change):
     with pytest.raises(ConfigError, match=field):
         RoomConfig(**change)
@@ -199,17 +269,20 @@ def _with(robot: int, row: list[float]) -> list[list[float]]:
     return out
 
 
-@pytest.mark.parametrize(("robot", "row", "message"), [
-    (1, [1.05, 5.45, 4.05, 0.55], "the starts of robots 0 and 1 are 0 cell(s) apart"),  # same start cell
-    (1, [1.15, 5.45, 4.05, 0.55], "the starts of robots 0 and 1 are 1 cell(s) apart"),  # neighbours
-    (2, [6.05, 5.45, 4.15, 0.65], "the goals of robots 1 and 2 are 1 cell(s) apart"),
-    (1, [4.05, 4.95, 4.05, 0.55], "robot 1: start (4.05, 4.95) is not in the start band"),
-    (2, [6.05, 4.45, 6.05, 0.55], "robot 2: start position (6.05, 4.45) is inside an obstacle"),
-    (0, [1.05, 5.45, 1.05, 0.55], "robot 0: goal (1.05, 0.55) is not in the goal band"),
-    (2, [6.05, 5.45, 6.05, 1.05], "robot 2: goal (6.05, 1.05) is not in the goal band"),
-    (2, [6.05, 5.45, 6.05, 1.55], "robot 2: goal position (6.05, 1.55) is inside an obstacle"),
-    (0, [8.5, 5.45, 2.05, 0.55], "robot 0: start position (8.5, 5.45) is outside the room"),
-])
+@pytest.mark.parametrize(
+    ("robot", "row", "message"),
+    [
+        (1, [1.05, 5.45, 4.05, 0.55], "the starts of robots 0 and 1 are 0 cell(s) apart"),  # same start cell
+        (1, [1.15, 5.45, 4.05, 0.55], "the starts of robots 0 and 1 are 1 cell(s) apart"),  # neighbours
+        (2, [6.05, 5.45, 4.15, 0.65], "the goals of robots 1 and 2 are 1 cell(s) apart"),
+        (1, [4.05, 4.95, 4.05, 0.55], "robot 1: start (4.05, 4.95) is not in the start band"),
+        (2, [6.05, 4.45, 6.05, 0.55], "robot 2: start position (6.05, 4.45) is inside an obstacle"),
+        (0, [1.05, 5.45, 1.05, 0.55], "robot 0: goal (1.05, 0.55) is not in the goal band"),
+        (2, [6.05, 5.45, 6.05, 1.05], "robot 2: goal (6.05, 1.05) is not in the goal band"),
+        (2, [6.05, 5.45, 6.05, 1.55], "robot 2: goal position (6.05, 1.55) is inside an obstacle"),
+        (0, [8.5, 5.45, 2.05, 0.55], "robot 0: start position (8.5, 5.45) is outside the room"),
+    ],
+)
 def test_set_endpoints_rejects_bad_sets(robot, row, message):
     env = RoomEnv(RoomConfig(), batch_size=[2])
     with pytest.raises(ValueError, match="^endpoint set 1") as info:
@@ -295,7 +368,7 @@ def test_geodesic_maps_on_any_grid(nx, ny, data):
     goals = np.flatnonzero(free)
     maps = _wavefront(free, goals)
     assert maps.shape == (len(goals), nx * ny) and maps.dtype == np.int64
-    for row, goal in zip(maps, goals):
+    for row, goal in zip(maps, goals, strict=True):
         np.testing.assert_array_equal(row, _bfs(free, int(goal)))
 
 

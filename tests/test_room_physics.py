@@ -1,4 +1,5 @@
 """The room's channel and NOMA: the worked example, blockage, schemes, orders (room.md 2-5, 9)."""
+
 from __future__ import annotations
 
 import itertools
@@ -29,7 +30,9 @@ def test_worked_example_batched_model():
     config = RoomConfig()
     model = RoomModel(config)
     cells = torch.tensor([[model.geometry.cell_of(x, y) for x, y in EXAMPLE["positions"]]])
-    gains, rates, order = model.evaluate(cells, torch.tensor([EXAMPLE["phases"]]), torch.tensor([EXAMPLE["power_levels"]]))
+    gains, rates, order = model.evaluate(
+        cells, torch.tensor([EXAMPLE["phases"]]), torch.tensor([EXAMPLE["power_levels"]])
+    )
     np.testing.assert_allclose(gains[0].numpy(), [2.149323e-06, 5.394262e-08, 7.837555e-08], rtol=1e-4)
     assert order[0].tolist() == [1, 2, 0]
     assert float(rates.sum()) == pytest.approx(0.4356, rel=1e-4)

@@ -4,6 +4,7 @@ The hosts are Linux network namespaces joined by a veth pair, made by the test i
 needed; skipped where `ip netns` is not allowed). The actor reaches the replay only through the
 router's address on the link, which is how actors scale across machines.
 """
+
 from __future__ import annotations
 
 import json
@@ -18,7 +19,7 @@ import pytest
 
 from risnoma.bus.testing import stop_process
 
-pytestmark = pytest.mark.timeout(300)
+pytestmark = [pytest.mark.timeout(300), pytest.mark.xdist_group("processes")]
 
 ROUTER_IP, ACTOR_IP = "10.231.0.1", "10.231.0.2"
 
@@ -35,16 +36,18 @@ def two_hosts():
     if _ip("netns", "add", a).returncode != 0:
         pytest.skip("this machine does not allow network namespaces")
     try:
-        steps = [("netns", "add", b),
-                 ("link", "add", f"va{os.getpid() % 10000}", "type", "veth", "peer", "name", f"vb{os.getpid() % 10000}"),
-                 ("link", "set", f"va{os.getpid() % 10000}", "netns", a),
-                 ("link", "set", f"vb{os.getpid() % 10000}", "netns", b),
-                 ("-n", a, "addr", "add", f"{ROUTER_IP}/24", "dev", f"va{os.getpid() % 10000}"),
-                 ("-n", b, "addr", "add", f"{ACTOR_IP}/24", "dev", f"vb{os.getpid() % 10000}"),
-                 ("-n", a, "link", "set", f"va{os.getpid() % 10000}", "up"),
-                 ("-n", b, "link", "set", f"vb{os.getpid() % 10000}", "up"),
-                 ("-n", a, "link", "set", "lo", "up"),
-                 ("-n", b, "link", "set", "lo", "up")]
+        steps = [
+            ("netns", "add", b),
+            ("link", "add", f"va{os.getpid() % 10000}", "type", "veth", "peer", "name", f"vb{os.getpid() % 10000}"),
+            ("link", "set", f"va{os.getpid() % 10000}", "netns", a),
+            ("link", "set", f"vb{os.getpid() % 10000}", "netns", b),
+            ("-n", a, "addr", "add", f"{ROUTER_IP}/24", "dev", f"va{os.getpid() % 10000}"),
+            ("-n", b, "addr", "add", f"{ACTOR_IP}/24", "dev", f"vb{os.getpid() % 10000}"),
+            ("-n", a, "link", "set", f"va{os.getpid() % 10000}", "up"),
+            ("-n", b, "link", "set", f"vb{os.getpid() % 10000}", "up"),
+            ("-n", a, "link", "set", "lo", "up"),
+            ("-n", b, "link", "set", "lo", "up"),
+        ]
         for step in steps:
             done = _ip(*step)
             assert done.returncode == 0, (step, done.stderr)
@@ -55,8 +58,11 @@ def two_hosts():
 
 
 def _start(ns: str, *args: str, log: Path) -> subprocess.Popen:
-    return subprocess.Popen(["ip", "netns", "exec", ns, sys.executable, "-m", "risnoma.deploy.cli", *args],
-                            stdout=open(log, "wb"), stderr=subprocess.STDOUT)
+    return subprocess.Popen(
+        ["ip", "netns", "exec", ns, sys.executable, "-m", "risnoma.deploy.cli", *args],
+        stdout=open(log, "wb"),
+        stderr=subprocess.STDOUT,
+    )
 
 
 ENDPOINT = f"tcp/{ROUTER_IP}:7447"
@@ -66,8 +72,9 @@ SMALL_ACTOR = ["--envs", "4", "--batch", "32", "--max-steps", "40", "--weights-t
 
 def _router_and_replay(host: str, tmp_path: Path, procs: list) -> None:
     procs.append(_start(host, "router", "--listen", ENDPOINT, log=tmp_path / "router.log"))
-    procs.append(_start(host, "replay", *COMMON, "--status-file", str(tmp_path / "replay.json"),
-                        log=tmp_path / "replay.log"))
+    procs.append(
+        _start(host, "replay", *COMMON, "--status-file", str(tmp_path / "replay.json"), log=tmp_path / "replay.log")
+    )
     deadline = time.monotonic() + 120
     while not (tmp_path / "replay.json").exists():
         assert time.monotonic() < deadline, (tmp_path / "replay.log").read_text()
@@ -88,8 +95,15 @@ def test_actor_on_another_host_fills_the_replay(two_hosts, tmp_path):
     procs = []
     try:
         _router_and_replay(host_a, tmp_path, procs)
-        actor = _start(host_b, "actor", *COMMON, *SMALL_ACTOR, "--status-file", str(tmp_path / "actor.json"),
-                       log=tmp_path / "actor.log")
+        actor = _start(
+            host_b,
+            "actor",
+            *COMMON,
+            *SMALL_ACTOR,
+            "--status-file",
+            str(tmp_path / "actor.json"),
+            log=tmp_path / "actor.log",
+        )
         procs.append(actor)
         assert actor.wait(180) == 0, (tmp_path / "actor.log").read_text()
         sent = json.loads((tmp_path / "actor.json").read_text())["counters"]["sent_transitions"]
@@ -109,8 +123,17 @@ def test_an_actor_host_forks_its_actors_and_each_fills_the_replay(two_hosts, tmp
     procs = []
     try:
         _router_and_replay(host_a, tmp_path, procs)
-        actors = _start(host_b, "actors", "--count", "2", "--logs", str(tmp_path / "actors"), *COMMON, *SMALL_ACTOR,
-                        log=tmp_path / "actors.log")
+        actors = _start(
+            host_b,
+            "actors",
+            "--count",
+            "2",
+            "--logs",
+            str(tmp_path / "actors"),
+            *COMMON,
+            *SMALL_ACTOR,
+            log=tmp_path / "actors.log",
+        )
         procs.append(actors)
         assert actors.wait(240) == 0, (tmp_path / "actors.log").read_text()
         summary = json.loads((tmp_path / "actors" / "summary.json").read_text())

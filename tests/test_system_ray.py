@@ -3,6 +3,7 @@ namespace joined by a veth pair (as the two-host test does). Actors land on the 
 and learner on the first; every transition sent arrives, the learner trains, every actor follows
 its weights, and nothing (Ray included) is left running. Skipped where Ray is not installed or
 namespaces are not allowed."""
+
 from __future__ import annotations
 
 import json
@@ -20,15 +21,16 @@ from risnoma.bus.testing import free_port, small_system_config
 from risnoma.deploy.up import up_command
 
 pytest.importorskip("ray", reason="Ray is not installed (pip install 'risnoma[ray]')")
-pytestmark = pytest.mark.timeout(900)
+pytestmark = [pytest.mark.timeout(900), pytest.mark.xdist_group("processes")]
 
 HEAD_IP, NODE_IP = "10.232.0.1", "10.232.0.2"
 CONFIG = small_system_config(connect_timeout_s=120.0, shared_memory=False)
 
 
 def _run(*cmd: str, timeout: float = 120) -> subprocess.CompletedProcess:
-    return subprocess.run(list(cmd), capture_output=True, text=True, timeout=timeout,
-                          env={**os.environ, "RAY_USAGE_STATS_ENABLED": "0"})
+    return subprocess.run(
+        list(cmd), capture_output=True, text=True, timeout=timeout, env={**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
+    )
 
 
 def _ray_processes() -> list[int]:
@@ -72,17 +74,52 @@ def two_node_cluster(tmp_path, monkeypatch):
     port = free_port()
     temp = f"/tmp/rt{tag}"
     try:
-        for step in (("link", "add", host_end, "type", "veth", "peer", "name", ns_end),
-                     ("link", "set", ns_end, "netns", ns), ("addr", "add", f"{HEAD_IP}/24", "dev", host_end),
-                     ("link", "set", host_end, "up"), ("-n", ns, "addr", "add", f"{NODE_IP}/24", "dev", ns_end),
-                     ("-n", ns, "link", "set", ns_end, "up"), ("-n", ns, "link", "set", "lo", "up")):
+        for step in (
+            ("link", "add", host_end, "type", "veth", "peer", "name", ns_end),
+            ("link", "set", ns_end, "netns", ns),
+            ("addr", "add", f"{HEAD_IP}/24", "dev", host_end),
+            ("link", "set", host_end, "up"),
+            ("-n", ns, "addr", "add", f"{NODE_IP}/24", "dev", ns_end),
+            ("-n", ns, "link", "set", ns_end, "up"),
+            ("-n", ns, "link", "set", "lo", "up"),
+        ):
             done = _run("ip", *step)
             assert done.returncode == 0, (step, done.stderr)
-        head = _run(ray_bin, "start", "--head", "--node-ip-address", HEAD_IP, "--port", str(port), "--num-cpus", "2",
-                    "--include-dashboard=false", "--disable-usage-stats", "--temp-dir", temp, timeout=180)
+        head = _run(
+            ray_bin,
+            "start",
+            "--head",
+            "--node-ip-address",
+            HEAD_IP,
+            "--port",
+            str(port),
+            "--num-cpus",
+            "2",
+            "--include-dashboard=false",
+            "--disable-usage-stats",
+            "--temp-dir",
+            temp,
+            timeout=180,
+        )
         assert head.returncode == 0, head.stdout[-2000:] + head.stderr[-2000:]
-        node = _run("ip", "netns", "exec", ns, ray_bin, "start", "--address", f"{HEAD_IP}:{port}", "--node-ip-address",
-                    NODE_IP, "--num-cpus", "2", "--resources", '{"actor_host": 4}', "--disable-usage-stats", timeout=180)
+        node = _run(
+            "ip",
+            "netns",
+            "exec",
+            ns,
+            ray_bin,
+            "start",
+            "--address",
+            f"{HEAD_IP}:{port}",
+            "--node-ip-address",
+            NODE_IP,
+            "--num-cpus",
+            "2",
+            "--resources",
+            '{"actor_host": 4}',
+            "--disable-usage-stats",
+            timeout=180,
+        )
         assert node.returncode == 0, node.stdout[-2000:] + node.stderr[-2000:]
         deadline = time.monotonic() + 120
         while "actor_host" not in _run(ray_bin, "status", "--address", f"{HEAD_IP}:{port}").stdout:
@@ -106,15 +143,35 @@ def test_up_places_actors_on_the_second_node_and_leaves_nothing_running(two_node
     config = tmp_path / "system.toml"
     config.write_text(CONFIG)
     out = tmp_path / run
-    cmd = up_command(config, run, out, "--ray", two_node_cluster, "--ray-actor-resource", "actor_host",
-                     "--router-host", HEAD_IP, "--actors", "2", "--updates", "150", "--no-predictor", "--no-view",
-                     port=free_port())
+    cmd = up_command(
+        config,
+        run,
+        out,
+        "--ray",
+        two_node_cluster,
+        "--ray-actor-resource",
+        "actor_host",
+        "--router-host",
+        HEAD_IP,
+        "--actors",
+        "2",
+        "--updates",
+        "150",
+        "--no-predictor",
+        "--no-view",
+        port=free_port(),
+    )
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=800)
     assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-4000:]
     summary = json.loads((out / "summary.json").read_text())
     assert summary["ok"], summary["problems"]
-    assert summary["placement"] == {"router-0": "local", "replay-0": HEAD_IP, "learner-0": HEAD_IP,
-                                    "actor-0": NODE_IP, "actor-1": NODE_IP}
+    assert summary["placement"] == {
+        "router-0": "local",
+        "replay-0": HEAD_IP,
+        "learner-0": HEAD_IP,
+        "actor-0": NODE_IP,
+        "actor-1": NODE_IP,
+    }
     for ident, a in summary["actors"].items():
         assert a["sent"] == a["received"] > 0, (ident, a)
         assert len(a["weights_versions"]) >= 2, (ident, a["weights_versions"])  # it followed the learner

@@ -4,6 +4,7 @@ Two runs: one that must account for every transition (with capture and the predi
 that is attacked (an actor SIGKILLed, a stranger publishing garbage), goes on, and stops
 cleanly on Ctrl-C.
 """
+
 from __future__ import annotations
 
 import json
@@ -22,7 +23,7 @@ from risnoma.bus.roles import read_status
 from risnoma.bus.testing import free_port, small_system_config, transition_batch
 from risnoma.deploy.up import up_command
 
-pytestmark = pytest.mark.timeout(600)
+pytestmark = [pytest.mark.timeout(600), pytest.mark.xdist_group("processes")]
 
 TEST_CONFIG = small_system_config()
 
@@ -93,8 +94,18 @@ def _assert_stopped_cleanly(summary: dict) -> None:
 def test_up_accounts_for_every_transition(tmp_path):
     run = f"sys{os.getpid()}"
     capture = tmp_path / "run.mcap"
-    proc = _up(tmp_path, run, "--actors", "2", "--updates", "150", "--capture", str(capture),
-               "--predictor-flags=--n 20 --p 1 --d 0 --q 0 --epochs 10", "--no-view")
+    proc = _up(
+        tmp_path,
+        run,
+        "--actors",
+        "2",
+        "--updates",
+        "150",
+        "--capture",
+        str(capture),
+        "--predictor-flags=--n 20 --p 1 --d 0 --q 0 --epochs 10",
+        "--no-view",
+    )
     out, summary, _ = _drive(proc, run, tmp_path, interrupt=False)
     assert proc.returncode == 0, out
     t = summary["transitions"]
@@ -139,10 +150,20 @@ def test_up_accounts_for_every_transition(tmp_path):
     # The capture is a finished MCAP file and holds every kind of key.
     topics = _assert_capture_sound(capture)
     prefix = f"risnoma/{run}/"
-    kinds = {t[len(prefix):].split("/")[0] + ("/" + t[len(prefix):].split("/")[1]
-                                             if t[len(prefix):].startswith("replay/") else "") for t in topics}
-    for kind in ("transitions", "replay/demand", "replay/batches", "replay/priorities", "weights", "predictor",
-                 "metrics"):
+    kinds = {
+        t[len(prefix) :].split("/")[0]
+        + ("/" + t[len(prefix) :].split("/")[1] if t[len(prefix) :].startswith("replay/") else "")
+        for t in topics
+    }
+    for kind in (
+        "transitions",
+        "replay/demand",
+        "replay/batches",
+        "replay/priorities",
+        "weights",
+        "predictor",
+        "metrics",
+    ):
         assert kind in kinds, (kind, sorted(topics))
     assert not _processes_with(run), "processes left behind"
 
@@ -168,8 +189,21 @@ def test_up_survives_a_killed_actor_and_a_stranger(tmp_path):
     run = f"chaos{os.getpid()}"
     port = free_port()
     capture = tmp_path / "chaos.mcap"
-    proc = _up(tmp_path, run, "--actors", "2", "--minutes", "8", "--no-predictor", "--no-view", "--capture",
-               str(capture), "--capture-exclude", "replay/batches/**", port=port)
+    proc = _up(
+        tmp_path,
+        run,
+        "--actors",
+        "2",
+        "--minutes",
+        "8",
+        "--no-predictor",
+        "--no-view",
+        "--capture",
+        str(capture),
+        "--capture-exclude",
+        "replay/batches/**",
+        port=port,
+    )
     status = tmp_path / run / "status"
 
     def script() -> int:
@@ -185,11 +219,13 @@ def test_up_survives_a_killed_actor_and_a_stranger(tmp_path):
             key = f"risnoma/{run}/transitions/stranger"
             session.put(key, b"\x00garbage\xff" * 10)
             session.put(key, encode(transition_batch(8, RunDims(obs_dim=5, nvec=(8, 5)))))
-            _wait_for(proc, "rejection of the stranger's messages",
-                      lambda: _counter(status, "replay-0.1", "rejected") >= 2)
+            _wait_for(
+                proc, "rejection of the stranger's messages", lambda: _counter(status, "replay-0.1", "rejected") >= 2
+            )
         _wait_for(proc, "batch from the restarted actor 1", lambda: _counter(status, "actor-1.2", "sent_batches") > 0)
-        _wait_for(proc, "updates after the kill",
-                  lambda: _counter(status, "learner-0.1", "updates") >= updates_at_kill + 50)
+        _wait_for(
+            proc, "updates after the kill", lambda: _counter(status, "learner-0.1", "updates") >= updates_at_kill + 50
+        )
         return updates_at_kill
 
     out, summary, updates_at_kill = _drive(proc, run, tmp_path, script)
@@ -197,8 +233,9 @@ def test_up_survives_a_killed_actor_and_a_stranger(tmp_path):
     assert proc.returncode == 1, out
     assert "FAILED RUN" in out and "actor-1 crashed (killed by SIGKILL)" in out, out
     assert not summary["ok"]
-    assert summary["problems"] and all(p.startswith("actor-1 crashed (killed by SIGKILL)")
-                                       for p in summary["problems"]), summary["problems"]
+    assert summary["problems"] and all(
+        p.startswith("actor-1 crashed (killed by SIGKILL)") for p in summary["problems"]
+    ), summary["problems"]
     _assert_stopped_cleanly(summary)  # Ctrl-C stopped every role cleanly
     _assert_capture_sound(capture)
     assert summary["actors"]["1"]["restarts"] >= 1
@@ -221,14 +258,38 @@ def test_an_actor_joins_a_running_system_with_a_free_id(tmp_path):
 
     def script() -> dict:
         _wait_for(proc, "batch from actor 0", lambda: _counter(status, "actor-0.1", "sent_batches") > 0)
-        joiner = subprocess.run([sys.executable, "-m", "risnoma.deploy.cli", "actor", "--config", str(tmp_path / "system.toml"),
-                                 "--connect", f"tcp/127.0.0.1:{port}", "--run", run, "--status-file", str(joiner_status),
-                                 "--max-steps", "40"], capture_output=True, text=True, timeout=180)
+        joiner = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "risnoma.deploy.cli",
+                "actor",
+                "--config",
+                str(tmp_path / "system.toml"),
+                "--connect",
+                f"tcp/127.0.0.1:{port}",
+                "--run",
+                run,
+                "--status-file",
+                str(joiner_status),
+                "--max-steps",
+                "40",
+            ],
+            capture_output=True,
+            text=True,
+            timeout=180,
+        )
         assert joiner.returncode == 0, joiner.stdout[-3000:] + joiner.stderr[-3000:]
         joined = read_status(joiner_status)["counters"]  # type: ignore[index]
-        assert joined["epsilon"] == pytest.approx(0.4 ** 2)  # id 1 of the planned 8, whatever else runs
-        _wait_for(proc, "the joiner's transitions in the replay", lambda: _counter(status, "replay-0.1", "inserts")
-                  >= _counter(status, "actor-0.1", "sent_transitions") + joined["sent_transitions"])
+        assert joined["epsilon"] == pytest.approx(0.4**2)  # id 1 of the planned 8, whatever else runs
+        _wait_for(
+            proc,
+            "the joiner's transitions in the replay",
+            lambda: (
+                _counter(status, "replay-0.1", "inserts")
+                >= _counter(status, "actor-0.1", "sent_transitions") + joined["sent_transitions"]
+            ),
+        )
         return joined
 
     out, summary, joined = _drive(proc, run, tmp_path, script)
@@ -253,9 +314,24 @@ def test_the_system_runs_under_secure_and_an_actor_certificate_cannot_send_weigh
     init(certs)
     run, port = f"secure{os.getpid()}", free_port()
     capture = tmp_path / "secure.mcap"
-    proc = _up(tmp_path, run, "--actors", "1", "--updates", "150", "--no-predictor", "--no-view", "--capture",
-               str(capture), "--capture-exclude", "replay/batches/**", "--secure", str(certs), "--no-fork",
-               port=port)  # and each role its own interpreter (the other system tests fork them)
+    proc = _up(
+        tmp_path,
+        run,
+        "--actors",
+        "1",
+        "--updates",
+        "150",
+        "--no-predictor",
+        "--no-view",
+        "--capture",
+        str(capture),
+        "--capture-exclude",
+        "replay/batches/**",
+        "--secure",
+        str(certs),
+        "--no-fork",
+        port=port,
+    )  # and each role its own interpreter (the other system tests fork them)
     status = tmp_path / run / "status"
 
     def script() -> None:
@@ -264,8 +340,9 @@ def test_the_system_runs_under_secure_and_an_actor_certificate_cannot_send_weigh
         with open_session(bus, "actor") as session:
             session.put(f"risnoma/{run}/weights", b"\x00forged weights\xff" * 10)
             session.put(f"risnoma/{run}/transitions/stranger", b"\x00garbage\xff" * 10)
-            _wait_for(proc, "rejection of the transitions garbage",
-                      lambda: _counter(status, "replay-0.1", "rejected") >= 1)
+            _wait_for(
+                proc, "rejection of the transitions garbage", lambda: _counter(status, "replay-0.1", "rejected") >= 1
+            )
 
     out, summary, _ = _drive(proc, run, tmp_path, script, interrupt=False)  # it ends at --updates 150
     assert proc.returncode == 0, out
@@ -293,10 +370,18 @@ def test_a_replay_killed_twice_loses_no_acknowledged_transition(tmp_path):
 
     def script() -> None:
         for k in (1, 2):
-            _wait_for(proc, f"replay incarnation {k} storing", lambda: _counter(status, f"replay-0.{k}", "inserts") > 2000)
+            _wait_for(
+                proc, f"replay incarnation {k} storing", lambda k=k: _counter(status, f"replay-0.{k}", "inserts") > 2000
+            )
             os.kill(read_status(status / f"replay-0.{k}.json")["pid"], signal.SIGKILL)
-        _wait_for(proc, "the third replay storing", lambda: _counter(status, "replay-0.3", "log_replayed") > 0
-                  and _counter(status, "replay-0.3", "inserts") > _counter(status, "replay-0.2", "inserts") + 1000)
+        _wait_for(
+            proc,
+            "the third replay storing",
+            lambda: (
+                _counter(status, "replay-0.3", "log_replayed") > 0
+                and _counter(status, "replay-0.3", "inserts") > _counter(status, "replay-0.2", "inserts") + 1000
+            ),
+        )
         updates = _counter(status, "learner-0.1", "updates")
         _wait_for(proc, "updates after the kills", lambda: _counter(status, "learner-0.1", "updates") >= updates + 30)
 
@@ -320,24 +405,46 @@ def test_the_run_goes_on_when_the_learner_predictor_and_recorder_are_killed(tmp_
 
     run = f"kill3{os.getpid()}"
     capture = tmp_path / "k.mcap"
-    proc = _up(tmp_path, run, "--actors", "1", "--minutes", "8", "--capture", str(capture), "--capture-exclude",
-               "replay/batches/**", "--predictor-flags=--n 20 --p 1 --d 0 --q 0 --epochs 10", "--no-view")
+    proc = _up(
+        tmp_path,
+        run,
+        "--actors",
+        "1",
+        "--minutes",
+        "8",
+        "--capture",
+        str(capture),
+        "--capture-exclude",
+        "replay/batches/**",
+        "--predictor-flags=--n 20 --p 1 --d 0 --q 0 --epochs 10",
+        "--no-view",
+    )
     status = tmp_path / run / "status"
 
     def script() -> None:
         _wait_for(proc, "learner updates", lambda: _counter(status, "learner-0.1", "updates") > 100)
         _wait_for(proc, "a capture of some size", lambda: capture.exists() and capture.stat().st_size > 1_000_000)
+
         def command_pids(command: bytes) -> list[int]:  # recorder and predictor keep no status file
-            return [pid for pid in _processes_with(run)
-                    if command in Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").split()[2:4]]
+            return [
+                pid
+                for pid in _processes_with(run)
+                if command in Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").split()[2:4]
+            ]
 
         for pid in command_pids(b"record") + command_pids(b"predictor"):
             os.kill(pid, signal.SIGKILL)
         os.kill(read_status(status / "learner-0.1.json")["pid"], signal.SIGKILL)
-        _wait_for(proc, "the restarted learner training",
-                  lambda: _counter(status, "learner-0.2", "updates") > _counter(status, "learner-0.1", "updates") + 50)
-        _wait_for(proc, "the second capture part", lambda: capture.with_name("k.2.mcap").exists()
-                  and capture.with_name("k.2.mcap").stat().st_size > 100_000)
+        _wait_for(
+            proc,
+            "the restarted learner training",
+            lambda: _counter(status, "learner-0.2", "updates") > _counter(status, "learner-0.1", "updates") + 50,
+        )
+        _wait_for(
+            proc,
+            "the second capture part",
+            lambda: capture.with_name("k.2.mcap").exists() and capture.with_name("k.2.mcap").stat().st_size > 100_000,
+        )
 
     out, summary, _ = _drive(proc, run, tmp_path, script)
     assert proc.returncode == 1, out

@@ -1,21 +1,36 @@
 """The processes that only move bytes (router, recorder, play, `up`, `status`) never load torch:
 importing it costs a process ~700 MB here, most of a small host's memory for actors."""
+
 from __future__ import annotations
 
 import subprocess
-import textwrap
 import sys
+import textwrap
 
 import pytest
 
+pytestmark = pytest.mark.xdist_group("processes")  # starts processes: all such tests share one worker
 
-@pytest.mark.parametrize("module", ["risnoma.bus.router", "risnoma.bus.capture", "risnoma.bus.play",
-                                    "risnoma.bus.wire", "risnoma.bus.control", "risnoma.deploy.up", "risnoma.deploy.fleet",
-                                    "risnoma.deploy.actor_host"])
+
+@pytest.mark.parametrize(
+    "module",
+    [
+        "risnoma.bus.router",
+        "risnoma.bus.capture",
+        "risnoma.bus.play",
+        "risnoma.bus.wire",
+        "risnoma.bus.control",
+        "risnoma.deploy.up",
+        "risnoma.deploy.fleet",
+        "risnoma.deploy.actor_host",
+    ],
+)
 def test_module_loads_without_torch(module: str) -> None:
-    code = (f"import sys, importlib; importlib.import_module({module!r}); "
-            "bad = sorted(m for m in ('torch', 'tensordict', 'torchrl') if m in sys.modules); "
-            "print(bad); sys.exit(1 if bad else 0)")
+    code = (
+        f"import sys, importlib; importlib.import_module({module!r}); "
+        "bad = sorted(m for m in ('torch', 'tensordict', 'torchrl') if m in sys.modules); "
+        "print(bad); sys.exit(1 if bad else 0)"
+    )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, f"{module} loads {proc.stdout.strip()} {proc.stderr[-500:]}"
 

@@ -1,6 +1,7 @@
 """One transition, declared once (`bus.transition`): the env's specs agree with it, and a
 transition walks from `RoomEnv.step` through the wire, the replay and the sample batch into
 `DQNLoss` under the same keys, with no renaming."""
+
 from __future__ import annotations
 
 import torch
@@ -9,9 +10,9 @@ from risnoma.actors.room import RoomConfig, RoomEnv, random_policy
 from risnoma.bus.codec import decode, encode
 from risnoma.bus.messages import RunDims, SampleBatch, TransitionBatch
 from risnoma.bus.transition import STEP_FIELDS, TRANSITION_FIELDS, TRANSITION_KEYS, as_transitions
-from risnoma.policy.config import LearnerConfig
 from risnoma.learner.loss import Learner
 from risnoma.learner.service import to_loss_batch
+from risnoma.policy.config import LearnerConfig
 from risnoma.replay.buffer import PrioritizedReplay
 from risnoma.replay.config import ReplayConfig
 
@@ -21,10 +22,16 @@ DIMS = RunDims(ROOM.obs_dim, ROOM.nvec)
 
 def test_the_env_specs_agree_with_the_declaration() -> None:
     env = RoomEnv(ROOM, batch_size=[3])
-    specs = {"observation": env.observation_spec["observation"], "action_mask": env.observation_spec["action_mask"],
-             "action": env.action_spec, ("next", "observation"): env.observation_spec["observation"],
-             ("next", "action_mask"): env.observation_spec["action_mask"], ("next", "reward"): env.reward_spec,
-             ("next", "done"): env.done_spec["done"], ("next", "terminated"): env.done_spec["terminated"]}
+    specs = {
+        "observation": env.observation_spec["observation"],
+        "action_mask": env.observation_spec["action_mask"],
+        "action": env.action_spec,
+        ("next", "observation"): env.observation_spec["observation"],
+        ("next", "action_mask"): env.observation_spec["action_mask"],
+        ("next", "reward"): env.reward_spec,
+        ("next", "done"): env.done_spec["done"],
+        ("next", "terminated"): env.done_spec["terminated"],
+    }
     assert set(specs) == {f.key for f in STEP_FIELDS}
     for f in STEP_FIELDS:
         spec = specs[f.key]

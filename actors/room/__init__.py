@@ -4,18 +4,33 @@ Names load on first use (PEP 562), so a process that needs only the room's confi
 replay, to learn the run's dimensions from the [room] table) imports `actors.room.config` alone,
 not torch and the env.
 """
+
 from __future__ import annotations
 
 import importlib
 from typing import Any
 
 _WHERE = {
-    "RoomConfig": "config", "ConfigError": "config", "SCHEMES": "config",
-    "RoomEnv": "env", "Geometry": "geometry", "MOVES": "geometry", "RoomModel": "model",
-    "RateResult": "rates", "RoomReference": "rates", "evaluate": "rates",
-    "EpisodeReport": "episodes", "endpoint_sets": "episodes", "mean_report": "episodes", "run_episodes": "episodes",
-    "POLICIES": "policies", "greedy_policy": "policies", "random_policy": "policies", "shortest_policy": "policies",
-    "rate_aware_policy": "policies", "trajectory_upper_bound": "bound",
+    "RoomConfig": "config",
+    "ConfigError": "config",
+    "SCHEMES": "config",
+    "RoomEnv": "env",
+    "Geometry": "geometry",
+    "MOVES": "geometry",
+    "RoomModel": "model",
+    "RateResult": "rates",
+    "RoomReference": "rates",
+    "evaluate": "rates",
+    "EpisodeReport": "episodes",
+    "endpoint_sets": "episodes",
+    "mean_report": "episodes",
+    "run_episodes": "episodes",
+    "POLICIES": "policies",
+    "greedy_policy": "policies",
+    "random_policy": "policies",
+    "shortest_policy": "policies",
+    "rate_aware_policy": "policies",
+    "trajectory_upper_bound": "bound",
 }
 __all__ = sorted(_WHERE)
 

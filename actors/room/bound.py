@@ -15,6 +15,7 @@ The argument (mean fading, `RoomConfig.fading == "mean"`):
    over t on the room's move graph (no arrival constraint: a bound must hold for any rollout).
 `tests/test_room_bound.py` checks that no rollout of any policy exceeds it.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -29,7 +30,7 @@ def best_single_capacity(config: RoomConfig) -> np.ndarray:
 
     model = RoomModel(config, dtype=torch.float64)
     aligned = model.direct.abs() + model.cascade.abs().sum(1)
-    gains = aligned ** 2 + model.nlos
+    gains = aligned**2 + model.nlos
     capacity = torch.log2(1 + config.power_w * gains / config.noise_w).numpy()
     return np.where(model.geometry.free.reshape(-1), capacity, -np.inf)
 

@@ -10,6 +10,7 @@ where nlos[c] = K_sub M (|mu_h|^2 s_g + s_h |mu_g|^2 + s_h s_g) + s_l. The sampl
 CN(0, nlos_sub) per sub-surface and CN(0, s_l) for the direct link before taking |.|^2, so that
 its expectation is the mean model.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -20,8 +21,12 @@ from risnoma.actors.room.config import RoomConfig
 from risnoma.actors.room.geometry import Geometry, segment_blocked
 
 
-def _link(distance: np.ndarray, exponent: float, blocked: np.ndarray, config: RoomConfig,
-          ) -> tuple[np.ndarray, np.ndarray]:
+def _link(
+    distance: np.ndarray,
+    exponent: float,
+    blocked: np.ndarray,
+    config: RoomConfig,
+) -> tuple[np.ndarray, np.ndarray]:
     """LOS amplitude and NLOS power of a link (room.md section 2)."""
     gain = 10 ** (config.path_loss_db / 10) * distance ** (-exponent)
     gain = np.where(blocked, gain * 10 ** (-config.blockage_loss_db / 10), gain)
@@ -67,8 +72,16 @@ class ChannelTables:
         ap_ris_blocked = segment_blocked(ap, ris, geo.boxes)
         if not config.ris_enabled:
             zeros = np.zeros(geo.n_cells)
-            return cls(np.zeros((geo.n_cells, config.n_sub), complex), direct, s_l, zeros, s_l,
-                       blocked_ap, blocked_ris, ap_ris_blocked)
+            return cls(
+                np.zeros((geo.n_cells, config.n_sub), complex),
+                direct,
+                s_l,
+                zeros,
+                s_l,
+                blocked_ap,
+                blocked_ris,
+                ap_ris_blocked,
+            )
         # AP-RIS and RIS-robot: path loss and blockage from the RIS centre, phases from each
         # sub-surface centre (room.md section 3).
         subs = subsurface_centres(config)
@@ -83,8 +96,9 @@ class ChannelTables:
         nlos = config.n_sub * nlos_sub + s_l
         return cls(cascade, direct, nlos, nlos_sub, s_l, blocked_ap, blocked_ris, ap_ris_blocked)
 
-    def gains(self, cells: np.ndarray, phases: np.ndarray, n_phases: int,
-              rng: np.random.Generator | None = None) -> np.ndarray:
+    def gains(
+        self, cells: np.ndarray, phases: np.ndarray, n_phases: int, rng: np.random.Generator | None = None
+    ) -> np.ndarray:
         """G_i for robots at flat `cells` (X,) with phase indices `phases` (M,); rng -> sampled model."""
         theta = np.exp(2j * np.pi * np.asarray(phases) / n_phases)
         h = self.cascade[cells] @ theta + self.direct[cells]

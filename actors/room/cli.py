@@ -1,15 +1,21 @@
 """`risnoma room rates | map | demo`: the simulator from the shell."""
+
 from __future__ import annotations
 
 import json
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 import tyro
 
 from risnoma.actors.room.config import SCHEMES, ConfigError, RoomConfig
+
+
+def _default(words: str) -> object:
+    """The help's default for a flag whose value, when not given, comes from --config or the room."""
+    return tyro.conf.arg(help_behavior_hint=f"(default: {words})")
 
 
 @dataclass
@@ -25,12 +31,13 @@ class RatesArgs:
     """Power level per robot, 'n,n,n' (0 .. power_levels - 1: the room's a levels, 4 by default)."""
     order: str = "optimal"
     """Decoding order: optimal, fixed, random, or an explicit permutation 'i,j,k' (first decoded first)."""
-    scheme: str | None = None
-    """Scheme: one of RIS-NOMA, RIS-NOMA-2bit, RIS-NOMA-1bit, RIS-Random-NOMA, RIS-Fix-NOMA, RIS-OMA, Without-RIS-NOMA, Without-RIS-OMA (default: the config's, else RIS-NOMA)."""
-    elements: int | None = None
-    """K: RIS elements (default: the config's, else 20)."""
-    phase_bits: int | None = None
-    """B0: phase bits (default: the config's, else 3)."""
+    scheme: Annotated[str | None, _default("the config's, else RIS-NOMA")] = None
+    """Scheme: one of RIS-NOMA, RIS-NOMA-2bit, RIS-NOMA-1bit, RIS-Random-NOMA, RIS-Fix-NOMA, RIS-OMA,
+    Without-RIS-NOMA, Without-RIS-OMA."""
+    elements: Annotated[int | None, _default("the config's, else 20")] = None
+    """K: RIS elements."""
+    phase_bits: Annotated[int | None, _default("the config's, else 3")] = None
+    """B0: phase bits."""
     config: Path | None = None
     """A TOML room configuration to start from (flags above override it)."""
     json: bool = False
@@ -44,10 +51,11 @@ class MapArgs:
 
     out: Path = Path("room.png")
     """Output PNG."""
-    scheme: str | None = None
-    """Scheme: one of RIS-NOMA, RIS-NOMA-2bit, RIS-NOMA-1bit, RIS-Random-NOMA, RIS-Fix-NOMA, RIS-OMA, Without-RIS-NOMA, Without-RIS-OMA (default: the config's, else RIS-NOMA)."""
-    elements: int | None = None
-    """K: RIS elements (default: the config's, else 20)."""
+    scheme: Annotated[str | None, _default("the config's, else RIS-NOMA")] = None
+    """Scheme: one of RIS-NOMA, RIS-NOMA-2bit, RIS-NOMA-1bit, RIS-Random-NOMA, RIS-Fix-NOMA, RIS-OMA,
+    Without-RIS-NOMA, Without-RIS-OMA."""
+    elements: Annotated[int | None, _default("the config's, else 20")] = None
+    """K: RIS elements."""
     config: Path | None = None
     """A TOML room configuration to start from (flags above override it)."""
 
@@ -107,7 +115,9 @@ def rates_main(argv: list[str]) -> int:
     try:
         config = _load(args.config, scheme=args.scheme, elements=args.elements, phase_bits=args.phase_bits)
         positions = _positions(args.positions)
-        order: str | list[int] = args.order if args.order in ("optimal", "fixed", "random") else _ints(args.order, "order")
+        order: str | list[int] = (
+            args.order if args.order in ("optimal", "fixed", "random") else _ints(args.order, "order")
+        )
         result = evaluate(config, positions, _ints(args.phases, "phases"), _ints(args.powers, "powers"), order)
     except ValueError as exc:
         print(f"risnoma room rates: {exc}", file=sys.stderr)
@@ -118,9 +128,8 @@ def rates_main(argv: list[str]) -> int:
     table = Table(title=f"{config.scheme}, K = {config.elements}, B0 = {config.bits}, order {args.order}")
     for col in ("robot", "position (m)", "gain G_i", "rate (bit/s/Hz)", "decoded"):
         table.add_column(col, justify="right")
-    for i, (pos, g, r) in enumerate(zip(positions, result.gains, result.rates)):
-        table.add_row(str(i), f"({pos[0]:.2f}, {pos[1]:.2f})", f"{g:.6e}", f"{r:.4f}",
-                      f"#{result.order.index(i) + 1}")
+    for i, (pos, g, r) in enumerate(zip(positions, result.gains, result.rates, strict=True)):
+        table.add_row(str(i), f"({pos[0]:.2f}, {pos[1]:.2f})", f"{g:.6e}", f"{r:.4f}", f"#{result.order.index(i) + 1}")
     console = Console()
     console.print(table)
     console.print(f"sum-rate [bold]{result.sum_rate:.4f}[/bold] bit/s/Hz; decoding order {result.order}")
@@ -161,10 +170,12 @@ def main(argv: list[str]) -> int:
     """`risnoma room <rates|map|demo> ...`."""
     if not argv or argv[0] in ("-h", "--help") or argv[0] not in SUBCOMMANDS:
         known = ", ".join(SUBCOMMANDS)
-        print("usage: risnoma room {rates,map,demo} [options]\n\n"
-              "  rates  exact gains and rates of one room state\n"
-              "  map    a picture of the room and its best rate per cell\n"
-              "  demo   random and shortest-path episodes with a summary")
+        print(
+            "usage: risnoma room {rates,map,demo} [options]\n\n"
+            "  rates  exact gains and rates of one room state\n"
+            "  map    a picture of the room and its best rate per cell\n"
+            "  demo   random and shortest-path episodes with a summary"
+        )
         if argv and argv[0] not in ("-h", "--help"):
             print(f"\nrisnoma room: unknown sub-command {argv[0]!r} (one of {known})", file=sys.stderr)
             return 2

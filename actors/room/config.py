@@ -4,6 +4,7 @@ Loadable from TOML (`RoomConfig.from_toml(path)`, the fields at top level or und
 every field's comment is its `--help` text. `validate()` runs at construction and names the
 field that is wrong.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -117,6 +118,12 @@ class RoomConfig:
     """Penalty per refused move (and for a refused all-stay step)."""
     qos_penalty: float = 10.0
     """Weight of sum_i max(0, R_bar - R_i) in the reward."""
+    observation: Literal["base", "routing", "channel"] = "base"
+    """What the agent observes (room.md section 7): base (positions, goals, steps left / N, phases,
+    powers, rates: 6X + M + 1), routing (base + each robot's slack and the absolute steps left:
+    + X + 1), channel (routing + for every robot's 5 moves the entered cell's single-robot
+    capacity, the RIS's share of its LOS amplitude and the cos, sin of each sub-surface's aligning
+    phase: + 5X (2M + 2))."""
 
     def __post_init__(self) -> None:
         self.obstacles = tuple(tuple(float(v) for v in box) for box in self.obstacles)  # type: ignore[assignment]
@@ -161,8 +168,13 @@ class RoomConfig:
 
     @property
     def obs_dim(self) -> int:
-        """6X + M + 1."""
-        return 6 * self.robots + self.n_sub + 1
+        """6X + M + 1 (base), + X + 1 (routing), + 5X (2M + 2) (channel)."""
+        dim = 6 * self.robots + self.n_sub + 1
+        if self.observation in ("routing", "channel"):
+            dim += self.robots + 1
+        if self.observation == "channel":
+            dim += 5 * self.robots * (2 * self.n_sub + 2)
+        return dim
 
     @property
     def grid(self) -> tuple[int, int]:
@@ -184,8 +196,20 @@ class RoomConfig:
     # ---- validation and loading -------------------------------------------------------
     def validate(self) -> None:
         """Raise ConfigError naming the first invalid field."""
-        positive = ("room_x", "room_y", "ceiling", "cell", "elements", "sub_elements", "phase_bits",
-                    "robots", "robot_height", "carrier_hz", "power_levels", "min_separation")
+        positive = (
+            "room_x",
+            "room_y",
+            "ceiling",
+            "cell",
+            "elements",
+            "sub_elements",
+            "phase_bits",
+            "robots",
+            "robot_height",
+            "carrier_hz",
+            "power_levels",
+            "min_separation",
+        )
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ConfigError(f"room.{name} must be positive, got {getattr(self, name)!r}")
@@ -193,14 +217,19 @@ class RoomConfig:
             if getattr(self, name) < 0:
                 raise ConfigError(f"room.{name} must be >= 0, got {getattr(self, name)!r}")
         if self.elements % self.sub_elements:
-            raise ConfigError(f"room.elements ({self.elements}) must be a multiple of room.sub_elements "
-                              f"({self.sub_elements})")
+            raise ConfigError(
+                f"room.elements ({self.elements}) must be a multiple of room.sub_elements ({self.sub_elements})"
+            )
         if self.robots > 6:
             raise ConfigError(f"room.robots must be <= 6 (exhaustive NOMA order search), got {self.robots}")
         if self.scheme not in SCHEMES:
             raise ConfigError(f"room.scheme {self.scheme!r} is not one of {', '.join(SCHEMES)}")
-        for name, allowed in (("fading", ("mean", "sampled")), ("order", ("optimal", "fixed", "random")),
-                              ("reward", ("sum_rate", "paper"))):
+        for name, allowed in (
+            ("fading", ("mean", "sampled")),
+            ("order", ("optimal", "fixed", "random")),
+            ("reward", ("sum_rate", "paper")),
+            ("observation", ("base", "routing", "channel")),
+        ):
             if getattr(self, name) not in allowed:
                 raise ConfigError(f"room.{name} must be one of {allowed}, got {getattr(self, name)!r}")
         for name in ("room_x", "room_y"):
@@ -222,7 +251,9 @@ class RoomConfig:
     def _validate_endpoints(self) -> None:
         assert self.endpoints is not None
         if len(self.endpoints) != self.robots:
-            raise ConfigError(f"room.endpoints must hold {self.robots} (x0, y0, x1, y1) rows, got {len(self.endpoints)}")
+            raise ConfigError(
+                f"room.endpoints must hold {self.robots} (x0, y0, x1, y1) rows, got {len(self.endpoints)}"
+            )
         for i, e in enumerate(self.endpoints):
             if len(e) != 4:
                 raise ConfigError(f"room.endpoints[{i}] must be (x0, y0, x1, y1), got {e}")

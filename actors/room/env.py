@@ -4,6 +4,7 @@ Every room's state lives in (B, ...) tensors and a step is a fixed sequence of v
 operations; there is no Python loop over rooms or robots. Finished rooms are reset individually
 through torchrl's partial reset (`"_reset"`).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -12,11 +13,10 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Binary, Categorical, Composite, MultiOneHot, Unbounded
 from torchrl.envs import EnvBase
 
-from risnoma.policy.actions import branch_names, indices_from_one_hot
 from risnoma.actors.room.config import RoomConfig
 from risnoma.actors.room.geometry import MOVES, STAY
 from risnoma.actors.room.model import RoomModel
-
+from risnoma.policy.actions import branch_names, indices_from_one_hot
 
 
 class RoomEnv(EnvBase):
@@ -30,8 +30,14 @@ class RoomEnv(EnvBase):
 
     batch_locked = True
 
-    def __init__(self, config: RoomConfig, batch_size: list[int] | torch.Size = (1,), seed: int = 0,
-                 model: RoomModel | None = None, device: torch.device | str = "cpu") -> None:
+    def __init__(
+        self,
+        config: RoomConfig,
+        batch_size: list[int] | torch.Size = (1,),
+        seed: int = 0,
+        model: RoomModel | None = None,
+        device: torch.device | str = "cpu",
+    ) -> None:
         device = torch.device(device)
         super().__init__(batch_size=torch.Size(batch_size), device=device)
         if len(self.batch_size) != 1:
@@ -62,6 +68,7 @@ class RoomEnv(EnvBase):
         self._slot_of[self._goal_cells] = torch.arange(len(self._goal_cells), **d)
         self._candidates: torch.Tensor | None = None  # (S, X, 2) start/goal cells
         self._assigned: torch.Tensor | None = None  # (B, X, 2): room b always gets set b
+        self.uniform_share = 0.0  # with candidate sets: the share of resets that draw uniform endpoints
         if config.endpoints is not None:
             self.set_endpoints(torch.tensor([config.endpoints]))
         self._rng = torch.Generator(device=device).manual_seed(seed)
@@ -78,6 +85,7 @@ class RoomEnv(EnvBase):
         self.order = torch.zeros(b, x, dtype=torch.long, **d)
         n_phase = config.n_sub * config.n_phases
         self._move_slice = slice(n_phase, n_phase + 5 * x)
+        self._cell_features = self._channel_features() if config.observation == "channel" else None
         self._make_specs()
 
     # ---- specs ------------------------------------------------------------------------
@@ -91,7 +99,8 @@ class RoomEnv(EnvBase):
             sum_rate=Unbounded(b + (1,), dtype=torch.float32),
             refused=Unbounded(b + (1,), dtype=torch.int64),
             qos_violations=Unbounded(b + (1,), dtype=torch.int64),
-            shape=b, device=self.device,
+            shape=b,
+            device=self.device,
         )
         self.action_spec = MultiOneHot(nvec=list(c.nvec), shape=b + (n_mask,), dtype=torch.int64, device=self.device)
         self.reward_spec = Unbounded(b + (1,), dtype=torch.float32, device=self.device)
@@ -99,7 +108,8 @@ class RoomEnv(EnvBase):
             done=Categorical(2, b + (1,), dtype=torch.bool),
             terminated=Categorical(2, b + (1,), dtype=torch.bool),
             truncated=Categorical(2, b + (1,), dtype=torch.bool),
-            shape=b, device=self.device,
+            shape=b,
+            device=self.device,
         )
 
     # ---- endpoints --------------------------------------------------------------------
@@ -135,17 +145,20 @@ class RoomEnv(EnvBase):
                         raise ValueError(f"{where} {exc}") from None
                     if not allowed[cells[s, i, col]]:
                         cx, cy = geo.centre(cells[s, i, col])
-                        raise ValueError(f"{where} ({px}, {py}) is not in the {end} band {band} "
-                                         f"(cell centre ({cx:.2f}, {cy:.2f}))")
+                        raise ValueError(
+                            f"{where} ({px}, {py}) is not in the {end} band {band} (cell centre ({cx:.2f}, {cy:.2f}))"
+                        )
         flat = torch.as_tensor(cells, **self._d)
         # The separation rule of the draw (`_chebyshev`); the first offending set is reported.
         close = torch.stack([self._chebyshev(flat[..., 0]), self._chebyshev(flat[..., 1])], 1)  # (S, 2, X, X)
         bad = (close < c.min_separation).nonzero()
         if len(bad):
             s, col, i, j = bad[0].tolist()
-            raise ValueError(f"endpoint set {s}: the {('starts', 'goals')[col]} of robots {i} and {j} are "
-                             f"{int(close[s, col, i, j])} cell(s) apart (Chebyshev), need >= "
-                             f"{c.min_separation}")
+            raise ValueError(
+                f"endpoint set {s}: the {('starts', 'goals')[col]} of robots {i} and {j} are "
+                f"{int(close[s, col, i, j])} cell(s) apart (Chebyshev), need >= "
+                f"{c.min_separation}"
+            )
         self._candidates = flat
 
     def assign_endpoints(self, sets: torch.Tensor | np.ndarray | list) -> None:
@@ -164,7 +177,16 @@ class RoomEnv(EnvBase):
         if self._candidates is not None:
             pick = torch.randint(len(self._candidates), (n,), generator=self._rng, **self._d)
             chosen = self._candidates[pick]
-            return chosen[..., 0], chosen[..., 1]
+            starts, goals = chosen[..., 0], chosen[..., 1]
+            if self.uniform_share > 0:  # a mix: some rooms draw uniform endpoints all the same
+                mix = torch.rand(n, generator=self._rng, **self._d) < self.uniform_share
+                if mix.any():
+                    starts[mix], goals[mix] = self._draw_uniform(int(mix.sum()))
+            return starts, goals
+        return self._draw_uniform(n)
+
+    def _draw_uniform(self, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Start and goal cells (n, X) drawn uniformly in the bands, with the separation rule."""
         x = self.config.robots
         starts = torch.zeros(n, x, dtype=torch.long, **self._d)
         goals = torch.zeros(n, x, dtype=torch.long, **self._d)
@@ -212,8 +234,9 @@ class RoomEnv(EnvBase):
             self.horizon[which] = dist0 + torch.ceil(dist0.double() * self.config.horizon_slack).long()
             self.phases[which] = 0
             self.levels[which] = 0
-            _, rates, order = self.model.evaluate(self.pos[which], self.phases[which], self.levels[which],
-                                                  self.config.order, self._rng)
+            _, rates, order = self.model.evaluate(
+                self.pos[which], self.phases[which], self.levels[which], self.config.order, self._rng
+            )
             self.rates[which], self.order[which] = rates, order
         if n == b:
             obs, mask = self._observation(), self._mask()
@@ -226,9 +249,15 @@ class RoomEnv(EnvBase):
         zeros = torch.zeros(b, 1, dtype=torch.long, **self._d)
         false = torch.zeros(b, 1, dtype=torch.bool, **self._d)
         return TensorDict(
-            observation=obs, action_mask=mask,
-            sum_rate=self.rates.sum(1, keepdim=True).float(), refused=zeros, qos_violations=zeros.clone(),
-            done=false, terminated=false.clone(), truncated=false.clone(), batch_size=self.batch_size,
+            observation=obs,
+            action_mask=mask,
+            sum_rate=self.rates.sum(1, keepdim=True).float(),
+            refused=zeros,
+            qos_violations=zeros.clone(),
+            done=false,
+            terminated=false.clone(),
+            truncated=false.clone(),
+            batch_size=self.batch_size,
         )
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -258,11 +287,16 @@ class RoomEnv(EnvBase):
         terminated = (self.pos == self.goal).all(1)
         truncated = (self.t >= self.horizon) & ~terminated
         return TensorDict(
-            observation=self._observation(), action_mask=self._mask(),
-            sum_rate=sum_rate.float().unsqueeze(1), refused=n_refused.unsqueeze(1),
+            observation=self._observation(),
+            action_mask=self._mask(),
+            sum_rate=sum_rate.float().unsqueeze(1),
+            refused=n_refused.unsqueeze(1),
             qos_violations=(rates < c.qos).sum(1, keepdim=True),
-            reward=reward.float().unsqueeze(1), done=(terminated | truncated).unsqueeze(1),
-            terminated=terminated.unsqueeze(1), truncated=truncated.unsqueeze(1), batch_size=self.batch_size,
+            reward=reward.float().unsqueeze(1),
+            done=(terminated | truncated).unsqueeze(1),
+            terminated=terminated.unsqueeze(1),
+            truncated=truncated.unsqueeze(1),
+            batch_size=self.batch_size,
         )
 
     # ---- rules ------------------------------------------------------------------------
@@ -294,12 +328,14 @@ class RoomEnv(EnvBase):
         pos, t, horizon, slot = pick(self.pos), pick(self.t), pick(self.horizon), pick(self.goal_slot)
         target = self._neighbours[pos]  # (B, X, 5)
         valid = (target >= 0) & self._free[target.clamp(min=0)]
-        held = (target.unsqueeze(-1) == pos[:, None, None, :])  # (B, X, 5, X)
+        held = target.unsqueeze(-1) == pos[:, None, None, :]  # (B, X, 5, X)
         valid &= ~(held & self._others[:, None, :]).any(-1)
         # margin: steps to spare after this move; a move needs margin >= 0 (arrival by step N).
         left_after = (horizon - t - 1).clamp(min=0)
-        margin = left_after[:, None, None] - self._dist_flat[slot.unsqueeze(-1) * self.geometry.n_cells
-                                                             + target.clamp(min=0)]
+        margin = (
+            left_after[:, None, None]
+            - self._dist_flat[slot.unsqueeze(-1) * self.geometry.n_cells + target.clamp(min=0)]
+        )
         # Keep `reserve_steps` of that slack while any move can: a refused move or a robot in
         # the way then costs a reserve step, not the arrival.
         best = torch.where(valid, margin, -(1 << 30)).amax(-1, keepdim=True)
@@ -309,6 +345,23 @@ class RoomEnv(EnvBase):
         mask = torch.ones(len(pos), sum(c.nvec), dtype=torch.bool, **self._d)
         mask[:, self._move_slice] = moves.flatten(1)
         return mask
+
+    def _channel_features(self) -> torch.Tensor:
+        """Per cell (n_cells, 2M + 2), from the mean channel (geometry only, no fading draw): the
+        single-robot capacity with all the power and aligned phases / 10 (`bound`'s C(c)), the
+        RIS's share of the LOS amplitude sum_m |h_m| / (|h_d| + sum_m |h_m|), and cos, sin of the
+        phase that aligns each sub-surface's cascade with the direct path (the best phase for a
+        robot alone there is the codebook entry nearest it). Zero in obstacles."""
+        from risnoma.actors.room.bound import best_single_capacity
+
+        model = self.model
+        cascade, direct = model.cascade.cpu(), model.direct.cpu()
+        capacity = torch.as_tensor(best_single_capacity(self.config)).clamp(min=0.0) / 10.0
+        ris = cascade.abs().sum(1)
+        share = ris / (ris + direct.abs()).clamp(min=1e-30)
+        align = direct.angle().unsqueeze(1) - cascade.angle()  # (n_cells, M)
+        table = torch.cat([capacity.unsqueeze(1), share.unsqueeze(1), align.cos(), align.sin()], 1).float()
+        return (table * self._free.cpu().unsqueeze(1)).to(self.device)
 
     def _observation(self, rows: torch.Tensor | None = None) -> torch.Tensor:
         c = self.config
@@ -320,7 +373,18 @@ class RoomEnv(EnvBase):
         phases = pick(self.phases).float() / max(c.n_phases - 1, 1)
         levels = pick(self.levels).float() / max(c.power_levels - 1, 1)
         rates = pick(self.rates).float() / 10.0
-        return torch.cat([pos, goal, left, phases, levels, rates], dim=1)
+        parts = [pos, goal, left, phases, levels, rates]
+        if c.observation in ("routing", "channel"):
+            # Markov for routing: the horizon N is not observed after the start, steps left / N alone
+            # does not say how many steps are left; slack = steps left - geodesic distance to goal.
+            steps_left = (horizon - pick(self.t).float()).unsqueeze(1)
+            dist = self._dist_flat[pick(self.goal_slot) * self.geometry.n_cells + pick(self.pos)].float()
+            parts += [(steps_left - dist) / 50.0, steps_left / 100.0]
+        if self._cell_features is not None:
+            target = self._neighbours[pick(self.pos)]  # (B, X, 5), -1 outside the room
+            feats = self._cell_features[target.clamp(min=0)] * (target >= 0).unsqueeze(-1)
+            parts.append(feats.flatten(1))
+        return torch.cat(parts, dim=1)
 
     def neighbour_cells(self) -> torch.Tensor:
         """Target cell of every move of every robot (B, X, 5); -1 where it leaves the room."""
@@ -329,7 +393,9 @@ class RoomEnv(EnvBase):
     def draw_endpoint_sets(self, n: int) -> np.ndarray:
         """n endpoint sets (n, X, 4) in metres, drawn as a reset would (uniform, separated)."""
         starts, goals = self._draw_endpoints(torch.ones(n, dtype=torch.bool, **self._d))
-        return np.concatenate([self.geometry.centre(starts.cpu().numpy()), self.geometry.centre(goals.cpu().numpy())], -1)
+        return np.concatenate(
+            [self.geometry.centre(starts.cpu().numpy()), self.geometry.centre(goals.cpu().numpy())], -1
+        )
 
     def distance_to_goal(self, cells: torch.Tensor | None = None) -> torch.Tensor:
         """Geodesic distance (cells) of each robot (or of `cells`, (B, X, ...)) to its goal."""

@@ -1,8 +1,9 @@
 """Whole episodes on fixed endpoint sets, and the per-episode report of room.md section 8."""
+
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
-from typing import Callable
 
 import numpy as np
 import torch
@@ -47,8 +48,14 @@ def endpoint_sets(config: RoomConfig, n: int, seed: int = 0) -> np.ndarray:
 
 
 @torch.no_grad()
-def run_episodes(config: RoomConfig, policy: Policy, sets: np.ndarray | torch.Tensor, seed: int = 0,
-                 env: RoomEnv | None = None, on_step=None) -> list[EpisodeReport]:  # type: ignore[no-untyped-def]
+def run_episodes(
+    config: RoomConfig,
+    policy: Policy,
+    sets: np.ndarray | torch.Tensor,
+    seed: int = 0,
+    env: RoomEnv | None = None,
+    on_step=None,
+) -> list[EpisodeReport]:  # type: ignore[no-untyped-def]
     """Roll out `policy` once on each endpoint set, all sets side by side in one batched env.
 
     Policies with a `bind(env)` method (the planners) are bound to the env first. `on_step(t,
@@ -61,7 +68,7 @@ def run_episodes(config: RoomConfig, policy: Policy, sets: np.ndarray | torch.Te
         policy.bind(env)  # type: ignore[union-attr]
     td = env.reset()
     geo = env.geometry
-    reports = [EpisodeReport(endpoints=s.tolist(), horizon=int(h)) for s, h in zip(sets, env.horizon)]
+    reports = [EpisodeReport(endpoints=s.tolist(), horizon=int(h)) for s, h in zip(sets, env.horizon, strict=True)]
     for b, r in enumerate(reports):
         r.positions.append(geo.centre(env.pos[b].numpy()).tolist())
     moved = np.zeros((len(sets), config.robots))

@@ -1,4 +1,5 @@
 """Geometry of the room: cells, free cells, geodesic distances and link blockage (room.md 1-2)."""
+
 from __future__ import annotations
 
 import numpy as np

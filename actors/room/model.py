@@ -3,6 +3,7 @@
 `RoomModel` holds the per-cell tables of `channel.py` as tensors, so that the env, the actors and
 the baseline policies all compute rates the same way, vectorised over rooms and candidates.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -18,8 +19,13 @@ class RoomModel:
     """Batched channel and NOMA model of one room configuration; its tables live on `device`, and
     every input (cells, phases, levels, an explicit order, the generator) must be on it too."""
 
-    def __init__(self, config: RoomConfig, geometry: Geometry | None = None,
-                 dtype: torch.dtype = torch.float64, device: torch.device | str = "cpu") -> None:
+    def __init__(
+        self,
+        config: RoomConfig,
+        geometry: Geometry | None = None,
+        dtype: torch.dtype = torch.float64,
+        device: torch.device | str = "cpu",
+    ) -> None:
         self.config = config
         self.device = device = torch.device(device)
         self.geometry = geometry or Geometry(config)
@@ -36,11 +42,13 @@ class RoomModel:
         self.noise = config.noise_w
         self.power = config.power_w
         angles = 2 * np.pi * np.arange(config.n_phases) / config.n_phases
-        self.phasors = torch.polar(torch.ones(len(angles), dtype=dtype, device=device),
-                                   torch.as_tensor(angles, dtype=dtype, device=device))
+        self.phasors = torch.polar(
+            torch.ones(len(angles), dtype=dtype, device=device), torch.as_tensor(angles, dtype=dtype, device=device)
+        )
 
-    def gains(self, cells: torch.Tensor, phases: torch.Tensor,
-              generator: torch.Generator | None = None) -> torch.Tensor:
+    def gains(
+        self, cells: torch.Tensor, phases: torch.Tensor, generator: torch.Generator | None = None
+    ) -> torch.Tensor:
         """G_i of robots at flat `cells` (B, X) with phase indices `phases` (B, M): (B, X).
 
         With a generator, the sampled fading model draws the NLOS parts (room.md section 3).
@@ -56,8 +64,13 @@ class RoomModel:
         h = h + _cn((b, x), generator, self.dtype, self.device) * self.nlos_direct_std[cells]
         return h.abs() ** 2
 
-    def rates(self, gains: torch.Tensor, levels: torch.Tensor, order: str | torch.Tensor = "optimal",
-              generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    def rates(
+        self,
+        gains: torch.Tensor,
+        levels: torch.Tensor,
+        order: str | torch.Tensor = "optimal",
+        generator: torch.Generator | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Per-robot rates (B, X) and the decoding order used (B, X).
 
         Args:
@@ -88,17 +101,23 @@ class RoomModel:
         rows = torch.arange(b, device=gains.device)
         return all_rates[rows, best], perms.expand(b, -1, -1)[rows, best]
 
-    def evaluate(self, cells: torch.Tensor, phases: torch.Tensor, levels: torch.Tensor,
-                 order: str | torch.Tensor = "optimal", generator: torch.Generator | None = None,
-                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def evaluate(
+        self,
+        cells: torch.Tensor,
+        phases: torch.Tensor,
+        levels: torch.Tensor,
+        order: str | torch.Tensor = "optimal",
+        generator: torch.Generator | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Gains, rates and order for a batch of room states."""
         gains = self.gains(cells, phases, generator if self.config.fading == "sampled" else None)
         rates, used = self.rates(gains, levels, order, generator)
         return gains, rates, used
 
 
-def _cn(shape: tuple[int, ...], generator: torch.Generator | None, dtype: torch.dtype,
-        device: torch.device) -> torch.Tensor:
+def _cn(
+    shape: tuple[int, ...], generator: torch.Generator | None, dtype: torch.dtype, device: torch.device
+) -> torch.Tensor:
     re = torch.randn(shape, generator=generator, dtype=dtype, device=device)
     im = torch.randn(shape, generator=generator, dtype=dtype, device=device)
     return torch.complex(re, im) / np.sqrt(2)

@@ -9,6 +9,7 @@ so its rate is the least over u in {i} and those after it of
 That expression grows with G_u, so the least is taken at the smallest G in the suffix of the
 order starting at i: a reverse cumulative minimum.
 """
+
 from __future__ import annotations
 
 import itertools
@@ -59,8 +60,7 @@ def best_order(gains: np.ndarray, powers: np.ndarray, noise: float) -> tuple[np.
 
 
 # ---- batched (torch) ------------------------------------------------------------------------
-def batched_noma_rates(gains: torch.Tensor, powers: torch.Tensor, perms: torch.Tensor,
-                       noise: float) -> torch.Tensor:
+def batched_noma_rates(gains: torch.Tensor, powers: torch.Tensor, perms: torch.Tensor, noise: float) -> torch.Tensor:
     """Rates for every room and every candidate order at once.
 
     Args:

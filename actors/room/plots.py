@@ -1,4 +1,5 @@
 """Pictures of the room: `room_map` (the first picture a user looks at) and `draw_room` for others."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -21,23 +22,54 @@ def draw_room(ax, config: RoomConfig, bands: bool = True) -> None:
     """Obstacles (shaded by height), AP, RIS and the start/goal bands on a top view."""
     for x0, x1, y0, y1, h in config.obstacles:
         tall = h >= config.ceiling - 1e-9
-        ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, facecolor="0.25" if tall else "0.55",
-                               edgecolor="black", lw=0.8, zorder=3))
+        ax.add_patch(
+            Rectangle(
+                (x0, y0), x1 - x0, y1 - y0, facecolor="0.25" if tall else "0.55", edgecolor="black", lw=0.8, zorder=3
+            )
+        )
         # The RIS bar is drawn over the box it hangs above: its label then goes to the bottom edge.
         under_ris = x0 <= config.ris[0] <= x1 and y0 <= config.ris[1] <= y1
-        ax.text((x0 + x1) / 2, y0 + 0.08 if under_ris else (y0 + y1) / 2, f"{h:g} m", ha="center",
-                va="bottom" if under_ris else "center", fontsize=7, color="white", zorder=4)
+        ax.text(
+            (x0 + x1) / 2,
+            y0 + 0.08 if under_ris else (y0 + y1) / 2,
+            f"{h:g} m",
+            ha="center",
+            va="bottom" if under_ris else "center",
+            fontsize=7,
+            color="white",
+            zorder=4,
+        )
     if bands:
-        for band, colour, label in ((config.start_band, "tab:green", "start band"),
-                                    (config.goal_band, "tab:red", "goal band")):
+        for band, colour, label in (
+            (config.start_band, "tab:green", "start band"),
+            (config.goal_band, "tab:red", "goal band"),
+        ):
             (x0, x1), (y0, y1) = band
-            ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, edgecolor=colour, lw=1.6,
-                                   ls="--", zorder=5, label=label))
-    ax.plot(config.ap[0], config.ap[1], marker="^", ms=12, color="tab:blue", mec="black", zorder=6, clip_on=False,
-            label=f"AP (z = {config.ap[2]:g} m)")
+            ax.add_patch(
+                Rectangle(
+                    (x0, y0), x1 - x0, y1 - y0, fill=False, edgecolor=colour, lw=1.6, ls="--", zorder=5, label=label
+                )
+            )
+    ax.plot(
+        config.ap[0],
+        config.ap[1],
+        marker="^",
+        ms=12,
+        color="tab:blue",
+        mec="black",
+        zorder=6,
+        clip_on=False,
+        label=f"AP (z = {config.ap[2]:g} m)",
+    )
     half = config.n_sub * config.sub_elements * config.wavelength / 4
-    ax.plot([config.ris[0] - half, config.ris[0] + half], [config.ris[1]] * 2, color="tab:purple", lw=5,
-            zorder=6, label=f"RIS (K = {config.elements}, ceiling)")
+    ax.plot(
+        [config.ris[0] - half, config.ris[0] + half],
+        [config.ris[1]] * 2,
+        color="tab:purple",
+        lw=5,
+        zorder=6,
+        label=f"RIS (K = {config.elements}, ceiling)",
+    )
     ax.set_xlim(0, config.room_x)
     ax.set_ylim(0, config.room_y)
     ax.set_aspect("equal")
@@ -83,21 +115,36 @@ def room_map(config: RoomConfig, out: str | Path) -> Path:
     norm = LogNorm(vmin=max(float(finite.min()), 1e-4), vmax=float(finite.max()))
     cmap = plt.get_cmap("viridis").copy()
     cmap.set_bad("0.55")  # cells no robot can enter, as the obstacles are drawn (white read like a blind-zone edge)
-    im = ax.imshow(rates.T, origin="lower", extent=extent, cmap=cmap, norm=norm, interpolation="nearest",
-                   zorder=1)
+    im = ax.imshow(rates.T, origin="lower", extent=extent, cmap=cmap, norm=norm, interpolation="nearest", zorder=1)
     blind = model.tables.blocked_ap.reshape(geo.nx, geo.ny) & geo.free
-    ax.contourf(geo.xy[..., 0], geo.xy[..., 1], blind.astype(float), levels=[0.5, 1.5], colors="none",
-                hatches=["////"], zorder=2)
+    ax.contourf(
+        geo.xy[..., 0],
+        geo.xy[..., 1],
+        blind.astype(float),
+        levels=[0.5, 1.5],
+        colors="none",
+        hatches=["////"],
+        zorder=2,
+    )
     # The edge only between blind and seen free cells: obstacle cells are NaN, so no line runs along an
     # obstacle's side (a white frame around the fountain read like a blind-zone edge).
-    ax.contour(geo.xy[..., 0], geo.xy[..., 1], np.where(geo.free, blind.astype(float), np.nan), levels=[0.5],
-               colors="white", linewidths=0.7, zorder=2)
+    ax.contour(
+        geo.xy[..., 0],
+        geo.xy[..., 1],
+        np.where(geo.free, blind.astype(float), np.nan),
+        levels=[0.5],
+        colors="white",
+        linewidths=0.7,
+        zorder=2,
+    )
     draw_room(ax, config)
     ax.set_xlim(-0.3, config.room_x + 0.05)  # room for the AP marker at the corner, whole
     ax.set_ylim(-0.3, config.room_y + 0.05)
     fig.colorbar(im, ax=ax, shrink=0.85, label="best single-robot rate (bit/s/Hz, log scale): all power, best phases")
-    ax.set_title(f"{config.scheme}: K = {config.elements} elements, B0 = {config.bits} bits, "
-                 f"P = {config.power_dbm:g} dBm; blind zone {blind.sum() / geo.free.sum():.0%} of free cells")
+    ax.set_title(
+        f"{config.scheme}: K = {config.elements} elements, B0 = {config.bits} bits, "
+        f"P = {config.power_dbm:g} dBm; blind zone {blind.sum() / geo.free.sum():.0%} of free cells"
+    )
     # Outside the axes, so it hides none of the room (the start band reaches its top-left corner).
     handles, labels = ax.get_legend_handles_labels()
     handles.append(Patch(facecolor="0.75", edgecolor="black", hatch="////", lw=0.7))

@@ -5,6 +5,7 @@ Each is a callable `policy(td) -> td` writing "action" (MultiOneHot) from the "a
 (`policy.bind(env)`). Phases and powers come from `best_allocation`: exhaustive search of the
 codebook where it is small (M <= 4 and B0 <= 3), else coordinate ascent over sub-surfaces.
 """
+
 from __future__ import annotations
 
 import itertools
@@ -12,10 +13,10 @@ import itertools
 import torch
 from tensordict import TensorDictBase
 
-from risnoma.policy.actions import allowed, one_hot_from_indices
 from risnoma.actors.room.config import RoomConfig
 from risnoma.actors.room.geometry import STAY
 from risnoma.actors.room.model import RoomModel
+from risnoma.policy.actions import allowed, one_hot_from_indices
 
 
 def one_hot_action(choice: torch.Tensor, nvec: tuple[int, ...]) -> torch.Tensor:
@@ -23,8 +24,11 @@ def one_hot_action(choice: torch.Tensor, nvec: tuple[int, ...]) -> torch.Tensor:
     return one_hot_from_indices(choice, nvec)
 
 
-def masked_uniform(mask: torch.Tensor, nvec: tuple[int, ...], generator: torch.Generator | None = None,
-                   ) -> torch.Tensor:
+def masked_uniform(
+    mask: torch.Tensor,
+    nvec: tuple[int, ...],
+    generator: torch.Generator | None = None,
+) -> torch.Tensor:
     """Branch indices (B, D), uniform over each branch's allowed choices.
 
     The argmax of uniform noise over the allowed entries (masked ones score -1) is uniform
@@ -66,8 +70,13 @@ class Allocator:
         _, rates, _ = self.model.evaluate(cells, phases, levels, self.model.config.order)
         return rates.sum(-1)
 
-    def best(self, cells: torch.Tensor, rounds: int = 2, quick: bool = False, powers: bool = True,
-             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def best(
+        self,
+        cells: torch.Tensor,
+        rounds: int = 2,
+        quick: bool = False,
+        powers: bool = True,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """For C candidate position sets (C, X): phases (C, M), levels (C, X), sum-rate (C,).
 
         Alternates phases and powers `rounds` times; `quick` uses coordinate ascent over
@@ -93,8 +102,9 @@ class Allocator:
         for m in range(c.n_sub):  # coordinate ascent over sub-surfaces
             book = phases.unsqueeze(1).repeat(1, c.n_phases, 1)
             book[:, :, m] = single
-            scores = self._sum(cells.repeat_interleave(c.n_phases, 0), book.flatten(0, 1),
-                               levels.repeat_interleave(c.n_phases, 0)).view(-1, c.n_phases)
+            scores = self._sum(
+                cells.repeat_interleave(c.n_phases, 0), book.flatten(0, 1), levels.repeat_interleave(c.n_phases, 0)
+            ).view(-1, c.n_phases)
             phases = book[torch.arange(len(cells)), scores.argmax(1)]
         return phases
 
@@ -288,8 +298,24 @@ def rate_aware_policy(config: RoomConfig) -> RateAwarePolicy:
     return RateAwarePolicy(config)
 
 
-POLICIES = {"random": random_policy, "shortest": shortest_policy, "greedy": greedy_policy,
-            "rate-aware": rate_aware_policy}
+POLICIES = {
+    "random": random_policy,
+    "shortest": shortest_policy,
+    "greedy": greedy_policy,
+    "rate-aware": rate_aware_policy,
+}
 
-__all__ = ["RandomPolicy", "ShortestPolicy", "GreedyPolicy", "RateAwarePolicy", "Allocator", "random_policy",
-           "shortest_policy", "greedy_policy", "rate_aware_policy", "POLICIES", "one_hot_action", "masked_uniform"]
+__all__ = [
+    "RandomPolicy",
+    "ShortestPolicy",
+    "GreedyPolicy",
+    "RateAwarePolicy",
+    "Allocator",
+    "random_policy",
+    "shortest_policy",
+    "greedy_policy",
+    "rate_aware_policy",
+    "POLICIES",
+    "one_hot_action",
+    "masked_uniform",
+]

@@ -3,10 +3,11 @@
 This is the plain single-room reference (numpy, loops over robots and orders); the batched env
 computes the same numbers with `RoomModel`, and the tests hold the two to each other.
 """
+
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
-from typing import Sequence
 
 import numpy as np
 
@@ -37,9 +38,14 @@ class RoomReference:
         self.geometry = Geometry(config)
         self.tables = ChannelTables.build(config, self.geometry)
 
-    def evaluate_cells(self, cells: np.ndarray, phases: np.ndarray, levels: np.ndarray,
-                       order: str | Sequence[int] = "optimal",
-                       rng: np.random.Generator | None = None) -> RateResult:
+    def evaluate_cells(
+        self,
+        cells: np.ndarray,
+        phases: np.ndarray,
+        levels: np.ndarray,
+        order: str | Sequence[int] = "optimal",
+        rng: np.random.Generator | None = None,
+    ) -> RateResult:
         c = self.config
         x = c.robots
         if c.ris_enabled and c.phase_mode == "fixed":
@@ -63,12 +69,18 @@ class RoomReference:
                 if sorted(used.tolist()) != list(range(x)):
                     raise ValueError(f"order {list(used)} is not a permutation of 0..{x - 1}")
                 rates = noma_rates(gains, powers, used, c.noise_w)
-        return RateResult([float(v) for v in gains], [float(v) for v in rates], [int(v) for v in used],
-                          float(np.sum(rates)))
+        return RateResult(
+            [float(v) for v in gains], [float(v) for v in rates], [int(v) for v in used], float(np.sum(rates))
+        )
 
 
-def evaluate(config: RoomConfig, positions: Sequence[Sequence[float]], phases: Sequence[int],
-             power_levels: Sequence[int], order: str | Sequence[int] = "optimal") -> RateResult:
+def evaluate(
+    config: RoomConfig,
+    positions: Sequence[Sequence[float]],
+    phases: Sequence[int],
+    power_levels: Sequence[int],
+    order: str | Sequence[int] = "optimal",
+) -> RateResult:
     """Exact gains and rates of one room state (room.md sections 3-4).
 
     Args:
@@ -89,8 +101,9 @@ def evaluate(config: RoomConfig, positions: Sequence[Sequence[float]], phases: S
     if phases_a.shape != (config.n_sub,) or (phases_a < 0).any() or (phases_a >= config.n_phases).any():
         raise ValueError(f"phases must be {config.n_sub} integers in [0, {config.n_phases}), got {list(phases)}")
     if levels_a.shape != (config.robots,) or (levels_a < 0).any() or (levels_a >= config.power_levels).any():
-        raise ValueError(f"power levels must be {config.robots} integers in [0, {config.power_levels}), "
-                         f"got {list(power_levels)}")
+        raise ValueError(
+            f"power levels must be {config.robots} integers in [0, {config.power_levels}), got {list(power_levels)}"
+        )
     return ref.evaluate_cells(cells, phases_a, levels_a, order)
 
 

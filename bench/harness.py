@@ -1,0 +1,93 @@
+"""What the benchmarks that launch whole runs share: the system configuration with `--set`
+changes, and a child command run under a wall cap that is stopped with what it started when the
+cap passes or when the benchmark itself is interrupted (SIGINT or SIGTERM: nothing is left behind).
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import time
+from pathlib import Path
+from typing import IO, Any
+
+ROOT = Path(__file__).resolve().parents[1]
+DEPLOY = ROOT / "deploy" / "local.toml"
+
+
+def override(data: dict, setting: str) -> None:
+    """Apply one `SECTION.KEY=VALUE` (VALUE in TOML syntax; a bare word is a string) to `data`."""
+    import tomllib
+
+    name, sep, raw = setting.partition("=")
+    section, dot, key = name.strip().rpartition(".")
+    if not sep or not dot or not key:
+        raise SystemExit(f"--set {setting!r}: expected SECTION.KEY=VALUE, e.g. replay.samples_per_insert=4")
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    data.setdefault(section, {})[key] = value
+
+
+def write_config(path: Path, settings: list[str], tables: dict[str, dict[str, Any]]) -> Path:
+    """deploy/local.toml with `settings` applied, then `tables` merged in, written to `path`."""
+    import tomllib
+
+    import tomli_w
+
+    data = tomllib.loads(DEPLOY.read_text())
+    for setting in settings:
+        override(data, setting)
+    for section, values in tables.items():
+        data.setdefault(section, {}).update(values)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(tomli_w.dumps(data).encode())
+    return path
+
+
+def stop_on_signals() -> None:
+    """SIGINT and SIGTERM raise KeyboardInterrupt, so that `run_capped` stops its child. SIGINT
+    explicitly: a process started in the background of a shell (`cmd &`) inherits it ignored."""
+
+    def _raise(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    signal.signal(signal.SIGTERM, _raise)
+    signal.signal(signal.SIGINT, _raise)
+
+
+def _stop(proc: subprocess.Popen, grace_s: float) -> None:
+    """SIGINT to the child (a clean stop, as a person would: it stops what it started; one signal,
+    not one to its whole group, which would reach its roles twice), then SIGKILL to its whole
+    process group after `grace_s`, and to whatever of the group is left in any case."""
+    try:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+            proc.wait(timeout=grace_s)
+    except subprocess.TimeoutExpired:
+        pass
+    try:
+        os.killpg(proc.pid, signal.SIGKILL)
+    except ProcessLookupError:
+        pass
+    proc.wait()
+
+
+def run_capped(cmd: list[str], log: IO[str], cap_s: float, grace_s: float = 180.0) -> tuple[int, float]:
+    """Run `cmd` in its own session, output to `log`; SIGINT it at `cap_s` (it stops itself
+    cleanly); on an interrupt of this process, stop it the same way and re-raise.
+    Returns (exit status, wall seconds from launch)."""
+    launched = time.time()
+    proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    try:
+        proc.wait(timeout=cap_s)
+    except subprocess.TimeoutExpired:
+        _stop(proc, grace_s)
+    except BaseException:
+        _stop(proc, min(grace_s, 60.0))
+        raise
+    else:
+        _stop(proc, 0)  # it ended by itself: nothing it started may outlive it
+    return proc.returncode, time.time() - launched

@@ -1,0 +1,79 @@
+"""`risnoma up`'s end-of-run summary off a terminal (a log file, a pipe): the per-actor table and
+the lines after it are printed whole, not cut at rich's 80 columns."""
+
+from __future__ import annotations
+
+import io
+from pathlib import Path
+from typing import Any
+
+from rich.console import Console
+
+from risnoma.deploy.summary import output_console, print_summary
+
+HEADERS = ("actor", "sent", "acked", "received", "lost", "env steps", "episodes", "weights versions", "restarts")
+
+
+def _summary(actors: int = 4) -> dict[str, Any]:
+    """A summary as `build_summary` makes it, with numbers wide enough to need more than 80 columns."""
+    actor = {
+        "sent": 1_234_567,
+        "acknowledged": 1_234_567,
+        "received": 1_234_567,
+        "lost": 0,
+        "env_steps": 9_876_543,
+        "episodes": 123_456,
+        "weights_versions": list(range(1, 2001)),
+        "restarts": 0,
+    }
+    sent = actors * actor["sent"]
+    return {
+        "ok": True,
+        "problems": [],
+        "run": "up-20261217-205313",
+        "actors": {str(i): dict(actor) for i in range(actors)},
+        "actors_joined": [str(i) for i in range(actors)],
+        "external_actors": {"7": {"received": 4096, "sent_last_reported": 4096, "epsilon": 0.1}},
+        "transitions": {
+            "sent": sent,
+            "received": sent,
+            "rejected_messages": 0,
+            "stored": 100_000,
+            "sampled": 8_000_000,
+            "adds_up": True,
+            "acknowledged": sent,
+            "lost": 0,
+            "evicted": sent - 100_000,
+        },
+        "budget": {"seconds": 180.0, "at_start": {}, "at_end": {}, "replay_queue_max": 3},
+        "learner": {"updates": 25_000, "weights_version": 2000},
+        "restarts": {},
+        "final_evaluation": {"sum_rate": 412.5, "episode_return": 88.1, "arrived": 1.0, "steps": 41.0},
+        "startup_s": 10.4,
+        "pss_mb": {"router-0": 62.0, "replay-0": 166.0, "learner-0": 183.0, "actor-0": 168.0},
+        "trajectory_figure": None,
+        "optimal_pair": None,
+    }
+
+
+def _render(console: Console, tmp_path: Path) -> str:
+    print_summary(_summary(), tmp_path, console=console)
+    return console.file.getvalue()  # type: ignore[attr-defined]
+
+
+def test_off_a_terminal_no_header_or_cell_is_cut(tmp_path: Path) -> None:
+    console = output_console(io.StringIO())
+    assert not console.is_terminal
+    text = _render(console, tmp_path)
+    assert "…" not in text
+    header = next(line for line in text.splitlines() if "weights versions" in line)
+    assert all(h in header for h in HEADERS), header
+    assert "2000 (1..2000)" in text  # the weights versions cell whole
+    # each printed line is one line: the transitions line is not wrapped either
+    assert any(line.startswith("transitions: sent") and "evicted by capacity" in line for line in text.splitlines())
+    assert "run OK" in text
+
+
+def test_rich_at_80_columns_would_cut_the_same_table(tmp_path: Path) -> None:
+    """What the console above avoids: rich's default width off a terminal cuts the headers."""
+    assert "…" in _render(Console(file=io.StringIO(), width=80), tmp_path)
