@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: run test lint install bench figures clean
+.PHONY: run test lint install bench figures clean mypy-links
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -19,14 +19,22 @@ install: $(STAMP)
 run: $(STAMP)
 	$(BIN)/risnoma run
 
-# ruff: lint and format (configured in pyproject.toml), in seconds, before the tests
-lint: $(STAMP)
-	$(BIN)/ruff check . && $(BIN)/ruff format --check .
+# mypy reads risnoma.* through links to the package folders (the top-level ones with an __init__.py) under
+# build/mypy-path: the editable install's import hook is invisible to it (pyproject.toml [tool.mypy])
+MYPY_LINKS := build/mypy-path/risnoma
+mypy-links:
+	mkdir -p $(MYPY_LINKS)
+	for p in $(patsubst %/__init__.py,%,$(wildcard */__init__.py)); do ln -sfn ../../../$$p $(MYPY_LINKS)/$$p; done
+
+# ruff (lint and format) and mypy (types), configured in pyproject.toml, before the tests
+lint: $(STAMP) mypy-links
+	$(BIN)/ruff check . && $(BIN)/ruff format --check . && $(BIN)/mypy
 
 # Parallel (pytest-xdist, addopts); coverage of the package, least-covered files first (pyproject.toml)
-test: $(STAMP)
+test: $(STAMP) mypy-links
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
+	$(BIN)/mypy
 	$(BIN)/python -m pytest -q --cov --cov-report=term
 
 # The paper's figures from trained agents (about 1.5-2 hours here; resumable): experiments/results/REPORT.md
@@ -38,4 +46,4 @@ bench: $(STAMP)
 	for b in bench/*.py; do $(BIN)/python $$b || exit 1; done
 
 clean:
-	rm -rf $(VENV) runs .pytest_cache .ruff_cache .coverage
+	rm -rf $(VENV) runs .pytest_cache .ruff_cache .mypy_cache build/mypy-path .coverage

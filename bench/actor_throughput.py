@@ -28,7 +28,8 @@ def raw_rate(rooms: int, seconds: float) -> float:
 
 
 def actor_rate(rooms: int, seconds: float) -> float:
-    from risnoma.actors.actor import Actor, ActorConfig, Args
+    from risnoma.actors.actor import Actor, Args
+    from risnoma.actors.config import ActorConfig
     from risnoma.actors.room import RoomConfig
     from risnoma.policy.config import LearnerConfig
 

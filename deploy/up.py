@@ -126,6 +126,25 @@ class UpConfig:
     every role with its own certificate (tls/ endpoints)."""
 
 
+def check_tables(path: Path) -> None:
+    """Build every role's settings from their tables in the configuration file at `path` ([room],
+    [actor], [learner], [replay]: what the roles would refuse at their start, one after another);
+    a bad value raises ConfigFileError naming the file, the table and the field. No torch."""
+    from risnoma.actors.config import ActorConfig
+    from risnoma.actors.room.config import RoomConfig
+    from risnoma.bus.roles import ConfigFileError, from_table
+    from risnoma.policy.config import LearnerConfig
+    from risnoma.replay.config import ReplayConfig
+
+    data = read_toml(path)
+    tables: dict[str, type] = {"room": RoomConfig, "actor": ActorConfig, "learner": LearnerConfig, "replay": ReplayConfig}
+    for section, cls in tables.items():
+        try:
+            from_table(cls, data.get(section, {}), section)
+        except ValueError as exc:  # RoomConfig's ConfigError names room.<field>; from_table's, [section]
+            raise ConfigFileError(f"{path}: {exc}") from None
+
+
 def _free_port() -> int:
     import socket
 
@@ -139,9 +158,8 @@ class Up:
 
     def __init__(self, cfg: UpConfig) -> None:
         self.cfg = cfg
-        planned = (
-            read_toml(cfg.config).get("actor", {}).get("max_actors")
-        )  # a bad file fails here, before anything starts
+        check_tables(cfg.config)  # a bad file or value fails here, naming it, before anything starts
+        planned = read_toml(cfg.config).get("actor", {}).get("max_actors")
         # The Ape-X schedule spans [actor] max_actors ids; more actors than that widen it for this run.
         self.actor_flags = (
             ["--max-actors", str(cfg.actors)] if isinstance(planned, int) and cfg.actors > planned else []

@@ -36,8 +36,8 @@ from risnoma.learner.checkpoint import (
 from risnoma.learner.loss import Learner
 from risnoma.learner.metrics import CsvLog, EpisodeTracker, close_loggers, log_scalars, tensorboard_logger
 from risnoma.learner.progress import TrainProgress
-from risnoma.policy.config import LearnerConfig
-from risnoma.policy.network import ExploreMode, make_explore_policy
+from risnoma.policy.config import ExploreMode, LearnerConfig
+from risnoma.policy.network import make_explore_policy
 from risnoma.replay.buffer import make_buffer
 from risnoma.replay.config import ReplayConfig
 
@@ -124,7 +124,7 @@ class TrainConfig:
     """exploration rate after the annealing"""
     explore_fraction: float = 0.4
     """share of the planned frames over which eps anneals (beta anneals over all of them)"""
-    explore: ExploreMode = "joint"
+    explore: ExploreMode = "branch"
     """epsilon-greedy over the whole joint action (joint) or over each branch on its own (branch)"""
     endpoints: Annotated[
         Path | None, tyro.conf.arg(help_behavior_hint="(default: endpoints drawn uniformly in the bands)")

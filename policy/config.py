@@ -13,6 +13,9 @@ from dataclasses import dataclass, fields
 from typing import Literal
 
 Algo = Literal["d3qn", "double", "dueling", "dqn"]
+# how actors and the single-process trainer explore (`policy.network.make_explore_policy`)
+ExploreMode = Literal["joint", "branch"]
+EXPLORE_MODES: tuple[str, ...] = typing.get_args(ExploreMode)
 
 # algo -> (dueling heads, double-DQN target)
 ALGOS: dict[str, tuple[bool, bool]] = {

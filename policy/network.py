@@ -30,7 +30,6 @@ tied ones; the explore policy (joint or per-branch, `make_explore_policy`) draws
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Literal, get_args
 
 import torch
 from tensordict.nn import TensorDictModule, TensorDictSequential
@@ -39,10 +38,8 @@ from torchrl.data import MultiOneHot
 from torchrl.modules import EGreedyModule, QValueModule
 
 from risnoma.policy.actions import allowed
+from risnoma.policy.config import EXPLORE_MODES, ExploreMode
 from risnoma.policy.explore import BranchEGreedyModule
-
-ExploreMode = Literal["joint", "branch"]
-EXPLORE_MODES: tuple[str, ...] = get_args(ExploreMode)
 
 # Finite (not -inf / finfo.min) so that masked_value * 0 stays 0 and sums stay finite.
 MASKED_VALUE = -1.0e9

@@ -1,0 +1,72 @@
+"""`risnoma up` checks every role's table of its configuration file before it starts anything: a
+bad value is one line naming the file, the table and the field, exit 2, no process started."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import pytest
+import tomli_w
+
+from risnoma.bus.roles import ConfigFileError
+from risnoma.deploy.up import check_tables
+
+DEPLOY = Path(__file__).parents[1] / "deploy" / "local.toml"
+
+
+def _config(tmp_path: Path, section: str, key: str, value: object) -> Path:
+    data = tomllib.loads(DEPLOY.read_text())
+    data.setdefault(section, {})[key] = value
+    path = tmp_path / "bad.toml"
+    path.write_bytes(tomli_w.dumps(data).encode())
+    return path
+
+
+def test_the_shipped_configuration_passes() -> None:
+    check_tables(DEPLOY)
+
+
+@pytest.mark.parametrize(
+    ("section", "key", "value", "named"),
+    [
+        ("room", "observation", "everything", "room.observation"),
+        ("room", "elements", 21, "room.elements"),
+        ("actor", "explore", "greedy", "explore"),
+        ("actor", "uniform_share", 1.5, "uniform_share"),
+        ("actor", "epsilons", 0.1, "epsilons"),
+        ("learner", "gamma", 1.5, "gamma"),
+        ("learner", "algo", "rainbow", "algo"),
+    ],
+)
+def test_a_bad_value_is_named(tmp_path: Path, section: str, key: str, value: object, named: str) -> None:
+    path = _config(tmp_path, section, key, value)
+    with pytest.raises(ConfigFileError, match=named) as info:
+        check_tables(path)
+    assert str(path) in str(info.value)
+
+
+def test_up_refuses_it_before_starting_anything(tmp_path: Path) -> None:
+    path = _config(tmp_path, "actor", "explore", "greedy")
+    out = tmp_path / "run"
+    done = subprocess.run(
+        [sys.executable, "-m", "risnoma.deploy.cli", "up", "--config", str(path), "--out", str(out), "--port", "0"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert done.returncode == 2
+    assert "explore must be one of" in done.stderr and len(done.stderr.strip().splitlines()) == 1
+    assert not out.exists()  # no run folder, no log: nothing started
+
+
+def test_the_check_needs_no_torch() -> None:
+    code = (
+        "import sys; from risnoma.deploy.up import check_tables; "
+        f"check_tables({str(DEPLOY)!r}); print('torch' in sys.modules)"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "False"
