@@ -26,11 +26,13 @@ import logging
 import math
 import threading
 import time
+from collections.abc import Callable
 from typing import Annotated
 
 import torch
 import tyro
 import zenoh
+from tensordict import TensorDictBase
 
 from risnoma.actors.actor_core import EpisodeStats, Outbox, TransitionAccumulator
 from risnoma.actors.config import ActorConfig
@@ -212,7 +214,7 @@ class Actor:
                 self.publisher.put(payload)
                 self.counts["resent_batches"] += 1
 
-    def _deliver_until(self, done, seconds: float, interruptible: bool) -> None:  # type: ignore[no-untyped-def]
+    def _deliver_until(self, done: Callable[[], bool], seconds: float, interruptible: bool) -> None:
         """Take acknowledgements (and re-send) until `done()`, `seconds` passed, or, when
         `interruptible`, a stop signal."""
         deadline = time.monotonic() + seconds
@@ -282,10 +284,10 @@ class Actor:
 
     def _metrics(self) -> None:
         values = self.counters()
-        values["weights_versions"] = ",".join(str(v) for v in values["weights_versions"])  # type: ignore[union-attr]
+        values["weights_versions"] = ",".join(str(v) for v in sorted(self.versions))
         self.role.publish_metrics(values)
 
-    def _publish(self, data) -> None:  # type: ignore[no-untyped-def]
+    def _publish(self, data: TensorDictBase) -> None:
         if self.outbox.full:
             self._wait_for_room()
         seq = self.seq0 + self.counts["sent_batches"]
@@ -298,7 +300,7 @@ class Actor:
 
     # ---- the loop --------------------------------------------------------------------------
     @torch.no_grad()
-    def _step(self, td):  # type: ignore[no-untyped-def]
+    def _step(self, td: TensorDictBase) -> TensorDictBase:
         td = self.policy(td)
         out, td = self.env.step_and_maybe_reset(td)
         nxt = out["next"]

@@ -44,7 +44,7 @@ import statistics
 import sys
 from pathlib import Path
 
-from harness import ROOT, override, run_capped, stop_on_signals, write_config
+from _harness import ROOT, override, run_capped, stop_on_signals, write_config
 
 RESULTS = ROOT / "bench" / "results" / "learning_quality"
 RUNS = ROOT / "runs" / "learning_quality"

@@ -46,7 +46,7 @@ import threading
 import time
 from pathlib import Path
 
-from harness import DEPLOY, ROOT, override, run_capped, stop_on_signals, write_config
+from _harness import DEPLOY, ROOT, override, run_capped, stop_on_signals, write_config
 
 HELD_OUT_SEED = 987_654
 

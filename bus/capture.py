@@ -23,6 +23,7 @@ import collections
 import logging
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import zenoh
@@ -102,7 +103,11 @@ class Recorder:
             self._queue.append((str(sample.key_expr), data, sample_times(sample), arrival))
         self._wake.set()
 
-    def start(self, subscribe=None, unsubscribe=None) -> Recorder:  # type: ignore[no-untyped-def]
+    def start(
+        self,
+        subscribe: Callable[[Callable[[zenoh.Sample], None]], zenoh.Subscriber] | None = None,
+        unsubscribe: Callable[[zenoh.Subscriber], None] | None = None,
+    ) -> Recorder:
         """Open the file, subscribe, and start the writer thread.
 
         Args:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Mapping
+from typing import Any, TypeVar, overload
 
 import torch
 from safetensors import SafetensorError
@@ -21,7 +22,11 @@ from risnoma.bus import validate as v
 from risnoma.bus.control import build_control, check_control, encode_control
 from risnoma.bus.messages import JSON_TYPES, Message, PriorityUpdate, RunDims, SampleBatch, TransitionBatch, Weights
 from risnoma.bus.transition import FIELDS_BY_NAME, from_flat, to_flat
-from risnoma.bus.wire import DEFAULT_MAX_BYTES, BusDecodeError, _check_header, open_envelope, schema_of  # noqa: F401  (re-exported)
+from risnoma.bus.wire import DEFAULT_MAX_BYTES, _check_header, open_envelope
+from risnoma.bus.wire import BusDecodeError as BusDecodeError  # re-exported: decode raises it
+from risnoma.bus.wire import schema_of as schema_of  # re-exported
+
+M = TypeVar("M", bound=Message)
 
 _TRANSITION_NAMES = tuple(FIELDS_BY_NAME)
 _TORCH_TO_ST = {
@@ -56,7 +61,7 @@ def _st_save(tensors: dict[str, Tensor], metadata: dict[str, str]) -> bytes:
             "data_offsets": [offset, offset + flat.numel()],
         }
         offset += flat.numel()
-        chunks.append(memoryview(flat.numpy()))
+        chunks.append(flat.numpy().data)  # the array's buffer as a memoryview, no copy
     text = json.dumps(header, separators=(",", ":")).encode()
     text += b" " * (-len(text) % 8)  # safetensors pads the header to 8-byte alignment
     return b"".join([len(text).to_bytes(8, "little"), text, *chunks])
@@ -184,9 +189,31 @@ def _build(
     return Weights(_int_meta(meta, "weights_version"), t, _str_meta(meta, "learner_id"))
 
 
+@overload
 def decode(
     data: bytes,
-    expected: type | None = None,
+    expected: type[M],
+    dims: RunDims | None = None,
+    max_bytes: int = DEFAULT_MAX_BYTES,
+    source: str = "",
+    reference: Mapping[str, Tensor] | None = None,
+) -> M: ...
+
+
+@overload
+def decode(
+    data: bytes,
+    expected: None = None,
+    dims: RunDims | None = None,
+    max_bytes: int = DEFAULT_MAX_BYTES,
+    source: str = "",
+    reference: Mapping[str, Tensor] | None = None,
+) -> Message: ...
+
+
+def decode(
+    data: bytes,
+    expected: type[Any] | None = None,  # type[M] | None: the overloads above
     dims: RunDims | None = None,
     max_bytes: int = DEFAULT_MAX_BYTES,
     source: str = "",

@@ -9,9 +9,12 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+from typing import Any, TypeVar, overload
 
 from risnoma.bus.messages import JSON_TYPES, MESSAGE_TYPES, Ack, Demand, Endpoints, Message, Metrics
 from risnoma.bus.wire import DEFAULT_MAX_BYTES, BusDecodeError, Invalid, open_envelope
+
+M = TypeVar("M", bound=Message)
 
 
 def check_ident(name: str, value: object) -> None:
@@ -136,11 +139,22 @@ def build_control(schema: str, body: dict[str, object]) -> Message:
     given = set(body) - {"schema", "version"}
     if given != fields:
         raise Invalid(f"fields missing {sorted(fields - given)}, unexpected {sorted(given - fields)}")
-    return cls(**{k: body[k] for k in fields})
+    values: dict[str, Any] = {k: body[k] for k in fields}  # unchecked until check_control
+    return cls(**values)
+
+
+@overload
+def decode_control(data: bytes, expected: type[M], max_bytes: int = DEFAULT_MAX_BYTES, source: str = "") -> M: ...
+
+
+@overload
+def decode_control(
+    data: bytes, expected: None = None, max_bytes: int = DEFAULT_MAX_BYTES, source: str = ""
+) -> Message: ...
 
 
 def decode_control(
-    data: bytes, expected: type | None = None, max_bytes: int = DEFAULT_MAX_BYTES, source: str = ""
+    data: bytes, expected: type[Any] | None = None, max_bytes: int = DEFAULT_MAX_BYTES, source: str = ""
 ) -> Message:
     """Validate and decode one JSON message, as ``bus.codec.decode`` does, without torch.
 

@@ -8,6 +8,7 @@ import datetime
 import json
 from collections import defaultdict
 from pathlib import Path
+from typing import Any, TextIO, TypedDict
 
 import numpy as np
 
@@ -35,7 +36,24 @@ class ChannelStats:
         return (self.count - 1) / span if self.count > 1 and span > 0 else 0.0
 
 
-def summarise(path: str | Path, dims: RunDims | None = None) -> dict[str, object]:
+class Summary(TypedDict):
+    """What :func:`summarise` returns (JSON-able)."""
+
+    path: str
+    file_bytes: int
+    complete: bool
+    stop_reason: str
+    messages: int
+    bytes: int
+    invalid: int
+    start_ns: int
+    end_ns: int
+    duration_s: float
+    recorder: dict[str, str]
+    channels: list[dict[str, Any]]  # each a ChannelStats as a dict, with its rate_hz
+
+
+def summarise(path: str | Path, dims: RunDims | None = None) -> Summary:
     """Read the whole capture, validating every message; return a JSON-able summary."""
     capture = Capture(path)
     stats: dict[str, ChannelStats] = {}
@@ -81,7 +99,7 @@ def _size(n: float) -> str:
     return f"{n} B"
 
 
-def format_summary(s: dict[str, object]) -> str:
+def format_summary(s: Summary) -> str:
     """The summary as text a person reads at a glance."""
     state = "complete" if s["complete"] else f"CUT SHORT, read up to its last complete chunk ({s['stop_reason']})"
     lines = [
@@ -150,7 +168,7 @@ def export(path: str | Path, out_dir: str | Path) -> list[Path]:
     rows: dict[str, list[dict[str, object]]] = defaultdict(list)
     arrays: dict[str, dict[str, list[np.ndarray]]] = defaultdict(lambda: defaultdict(list))
     written: list[Path] = []
-    jsonl: dict[str, object] = {}
+    jsonl: dict[str, TextIO] = {}
     for i, rec in enumerate(Capture(path).records()):
         try:
             msg = decode(rec.data, source=rec.topic)
@@ -160,7 +178,7 @@ def export(path: str | Path, out_dir: str | Path) -> list[Path]:
             if rec.topic not in jsonl:
                 jsonl[rec.topic] = open(out / f"{_safe(rec.topic)}.jsonl", "w")
                 written.append(out / f"{_safe(rec.topic)}.jsonl")
-            jsonl[rec.topic].write(rec.data.decode() + "\n")  # type: ignore[attr-defined]
+            jsonl[rec.topic].write(rec.data.decode() + "\n")
             if isinstance(msg, Metrics):
                 rows[rec.topic].append(
                     {
@@ -174,7 +192,7 @@ def export(path: str | Path, out_dir: str | Path) -> list[Path]:
                 )
         elif isinstance(msg, Weights):
             file = out / f"{_safe(rec.topic)}__v{msg.version}.npz"
-            np.savez(file, **{k: t.numpy() for k, t in msg.state.items()})
+            np.savez(file, allow_pickle=False, **{k: t.numpy() for k, t in msg.state.items()})
             written.append(file)
         else:
             group = arrays[rec.topic]
@@ -185,7 +203,7 @@ def export(path: str | Path, out_dir: str | Path) -> list[Path]:
             group["message"].append(np.full(batch, i, dtype=np.int64))
             group["log_time_ns"].append(np.full(batch, rec.log_time, dtype=np.int64))
     for handle in jsonl.values():
-        handle.close()  # type: ignore[attr-defined]
+        handle.close()
     for topic, table in rows.items():
         file = out / f"{_safe(topic)}.csv"
         columns = list(dict.fromkeys(k for row in table for k in row))
@@ -196,6 +214,6 @@ def export(path: str | Path, out_dir: str | Path) -> list[Path]:
         written.append(file)
     for topic, group in arrays.items():
         file = out / f"{_safe(topic)}.npz"
-        np.savez(file, **{k: np.concatenate(v) for k, v in group.items()})
+        np.savez(file, allow_pickle=False, **{k: np.concatenate(v) for k, v in group.items()})
         written.append(file)
     return written

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import re
+from typing import TypedDict
 
 import zenoh
 
@@ -223,7 +224,15 @@ def waited_for(roles: list[str] | set[str]) -> set[str]:
     return set().union(*_before(set(roles)).values())
 
 
-def qos(key_kind: str, *, for_put: bool = False) -> dict[str, object]:
+class QoS(TypedDict, total=False):
+    """The keyword arguments :func:`qos` gives."""
+
+    congestion_control: zenoh.CongestionControl
+    express: bool
+    reliability: zenoh.Reliability
+
+
+def qos(key_kind: str, *, for_put: bool = False) -> QoS:
     """Keyword arguments for ``session.declare_publisher`` (or ``session.put``) for a key kind.
 
     Args:
@@ -237,7 +246,7 @@ def qos(key_kind: str, *, for_put: bool = False) -> dict[str, object]:
         spec = KEY_SPECS[key_kind]
     except KeyError:
         raise ValueError(f"unknown key kind {key_kind!r}; known: {', '.join(KEY_SPECS)}") from None
-    kwargs: dict[str, object] = {
+    kwargs: QoS = {
         "congestion_control": zenoh.CongestionControl.BLOCK if spec.block else zenoh.CongestionControl.DROP,
         "express": spec.express,
     }

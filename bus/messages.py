@@ -9,7 +9,7 @@ JSON objects with ``schema`` and ``version`` fields. See ``bus.codec`` for the w
 from __future__ import annotations
 
 import dataclasses
-from typing import TYPE_CHECKING, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 if TYPE_CHECKING:  # annotations only: the recorder and other byte-only tools load this without torch
     from tensordict import TensorDictBase
@@ -160,7 +160,7 @@ class Endpoints:
     VERSION: ClassVar[int] = 1
 
     sets: list[list[list[float]]]
-    report: dict[str, object] = dataclasses.field(default_factory=dict)
+    report: dict[str, Any] = dataclasses.field(default_factory=dict)  # JSON, as json.loads gives it
 
 
 @dataclasses.dataclass
@@ -191,7 +191,7 @@ class Ack:
     refused: dict[str, list[list[int]]] = dataclasses.field(default_factory=dict)
 
 
-BINARY_TYPES: tuple[type, ...] = (TransitionBatch, SampleBatch, PriorityUpdate, Weights)
-JSON_TYPES: tuple[type, ...] = (Demand, Endpoints, Metrics, Ack)
-MESSAGE_TYPES: dict[str, type] = {cls.SCHEMA: cls for cls in BINARY_TYPES + JSON_TYPES}
-Message = TransitionBatch | SampleBatch | PriorityUpdate | Weights | Demand | Endpoints | Metrics
+Message = TransitionBatch | SampleBatch | PriorityUpdate | Weights | Demand | Endpoints | Metrics | Ack
+BINARY_TYPES: tuple[type[Message], ...] = (TransitionBatch, SampleBatch, PriorityUpdate, Weights)
+JSON_TYPES: tuple[type[Message], ...] = (Demand, Endpoints, Metrics, Ack)
+MESSAGE_TYPES: dict[str, type[Message]] = {cls.SCHEMA: cls for cls in BINARY_TYPES + JSON_TYPES}

@@ -19,6 +19,11 @@ from risnoma.bus.reading import Capture, topic_matches
 log = logging.getLogger(__name__)
 
 
+def _matched(publisher: zenoh.Publisher) -> bool:
+    # zenoh 1.10's stub says `matching_status` is a bool; it is a MatchingStatus
+    return bool(publisher.matching_status.matching)  # type: ignore[attr-defined]
+
+
 def _retarget(topic: str, to_run: str | None) -> str:
     if not to_run:
         return topic
@@ -64,9 +69,9 @@ def play(
             reliability=zenoh.Reliability.RELIABLE,
         )
     deadline = time.monotonic() + wait_s
-    while time.monotonic() < deadline and not all(p.matching_status.matching for p in publishers.values()):
+    while time.monotonic() < deadline and not all(_matched(p) for p in publishers.values()):
         time.sleep(0.02)
-    unmatched = [t for t, p in publishers.items() if not p.matching_status.matching]
+    unmatched = [t for t, p in publishers.items() if not _matched(p)]
     if unmatched:
         log.info("no subscriber yet for %d of %d topics (e.g. %s)", len(unmatched), len(publishers), unmatched[0])
     sent, start_wall, start_log = 0, time.monotonic(), None

@@ -21,13 +21,16 @@ import time
 import tomllib
 import typing
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import tyro
 
 from risnoma.bus.session import BusConfig
 
-T = TypeVar("T")
+if TYPE_CHECKING:
+    from _typeshed import DataclassInstance
+
+T = TypeVar("T", bound="DataclassInstance")  # the configuration dataclasses
 
 
 class ConfigFileError(ValueError):
@@ -63,9 +66,10 @@ def read_toml(path: Path | None) -> dict[str, Any]:
 
 def from_table(cls: type[T], table: dict[str, Any], where: str) -> T:
     """Build dataclass `cls` from a TOML table; unknown keys are an error naming them and `where`."""
-    if hasattr(cls, "from_dict"):
-        return cls.from_dict(table)  # type: ignore[attr-defined]
-    names = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    from_dict = getattr(cls, "from_dict", None)  # a class that reads its own table (RoomConfig)
+    if from_dict is not None:
+        return from_dict(table)
+    names = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(set(table) - set(names))
     if unknown:
         raise ConfigFileError(f"[{where}]: unknown field(s) {', '.join(unknown)}; known: {', '.join(names)}")
@@ -73,7 +77,7 @@ def from_table(cls: type[T], table: dict[str, Any], where: str) -> T:
     kwargs = {}
     for key, value in table.items():
         kind = hints.get(key)
-        if dataclasses.is_dataclass(kind) and isinstance(value, dict):
+        if isinstance(kind, type) and dataclasses.is_dataclass(kind) and isinstance(value, dict):
             value = from_table(kind, value, f"{where}.{key}")
         elif isinstance(value, list) and typing.get_origin(kind) is tuple:
             value = tuple(value)
@@ -106,13 +110,13 @@ def parse_role_args(cls: type[T], argv: list[str], prog: str, section: str | tup
     try:
         data = read_toml(path)
         changes: dict[str, Any] = {}
-        fields = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+        fields = {f.name for f in dataclasses.fields(cls)}
         hints = typing.get_type_hints(cls)
         sections = (section,) if isinstance(section, str) else tuple(section)
         for name in ("bus", *sections):
             if name in data and name in fields:
                 changes[name] = from_table(hints[name], data[name], name)
-        default = cls(**changes)  # type: ignore[call-arg]
+        default = cls(**changes)
     except (ConfigFileError, ValueError) as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         raise SystemExit(2) from None
@@ -192,8 +196,10 @@ class MetricsPublisher:
         from risnoma.bus.control import encode_control
         from risnoma.bus.messages import Metrics
 
-        clean = {k: (v if not (isinstance(v, float) and not math.isfinite(v)) else None) for k, v in values.items()}
-        clean = {k: v for k, v in clean.items() if v is not None}
+        # JSON has no NaN or inf: such values are left out, as None ones are
+        clean = {
+            k: v for k, v in values.items() if v is not None and not (isinstance(v, float) and not math.isfinite(v))
+        }
         self.publisher.put(encode_control(Metrics(self.role, self.ident, time.time(), clean)))
 
     def close(self) -> None:

@@ -8,14 +8,24 @@ from __future__ import annotations
 
 import json
 
-from risnoma.bus.messages import Ack, Demand, Endpoints, Metrics, PriorityUpdate, SampleBatch, TransitionBatch, Weights
+from risnoma.bus.messages import (
+    Ack,
+    Demand,
+    Endpoints,
+    Message,
+    Metrics,
+    PriorityUpdate,
+    SampleBatch,
+    TransitionBatch,
+    Weights,
+)
 from risnoma.bus.transition import TRANSITION_FIELDS
 
 BINARY_ENCODING = "safetensors"
 BINARY_SCHEMA_ENCODING = "x-risnoma-safetensors"  # schema data: a JSON description of the tensors
 
 
-def _header(cls: type) -> dict[str, object]:
+def _header(cls: type[Message]) -> dict[str, object]:
     return {"schema": {"const": cls.SCHEMA}, "version": {"const": cls.VERSION}}
 
 

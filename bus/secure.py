@@ -101,14 +101,14 @@ def rules_for(identity: str) -> list[dict[str, Any]]:
         by_keys: dict[tuple[str, ...], list[str]] = {}
         for message, keys in table.items():
             by_keys.setdefault(tuple(sorted(keys)), []).append(message)
-        for n, (keys, messages) in enumerate(sorted(by_keys.items())):
+        for n, (exprs, messages) in enumerate(sorted(by_keys.items())):
             rules.append(
                 {
                     "id": f"{identity}-{flow}-{n}",
                     "permission": "allow",
                     "flows": [flow],
                     "messages": sorted(messages),
-                    "key_exprs": list(keys),
+                    "key_exprs": list(exprs),
                 }
             )
     return rules

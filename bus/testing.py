@@ -106,17 +106,18 @@ def messages_equal(a: object, b: object) -> bool:
     """Deep equality of messages, comparing tensors exactly (dtype, shape and values)."""
     if type(a) is not type(b):
         return False
-    if isinstance(a, torch.Tensor):
-        return a.dtype == b.dtype and a.shape == b.shape and bool(torch.equal(a, b))  # type: ignore[union-attr]
-    if isinstance(a, TensorDictBase):
-        fa, fb = a.flatten_keys("."), b.flatten_keys(".")  # type: ignore[union-attr]
+    # b is of a's type; each branch says so for the type checker
+    if isinstance(a, torch.Tensor) and isinstance(b, torch.Tensor):
+        return a.dtype == b.dtype and a.shape == b.shape and bool(torch.equal(a, b))
+    if isinstance(a, TensorDictBase) and isinstance(b, TensorDictBase):
+        fa, fb = a.flatten_keys("."), b.flatten_keys(".")
         return a.batch_size == b.batch_size and messages_equal(dict(fa.items()), dict(fb.items()))
     if dataclasses.is_dataclass(a):
         return all(messages_equal(getattr(a, f.name), getattr(b, f.name)) for f in dataclasses.fields(a))
-    if isinstance(a, dict):
-        return a.keys() == b.keys() and all(messages_equal(a[k], b[k]) for k in a)  # type: ignore[union-attr]
-    if isinstance(a, (list, tuple)):
-        return len(a) == len(b) and all(messages_equal(x, y) for x, y in zip(a, b, strict=True))  # type: ignore[arg-type]
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(messages_equal(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        return len(a) == len(b) and all(messages_equal(x, y) for x, y in zip(a, b, strict=True))
     return a == b
 
 

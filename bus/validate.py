@@ -18,7 +18,7 @@ from torch import Tensor
 from risnoma.bus.control import check_count, check_ident
 from risnoma.bus.messages import PriorityUpdate, RunDims, SampleBatch, TransitionBatch, Weights
 from risnoma.bus.transition import FIELDS_BY_NAME, TRANSITION_FIELDS
-from risnoma.bus.wire import Invalid  # defined torch-free (bus.wire reads envelopes without torch)
+from risnoma.bus.wire import Invalid as Invalid  # re-exported; defined torch-free (bus.wire reads envelopes)
 
 
 def _dtype(name: str, t: Tensor, want: torch.dtype) -> None:

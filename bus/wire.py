@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import json
 
-from risnoma.bus.messages import BINARY_TYPES, MESSAGE_TYPES
+from risnoma.bus.messages import BINARY_TYPES, MESSAGE_TYPES, Message
 
 DEFAULT_MAX_BYTES = 64 << 20
 _ST_DTYPES = {"F64", "F32", "F16", "BF16", "I64", "I32", "I16", "I8", "U8", "BOOL"}
@@ -59,7 +59,7 @@ def _peek(data: bytes) -> tuple[str, int, dict[str, object] | None, dict[str, ob
             raise Invalid("safetensors header has no __metadata__ with schema and version")
         schema, version, body = meta.get("schema"), meta.get("version"), None
         try:
-            version = int(version)  # type: ignore[arg-type]
+            version = int(version)  # type: ignore[arg-type]  # any JSON value: int() raising is the check
         except (TypeError, ValueError):
             raise Invalid(f"metadata version {version!r} is not an integer") from None
     elif data[:1] == b"{":
@@ -75,8 +75,8 @@ def _peek(data: bytes) -> tuple[str, int, dict[str, object] | None, dict[str, ob
 
 
 def open_envelope(
-    data: bytes, expected: type | None, max_bytes: int
-) -> tuple[type, dict[str, object] | None, dict[str, object] | None]:
+    data: bytes, expected: type[Message] | None, max_bytes: int
+) -> tuple[type[Message], dict[str, object] | None, dict[str, object] | None]:
     """The first checks of every decode: bytes, size, schema (the one ``expected``, if given),
     version and encoding. Returns (message class, safetensors header or None, JSON body or None);
     raises Invalid."""
@@ -115,7 +115,9 @@ def batch_identity(data: bytes) -> tuple[str, int] | None:
     if schema != "risnoma.TransitionBatch" or header is None:
         return None
     meta = header["__metadata__"]
-    actor_id, seq = meta.get("actor_id"), meta.get("seq")  # type: ignore[union-attr]
+    if not isinstance(meta, dict):  # _peek checked it; narrowed for the type checker
+        return None
+    actor_id, seq = meta.get("actor_id"), meta.get("seq")
     if not isinstance(actor_id, str) or not isinstance(seq, str) or not seq.isascii() or not seq.isdigit():
         return None
     return actor_id, int(seq)

@@ -17,6 +17,7 @@ its own interpreter instead.
 
 from __future__ import annotations
 
+import io
 import multiprocessing
 import multiprocessing.forkserver
 import os
@@ -25,6 +26,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import setproctitle
 
@@ -40,8 +42,9 @@ def _run_role(command_line: list[str], log_path: str, env: dict[str, str], nice:
     signal.signal(signal.SIGTERM, signal.SIG_DFL)  # the server ignores it (preload); a role starts with the default
     # The server passes every child the write end of `up`'s "alive" pipe; a child that kept it would
     # keep the server alive after `up` died, and so itself (no parent-death signal): close it.
-    server = multiprocessing.forkserver._forkserver
-    if server._forkserver_alive_fd is not None:  # noqa: SLF001 (multiprocessing has no public way)
+    # multiprocessing has no public way; typeshed does not declare its private state, hence Any
+    server: Any = multiprocessing.forkserver._forkserver
+    if server._forkserver_alive_fd is not None:  # noqa: SLF001
         os.close(server._forkserver_alive_fd)
         server._forkserver_alive_fd = None
     from risnoma.deploy.supervisor import child_setup
@@ -51,8 +54,9 @@ def _run_role(command_line: list[str], log_path: str, env: dict[str, str], nice:
     os.dup2(fd, 1)
     os.dup2(fd, 2)
     os.close(fd)
-    sys.stdout.reconfigure(line_buffering=True)
-    sys.stderr.reconfigure(line_buffering=True)
+    for stream in (sys.stdout, sys.stderr):
+        if isinstance(stream, io.TextIOWrapper):
+            stream.reconfigure(line_buffering=True)
     os.environ.clear()
     os.environ.update(env)
     sys.argv = [sys.executable, *command_line]
@@ -84,6 +88,8 @@ class ForkedProcess:
 
     def __init__(self, process: multiprocessing.process.BaseProcess, command_line: list[str]) -> None:
         self._process = process
+        if process.pid is None:
+            raise ValueError("a ForkedProcess is made of a started process")
         self.pid: int = process.pid
         self.args = command_line
         self._started = _start_time(self.pid)
@@ -154,7 +160,8 @@ class ForkServer:
 
     @property
     def pid(self) -> int | None:
-        return multiprocessing.forkserver._forkserver._forkserver_pid  # noqa: SLF001
+        server: Any = multiprocessing.forkserver._forkserver  # private state typeshed does not declare
+        return server._forkserver_pid  # noqa: SLF001
 
     def alive(self) -> bool:
         """Whether the server still runs (when it dies, every role forked from it gets SIGTERM)."""
@@ -178,7 +185,8 @@ class ForkServer:
     def close(self, timeout_s: float = 10.0) -> None:
         """Stop the server once the roles forked from it have stopped: close its pipe from here (it
         exits at the pipe's end), wait up to `timeout_s`, then kill it."""
-        server = multiprocessing.forkserver._forkserver  # noqa: SLF001 (its own `_stop` waits without a limit)
+        # its own `_stop` waits without a limit; typeshed does not declare its private state
+        server: Any = multiprocessing.forkserver._forkserver  # noqa: SLF001
         pid = server._forkserver_pid
         if pid is None:
             return

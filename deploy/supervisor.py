@@ -17,7 +17,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 from risnoma.bus.roles import read_status
 
@@ -35,6 +35,23 @@ def pss_mb(pid: int) -> float | None:
     except (OSError, ValueError, IndexError):
         return None
     return None
+
+
+class ChildProcess(Protocol):
+    """What the supervisor uses of a child's process: `subprocess.Popen`'s pid, poll, wait and
+    returncode, plus `signal_group` (GroupPopen, deploy.forkserver's ForkedProcess, and
+    deploy.ray_placement's RayProcess)."""
+
+    pid: int
+
+    @property
+    def returncode(self) -> int | None: ...
+
+    def poll(self) -> int | None: ...
+
+    def wait(self, timeout: float | None = None) -> int: ...
+
+    def signal_group(self, sig: int) -> None: ...
 
 
 class GroupPopen(subprocess.Popen):
@@ -86,7 +103,7 @@ class Child:
     command: str = ""  # the `risnoma` sub-command, when it is not the role's name
     nice: int = 0  # CPU niceness: actors yield the cores to the learner and the replay
     idle: bool = False  # SCHED_IDLE: only CPU time no other process wants (actors beside a learner)
-    proc: subprocess.Popen | None = None
+    proc: ChildProcess | None = None
     incarnation: int = 0
     restarts: int = 0
     up_since: float = 0.0
@@ -291,7 +308,7 @@ class Supervisor:
         """Each local child's PSS now into `peaks` (name -> MB, the highest seen), and the fork
         server's as "fork-server" (what its roles share is split among them and it). Children
         placed on other hosts are not read."""
-        pids = {c.name: c.proc.pid for c in self.children if c.launcher is None and c.alive()}
+        pids = {c.name: c.proc.pid for c in self.children if c.launcher is None and c.proc is not None and c.alive()}
         if forks is not None and forks.pid is not None:
             pids["fork-server"] = forks.pid
         for name, pid in pids.items():

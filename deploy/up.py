@@ -137,7 +137,12 @@ def check_tables(path: Path) -> None:
     from risnoma.replay.config import ReplayConfig
 
     data = read_toml(path)
-    tables: dict[str, type] = {"room": RoomConfig, "actor": ActorConfig, "learner": LearnerConfig, "replay": ReplayConfig}
+    tables: dict[str, type] = {
+        "room": RoomConfig,
+        "actor": ActorConfig,
+        "learner": LearnerConfig,
+        "replay": ReplayConfig,
+    }
     for section, cls in tables.items():
         try:
             from_table(cls, data.get(section, {}), section)

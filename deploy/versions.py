@@ -34,5 +34,6 @@ def version_line() -> str:
     """`risnoma --version`'s line."""
     v = versions()
     libs = ", ".join(f"{lib} {v[lib]}" for lib in ("torch", "torchrl", "tensordict", "eclipse-zenoh") if v[lib])
-    commit = f", commit {v['git_commit'][:12]}" if v.get("git_commit") else ""
+    git_commit = v.get("git_commit")
+    commit = f", commit {git_commit[:12]}" if git_commit else ""
     return f"risnoma {v['risnoma']} ({libs}{commit})"

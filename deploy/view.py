@@ -10,7 +10,7 @@ import time
 from collections.abc import Callable, Iterator
 from typing import Any
 
-from rich.console import Console, Group
+from rich.console import Console, Group, JustifyMethod
 from rich.live import Live
 from rich.table import Table
 from rich.text import Text
@@ -89,8 +89,14 @@ class LiveView:
 
     def table(self, snap: RunSnapshot) -> Group:
         table = Table(title=f"risnoma up: run {snap.run}  ({snap.elapsed_s:.0f} s, budget {snap.budget})", expand=True)
-        for col, just in (("process", "left"), ("state", "left"), ("restarts", "right"), ("what it does", "left")):
-            table.add_column(col, justify=just)  # type: ignore[arg-type]
+        columns: tuple[tuple[str, JustifyMethod], ...] = (
+            ("process", "left"),
+            ("state", "left"),
+            ("restarts", "right"),
+            ("what it does", "left"),
+        )
+        for col, just in columns:
+            table.add_column(col, justify=just)
         for child in snap.children:
             if child.alive:
                 state = Text(f"running (pid {child.pid})", style="green")

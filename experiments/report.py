@@ -12,6 +12,7 @@ import csv
 import json
 import math
 import time
+from collections.abc import Sequence
 from itertools import pairwise
 from pathlib import Path
 from types import SimpleNamespace
@@ -81,7 +82,8 @@ def _t95(n: int) -> float:
     return float(t.ppf(0.975, n - 1))
 
 
-def _mean_ci(values: list[float]) -> tuple[float, float]:
+def _mean_ci(values: Sequence[float | None]) -> tuple[float, float]:
+    """Mean and 95% half-width of the values given (None ones, e.g. a run that never converged, left out)."""
     arr = np.asarray([v for v in values if v is not None], dtype=float)
     if len(arr) == 0:
         return float("nan"), float("nan")

@@ -16,8 +16,9 @@ import json
 import logging
 import os
 import shutil
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import torch
 from safetensors.torch import load_file, save_file
@@ -56,7 +57,7 @@ def _on_host(tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
 def save_checkpoint(
     path: str | Path,
     learner: Learner,
-    counters: dict[str, int | float] | None = None,
+    counters: Mapping[str, float] | None = None,
     room: Any = None,
     extra: dict[str, Any] | None = None,
 ) -> Path:
@@ -171,7 +172,9 @@ def read_snapshots(out: str | Path) -> list[tuple[dict[str, Any], Path]]:
     return found
 
 
-def learner_from_snapshot(meta: dict[str, Any], tensors: Path, greedy_net: str | None = None) -> Learner:
+def learner_from_snapshot(
+    meta: dict[str, Any], tensors: Path, greedy_net: Literal["target", "online"] | None = None
+) -> Learner:
     """A `Learner` holding a snapshot's networks, to act greedily with: by the snapshot's
     `greedy_net`, or `greedy_net` ("target", "online") when given."""
     cfg = learner_config_from_state({"learner": meta["learner"]})

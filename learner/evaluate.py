@@ -272,13 +272,14 @@ def main(argv: list[str]) -> int:
     if cfg.diagnose and cfg.checkpoint is None:
         print("risnoma evaluate: --diagnose needs --checkpoint PATH", file=sys.stderr)
         return 2
-    policies = POLICY_NAMES if cfg.policy == "all" else (cfg.policy,)
+    policies: tuple[str, ...] = POLICY_NAMES if cfg.policy == "all" else (cfg.policy,)
     if "learned" in policies and cfg.checkpoint is None:
         if cfg.policy == "all":
             policies = POLICY_NAMES[1:]
         else:
             print("risnoma evaluate: --policy learned needs --checkpoint PATH", file=sys.stderr)
             return 2
+    sets: np.ndarray | None
     try:
         if cfg.config is not None:
             room = RoomConfig.from_toml(cfg.config)
@@ -296,7 +297,8 @@ def main(argv: list[str]) -> int:
         print(f"risnoma evaluate: {exc}", file=sys.stderr)
         return 2
     console = Console(quiet=True) if cfg.json else Console()
-    ranked, rank_out = None, None
+    ranked: str | None = None
+    rank_out: Path | None = None
     if sets is not None:  # every candidate ranked under the learned policy (else the one asked for)
         ranked = "learned" if "learned" in policies else policies[0]
         # where the ranking goes: --out, else beside the checkpoint (its run folder), else beside
@@ -305,7 +307,7 @@ def main(argv: list[str]) -> int:
             rank_out = cfg.out
         elif cfg.checkpoint is not None:
             rank_out = Path(cfg.checkpoint).parent
-        elif cfg.endpoints != "predictor":
+        elif cfg.endpoints is not None and cfg.endpoints != "predictor":
             rank_out = Path(cfg.endpoints).parent
         else:
             rank_out = Path(".")
@@ -328,7 +330,7 @@ def main(argv: list[str]) -> int:
     except (OSError, ValueError) as exc:  # endpoint sets that break the room's rules, a network that does not fit
         print(f"risnoma evaluate: {exc}", file=sys.stderr)
         return 2
-    if ranked is not None:
+    if ranked is not None and rank_out is not None:  # set together
         from risnoma.learner.optimal import describe
 
         doc = summary["optimal"]

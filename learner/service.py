@@ -15,9 +15,10 @@ import logging
 import queue
 import time
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import tyro
 import zenoh
@@ -35,6 +36,9 @@ from risnoma.learner.loss import Learner
 from risnoma.learner.metrics import close_loggers, tensorboard_logger
 from risnoma.policy.config import LearnerConfig
 from risnoma.policy.device import resolve_device
+
+if TYPE_CHECKING:
+    from torchrl.record.loggers import Logger
 
 log = logging.getLogger("risnoma.learner.service")
 _REASK_S = 10.0  # no sample batch for this long: ask the replay again (lost credits)
@@ -107,16 +111,16 @@ class _Evaluator:
         self.seed = seed
         self.source = "uniform"
 
-    def use_candidates(self, sets) -> None:  # type: ignore[no-untyped-def]
+    def use_candidates(self, sets: Sequence[Sequence[Sequence[float]]]) -> None:
         """Evaluate on the predictor's candidate sets from now on (checked against the room)."""
         import numpy as np
 
         from risnoma.actors.room import RoomEnv
 
-        sets = np.asarray(sets, dtype=np.float64)
-        env = RoomEnv(self.room, batch_size=[len(sets)], seed=self.seed)
-        env.assign_endpoints(sets)  # a ValueError names a set that breaks the room's rules
-        self.env, self.sets, self.source = env, sets, "predictor"
+        array = np.asarray(sets, dtype=np.float64)
+        env = RoomEnv(self.room, batch_size=[len(array)], seed=self.seed)
+        env.assign_endpoints(array)  # a ValueError names a set that breaks the room's rules
+        self.env, self.sets, self.source = env, array, "predictor"
 
     def run(self, learner: Learner):
         from risnoma.learner.evaluate import evaluate_policy, summarise
@@ -125,7 +129,7 @@ class _Evaluator:
         return reports, summarise(reports)["mean"]
 
 
-def _curves(out):  # type: ignore[no-untyped-def]
+def _curves(out: Path | None) -> list[Logger]:
     """torchrl's loggers for the learner's curves by update: CSV always (<out>/learner/scalars/<name>.csv,
     "step,value"), TensorBoard as well when it is installed (<out>/tensorboard/learner/); none without --out."""
     if not out:
@@ -164,7 +168,7 @@ class LearnerRole:
         log.info("learner on %s", self.device)
         self.keys = Keys(args.bus.run)
         self.rejects = Rejects(log)
-        self.counters = {
+        self.counters: dict[str, Any] = {  # counts, and the latest evaluation's results (None before one)
             "updates": self.learner.updates,
             "batches_received": 0,
             "reasked": 0,

@@ -144,6 +144,10 @@ class TrainConfig:
     progress: bool = True
     """show a progress bar"""
 
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.uniform_share <= 1.0:
+            raise ValueError(f"uniform_share must lie in [0, 1], got {self.uniform_share}")
+
 
 class EndpointsFileError(ValueError):
     """The --endpoints file is unreadable or holds sets that do not fit the room (the message names the file)."""

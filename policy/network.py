@@ -30,6 +30,7 @@ tied ones; the explore policy (joint or per-branch, `make_explore_policy`) draws
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 import torch
 from tensordict.nn import TensorDictModule, TensorDictSequential
@@ -66,6 +67,9 @@ class BranchingQNet(nn.Module):
         hidden: widths of the shared trunk layers.
         dueling: with a V head and centred advantages (else plain per-branch Q heads).
     """
+
+    _centre: torch.Tensor  # buffers (register_buffer)
+    _member: torch.Tensor
 
     def __init__(
         self, obs_dim: int, nvec: Sequence[int], hidden: Sequence[int] = (256, 256), dueling: bool = True
@@ -184,7 +188,7 @@ def make_explore_policy(
     """
     if mode not in EXPLORE_MODES:
         raise ValueError(f"explore mode must be one of {', '.join(map(repr, EXPLORE_MODES))}; got {mode!r}")
-    kwargs = dict(
+    kwargs: dict[str, Any] = dict(
         eps_init=eps_init,
         eps_end=eps_end,
         annealing_num_steps=max(1, int(annealing_num_steps)),

@@ -21,7 +21,7 @@ from rich.console import Console
 from rich.progress import Progress
 from rich.table import Table
 
-from risnoma.predictor.history import generate
+from risnoma.predictor.history import Generator, generate
 from risnoma.predictor.model import MODELS, ModelConfig, fit
 from risnoma.predictor.threads import limit_threads
 
@@ -65,9 +65,9 @@ class ReportConfig:
 
 def run_report(cfg: ReportConfig, console: Console | None = None) -> list[dict[str, Any]]:
     """Fit every (generator, N, seed) and return one row per (generator, N) with mean/std metrics."""
-    generators = ("drift", "uniform") if cfg.generator == "both" else (cfg.generator,)
+    generators: tuple[Generator, ...] = ("drift", "uniform") if cfg.generator == "both" else (cfg.generator,)
     jobs = [(g, n, s) for g in generators for n in cfg.n for s in range(cfg.seeds)]
-    per: dict[tuple[str, int], list[dict[str, Any]]] = {}
+    per: dict[tuple[Generator, int], list[dict[str, Any]]] = {}
     with Progress(console=console or Console(stderr=True), transient=True) as progress:
         task = progress.add_task("fitting", total=len(jobs))
         for g, n, s in jobs:

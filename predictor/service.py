@@ -193,7 +193,8 @@ def parse_request(query: zenoh.Query, total: int) -> int:
     payload = query.payload
     if payload is not None and len(payload.to_bytes()) > 0:
         raise ValueError("the endpoints queryable takes no payload")
-    params = dict(query.parameters)
+    # zenoh 1.10's stub says Parameters.__iter__ returns a list; it iterates (key, value) pairs
+    params = dict(query.parameters)  # type: ignore[call-overload]
     unknown = sorted(set(params) - {"sets"})
     if unknown:
         raise ValueError(f"unknown parameter(s) {', '.join(unknown)} (only sets=K)")
@@ -289,7 +290,8 @@ def serve(args: Args, stop: threading.Event, room_cfg=None) -> int:
             if state.ready.is_set() and state.payload is not None and counters["published"] == 0:
                 publisher.put(state.payload)
                 counters["published"] += 1
-                log.info("published %d endpoint sets on %s", len(state.message.sets), keys.endpoints())
+                sets = len(state.message.sets) if state.message is not None else 0  # set with the payload
+                log.info("published %d endpoint sets on %s", sets, keys.endpoints())
                 role.write_status(_metrics(state, counters, started), force=True)
             if metrics.due():
                 values = _metrics(state, counters, started)

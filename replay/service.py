@@ -243,17 +243,17 @@ class ReplayService:
                 self.counters["inserts"] += n
                 self.counters["messages"] += 1
             elif kind == "demand":
-                msg = decode(data, expected=Demand, max_bytes=self.cfg.max_message_bytes, source=source)
-                self.keys.batches(msg.learner_id)  # a learner id that cannot be a key chunk is rejected here
-                if msg.credits == 0:  # the learner is leaving: send it nothing more
-                    self.credits.pop(msg.learner_id, None)
+                demand = decode(data, expected=Demand, max_bytes=self.cfg.max_message_bytes, source=source)
+                self.keys.batches(demand.learner_id)  # a learner id that cannot be a key chunk is rejected here
+                if demand.credits == 0:  # the learner is leaving: send it nothing more
+                    self.credits.pop(demand.learner_id, None)
                 else:
-                    credits = self.credits.get(msg.learner_id, 0) + int(msg.credits)
-                    self.credits[msg.learner_id] = min(credits, self.cfg.max_credits)
+                    credits = self.credits.get(demand.learner_id, 0) + int(demand.credits)
+                    self.credits[demand.learner_id] = min(credits, self.cfg.max_credits)
             else:
-                msg = decode(data, expected=PriorityUpdate, max_bytes=self.cfg.max_message_bytes, source=source)
+                update = decode(data, expected=PriorityUpdate, max_bytes=self.cfg.max_message_bytes, source=source)
                 self._log(_PRIORITIES, data)
-                self.counters["priority_updates"] += self.buffer.update(msg)
+                self.counters["priority_updates"] += self.buffer.update(update)
                 self.counters["priority_messages"] += 1
         except (BusDecodeError, ValueError) as exc:
             self._reject(source, exc, control=kind != "transitions")
@@ -454,10 +454,15 @@ class ReplayService:
         while self.drain(timeout=0):
             pass
         self.checkpoint()
+
         # Nothing new arrives once the subscribers are undeclared; what comes meanwhile is applied
         # too. They are undeclared from another thread while this one drains: a callback waiting
         # for room in a full inbox must not hold the undeclare up.
-        undeclaring = threading.Thread(target=lambda: [role.undeclare(sub) for sub in self._subs], daemon=True)
+        def _undeclare_all() -> None:
+            for sub in self._subs:
+                role.undeclare(sub)
+
+        undeclaring = threading.Thread(target=_undeclare_all, daemon=True)
         undeclaring.start()
         late = 0
         while undeclaring.is_alive() or len(self._inbox):

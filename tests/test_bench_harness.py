@@ -1,4 +1,4 @@
-"""bench/harness.py: a benchmark's child is stopped with everything it started, at the wall cap
+"""bench/_harness.py: a benchmark's child is stopped with everything it started, at the wall cap
 and when the benchmark itself is interrupted; `--set` values land in the configuration."""
 
 from __future__ import annotations
@@ -55,7 +55,7 @@ def test_the_cap_stops_the_child_and_what_it_started(tmp_path: Path) -> None:
     pids = tmp_path / "pids"
     (tmp_path / "stubborn.py").write_text(_STUBBORN)
     code = (
-        f"from harness import run_capped; import sys; "
+        f"from _harness import run_capped; import sys; "
         f"rc, wall = run_capped([sys.executable, {str(tmp_path / 'stubborn.py')!r}, {str(pids)!r}], "
         f"open({str(tmp_path / 'log')!r}, 'w'), cap_s=2, grace_s=1); print(rc)"
     )
@@ -71,7 +71,7 @@ def test_an_interrupted_benchmark_leaves_no_process(tmp_path: Path, signum: int)
     pids = tmp_path / "pids"
     (tmp_path / "stubborn.py").write_text(_STUBBORN)
     code = (
-        f"from harness import run_capped, stop_on_signals; import sys; stop_on_signals(); "
+        f"from _harness import run_capped, stop_on_signals; import sys; stop_on_signals(); "
         f"run_capped([sys.executable, {str(tmp_path / 'stubborn.py')!r}, {str(pids)!r}], "
         f"open({str(tmp_path / 'log')!r}, 'w'), cap_s=300, grace_s=1)"
     )
@@ -92,7 +92,7 @@ def test_an_interrupted_benchmark_leaves_no_process(tmp_path: Path, signum: int)
 def test_settings_land_in_the_written_configuration(tmp_path: Path) -> None:
     sys.path.insert(0, str(BENCH))
     try:
-        import harness
+        import _harness as harness
     finally:
         sys.path.remove(str(BENCH))
     path = harness.write_config(

@@ -22,7 +22,7 @@ from risnoma.actors.room.geometry import Geometry, segment_blocked
 
 
 def _link(
-    distance: np.ndarray,
+    distance: np.ndarray | np.floating,
     exponent: float,
     blocked: np.ndarray,
     config: RoomConfig,

@@ -12,7 +12,7 @@ import math
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal, cast
 
 # (x0, x1, y0, y1, height) in metres; room.md section 1.
 DEFAULT_OBSTACLES: tuple[tuple[float, float, float, float, float], ...] = (
@@ -126,9 +126,14 @@ class RoomConfig:
     phase: + 5X (2M + 2))."""
 
     def __post_init__(self) -> None:
-        self.obstacles = tuple(tuple(float(v) for v in box) for box in self.obstacles)  # type: ignore[assignment]
+        # floats of whatever numbers a file gave; validate() checks each row's length next
+        self.obstacles = tuple(
+            cast("tuple[float, float, float, float, float]", tuple(map(float, b))) for b in self.obstacles
+        )
         if self.endpoints is not None:
-            self.endpoints = tuple(tuple(float(v) for v in e) for e in self.endpoints)  # type: ignore[assignment]
+            self.endpoints = tuple(
+                cast("tuple[float, float, float, float]", tuple(map(float, e))) for e in self.endpoints
+            )
         self.validate()
 
     # ---- derived quantities -------------------------------------------------------------
@@ -263,14 +268,14 @@ class RoomConfig:
                 raise ConfigError(f"room.endpoints[{i}] goal ({e[2]}, {e[3]}) is outside goal_band {self.goal_band}")
 
     @classmethod
-    def from_dict(cls, data: dict) -> RoomConfig:
+    def from_dict(cls, data: dict[str, Any]) -> RoomConfig:
         """Build from a mapping (TOML table); unknown keys are an error naming them."""
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(data) - names)
         if unknown:
             raise ConfigError(f"unknown room field(s): {', '.join(unknown)}")
         tuples = {"obstacles", "ap", "ris", "start_band", "goal_band", "endpoints"}
-        kwargs = {k: (_tuplify(v) if k in tuples and v is not None else v) for k, v in data.items()}
+        kwargs: dict[str, Any] = {k: (_tuplify(v) if k in tuples and v is not None else v) for k, v in data.items()}
         return cls(**kwargs)
 
     @classmethod
@@ -282,7 +287,7 @@ class RoomConfig:
             raise ConfigError(f"{path}: {exc}") from exc
         return cls.from_dict(data.get("room", data))
 
-    def replace(self, **changes: object) -> RoomConfig:
+    def replace(self, **changes: Any) -> RoomConfig:
         return dataclasses.replace(self, **changes)
 
 

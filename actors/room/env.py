@@ -7,6 +7,8 @@ through torchrl's partial reset (`"_reset"`).
 
 from __future__ import annotations
 
+from typing import TypedDict
+
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -17,6 +19,12 @@ from risnoma.actors.room.config import RoomConfig
 from risnoma.actors.room.geometry import MOVES, STAY
 from risnoma.actors.room.model import RoomModel
 from risnoma.policy.actions import branch_names, indices_from_one_hot
+
+
+class _OnDevice(TypedDict):
+    """`**d` of every tensor the env makes: its device."""
+
+    device: torch.device
 
 
 class RoomEnv(EnvBase):
@@ -33,7 +41,7 @@ class RoomEnv(EnvBase):
     def __init__(
         self,
         config: RoomConfig,
-        batch_size: list[int] | torch.Size = (1,),
+        batch_size: tuple[int, ...] | list[int] | torch.Size = (1,),
         seed: int = 0,
         model: RoomModel | None = None,
         device: torch.device | str = "cpu",
@@ -46,7 +54,7 @@ class RoomEnv(EnvBase):
         self.model = model or RoomModel(config, device=device)
         if self.model.device != device:
             raise ValueError(f"the room model is on {self.model.device}, the env on {device}")
-        d = {"device": device}  # every tensor of the state and the tables lives on the env's device
+        d: _OnDevice = {"device": device}  # every tensor of the state and the tables lives on the env's device
         self._d = d
         geo = self.model.geometry
         self.geometry = geo

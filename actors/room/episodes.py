@@ -54,8 +54,8 @@ def run_episodes(
     sets: np.ndarray | torch.Tensor,
     seed: int = 0,
     env: RoomEnv | None = None,
-    on_step=None,
-) -> list[EpisodeReport]:  # type: ignore[no-untyped-def]
+    on_step: Callable[[int, int, int], None] | None = None,
+) -> list[EpisodeReport]:
     """Roll out `policy` once on each endpoint set, all sets side by side in one batched env.
 
     Policies with a `bind(env)` method (the planners) are bound to the env first. `on_step(t,
@@ -65,7 +65,7 @@ def run_episodes(
     env = env or RoomEnv(config, batch_size=[len(sets)], seed=seed)
     env.assign_endpoints(sets)
     if hasattr(policy, "bind"):
-        policy.bind(env)  # type: ignore[union-attr]
+        policy.bind(env)
     td = env.reset()
     geo = env.geometry
     reports = [EpisodeReport(endpoints=s.tolist(), horizon=int(h)) for s, h in zip(sets, env.horizon, strict=True)]

@@ -6,7 +6,7 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import shortest_path
 
-from risnoma.actors.room.config import RoomConfig, in_band
+from risnoma.actors.room.config import Band, RoomConfig, in_band
 
 # Moves in action order (room.md section 6): right, left, stay, up, down.
 MOVES = np.array([(1, 0), (-1, 0), (0, 0), (0, 1), (0, -1)], dtype=np.int64)
@@ -103,12 +103,12 @@ class Geometry:
         self._distance_cache: dict[int, np.ndarray] = {}
 
     # ---- cells ------------------------------------------------------------------------
-    def _band_cells(self, band, closed_top: bool) -> np.ndarray:
+    def _band_cells(self, band: Band, closed_top: bool) -> np.ndarray:
         flat = [
             ix * self.ny + iy
             for ix in range(self.nx)
             for iy in range(self.ny)
-            if self.free[ix, iy] and in_band(band, *self.xy[ix, iy], closed_top=closed_top)
+            if self.free[ix, iy] and in_band(band, self.xy[ix, iy, 0], self.xy[ix, iy, 1], closed_top=closed_top)
         ]
         return np.array(flat, dtype=np.int64)
 

@@ -9,6 +9,8 @@ codebook where it is small (M <= 4 and B0 <= 3), else coordinate ascent over sub
 from __future__ import annotations
 
 import itertools
+from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import torch
 from tensordict import TensorDictBase
@@ -17,6 +19,9 @@ from risnoma.actors.room.config import RoomConfig
 from risnoma.actors.room.geometry import STAY
 from risnoma.actors.room.model import RoomModel
 from risnoma.policy.actions import allowed, one_hot_from_indices
+
+if TYPE_CHECKING:  # annotations only (the env module imports torchrl)
+    from risnoma.actors.room.env import RoomEnv
 
 
 def one_hot_action(choice: torch.Tensor, nvec: tuple[int, ...]) -> torch.Tensor:
@@ -95,7 +100,7 @@ class Allocator:
         return phases, levels, self._sum(cells, phases, levels)
 
     def _best_phases(self, cells, phases, levels, quick: bool = False) -> torch.Tensor:
-        if self.exhaustive and not quick:
+        if self.phase_book is not None and not quick:  # the exhaustive search
             return self._search(cells, phases, levels, self.phase_book, which="phases")
         c = self.model.config
         single = torch.arange(c.n_phases)
@@ -125,11 +130,18 @@ class _Planner:
 
     def __init__(self, config: RoomConfig) -> None:
         self.config = config
-        self.env = None
+        self._env: RoomEnv | None = None
         self.allocator: Allocator | None = None
 
-    def bind(self, env) -> _Planner:
-        self.env = env
+    @property
+    def env(self) -> RoomEnv:
+        """The env `bind` gave, whose state the planner reads."""
+        if self._env is None:
+            raise RuntimeError(f"{type(self).__name__} reads the room's state: bind(env) it first")
+        return self._env
+
+    def bind(self, env: RoomEnv) -> _Planner:
+        self._env = env
         self.allocator = Allocator(env.model)
         return self
 
@@ -187,7 +199,7 @@ class RateAwarePolicy(_Planner):
     does. The value table is kept per room and robot (float32, horizon x cells) for its episode.
     """
 
-    def bind(self, env) -> RateAwarePolicy:
+    def bind(self, env: RoomEnv) -> RateAwarePolicy:
         super().bind(env)
         from risnoma.actors.room.bound import best_single_capacity
 
@@ -298,7 +310,7 @@ def rate_aware_policy(config: RoomConfig) -> RateAwarePolicy:
     return RateAwarePolicy(config)
 
 
-POLICIES = {
+POLICIES: dict[str, Callable[[RoomConfig], Callable[[TensorDictBase], TensorDictBase]]] = {
     "random": random_policy,
     "shortest": shortest_policy,
     "greedy": greedy_policy,
