@@ -8,6 +8,7 @@ from __future__ import annotations
 import os
 import signal
 import subprocess
+import sys
 import time
 from pathlib import Path
 from typing import IO, Any
@@ -45,6 +46,29 @@ def write_config(path: Path, settings: list[str], tables: dict[str, dict[str, An
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_bytes(tomli_w.dumps(data).encode())
     return path
+
+
+def train_command(config: Path, seed: int, frames: int, out: Path, *flags: str) -> list[str]:
+    """The command line of `risnoma train` on `config` with this interpreter, no final evaluation and
+    no progress bar (what the benchmarks launch beside `deploy.up.up_command`)."""
+    return [
+        sys.executable,
+        "-m",
+        "risnoma.deploy.cli",
+        "train",
+        "--config",
+        str(config),
+        "--seed",
+        str(seed),
+        "--frames",
+        str(frames),
+        "--out",
+        str(out),
+        "--eval-episodes",
+        "0",
+        "--no-progress",
+        *flags,
+    ]
 
 
 def stop_on_signals() -> None:

@@ -44,7 +44,7 @@ import statistics
 import sys
 from pathlib import Path
 
-from _harness import ROOT, override, run_capped, stop_on_signals, write_config
+from _harness import ROOT, override, run_capped, stop_on_signals, train_command, write_config
 
 RESULTS = ROOT / "bench" / "results" / "learning_quality"
 RUNS = ROOT / "runs" / "learning_quality"
@@ -164,24 +164,7 @@ def run_point(mode: str, seed: int, k: int, minutes: float, args: argparse.Names
             )
             code, wall = run_capped(cmd, log, cap_s=minutes * 60 + 900)
         else:
-            cmd = [
-                sys.executable,
-                "-m",
-                "risnoma.deploy.cli",
-                "train",
-                "--config",
-                str(config),
-                "--seed",
-                str(seed),
-                "--frames",
-                str(int(TRAIN_FRAMES_PER_MINUTE * minutes)),
-                "--out",
-                str(folder),
-                "--eval-episodes",
-                "0",
-                "--no-progress",
-                *flags,
-            ]
+            cmd = train_command(config, seed, int(TRAIN_FRAMES_PER_MINUTE * minutes), folder, *flags)
             code, wall = run_capped(cmd, log, cap_s=minutes * 60)
             code = 0 if code in (0, -2, 130) else code  # stopped by the cap: a clean stop
     record = {

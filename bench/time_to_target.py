@@ -41,12 +41,11 @@ import argparse
 import json
 import os
 import statistics
-import sys
 import threading
 import time
 from pathlib import Path
 
-from _harness import DEPLOY, ROOT, override, run_capped, stop_on_signals, write_config
+from _harness import DEPLOY, ROOT, override, run_capped, stop_on_signals, train_command, write_config
 
 HELD_OUT_SEED = 987_654
 
@@ -77,25 +76,7 @@ def run_one(kind: str, seed: int, actors: int, args: argparse.Namespace, out: Pa
     folder = out / name
     config = _config(out, seed, args.snapshot_every_s, args.set)
     if kind == "single":
-        cmd = [
-            sys.executable,
-            "-m",
-            "risnoma.deploy.cli",
-            "train",
-            "--config",
-            str(config),
-            "--frames",
-            "140000",
-            "--seed",
-            str(seed),
-            "--out",
-            str(folder),
-            "--snapshot-every-s",
-            str(args.snapshot_every_s),
-            "--eval-episodes",
-            "0",
-            "--no-progress",
-        ]
+        cmd = train_command(config, seed, 140_000, folder, "--snapshot-every-s", str(args.snapshot_every_s))
     else:
         from risnoma.deploy.up import up_command
 
