@@ -11,6 +11,9 @@ One process, one loop:
 - acting: epsilon-greedy over the masked branches with the Ape-X per-actor epsilon, joint
   (torchrl `EGreedyModule`: the whole action) or per branch (`explore = "branch"`); each
   transition's initial priority is |TD error| under the acting network.
+- demonstrations (`demo_envs` > 0): that many more rooms, stepped each step by the rate-aware
+  planner (quick phase search); their transitions carry `demo` = True and the acting network's
+  priorities, and go into the same batches.
 - output: `TransitionBatch`es of exactly `batch` transitions on `transitions/<id>`; every
   transition carries the weights version that chose it (-1 = random initial weights). Metrics go
   to `metrics/actor/<id>`, counters to the status file after every publish.
@@ -45,7 +48,7 @@ from risnoma.bus.process import STOP_DEADLINE_S, setup_process
 from risnoma.bus.role import Every, Rejects, Role
 from risnoma.bus.roles import ConfigFileError, RoleOptions, from_table, parse_role_args, read_toml
 from risnoma.bus.session import open_session_or_log
-from risnoma.bus.transition import STEP_FIELDS, as_transitions
+from risnoma.bus.transition import DEMO_KEY, STEP_FIELDS, as_transitions
 from risnoma.policy.config import LearnerConfig
 from risnoma.policy.device import resolve_device
 from risnoma.policy.network import BranchingQNet, make_explore_policy, make_q_policy
@@ -89,6 +92,14 @@ class Actor:
         self.reference = {k: v.detach().to("cpu", copy=True) for k, v in self.net.state_dict().items()}
         self.env = RoomEnv(room, batch_size=[self.cfg.envs], seed=self.cfg.seed + index, device=self.device)
         self.env.uniform_share = self.cfg.uniform_share
+        self.demo_env: RoomEnv | None = None
+        self._demo_td: TensorDictBase | None = None
+        if self.cfg.demo_envs:  # the planner reads the room's state on the CPU
+            from risnoma.actors.room.policies import RateAwarePolicy
+
+            self.demo_env = RoomEnv(room, batch_size=[self.cfg.demo_envs], seed=self.cfg.seed + index + 7919)
+            self.demo_env.uniform_share = self.cfg.uniform_share
+            self.demo_policy = RateAwarePolicy(room, quick=True).bind(self.demo_env)
         self.epsilon = apex_epsilon(self.cfg.epsilon, index, self.cfg.max_actors, self.cfg.alpha_eps)
         self.policy, _ = make_explore_policy(
             make_q_policy(self.net), self.env.action_spec, self.epsilon, self.epsilon, 1, mode=self.cfg.explore
@@ -114,6 +125,7 @@ class Actor:
             "outbox_waits": 0,
             "refused_batches": 0,
             "refused_transitions": 0,
+            "demo_transitions": 0,
         }
         self._acks_seen = False
         self.outbox_wait_s = 0.0
@@ -158,6 +170,8 @@ class Actor:
         try:
             msg = decode(payload, expected=Endpoints, source=source)
             self.env.set_endpoints(msg.sets)  # (S, X, 4) metres; checked against the room here
+            if self.demo_env is not None:
+                self.demo_env.set_endpoints(msg.sets)
         except (BusDecodeError, ValueError) as exc:
             self.rejects("endpoints", source, exc)
             return
@@ -315,12 +329,44 @@ class Actor:
             ),
         )
         step.set("weights_version", torch.full((b,), self.version, dtype=torch.int64, device=self.device))
+        step.set(DEMO_KEY, torch.zeros(b, dtype=torch.bool, device=self.device))
         self.acc.add(step.to("cpu"))  # what travels is encoded from host memory (a no-op on the CPU)
         self.versions.add(self.version)
         self.counts["env_steps"] += b
         self.episodes.update(nxt["sum_rate"], nxt["done"])
+        if self._demo_td is not None:
+            self._demo_td = self._demo_step(self._demo_td)
         for fields in self.acc.pop_ready():
             self._publish(fields)
+        return td
+
+    def _demo_step(self, td: TensorDictBase) -> TensorDictBase:
+        """One step of the demonstration rooms by the planner; their transitions (flagged `demo`,
+        priorities under the acting network) join the accumulator."""
+        assert self.demo_env is not None
+        td = self.demo_policy(td)
+        out, td = self.demo_env.step_and_maybe_reset(td)
+        nxt = out["next"]
+        here = out.select("observation", "action_mask", "action", ("next", "observation"), ("next", "action_mask"))
+        here = here.to(self.device)
+        values = self.net(here["observation"], here["action_mask"])
+        next_values = self.net(here["next", "observation"], here["next", "action_mask"])
+        priority = initial_priorities(
+            values,
+            here["action"],
+            nxt["reward"].to(self.device),
+            nxt["terminated"].to(self.device),
+            next_values,
+            self.nvec,
+            self.gamma,
+        )
+        n = self.cfg.demo_envs
+        step = as_transitions(out, STEP_FIELDS)
+        step.set("priority", priority.to("cpu"))
+        step.set("weights_version", torch.full((n,), self.version, dtype=torch.int64))
+        step.set(DEMO_KEY, torch.ones(n, dtype=torch.bool))
+        self.acc.add(step)
+        self.counts["demo_transitions"] += n
         return td
 
     def run(self) -> int:
@@ -337,9 +383,10 @@ class Actor:
             self.acks_sub = role.subscriber("acks", keys.acks(), zenoh.handlers.RingChannel(1))
             role.alive()  # after subscribing: the replay acknowledges a new token at once
             log.info(
-                "actor %s: %d rooms, epsilon %.4g (%s), gamma %g, batch %d, network %s (%s)",
+                "actor %s: %d rooms (+%d of demonstrations), epsilon %.4g (%s), gamma %g, batch %d, network %s (%s)",
                 self.ident,
                 cfg.envs,
+                cfg.demo_envs,
                 self.epsilon,
                 cfg.explore,
                 self.gamma,
@@ -355,6 +402,8 @@ class Actor:
             # are numbered past this start (a clock set back), before anything is numbered.
             self._deliver_until(lambda: self._acks_seen, 1.5, interruptible=True)
             td = self.env.reset()
+            if self.demo_env is not None:
+                self._demo_td = self.demo_env.reset()
             steps = 0
             metrics, last_steps = Every(cfg.metrics_every_s), 0
             role.write_status(self.counters(), force=True)

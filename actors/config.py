@@ -29,6 +29,10 @@ class ActorConfig:
     uniform_share: float = 0.0
     """once the predictor's candidate sets arrived, the share of episodes that still draw uniform
     endpoints (a mix, so that the policy also meets sets the predictor never proposed)"""
+    demo_envs: int = 0
+    """rooms beside `envs` that the rate-aware planner steps (quick phase search), their transitions
+    flagged `demo` (demonstrations, for the learner's DQfD margin loss: `[learner] demo_weight`);
+    0: none. They draw endpoints as the other rooms do and are left out of the actor's sum-rate"""
     batch: int = 256
     """transitions per published TransitionBatch"""
     gamma: Annotated[
@@ -69,6 +73,8 @@ class ActorConfig:
             raise ValueError(f"uniform_share must lie in [0, 1], got {self.uniform_share}")
         if self.explore not in EXPLORE_MODES:
             raise ValueError(f"explore must be one of {', '.join(map(repr, EXPLORE_MODES))}; got {self.explore!r}")
+        if self.demo_envs < 0:
+            raise ValueError(f"demo_envs must be >= 0, got {self.demo_envs}")
         if min(self.envs, self.batch, self.max_actors, self.sync_every_steps, self.outbox_batches) < 1:
             raise ValueError("envs, batch, max_actors, sync_every_steps and outbox_batches must be >= 1")
         if self.gamma is not None and not 0.0 <= self.gamma < 1.0:

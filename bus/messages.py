@@ -63,7 +63,7 @@ class TransitionBatch:
     """
 
     SCHEMA: ClassVar[str] = "risnoma.TransitionBatch"
-    VERSION: ClassVar[int] = 2
+    VERSION: ClassVar[int] = 3  # 3: the "demo" flag
 
     data: TensorDictBase
     actor_id: str
@@ -88,7 +88,7 @@ class SampleBatch:
     """
 
     SCHEMA: ClassVar[str] = "risnoma.SampleBatch"
-    VERSION: ClassVar[int] = 2
+    VERSION: ClassVar[int] = 3  # 3: the transitions' "demo" flag
 
     batch: TransitionBatch
     index: Tensor

@@ -71,6 +71,7 @@ def transition_batch(
             },
             "priority": torch.rand(batch, generator=g) + 0.1,
             "weights_version": torch.full((batch,), 3, dtype=torch.int64),
+            "demo": torch.zeros(batch, dtype=torch.bool),
         },
         batch_size=[batch],
     )

@@ -17,9 +17,10 @@ checkpoint, the MCAP schema description, the single-process trainer's buffer) re
     next.terminated           bool     [1]                           env (no bootstrap)
     priority                  float32  []                            actor: initial priority (> 0)
     weights_version           int64    []                            actor: weights that chose the action
+    demo                      bool     []                            actor: chosen by the planner (a demonstration)
 
 `STEP_KEYS` are the first eight (what one env step gives, the single-process trainer's buffer);
-`TRANSITION_KEYS` add the two the actor computes. The action travels as bool: the env's
+`TRANSITION_KEYS` add the three the actor computes. The action travels as bool: the env's
 `MultiOneHot` spec is int64, eight times the bytes for the same bits (`DQNLoss` casts it to float).
 A test holds this table against `RoomEnv`'s specs.
 """
@@ -77,6 +78,10 @@ STEP_FIELDS: tuple[Field, ...] = (
 TRANSITION_FIELDS: tuple[Field, ...] = STEP_FIELDS + (
     Field("priority", "float32", (), finite=True),
     Field("weights_version", "int64", ()),
+    Field("demo", "bool", ()),
+)
+DEMO_KEY = (
+    "demo"  # True where the rate-aware planner chose the action (`[actor] demo_envs`): DQfD's margin loss reads it
 )
 PRIORITY_KEY = "priority"  # what prioritized buffers read and the loss writes back (|TD error|)
 STEP_KEYS: tuple[NestedKey, ...] = tuple(f.key for f in STEP_FIELDS)
@@ -117,6 +122,7 @@ def from_flat(tensors: dict[str, torch.Tensor], batch: int) -> TensorDict:
 
 __all__ = [
     "PRIORITY_KEY",
+    "DEMO_KEY",
     "Field",
     "STEP_FIELDS",
     "TRANSITION_FIELDS",

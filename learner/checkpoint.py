@@ -14,15 +14,15 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
-import os
 import shutil
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Literal
 
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file, save, save_file
 
+from risnoma.bus.files import swap_in, write_durable
 from risnoma.learner.loss import Learner
 from risnoma.policy.config import LearnerConfig
 
@@ -67,7 +67,7 @@ def save_checkpoint(
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
-    save_file(_on_host(learner.state_tensors()), str(tmp / TENSORS))
+    write_durable(tmp / TENSORS, save(_on_host(learner.state_tensors())))
     state = {
         "format": FORMAT,
         "version": VERSION,
@@ -79,18 +79,20 @@ def save_checkpoint(
         "learner_state": _jsonable(learner.state_meta()),
         "extra": _jsonable(extra or {}),
     }
-    (tmp / STATE).write_text(json.dumps(state, indent=2))
-    if path.exists():
-        old = path.with_name(path.name + ".old")
-        if old.exists():
-            shutil.rmtree(old)
-        os.replace(path, old)
-        os.replace(tmp, path)
-        shutil.rmtree(old)
-    else:
-        os.replace(tmp, path)
+    write_durable(tmp / STATE, json.dumps(state, indent=2))
+    swap_in(tmp, path, path.with_name(path.name + ".old"))  # fsynced (bus.files): a power cut keeps one of the two
     log.info("checkpoint written to %s (%d updates)", path, learner.updates)
     return path
+
+
+def find_checkpoint(path: str | Path) -> Path | None:
+    """The checkpoint folder `path` when it holds one, else the previous one that `save_checkpoint`
+    set aside as `<path>.old` (a crash between its two renames), else None."""
+    path = Path(path)
+    for candidate in (path, path.with_name(path.name + ".old")):
+        if (candidate / STATE).is_file():
+            return candidate
+    return None
 
 
 def read_state(path: str | Path) -> dict[str, Any]:

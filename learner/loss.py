@@ -38,9 +38,9 @@ from torchrl.objectives import DQNLoss, HardUpdate, SoftUpdate, ValueEstimators
 from torchrl.objectives.utils import distance_loss
 from torchrl.objectives.value.functional import td0_return_estimate
 
-from risnoma.bus.transition import PRIORITY_KEY
+from risnoma.bus.transition import DEMO_KEY, PRIORITY_KEY
 from risnoma.policy.config import LearnerConfig
-from risnoma.policy.network import BranchArgmax, BranchingQNet, make_q_policy
+from risnoma.policy.network import MASKED_VALUE, BranchArgmax, BranchingQNet, make_q_policy
 
 log = logging.getLogger("risnoma.learner")
 
@@ -111,6 +111,7 @@ class Learner:
         self._argmax = BranchArgmax(self.nvec)
         self._gamma = self.loss.value_estimator.gamma
         self.updates = 0
+        self.last_margin: torch.Tensor | None = None  # the last update's margin loss (demo_weight > 0)
 
     def _here(self, td: TensorDictBase) -> TensorDictBase:
         """`td` on the learner's device (pinned CPU memory moves without blocking)."""
@@ -129,6 +130,11 @@ class Learner:
         """`DQNLoss`'s two sides on `batch` (on the learner's device): the chosen joint Q [B] (with
         its gradient) and its TD(0) target [B] (without): r + gamma (1 - terminated) V', V' the
         target network's value at the online (double) or its own (plain) per-branch argmax."""
+        _, chosen, target = self._values_chosen_target(batch)
+        return chosen, target
+
+    def _values_chosen_target(self, batch: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """`chosen_and_target` and the online per-branch values at s [B, sum(nvec)] it took them from."""
         nxt = batch.get("next")
         next_obs, next_mask = nxt.get("observation"), nxt.get("action_mask")
         values = self.net(batch.get("observation"), batch.get("action_mask"))
@@ -142,14 +148,32 @@ class Learner:
             if terminated is None:  # torchrl's default: "done" stands for it
                 terminated = nxt.get("done")
             target = td0_return_estimate(self._gamma, next_value, reward, terminated).squeeze(-1)
-        return chosen, target
+        return values, chosen, target
+
+    def margin_loss(self, values: torch.Tensor, action: torch.Tensor, demo: torch.Tensor) -> torch.Tensor:
+        """DQfD's large-margin loss, per branch and summed over branches, averaged over the
+        demonstrations (`demo` [B] bool; 0 without any): max_a (q_d(s, a) + margin [a != a_E]) -
+        q_d(s, a_E), a_E the demonstrator's choice. Masked choices never win the max (their values
+        are `MASKED_VALUE`); a branch whose demonstrated choice is masked is left out."""
+        action = action.to(values.dtype)
+        margined = values + self.cfg.demo_margin * (1.0 - action)
+        best = torch.stack([part.max(-1).values for part in margined.split(self.nvec, -1)], -1)  # [B, D]
+        taken = torch.stack([part.sum(-1) for part in (values * action).split(self.nvec, -1)], -1)
+        per_branch = (best - taken).masked_fill(taken <= MASKED_VALUE / 2, 0.0)
+        demo = demo.reshape(-1).to(values.dtype)
+        return (per_branch.sum(-1) * demo).sum() / demo.sum().clamp_min(1.0)
 
     def loss_value(self, batch: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
-        """`DQNLoss`'s loss on `batch` and the TD error [B] (chosen - target, detached)."""
-        chosen, target = self.chosen_and_target(batch)
+        """`DQNLoss`'s loss on `batch` and the TD error [B] (chosen - target, detached); with
+        `demo_weight` > 0 and demonstrations in the batch, plus that times `margin_loss`."""
+        values, chosen, target = self._values_chosen_target(batch)
         per_item = distance_loss(chosen, target, self.cfg.loss_function)
         weights = batch.get("priority_weight", None)
         loss = per_item.mean() if weights is None else (per_item * weights).sum() / weights.sum()
+        demo = batch.get(DEMO_KEY, None) if self.cfg.demo_weight > 0 else None
+        if demo is not None:
+            self.last_margin = self.margin_loss(values, batch.get("action"), demo)
+            loss = loss + self.cfg.demo_weight * self.last_margin
         return loss, (chosen - target).detach()
 
     @torch.no_grad()
@@ -180,7 +204,10 @@ class Learner:
         td_abs = td.abs()
         batch.set("td_error", td.square().unsqueeze(-1).to(batch.device))
         batch.set(PRIORITY_KEY, td_abs.reshape(batch.shape).to(batch.device))
-        return {"loss": float(loss.detach()), "td_abs": float(td_abs.mean()), "grad_norm": float(grad_norm)}
+        out = {"loss": float(loss.detach()), "td_abs": float(td_abs.mean()), "grad_norm": float(grad_norm)}
+        if self.last_margin is not None:
+            out["margin_loss"] = float(self.last_margin.detach())
+        return out
 
     # --- state for checkpoints (tensors only; see learner.checkpoint) ---
 

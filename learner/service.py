@@ -31,7 +31,7 @@ from risnoma.bus.process import STOP_DEADLINE_S, setup_process
 from risnoma.bus.role import Every, Inbox, Rejects, Role
 from risnoma.bus.roles import RoleOptions, parse_role_args, room_table
 from risnoma.bus.session import open_session_or_log
-from risnoma.learner.checkpoint import load_checkpoint, save_checkpoint, write_snapshot
+from risnoma.learner.checkpoint import find_checkpoint, load_checkpoint, save_checkpoint, write_snapshot
 from risnoma.learner.loss import Learner
 from risnoma.learner.metrics import close_loggers, tensorboard_logger
 from risnoma.policy.config import LearnerConfig
@@ -154,8 +154,8 @@ class LearnerRole:
         self.nvec = tuple(self.room.nvec)
         self.dims = RunDims(self.room.obs_dim, self.nvec)
         resume = self.cfg.resume
-        if resume is None and self.cfg.out and (Path(self.cfg.out) / "checkpoint").is_dir():
-            resume = Path(self.cfg.out) / "checkpoint"  # a restarted learner goes on where it stopped
+        if resume is None and self.cfg.out:  # a restarted learner goes on where it stopped
+            resume = find_checkpoint(Path(self.cfg.out) / "checkpoint")
         self.version = 0
         self.device = resolve_device(self.cfg.device)
         if resume:
@@ -178,6 +178,7 @@ class LearnerRole:
             "eval_sum_rate": None,
             "eval_arrived": None,
             "evaluations": 0,
+            "demo_sampled": 0,  # demonstrations among the transitions trained on
         }
         self.role = role = Role("learner", self.ident, session, self.keys, args.status_file)
         self._latest_weights: bytes = b""
@@ -244,6 +245,9 @@ class LearnerRole:
         self._priorities.put(encode(PriorityUpdate(msg.index, priority, self.ident)))
         self.counters["updates"] = self.learner.updates
         self.counters["loss"] = out["loss"]
+        if "margin_loss" in out:
+            self.counters["margin_loss"] = out["margin_loss"]
+        self.counters["demo_sampled"] += int(batch["demo"].sum())
         self._recent.append((time.monotonic(), self.learner.updates))
         if self.learner.updates % self.cfg.weights_every == 0:
             self.publish_weights()

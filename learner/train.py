@@ -25,7 +25,7 @@ import torch
 import tyro
 
 from risnoma.bus.roles import from_table, read_toml
-from risnoma.bus.transition import STEP_FIELDS, as_transitions
+from risnoma.bus.transition import DEMO_KEY, STEP_FIELDS, as_transitions
 from risnoma.learner.checkpoint import (
     learner_config_from_state,
     load_checkpoint,
@@ -43,6 +43,7 @@ from risnoma.replay.config import ReplayConfig
 
 if TYPE_CHECKING:  # the simulator is imported lazily: `risnoma train --help` stays fast
     import numpy as np
+    from tensordict import TensorDictBase
 
     from risnoma.actors.room import RoomConfig
 
@@ -59,6 +60,7 @@ METRIC_FIELDS = [
     "loss",
     "td_abs",
     "grad_norm",
+    "margin_loss",
     "recent_return",
     "recent_sum_rate",
     "frames_per_s",
@@ -70,6 +72,7 @@ CURVE_FIELDS = [
     "loss",
     "td_abs",
     "grad_norm",
+    "margin_loss",
     "eps",
     "beta",
     "recent_return",
@@ -133,6 +136,9 @@ class TrainConfig:
     metres, or a plain list)"""
     uniform_share: float = 0.0
     """with --endpoints: the share of episodes that draw uniform endpoints all the same (a mix)"""
+    demo_envs: int = 0
+    """rooms beside --envs that the rate-aware planner steps, their transitions flagged as
+    demonstrations (for --demo-weight, DQfD's margin loss), as the actors' `demo_envs`; 0: none"""
     checkpoint_minutes: float = 3.0
     """minutes between checkpoints (one is always written at the end)"""
     snapshot_every_s: float = 0.0
@@ -147,6 +153,8 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if not 0.0 <= self.uniform_share <= 1.0:
             raise ValueError(f"uniform_share must lie in [0, 1], got {self.uniform_share}")
+        if self.demo_envs < 0:
+            raise ValueError(f"demo_envs must be >= 0, got {self.demo_envs}")
 
 
 class EndpointsFileError(ValueError):
@@ -164,6 +172,35 @@ def _load_endpoints(path: Path) -> np.ndarray:
     except (ValueError, TypeError) as exc:  # not JSON, or not [S][X][4] numbers
         reason = str(exc).removeprefix(f"{path}: ")
     raise EndpointsFileError(f"--endpoints {path}: {reason}")
+
+
+class _Demonstrations:
+    """Rooms the rate-aware planner steps (quick phase search, as the actors' demonstration
+    rooms), on the candidate `sets` (None: uniform endpoints) with the trainer's mix;
+    `steps(n)` gives their next n steps' transitions, flagged `demo`."""
+
+    def __init__(self, room: RoomConfig, n: int, seed: int, sets: np.ndarray | None, uniform_share: float) -> None:
+        from risnoma.actors.room import RoomEnv
+        from risnoma.actors.room.policies import RateAwarePolicy
+
+        self.env = RoomEnv(room, batch_size=[n], seed=seed + 7919)
+        if sets is not None:
+            self.env.set_endpoints(sets)
+        self.env.uniform_share = uniform_share
+        self.policy = RateAwarePolicy(room, quick=True).bind(self.env)
+        self.td = self.env.reset()
+
+    @torch.no_grad()
+    def steps(self, n: int) -> TensorDictBase:
+        from tensordict import TensorDict
+
+        parts = []
+        for _ in range(n):
+            out, self.td = self.env.step_and_maybe_reset(self.policy(self.td))
+            parts.append(as_transitions(out, STEP_FIELDS))
+        batch = TensorDict.cat(parts)
+        batch.set(DEMO_KEY, torch.ones(batch.shape, dtype=torch.bool))
+        return batch
 
 
 @dataclass
@@ -221,6 +258,9 @@ def train(cfg: TrainConfig, room: RoomConfig, stop: threading.Event | None = Non
             raise EndpointsFileError(f"--endpoints {cfg.endpoints}: {exc}") from None
         env.uniform_share = cfg.uniform_share
         log.info("endpoints: %d candidate sets from %s (uniform share %g)", len(sets), cfg.endpoints, cfg.uniform_share)
+    demos = None
+    if cfg.demo_envs:
+        demos = _Demonstrations(room, cfg.demo_envs, cfg.seed + counters["episodes"], sets, cfg.uniform_share)
     explore, egreedy = make_explore_policy(
         learner.policy, env.action_spec, cfg.eps_start, cfg.eps_end, anneal, mode=cfg.explore
     )
@@ -273,6 +313,9 @@ def train(cfg: TrainConfig, room: RoomConfig, stop: threading.Event | None = Non
                 # Only a transition's keys cross into the buffer (the collector also carries values,
                 # ids...), in the dtypes the distributed replay stores them in (bus.transition).
                 batch = as_transitions(batch.reshape(-1), STEP_FIELDS)
+                if demos is not None:  # the planner's rooms as many steps, flagged (frames count the learner's rooms)
+                    batch.set(DEMO_KEY, torch.zeros(batch.shape, dtype=torch.bool))
+                    buffer.extend(demos.steps(cfg.steps_per_batch))
                 buffer.extend(batch)
                 counters["frames"] += batch.numel()
                 counters["batches"] += 1

@@ -53,6 +53,14 @@ class LearnerConfig:
     target (with soft updates a Polyak average of the online one over ~1/tau updates; the two compared
     in bench/results/greedy_net.txt), or the online one. Actors explore with the online one."""
 
+    demo_weight: float = 0.0
+    """weight of DQfD's large-margin loss (Hester et al. 2018) on the batch's demonstrations
+    (transitions flagged `demo`, from the actors' `demo_envs`); 0: off, demonstrations are then
+    plain transitions"""
+    demo_margin: float = 0.8
+    """DQfD's margin: per branch, each choice other than the demonstrator's must score at least this
+    much below it (the paper's 0.8)"""
+
     def __post_init__(self) -> None:
         hints = typing.get_type_hints(type(self))
         for f in fields(self):  # every Literal field, whether it came from a flag, a file or code
@@ -63,6 +71,8 @@ class LearnerConfig:
                 )
         if not 0.0 < self.gamma < 1.0:
             raise ValueError(f"gamma must lie in (0, 1), got {self.gamma}")
+        if self.demo_weight < 0 or self.demo_margin < 0:
+            raise ValueError(f"demo_weight and demo_margin must be >= 0, got {self.demo_weight}, {self.demo_margin}")
         if not self.hidden:
             raise ValueError("hidden must name at least one trunk layer")
 

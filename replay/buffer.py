@@ -20,8 +20,10 @@ a newer transition.
 Checkpoint (`save` / `load`): a folder with `transitions.safetensors` (the first `len` entries
 under their wire names, checked on load by the bus's own validation, and the sum-tree values,
 i.e. exact sampling priorities) and `state.json` (format, counters,
-cursor, alpha, the data file's sha256). It is written to a temporary folder and renamed into
-place; torchrl's own `dumps` is not used because it writes the whole capacity and a pickle.
+cursor, alpha, the data file's sha256). It is written to a temporary folder, fsynced and renamed
+into place with its directory fsynced (`bus.files.swap_in`), so the log segments it replaces may
+be deleted once `save` returns; torchrl's own `dumps` is not used because it writes the whole
+capacity and a pickle.
 """
 
 from __future__ import annotations
@@ -39,6 +41,7 @@ import torch
 from safetensors.torch import load as load_safetensors  # bytes -> tensors; never a pickle
 from torchrl.data import LazyTensorStorage, TensorDictPrioritizedReplayBuffer
 
+from risnoma.bus.files import swap_in, write_durable
 from risnoma.bus.messages import PriorityUpdate, RunDims, SampleBatch, TransitionBatch
 from risnoma.bus.transition import FIELDS_BY_NAME, PRIORITY_KEY, as_transitions, from_flat, to_flat
 from risnoma.bus.validate import Invalid, check_transition_tensors
@@ -186,7 +189,7 @@ class PrioritizedReplay:
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.mkdir(parents=True)
         data = safetensors.torch.save(tensors, metadata={"format": FORMAT})
-        (tmp / _DATA).write_bytes(data)
+        write_durable(tmp / _DATA, data)
         state = {
             "format": FORMAT,
             "version": FORMAT_VERSION,
@@ -201,12 +204,8 @@ class PrioritizedReplay:
             "sha256": hashlib.sha256(data).hexdigest(),
             "extra": extra or {},
         }
-        (tmp / _STATE).write_text(json.dumps(state, indent=1))
-        old = path.with_name(f".{path.name}.old-{os.getpid()}")
-        if path.exists():
-            os.replace(path, old)
-        os.replace(tmp, path)
-        shutil.rmtree(old, ignore_errors=True)
+        write_durable(tmp / _STATE, json.dumps(state, indent=1))
+        swap_in(tmp, path, path.with_name(f".{path.name}.old-{os.getpid()}"))  # fsynced: bus.files
         return path
 
     def load(self, path: Path) -> dict[str, Any]:

@@ -22,6 +22,8 @@ import zlib
 from collections.abc import Iterator
 from pathlib import Path
 
+from risnoma.bus import files
+
 log = logging.getLogger(__name__)
 
 _HEADER = struct.Struct("<II")
@@ -77,11 +79,7 @@ class DurableLog:
         self._file.close()
         self.index += 1
         self._file = open(self._path(self.index), "ab")
-        fd = os.open(self.folder, os.O_RDONLY)  # the new file's name is durable too
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
+        files.fsync_dir(self.folder)  # the new file's name is durable too
 
     def roll(self) -> int:
         """Sync, then start a new segment (unless the open one is still empty); returns its index
@@ -97,7 +95,10 @@ class DurableLog:
         for i in self.indices():
             if i < index:
                 self._path(i).unlink(missing_ok=True)
+                files.crash_point(f"dropped segment {i}")
                 dropped += 1
+        if dropped:
+            files.fsync_dir(self.folder)
         return dropped
 
     def read(self, start: int = 0) -> Iterator[bytes]:

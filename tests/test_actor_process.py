@@ -257,6 +257,34 @@ def test_actor_without_learner_or_predictor_runs_to_max_steps(bus: Bus, tmp_path
     assert out.count("drawing endpoints uniformly") == 1 and "random initial weights" in out
 
 
+def test_actor_demonstration_rooms_send_flagged_planner_transitions(bus: Bus, tmp_path: Path) -> None:
+    """`--demo-envs 2` beside 4 rooms: every step adds 2 transitions flagged `demo`, in the same
+    batches, counted apart; the actor's own rooms' transitions stay unflagged."""
+    proc, status = bus.actor(
+        tmp_path,
+        "--demo-envs",
+        "2",
+        "--max-steps",
+        "20",
+        "--batch",
+        "8",
+        "--weights-timeout-s",
+        "0",
+        "--endpoints-timeout-s",
+        "0.2",
+    )
+    out = proc.communicate(timeout=90)[0].decode()
+    assert proc.returncode == 0, out
+    c = read_status(status)["counters"]  # type: ignore[index]
+    assert c["env_steps"] == 80 and c["demo_transitions"] == 40, c
+    assert c["sent_transitions"] == 120 and c["dropped_transitions"] == 0
+    assert _wait(lambda: len(bus.samples) >= c["sent_batches"], 10)
+    batches = _decoded(bus.samples)
+    assert sum(int(b.data["demo"].sum()) for b in batches) == 40
+    assert sum(int((~b.data["demo"]).sum()) for b in batches) == 80
+    assert "(+2 of demonstrations)" in out
+
+
 def test_actor_builds_the_network_of_the_learner_table(bus: Bus, tmp_path: Path) -> None:
     config = tmp_path / "system.toml"
     config.write_text(

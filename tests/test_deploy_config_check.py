@@ -36,6 +36,8 @@ def test_the_shipped_configuration_passes() -> None:
         ("room", "elements", 21, "room.elements"),
         ("actor", "explore", "greedy", "explore"),
         ("actor", "uniform_share", 1.5, "uniform_share"),
+        ("actor", "demo_envs", -1, "demo_envs"),
+        ("learner", "demo_weight", -0.5, "demo_weight"),
         ("actor", "epsilons", 0.1, "epsilons"),
         ("learner", "gamma", 1.5, "gamma"),
         ("learner", "algo", "rainbow", "algo"),

@@ -137,3 +137,63 @@ def test_hard_update_copies_every_interval(interval: int) -> None:
             )
         )
     assert copies == [(k + 1) % interval == 0 for k in range(6)]
+
+
+# ---- DQfD's large-margin loss on demonstrations (`[learner] demo_weight`) ----
+
+
+def test_margin_loss_by_hand() -> None:
+    """Per branch max_a (q + margin [a != a_E]) - q(a_E), summed over branches, mean over the
+    demonstrations; other rows and branches whose demonstrated choice is masked count nothing."""
+    learner = Learner(LearnerConfig(hidden=(8,), demo_weight=1.0, demo_margin=0.5), 4, NVEC)
+    values = torch.tensor(
+        [
+            [
+                1.0,
+                2.0,
+                0.0,
+                3.0,
+                0.0,
+            ],  # demo picks 0 | 1: branch 0: max(1, 2.5, 0.5) - 1 = 1.5; branch 1: max(3.5, 0) - 0 = 3.5
+            [5.0, 0.0, 0.0, 1.0, 0.9],  # demo picks 0 | 0: 5 beats every other by > 0.5 -> 0; 1 vs 0.9 + 0.5 -> 0.4
+            [0.0, 9.0, 0.0, 0.0, 0.0],  # not a demonstration
+            [-1e9, 1.0, 2.0, 1.0, 0.0],  # demo picks the masked 0 in branch 0 (left out) | 0: max(1, 0.5) - 1 = 0
+        ]
+    )
+    action = torch.tensor([[1, 0, 0, 0, 1], [1, 0, 0, 1, 0], [1, 0, 0, 1, 0], [1, 0, 0, 1, 0]])
+    demo = torch.tensor([True, True, False, True])
+    got = learner.margin_loss(values, action, demo)
+    torch.testing.assert_close(got, torch.tensor((1.5 + 3.5 + 0.4 + 0.0) / 3))
+    assert float(learner.margin_loss(values, action, torch.zeros(4, dtype=torch.bool))) == 0.0
+
+
+def test_demonstrations_add_the_margin_loss_only_when_weighted() -> None:
+    batch = _two_transitions()
+    batch["demo"] = torch.tensor([True, False])
+    plain = Learner(LearnerConfig(hidden=(8,)), 4, NVEC, seed=3)
+    dqfd = Learner(LearnerConfig(hidden=(8,), demo_weight=2.0), 4, NVEC, seed=3)
+    loss_plain, td_plain = plain.loss_value(batch.clone())
+    loss_dqfd, td_dqfd = dqfd.loss_value(batch.clone())
+    assert dqfd.last_margin is not None and plain.last_margin is None
+    torch.testing.assert_close(loss_dqfd, loss_plain + 2.0 * dqfd.last_margin)
+    torch.testing.assert_close(td_dqfd, td_plain)  # priorities stay the TD error's
+    assert "margin_loss" in dqfd.update(batch.clone()) and "margin_loss" not in plain.update(batch.clone())
+
+
+def test_the_margin_loss_teaches_the_demonstrated_action() -> None:
+    """Trained on two demonstrations (rewards 0: nothing but the margin prefers one choice), the
+    greedy action becomes the demonstrator's in every branch."""
+    batch = _two_transitions()
+    batch["next", "reward"] = torch.zeros(2, 1)
+    batch["demo"] = torch.tensor([True, True])
+    learner = Learner(LearnerConfig(hidden=(16,), demo_weight=1.0, lr=1e-2), 4, NVEC, seed=0)
+    for _ in range(300):
+        learner.update(batch.clone())
+    greedy = learner.policy(batch.select("observation", "action_mask").clone())["action"]
+    assert torch.equal(greedy.bool(), batch["action"].bool())
+
+
+@pytest.mark.parametrize("field", ["demo_weight", "demo_margin"])
+def test_negative_demo_settings_are_refused(field: str) -> None:
+    with pytest.raises(ValueError, match=field):
+        LearnerConfig(**{field: -0.1})

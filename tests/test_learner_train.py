@@ -167,6 +167,38 @@ def test_episodes_start_at_the_endpoint_file_sets(
     assert len(seen) > result.counters["episodes"] and set(seen) == set(cells)  # every episode, both sets
 
 
+def test_demonstration_rooms_train_the_margin_loss_on_the_same_sets(
+    room: RoomConfig, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """--demo-envs 2 --demo-weight 1: two planner rooms beside the 8, on the same candidate sets;
+    the margin loss is trained and logged; frames count the learner's rooms only."""
+    drawn: list[tuple[int, torch.Tensor, torch.Tensor]] = []
+    draw = RoomEnv._draw_endpoints
+
+    def spy(self: RoomEnv, which: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        starts, goals = draw(self, which)
+        drawn.append((int(self.batch_size[0]), starts, goals))
+        return starts, goals
+
+    monkeypatch.setattr(RoomEnv, "_draw_endpoints", spy)
+    (tmp_path / "sets.json").write_text(json.dumps({"sets": CANDIDATES}))
+    cfg = _cfg(tmp_path / "run", frames=800, endpoints=tmp_path / "sets.json", demo_envs=2)
+    cfg.learner.demo_weight = 1.0
+    result = train(cfg, room)
+    assert result.counters["frames"] == 800  # 8 rooms x 4 steps per batch, x 25
+    rows = list(csv.DictReader((tmp_path / "run" / "metrics.csv").open()))
+    assert np.isfinite(float(rows[-1]["margin_loss"])) and float(rows[-1]["margin_loss"]) >= 0
+    geo = RoomEnv(room, batch_size=[1]).geometry
+    cells = {tuple((geo.cell_of(*r[:2]), geo.cell_of(*r[2:])) for r in s) for s in CANDIDATES}
+    demo = [
+        tuple(zip(s.tolist(), g.tolist(), strict=True))
+        for n, starts, goals in drawn
+        if n == 2
+        for s, g in zip(starts, goals, strict=True)
+    ]
+    assert demo and set(demo) <= cells
+
+
 @pytest.mark.parametrize(
     "content, message",
     [

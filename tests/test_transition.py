@@ -51,6 +51,7 @@ def test_a_transition_walks_from_the_env_to_the_loss_under_one_set_of_keys() -> 
         step = as_transitions(out, STEP_FIELDS)  # the actor: the step's own TensorDict, cut to the keys
         step.set("priority", torch.rand(16) + 0.1)
         step.set("weights_version", torch.full((16,), 5, dtype=torch.int64))
+        step.set("demo", torch.arange(16) % 4 == 0)
         sent.append(step)
         wire = encode(TransitionBatch(step, "a0", seq))
         replay.add(decode(wire, TransitionBatch, DIMS))  # validated against the same declaration
@@ -61,6 +62,6 @@ def test_a_transition_walks_from_the_env_to_the_loss_under_one_set_of_keys() -> 
     for f in TRANSITION_FIELDS:
         if f.name != "priority":  # a sample carries the current priority
             assert torch.equal(sample.batch.data[f.key][0], stored[f.key][row]), f.name
-    learner = Learner(LearnerConfig(hidden=(16,)), ROOM.obs_dim, ROOM.nvec)
+    learner = Learner(LearnerConfig(hidden=(16,), demo_weight=1.0), ROOM.obs_dim, ROOM.nvec)
     metrics = learner.update(to_loss_batch(sample))  # DQNLoss reads the keys as they travelled
-    assert torch.isfinite(torch.tensor(metrics["loss"]))
+    assert torch.isfinite(torch.tensor(metrics["loss"])) and metrics["margin_loss"] >= 0
