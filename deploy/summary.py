@@ -79,6 +79,9 @@ def build_summary(
         for ident, a in actors.items()
         if a["lost"]
     ]
+    if rc.get("disk_failures"):  # a full disk is survived, not hidden: the run is not OK
+        state = f"still failing: {rc['disk_error']}" if rc.get("disk_error") else "recovered"
+        problems.append(f"replay-0's log could not write ({rc['disk_failures']} failed writes, {state})")
     if failed_start:
         problems.insert(0, "the run did not start or was interrupted while starting")
     if optimal and "failed" in optimal:

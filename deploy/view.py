@@ -39,6 +39,7 @@ def describe(role: str, c: dict[str, Any]) -> str:
             f"size {_fmt(c.get('size'))}  in {_fmt(c.get('inserts_per_s'), '.0f')}/s  "
             f"out {_fmt(c.get('samples_per_s'), '.0f')}/s  ratio {_fmt(c.get('ratio'))}  "
             f"rejected {_fmt(c.get('rejected'))}"
+            + (f"  LOG CANNOT WRITE: {c['disk_error']}" if c.get("disk_error") else "")
         )
     if role == "learner":
         return (

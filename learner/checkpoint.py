@@ -67,6 +67,23 @@ def save_checkpoint(
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
+    try:
+        _write(tmp, path, learner, counters, room, extra)
+    except OSError:
+        shutil.rmtree(tmp, ignore_errors=True)  # a full disk: give back what the attempt took
+        raise
+    log.info("checkpoint written to %s (%d updates)", path, learner.updates)
+    return path
+
+
+def _write(
+    tmp: Path,
+    path: Path,
+    learner: Learner,
+    counters: Mapping[str, float] | None,
+    room: Any,
+    extra: dict[str, Any] | None,
+) -> None:
     write_durable(tmp / TENSORS, save(_on_host(learner.state_tensors())))
     state = {
         "format": FORMAT,
@@ -81,8 +98,6 @@ def save_checkpoint(
     }
     write_durable(tmp / STATE, json.dumps(state, indent=2))
     swap_in(tmp, path, path.with_name(path.name + ".old"))  # fsynced (bus.files): a power cut keeps one of the two
-    log.info("checkpoint written to %s (%d updates)", path, learner.updates)
-    return path
 
 
 def find_checkpoint(path: str | Path) -> Path | None:

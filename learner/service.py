@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import logging
 import queue
+import shutil
 import time
 from collections import deque
 from collections.abc import Sequence
@@ -87,6 +88,13 @@ class Args(RoleOptions):
 
     learner: LearnerConfig = field(default_factory=LearnerConfig)
     learner_service: LearnerServiceConfig = field(default_factory=LearnerServiceConfig)
+
+
+def _free_bytes(folder: Path) -> int | str:
+    try:
+        return shutil.disk_usage(folder).free
+    except OSError:
+        return "unknown"
 
 
 def to_loss_batch(msg: SampleBatch) -> TensorDictBase:
@@ -179,6 +187,8 @@ class LearnerRole:
             "eval_arrived": None,
             "evaluations": 0,
             "demo_sampled": 0,  # demonstrations among the transitions trained on
+            "checkpoint_failures": 0,
+            "checkpoint_error": None,
         }
         self.role = role = Role("learner", self.ident, session, self.keys, args.status_file)
         self._latest_weights: bytes = b""
@@ -312,13 +322,30 @@ class LearnerRole:
                 )
 
     def checkpoint(self) -> None:
-        if self.cfg.out:
+        """Write the checkpoint; a failed write (a full disk) is said once and counted, the previous
+        checkpoint stays whole, and training goes on."""
+        if not self.cfg.out:
+            return
+        path = Path(self.cfg.out) / "checkpoint"
+        try:
             save_checkpoint(
-                Path(self.cfg.out) / "checkpoint",
+                path,
                 self.learner,
                 counters={"updates": self.learner.updates, "weights_version": self.version},
                 room=self.room,
             )
+        except OSError as exc:
+            if not self.counters["checkpoint_failures"]:
+                log.error(
+                    "checkpoint to %s failed: %s (%s bytes free); the previous one stays, training goes on",
+                    path,
+                    exc.strerror or exc,
+                    _free_bytes(path.parent),
+                )
+            self.counters["checkpoint_failures"] += 1
+            self.counters["checkpoint_error"] = f"{path}: {exc.strerror or exc}"
+            return
+        self.counters["checkpoint_error"] = None
 
     def report(self) -> dict[str, Any]:
         """The counters as status files and metrics carry them (rejections counted by `Rejects`)."""

@@ -188,6 +188,16 @@ class PrioritizedReplay:
         tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.mkdir(parents=True)
+        try:
+            self._write(tmp, path, tensors, n, extra)
+        except OSError:
+            shutil.rmtree(tmp, ignore_errors=True)  # a full disk: give back what the attempt took
+            raise
+        return path
+
+    def _write(
+        self, tmp: Path, path: Path, tensors: dict[str, torch.Tensor], n: int, extra: dict[str, Any] | None
+    ) -> None:
         data = safetensors.torch.save(tensors, metadata={"format": FORMAT})
         write_durable(tmp / _DATA, data)
         state = {
@@ -206,7 +216,6 @@ class PrioritizedReplay:
         }
         write_durable(tmp / _STATE, json.dumps(state, indent=1))
         swap_in(tmp, path, path.with_name(f".{path.name}.old-{os.getpid()}"))  # fsynced: bus.files
-        return path
 
     def load(self, path: Path) -> dict[str, Any]:
         """Replace the contents with checkpoint `path`; returns its state.json.

@@ -15,9 +15,12 @@ before it is replayed, the rest of that file is cut off (counted in `torn`).
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
+import shutil
 import struct
+import time
 import zlib
 from collections.abc import Iterator
 from pathlib import Path
@@ -31,9 +34,14 @@ MAX_RECORD = 1 << 30
 
 
 class DurableLog:
-    """Append-only segments of records in `folder`; one writer (the replay's main thread)."""
+    """Append-only segments of records in `folder`; one writer (the replay's main thread).
 
-    def __init__(self, folder: Path, segment_bytes: int = 64 << 20) -> None:
+    A write or fsync that fails (ENOSPC: the disk is full) puts the log in the `error` state: the
+    records since the last good sync and every one appended after stay in memory (`held`), nothing
+    more is durable (the replay stops acknowledging), and every `retry_s` a `sync` cuts the segment
+    back to its last synced byte and writes them again; once that succeeds the log goes on."""
+
+    def __init__(self, folder: Path, segment_bytes: int = 64 << 20, retry_s: float = 1.0) -> None:
         self.folder = Path(folder)
         self.folder.mkdir(parents=True, exist_ok=True)
         self.segment_bytes = segment_bytes
@@ -43,6 +51,11 @@ class DurableLog:
         self._file = open(self._path(self.index), "ab")
         self.unsynced = 0  # records appended since the last sync
         self.synced_records = 0
+        self._synced_at = 0  # bytes of the open segment that are on disk
+        self._pending: list[bytes] = []  # the records since the last sync, to write again after a failure
+        self.error: str | None = None  # why the log cannot write now (None: it can)
+        self.failures = 0  # failed writes and retries
+        self._retry_s, self._retry_at = retry_s, 0.0
 
     def _path(self, index: int) -> Path:
         return self.folder / f"{index:08d}.seg"
@@ -54,38 +67,117 @@ class DurableLog:
     def bytes_on_disk(self) -> int:
         return sum(self._path(i).stat().st_size for i in self.indices() if self._path(i).exists())
 
+    @property
+    def held(self) -> int:
+        """Records appended but not on disk (while `error` is set, all that wait for the disk)."""
+        return len(self._pending)
+
     def append(self, data: bytes) -> None:
         """Add one record (buffered: durable after the next `sync`)."""
         if len(data) > MAX_RECORD:
             raise ValueError(f"a log record of {len(data)} bytes exceeds {MAX_RECORD}")
+        self._pending.append(data)
+        self.unsynced += 1
+        if self.error is not None:
+            return
+        try:
+            self._write(data)
+            if self._file.tell() >= self.segment_bytes:
+                self.sync()
+                if self.error is None:
+                    self._next()
+        except OSError as exc:
+            self._failed(exc)
+
+    def _write(self, data: bytes) -> None:
         self._file.write(_HEADER.pack(len(data), zlib.crc32(data)))
         self._file.write(data)
-        self.unsynced += 1
-        if self._file.tell() >= self.segment_bytes:
-            self.sync()
-            self._next()
 
     def sync(self) -> int:
-        """Flush and fsync what was appended; returns how many records that made durable."""
+        """Flush and fsync what was appended; returns how many records that made durable (in the
+        `error` state: retries, at most every `retry_s`)."""
+        if self.error is not None:
+            return self._recover()
         if not self.unsynced:
             return 0
-        self._file.flush()
-        os.fsync(self._file.fileno())
+        try:
+            self._file.flush()
+            os.fsync(self._file.fileno())
+        except OSError as exc:
+            self._failed(exc)
+            return 0
+        return self._synced()
+
+    def _synced(self) -> int:
         n, self.unsynced = self.unsynced, 0
         self.synced_records += n
+        self._pending.clear()
+        self._synced_at = self._file.tell()
         return n
+
+    def _failed(self, exc: OSError) -> None:
+        path = self._path(self.index)
+        if self.error is None:
+            try:
+                free: int | str = shutil.disk_usage(self.folder).free
+            except OSError:
+                free = "unknown"
+            log.error(
+                "replay log %s: %s (%s bytes free): %d record(s) held in memory, nothing new acknowledged "
+                "until it writes again (retrying every %g s)",
+                path,
+                exc.strerror or exc,
+                free,
+                len(self._pending),
+                self._retry_s,
+            )
+        self.error = f"{path}: {exc.strerror or exc}"
+        self.failures += 1
+        self._retry_at = time.monotonic() + self._retry_s
+        with contextlib.suppress(OSError):  # closes the file even when its flush fails
+            self._file.close()
+
+    def _recover(self) -> int:
+        """Cut the open segment back to its last synced byte and write the held records again."""
+        if time.monotonic() < self._retry_at:
+            return 0
+        path = self._path(self.index)
+        try:
+            with contextlib.suppress(OSError):
+                self._file.close()
+            if path.exists():
+                os.truncate(path, self._synced_at)
+            self._file = open(path, "ab")
+            for data in self._pending:
+                self._write(data)
+            self._file.flush()
+            os.fsync(self._file.fileno())
+            files.fsync_dir(self.folder)
+        except OSError as exc:
+            self._failed(exc)
+            with contextlib.suppress(OSError):
+                if path.exists():
+                    os.truncate(path, self._synced_at)  # give back what the retry took
+            return 0
+        log.warning("replay log %s writes again: the %d record(s) held in memory are on disk", path, len(self._pending))
+        self.error = None
+        return self._synced()
 
     def _next(self) -> None:
         self._file.close()
         self.index += 1
-        self._file = open(self._path(self.index), "ab")
-        files.fsync_dir(self.folder)  # the new file's name is durable too
+        self._synced_at = 0
+        try:
+            self._file = open(self._path(self.index), "ab")
+            files.fsync_dir(self.folder)  # the new file's name is durable too
+        except OSError as exc:  # no room for a new file: retried as a failed write is
+            self._failed(exc)
 
     def roll(self) -> int:
         """Sync, then start a new segment (unless the open one is still empty); returns its index
         (what a checkpoint replays from)."""
         self.sync()
-        if self._file.tell() > 0:
+        if self.error is None and self._file.tell() > 0:
             self._next()
         return self.index
 
@@ -104,7 +196,8 @@ class DurableLog:
     def read(self, start: int = 0) -> Iterator[bytes]:
         """Every record of the segments from index `start` on, in order (the open one's synced
         part included). A torn record ends its segment: the file is cut there."""
-        self._file.flush()
+        if self.error is None:
+            self._file.flush()
         for i in self.indices():
             if i < start:
                 continue
@@ -136,7 +229,8 @@ class DurableLog:
 
     def close(self) -> None:
         self.sync()
-        self._file.close()
+        with contextlib.suppress(OSError):  # a log that cannot write: what it holds was never acknowledged
+            self._file.close()
 
 
 __all__ = ["DurableLog"]

@@ -269,6 +269,11 @@ class ReplayService:
 
     def _log(self, kind: bytes, data: bytes) -> None:
         if self.log is not None and not self._replaying:
+            if self.log.error is not None and kind in (_PRIORITIES, _SAMPLED):
+                # The disk is full: priorities and sample counts are not held for it (a restart
+                # would come back with the older ones); transitions are, until it writes again.
+                self.counters["log_skipped"] += 1
+                return
             self.log.append(kind + data)
             self._log_bytes += len(data) + 9
 
@@ -379,6 +384,10 @@ class ReplayService:
             "log_bad": c["log_bad"],
             "log_torn": self.log.torn if self.log is not None else 0,
             "log_bytes": self._log_bytes,
+            "disk_error": self.log.error if self.log is not None else None,
+            "disk_failures": self.log.failures if self.log is not None else 0,
+            "log_held": self.log.held if self.log is not None else 0,
+            "log_skipped": c["log_skipped"],
         }
 
     def status(self) -> dict[str, Any]:
@@ -400,6 +409,10 @@ class ReplayService:
     def checkpoint(self) -> None:
         """Write the checkpoint (a failure is logged, not fatal)."""
         if self.cfg.checkpoint_dir is None:
+            return
+        if self.log is not None and self.log.error is not None:
+            log.warning("not checkpointing: the log cannot write (%s)", self.log.error)
+            self._checkpoint_failed = time.monotonic()
             return
         started = time.monotonic()
         log_from = self.log.roll() if self.log is not None else 0  # what comes next goes past the checkpoint
