@@ -136,7 +136,7 @@ class TrainConfig:
     metres, or a plain list)"""
     uniform_share: float = 0.0
     """with --endpoints: the share of episodes that draw uniform endpoints all the same (a mix)"""
-    demo_envs: int = 0
+    demo_envs: int = 4
     """rooms beside --envs that the rate-aware planner steps, their transitions flagged as
     demonstrations (for --demo-weight, DQfD's margin loss), as the actors' `demo_envs`; 0: none"""
     checkpoint_minutes: float = 3.0

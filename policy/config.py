@@ -53,10 +53,10 @@ class LearnerConfig:
     target (with soft updates a Polyak average of the online one over ~1/tau updates; the two compared
     in bench/results/greedy_net.txt), or the online one. Actors explore with the online one."""
 
-    demo_weight: float = 0.0
+    demo_weight: float = 1.0
     """weight of DQfD's large-margin loss (Hester et al. 2018) on the batch's demonstrations
-    (transitions flagged `demo`, from the actors' `demo_envs`); 0: off, demonstrations are then
-    plain transitions"""
+    (transitions flagged `demo`: the actors' `demo_envs`, `risnoma train --demo-envs`); 0: off,
+    demonstrations are then plain transitions"""
     demo_margin: float = 0.8
     """DQfD's margin: per branch, each choice other than the demonstrator's must score at least this
     much below it (the paper's 0.8)"""

@@ -45,6 +45,8 @@ def room() -> RoomConfig:
 
 
 def _cfg(out: Path, frames: int, algo: str = "d3qn", seed: int = 0, **kw: object) -> TrainConfig:
+    """A small run; without demonstration rooms unless `demo_envs` is given (the plain learner)."""
+    kw.setdefault("demo_envs", 0)
     learner = LearnerConfig(algo=algo, hidden=(128, 128), lr=1e-3)
     return TrainConfig(
         single_process=True,
@@ -183,7 +185,7 @@ def test_demonstration_rooms_train_the_margin_loss_on_the_same_sets(
     monkeypatch.setattr(RoomEnv, "_draw_endpoints", spy)
     (tmp_path / "sets.json").write_text(json.dumps({"sets": CANDIDATES}))
     cfg = _cfg(tmp_path / "run", frames=800, endpoints=tmp_path / "sets.json", demo_envs=2)
-    cfg.learner.demo_weight = 1.0
+    assert cfg.learner.demo_weight == 1.0  # the default
     result = train(cfg, room)
     assert result.counters["frames"] == 800  # 8 rooms x 4 steps per batch, x 25
     rows = list(csv.DictReader((tmp_path / "run" / "metrics.csv").open()))

@@ -455,3 +455,47 @@ def test_the_run_goes_on_when_the_learner_predictor_and_recorder_are_killed(tmp_
     _assert_capture_sound(capture.with_name("k.2.mcap"))
     assert summary["transitions"]["adds_up"] and summary["transitions"]["lost"] == 0
     assert not _processes_with(run), "processes left behind"
+
+
+def test_a_killed_router_is_restarted_and_every_role_reconnects(tmp_path):
+    """The router SIGKILLed mid-run (every byte goes through it): `up` restarts it on the same
+    endpoint, every role's client session reconnects by itself, the actors re-send what the replay
+    had not acknowledged, the learner trains on; every transition sent is stored once, none
+    acknowledged is lost, and the run reports exactly that crash (exit 1)."""
+    run = f"rtr{os.getpid()}"
+    proc = _up(tmp_path, run, "--actors", "2", "--minutes", "8", "--no-predictor", "--no-view")
+    status = tmp_path / run / "status"
+
+    def router_pids() -> list[int]:
+        return [
+            pid
+            for pid in _processes_with(run)
+            if b"router" in Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").split()[2:4]
+        ]
+
+    def script() -> None:
+        _wait_for(proc, "learner updates", lambda: _counter(status, "learner-0.1", "updates") > 50)
+        pids = router_pids()
+        assert len(pids) == 1, pids
+        os.kill(pids[0], signal.SIGKILL)
+        sent = {i: _counter(status, f"actor-{i}.1", "sent_transitions") for i in (0, 1)}
+        updates = _counter(status, "learner-0.1", "updates")
+        _wait_for(proc, "a new router", lambda: (p := router_pids()) and p[0] != pids[0], timeout=60)
+        for i in (0, 1):
+            _wait_for(
+                proc,
+                f"actor {i}'s transitions acknowledged after the restart",
+                lambda i=i: _counter(status, f"actor-{i}.1", "acked_transitions") > sent[i] + 2000,
+            )
+        _wait_for(proc, "updates after the restart", lambda: _counter(status, "learner-0.1", "updates") >= updates + 50)
+
+    out, summary, _ = _drive(proc, run, tmp_path, script)
+    assert proc.returncode == 1 and "router-0 crashed (killed by SIGKILL)" in out, out
+    assert all(p.startswith("router-0 crashed") for p in summary["problems"]), summary["problems"]
+    assert not any(n for role, n in summary["restarts"].items() if role != "router-0"), summary["restarts"]
+    for ident, actor in summary["actors"].items():
+        assert actor["sent"] > 0 and actor["sent"] == actor["received"] == actor["acknowledged"], (ident, actor)
+        assert actor["lost"] == 0, (ident, actor)
+    assert summary["transitions"]["lost"] == 0 and summary["transitions"]["adds_up"]
+    _assert_stopped_cleanly(summary)
+    assert not _processes_with(run), "processes left behind"
