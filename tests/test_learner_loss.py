@@ -170,7 +170,7 @@ def test_margin_loss_by_hand() -> None:
 def test_demonstrations_add_the_margin_loss_only_when_weighted() -> None:
     batch = _two_transitions()
     batch["demo"] = torch.tensor([True, False])
-    plain = Learner(LearnerConfig(hidden=(8,)), 4, NVEC, seed=3)
+    plain = Learner(LearnerConfig(hidden=(8,), demo_weight=0.0), 4, NVEC, seed=3)
     dqfd = Learner(LearnerConfig(hidden=(8,), demo_weight=2.0), 4, NVEC, seed=3)
     loss_plain, td_plain = plain.loss_value(batch.clone())
     loss_dqfd, td_dqfd = dqfd.loss_value(batch.clone())
