@@ -40,15 +40,15 @@ from tensordict import TensorDictBase
 from risnoma.actors.actor_core import EpisodeStats, Outbox, TransitionAccumulator
 from risnoma.actors.config import ActorConfig
 from risnoma.actors.room import ConfigError, RoomConfig, RoomEnv
-from risnoma.bus.claim import IdTaken, claim_id
-from risnoma.bus.codec import BusDecodeError, decode, encode
-from risnoma.bus.keys import Keys
-from risnoma.bus.messages import Ack, Endpoints, TransitionBatch, Weights
-from risnoma.bus.process import STOP_DEADLINE_S, setup_process
-from risnoma.bus.role import Every, Rejects, Role
-from risnoma.bus.roles import ConfigFileError, RoleOptions, from_table, parse_role_args, read_toml
-from risnoma.bus.session import open_session_or_log
-from risnoma.bus.transition import DEMO_KEY, STEP_FIELDS, as_transitions
+from risnoma.bus.net.claim import IdTaken, claim_id
+from risnoma.bus.net.keys import Keys
+from risnoma.bus.net.session import open_session_or_log
+from risnoma.bus.role.core import Every, Rejects, Role
+from risnoma.bus.role.options import ConfigFileError, RoleOptions, from_table, parse_role_args, read_toml
+from risnoma.bus.role.process import STOP_DEADLINE_S, setup_process
+from risnoma.bus.wire.codec import BusDecodeError, decode, encode
+from risnoma.bus.wire.messages import Ack, Endpoints, TransitionBatch, Weights
+from risnoma.bus.wire.transition import DEMO_KEY, STEP_FIELDS, as_transitions
 from risnoma.policy.config import LearnerConfig
 from risnoma.policy.device import resolve_device
 from risnoma.policy.network import BranchingQNet, make_explore_policy, make_q_policy
@@ -320,7 +320,7 @@ class Actor:
         nxt = out["next"]
         next_values = self.net(nxt["observation"], nxt["action_mask"])
         b = self.cfg.envs
-        # The step's TensorDict, cut to a transition's keys (bus.transition), is what travels.
+        # The step's TensorDict, cut to a transition's keys (bus.wire.transition), is what travels.
         step = as_transitions(out, STEP_FIELDS)
         step.set(
             "priority",

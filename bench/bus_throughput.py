@@ -20,11 +20,11 @@ import sys
 import tempfile
 import time
 
-from risnoma.bus.codec import decode, encode
-from risnoma.bus.keys import Keys, qos
-from risnoma.bus.messages import RunDims, TransitionBatch
-from risnoma.bus.session import BusConfig, open_session
+from risnoma.bus.net.keys import Keys, qos
+from risnoma.bus.net.session import BusConfig, open_session
 from risnoma.bus.testing import free_port, transition_batch
+from risnoma.bus.wire.codec import decode, encode
+from risnoma.bus.wire.messages import RunDims, TransitionBatch
 
 CLI = [sys.executable, "-m", "risnoma.deploy.cli"]
 

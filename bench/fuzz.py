@@ -30,11 +30,11 @@ from pathlib import Path
 import torch
 import zenoh
 
-from risnoma.bus.codec import encode
-from risnoma.bus.keys import Keys
-from risnoma.bus.messages import Ack, Demand, Endpoints, PriorityUpdate, RunDims, SampleBatch, Weights
-from risnoma.bus.roles import read_status
+from risnoma.bus.net.keys import Keys
+from risnoma.bus.role.options import read_status
 from risnoma.bus.testing import free_port, small_system_config, transition_batch
+from risnoma.bus.wire.codec import encode
+from risnoma.bus.wire.messages import Ack, Demand, Endpoints, PriorityUpdate, RunDims, SampleBatch, Weights
 from risnoma.deploy.up import up_command
 
 DIMS = RunDims(23, (8, 8, 8, 8, 5, 5, 5, 4, 4, 4))

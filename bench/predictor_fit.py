@@ -29,11 +29,11 @@ from risnoma.predictor.threads import limit_threads  # noqa: E402
 
 limit_threads(1)
 
-from risnoma.bus.codec import decode  # noqa: E402
-from risnoma.bus.keys import Keys  # noqa: E402
-from risnoma.bus.messages import Endpoints  # noqa: E402
-from risnoma.bus.session import BusConfig, open_session  # noqa: E402
+from risnoma.bus.net.keys import Keys  # noqa: E402
+from risnoma.bus.net.session import BusConfig, open_session  # noqa: E402
 from risnoma.bus.testing import free_port, stop_process  # noqa: E402
+from risnoma.bus.wire.codec import decode  # noqa: E402
+from risnoma.bus.wire.messages import Endpoints  # noqa: E402
 from risnoma.predictor import arima, lstm  # noqa: E402
 from risnoma.predictor.history import MinMax, generate, split  # noqa: E402
 from risnoma.predictor.model import ModelConfig, fit  # noqa: E402

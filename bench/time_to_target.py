@@ -251,7 +251,7 @@ def main() -> int:
 
     torch.set_num_threads(1)
     from risnoma.actors.room import RoomConfig, RoomEnv
-    from risnoma.bus.roles import read_toml
+    from risnoma.bus.role.options import read_toml
     from risnoma.learner.evaluate import evaluate_policy, summarise
 
     room = RoomConfig.from_dict(read_toml(DEPLOY).get("room", {}))

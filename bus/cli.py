@@ -11,7 +11,7 @@ from typing import Annotated
 
 import tyro
 
-from risnoma.bus.session import BusConfig, BusConnectError
+from risnoma.bus.net.session import BusConfig, BusConnectError
 
 log = logging.getLogger("bus.cli")
 _FLAT = (tyro.conf.OmitArgPrefixes,)
@@ -19,8 +19,8 @@ _FLAT = (tyro.conf.OmitArgPrefixes,)
 
 def router_main(argv: list[str]) -> int:
     """`risnoma router [--listen tcp/0.0.0.0:7447] ...`: run a router until SIGINT/SIGTERM."""
-    from risnoma.bus.process import STOP_DEADLINE_S, setup_process
-    from risnoma.bus.router import RouterConfig, run_router
+    from risnoma.bus.net.router import RouterConfig, run_router
+    from risnoma.bus.role.process import STOP_DEADLINE_S, setup_process
 
     cfg = tyro.cli(RouterConfig, args=argv, prog="risnoma router", config=_FLAT)
     stop = setup_process("router", "0", threads=0, stop_deadline_s=STOP_DEADLINE_S["router"])
@@ -60,11 +60,11 @@ class RecordArgs:
 
 def record_main(argv: list[str]) -> int:
     """`risnoma record [--connect ...] [--run NAME] --out run.mcap`."""
-    from risnoma.bus.capture import Recorder
-    from risnoma.bus.keys import Keys
-    from risnoma.bus.process import STOP_DEADLINE_S, setup_process
-    from risnoma.bus.role import Role
-    from risnoma.bus.session import open_session_or_log
+    from risnoma.bus.capture.record import Recorder
+    from risnoma.bus.net.keys import Keys
+    from risnoma.bus.net.session import open_session_or_log
+    from risnoma.bus.role.core import Role
+    from risnoma.bus.role.process import STOP_DEADLINE_S, setup_process
 
     args = tyro.cli(RecordArgs, args=argv, prog="risnoma record", config=_FLAT)
     stop = setup_process("recorder", args.bus.run, threads=0, stop_deadline_s=STOP_DEADLINE_S["recorder"])  # no torch
@@ -119,9 +119,9 @@ class InspectArgs:
 
 def inspect_main(argv: list[str]) -> int:
     """`risnoma inspect run.mcap [--json] [--topic KEY --show N] [--export DIR]`."""
-    from risnoma.bus import inspect
-    from risnoma.bus.messages import RunDims
-    from risnoma.bus.reading import check_patterns
+    from risnoma.bus.capture import inspect
+    from risnoma.bus.capture.reading import check_patterns
+    from risnoma.bus.wire.messages import RunDims
 
     args = tyro.cli(InspectArgs, args=argv, prog="risnoma inspect")
     if not args.path.is_file():
@@ -199,10 +199,10 @@ class PlayArgs:
 
 def play_main(argv: list[str]) -> int:
     """`risnoma play run.mcap [--rate 1.0 | --fast] [--connect ...] [--topics ...]`."""
-    from risnoma.bus.play import play
-    from risnoma.bus.process import setup_process
-    from risnoma.bus.reading import check_patterns
-    from risnoma.bus.session import open_session_or_log
+    from risnoma.bus.capture.play import play
+    from risnoma.bus.capture.reading import check_patterns
+    from risnoma.bus.net.session import open_session_or_log
+    from risnoma.bus.role.process import setup_process
 
     args = tyro.cli(PlayArgs, args=argv, prog="risnoma play", config=_FLAT)
     stop = setup_process("play", args.bus.run, threads=0)  # bytes only: no torch
@@ -234,7 +234,7 @@ def play_main(argv: list[str]) -> int:
 @dataclasses.dataclass
 class SecureInitArgs:
     """Write a CA, one certificate per role and a router config with mutual TLS and access rules
-    (bus/secure.py); then run every process with --secure DIR. Example: risnoma secure init certs/"""
+    (bus/net/secure.py); then run every process with --secure DIR. Example: risnoma secure init certs/"""
 
     folder: tyro.conf.Positional[Path]
     """Where to write ca.pem, <role>.pem, <role>.key and router.json5 (created 0700)."""
@@ -251,7 +251,7 @@ class SecureInitArgs:
 
 def secure_main(argv: list[str]) -> int:
     """`risnoma secure init DIR [--host H ...]`: certificates and the router's access rules."""
-    from risnoma.bus.secure import IDENTITIES, init
+    from risnoma.bus.net.secure import IDENTITIES, init
 
     if not argv or argv[0] in ("-h", "--help"):
         print(

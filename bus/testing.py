@@ -9,7 +9,7 @@ import subprocess
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from risnoma.bus.messages import (
+from risnoma.bus.wire.messages import (
     Ack,
     Demand,
     Endpoints,

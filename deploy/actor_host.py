@@ -20,8 +20,8 @@ import sys
 import time
 from pathlib import Path
 
-from risnoma.bus.process import STOP_DEADLINE_S, STOP_GRACE_S, setup_process
-from risnoma.bus.role import Every
+from risnoma.bus.role.core import Every
+from risnoma.bus.role.process import STOP_DEADLINE_S, STOP_GRACE_S, setup_process
 from risnoma.deploy.forkserver import ForkServer
 from risnoma.deploy.summary import memory_line
 from risnoma.deploy.supervisor import Child, Supervisor

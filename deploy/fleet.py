@@ -19,8 +19,8 @@ from typing import Any
 
 import zenoh
 
-from risnoma.bus.keys import Keys, kind_of_key
-from risnoma.bus.session import BusConfig
+from risnoma.bus.net.keys import Keys, kind_of_key
+from risnoma.bus.net.session import BusConfig
 
 log = logging.getLogger("risnoma.fleet")
 METRICS_MAX_BYTES = 64 << 10  # a metrics message is a few hundred bytes; anything far larger is refused
@@ -82,8 +82,8 @@ class Fleet:
                 m.alive, m.left = False, time.time()
 
     def _on_metrics(self, sample: zenoh.Sample) -> None:
-        from risnoma.bus.control import decode_control  # torch-free: `up` and `status` never load torch
-        from risnoma.bus.messages import Metrics
+        from risnoma.bus.wire.control import decode_control  # torch-free: `up` and `status` never load torch
+        from risnoma.bus.wire.messages import Metrics
 
         key = str(sample.key_expr)
         who = self._parts(key, "metrics")
@@ -164,8 +164,8 @@ def main(argv: list[str]) -> int:
     """Entry point of `risnoma status ...`."""
     import tyro
 
-    from risnoma.bus.process import setup_process
-    from risnoma.bus.session import BusConnectError, open_session
+    from risnoma.bus.net.session import BusConnectError, open_session
+    from risnoma.bus.role.process import setup_process
     from risnoma.deploy.summary import output_console
 
     args = tyro.cli(StatusArgs, args=argv, prog="risnoma status", config=(tyro.conf.OmitArgPrefixes,))

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
-from risnoma.bus.roles import read_status
+from risnoma.bus.role.options import read_status
 
 log = logging.getLogger("risnoma.up")
 

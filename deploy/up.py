@@ -27,12 +27,12 @@ from typing import Annotated, Any
 
 import tyro
 
-from risnoma.bus.keys import Keys, start_order, waited_for
-from risnoma.bus.process import STOP_DEADLINE_S, STOP_GRACE_S, setup_process
-from risnoma.bus.role import Every
-from risnoma.bus.roles import read_status, read_toml
-from risnoma.bus.secure import identity_files
-from risnoma.bus.session import BusConfig, BusConnectError, BusSecurity, open_session
+from risnoma.bus.net.keys import Keys, start_order, waited_for
+from risnoma.bus.net.secure import identity_files
+from risnoma.bus.net.session import BusConfig, BusConnectError, BusSecurity, open_session
+from risnoma.bus.role.core import Every
+from risnoma.bus.role.options import read_status, read_toml
+from risnoma.bus.role.process import STOP_DEADLINE_S, STOP_GRACE_S, setup_process
 from risnoma.deploy.cli import COMMANDS
 from risnoma.deploy.fleet import Fleet
 from risnoma.deploy.forkserver import ForkServer
@@ -132,7 +132,7 @@ def check_tables(path: Path) -> None:
     a bad value raises ConfigFileError naming the file, the table and the field. No torch."""
     from risnoma.actors.config import ActorConfig
     from risnoma.actors.room.config import RoomConfig
-    from risnoma.bus.roles import ConfigFileError, from_table
+    from risnoma.bus.role.options import ConfigFileError, from_table
     from risnoma.policy.config import LearnerConfig
     from risnoma.replay.config import ReplayConfig
 
@@ -291,7 +291,7 @@ class Up:
         return actors
 
     def start(self, session) -> None:
-        """Start the roles in the key table's order (`bus.keys.start_order`): a layer starts once
+        """Start the roles in the key table's order (`bus.net.keys.start_order`): a layer starts once
         every role a later one needs is alive (its liveliness token), and the budget waits for
         every actor's first batch."""
         roles = self.roles()

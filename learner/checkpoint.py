@@ -22,7 +22,7 @@ from typing import Any, Literal
 import torch
 from safetensors.torch import load_file, save, save_file
 
-from risnoma.bus.files import swap_in, write_durable
+from risnoma.bus.role.files import swap_in, write_durable
 from risnoma.learner.loss import Learner
 from risnoma.policy.config import LearnerConfig
 
@@ -97,7 +97,7 @@ def _write(
         "extra": _jsonable(extra or {}),
     }
     write_durable(tmp / STATE, json.dumps(state, indent=2))
-    swap_in(tmp, path, path.with_name(path.name + ".old"))  # fsynced (bus.files): a power cut keeps one of the two
+    swap_in(tmp, path, path.with_name(path.name + ".old"))  # fsynced (bus.role.files): a power cut keeps one of the two
 
 
 def find_checkpoint(path: str | Path) -> Path | None:

@@ -265,7 +265,7 @@ class EvaluateConfig:
 def main(argv: list[str]) -> int:
     """Entry point of `risnoma evaluate`."""
     from risnoma.actors.room import RoomConfig
-    from risnoma.bus.process import setup_process
+    from risnoma.bus.role.process import setup_process
 
     cfg = tyro.cli(EvaluateConfig, args=argv, prog="risnoma evaluate")
     setup_process("evaluate", "0", 1)
@@ -344,10 +344,10 @@ def main(argv: list[str]) -> int:
 
 def fetch_predictor_endpoints(connect: tuple[str, ...], run: str, timeout_s: float = 10.0) -> np.ndarray:
     """The candidate sets a live predictor serves (a query of its endpoints key)."""
-    from risnoma.bus.codec import BusDecodeError, decode
-    from risnoma.bus.keys import Keys
-    from risnoma.bus.messages import Endpoints
-    from risnoma.bus.session import BusConfig, open_session
+    from risnoma.bus.net.keys import Keys
+    from risnoma.bus.net.session import BusConfig, open_session
+    from risnoma.bus.wire.codec import BusDecodeError, decode
+    from risnoma.bus.wire.messages import Endpoints
 
     key = Keys(run).endpoints()
     with open_session(BusConfig(connect=list(connect), run=run, connect_timeout_s=timeout_s)) as session:

@@ -38,7 +38,7 @@ from torchrl.objectives import DQNLoss, HardUpdate, SoftUpdate, ValueEstimators
 from torchrl.objectives.utils import distance_loss
 from torchrl.objectives.value.functional import td0_return_estimate
 
-from risnoma.bus.transition import DEMO_KEY, PRIORITY_KEY
+from risnoma.bus.wire.transition import DEMO_KEY, PRIORITY_KEY
 from risnoma.policy.config import LearnerConfig
 from risnoma.policy.network import MASKED_VALUE, BranchArgmax, BranchingQNet, make_q_policy
 

@@ -25,13 +25,13 @@ import tyro
 import zenoh
 from tensordict import TensorDictBase
 
-from risnoma.bus.codec import BusDecodeError, decode, encode
-from risnoma.bus.keys import Keys
-from risnoma.bus.messages import Demand, Endpoints, PriorityUpdate, RunDims, SampleBatch, Weights
-from risnoma.bus.process import STOP_DEADLINE_S, setup_process
-from risnoma.bus.role import Every, Inbox, Rejects, Role
-from risnoma.bus.roles import RoleOptions, parse_role_args, room_table
-from risnoma.bus.session import open_session_or_log
+from risnoma.bus.net.keys import Keys
+from risnoma.bus.net.session import open_session_or_log
+from risnoma.bus.role.core import Every, Inbox, Rejects, Role
+from risnoma.bus.role.options import RoleOptions, parse_role_args, room_table
+from risnoma.bus.role.process import STOP_DEADLINE_S, setup_process
+from risnoma.bus.wire.codec import BusDecodeError, decode, encode
+from risnoma.bus.wire.messages import Demand, Endpoints, PriorityUpdate, RunDims, SampleBatch, Weights
 from risnoma.learner.checkpoint import find_checkpoint, load_checkpoint, save_checkpoint, write_snapshot
 from risnoma.learner.loss import Learner
 from risnoma.learner.metrics import close_loggers, tensorboard_logger
@@ -99,7 +99,7 @@ def _free_bytes(folder: Path) -> int | str:
 
 def to_loss_batch(msg: SampleBatch) -> TensorDictBase:
     """A SampleBatch as the TensorDict `Learner.update` takes: its transitions as they travelled
-    (the keys `DQNLoss` reads, `bus.transition`) and the importance weights."""
+    (the keys `DQNLoss` reads, `bus.wire.transition`) and the importance weights."""
     batch = msg.batch.data
     batch.set("priority_weight", msg.priority_weight)
     return batch

@@ -24,8 +24,8 @@ from typing import TYPE_CHECKING, Annotated
 import torch
 import tyro
 
-from risnoma.bus.roles import from_table, read_toml
-from risnoma.bus.transition import DEMO_KEY, STEP_FIELDS, as_transitions
+from risnoma.bus.role.options import from_table, read_toml
+from risnoma.bus.wire.transition import DEMO_KEY, STEP_FIELDS, as_transitions
 from risnoma.learner.checkpoint import (
     learner_config_from_state,
     load_checkpoint,
@@ -311,7 +311,7 @@ def train(cfg: TrainConfig, room: RoomConfig, stop: threading.Event | None = Non
                     counters["episodes"] += 1
                     episodes_csv.write({"episode": counters["episodes"], "frames": counters["frames"], **ep})
                 # Only a transition's keys cross into the buffer (the collector also carries values,
-                # ids...), in the dtypes the distributed replay stores them in (bus.transition).
+                # ids...), in the dtypes the distributed replay stores them in (bus.wire.transition).
                 batch = as_transitions(batch.reshape(-1), STEP_FIELDS)
                 if demos is not None:  # the planner's rooms as many steps, flagged (frames count the learner's rooms)
                     batch.set(DEMO_KEY, torch.zeros(batch.shape, dtype=torch.bool))
@@ -396,7 +396,7 @@ def _flag_value(argv: list[str], flag: str) -> str | None:
 
 def _defaults_from_file(argv: list[str]) -> TrainConfig:
     """Learner defaults from the checkpoint of --resume, else the [learner] and [replay] tables of
-    --config (read as every role reads them, `bus.roles`), so that flags still override them."""
+    --config (read as every role reads them, `bus.role.options`), so that flags still override them."""
     resume, config = _flag_value(argv, "--resume"), _flag_value(argv, "--config")
     data = read_toml(Path(config)) if config is not None else {}
     replay = from_table(ReplayConfig, data.get("replay", {}), "replay")
@@ -415,7 +415,7 @@ def load_room(config: Path | None, scheme: str | None) -> RoomConfig:
 
 def main(argv: list[str]) -> int:
     """Entry point of `risnoma train`."""
-    from risnoma.bus.process import setup_process
+    from risnoma.bus.role.process import setup_process
 
     try:
         defaults = _defaults_from_file(argv)

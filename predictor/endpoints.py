@@ -2,7 +2,7 @@
 
 ``make_endpoints`` snaps the model's N candidate missions to the room and packs them with the
 model's report. ``endpoints_to_tensordict`` is what an actor (or the evaluator) calls on a decoded
-``bus.messages.Endpoints``: it depends on ``bus`` and torch only.
+``bus.wire.messages.Endpoints``: it depends on ``bus`` and torch only.
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
-from risnoma.bus.messages import Endpoints
+from risnoma.bus.wire.messages import Endpoints
 
 if TYPE_CHECKING:
     from tensordict import TensorDict
@@ -51,7 +51,7 @@ def endpoints_to_tensordict(msg: Endpoints, cell: float = 0.1) -> TensorDict:
     (S, X, 2) int64 cell indices (ix, iy), the cell whose centre is nearest.
 
     Args:
-        msg: a decoded message (``bus.codec.decode(..., expected=Endpoints)``).
+        msg: a decoded message (``bus.wire.codec.decode(..., expected=Endpoints)``).
         cell: side of the room's cells, m (``RoomConfig.cell``).
     """
     from tensordict import TensorDict  # imported here: it costs seconds and the service does not need it

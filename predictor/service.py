@@ -29,12 +29,12 @@ from typing import Annotated, Any, Literal
 import tyro
 import zenoh
 
-from risnoma.bus.codec import encode
-from risnoma.bus.keys import Keys
-from risnoma.bus.messages import Endpoints
-from risnoma.bus.role import Every, Role
-from risnoma.bus.roles import RoleOptions, parse_role_args, room_table
-from risnoma.bus.session import open_session_or_log
+from risnoma.bus.net.keys import Keys
+from risnoma.bus.net.session import open_session_or_log
+from risnoma.bus.role.core import Every, Role
+from risnoma.bus.role.options import RoleOptions, parse_role_args, room_table
+from risnoma.bus.wire.codec import encode
+from risnoma.bus.wire.messages import Endpoints
 from risnoma.predictor.endpoints import make_endpoints
 from risnoma.predictor.history import generate
 from risnoma.predictor.model import ModelConfig, Predictor, fit
@@ -312,7 +312,7 @@ def main(argv: list[str]) -> int:
         from risnoma.predictor.report import main as report_main
 
         return report_main(argv[1:])
-    from risnoma.bus.process import STOP_DEADLINE_S, setup_process
+    from risnoma.bus.role.process import STOP_DEADLINE_S, setup_process
 
     args = parse_role_args(Args, argv, prog="risnoma predictor", section=ROLE)  # bad file or values: exit 2
     stop = setup_process(ROLE, args.id, args.threads, stop_deadline_s=STOP_DEADLINE_S[ROLE])

@@ -1,7 +1,7 @@
 """The replay's prioritized buffer: torchrl's `TensorDictPrioritizedReplayBuffer`, fed and read
 in bus messages, with a pickle-free checkpoint.
 
-Stored keys are a transition's, as `bus.transition` declares them once (torchrl's names, which the
+Stored keys are a transition's, as `bus.wire.transition` declares them once (torchrl's names, which the
 learner's loss reads): a `TransitionBatch`'s TensorDict goes into the storage as it arrived, and a
 sample's TensorDict goes out with the same keys.
 
@@ -21,7 +21,7 @@ Checkpoint (`save` / `load`): a folder with `transitions.safetensors` (the first
 under their wire names, checked on load by the bus's own validation, and the sum-tree values,
 i.e. exact sampling priorities) and `state.json` (format, counters,
 cursor, alpha, the data file's sha256). It is written to a temporary folder, fsynced and renamed
-into place with its directory fsynced (`bus.files.swap_in`), so the log segments it replaces may
+into place with its directory fsynced (`bus.role.files.swap_in`), so the log segments it replaces may
 be deleted once `save` returns; torchrl's own `dumps` is not used because it writes the whole
 capacity and a pickle.
 """
@@ -41,17 +41,17 @@ import torch
 from safetensors.torch import load as load_safetensors  # bytes -> tensors; never a pickle
 from torchrl.data import LazyTensorStorage, TensorDictPrioritizedReplayBuffer
 
-from risnoma.bus.files import swap_in, write_durable
-from risnoma.bus.messages import PriorityUpdate, RunDims, SampleBatch, TransitionBatch
-from risnoma.bus.transition import FIELDS_BY_NAME, PRIORITY_KEY, as_transitions, from_flat, to_flat
-from risnoma.bus.validate import Invalid, check_transition_tensors
+from risnoma.bus.role.files import swap_in, write_durable
+from risnoma.bus.wire.messages import PriorityUpdate, RunDims, SampleBatch, TransitionBatch
+from risnoma.bus.wire.transition import FIELDS_BY_NAME, PRIORITY_KEY, as_transitions, from_flat, to_flat
+from risnoma.bus.wire.validate import Invalid, check_transition_tensors
 from risnoma.replay.config import ReplayConfig
 from risnoma.replay.torchrl_state import priority_eps, set_tree_values, set_writer_cursor, tree_values, writer_cursor
 
 log = logging.getLogger("risnoma.replay")
 
 FORMAT = "risnoma.ReplayCheckpoint"
-FORMAT_VERSION = 2  # 2: one-hot bool actions and the current action_mask (bus.transition)
+FORMAT_VERSION = 2  # 2: one-hot bool actions and the current action_mask (bus.wire.transition)
 _DATA = "transitions.safetensors"
 _STATE = "state.json"
 _TREE = "_sum_tree"
@@ -215,7 +215,7 @@ class PrioritizedReplay:
             "extra": extra or {},
         }
         write_durable(tmp / _STATE, json.dumps(state, indent=1))
-        swap_in(tmp, path, path.with_name(f".{path.name}.old-{os.getpid()}"))  # fsynced: bus.files
+        swap_in(tmp, path, path.with_name(f".{path.name}.old-{os.getpid()}"))  # fsynced: bus.role.files
 
     def load(self, path: Path) -> dict[str, Any]:
         """Replace the contents with checkpoint `path`; returns its state.json.

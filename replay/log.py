@@ -25,7 +25,7 @@ import zlib
 from collections.abc import Iterator
 from pathlib import Path
 
-from risnoma.bus import files
+from risnoma.bus.role import files
 
 log = logging.getLogger(__name__)
 

@@ -30,14 +30,14 @@ from typing import Any
 
 import zenoh
 
-from risnoma.bus.codec import BusDecodeError, decode, encode
-from risnoma.bus.keys import Keys
-from risnoma.bus.messages import Ack, Demand, PriorityUpdate, RunDims, TransitionBatch
-from risnoma.bus.process import STOP_DEADLINE_S, setup_process
-from risnoma.bus.role import Every, Inbox, Rejects, Role
-from risnoma.bus.roles import RoleOptions, parse_role_args, room_table
-from risnoma.bus.session import open_session_or_log
-from risnoma.bus.wire import batch_identity
+from risnoma.bus.net.keys import Keys
+from risnoma.bus.net.session import open_session_or_log
+from risnoma.bus.role.core import Every, Inbox, Rejects, Role
+from risnoma.bus.role.options import RoleOptions, parse_role_args, room_table
+from risnoma.bus.role.process import STOP_DEADLINE_S, setup_process
+from risnoma.bus.wire.codec import BusDecodeError, decode, encode
+from risnoma.bus.wire.envelope import batch_identity
+from risnoma.bus.wire.messages import Ack, Demand, PriorityUpdate, RunDims, TransitionBatch
 from risnoma.replay.buffer import CheckpointError, PrioritizedReplay, find_checkpoint
 from risnoma.replay.config import ReplayConfig
 from risnoma.replay.held import HeldSeqs

@@ -29,7 +29,7 @@ def test_samples_are_charged_to_our_deepest_function_and_the_leaf_package() -> N
     assert dict(s["ours"]) == {
         "learner/loss.py Learner.update": 0.30,
         "policy/network.py BranchingQNet.q_values": 0.15,
-        "bus/codec.py decode": 0.05,
+        "bus/wire/codec.py decode": 0.05,
         "(outside risnoma)": 0.10,
     }
     assert dict(s["leaf"]) == {"torch": 0.45, "risnoma": 0.05, "python": 0.10}

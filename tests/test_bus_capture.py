@@ -16,14 +16,14 @@ import pytest
 import zenoh
 from mcap.reader import make_reader
 
-from risnoma.bus.capture import Recorder
+from risnoma.bus.capture.reading import Capture
+from risnoma.bus.capture.record import Recorder
 from risnoma.bus.cli import inspect_main
-from risnoma.bus.codec import encode
-from risnoma.bus.keys import Keys, kind_of_key, qos
-from risnoma.bus.messages import Demand, Metrics
-from risnoma.bus.reading import Capture
-from risnoma.bus.session import BusConfig, open_session
+from risnoma.bus.net.keys import Keys, kind_of_key, qos
+from risnoma.bus.net.session import BusConfig, open_session
 from risnoma.bus.testing import free_port, sample_messages, stop_process, transition_batch
+from risnoma.bus.wire.codec import encode
+from risnoma.bus.wire.messages import Demand, Metrics
 
 pytestmark = pytest.mark.xdist_group("processes")  # starts processes: all such tests share one worker
 

@@ -1,4 +1,4 @@
-"""Free ids through liveliness (`bus.claim`) and the fleet view from the bus (`deploy.fleet`,
+"""Free ids through liveliness (`bus.net.claim`) and the fleet view from the bus (`deploy.fleet`,
 `risnoma status`): processes starting at once get distinct ids, a freed id is reused, a held id is
 refused; the fleet lists who is alive with their latest metrics and shrugs off forged messages."""
 
@@ -15,12 +15,12 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from risnoma.bus.claim import IdTaken, claim_id, held_ids
-from risnoma.bus.codec import encode
-from risnoma.bus.keys import Keys
-from risnoma.bus.messages import Metrics
-from risnoma.bus.session import BusConfig, open_session
+from risnoma.bus.net.claim import IdTaken, claim_id, held_ids
+from risnoma.bus.net.keys import Keys
+from risnoma.bus.net.session import BusConfig, open_session
 from risnoma.bus.testing import free_port
+from risnoma.bus.wire.codec import encode
+from risnoma.bus.wire.messages import Metrics
 from risnoma.deploy.fleet import Fleet
 
 pytestmark = pytest.mark.xdist_group("processes")  # starts processes: all such tests share one worker

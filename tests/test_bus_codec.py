@@ -11,11 +11,11 @@ import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from risnoma.bus.codec import BusDecodeError, decode, encode, schema_of
-from risnoma.bus.keys import KEY_SPECS, KEY_TABLE, Keys, kind_of_key, qos
-from risnoma.bus.messages import Demand, Metrics, PriorityUpdate, RunDims, SampleBatch, TransitionBatch, Weights
-from risnoma.bus.schemas import JSON_SCHEMAS, schema_record
+from risnoma.bus.net.keys import KEY_SPECS, KEY_TABLE, Keys, kind_of_key, qos
 from risnoma.bus.testing import messages_equal, sample_messages, transition_batch
+from risnoma.bus.wire.codec import BusDecodeError, decode, encode, schema_of
+from risnoma.bus.wire.messages import Demand, Metrics, PriorityUpdate, RunDims, SampleBatch, TransitionBatch, Weights
+from risnoma.bus.wire.schemas import JSON_SCHEMAS, schema_record
 
 DIMS = RunDims()
 MESSAGES = sample_messages(DIMS)

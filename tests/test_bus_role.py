@@ -10,8 +10,8 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from risnoma.bus.keys import KEY_TABLE, Keys, start_order, waited_for
-from risnoma.bus.role import Every, Rejects, Role, WiringError
+from risnoma.bus.net.keys import KEY_TABLE, Keys, start_order, waited_for
+from risnoma.bus.role.core import Every, Rejects, Role, WiringError
 from risnoma.deploy.snapshot import ChildState, RunSnapshot
 from risnoma.deploy.summary import build_summary
 from risnoma.deploy.view import LiveView
@@ -60,7 +60,7 @@ def test_up_starts_and_stops_in_the_order_the_table_gives() -> None:
 
 
 def test_a_cycle_of_orders_is_refused(monkeypatch: pytest.MonkeyPatch) -> None:
-    import risnoma.bus.keys as keys
+    import risnoma.bus.net.keys as keys
 
     # batches "subscribers first" puts the learner before the replay; demand puts it after
     cyclic = tuple(dataclasses.replace(s, order="subscribers first") if s.kind == "batches" else s for s in KEY_TABLE)
@@ -79,7 +79,7 @@ def test_a_wait_interrupted_past_its_deadline_returns() -> None:
 
     code = textwrap.dedent("""
         import os, queue, signal, threading, time
-        from risnoma.bus.role import Inbox
+        from risnoma.bus.role.core import Inbox
         q = Inbox()
         signal.signal(signal.SIGTERM, lambda s, f: time.sleep(0.05))
         threading.Thread(target=lambda: (time.sleep(0.005), os.kill(os.getpid(), signal.SIGTERM))).start()
@@ -152,7 +152,7 @@ def test_a_bounded_inbox_drops_and_counts_what_does_not_fit() -> None:
     """`Inbox(max_bytes)`: an item is taken while less than the bound is queued (so one larger than
     the bound still passes alone), the rest is dropped and counted by kind; the caller (a Zenoh
     callback) never waits."""
-    from risnoma.bus.role import Inbox
+    from risnoma.bus.role.core import Inbox
 
     q = Inbox(max_bytes=100, size=len, kind=lambda item: item[:1].decode())
     assert q.offer(b"x" * 60) and q.offer(b"y" * 60)  # 60 < 100 queued when the second came: taken

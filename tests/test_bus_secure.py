@@ -17,9 +17,9 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from risnoma.bus.keys import KEY_TABLE
-from risnoma.bus.secure import IDENTITIES, ROLES, init, rules_for
-from risnoma.bus.session import BusConfig, BusConnectError, BusSecurity, open_session
+from risnoma.bus.net.keys import KEY_TABLE
+from risnoma.bus.net.secure import IDENTITIES, ROLES, init, rules_for
+from risnoma.bus.net.session import BusConfig, BusConnectError, BusSecurity, open_session
 from risnoma.bus.testing import free_port, stop_process
 
 pytestmark = [pytest.mark.timeout(180), pytest.mark.xdist_group("processes")]

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from risnoma.bus.session import BusConfig, BusConnectError, BusSecurity, open_session
+from risnoma.bus.net.session import BusConfig, BusConnectError, BusSecurity, open_session
 from risnoma.bus.testing import free_port, stop_process
 
 pytestmark = [pytest.mark.timeout(120), pytest.mark.xdist_group("processes")]

@@ -10,10 +10,8 @@ from collections.abc import Iterator
 import pytest
 import zenoh
 
-from risnoma.bus.codec import decode, encode
-from risnoma.bus.keys import Keys, qos
-from risnoma.bus.messages import Ack, Demand, Endpoints, Metrics, PriorityUpdate, SampleBatch, TransitionBatch, Weights
-from risnoma.bus.session import (
+from risnoma.bus.net.keys import Keys, qos
+from risnoma.bus.net.session import (
     BusConfig,
     BusConnectError,
     BusSecurity,
@@ -23,6 +21,17 @@ from risnoma.bus.session import (
     sample_times,
 )
 from risnoma.bus.testing import free_port, messages_equal, sample_messages
+from risnoma.bus.wire.codec import decode, encode
+from risnoma.bus.wire.messages import (
+    Ack,
+    Demand,
+    Endpoints,
+    Metrics,
+    PriorityUpdate,
+    SampleBatch,
+    TransitionBatch,
+    Weights,
+)
 
 pytestmark = pytest.mark.xdist_group("processes")  # starts processes: all such tests share one worker
 
@@ -157,7 +166,7 @@ def test_config_options(tmp_path) -> None:
 
 def test_setup_process_signals_and_log_format() -> None:
     code = (
-        "import sys; from bus.process import setup_process; import logging, torch\n"
+        "import sys; from bus.role.process import setup_process; import logging, torch\n"
         "stop = setup_process('actor', '7', threads=1)\n"
         "logging.getLogger('x').info('ready threads=%d', torch.get_num_threads()); sys.stderr.flush()\n"
         "print('stopped' if stop.wait(30) else 'timeout', flush=True)\n"
@@ -179,7 +188,7 @@ def test_setup_process_signals_and_log_format() -> None:
 def test_stop_deadline_dumps_stacks_and_exits() -> None:
     """A service stuck after SIGTERM does not hang on: past its deadline it shows where it is and exits."""
     code = (
-        "import sys, time; from bus.process import setup_process\n"
+        "import sys, time; from bus.role.process import setup_process\n"
         "stop = setup_process('replay', '0', threads=0, stop_deadline_s=1.0)\n"
         "print('ready', flush=True)\n"
         "stop.wait(30)\n"

@@ -2,8 +2,8 @@
 learner that dies between its checkpoint's two renames resumes from the previous one.
 
 The checkpoint writes its files, fsyncs them, swaps the folder into place and fsyncs the parent,
-then deletes the log segments the checkpoint now holds (`bus.files`, `replay.log`). Every step is
-marked by `bus.files.crash_point`; here the replay's checkpoint is stopped at each of them in
+then deletes the log segments the checkpoint now holds (`bus.role.files`, `replay.log`). Every step is
+marked by `bus.role.files.crash_point`; here the replay's checkpoint is stopped at each of them in
 turn (an exception that nothing in the replay catches, as a SIGKILL there would), and a new replay
 on the same folders restores and replays its log: everything acknowledged before is there, once.
 A power cut is the same cut with the page cache lost: what the fsyncs made durable is what a kill
@@ -18,12 +18,12 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from risnoma.bus import files
-from risnoma.bus.codec import encode
-from risnoma.bus.keys import Keys
-from risnoma.bus.messages import RunDims
-from risnoma.bus.session import BusConfig, open_session
+from risnoma.bus.net.keys import Keys
+from risnoma.bus.net.session import BusConfig, open_session
+from risnoma.bus.role import files
 from risnoma.bus.testing import free_port, transition_batch
+from risnoma.bus.wire.codec import encode
+from risnoma.bus.wire.messages import RunDims
 from risnoma.learner.checkpoint import find_checkpoint, load_checkpoint, save_checkpoint
 from risnoma.learner.loss import Learner
 from risnoma.policy.config import LearnerConfig

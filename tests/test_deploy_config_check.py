@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 import tomli_w
 
-from risnoma.bus.roles import ConfigFileError
+from risnoma.bus.role.options import ConfigFileError
 from risnoma.deploy.up import check_tables
 
 DEPLOY = Path(__file__).parents[1] / "deploy" / "local.toml"

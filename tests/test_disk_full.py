@@ -14,11 +14,11 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from risnoma.bus.codec import encode
-from risnoma.bus.keys import Keys
-from risnoma.bus.messages import RunDims
-from risnoma.bus.session import BusConfig, open_session
+from risnoma.bus.net.keys import Keys
+from risnoma.bus.net.session import BusConfig, open_session
 from risnoma.bus.testing import free_port, transition_batch
+from risnoma.bus.wire.codec import encode
+from risnoma.bus.wire.messages import RunDims
 from risnoma.replay.config import ReplayConfig
 from risnoma.replay.service import Args, ReplayService
 

@@ -30,7 +30,7 @@ SEED = 0
 
 @pytest.fixture(autouse=True, scope="module")
 def _restore_signals() -> Iterator[None]:
-    """`evaluate.main` installs SIGINT/SIGTERM handlers (bus.process); give pytest its own back."""
+    """`evaluate.main` installs SIGINT/SIGTERM handlers (bus.role.process); give pytest its own back."""
     saved = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
     yield
     for sig, handler in saved.items():

@@ -32,7 +32,7 @@ batch_size = 32
 
 @pytest.fixture(autouse=True, scope="module")
 def _restore_signals() -> Iterator[None]:
-    """The CLIs install SIGINT/SIGTERM handlers (bus.process); give pytest its own back."""
+    """The CLIs install SIGINT/SIGTERM handlers (bus.role.process); give pytest its own back."""
     saved = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
     yield
     for sig, handler in saved.items():

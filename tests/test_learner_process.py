@@ -16,12 +16,12 @@ import pytest
 import torch
 import zenoh
 
-from risnoma.bus.codec import decode, encode
-from risnoma.bus.keys import Keys
-from risnoma.bus.messages import PriorityUpdate, RunDims, SampleBatch
-from risnoma.bus.roles import read_status
-from risnoma.bus.session import BusConfig, open_session
+from risnoma.bus.net.keys import Keys
+from risnoma.bus.net.session import BusConfig, open_session
+from risnoma.bus.role.options import read_status
 from risnoma.bus.testing import free_port, transition_batch
+from risnoma.bus.wire.codec import decode, encode
+from risnoma.bus.wire.messages import PriorityUpdate, RunDims, SampleBatch
 
 pytestmark = pytest.mark.xdist_group("processes")  # starts processes: all such tests share one worker
 

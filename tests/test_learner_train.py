@@ -136,7 +136,7 @@ CANDIDATES = [[ENDPOINTS[1], ENDPOINTS[2], ENDPOINTS[0]], [ENDPOINTS[2], ENDPOIN
 
 @pytest.fixture
 def restore_signals() -> Iterator[None]:
-    """`main` installs SIGINT/SIGTERM handlers (bus.process); give pytest its own back."""
+    """`main` installs SIGINT/SIGTERM handlers (bus.role.process); give pytest its own back."""
     saved = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
     yield
     for sig, handler in saved.items():

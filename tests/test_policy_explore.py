@@ -10,7 +10,7 @@ from torchrl.data import MultiOneHot
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from risnoma.actors.config import ActorConfig
-from risnoma.bus.roles import ConfigFileError, from_table
+from risnoma.bus.role.options import ConfigFileError, from_table
 from risnoma.learner.synthetic import random_mask
 from risnoma.policy.actions import allowed, indices_from_one_hot
 from risnoma.policy.explore import BranchEGreedyModule

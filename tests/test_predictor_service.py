@@ -21,11 +21,11 @@ import numpy as np
 import pytest
 import zenoh
 
-from risnoma.bus.codec import decode
-from risnoma.bus.keys import Keys
-from risnoma.bus.messages import Endpoints, Metrics
-from risnoma.bus.session import BusConfig, open_session
+from risnoma.bus.net.keys import Keys
+from risnoma.bus.net.session import BusConfig, open_session
 from risnoma.bus.testing import free_port, stop_process
+from risnoma.bus.wire.codec import decode
+from risnoma.bus.wire.messages import Endpoints, Metrics
 from risnoma.predictor.endpoints import endpoints_to_tensordict
 from risnoma.predictor.snap import check
 
@@ -227,7 +227,7 @@ def test_service_reads_the_system_config_and_flags_override_it(
 
 
 def test_config_file_fills_bus_security_and_predictor_tables(tmp_path: Path) -> None:
-    from risnoma.bus.roles import parse_role_args
+    from risnoma.bus.role.options import parse_role_args
     from risnoma.predictor.model import ModelConfig
     from risnoma.predictor.service import Args, resolve_room
 

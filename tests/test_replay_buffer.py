@@ -8,9 +8,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from risnoma.bus.messages import PriorityUpdate, RunDims
 from risnoma.bus.testing import transition_batch
-from risnoma.bus.transition import TRANSITION_KEYS
+from risnoma.bus.wire.messages import PriorityUpdate, RunDims
+from risnoma.bus.wire.transition import TRANSITION_KEYS
 from risnoma.replay.buffer import CheckpointError, PrioritizedReplay, find_checkpoint
 from risnoma.replay.config import ReplayConfig
 
@@ -43,7 +43,7 @@ def test_sample_batch_fields() -> None:
     sb = buf.sample(32, "l7", 3)
     assert sb.learner_id == "l7" and sb.seq == 3 and len(sb) == 32
     tb = sb.batch
-    td = tb.data  # the transition's keys as declared once (bus.transition), no renaming
+    td = tb.data  # the transition's keys as declared once (bus.wire.transition), no renaming
     assert set(td.keys(include_nested=True, leaves_only=True)) == set(TRANSITION_KEYS)
     assert td["observation"].shape == (32, DIMS.obs_dim) and td["action"].shape == (32, DIMS.mask_dim)
     assert td["action"].dtype == torch.bool and td["next", "action_mask"].dtype == torch.bool

@@ -16,12 +16,12 @@ import pytest
 import torch
 import zenoh
 
-from risnoma.bus.codec import decode, encode
-from risnoma.bus.keys import Keys, qos
-from risnoma.bus.messages import Ack, Demand, PriorityUpdate, RunDims, SampleBatch
-from risnoma.bus.roles import read_status
-from risnoma.bus.session import BusConfig, open_session
+from risnoma.bus.net.keys import Keys, qos
+from risnoma.bus.net.session import BusConfig, open_session
+from risnoma.bus.role.options import read_status
 from risnoma.bus.testing import free_port, transition_batch
+from risnoma.bus.wire.codec import decode, encode
+from risnoma.bus.wire.messages import Ack, Demand, PriorityUpdate, RunDims, SampleBatch
 
 pytestmark = pytest.mark.xdist_group("processes")  # starts processes: all such tests share one worker
 
@@ -277,7 +277,7 @@ def test_a_killed_replay_loses_nothing_it_acknowledged(bus: tuple[str, zenoh.Ses
 def test_a_refused_batch_is_acknowledged_as_refused(bus: tuple[str, zenoh.Session], replay: Replay) -> None:
     """A batch the replay receives and refuses (wrong shapes) is named in its acknowledgements as
     refused, so that its actor does not keep it (and stall on a full outbox) waiting for an ack."""
-    from risnoma.bus.messages import Ack
+    from risnoma.bus.wire.messages import Ack
 
     _, client = bus
     last: list[Ack] = []

@@ -17,10 +17,10 @@ from pathlib import Path
 
 import pytest
 
-from risnoma.bus.codec import encode
-from risnoma.bus.messages import RunDims
-from risnoma.bus.roles import read_status
+from risnoma.bus.role.options import read_status
 from risnoma.bus.testing import free_port, small_system_config, transition_batch
+from risnoma.bus.wire.codec import encode
+from risnoma.bus.wire.messages import RunDims
 from risnoma.deploy.up import up_command
 
 pytestmark = [pytest.mark.timeout(600), pytest.mark.xdist_group("processes")]
@@ -307,8 +307,8 @@ def test_the_system_runs_under_secure_and_an_actor_certificate_cannot_send_weigh
     run accounts for every transition; a client holding the actor's certificate puts garbage on the
     weights key (never delivered: the actor rejects nothing) and on a transitions key (delivered,
     rejected and counted by the replay)."""
-    from risnoma.bus.secure import init
-    from risnoma.bus.session import BusConfig, BusSecurity, open_session
+    from risnoma.bus.net.secure import init
+    from risnoma.bus.net.session import BusConfig, BusSecurity, open_session
 
     certs = tmp_path / "certs"
     init(certs)
@@ -401,7 +401,7 @@ def test_the_run_goes_on_when_the_learner_predictor_and_recorder_are_killed(tmp_
     """SIGKILL the recorder, the learner and the predictor mid-run: `up` restarts each, the learner
     resumes from its checkpoint and trains on, the cut capture part keeps a readable prefix and
     the next part is a complete file; the restarts make it a failed run (exit 1, each named)."""
-    from risnoma.bus.reading import Capture
+    from risnoma.bus.capture.reading import Capture
 
     run = f"kill3{os.getpid()}"
     capture = tmp_path / "k.mcap"

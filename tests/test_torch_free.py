@@ -15,11 +15,11 @@ pytestmark = pytest.mark.xdist_group("processes")  # starts processes: all such 
 @pytest.mark.parametrize(
     "module",
     [
-        "risnoma.bus.router",
-        "risnoma.bus.capture",
-        "risnoma.bus.play",
-        "risnoma.bus.wire",
-        "risnoma.bus.control",
+        "risnoma.bus.net.router",
+        "risnoma.bus.capture.record",
+        "risnoma.bus.capture.play",
+        "risnoma.bus.wire.envelope",
+        "risnoma.bus.wire.control",
         "risnoma.deploy.up",
         "risnoma.deploy.fleet",
         "risnoma.deploy.actor_host",
@@ -36,10 +36,10 @@ def test_module_loads_without_torch(module: str) -> None:
 
 
 def test_envelope_reads_what_the_codec_writes() -> None:
-    from risnoma.bus.codec import encode
-    from risnoma.bus.messages import Demand
     from risnoma.bus.testing import transition_batch
-    from risnoma.bus.wire import BusDecodeError, schema_of
+    from risnoma.bus.wire.codec import encode
+    from risnoma.bus.wire.envelope import BusDecodeError, schema_of
+    from risnoma.bus.wire.messages import Demand
 
     assert schema_of(encode(Demand("0", 3))) == ("risnoma.Demand", 1)
     assert schema_of(encode(transition_batch(4)))[0] == "risnoma.TransitionBatch"
@@ -49,14 +49,14 @@ def test_envelope_reads_what_the_codec_writes() -> None:
 
 def test_up_reads_every_roles_metrics_without_torch() -> None:
     """`up` and `status` decode every role's metrics as they arrive. That decode once went through
-    `bus.codec`, which imports torch: `up` loaded torch (and sympy) on the first metrics of a run,
+    `bus.wire.codec`, which imports torch: `up` loaded torch (and sympy) on the first metrics of a run,
     ~0.5 of a core for seconds while the learner raced (bench/role_profile.py found it)."""
     code = textwrap.dedent("""
         import sys, time
-        from risnoma.bus.control import encode_control
-        from risnoma.bus.keys import Keys
-        from risnoma.bus.messages import Metrics
-        from risnoma.bus.session import BusConfig, open_session
+        from risnoma.bus.wire.control import encode_control
+        from risnoma.bus.net.keys import Keys
+        from risnoma.bus.wire.messages import Metrics
+        from risnoma.bus.net.session import BusConfig, open_session
         from risnoma.deploy.fleet import Fleet
         session = open_session(BusConfig(mode="peer", connect=[], listen=[]))
         keys = Keys("torchfree")
@@ -76,11 +76,11 @@ def test_up_reads_every_roles_metrics_without_torch() -> None:
 
 
 def test_control_decode_agrees_with_the_codec_and_refuses_binary_messages() -> None:
-    from risnoma.bus.codec import decode, encode
-    from risnoma.bus.control import decode_control
-    from risnoma.bus.messages import Ack, Demand, Metrics
     from risnoma.bus.testing import transition_batch
-    from risnoma.bus.wire import BusDecodeError
+    from risnoma.bus.wire.codec import decode, encode
+    from risnoma.bus.wire.control import decode_control
+    from risnoma.bus.wire.envelope import BusDecodeError
+    from risnoma.bus.wire.messages import Ack, Demand, Metrics
 
     for msg in (Demand("0", 3), Ack("0", {"a": [[0, 4]]}, {}), Metrics("actor", "1", 5.0, {"x": 1.5, "ok": True})):
         assert decode_control(encode(msg)) == decode(encode(msg)) == msg

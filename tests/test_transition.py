@@ -1,4 +1,4 @@
-"""One transition, declared once (`bus.transition`): the env's specs agree with it, and a
+"""One transition, declared once (`bus.wire.transition`): the env's specs agree with it, and a
 transition walks from `RoomEnv.step` through the wire, the replay and the sample batch into
 `DQNLoss` under the same keys, with no renaming."""
 
@@ -7,9 +7,9 @@ from __future__ import annotations
 import torch
 
 from risnoma.actors.room import RoomConfig, RoomEnv, random_policy
-from risnoma.bus.codec import decode, encode
-from risnoma.bus.messages import RunDims, SampleBatch, TransitionBatch
-from risnoma.bus.transition import STEP_FIELDS, TRANSITION_FIELDS, TRANSITION_KEYS, as_transitions
+from risnoma.bus.wire.codec import decode, encode
+from risnoma.bus.wire.messages import RunDims, SampleBatch, TransitionBatch
+from risnoma.bus.wire.transition import STEP_FIELDS, TRANSITION_FIELDS, TRANSITION_KEYS, as_transitions
 from risnoma.learner.loss import Learner
 from risnoma.learner.service import to_loss_batch
 from risnoma.policy.config import LearnerConfig

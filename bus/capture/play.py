@@ -13,8 +13,8 @@ from pathlib import Path
 
 import zenoh
 
-from risnoma.bus.keys import PREFIX
-from risnoma.bus.reading import Capture, topic_matches
+from risnoma.bus.capture.reading import Capture, topic_matches
+from risnoma.bus.net.keys import PREFIX
 
 log = logging.getLogger(__name__)
 

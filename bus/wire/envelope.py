@@ -1,13 +1,13 @@
 """The envelope of a bus message, read without torch: which schema and version some bytes carry,
 and whether their safetensors header or JSON body is well formed. The recorder, which stores
-bytes as they travelled, needs no more than this (`bus.codec` decodes the tensors).
+bytes as they travelled, needs no more than this (`bus.wire.codec` decodes the tensors).
 """
 
 from __future__ import annotations
 
 import json
 
-from risnoma.bus.messages import BINARY_TYPES, MESSAGE_TYPES, Message
+from risnoma.bus.wire.messages import BINARY_TYPES, MESSAGE_TYPES, Message
 
 DEFAULT_MAX_BYTES = 64 << 20
 _ST_DTYPES = {"F64", "F32", "F16", "BF16", "I64", "I32", "I16", "I8", "U8", "BOOL"}

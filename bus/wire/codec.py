@@ -18,13 +18,21 @@ from safetensors import SafetensorError
 from safetensors.torch import load as load_safetensors  # bytes -> tensors; never a pickle
 from torch import Tensor
 
-from risnoma.bus import validate as v
-from risnoma.bus.control import build_control, check_control, encode_control
-from risnoma.bus.messages import JSON_TYPES, Message, PriorityUpdate, RunDims, SampleBatch, TransitionBatch, Weights
-from risnoma.bus.transition import FIELDS_BY_NAME, from_flat, to_flat
-from risnoma.bus.wire import DEFAULT_MAX_BYTES, _check_header, open_envelope
-from risnoma.bus.wire import BusDecodeError as BusDecodeError  # re-exported: decode raises it
-from risnoma.bus.wire import schema_of as schema_of  # re-exported
+from risnoma.bus.wire import validate as v
+from risnoma.bus.wire.control import build_control, check_control, encode_control
+from risnoma.bus.wire.envelope import DEFAULT_MAX_BYTES, _check_header, open_envelope
+from risnoma.bus.wire.envelope import BusDecodeError as BusDecodeError  # re-exported: decode raises it
+from risnoma.bus.wire.envelope import schema_of as schema_of  # re-exported
+from risnoma.bus.wire.messages import (
+    JSON_TYPES,
+    Message,
+    PriorityUpdate,
+    RunDims,
+    SampleBatch,
+    TransitionBatch,
+    Weights,
+)
+from risnoma.bus.wire.transition import FIELDS_BY_NAME, from_flat, to_flat
 
 M = TypeVar("M", bound=Message)
 

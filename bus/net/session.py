@@ -21,7 +21,7 @@ from typing import Literal
 
 import zenoh
 
-from risnoma.bus.keys import Keys
+from risnoma.bus.net.keys import Keys
 
 log = logging.getLogger(__name__)
 PASSWORD_ENV = "RISNOMA_BUS_PASSWORD"
@@ -76,7 +76,7 @@ class BusSecurity:
         explicit root_ca/cert/key win); unchanged without `secure`."""
         if not self.secure:
             return self
-        from risnoma.bus.secure import identity_files
+        from risnoma.bus.net.secure import identity_files
 
         files = identity_files(Path(self.secure), identity)
         return dataclasses.replace(
@@ -180,7 +180,7 @@ def make_zenoh_config(cfg: BusConfig, identity: str = "observer", base: Path | N
     security = security.for_identity(identity)
     connect, listen = list(cfg.connect), list(cfg.listen)
     if security.secure:
-        from risnoma.bus.secure import tls_endpoints
+        from risnoma.bus.net.secure import tls_endpoints
 
         connect, listen = tls_endpoints(connect), tls_endpoints(listen)
     if base is not None:

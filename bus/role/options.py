@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING, Any, TypeVar
 
 import tyro
 
-from risnoma.bus.session import BusConfig
+from risnoma.bus.net.session import BusConfig
 
 if TYPE_CHECKING:
     from _typeshed import DataclassInstance
@@ -185,7 +185,7 @@ class MetricsPublisher:
     """Puts a role's `Metrics` on `metrics/<role>/<id>` (best effort; never raises on NaN)."""
 
     def __init__(self, session, keys, role: str, ident: str) -> None:
-        from risnoma.bus.keys import qos
+        from risnoma.bus.net.keys import qos
 
         self.publisher = session.declare_publisher(keys.metrics(role, ident), **qos("metrics"))
         self.role, self.ident = role, ident
@@ -193,8 +193,8 @@ class MetricsPublisher:
     def publish(self, values: dict[str, Any]) -> None:
         import math
 
-        from risnoma.bus.control import encode_control
-        from risnoma.bus.messages import Metrics
+        from risnoma.bus.wire.control import encode_control
+        from risnoma.bus.wire.messages import Metrics
 
         # JSON has no NaN or inf: such values are left out, as None ones are
         clean = {

@@ -14,7 +14,7 @@ ordered shutdown. A role writes only what it does.
     # leaving: liveliness token first, then every subscriber, publisher and queryable (in reverse)
 
 `Role.publisher` / `subscriber` / `queryable` / `get` refuse (`WiringError`, at start) a key the
-key table (`bus.keys.KEY_TABLE`) does not give that role, so the table is the wiring, not a comment.
+key table (`bus.net.keys.KEY_TABLE`) does not give that role, so the table is the wiring, not a comment.
 """
 
 from __future__ import annotations
@@ -28,9 +28,9 @@ from typing import Any
 
 import zenoh
 
-from risnoma.bus.keys import KEY_SPECS, KEY_TABLE, Keys, qos
-from risnoma.bus.roles import MetricsPublisher, StatusFile
-from risnoma.bus.session import declare_alive
+from risnoma.bus.net.keys import KEY_SPECS, KEY_TABLE, Keys, qos
+from risnoma.bus.net.session import declare_alive
+from risnoma.bus.role.options import MetricsPublisher, StatusFile
 
 log = logging.getLogger(__name__)
 
@@ -170,7 +170,7 @@ class Role:
             raise WiringError(f"{self.name}: unknown key kind {kind!r}")
         if not allowed:
             raise WiringError(
-                f"{self.name} may not {what} {key} ({kind}): bus/keys.py's table does not give it to {self.name}"
+                f"{self.name} may not {what} {key} ({kind}): bus/net/keys.py's table does not give it to {self.name}"
             )
         if self.keys.kind_of(key) != kind:
             raise WiringError(f"{self.name}: {key} is not a {kind} key")

@@ -15,7 +15,7 @@ from typing import Annotated
 
 import tyro
 
-from risnoma.bus.session import BusConfig, BusSecurity, make_zenoh_config, open_session
+from risnoma.bus.net.session import BusConfig, BusSecurity, make_zenoh_config, open_session
 
 log = logging.getLogger(__name__)
 

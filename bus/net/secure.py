@@ -5,7 +5,7 @@
     DIR/ca.pem                      the CA every side verifies the other against (mutual TLS)
     DIR/<identity>.pem, .key        one certificate per identity below, common name = the identity
     DIR/router.json5                a complete Zenoh router config: tls/ listen endpoint, mutual
-                                    TLS, and `access_control` generated from `bus.keys.KEY_TABLE`
+                                    TLS, and `access_control` generated from `bus.net.keys.KEY_TABLE`
 
 Private keys are written 0600, the CA's key too (`ca.key`: keep it off the hosts that run roles).
 
@@ -27,7 +27,7 @@ import socket
 from pathlib import Path
 from typing import Any
 
-from risnoma.bus.keys import KEY_TABLE, PREFIX, KeySpec
+from risnoma.bus.net.keys import KEY_TABLE, PREFIX, KeySpec
 
 ROLES = ("actor", "replay", "learner", "predictor", "recorder")
 """The roles of the key table, each with its own certificate."""

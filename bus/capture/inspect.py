@@ -12,9 +12,9 @@ from typing import Any, TextIO, TypedDict
 
 import numpy as np
 
-from risnoma.bus.codec import BusDecodeError, decode, tensors_of
-from risnoma.bus.messages import JSON_TYPES, MESSAGE_TYPES, Message, Metrics, RunDims, Weights
-from risnoma.bus.reading import Capture
+from risnoma.bus.capture.reading import Capture
+from risnoma.bus.wire.codec import BusDecodeError, decode, tensors_of
+from risnoma.bus.wire.messages import JSON_TYPES, MESSAGE_TYPES, Message, Metrics, RunDims, Weights
 
 
 @dataclasses.dataclass

@@ -29,10 +29,10 @@ from pathlib import Path
 import zenoh
 from mcap.writer import CompressionType, Writer
 
-from risnoma.bus.keys import KEY_SPECS, Keys, kind_of_key
-from risnoma.bus.schemas import schema_record
-from risnoma.bus.session import sample_times
-from risnoma.bus.wire import BusDecodeError, schema_of
+from risnoma.bus.net.keys import KEY_SPECS, Keys, kind_of_key
+from risnoma.bus.net.session import sample_times
+from risnoma.bus.wire.envelope import BusDecodeError, schema_of
+from risnoma.bus.wire.schemas import schema_record
 
 log = logging.getLogger(__name__)
 
@@ -167,7 +167,7 @@ class Recorder:
         path = self._part_path(n)
         self._file = open(path, "xb")
         self._writer = Writer(self._file, chunk_size=self.chunk_bytes, compression=CompressionType.ZSTD)
-        self._writer.start(profile="risnoma", library="risnoma bus.capture")
+        self._writer.start(profile="risnoma", library="risnoma bus.capture.record")
         self._channels.clear()
         self._schemas.clear()
         self.parts.append(path)

@@ -1,8 +1,8 @@
 """Checks applied to every message before it is trusted (on decode) or sent (on encode).
 
-Each check raises :class:`Invalid` with a one-line reason; ``bus.codec`` adds where the bytes
+Each check raises :class:`Invalid` with a one-line reason; ``bus.wire.codec`` adds where the bytes
 came from and turns it into ``BusDecodeError``. The JSON control messages' checks need no torch and
-live in ``bus.control``.
+live in ``bus.wire.control``.
 """
 
 from __future__ import annotations
@@ -15,10 +15,12 @@ import torch
 from tensordict import TensorDictBase
 from torch import Tensor
 
-from risnoma.bus.control import check_count, check_ident
-from risnoma.bus.messages import PriorityUpdate, RunDims, SampleBatch, TransitionBatch, Weights
-from risnoma.bus.transition import FIELDS_BY_NAME, TRANSITION_FIELDS
-from risnoma.bus.wire import Invalid as Invalid  # re-exported; defined torch-free (bus.wire reads envelopes)
+from risnoma.bus.wire.control import check_count, check_ident
+from risnoma.bus.wire.envelope import (
+    Invalid as Invalid,  # re-exported; defined torch-free (bus.wire.envelope reads envelopes)
+)
+from risnoma.bus.wire.messages import PriorityUpdate, RunDims, SampleBatch, TransitionBatch, Weights
+from risnoma.bus.wire.transition import FIELDS_BY_NAME, TRANSITION_FIELDS
 
 
 def _dtype(name: str, t: Tensor, want: torch.dtype) -> None:
@@ -69,7 +71,7 @@ def _wire_name(key: object) -> str:
 
 def check_transition_tensors(t: Mapping[str, Tensor], dims: RunDims | None, where: str = "") -> int:
     """Check a transition batch's tensors by wire name ("next.reward") against the one
-    declaration (`bus.transition`): exactly its keys, their dtypes, shapes (against each other and
+    declaration (`bus.wire.transition`): exactly its keys, their dtypes, shapes (against each other and
     the run's dimensions) and finiteness; priorities > 0, terminated only where done, and exactly
     one choice per action branch. Returns B."""
     if set(t) != _TRANSITION_NAMES:

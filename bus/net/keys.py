@@ -31,9 +31,9 @@ class KeySpec:
     Attributes:
         kind: short name used by :func:`qos` and the recorder (``"transitions"``, ...).
         pattern: the key under the run prefix; ``<x>`` marks one chunk filled per process.
-        publishers: the roles that put on it (``"*"``: every role); `bus.role.Role` refuses others.
+        publishers: the roles that put on it (``"*"``: every role); `bus.role.core.Role` refuses others.
         subscribers: the roles that listen (``"*"``: every role).
-        message: the schema name carried (``bus.messages`` class ``SCHEMA``), or a note.
+        message: the schema name carried (``bus.wire.messages`` class ``SCHEMA``), or a note.
         reliable: RELIABLE (True) or BEST_EFFORT (False) reliability.
         block: congestion control BLOCK (True: never drop) or DROP (latest wins under load).
         express: send without batching (small, latency-sensitive messages).
@@ -159,7 +159,7 @@ KEY_TABLE: tuple[KeySpec, ...] = (
         block=True,
         express=False,
     ),
-    # An id held (or being claimed) by a process for its whole life: `bus.claim` hands out free ids.
+    # An id held (or being claimed) by a process for its whole life: `bus.net.claim` hands out free ids.
     KeySpec(
         "claims",
         "claim/<role>/<id>/<nonce>",
@@ -322,7 +322,7 @@ class Keys:
         return self._k("alive", "**")
 
     def claim(self, role: str, ident: str, nonce: str) -> str:
-        """One process's claim on an id of its role (`bus.claim`)."""
+        """One process's claim on an id of its role (`bus.net.claim`)."""
         return self._k("claim", _chunk(role, "role"), _chunk(ident, "id"), _chunk(nonce, "nonce"))
 
     def claims(self, role: str, ident: str = "*") -> str:

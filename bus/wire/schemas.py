@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import json
 
-from risnoma.bus.messages import (
+from risnoma.bus.wire.messages import (
     Ack,
     Demand,
     Endpoints,
@@ -19,7 +19,7 @@ from risnoma.bus.messages import (
     TransitionBatch,
     Weights,
 )
-from risnoma.bus.transition import TRANSITION_FIELDS
+from risnoma.bus.wire.transition import TRANSITION_FIELDS
 
 BINARY_ENCODING = "safetensors"
 BINARY_SCHEMA_ENCODING = "x-risnoma-safetensors"  # schema data: a JSON description of the tensors

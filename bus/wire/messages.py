@@ -3,7 +3,7 @@
 Binary messages (:class:`TransitionBatch`, :class:`SampleBatch`, :class:`PriorityUpdate`,
 :class:`Weights`) travel as safetensors bytes whose metadata carries the schema, version and
 scalar fields; control messages (:class:`Demand`, :class:`Endpoints`, :class:`Metrics`) travel as
-JSON objects with ``schema`` and ``version`` fields. See ``bus.codec`` for the wire format.
+JSON objects with ``schema`` and ``version`` fields. See ``bus.wire.codec`` for the wire format.
 """
 
 from __future__ import annotations
@@ -54,7 +54,7 @@ class TransitionBatch:
     """B transitions from one actor, with their initial priorities.
 
     Attributes:
-        data: TensorDict [B] with exactly the keys of `bus.transition.TRANSITION_FIELDS`
+        data: TensorDict [B] with exactly the keys of `bus.wire.transition.TRANSITION_FIELDS`
             (torchrl's names: "observation", "action", ("next", "reward"), ..., "priority").
         actor_id: the actor that produced them.
         seq: the actor's batch number: its start time in microseconds plus its batch counter, so

@@ -34,7 +34,7 @@ if TYPE_CHECKING:  # torch and tensordict load when a function runs: the declara
     import torch
     from tensordict import TensorDict, TensorDictBase
 
-    from risnoma.bus.messages import RunDims
+    from risnoma.bus.wire.messages import RunDims
 
 NestedKey = str | tuple[str, ...]
 
@@ -106,7 +106,7 @@ def to_flat(td: TensorDictBase) -> dict[str, torch.Tensor]:
 
 
 def from_flat(tensors: dict[str, torch.Tensor], batch: int) -> TensorDict:
-    """The inverse of `to_flat` for `batch` rows (validated tensors: `bus.validate`): the keys
+    """The inverse of `to_flat` for `batch` rows (validated tensors: `bus.wire.validate`): the keys
     nested ("next.reward" -> ("next", "reward")) in one TensorDict built at once."""
     from tensordict import TensorDict
 

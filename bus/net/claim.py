@@ -25,7 +25,7 @@ import uuid
 
 import zenoh
 
-from risnoma.bus.keys import Keys
+from risnoma.bus.net.keys import Keys
 
 log = logging.getLogger(__name__)
 

@@ -1,6 +1,6 @@
 """The JSON control messages (Demand, Ack, Endpoints, Metrics): encoded, checked and decoded
 without torch. `up`, `status` and the fleet table read every role's metrics with this and stay
-torch-free (importing torch costs a process ~4 s of CPU and ~360 MB); ``bus.codec`` hands the JSON
+torch-free (importing torch costs a process ~4 s of CPU and ~360 MB); ``bus.wire.codec`` hands the JSON
 half of its encode and decode here, so both paths run the same checks.
 """
 
@@ -11,8 +11,8 @@ import json
 import math
 from typing import Any, TypeVar, overload
 
-from risnoma.bus.messages import JSON_TYPES, MESSAGE_TYPES, Ack, Demand, Endpoints, Message, Metrics
-from risnoma.bus.wire import DEFAULT_MAX_BYTES, BusDecodeError, Invalid, open_envelope
+from risnoma.bus.wire.envelope import DEFAULT_MAX_BYTES, BusDecodeError, Invalid, open_envelope
+from risnoma.bus.wire.messages import JSON_TYPES, MESSAGE_TYPES, Ack, Demand, Endpoints, Message, Metrics
 
 M = TypeVar("M", bound=Message)
 
@@ -156,7 +156,7 @@ def decode_control(
 def decode_control(
     data: bytes, expected: type[Any] | None = None, max_bytes: int = DEFAULT_MAX_BYTES, source: str = ""
 ) -> Message:
-    """Validate and decode one JSON message, as ``bus.codec.decode`` does, without torch.
+    """Validate and decode one JSON message, as ``bus.wire.codec.decode`` does, without torch.
 
     Raises:
         BusDecodeError: on the first problem found (a binary message among them), naming ``source``.
@@ -164,7 +164,7 @@ def decode_control(
     try:
         cls, header, body = open_envelope(data, expected, max_bytes)
         if cls not in JSON_TYPES or body is None:
-            raise Invalid(f"{cls.SCHEMA} is a binary message (bus.codec decodes it)")
+            raise Invalid(f"{cls.SCHEMA} is a binary message (bus.wire.codec decodes it)")
         msg = build_control(cls.SCHEMA, body)
         check_control(msg)
     except Invalid as exc:
