@@ -39,7 +39,7 @@ from tensordict import TensorDictBase
 
 from risnoma.actors.actor_core import EpisodeStats, Outbox, TransitionAccumulator
 from risnoma.actors.config import ActorConfig
-from risnoma.actors.room import ConfigError, RoomConfig, RoomEnv
+from risnoma.actors.room import RoomEnv
 from risnoma.bus.net.claim import IdTaken, claim_id
 from risnoma.bus.net.keys import Keys
 from risnoma.bus.net.session import open_session_or_log
@@ -53,6 +53,7 @@ from risnoma.policy.config import LearnerConfig
 from risnoma.policy.device import resolve_device
 from risnoma.policy.network import BranchingQNet, make_explore_policy, make_q_policy
 from risnoma.policy.priorities import apex_epsilon, initial_priorities
+from risnoma.policy.room_config import ConfigError, RoomConfig
 
 log = logging.getLogger("risnoma.actor")
 _LOUD_REJECTS = 5  # log the first few rejected messages, then every 100th

@@ -22,7 +22,7 @@ import zenoh
 def raw_rate(rooms: int, seconds: float) -> float:
     from env_throughput import batched  # bench/: the same measurement as env_throughput.py's
 
-    from risnoma.actors.room import RoomConfig
+    from risnoma.policy.room_config import RoomConfig
 
     return batched(RoomConfig(), rooms, seconds)
 
@@ -30,8 +30,8 @@ def raw_rate(rooms: int, seconds: float) -> float:
 def actor_rate(rooms: int, seconds: float) -> float:
     from risnoma.actors.actor import Actor, Args
     from risnoma.actors.config import ActorConfig
-    from risnoma.actors.room import RoomConfig
     from risnoma.policy.config import LearnerConfig
+    from risnoma.policy.room_config import RoomConfig
 
     conf = zenoh.Config()
     conf.insert_json5("mode", '"peer"')

@@ -18,10 +18,11 @@ import time
 import torch
 from tensordict import TensorDict
 
-from risnoma.actors.room import RoomConfig, RoomEnv
+from risnoma.actors.room import RoomEnv
 from risnoma.actors.room.policies import masked_uniform, one_hot_action
 from risnoma.learner.loss import Learner
 from risnoma.policy.config import LearnerConfig
+from risnoma.policy.room_config import RoomConfig
 
 
 def batch(room: RoomConfig, n: int) -> TensorDict:

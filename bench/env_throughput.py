@@ -15,9 +15,10 @@ import time
 import numpy as np
 import torch
 
-from risnoma.actors.room import RoomConfig, RoomEnv, RoomReference
+from risnoma.actors.room import RoomEnv, RoomReference
 from risnoma.actors.room.geometry import STAY
 from risnoma.actors.room.policies import masked_uniform, one_hot_action
+from risnoma.policy.room_config import RoomConfig
 
 
 def batched(config: RoomConfig, b: int, seconds: float) -> float:

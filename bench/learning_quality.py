@@ -121,8 +121,9 @@ def _scores(summary: dict) -> dict:
 
 def endpoint_kinds(mode: str, folder: Path, out: Path, n: int, train_endpoints: str | None):  # type: ignore[no-untyped-def]
     """{kind: (sets [S, X, 4], where they came from)} for one finished run."""
-    from risnoma.actors.room import RoomConfig, RoomEnv
+    from risnoma.actors.room import RoomEnv
     from risnoma.learner.evaluate import load_endpoint_file
+    from risnoma.policy.room_config import RoomConfig
 
     default = predictor_sets(0, out)
     trained = folder / "endpoints.json" if mode == "up" else Path(train_endpoints or default)

@@ -26,8 +26,8 @@ DEPLOY = Path(__file__).resolve().parents[1] / "deploy" / "local.toml"
 def single_process(seconds: float, out: Path) -> dict[str, float]:
     import torch
 
-    from risnoma.actors.room import RoomConfig
     from risnoma.learner.train import TrainConfig, train
+    from risnoma.policy.room_config import RoomConfig
 
     torch.set_num_threads(1)
     stop = threading.Event()

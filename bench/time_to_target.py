@@ -250,9 +250,10 @@ def main() -> int:
     import torch
 
     torch.set_num_threads(1)
-    from risnoma.actors.room import RoomConfig, RoomEnv
+    from risnoma.actors.room import RoomEnv
     from risnoma.bus.role.options import read_toml
     from risnoma.learner.evaluate import evaluate_policy, summarise
+    from risnoma.policy.room_config import RoomConfig
 
     room = RoomConfig.from_dict(read_toml(DEPLOY).get("room", {}))
     sets = RoomEnv(room, batch_size=[1], seed=HELD_OUT_SEED).draw_endpoint_sets(args.sets)

@@ -24,9 +24,9 @@ import tensordict  # noqa: F401
 import torch  # noqa: F401
 import torchrl  # noqa: F401
 
-from risnoma.actors.room import RoomConfig
 from risnoma.actors.room.geometry import Geometry
 from risnoma.deploy.forkserver import TITLE
+from risnoma.policy.room_config import RoomConfig
 
 Geometry(RoomConfig()).all_geodesics()
 

@@ -131,9 +131,9 @@ def check_tables(path: Path) -> None:
     [actor], [learner], [replay]: what the roles would refuse at their start, one after another);
     a bad value raises ConfigFileError naming the file, the table and the field. No torch."""
     from risnoma.actors.config import ActorConfig
-    from risnoma.actors.room.config import RoomConfig
     from risnoma.bus.role.options import ConfigFileError, from_table
     from risnoma.policy.config import LearnerConfig
+    from risnoma.policy.room_config import RoomConfig
     from risnoma.replay.config import ReplayConfig
 
     data = read_toml(path)

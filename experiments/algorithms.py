@@ -30,10 +30,11 @@ import numpy as np  # noqa: E402
 from rich.console import Console  # noqa: E402
 from rich.table import Table  # noqa: E402
 
-from risnoma.actors.room import RoomConfig, endpoint_sets, mean_report  # noqa: E402
+from risnoma.actors.room import endpoint_sets, mean_report  # noqa: E402
 from risnoma.learner.evaluate import evaluate_policy  # noqa: E402
 from risnoma.learner.train import TrainConfig, train  # noqa: E402
 from risnoma.policy.config import ALGOS, LearnerConfig  # noqa: E402
+from risnoma.policy.room_config import RoomConfig
 
 LABELS = {"d3qn": "D$^3$QN", "double": "Double DQN", "dueling": "Dueling DQN", "dqn": "DQN"}
 

@@ -25,7 +25,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
 
-from risnoma.actors.room import POLICIES, SCHEMES, RoomConfig, endpoint_sets, mean_report, run_episodes  # noqa: E402
+from risnoma.actors.room import POLICIES, endpoint_sets, mean_report, run_episodes  # noqa: E402
+from risnoma.policy.room_config import SCHEMES, RoomConfig
 
 ORDERS = ("optimal", "random", "fixed")
 

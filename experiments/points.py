@@ -62,9 +62,9 @@ class Point:
 
 
 def _room(scheme: str, elements: int, order: str = "optimal") -> Any:
-    from risnoma.actors.room import RoomConfig
+    from risnoma.policy.room_config import RoomConfig
 
-    return RoomConfig(scheme=scheme, elements=elements, order=order)
+    return RoomConfig(scheme=scheme, elements=elements).replace(order=order)
 
 
 def read_sets(out: Path, count: int) -> np.ndarray:

@@ -95,7 +95,7 @@ class Points:
     """The records of one reproduction, looked up by what they measured."""
 
     def __init__(self, out: Path, points: list[Point]) -> None:
-        from risnoma.experiments.reproduce import Store
+        from risnoma.experiments.store import Store
 
         store = Store(out)
         self.out = out
@@ -147,8 +147,8 @@ def _fig_prediction(pts: Points, out: Path) -> tuple[list[dict], str | None]:
     ax = axes[0][-1]
     cand = pts.out / "candidates.json"
     if cand.exists():
-        from risnoma.actors.room import RoomConfig
         from risnoma.actors.room.plots import draw_room
+        from risnoma.policy.room_config import RoomConfig
 
         sets = np.asarray(json.loads(cand.read_text())["sets"])
         room = RoomConfig()
@@ -169,7 +169,7 @@ def _fig_prediction(pts: Points, out: Path) -> tuple[list[dict], str | None]:
 
 
 def _fig_convergence(pts: Points, out: Path) -> tuple[dict[str, Any], str | None]:
-    from risnoma.experiments.reproduce import K_DEFAULT
+    from risnoma.experiments.store import K_DEFAULT
 
     result: dict[str, Any] = {}
     fig, ax = plt.subplots(figsize=(8, 4.8))
@@ -297,7 +297,7 @@ def _flat(rows: list[dict], scheme: str, policy: str, ks: list[int], key: str = 
 
 
 def _fig_k(rows: list[dict], out: Path) -> list[str]:
-    from risnoma.experiments.reproduce import SCHEMES
+    from risnoma.experiments.store import SCHEMES
 
     if not rows:
         return []
@@ -417,8 +417,8 @@ def _cumulative_length(positions: list, robot: int) -> np.ndarray:
 def _fig_trajectories(pts: Points, out: Path) -> tuple[dict[str, Any], list[str]]:
     """The learned RIS-NOMA and RIS-OMA trajectories at K = 30 on the set where NOMA does best
     (Algorithm 2's choice among the evaluation sets), and the rate along them."""
-    from risnoma.actors.room import RoomConfig
     from risnoma.learner.plots import trajectory_figure
+    from risnoma.policy.room_config import RoomConfig
 
     noma = pts.one("up", scheme="RIS-NOMA", elements=K_SHOW)
     if noma is None:
@@ -521,8 +521,8 @@ def _verdict(ok: bool | None) -> str:
 
 
 def _params_section() -> str:
-    from risnoma.actors.room import RoomConfig
     from risnoma.policy.config import LearnerConfig
+    from risnoma.policy.room_config import RoomConfig
     from risnoma.replay.config import ReplayConfig
 
     room, lc, rc = RoomConfig(), LearnerConfig(), ReplayConfig()
@@ -568,7 +568,7 @@ def _params_section() -> str:
 
 def write_report(out: Path, profile: Any, points: list[Point], console: Console | None = None) -> Path:
     """Draw every figure whose points exist and write `out/REPORT.md`; returns its path."""
-    from risnoma.experiments.reproduce import K_DEFAULT
+    from risnoma.experiments.store import K_DEFAULT
 
     pts = Points(out, points)
     pred_rows, pred_fig = _fig_prediction(pts, out)
@@ -725,7 +725,7 @@ def write_report(out: Path, profile: Any, points: list[Point], console: Console 
         md += ["(no training points)", ""]
 
     # Sum-rate vs K
-    from risnoma.experiments.reproduce import SCHEMES
+    from risnoma.experiments.store import SCHEMES
 
     md += ['## Sum-rate against K for the eight schemes (paper Fig. "Elements")', ""]
     if "sum_rate_vs_k.png" in k_figs:

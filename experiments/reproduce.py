@@ -24,19 +24,7 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from risnoma.experiments.points import ORDERS, Point, as_dict, run_in_worker, run_point, worker_init
-
-ALGOS = ("d3qn", "double", "dueling", "dqn")
-SCHEMES = (
-    "RIS-NOMA",
-    "RIS-NOMA-2bit",
-    "RIS-NOMA-1bit",
-    "RIS-Random-NOMA",
-    "RIS-Fix-NOMA",
-    "RIS-OMA",
-    "Without-RIS-NOMA",
-    "Without-RIS-OMA",
-)
-K_DEFAULT = 20  # the paper's default number of RIS elements
+from risnoma.experiments.store import ALGOS, K_DEFAULT, SCHEMES, Store
 
 
 @dataclass(frozen=True)
@@ -235,33 +223,6 @@ def plan_points(profile: Profile) -> list[Point]:
             )
         )
     return pts
-
-
-class Store:
-    """`<out>/points/<id>.json`: a point's record, written atomically, read back when its spec matches."""
-
-    def __init__(self, out: Path) -> None:
-        self.dir = out / "points"
-        self.dir.mkdir(parents=True, exist_ok=True)
-
-    def get(self, point: Point) -> dict[str, Any] | None:
-        path = self.dir / f"{point.id}.json"
-        if not path.exists():
-            return None
-        try:
-            record = json.loads(path.read_text())
-        except json.JSONDecodeError:
-            return None  # a torn file: the point is run again
-        return record if {"kind": record.get("kind"), "params": record.get("params")} == point.spec() else None
-
-    def put(self, record: dict[str, Any]) -> None:
-        path = self.dir / f"{record['id']}.json"
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(record, indent=1))
-        tmp.replace(path)
-
-    def all(self) -> dict[str, dict[str, Any]]:
-        return {p.stem: json.loads(p.read_text()) for p in sorted(self.dir.glob("*.json"))}
 
 
 def _fmt_s(seconds: float) -> str:

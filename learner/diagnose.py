@@ -21,10 +21,11 @@ from rich.console import Console
 from rich.table import Table
 from tensordict import TensorDictBase
 
-from risnoma.actors.room import RoomConfig, RoomEnv
+from risnoma.actors.room import RoomEnv
 from risnoma.actors.room.policies import Allocator, RateAwarePolicy, one_hot_action
 from risnoma.learner.loss import Learner
 from risnoma.policy.actions import indices_from_one_hot
+from risnoma.policy.room_config import RoomConfig
 
 Allocate = Callable[[TensorDictBase, int], tuple[torch.Tensor, torch.Tensor]]
 

@@ -28,7 +28,7 @@ from risnoma.learner.checkpoint import load_checkpoint, read_state
 from risnoma.learner.loss import Learner
 
 if TYPE_CHECKING:  # the simulator is imported lazily: `risnoma train --help` stays fast
-    from risnoma.actors.room import RoomConfig
+    from risnoma.policy.room_config import RoomConfig
 
 log = logging.getLogger("risnoma.learner")
 
@@ -49,7 +49,7 @@ def learned_policy(learner: Learner) -> Any:
 
 def room_of_checkpoint(checkpoint: str | Path) -> RoomConfig:
     """The `RoomConfig` a checkpoint was trained on."""
-    from risnoma.actors.room import RoomConfig
+    from risnoma.policy.room_config import RoomConfig
 
     state = read_state(checkpoint)
     if not state.get("room"):
@@ -264,8 +264,8 @@ class EvaluateConfig:
 
 def main(argv: list[str]) -> int:
     """Entry point of `risnoma evaluate`."""
-    from risnoma.actors.room import RoomConfig
     from risnoma.bus.role.process import setup_process
+    from risnoma.policy.room_config import RoomConfig
 
     cfg = tyro.cli(EvaluateConfig, args=argv, prog="risnoma evaluate")
     setup_process("evaluate", "0", 1)

@@ -153,7 +153,7 @@ class LearnerRole:
     """State and loop of one learner process."""
 
     def __init__(self, args: Args, session: zenoh.Session) -> None:
-        from risnoma.actors.room import RoomConfig
+        from risnoma.policy.room_config import RoomConfig
 
         self.args, self.cfg = args, args.learner_service
         self.session = session

@@ -45,7 +45,7 @@ if TYPE_CHECKING:  # the simulator is imported lazily: `risnoma train --help` st
     import numpy as np
     from tensordict import TensorDictBase
 
-    from risnoma.actors.room import RoomConfig
+    from risnoma.policy.room_config import RoomConfig
 
 log = logging.getLogger("risnoma.learner")
 
@@ -407,7 +407,7 @@ def _defaults_from_file(argv: list[str]) -> TrainConfig:
 
 def load_room(config: Path | None, scheme: str | None) -> RoomConfig:
     """The room of a run: the config file's (or the defaults), with --scheme applied."""
-    from risnoma.actors.room import RoomConfig
+    from risnoma.policy.room_config import RoomConfig
 
     room = RoomConfig.from_toml(config) if config is not None else RoomConfig()
     return room.replace(scheme=scheme) if scheme is not None else room

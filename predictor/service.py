@@ -112,7 +112,7 @@ class _State:
 def resolve_room(args: Args):
     """The room the candidates snap to: ``--room FILE``, else the ``[room]`` table of ``--config``
     (the default room without either); ValueError naming what is wrong."""
-    from risnoma.actors.room import RoomConfig
+    from risnoma.policy.room_config import RoomConfig
 
     if args.room is not None:
         return RoomConfig.from_toml(args.room)

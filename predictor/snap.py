@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 if TYPE_CHECKING:
-    from risnoma.actors.room import RoomConfig
+    from risnoma.policy.room_config import RoomConfig
 
 Band = tuple[tuple[float, float], tuple[float, float]]
 _EPS = 1e-9
@@ -107,12 +107,11 @@ def snap(
 
 
 def snap_for_room(sets: np.ndarray, cfg: RoomConfig | None = None) -> np.ndarray:
-    """``snap`` with the free mask, cell, bands and separation of the simulator's room."""
-    from risnoma.actors.room import Geometry, RoomConfig
+    """``snap`` with the free cells, cell, bands and separation of the room's configuration."""
+    from risnoma.policy.room_config import RoomConfig
 
     cfg = cfg or RoomConfig()
-    geo = Geometry(cfg)
-    return snap(sets, geo.free, cfg.cell, cfg.start_band, cfg.goal_band, getattr(cfg, "min_separation", 2))
+    return snap(sets, cfg.free_cells(), cfg.cell, cfg.start_band, cfg.goal_band, getattr(cfg, "min_separation", 2))
 
 
 def check(

@@ -502,7 +502,7 @@ class ReplayService:
 def run_dims(args: Args) -> RunDims:
     """The run's dimensions, from the system config's `[room]` table (its schema, `RoomConfig`,
     is all of the simulator this imports)."""
-    from risnoma.actors.room.config import RoomConfig
+    from risnoma.policy.room_config import RoomConfig
 
     room = RoomConfig.from_dict(room_table(args.config))
     return RunDims(room.obs_dim, room.nvec)

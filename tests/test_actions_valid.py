@@ -14,7 +14,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from tensordict import TensorDict
 
-from risnoma.actors.room import RoomConfig, RoomEnv, greedy_policy, random_policy, shortest_policy
+from risnoma.actors.room import RoomEnv, greedy_policy, random_policy, shortest_policy
 from risnoma.actors.room.policies import rate_aware_policy
 from risnoma.learner.loss import Learner
 from risnoma.learner.synthetic import NVEC_DEFAULT as NVEC
@@ -22,6 +22,7 @@ from risnoma.learner.synthetic import OBS_DIM_DEFAULT as OBS
 from risnoma.policy.actions import ActionError, allowed, indices_from_one_hot, one_hot_from_indices
 from risnoma.policy.config import LearnerConfig
 from risnoma.policy.network import MASKED_VALUE, BranchingQNet, make_explore_policy, make_q_policy
+from risnoma.policy.room_config import RoomConfig
 
 NETS = ("zero", "equal_advantages", "huge", "random")
 

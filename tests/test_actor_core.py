@@ -112,8 +112,9 @@ def test_episode_stats_sum_rate_per_trajectory() -> None:
 
 @pytest.mark.parametrize("eps", [1.0, 0.4, 0.0])
 def test_explore_policy_never_picks_a_masked_action(eps: float) -> None:
-    from risnoma.actors.room import RoomConfig, RoomEnv
+    from risnoma.actors.room import RoomEnv
     from risnoma.policy.network import BranchingQNet, make_explore_policy, make_q_policy
+    from risnoma.policy.room_config import RoomConfig
 
     room = RoomConfig.from_dict({})
     env = RoomEnv(room, batch_size=[16], seed=1)

@@ -127,7 +127,8 @@ def _serve(session: zenoh.Session, key: str, payload: bytes, stop: threading.Eve
 
 def test_actor_follows_weights_rejects_garbage_and_counts_exactly(bus: Bus, tmp_path: Path) -> None:
     stop = threading.Event()
-    from risnoma.actors.room import RoomConfig, RoomEnv
+    from risnoma.actors.room import RoomEnv
+    from risnoma.policy.room_config import RoomConfig
 
     sets = RoomEnv(RoomConfig.from_dict({}), batch_size=[1]).draw_endpoint_sets(3).tolist()
     queryables = [

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from risnoma.actors.room import RoomConfig, RoomEnv
+from risnoma.actors.room import RoomEnv
 from risnoma.actors.room.policies import RateAwarePolicy
 from risnoma.learner import diagnose as dg
 from risnoma.learner import evaluate as ev
@@ -20,6 +20,7 @@ from risnoma.learner.checkpoint import save_checkpoint
 from risnoma.learner.loss import Learner
 from risnoma.policy.actions import indices_from_one_hot, one_hot_from_indices
 from risnoma.policy.config import LearnerConfig
+from risnoma.policy.room_config import RoomConfig
 
 # M = 2 sub-surfaces (the allocator's codebook 64, not 4096) and short episodes: the same code
 # paths as the default room at a tenth of its time.

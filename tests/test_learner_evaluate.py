@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from risnoma.actors.room import RoomConfig
 from risnoma.learner import evaluate as ev
 from risnoma.learner import train as tr
+from risnoma.policy.room_config import RoomConfig
 
 pytestmark = pytest.mark.xdist_group("learner_evaluate")  # the module's fixtures run once: its tests stay on one worker
 

@@ -15,12 +15,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from risnoma.actors.room import RoomConfig
 from risnoma.learner.checkpoint import save_checkpoint
 from risnoma.learner.evaluate import load_endpoint_file
 from risnoma.learner.loss import Learner
 from risnoma.learner.optimal import rank
 from risnoma.policy.config import LearnerConfig
+from risnoma.policy.room_config import RoomConfig
 
 pytestmark = pytest.mark.xdist_group("processes")  # starts processes: all such tests share one worker
 

@@ -13,13 +13,14 @@ import numpy as np
 import pytest
 import torch
 
-from risnoma.actors.room import RoomConfig, RoomEnv
+from risnoma.actors.room import RoomEnv
 from risnoma.learner.checkpoint import load_checkpoint, read_state
 from risnoma.learner.evaluate import evaluate_policy
 from risnoma.learner.synthetic import random_mask
 from risnoma.learner.train import TrainConfig, TrainResult, train
 from risnoma.learner.train import main as tr_main
 from risnoma.policy.config import LearnerConfig
+from risnoma.policy.room_config import RoomConfig
 from risnoma.replay.config import ReplayConfig
 
 pytestmark = pytest.mark.xdist_group("learner_train")  # the module's fixtures run once: its tests stay on one worker

@@ -112,7 +112,8 @@ def test_draw_without_the_opened_mask_still_gives_one_choice_per_branch() -> Non
 
 @pytest.mark.parametrize("eps", [1.0, 0.4])
 def test_branch_mode_on_the_room_never_picks_a_masked_action(eps: float) -> None:
-    from risnoma.actors.room import RoomConfig, RoomEnv
+    from risnoma.actors.room import RoomEnv
+    from risnoma.policy.room_config import RoomConfig
 
     room = RoomConfig.from_dict({})
     env = RoomEnv(room, batch_size=[16], seed=1)

@@ -132,7 +132,8 @@ def test_service_answers_get_and_survives_malformed_requests(
     assert sets.shape == (N, 3, 4)
     assert msg.report["n"] == N and "metrics" in msg.report and msg.report["generator"] == "drift"
     td = endpoints_to_tensordict(msg)
-    from risnoma.actors.room import Geometry, RoomConfig
+    from risnoma.actors.room import Geometry
+    from risnoma.policy.room_config import RoomConfig
 
     cfg = RoomConfig()
     cells = np.concatenate([td["start_cell"].numpy(), td["goal_cell"].numpy()], axis=-1)

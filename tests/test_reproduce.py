@@ -17,7 +17,8 @@ import pytest
 
 from risnoma.experiments.points import Point
 from risnoma.experiments.report import convergence_episode
-from risnoma.experiments.reproduce import PROFILES, Store, plan_points
+from risnoma.experiments.reproduce import PROFILES, plan_points
+from risnoma.experiments.store import Store
 
 pytestmark = pytest.mark.xdist_group("processes")  # starts processes: all such tests share one worker
 
@@ -170,8 +171,9 @@ def test_bad_flags_are_refused(tmp_path, flags, message) -> None:
 
 def test_a_training_point_run_again_starts_its_curve_afresh(tmp_path) -> None:
     """A point cut short and run again must not append to the first attempt's episodes.csv."""
-    from risnoma.actors.room import RoomConfig, endpoint_sets
+    from risnoma.actors.room import endpoint_sets
     from risnoma.experiments.points import run_point
+    from risnoma.policy.room_config import RoomConfig
 
     (tmp_path / "candidates.json").write_text(json.dumps({"sets": endpoint_sets(RoomConfig(), 2, seed=1).tolist()}))
     point = Point("train", {"algo": "dqn", "scheme": "RIS-NOMA", "elements": 10, "seed": 0, "frames": 2500, "sets": 1})

@@ -7,13 +7,14 @@ import numpy as np
 import pytest
 import torch
 
-from risnoma.actors.room import RoomConfig, endpoint_sets, run_episodes
+from risnoma.actors.room import endpoint_sets, run_episodes
 from risnoma.actors.room.bound import best_single_capacity, trajectory_upper_bound
 from risnoma.actors.room.env import RoomEnv
 from risnoma.actors.room.policies import POLICIES
 from risnoma.learner.evaluate import learned_policy
 from risnoma.learner.loss import Learner
 from risnoma.policy.config import LearnerConfig
+from risnoma.policy.room_config import RoomConfig
 
 
 @pytest.mark.parametrize("scheme", ["RIS-NOMA", "RIS-OMA", "RIS-Random-NOMA", "Without-RIS-NOMA"])

@@ -9,9 +9,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from torchrl.envs.utils import check_env_specs
 
-from risnoma.actors.room import ConfigError, RoomConfig, RoomEnv, endpoint_sets, run_episodes
+from risnoma.actors.room import RoomEnv, endpoint_sets, run_episodes
 from risnoma.actors.room.geometry import STAY, UNREACHABLE, Geometry, _wavefront
 from risnoma.actors.room.policies import RandomPolicy, greedy_policy, masked_uniform, one_hot_action, shortest_policy
+from risnoma.policy.room_config import ConfigError, RoomConfig
 
 
 def _random_rollout(config: RoomConfig, b: int, seed: int):

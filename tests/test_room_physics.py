@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 import torch
 
-from risnoma.actors.room import RoomConfig, RoomModel, RoomReference, evaluate
+from risnoma.actors.room import RoomModel, RoomReference, evaluate
 from risnoma.actors.room.geometry import segment_blocked
 from risnoma.actors.room.noma import noma_rates, oma_rates, permutations, powers_from_levels
+from risnoma.policy.room_config import RoomConfig
 
 EXAMPLE = dict(positions=[(1.05, 5.45), (4.05, 5.45), (6.95, 5.45)], phases=[0, 2, 4, 6], power_levels=[3, 2, 0])
 

@@ -139,7 +139,7 @@ def test_up_accounts_for_every_transition(tmp_path):
     assert pss["actor-0"] < 300 and pss["actor-1"] < 300, pss
     assert summary["startup_s"] > 0
     # The replay's checkpoint at stop is there and loads, holding what the replay stored.
-    from risnoma.actors.room import RoomConfig
+    from risnoma.policy.room_config import RoomConfig
     from risnoma.replay.buffer import PrioritizedReplay
     from risnoma.replay.config import ReplayConfig
 

@@ -6,13 +6,14 @@ from __future__ import annotations
 
 import torch
 
-from risnoma.actors.room import RoomConfig, RoomEnv, random_policy
+from risnoma.actors.room import RoomEnv, random_policy
 from risnoma.bus.wire.codec import decode, encode
 from risnoma.bus.wire.messages import RunDims, SampleBatch, TransitionBatch
 from risnoma.bus.wire.transition import STEP_FIELDS, TRANSITION_FIELDS, TRANSITION_KEYS, as_transitions
 from risnoma.learner.loss import Learner
 from risnoma.learner.service import to_loss_batch
 from risnoma.policy.config import LearnerConfig
+from risnoma.policy.room_config import RoomConfig
 from risnoma.replay.buffer import PrioritizedReplay
 from risnoma.replay.config import ReplayConfig
 

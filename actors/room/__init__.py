@@ -1,7 +1,7 @@
 """The RIS-NOMA room simulator (shared/spec/room.md): geometry, channel, NOMA, the batched env.
 
 Names load on first use (PEP 562), so a process that needs only the room's configuration (the
-replay, to learn the run's dimensions from the [room] table) imports `actors.room.config` alone,
+replay, to learn the run's dimensions from the [room] table) imports `policy.room_config` alone,
 not torch and the env.
 """
 
@@ -11,9 +11,6 @@ import importlib
 from typing import Any
 
 _WHERE = {
-    "RoomConfig": "config",
-    "ConfigError": "config",
-    "SCHEMES": "config",
     "RoomEnv": "env",
     "Geometry": "geometry",
     "MOVES": "geometry",

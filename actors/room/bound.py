@@ -21,7 +21,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from risnoma.actors.room.config import RoomConfig
+from risnoma.policy.room_config import RoomConfig
 
 
 def best_single_capacity(config: RoomConfig) -> np.ndarray:

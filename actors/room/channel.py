@@ -17,8 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from risnoma.actors.room.config import RoomConfig
 from risnoma.actors.room.geometry import Geometry, segment_blocked
+from risnoma.policy.room_config import RoomConfig
 
 
 def _link(

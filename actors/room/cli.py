@@ -10,7 +10,7 @@ from typing import Annotated, Literal
 
 import tyro
 
-from risnoma.actors.room.config import SCHEMES, ConfigError, RoomConfig
+from risnoma.policy.room_config import SCHEMES, ConfigError, RoomConfig
 
 
 def _default(words: str) -> object:

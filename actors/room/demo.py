@@ -8,9 +8,9 @@ from collections.abc import Sequence
 from rich.console import Console
 from rich.table import Table
 
-from risnoma.actors.room.config import RoomConfig
 from risnoma.actors.room.episodes import EpisodeReport, endpoint_sets, mean_report, run_episodes
 from risnoma.actors.room.policies import POLICIES
+from risnoma.policy.room_config import RoomConfig
 
 
 def compare_table(title: str, results: dict[str, list[EpisodeReport]]) -> Table:

@@ -15,10 +15,10 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Binary, Categorical, Composite, MultiOneHot, Unbounded
 from torchrl.envs import EnvBase
 
-from risnoma.actors.room.config import RoomConfig
 from risnoma.actors.room.geometry import MOVES, STAY
 from risnoma.actors.room.model import RoomModel
 from risnoma.policy.actions import branch_names, indices_from_one_hot
+from risnoma.policy.room_config import RoomConfig
 
 
 class _OnDevice(TypedDict):

@@ -9,8 +9,8 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 
-from risnoma.actors.room.config import RoomConfig
 from risnoma.actors.room.env import RoomEnv
+from risnoma.policy.room_config import RoomConfig
 
 Policy = Callable[[TensorDictBase], TensorDictBase]
 

@@ -6,7 +6,7 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import shortest_path
 
-from risnoma.actors.room.config import Band, RoomConfig, in_band
+from risnoma.policy.room_config import Band, RoomConfig, in_band
 
 # Moves in action order (room.md section 6): right, left, stay, up, down.
 MOVES = np.array([(1, 0), (-1, 0), (0, 0), (0, 1), (0, -1)], dtype=np.int64)
@@ -85,14 +85,9 @@ class Geometry:
         self.nx, self.ny = config.grid
         self.n_cells = self.nx * self.ny
         ix, iy = np.meshgrid(np.arange(self.nx), np.arange(self.ny), indexing="ij")
-        self.xy = np.stack([(ix + 0.5) * config.cell, (iy + 0.5) * config.cell], axis=-1)  # (nx, ny, 2)
+        self.xy = config.cell_centres()  # (nx, ny, 2)
         self.boxes = np.array([(b[0], b[1], b[2], b[3], 0.0, b[4]) for b in config.obstacles]).reshape(-1, 6)
-        self.free = np.ones((self.nx, self.ny), dtype=bool)
-        for x0, x1, y0, y1, _, _ in self.boxes:
-            # A cell whose centre lies inside or on the boundary of a box is not free.
-            inside = (self.xy[..., 0] >= x0 - 1e-9) & (self.xy[..., 0] <= x1 + 1e-9)
-            inside &= (self.xy[..., 1] >= y0 - 1e-9) & (self.xy[..., 1] <= y1 + 1e-9)
-            self.free &= ~inside
+        self.free = config.free_cells()
         self.start_cells = self._band_cells(config.start_band, closed_top=False)
         self.goal_cells = self._band_cells(config.goal_band, closed_top=True)
         # Neighbour table: flat cell -> flat target cell per move, -1 when outside the room.

@@ -10,9 +10,9 @@ import numpy as np
 import torch
 
 from risnoma.actors.room.channel import ChannelTables
-from risnoma.actors.room.config import RoomConfig
 from risnoma.actors.room.geometry import Geometry
 from risnoma.actors.room.noma import batched_noma_rates, oma_rates, permutations, powers_from_levels
+from risnoma.policy.room_config import RoomConfig
 
 
 class RoomModel:

@@ -13,9 +13,9 @@ import torch  # noqa: E402
 from matplotlib.colors import LogNorm  # noqa: E402
 from matplotlib.patches import Patch, Rectangle  # noqa: E402
 
-from risnoma.actors.room.config import RoomConfig  # noqa: E402
 from risnoma.actors.room.model import RoomModel  # noqa: E402
 from risnoma.actors.room.policies import codebook  # noqa: E402
+from risnoma.policy.room_config import RoomConfig  # noqa: E402
 
 
 def draw_room(ax, config: RoomConfig, bands: bool = True) -> None:

@@ -15,10 +15,10 @@ from typing import TYPE_CHECKING
 import torch
 from tensordict import TensorDictBase
 
-from risnoma.actors.room.config import RoomConfig
 from risnoma.actors.room.geometry import STAY
 from risnoma.actors.room.model import RoomModel
 from risnoma.policy.actions import allowed, one_hot_from_indices
+from risnoma.policy.room_config import RoomConfig
 
 if TYPE_CHECKING:  # annotations only (the env module imports torchrl)
     from risnoma.actors.room.env import RoomEnv

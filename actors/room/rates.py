@@ -12,9 +12,9 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from risnoma.actors.room.channel import ChannelTables
-from risnoma.actors.room.config import RoomConfig
 from risnoma.actors.room.geometry import Geometry
 from risnoma.actors.room.noma import best_order, noma_rates, oma_rates, permutations, powers_from_levels
+from risnoma.policy.room_config import RoomConfig
 
 
 @dataclass

@@ -14,6 +14,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal, cast
 
+import numpy as np
+
 # (x0, x1, y0, y1, height) in metres; room.md section 1.
 DEFAULT_OBSTACLES: tuple[tuple[float, float, float, float, float], ...] = (
     (1.0, 2.0, 1.5, 2.5, 3.0),
@@ -289,6 +291,22 @@ class RoomConfig:
 
     def replace(self, **changes: Any) -> RoomConfig:
         return dataclasses.replace(self, **changes)
+
+    def cell_centres(self) -> np.ndarray:
+        """(nx, ny, 2) centres in metres: cell [ix, iy] at ((ix + 0.5) cell, (iy + 0.5) cell)."""
+        ix, iy = np.meshgrid(np.arange(self.grid[0]), np.arange(self.grid[1]), indexing="ij")
+        return np.stack([(ix + 0.5) * self.cell, (iy + 0.5) * self.cell], axis=-1)
+
+    def free_cells(self) -> np.ndarray:
+        """(nx, ny) bool: the cells a robot may stand in (a cell whose centre lies inside or on the
+        boundary of an obstacle's footprint is not free)."""
+        xy = self.cell_centres()
+        free = np.ones(self.grid, dtype=bool)
+        for x0, x1, y0, y1, _ in self.obstacles:
+            inside = (xy[..., 0] >= x0 - 1e-9) & (xy[..., 0] <= x1 + 1e-9)
+            inside &= (xy[..., 1] >= y0 - 1e-9) & (xy[..., 1] <= y1 + 1e-9)
+            free &= ~inside
+        return free
 
 
 def in_band(band: Band, x: float, y: float, closed_top: bool, eps: float = 1e-9) -> bool:
