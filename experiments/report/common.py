@@ -1,0 +1,148 @@
+"""What every part of the report shares: the records of one reproduction (`Points`), the
+section being written (`Report`: its Markdown lines, the verdicts, each (scheme, K, policy)'s
+value), and the small writers of CSV, PNG and Markdown tables."""
+
+from __future__ import annotations
+
+import csv
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from risnoma.experiments.points import Point  # noqa: E402
+
+LABELS = {"d3qn": "D3QN", "double": "Double DQN", "dueling": "Dueling DQN", "dqn": "DQN"}
+PAPER_CONVERGENCE = {"d3qn": 618, "double": 689, "dueling": 723}
+SMOOTH = 50  # episodes in the smoothing window of the convergence curves
+K_SHOW = 30  # the paper's trajectory figures are at K = 30
+
+
+def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
+    if not rows:
+        return
+    keys = list(dict.fromkeys(k for r in rows for k in r))
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=keys)
+        w.writeheader()
+        w.writerows(rows)
+
+
+def _save(fig: Any, path: Path) -> None:
+    """Lay out, write (PNG, 110 dpi) and close one figure."""
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _t95(n: int) -> float:
+    """Two-sided 95% Student-t quantile for n samples (1.96 from 30 on)."""
+    if n < 2:
+        return float("nan")
+    from scipy.stats import t
+
+    return float(t.ppf(0.975, n - 1))
+
+
+def _mean_ci(values: Sequence[float | None]) -> tuple[float, float]:
+    """Mean and 95% half-width of the values given (None ones, e.g. a run that never converged, left out)."""
+    arr = np.asarray([v for v in values if v is not None], dtype=float)
+    if len(arr) == 0:
+        return float("nan"), float("nan")
+    half = _t95(len(arr)) * arr.std(ddof=1) / math.sqrt(len(arr)) if len(arr) > 1 else float("nan")
+    return float(arr.mean()), half
+
+
+class Points:
+    """The records of one reproduction, looked up by what they measured."""
+
+    def __init__(self, out: Path, points: list[Point]) -> None:
+        from risnoma.experiments.store import Store
+
+        store = Store(out)
+        self.out = out
+        self.records = {p.id: r for p in points if (r := store.get(p)) is not None}
+        self.missing = [p.id for p in points if p.id not in self.records]
+        self.points = points
+
+    def of(self, kind: str, **match: Any) -> list[dict[str, Any]]:
+        return [
+            r
+            for p in self.points
+            if p.kind == kind
+            and (r := self.records.get(p.id)) is not None
+            and all(p.params.get(k) == v for k, v in match.items())
+        ]
+
+    def one(self, kind: str, **match: Any) -> dict[str, Any] | None:
+        found = self.of(kind, **match)
+        return found[0] if found else None
+
+
+def _table(header: list[str], rows: list[list[Any]]) -> str:
+    def cell(v: Any) -> str:
+        if isinstance(v, float):
+            return "-" if not math.isfinite(v) else f"{v:.1f}" if abs(v) >= 10 else f"{v:.3g}"
+        return "-" if v is None else str(v)
+
+    lines = [
+        "| " + " | ".join(header) + " |",
+        "| " + " | ".join("---" if i == 0 else "---:" for i in range(len(header))) + " |",
+    ]
+    lines += ["| " + " | ".join(cell(v) for v in row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def _pm(mean: float, half: float, fmt: str) -> str:
+    """mean ± half, '-' for a missing mean, the mean alone for a missing interval (one seed)."""
+    if not math.isfinite(mean):
+        return "-"
+    return fmt.format(mean) + (f" ± {fmt.format(half)}" if math.isfinite(half) else "")
+
+
+def _pair(a: float, b: float) -> str:
+    return "-" if not (math.isfinite(a) and math.isfinite(b)) else f"{a:.1f} / {b:.1f}"
+
+
+def _span(records: Any) -> str:
+    """First start to last end of the points (their `finished` stamps less their wall time)."""
+    import datetime as dt
+
+    times = [(dt.datetime.fromisoformat(r["finished"]), r.get("wall_s", 0.0)) for r in records if r.get("finished")]
+    if not times:
+        return "-"
+    start = min(t - dt.timedelta(seconds=w) for t, w in times)
+    end = max(t for t, _ in times)
+    minutes = (end - start).total_seconds() / 60
+    return f"{int(minutes // 60)} h {int(minutes % 60):02d} min ({start:%Y-%m-%d %H:%M} to {end:%H:%M})"
+
+
+def _verdict(ok: bool | None) -> str:
+    return "agrees" if ok else "n/a" if ok is None else "**differs**"
+
+
+class Report:
+    """The report being written: its Markdown lines, the verdicts (claim, paper, ours, agrees) and
+    the rows of every (scheme, K, order, policy) the figures drew."""
+
+    def __init__(self, out: Path, profile: Any, pts: Points, rows: list[dict[str, Any]], k_figs: list[str]) -> None:
+        self.out, self.profile, self.pts, self.rows, self.k_figs = out, profile, pts, rows, k_figs
+        self.md: list[str] = []
+        self.verdicts: list[tuple[str, str, str, bool | None]] = []
+        self.ks = sorted({r["elements"] for r in rows if r["policy"] == "rate-aware"}) or sorted(
+            {r["elements"] for r in rows}
+        )
+
+    def value(self, scheme: str, k: int, policy: str, key: str = "sum_rate", order: str = "optimal") -> float:
+        for r in self.rows:
+            if (r["scheme"], r["order"], r["policy"]) == (scheme, order, policy) and (
+                r["elements"] == k or scheme.startswith("Without") and policy == "learned (up)"
+            ):
+                return r[key] if r[key] is not None else float("nan")
+        return float("nan")
