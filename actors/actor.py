@@ -40,6 +40,7 @@ from tensordict import TensorDictBase
 from risnoma.actors.actor_core import EpisodeStats, Outbox, TransitionAccumulator
 from risnoma.actors.config import ActorConfig
 from risnoma.actors.room import RoomEnv
+from risnoma.actors.room.demos import DemoRooms
 from risnoma.bus.net.claim import IdTaken, claim_id
 from risnoma.bus.net.keys import Keys
 from risnoma.bus.net.session import open_session_or_log
@@ -93,14 +94,11 @@ class Actor:
         self.reference = {k: v.detach().to("cpu", copy=True) for k, v in self.net.state_dict().items()}
         self.env = RoomEnv(room, batch_size=[self.cfg.envs], seed=self.cfg.seed + index, device=self.device)
         self.env.uniform_share = self.cfg.uniform_share
-        self.demo_env: RoomEnv | None = None
-        self._demo_td: TensorDictBase | None = None
-        if self.cfg.demo_envs:  # the planner reads the room's state on the CPU
-            from risnoma.actors.room.policies import RateAwarePolicy
-
-            self.demo_env = RoomEnv(room, batch_size=[self.cfg.demo_envs], seed=self.cfg.seed + index + 7919)
-            self.demo_env.uniform_share = self.cfg.uniform_share
-            self.demo_policy = RateAwarePolicy(room, quick=True).bind(self.demo_env)
+        self.demos: DemoRooms | None = None  # the planner reads the room's state on the CPU
+        if self.cfg.demo_envs:
+            self.demos = DemoRooms(
+                room, self.cfg.demo_envs, self.cfg.seed + index, uniform_share=self.cfg.uniform_share
+            )
         self.epsilon = apex_epsilon(self.cfg.epsilon, index, self.cfg.max_actors, self.cfg.alpha_eps)
         self.policy, _ = make_explore_policy(
             make_q_policy(self.net), self.env.action_spec, self.epsilon, self.epsilon, 1, mode=self.cfg.explore
@@ -171,8 +169,8 @@ class Actor:
         try:
             msg = decode(payload, expected=Endpoints, source=source)
             self.env.set_endpoints(msg.sets)  # (S, X, 4) metres; checked against the room here
-            if self.demo_env is not None:
-                self.demo_env.set_endpoints(msg.sets)
+            if self.demos is not None:
+                self.demos.set_endpoints(msg.sets)
         except (BusDecodeError, ValueError) as exc:
             self.rejects("endpoints", source, exc)
             return
@@ -335,40 +333,29 @@ class Actor:
         self.versions.add(self.version)
         self.counts["env_steps"] += b
         self.episodes.update(nxt["sum_rate"], nxt["done"])
-        if self._demo_td is not None:
-            self._demo_td = self._demo_step(self._demo_td)
+        if self.demos is not None:
+            self._demo_step(self.demos)
         for fields in self.acc.pop_ready():
             self._publish(fields)
         return td
 
-    def _demo_step(self, td: TensorDictBase) -> TensorDictBase:
-        """One step of the demonstration rooms by the planner; their transitions (flagged `demo`,
-        priorities under the acting network) join the accumulator."""
-        assert self.demo_env is not None
-        td = self.demo_policy(td)
-        out, td = self.demo_env.step_and_maybe_reset(td)
-        nxt = out["next"]
-        here = out.select("observation", "action_mask", "action", ("next", "observation"), ("next", "action_mask"))
-        here = here.to(self.device)
-        values = self.net(here["observation"], here["action_mask"])
-        next_values = self.net(here["next", "observation"], here["next", "action_mask"])
+    def _demo_step(self, demos: DemoRooms) -> None:
+        """One step of the demonstration rooms; their transitions (flagged `demo`, priorities under
+        the acting network, this weights version) join the accumulator."""
+        out = demos.step()
+        nxt = out["next"].to(self.device)
+        values = self.net(out["observation"].to(self.device), out["action_mask"].to(self.device))
+        next_values = self.net(nxt["observation"], nxt["action_mask"])
+        action = out["action"].to(self.device)
         priority = initial_priorities(
-            values,
-            here["action"],
-            nxt["reward"].to(self.device),
-            nxt["terminated"].to(self.device),
-            next_values,
-            self.nvec,
-            self.gamma,
+            values, action, nxt["reward"], nxt["terminated"], next_values, self.nvec, self.gamma
         )
-        n = self.cfg.demo_envs
         step = as_transitions(out, STEP_FIELDS)
         step.set("priority", priority.to("cpu"))
-        step.set("weights_version", torch.full((n,), self.version, dtype=torch.int64))
-        step.set(DEMO_KEY, torch.ones(n, dtype=torch.bool))
+        step.set("weights_version", torch.full((demos.n,), self.version, dtype=torch.int64))
+        step.set(DEMO_KEY, torch.ones(demos.n, dtype=torch.bool))
         self.acc.add(step)
-        self.counts["demo_transitions"] += n
-        return td
+        self.counts["demo_transitions"] += demos.n
 
     def run(self) -> int:
         """Declare everything, act until stopped or `max_steps`, shut down cleanly; returns 0."""
@@ -403,8 +390,6 @@ class Actor:
             # are numbered past this start (a clock set back), before anything is numbered.
             self._deliver_until(lambda: self._acks_seen, 1.5, interruptible=True)
             td = self.env.reset()
-            if self.demo_env is not None:
-                self._demo_td = self.demo_env.reset()
             steps = 0
             metrics, last_steps = Every(cfg.metrics_every_s), 0
             role.write_status(self.counters(), force=True)

@@ -43,7 +43,6 @@ from risnoma.replay.config import ReplayConfig
 
 if TYPE_CHECKING:  # the simulator is imported lazily: `risnoma train --help` stays fast
     import numpy as np
-    from tensordict import TensorDictBase
 
     from risnoma.policy.room_config import RoomConfig
 
@@ -174,35 +173,6 @@ def _load_endpoints(path: Path) -> np.ndarray:
     raise EndpointsFileError(f"--endpoints {path}: {reason}")
 
 
-class _Demonstrations:
-    """Rooms the rate-aware planner steps (quick phase search, as the actors' demonstration
-    rooms), on the candidate `sets` (None: uniform endpoints) with the trainer's mix;
-    `steps(n)` gives their next n steps' transitions, flagged `demo`."""
-
-    def __init__(self, room: RoomConfig, n: int, seed: int, sets: np.ndarray | None, uniform_share: float) -> None:
-        from risnoma.actors.room import RoomEnv
-        from risnoma.actors.room.policies import RateAwarePolicy
-
-        self.env = RoomEnv(room, batch_size=[n], seed=seed + 7919)
-        if sets is not None:
-            self.env.set_endpoints(sets)
-        self.env.uniform_share = uniform_share
-        self.policy = RateAwarePolicy(room, quick=True).bind(self.env)
-        self.td = self.env.reset()
-
-    @torch.no_grad()
-    def steps(self, n: int) -> TensorDictBase:
-        from tensordict import TensorDict
-
-        parts = []
-        for _ in range(n):
-            out, self.td = self.env.step_and_maybe_reset(self.policy(self.td))
-            parts.append(as_transitions(out, STEP_FIELDS))
-        batch = TensorDict.cat(parts)
-        batch.set(DEMO_KEY, torch.ones(batch.shape, dtype=torch.bool))
-        return batch
-
-
 @dataclass
 class TrainResult:
     """What a finished run leaves: the learner, the counters, the run folder."""
@@ -260,7 +230,9 @@ def train(cfg: TrainConfig, room: RoomConfig, stop: threading.Event | None = Non
         log.info("endpoints: %d candidate sets from %s (uniform share %g)", len(sets), cfg.endpoints, cfg.uniform_share)
     demos = None
     if cfg.demo_envs:
-        demos = _Demonstrations(room, cfg.demo_envs, cfg.seed + counters["episodes"], sets, cfg.uniform_share)
+        from risnoma.actors.room.demos import DemoRooms
+
+        demos = DemoRooms(room, cfg.demo_envs, cfg.seed + counters["episodes"], sets, cfg.uniform_share)
     explore, egreedy = make_explore_policy(
         learner.policy, env.action_spec, cfg.eps_start, cfg.eps_end, anneal, mode=cfg.explore
     )
@@ -315,7 +287,7 @@ def train(cfg: TrainConfig, room: RoomConfig, stop: threading.Event | None = Non
                 batch = as_transitions(batch.reshape(-1), STEP_FIELDS)
                 if demos is not None:  # the planner's rooms as many steps, flagged (frames count the learner's rooms)
                     batch.set(DEMO_KEY, torch.zeros(batch.shape, dtype=torch.bool))
-                    buffer.extend(demos.steps(cfg.steps_per_batch))
+                    buffer.extend(demos.transitions(cfg.steps_per_batch))
                 buffer.extend(batch)
                 counters["frames"] += batch.numel()
                 counters["batches"] += 1
