@@ -28,7 +28,7 @@ from risnoma.learner.checkpoint import load_checkpoint, read_state
 from risnoma.learner.loss import Learner
 
 if TYPE_CHECKING:  # the simulator is imported lazily: `risnoma train --help` stays fast
-    from risnoma.actors.room import RoomConfig
+    from risnoma.policy.room_config import RoomConfig
 
 log = logging.getLogger("risnoma.learner")
 
@@ -49,7 +49,7 @@ def learned_policy(learner: Learner) -> Any:
 
 def room_of_checkpoint(checkpoint: str | Path) -> RoomConfig:
     """The `RoomConfig` a checkpoint was trained on."""
-    from risnoma.actors.room import RoomConfig
+    from risnoma.policy.room_config import RoomConfig
 
     state = read_state(checkpoint)
     if not state.get("room"):
@@ -264,8 +264,8 @@ class EvaluateConfig:
 
 def main(argv: list[str]) -> int:
     """Entry point of `risnoma evaluate`."""
-    from risnoma.actors.room import RoomConfig
-    from risnoma.bus.process import setup_process
+    from risnoma.bus.role.process import setup_process
+    from risnoma.policy.room_config import RoomConfig
 
     cfg = tyro.cli(EvaluateConfig, args=argv, prog="risnoma evaluate")
     setup_process("evaluate", "0", 1)
@@ -344,10 +344,10 @@ def main(argv: list[str]) -> int:
 
 def fetch_predictor_endpoints(connect: tuple[str, ...], run: str, timeout_s: float = 10.0) -> np.ndarray:
     """The candidate sets a live predictor serves (a query of its endpoints key)."""
-    from risnoma.bus.codec import BusDecodeError, decode
-    from risnoma.bus.keys import Keys
-    from risnoma.bus.messages import Endpoints
-    from risnoma.bus.session import BusConfig, open_session
+    from risnoma.bus.net.keys import Keys
+    from risnoma.bus.net.session import BusConfig, open_session
+    from risnoma.bus.wire.codec import BusDecodeError, decode
+    from risnoma.bus.wire.messages import Endpoints
 
     key = Keys(run).endpoints()
     with open_session(BusConfig(connect=list(connect), run=run, connect_timeout_s=timeout_s)) as session:

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from risnoma.actors.room import RoomConfig, RoomEnv
+from risnoma.actors.room import RoomEnv
 from risnoma.actors.room.policies import RateAwarePolicy
 from risnoma.learner import diagnose as dg
 from risnoma.learner import evaluate as ev
@@ -20,6 +20,7 @@ from risnoma.learner.checkpoint import save_checkpoint
 from risnoma.learner.loss import Learner
 from risnoma.policy.actions import indices_from_one_hot, one_hot_from_indices
 from risnoma.policy.config import LearnerConfig
+from risnoma.policy.room_config import RoomConfig
 
 # M = 2 sub-surfaces (the allocator's codebook 64, not 4096) and short episodes: the same code
 # paths as the default room at a tenth of its time.
@@ -30,7 +31,7 @@ SEED = 0
 
 @pytest.fixture(autouse=True, scope="module")
 def _restore_signals() -> Iterator[None]:
-    """`evaluate.main` installs SIGINT/SIGTERM handlers (bus.process); give pytest its own back."""
+    """`evaluate.main` installs SIGINT/SIGTERM handlers (bus.role.process); give pytest its own back."""
     saved = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
     yield
     for sig, handler in saved.items():

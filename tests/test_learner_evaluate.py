@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from risnoma.actors.room import RoomConfig
 from risnoma.learner import evaluate as ev
 from risnoma.learner import train as tr
+from risnoma.policy.room_config import RoomConfig
 
 pytestmark = pytest.mark.xdist_group("learner_evaluate")  # the module's fixtures run once: its tests stay on one worker
 
@@ -32,7 +32,7 @@ batch_size = 32
 
 @pytest.fixture(autouse=True, scope="module")
 def _restore_signals() -> Iterator[None]:
-    """The CLIs install SIGINT/SIGTERM handlers (bus.process); give pytest its own back."""
+    """The CLIs install SIGINT/SIGTERM handlers (bus.role.process); give pytest its own back."""
     saved = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
     yield
     for sig, handler in saved.items():
