@@ -132,8 +132,8 @@ def test_actor_follows_weights_rejects_garbage_and_counts_exactly(bus: Bus, tmp_
 
     sets = RoomEnv(RoomConfig.from_dict({}), batch_size=[1]).draw_endpoint_sets(3).tolist()
     queryables = [
-        _serve(bus.net.session, KEYS.weights(), _weights(1, 1), stop),
-        _serve(bus.net.session, KEYS.endpoints(), encode(Endpoints(sets, {"model": "test"})), stop),
+        _serve(bus.session, KEYS.weights(), _weights(1, 1), stop),
+        _serve(bus.session, KEYS.endpoints(), encode(Endpoints(sets, {"model": "test"})), stop),
     ]
     try:
         proc, status = bus.actor(tmp_path, "--max-steps", "1000000", "--weights-timeout-s", "20")
@@ -149,7 +149,7 @@ def test_actor_follows_weights_rejects_garbage_and_counts_exactly(bus: Bus, tmp_
             n = _counters(status).get("weights_rejected", 0)
             assert _wait(
                 lambda garbage=garbage, n=n: (
-                    bus.net.session.put(KEYS.weights(), garbage, **put),
+                    bus.session.put(KEYS.weights(), garbage, **put),
                     time.sleep(0.3),
                     _counters(status)["weights_rejected"] > n,
                 )[-1],
@@ -161,7 +161,7 @@ def test_actor_follows_weights_rejects_garbage_and_counts_exactly(bus: Bus, tmp_
         assert _wait(lambda: _counters(status)["sent_batches"] > after_garbage["sent_batches"] + 2, 20, proc)
         assert _wait(
             lambda: (
-                bus.net.session.put(KEYS.weights(), _weights(2, 2), **put),
+                bus.session.put(KEYS.weights(), _weights(2, 2), **put),
                 time.sleep(0.3),
                 _counters(status)["weights_version"] == 2,
             )[-1],
@@ -173,7 +173,7 @@ def test_actor_follows_weights_rejects_garbage_and_counts_exactly(bus: Bus, tmp_
         n = _counters(status)["weights_rejected"]
         assert _wait(
             lambda: (
-                bus.net.session.put(KEYS.weights(), _weights(10**9, 9), **put),
+                bus.session.put(KEYS.weights(), _weights(10**9, 9), **put),
                 time.sleep(0.3),
                 _counters(status)["weights_rejected"] > n,
             )[-1],
@@ -183,7 +183,7 @@ def test_actor_follows_weights_rejects_garbage_and_counts_exactly(bus: Bus, tmp_
         assert _counters(status)["weights_version"] == 2
         assert _wait(
             lambda: (
-                bus.net.session.put(KEYS.weights(), _weights(3, 3), **put),
+                bus.session.put(KEYS.weights(), _weights(3, 3), **put),
                 time.sleep(0.3),
                 _counters(status)["weights_version"] == 3,
             )[-1],
@@ -191,11 +191,11 @@ def test_actor_follows_weights_rejects_garbage_and_counts_exactly(bus: Bus, tmp_
             proc,
         ), "real version 3 not taken"
         # A learner that restarts from an older checkpoint (its token appears again): followed.
-        token = bus.net.session.liveliness().declare_token(KEYS.alive("learner", "0"))
+        token = bus.session.liveliness().declare_token(KEYS.alive("learner", "0"))
         try:
             assert _wait(
                 lambda: (
-                    bus.net.session.put(KEYS.weights(), _weights(1, 4), **put),
+                    bus.session.put(KEYS.weights(), _weights(1, 4), **put),
                     time.sleep(0.3),
                     _counters(status)["weights_version"] == 1,
                 )[-1],
@@ -296,7 +296,7 @@ def test_actor_builds_the_network_of_the_learner_table(bus: Bus, tmp_path: Path)
     net = BranchingQNet(DIMS.obs_dim, DIMS.nvec, (32,), dueling=False)
     stop = threading.Event()
     queryable = _serve(
-        bus.net.session,
+        bus.session,
         KEYS.weights(),
         encode(Weights(7, {k: v.clone() for k, v in net.state_dict().items()}, "l0")),
         stop,
@@ -353,7 +353,7 @@ def test_two_actors_started_at_once_without_ids_take_distinct_ones(bus: Bus, tmp
 
 
 def test_actor_refuses_an_id_another_live_actor_holds(bus: Bus, tmp_path: Path) -> None:
-    holder = bus.net.session.liveliness().declare_token(KEYS.claim("actor", "4", "someoneelse"))
+    holder = bus.session.liveliness().declare_token(KEYS.claim("actor", "4", "someoneelse"))
     proc, _ = bus.actor(tmp_path, "--id", "4", "--max-steps", "5", "--weights-timeout-s", "0")
     out = proc.communicate(timeout=90)[0].decode()
     assert proc.returncode == 2 and "actor id 4 is held by another live actor" in out

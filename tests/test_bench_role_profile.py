@@ -15,7 +15,7 @@ _spec.loader.exec_module(role_profile)
 RAW = """\
 thread (101): MainThread;main (deploy/cli.py:66);LearnerRole.run (learner/service.py:330);Learner.update (learner/loss.py:170);Tensor.backward (torch/_tensor.py:623) 30
 thread (101): MainThread;main (deploy/cli.py:66);LearnerRole.run (learner/service.py:330);Learner.update (learner/loss.py:168);BranchingQNet.q_values (policy/network.py:86);Module._call_impl (torch/nn/modules/module.py:1794) 15
-thread (101): MainThread;main (risnoma/deploy/cli.py:66);decode (risnoma/bus/codec.py:200) 5
+thread (101): MainThread;main (risnoma/deploy/cli.py:66);decode (risnoma/bus/wire/codec.py:200) 5
 thread (102): Thread-1 (pyo3-closure);Thread.run (threading.py:982);Queue.put (queue.py:133) 10
 thread (101): MainThread 7
 not a stack line

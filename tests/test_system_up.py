@@ -462,16 +462,20 @@ def test_a_killed_router_is_restarted_and_every_role_reconnects(tmp_path):
     endpoint, every role's client session reconnects by itself, the actors re-send what the replay
     had not acknowledged, the learner trains on; every transition sent is stored once, none
     acknowledged is lost, and the run reports exactly that crash (exit 1)."""
-    run = f"rtr{os.getpid()}"
-    proc = _up(tmp_path, run, "--actors", "2", "--minutes", "8", "--no-predictor", "--no-view")
+    run, port = f"rtr{os.getpid()}", free_port()
+    proc = _up(tmp_path, run, "--actors", "2", "--minutes", "8", "--no-predictor", "--no-view", port=port)
     status = tmp_path / run / "status"
 
-    def router_pids() -> list[int]:
-        return [
-            pid
-            for pid in _processes_with(run)
-            if b"router" in Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").split()[2:4]
-        ]
+    def router_pids() -> list[int]:  # the router's command line names its endpoint after --listen, not the run
+        listen = f"--listen tcp/127.0.0.1:{port}".encode()
+        found = []
+        for pid in _processes_with(f"127.0.0.1:{port}"):
+            try:
+                if listen in Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" "):
+                    found.append(pid)
+            except OSError:
+                pass
+        return found
 
     def script() -> None:
         _wait_for(proc, "learner updates", lambda: _counter(status, "learner-0.1", "updates") > 50)
