@@ -142,6 +142,28 @@ class ReproduceConfig:
     """print the points of the profile (done or not) and their time estimate; run nothing."""
 
 
+def settings_digest(kind: str) -> str:
+    """A short digest of the settings a learned point's result depends on beyond its params: for
+    `up` the [actor], [learner], [replay] and [learner_service] tables of deploy/local.toml, for
+    `train` the single-process trainer's defaults. It is part of the point's spec, so a point
+    learned under other defaults (demonstrations switched on, say) is run again, not read back."""
+    import dataclasses
+    import hashlib
+    import tomllib
+
+    if kind == "up":
+        from risnoma.deploy.up import DEFAULT_CONFIG
+
+        with open(DEFAULT_CONFIG, "rb") as f:
+            config = tomllib.load(f)
+        doc: Any = {k: config.get(k, {}) for k in ("actor", "learner", "replay", "learner_service")}
+    else:
+        from risnoma.learner.train import TrainConfig
+
+        doc = {k: v for k, v in dataclasses.asdict(TrainConfig()).items() if k not in ("out", "frames", "seed")}
+    return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()[:12]
+
+
 def plan_points(profile: Profile) -> list[Point]:
     """Every point of a profile, in the order they are run (candidates first: the others read them)."""
     e = profile.eval_sets
@@ -156,6 +178,7 @@ def plan_points(profile: Profile) -> list[Point]:
                 )
             )
     per_frame = 1 / 750  # seconds per room step of the single-process trainer (one core, measured here)
+    train_settings, up_settings = settings_digest("train"), settings_digest("up")
     for algo in ALGOS if profile.name != "smoke" else ("d3qn", "dqn"):
         for seed in profile.seeds:
             pts.append(
@@ -168,6 +191,7 @@ def plan_points(profile: Profile) -> list[Point]:
                         "seed": seed,
                         "frames": profile.frames,
                         "sets": e,
+                        "settings": train_settings,
                     },
                     estimate_s=profile.frames * per_frame + 10,
                 )
@@ -184,6 +208,7 @@ def plan_points(profile: Profile) -> list[Point]:
                             "seed": 0,
                             "frames": profile.frames,
                             "sets": e,
+                            "settings": train_settings,
                         },
                         estimate_s=profile.frames * per_frame + 10,
                     )
@@ -217,6 +242,7 @@ def plan_points(profile: Profile) -> list[Point]:
                     "budget": list(profile.up_budget),
                     "sets": e,
                     "orders": scheme == "RIS-NOMA",
+                    "settings": up_settings,
                 },
                 cores=2,
                 estimate_s=profile.up_estimate_s,

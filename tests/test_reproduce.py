@@ -17,7 +17,7 @@ import pytest
 
 from risnoma.experiments.points import Point
 from risnoma.experiments.report import convergence_episode
-from risnoma.experiments.reproduce import PROFILES, plan_points
+from risnoma.experiments.reproduce import PROFILES, plan_points, settings_digest
 from risnoma.experiments.store import Store
 
 pytestmark = pytest.mark.xdist_group("processes")  # starts processes: all such tests share one worker
@@ -180,3 +180,24 @@ def test_a_training_point_run_again_starts_its_curve_afresh(tmp_path) -> None:
     first = run_point(point, tmp_path)["result"]["curve"]["episode"]
     again = run_point(point, tmp_path)["result"]["curve"]["episode"]
     assert first == again == list(range(1, len(first) + 1)) and first
+
+
+def test_a_learned_point_is_not_read_back_under_other_default_settings(tmp_path, monkeypatch) -> None:
+    """`up` and `train` points carry a digest of the defaults they learn under (deploy/local.toml's
+    role tables, the trainer's defaults): a point stored under other defaults is run again."""
+    import risnoma.deploy.up as up_module
+
+    points = plan_points(PROFILES["smoke"])
+    up = next(p for p in points if p.kind == "up")
+    train = next(p for p in points if p.kind == "train")
+    assert up.params["settings"] == settings_digest("up") and train.params["settings"] == settings_digest("train")
+    store = Store(tmp_path / "out")
+    store.put({"id": up.id, **up.spec(), "result": {}})
+    assert store.get(up) is not None
+    changed = tmp_path / "local.toml"
+    text = up_module.DEFAULT_CONFIG.read_text()
+    assert "demo_envs = 4" in text
+    changed.write_text(text.replace("demo_envs = 4", "demo_envs = 0"))
+    monkeypatch.setattr(up_module, "DEFAULT_CONFIG", changed)
+    again = next(p for p in plan_points(PROFILES["smoke"]) if p.id == up.id)
+    assert again.params["settings"] != up.params["settings"] and store.get(again) is None
