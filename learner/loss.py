@@ -167,6 +167,7 @@ class Learner:
         """`DQNLoss`'s loss on `batch` and the TD error [B] (chosen - target, detached); with
         `demo_weight` > 0 and demonstrations in the batch, plus that times `margin_loss`."""
         values, chosen, target = self._values_chosen_target(batch)
+        self.last_margin = None
         per_item = distance_loss(chosen, target, self.cfg.loss_function)
         weights = batch.get("priority_weight", None)
         loss = per_item.mean() if weights is None else (per_item * weights).sum() / weights.sum()

@@ -13,7 +13,6 @@ from __future__ import annotations
 import json
 import logging
 import queue
-import shutil
 import time
 from collections import deque
 from collections.abc import Sequence
@@ -28,6 +27,7 @@ from tensordict import TensorDictBase
 from risnoma.bus.net.keys import Keys
 from risnoma.bus.net.session import open_session_or_log
 from risnoma.bus.role.core import Every, Inbox, Rejects, Role
+from risnoma.bus.role.files import free_bytes
 from risnoma.bus.role.options import RoleOptions, parse_role_args, room_table
 from risnoma.bus.role.process import STOP_DEADLINE_S, setup_process
 from risnoma.bus.wire.codec import BusDecodeError, decode, encode
@@ -88,13 +88,6 @@ class Args(RoleOptions):
 
     learner: LearnerConfig = field(default_factory=LearnerConfig)
     learner_service: LearnerServiceConfig = field(default_factory=LearnerServiceConfig)
-
-
-def _free_bytes(folder: Path) -> int | str:
-    try:
-        return shutil.disk_usage(folder).free
-    except OSError:
-        return "unknown"
 
 
 def to_loss_batch(msg: SampleBatch) -> TensorDictBase:
@@ -340,7 +333,7 @@ class LearnerRole:
                     "checkpoint to %s failed: %s (%s bytes free); the previous one stays, training goes on",
                     path,
                     exc.strerror or exc,
-                    _free_bytes(path.parent),
+                    free_bytes(path.parent),
                 )
             self.counters["checkpoint_failures"] += 1
             self.counters["checkpoint_error"] = f"{path}: {exc.strerror or exc}"

@@ -18,7 +18,6 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
-import shutil
 import struct
 import time
 import zlib
@@ -118,16 +117,12 @@ class DurableLog:
     def _failed(self, exc: OSError) -> None:
         path = self._path(self.index)
         if self.error is None:
-            try:
-                free: int | str = shutil.disk_usage(self.folder).free
-            except OSError:
-                free = "unknown"
             log.error(
                 "replay log %s: %s (%s bytes free): %d record(s) held in memory, nothing new acknowledged "
                 "until it writes again (retrying every %g s)",
                 path,
                 exc.strerror or exc,
-                free,
+                files.free_bytes(self.folder),
                 len(self._pending),
                 self._retry_s,
             )

@@ -26,6 +26,15 @@ def crash_point(step: str) -> None:
     """A named step of a durable write (a no-op: tests replace it to crash there)."""
 
 
+def free_bytes(folder: Path) -> int | str:
+    """Bytes free on the file system of `folder` ("unknown" when it cannot be read), for errors
+    that say why a write failed."""
+    try:
+        return shutil.disk_usage(folder).free
+    except OSError:
+        return "unknown"
+
+
 def fsync_dir(folder: Path) -> None:
     """fsync the directory `folder`: what was created, renamed or deleted in it is durable."""
     fd = os.open(folder, os.O_RDONLY | os.O_DIRECTORY)
@@ -62,4 +71,4 @@ def swap_in(tmp: Path, path: Path, old: Path) -> None:
     crash_point("old removed")
 
 
-__all__ = ["crash_point", "fsync_dir", "write_durable", "swap_in"]
+__all__ = ["crash_point", "free_bytes", "fsync_dir", "write_durable", "swap_in"]

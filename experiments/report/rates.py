@@ -277,15 +277,8 @@ def sum_rate_section(rep: Report) -> None:
         order_ok = [
             value("RIS-NOMA", k, "rate-aware") >= value(s, k, "rate-aware")
             for k in ks
-            for s in (
-                "RIS-NOMA-2bit",
-                "RIS-NOMA-1bit",
-                "RIS-Random-NOMA",
-                "RIS-Fix-NOMA",
-                "RIS-OMA",
-                "Without-RIS-NOMA",
-                "Without-RIS-OMA",
-            )
+            for s in SCHEMES
+            if s != "RIS-NOMA"
         ]
         verdicts.append(
             (
