@@ -88,6 +88,7 @@ class Actor:
         self.keys = Keys(args.bus.run)
         self.nvec = tuple(room.nvec)
         self.gamma = lcfg.gamma if self.cfg.gamma is None else self.cfg.gamma
+        self.demo_priority = lcfg.demo_priority  # DQfD's bonus on the demonstrations' initial priorities
         torch.manual_seed(self.cfg.seed + index)
         self.device = resolve_device(self.cfg.device)
         self.net = BranchingQNet(room.obs_dim, self.nvec, lcfg.hidden, dueling=lcfg.dueling).to(self.device)
@@ -341,7 +342,7 @@ class Actor:
 
     def _demo_step(self, demos: DemoRooms) -> None:
         """One step of the demonstration rooms; their transitions (flagged `demo`, priorities under
-        the acting network, this weights version) join the accumulator."""
+        the acting network plus `[learner] demo_priority`, this weights version) join the accumulator."""
         out = demos.step()
         nxt = out["next"].to(self.device)
         values = self.net(out["observation"].to(self.device), out["action_mask"].to(self.device))
@@ -350,6 +351,7 @@ class Actor:
         priority = initial_priorities(
             values, action, nxt["reward"], nxt["terminated"], next_values, self.nvec, self.gamma
         )
+        priority = priority + self.demo_priority
         step = as_transitions(out, STEP_FIELDS)
         step.set("priority", priority.to("cpu"))
         step.set("weights_version", torch.full((demos.n,), self.version, dtype=torch.int64))

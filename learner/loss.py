@@ -177,6 +177,13 @@ class Learner:
             loss = loss + self.cfg.demo_weight * self.last_margin
         return loss, (chosen - target).detach()
 
+    def with_demo_bonus(self, priority: torch.Tensor, demo: torch.Tensor | None) -> torch.Tensor:
+        """`priority` [B] plus `LearnerConfig.demo_priority` on the demonstrations (`demo` [B] bool, or
+        None: no demonstrations)."""
+        if demo is None or self.cfg.demo_priority == 0:
+            return priority
+        return priority + self.cfg.demo_priority * demo.reshape(priority.shape).to(priority.dtype)
+
     @torch.no_grad()
     def priorities(self, batch: TensorDictBase) -> torch.Tensor:
         """|TD error| [B] of `batch` under the current networks, without a gradient step (what an
@@ -186,7 +193,7 @@ class Learner:
 
     def update(self, batch: TensorDictBase) -> dict[str, float]:
         """One gradient step on `batch`; writes "td_error" (torchrl's: the squared TD error, [B, 1])
-        and "priority" (|TD error|, [B]) into it.
+        and "priority" (|TD error|, plus `demo_priority` on demonstrations, [B]) into it.
 
         Returns:
             metrics: loss, mean |TD error|, gradient norm (before clipping).
@@ -204,7 +211,9 @@ class Learner:
         self.updates += 1
         td_abs = td.abs()
         batch.set("td_error", td.square().unsqueeze(-1).to(batch.device))
-        batch.set(PRIORITY_KEY, td_abs.reshape(batch.shape).to(batch.device))
+        batch.set(
+            PRIORITY_KEY, self.with_demo_bonus(td_abs, work.get(DEMO_KEY, None)).reshape(batch.shape).to(batch.device)
+        )
         out = {"loss": float(loss.detach()), "td_abs": float(td_abs.mean()), "grad_norm": float(grad_norm)}
         if self.last_margin is not None:
             out["margin_loss"] = float(self.last_margin.detach())

@@ -60,6 +60,10 @@ class LearnerConfig:
     demo_margin: float = 0.8
     """DQfD's margin: per branch, each choice other than the demonstrator's must score at least this
     much below it (the paper's 0.8)"""
+    demo_priority: float = 0.0
+    """DQfD's demonstration priority bonus (epsilon_d - epsilon_a): added to every demonstration's
+    priority, its initial one (the actors') and each written back after an update, so the replay
+    samples demonstrations more often than their TD errors alone would; 0: off"""
 
     def __post_init__(self) -> None:
         hints = typing.get_type_hints(type(self))
@@ -71,8 +75,9 @@ class LearnerConfig:
                 )
         if not 0.0 < self.gamma < 1.0:
             raise ValueError(f"gamma must lie in (0, 1), got {self.gamma}")
-        if self.demo_weight < 0 or self.demo_margin < 0:
-            raise ValueError(f"demo_weight and demo_margin must be >= 0, got {self.demo_weight}, {self.demo_margin}")
+        for name in ("demo_weight", "demo_margin", "demo_priority"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not self.hidden:
             raise ValueError("hidden must name at least one trunk layer")
 

@@ -260,9 +260,14 @@ def test_actor_without_learner_or_predictor_runs_to_max_steps(bus: Bus, tmp_path
 
 def test_actor_demonstration_rooms_send_flagged_planner_transitions(bus: Bus, tmp_path: Path) -> None:
     """`--demo-envs 2` beside 4 rooms: every step adds 2 transitions flagged `demo`, in the same
-    batches, counted apart; the actor's own rooms' transitions stay unflagged."""
+    batches, counted apart, their initial priorities raised by `[learner] demo_priority`; the
+    actor's own rooms' transitions stay unflagged."""
+    config = tmp_path / "system.toml"
+    config.write_text("[learner]\ndemo_priority = 10000.0\n")
     proc, status = bus.actor(
         tmp_path,
+        "--config",
+        str(config),
         "--demo-envs",
         "2",
         "--max-steps",
@@ -283,6 +288,8 @@ def test_actor_demonstration_rooms_send_flagged_planner_transitions(bus: Bus, tm
     batches = _decoded(bus.samples)
     assert sum(int(b.data["demo"].sum()) for b in batches) == 40
     assert sum(int((~b.data["demo"]).sum()) for b in batches) == 80
+    assert all(bool((b.data["priority"][b.data["demo"]] >= 1e4).all()) for b in batches)
+    assert all(bool((b.data["priority"][~b.data["demo"]] < 1e4).all()) for b in batches)
     assert "(+2 of demonstrations)" in out
 
 

@@ -193,7 +193,24 @@ def test_the_margin_loss_teaches_the_demonstrated_action() -> None:
     assert torch.equal(greedy.bool(), batch["action"].bool())
 
 
-@pytest.mark.parametrize("field", ["demo_weight", "demo_margin"])
+def test_demonstrations_priority_bonus_is_added_to_their_priorities_only() -> None:
+    """`demo_priority` (DQfD's epsilon_d): the priorities an update writes back are |TD error| on
+    the agent's rows and |TD error| + bonus on the demonstrations'."""
+    batch = _two_transitions()
+    batch["demo"] = torch.tensor([True, False])
+    plain = Learner(LearnerConfig(hidden=(8,), demo_priority=0.0), 4, NVEC, seed=3)
+    bonus = Learner(LearnerConfig(hidden=(8,), demo_priority=1.5), 4, NVEC, seed=3)
+    a, b = batch.clone(), batch.clone()
+    plain.update(a)
+    bonus.update(b)
+    torch.testing.assert_close(b["priority"], a["priority"] + torch.tensor([1.5, 0.0]))
+    no_flag = batch.clone().exclude("demo")
+    bonus2 = Learner(LearnerConfig(hidden=(8,), demo_priority=1.5), 4, NVEC, seed=3)
+    bonus2.update(no_flag)
+    torch.testing.assert_close(no_flag["priority"], a["priority"])  # no flag, no bonus
+
+
+@pytest.mark.parametrize("field", ["demo_weight", "demo_margin", "demo_priority"])
 def test_negative_demo_settings_are_refused(field: str) -> None:
     with pytest.raises(ValueError, match=field):
         LearnerConfig(**{field: -0.1})
