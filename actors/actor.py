@@ -17,7 +17,10 @@ One process, one loop:
 - output: `TransitionBatch`es of exactly `batch` transitions on `transitions/<id>`; every
   transition carries the weights version that chose it (-1 = random initial weights). Metrics go
   to `metrics/actor/<id>`, counters to the status file after every publish.
-- stop (SIGINT/SIGTERM or `max_steps`): an unfinished batch is dropped (never counted as sent),
+- n-step returns (`[learner] n_steps` = n > 1, `policy.nstep`): a step leaves n steps later, as
+  the transition of its return over the next n steps (fewer at an episode's end).
+- stop (SIGINT/SIGTERM or `max_steps`): an unfinished batch and the steps still in the n-step
+  windows are dropped (never counted as sent, counted in `dropped_transitions`),
   final metrics and status are written, everything is undeclared, and the session lingers briefly
   so queued messages leave before it closes.
 """
@@ -49,10 +52,11 @@ from risnoma.bus.role.options import ConfigFileError, RoleOptions, from_table, p
 from risnoma.bus.role.process import STOP_DEADLINE_S, setup_process
 from risnoma.bus.wire.codec import BusDecodeError, decode, encode
 from risnoma.bus.wire.messages import Ack, Endpoints, TransitionBatch, Weights
-from risnoma.bus.wire.transition import DEMO_KEY, STEP_FIELDS, as_transitions
+from risnoma.bus.wire.transition import DEMO_KEY, STEP_FIELDS, STEPS_KEY, as_transitions
 from risnoma.policy.config import LearnerConfig
 from risnoma.policy.device import resolve_device
 from risnoma.policy.network import BranchingQNet, make_explore_policy, make_q_policy
+from risnoma.policy.nstep import NStepReturns
 from risnoma.policy.priorities import apex_epsilon, initial_priorities
 from risnoma.policy.room_config import ConfigError, RoomConfig
 
@@ -89,6 +93,9 @@ class Actor:
         self.nvec = tuple(room.nvec)
         self.gamma = lcfg.gamma if self.cfg.gamma is None else self.cfg.gamma
         self.demo_priority = lcfg.demo_priority  # DQfD's bonus on the demonstrations' initial priorities
+        # n-step returns (`[learner] n_steps`): each room's steps wait n steps for their return
+        self.nstep = NStepReturns(lcfg.n_steps, self.gamma)
+        self.demo_nstep = NStepReturns(lcfg.n_steps, self.gamma)
         torch.manual_seed(self.cfg.seed + index)
         self.device = resolve_device(self.cfg.device)
         self.net = BranchingQNet(room.obs_dim, self.nvec, lcfg.hidden, dueling=lcfg.dueling).to(self.device)
@@ -317,23 +324,12 @@ class Actor:
     def _step(self, td: TensorDictBase) -> TensorDictBase:
         td = self.policy(td)
         out, td = self.env.step_and_maybe_reset(td)
-        nxt = out["next"]
-        next_values = self.net(nxt["observation"], nxt["action_mask"])
-        b = self.cfg.envs
+        self.counts["env_steps"] += self.cfg.envs
+        self.episodes.update(out["next", "sum_rate"], out["next", "done"])
         # The step's TensorDict, cut to a transition's keys (bus.wire.transition), is what travels.
         step = as_transitions(out, STEP_FIELDS)
-        step.set(
-            "priority",
-            initial_priorities(
-                out["action_value"], out["action"], nxt["reward"], nxt["terminated"], next_values, self.nvec, self.gamma
-            ),
-        )
-        step.set("weights_version", torch.full((b,), self.version, dtype=torch.int64, device=self.device))
-        step.set(DEMO_KEY, torch.zeros(b, dtype=torch.bool, device=self.device))
-        self.acc.add(step.to("cpu"))  # what travels is encoded from host memory (a no-op on the CPU)
-        self.versions.add(self.version)
-        self.counts["env_steps"] += b
-        self.episodes.update(nxt["sum_rate"], nxt["done"])
+        step.set("action_value", out["action_value"])
+        self._add(self.nstep(self._versioned(step)), demo=False)
         if self.demos is not None:
             self._demo_step(self.demos)
         for fields in self.acc.pop_ready():
@@ -342,22 +338,36 @@ class Actor:
 
     def _demo_step(self, demos: DemoRooms) -> None:
         """One step of the demonstration rooms; their transitions (flagged `demo`, priorities under
-        the acting network plus `[learner] demo_priority`, this weights version) join the accumulator."""
+        the acting network plus `[learner] demo_priority`) join the accumulator."""
         out = demos.step()
-        nxt = out["next"].to(self.device)
-        values = self.net(out["observation"].to(self.device), out["action_mask"].to(self.device))
+        step = as_transitions(out, STEP_FIELDS).to(self.device)
+        step.set("action_value", self.net(step["observation"], step["action_mask"]))
+        self._add(self.demo_nstep(self._versioned(step)), demo=True)
+
+    def _versioned(self, step: TensorDictBase) -> TensorDictBase:
+        """`step` with the weights version that chose its actions (kept through the n-step window)."""
+        b = int(step.batch_size[0])
+        step.set("weights_version", torch.full((b,), self.version, dtype=torch.int64, device=step.device))
+        self.versions.add(self.version)
+        return step
+
+    def _add(self, ready: TensorDictBase | None, demo: bool) -> None:
+        """Ready (n-step) transitions [B] into the accumulator: their Ape-X initial priorities
+        under the acting network (gamma ** k bootstraps) and the `demo` flag."""
+        if ready is None:  # the n-step window is still filling
+            return
+        nxt = ready["next"]
         next_values = self.net(nxt["observation"], nxt["action_mask"])
-        action = out["action"].to(self.device)
+        gamma = self.gamma ** ready[STEPS_KEY].to(torch.float32)
         priority = initial_priorities(
-            values, action, nxt["reward"], nxt["terminated"], next_values, self.nvec, self.gamma
+            ready.pop("action_value"), ready["action"], nxt["reward"], nxt["terminated"], next_values, self.nvec, gamma
         )
-        priority = priority + self.demo_priority
-        step = as_transitions(out, STEP_FIELDS)
-        step.set("priority", priority.to("cpu"))
-        step.set("weights_version", torch.full((demos.n,), self.version, dtype=torch.int64))
-        step.set(DEMO_KEY, torch.ones(demos.n, dtype=torch.bool))
-        self.acc.add(step)
-        self.counts["demo_transitions"] += demos.n
+        b = int(ready.batch_size[0])
+        ready.set("priority", priority + self.demo_priority if demo else priority)
+        ready.set(DEMO_KEY, torch.full((b,), demo, dtype=torch.bool, device=ready.device))
+        self.acc.add(ready.to("cpu"))  # what travels is encoded from host memory (a no-op on the CPU)
+        if demo:
+            self.counts["demo_transitions"] += b
 
     def run(self) -> int:
         """Declare everything, act until stopped or `max_steps`, shut down cleanly; returns 0."""
@@ -406,19 +416,22 @@ class Actor:
                     last_steps = self.counts["env_steps"]
                     self._metrics()
                     role.write_status(self.counters())
-            self.counts["dropped_transitions"] = self.acc.pending
+            # Unsent at a stop: the unfinished batch, and the steps still in the n-step windows.
+            unfinished = self.nstep.pending * cfg.envs + self.demo_nstep.pending * cfg.demo_envs
+            self.counts["dropped_transitions"] = self.acc.pending + unfinished
             # What is published is acknowledged before we go (when a replay acknowledges at all).
             self._deliver_until(lambda: not (len(self.outbox) and self._acks_seen), cfg.ack_wait_s, interruptible=False)
             if len(self.outbox):
                 log.warning("stopping with %d batch(es) the replay has not acknowledged", len(self.outbox))
             why = "stop signal" if self.stop.is_set() else f"max_steps={cfg.max_steps}"
             log.info(
-                "stopping (%s): sent %d transitions in %d batches, dropped %d unfinished, %d episodes, "
+                "stopping (%s): sent %d transitions in %d batches, dropped %d unfinished (batch, n-step windows), "
+                "%d episodes, "
                 "weights versions %s, recent sum-rate %.4g",
                 why,
                 self.counts["sent_transitions"],
                 self.counts["sent_batches"],
-                self.acc.pending,
+                self.counts["dropped_transitions"],
                 self.episodes.episodes,
                 sorted(self.versions),
                 self.episodes.recent_mean(),

@@ -72,6 +72,7 @@ def transition_batch(
             "priority": torch.rand(batch, generator=g) + 0.1,
             "weights_version": torch.full((batch,), 3, dtype=torch.int64),
             "demo": torch.zeros(batch, dtype=torch.bool),
+            "steps_to_next_obs": torch.ones(batch, dtype=torch.int64),
         },
         batch_size=[batch],
     )

@@ -38,7 +38,7 @@ from torchrl.objectives import DQNLoss, HardUpdate, SoftUpdate, ValueEstimators
 from torchrl.objectives.utils import distance_loss
 from torchrl.objectives.value.functional import td0_return_estimate
 
-from risnoma.bus.wire.transition import DEMO_KEY, PRIORITY_KEY
+from risnoma.bus.wire.transition import DEMO_KEY, PRIORITY_KEY, STEPS_KEY
 from risnoma.policy.config import LearnerConfig
 from risnoma.policy.network import MASKED_VALUE, BranchArgmax, BranchingQNet, make_q_policy
 
@@ -128,8 +128,9 @@ class Learner:
 
     def chosen_and_target(self, batch: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
         """`DQNLoss`'s two sides on `batch` (on the learner's device): the chosen joint Q [B] (with
-        its gradient) and its TD(0) target [B] (without): r + gamma (1 - terminated) V', V' the
-        target network's value at the online (double) or its own (plain) per-branch argmax."""
+        its gradient) and its TD target [B] (without): r + gamma^k (1 - terminated) V', V' the
+        target network's value at the online (double) or its own (plain) per-branch argmax, k the
+        transition's "steps_to_next_obs" (n-step returns; 1 when absent)."""
         _, chosen, target = self._values_chosen_target(batch)
         return chosen, target
 
@@ -147,7 +148,9 @@ class Learner:
             terminated = nxt.get("terminated", None)
             if terminated is None:  # torchrl's default: "done" stands for it
                 terminated = nxt.get("done")
-            target = td0_return_estimate(self._gamma, next_value, reward, terminated).squeeze(-1)
+            steps = batch.get(STEPS_KEY, None)  # n-step transitions bootstrap with gamma ** k
+            gamma = self._gamma if steps is None else self._gamma ** steps.reshape(reward.shape).to(reward.dtype)
+            target = td0_return_estimate(gamma, next_value, reward, terminated).squeeze(-1)
         return values, chosen, target
 
     def margin_loss(self, values: torch.Tensor, action: torch.Tensor, demo: torch.Tensor) -> torch.Tensor:

@@ -38,6 +38,7 @@ from risnoma.learner.metrics import CsvLog, EpisodeTracker, close_loggers, log_s
 from risnoma.learner.progress import TrainProgress
 from risnoma.policy.config import ExploreMode, LearnerConfig
 from risnoma.policy.network import make_explore_policy
+from risnoma.policy.nstep import NStepReturns
 from risnoma.replay.buffer import make_buffer
 from risnoma.replay.config import ReplayConfig
 
@@ -237,6 +238,8 @@ def train(cfg: TrainConfig, room: RoomConfig, stop: threading.Event | None = Non
         learner.policy, env.action_spec, cfg.eps_start, cfg.eps_end, anneal, mode=cfg.explore
     )
     buffer = make_buffer(cfg.replay, seed=cfg.seed + counters["updates"])
+    nstep = NStepReturns(cfg.learner.n_steps, cfg.learner.gamma)  # n-step returns ([learner] n_steps)
+    demo_nstep = NStepReturns(cfg.learner.n_steps, cfg.learner.gamma)
     collector = Collector(
         env,
         explore,
@@ -284,11 +287,17 @@ def train(cfg: TrainConfig, room: RoomConfig, stop: threading.Event | None = Non
                     episodes_csv.write({"episode": counters["episodes"], "frames": counters["frames"], **ep})
                 # Only a transition's keys cross into the buffer (the collector also carries values,
                 # ids...), in the dtypes the distributed replay stores them in (bus.wire.transition).
-                batch = as_transitions(batch.reshape(-1), STEP_FIELDS)
+                # Step by step (time is the collector batch's last dimension) through the n-step window.
+                steps = as_transitions(batch, STEP_FIELDS)
+                ready = [r for t in range(steps.shape[-1]) if (r := nstep(steps[..., t])) is not None]
                 if demos is not None:  # the planner's rooms as many steps, flagged (frames count the learner's rooms)
-                    batch.set(DEMO_KEY, torch.zeros(batch.shape, dtype=torch.bool))
-                    buffer.extend(demos.transitions(cfg.steps_per_batch))
-                buffer.extend(batch)
+                    demo_batch = demos.transitions(cfg.steps_per_batch, demo_nstep)
+                    if demo_batch is not None:
+                        buffer.extend(demo_batch)
+                    for r in ready:
+                        r.set(DEMO_KEY, torch.zeros(r.shape, dtype=torch.bool))
+                if ready:
+                    buffer.extend(torch.cat(ready))
                 counters["frames"] += batch.numel()
                 counters["batches"] += 1
                 egreedy.eps.fill_(

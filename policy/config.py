@@ -12,6 +12,8 @@ import typing
 from dataclasses import dataclass, fields
 from typing import Literal
 
+from risnoma.bus.wire.transition import MAX_STEPS
+
 Algo = Literal["d3qn", "double", "dueling", "dqn"]
 # how actors and the single-process trainer explore (`policy.network.make_explore_policy`)
 ExploreMode = Literal["joint", "branch"]
@@ -37,7 +39,12 @@ class LearnerConfig:
     lr: float = 5e-4
     """Adam learning rate"""
     gamma: float = 0.9
-    """discount factor of the TD(0) target (the paper's 0.9)"""
+    """discount factor of the TD target (the paper's 0.9)"""
+    n_steps: int = 1
+    """n-step returns (Ape-X: 3): each transition's reward is the discounted sum of the next n
+    rewards (fewer where the episode ends), its target bootstraps with gamma ** k from the state k
+    steps on (`policy.nstep`, torchrl's MultiStepTransform, where transitions are made: the
+    actors, `risnoma train`); 1: the paper's one-step TD target"""
     loss_function: Literal["l2", "smooth_l1", "l1"] = "smooth_l1"
     """distance between the chosen joint Q and its target"""
     grad_clip: float = 10.0
@@ -78,6 +85,8 @@ class LearnerConfig:
         for name in ("demo_weight", "demo_margin", "demo_priority"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if not 1 <= self.n_steps <= MAX_STEPS:
+            raise ValueError(f"n_steps must lie in [1, {MAX_STEPS}], got {self.n_steps}")
         if not self.hidden:
             raise ValueError("hidden must name at least one trunk layer")
 

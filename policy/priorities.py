@@ -40,7 +40,7 @@ def initial_priorities(
     terminated: Tensor,
     next_values: Tensor,
     nvec: Sequence[int],
-    gamma: float,
+    gamma: float | Tensor,
 ) -> Tensor:
     """Ape-X initial priorities |r + gamma (1 - terminated) max_a' Q(s', a') - Q(s, a)|, >= 1e-6.
 
@@ -51,7 +51,7 @@ def initial_priorities(
         terminated: [B] or [B, 1] bool: no bootstrap from a true terminal state.
         next_values: [B, sum(nvec)] masked per-branch values at s' (masked entries very negative).
         nvec: branch sizes.
-        gamma: discount.
+        gamma: discount: a float, or [B] (gamma ** k for n-step transitions).
 
     Returns:
         [B] float32 priorities. Joint Q(s, a) is the sum of the chosen per-branch values, and

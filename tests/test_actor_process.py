@@ -259,11 +259,12 @@ def test_actor_without_learner_or_predictor_runs_to_max_steps(bus: Bus, tmp_path
 
 
 def test_actor_demonstration_rooms_send_flagged_planner_transitions(bus: Bus, tmp_path: Path) -> None:
-    """`--demo-envs 2` beside 4 rooms: every step adds 2 transitions flagged `demo`, in the same
-    batches, counted apart, their initial priorities raised by `[learner] demo_priority`; the
-    actor's own rooms' transitions stay unflagged."""
+    """`--demo-envs 2` beside 4 rooms, `[learner] n_steps = 3`: every step adds 2 transitions
+    flagged `demo`, in the same batches, counted apart, their initial priorities raised by
+    `[learner] demo_priority`; the actor's own rooms' transitions stay unflagged; transitions span
+    up to 3 steps."""
     config = tmp_path / "system.toml"
-    config.write_text("[learner]\ndemo_priority = 10000.0\n")
+    config.write_text("[learner]\ndemo_priority = 10000.0\nn_steps = 3\n")
     proc, status = bus.actor(
         tmp_path,
         "--config",
@@ -282,12 +283,14 @@ def test_actor_demonstration_rooms_send_flagged_planner_transitions(bus: Bus, tm
     out = proc.communicate(timeout=90)[0].decode()
     assert proc.returncode == 0, out
     c = read_status(status)["counters"]  # type: ignore[index]
-    assert c["env_steps"] == 80 and c["demo_transitions"] == 40, c
-    assert c["sent_transitions"] == 120 and c["dropped_transitions"] == 0
+    # n_steps 3: each room's last 3 steps wait in the n-step window and are dropped at the stop
+    assert c["env_steps"] == 80 and c["demo_transitions"] == 34, c
+    assert c["sent_transitions"] == 96 and c["sent_transitions"] + c["dropped_transitions"] == 120, c  # every step
     assert _wait(lambda: len(bus.samples) >= c["sent_batches"], 10)
     batches = _decoded(bus.samples)
-    assert sum(int(b.data["demo"].sum()) for b in batches) == 40
-    assert sum(int((~b.data["demo"]).sum()) for b in batches) == 80
+    assert sum(int(b.data["demo"].sum()) for b in batches) + sum(int((~b.data["demo"]).sum()) for b in batches) == 96
+    steps = torch.cat([b.data["steps_to_next_obs"] for b in batches])
+    assert int(steps.min()) >= 1 and int(steps.max()) == 3  # k = 3 inside an episode, less at its end
     assert all(bool((b.data["priority"][b.data["demo"]] >= 1e4).all()) for b in batches)
     assert all(bool((b.data["priority"][~b.data["demo"]] < 1e4).all()) for b in batches)
     assert "(+2 of demonstrations)" in out

@@ -97,6 +97,14 @@ INVALID = {
     ),
     "no_choice_in_a_branch": (_retensor(TB, {"action": NO_CHOICE}), "action[2] has 0 choices in branch 4"),
     "zero_priority": (_retensor(TB, {"priority": torch.zeros(B)}), "priority must be > 0"),
+    "zero_steps": (
+        _retensor(TB, {"steps_to_next_obs": torch.zeros(B, dtype=torch.int64)}),
+        "steps_to_next_obs must lie in [1, 64]",
+    ),
+    "huge_steps": (
+        _retensor(TB, {"steps_to_next_obs": torch.full((B,), 2**40, dtype=torch.int64)}),
+        "steps_to_next_obs must lie in [1, 64]",
+    ),
     "terminated_not_done": (
         _retensor(
             TB,

@@ -104,9 +104,10 @@ def tls_router(tmp_path):  # type: ignore[no-untyped-def]
 
 
 def _client(endpoint: str, timeout: float = 3.0, password: str | None = None, **security: str) -> BusConfig:
-    """A client's options; a password goes through a file, as users give it (never a flag)."""
+    """A client's options; a password goes through a file, as users give it (never a flag), written
+    beside the run's CA (the test's own temporary folder)."""
     if password is not None:
-        fd, path = tempfile.mkstemp(prefix="risnoma-test-pw-")
+        fd, path = tempfile.mkstemp(prefix="password-", dir=Path(security["root_ca"]).parent)
         os.write(fd, f"{password}\n".encode())
         os.close(fd)
         security["password_file"] = path

@@ -39,6 +39,7 @@ def test_the_shipped_configuration_passes() -> None:
         ("actor", "demo_envs", -1, "demo_envs"),
         ("learner", "demo_weight", -0.5, "demo_weight"),
         ("learner", "demo_priority", -1.0, "demo_priority"),
+        ("learner", "n_steps", 0, "n_steps"),
         ("actor", "epsilons", 0.1, "epsilons"),
         ("learner", "gamma", 1.5, "gamma"),
         ("learner", "algo", "rainbow", "algo"),

@@ -90,6 +90,26 @@ def test_loss_matches_hand_computation(algo: str) -> None:
     assert loss == pytest.approx(expected, rel=1e-5)
 
 
+def test_n_step_targets_bootstrap_with_gamma_to_the_k() -> None:
+    """A transition spanning k steps ("steps_to_next_obs"): target r + gamma^k (1 - terminated) V'."""
+    cfg = LearnerConfig(algo="d3qn", hidden=(6,), gamma=0.9, loss_function="l2")
+    learner = Learner(cfg, obs_dim=4, nvec=NVEC, seed=3)
+    target = {k: v.clone() for k, v in learner.net.state_dict().items()}
+    _perturb(learner)
+    online = {k: v.clone() for k, v in learner.net.state_dict().items()}
+    batch = _two_transitions()
+    batch["next", "terminated"] = torch.zeros(2, 1, dtype=torch.bool)  # both bootstrap
+    batch["steps_to_next_obs"] = torch.tensor([3, 1])
+    _, td = learner.loss_value(batch.clone())
+    for i, k in enumerate((3, 1)):
+        taken = [int(p.argmax()) for p in batch["action"][i].split(list(NVEC))]
+        pred = _pick(_q(learner.net, online, batch["observation"][i]), taken)
+        nxt, mask = batch["next", "observation"][i], batch["next", "action_mask"][i]
+        bootstrap = _pick(_q(learner.net, target, nxt), _masked_argmax(_q(learner.net, online, nxt), mask))
+        y = float(batch["next", "reward"][i]) + 0.9**k * bootstrap
+        assert float(td[i]) == pytest.approx(pred - y, rel=1e-5)
+
+
 def test_double_and_plain_targets_differ() -> None:
     """The hand batch distinguishes the two targets (else the test above could not fail)."""
     values = {}

@@ -255,3 +255,27 @@ def test_explore_flag_is_checked(tmp_path: Path, restore_signals: None, capsys: 
     with pytest.raises(SystemExit) as exc:
         tr_main(["--explore", "greedy", "--out", str(tmp_path / "run")])
     assert exc.value.code == 2 and "greedy" in capsys.readouterr().err
+
+
+def test_n_step_returns_reach_the_updates(room: RoomConfig, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """`--n-steps 3`: the learner's rooms and the planner's go through the n-step window; the
+    batches the learner trains on hold transitions spanning 1 to 3 steps, demonstrations among them."""
+    from risnoma.learner.loss import Learner
+
+    seen: list[torch.Tensor] = []
+    demos: list[torch.Tensor] = []
+    update = Learner.update
+
+    def spy(self: Learner, batch):  # type: ignore[no-untyped-def]
+        seen.append(batch["steps_to_next_obs"].clone())
+        demos.append(batch["demo"].clone())
+        return update(self, batch)
+
+    monkeypatch.setattr(Learner, "update", spy)
+    cfg = _cfg(tmp_path / "run", frames=800, demo_envs=2)
+    cfg.learner = LearnerConfig(algo="d3qn", hidden=(128, 128), lr=1e-3, n_steps=3)
+    result = train(cfg, room)
+    assert result.counters["frames"] == 800 and seen
+    steps = torch.cat(seen)
+    assert int(steps.min()) >= 1 and int(steps.max()) == 3
+    assert bool(torch.cat(demos).any()) and not bool(torch.cat(demos).all())

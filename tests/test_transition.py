@@ -13,6 +13,7 @@ from risnoma.bus.wire.transition import STEP_FIELDS, TRANSITION_FIELDS, TRANSITI
 from risnoma.learner.loss import Learner
 from risnoma.learner.service import to_loss_batch
 from risnoma.policy.config import LearnerConfig
+from risnoma.policy.nstep import NStepReturns
 from risnoma.policy.room_config import RoomConfig
 from risnoma.replay.buffer import PrioritizedReplay
 from risnoma.replay.config import ReplayConfig
@@ -47,9 +48,13 @@ def test_a_transition_walks_from_the_env_to_the_loss_under_one_set_of_keys() -> 
     td = env.reset()
     replay = PrioritizedReplay(ReplayConfig(capacity=1000, seed=0), DIMS)
     sent = []
-    for seq in range(4):
+    nstep = NStepReturns(3, 0.9)  # the actor's n-step window (`[learner] n_steps = 3`)
+    for _ in range(7):
         out, td = env.step_and_maybe_reset(policy(td))
-        step = as_transitions(out, STEP_FIELDS)  # the actor: the step's own TensorDict, cut to the keys
+        step = nstep(as_transitions(out, STEP_FIELDS))  # the actor: the step's own TensorDict, cut to the keys
+        if step is None:
+            continue
+        seq = len(sent)
         step.set("priority", torch.rand(16) + 0.1)
         step.set("weights_version", torch.full((16,), 5, dtype=torch.int64))
         step.set("demo", torch.arange(16) % 4 == 0)
@@ -64,5 +69,6 @@ def test_a_transition_walks_from_the_env_to_the_loss_under_one_set_of_keys() -> 
         if f.name != "priority":  # a sample carries the current priority
             assert torch.equal(sample.batch.data[f.key][0], stored[f.key][row]), f.name
     learner = Learner(LearnerConfig(hidden=(16,), demo_weight=1.0), ROOM.obs_dim, ROOM.nvec)
+    assert stored["steps_to_next_obs"].min() >= 1 and stored["steps_to_next_obs"].max() <= 3
     metrics = learner.update(to_loss_batch(sample))  # DQNLoss reads the keys as they travelled
     assert torch.isfinite(torch.tensor(metrics["loss"])) and metrics["margin_loss"] >= 0

@@ -13,6 +13,7 @@ from tensordict import TensorDict, TensorDictBase
 from risnoma.actors.room.env import RoomEnv
 from risnoma.actors.room.policies import RateAwarePolicy
 from risnoma.bus.wire.transition import DEMO_KEY, STEP_FIELDS, as_transitions
+from risnoma.policy.nstep import NStepReturns
 from risnoma.policy.room_config import RoomConfig
 
 SEED_OFFSET = 7919  # their rooms' seed, apart from the agent's rooms of the same process
@@ -44,10 +45,15 @@ class DemoRooms:
         out, self._td = self.env.step_and_maybe_reset(self.policy(self._td))
         return out
 
-    def transitions(self, steps: int = 1) -> TensorDict:
+    def transitions(self, steps: int = 1, nstep: NStepReturns | None = None) -> TensorDict | None:
         """The next `steps` steps of every room as transitions (a transition's step keys, `bus.wire.
-        transition.STEP_FIELDS`) flagged `demo`: [steps * n]."""
+        transition.STEP_FIELDS`) flagged `demo`: [steps * n]; through `nstep` when given (its
+        n-step transitions, which lag it by n steps: None while its window fills)."""
         parts = [as_transitions(self.step(), STEP_FIELDS) for _ in range(steps)]
+        if nstep is not None:
+            parts = [ready for part in parts if (ready := nstep(part)) is not None]
+        if not parts:
+            return None
         batch = TensorDict.cat(parts) if len(parts) > 1 else parts[0]
         batch.set(DEMO_KEY, torch.ones(batch.shape, dtype=torch.bool))
         return batch

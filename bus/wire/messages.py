@@ -63,7 +63,7 @@ class TransitionBatch:
     """
 
     SCHEMA: ClassVar[str] = "risnoma.TransitionBatch"
-    VERSION: ClassVar[int] = 3  # 3: the "demo" flag
+    VERSION: ClassVar[int] = 4  # 3: the "demo" flag; 4: "steps_to_next_obs" (n-step returns)
 
     data: TensorDictBase
     actor_id: str
@@ -88,7 +88,7 @@ class SampleBatch:
     """
 
     SCHEMA: ClassVar[str] = "risnoma.SampleBatch"
-    VERSION: ClassVar[int] = 3  # 3: the transitions' "demo" flag
+    VERSION: ClassVar[int] = 4  # 3: the transitions' "demo" flag; 4: their "steps_to_next_obs"
 
     batch: TransitionBatch
     index: Tensor

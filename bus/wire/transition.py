@@ -18,9 +18,15 @@ checkpoint, the MCAP schema description, the single-process trainer's buffer) re
     priority                  float32  []                            actor: initial priority (> 0)
     weights_version           int64    []                            actor: weights that chose the action
     demo                      bool     []                            actor: chosen by the planner (a demonstration)
+    steps_to_next_obs         int64    []                            actor: k, the steps the return spans (n-step)
 
-`STEP_KEYS` are the first eight (what one env step gives, the single-process trainer's buffer);
-`TRANSITION_KEYS` add the three the actor computes. The action travels as bool: the env's
+With n-step returns (`[learner] n_steps` = n > 1) a transition spans k <= n env steps (k < n where
+the episode ended inside the window): next.reward is the discounted sum of their k rewards,
+next.* the state after the k-th step, and the target bootstraps with gamma ** k
+(`policy.nstep`, torchrl's `MultiStepTransform`; its key names the field). With n = 1, k = 1.
+
+`STEP_KEYS` are the first eight (what one env step gives); `TRANSITION_KEYS` add the four the
+actor computes. The action travels as bool: the env's
 `MultiOneHot` spec is int64, eight times the bytes for the same bits (`DQNLoss` casts it to float).
 A test holds this table against `RoomEnv`'s specs.
 """
@@ -79,7 +85,10 @@ TRANSITION_FIELDS: tuple[Field, ...] = STEP_FIELDS + (
     Field("priority", "float32", (), finite=True),
     Field("weights_version", "int64", ()),
     Field("demo", "bool", ()),
+    Field("steps_to_next_obs", "int64", ()),
 )
+STEPS_KEY = "steps_to_next_obs"  # k of an n-step transition (torchrl's MultiStepTransform writes this key)
+MAX_STEPS = 64  # the longest n-step window a transition may span (validation; `[learner] n_steps`)
 DEMO_KEY = (
     "demo"  # True where the rate-aware planner chose the action (`[actor] demo_envs`): DQfD's margin loss reads it
 )
@@ -123,6 +132,8 @@ def from_flat(tensors: dict[str, torch.Tensor], batch: int) -> TensorDict:
 __all__ = [
     "PRIORITY_KEY",
     "DEMO_KEY",
+    "STEPS_KEY",
+    "MAX_STEPS",
     "Field",
     "STEP_FIELDS",
     "TRANSITION_FIELDS",

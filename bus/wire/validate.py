@@ -20,7 +20,7 @@ from risnoma.bus.wire.envelope import (
     Invalid as Invalid,  # re-exported; defined torch-free (bus.wire.envelope reads envelopes)
 )
 from risnoma.bus.wire.messages import PriorityUpdate, RunDims, SampleBatch, TransitionBatch, Weights
-from risnoma.bus.wire.transition import FIELDS_BY_NAME, TRANSITION_FIELDS
+from risnoma.bus.wire.transition import FIELDS_BY_NAME, MAX_STEPS, STEPS_KEY, TRANSITION_FIELDS
 
 
 def _dtype(name: str, t: Tensor, want: torch.dtype) -> None:
@@ -97,6 +97,9 @@ def check_transition_tensors(t: Mapping[str, Tensor], dims: RunDims | None, wher
     priority = _np(t["priority"])
     if not (priority > 0).all():
         raise Invalid(f"{where}priority must be > 0 (min {priority.min():g})")
+    steps = _np(t[STEPS_KEY])
+    if steps.size and not ((steps >= 1) & (steps <= MAX_STEPS)).all():
+        raise Invalid(f"{where}{STEPS_KEY} must lie in [1, {MAX_STEPS}] (got {steps.min()}..{steps.max()})")
     if (_np(t["next.terminated"]) > _np(t["next.done"])).any():
         raise Invalid(f"{where}next.terminated is set where next.done is not")
     if dims is not None:
