@@ -50,7 +50,7 @@ def write_config(path: Path, settings: list[str], tables: dict[str, dict[str, An
 
 def train_command(config: Path, seed: int, frames: int, out: Path, *flags: str) -> list[str]:
     """The command line of `risnoma train` on `config` with this interpreter, no final evaluation and
-    no progress bar (what the benchmarks launch beside `deploy.up.up_command`)."""
+    no progress bar (what the benchmarks launch beside `deploy.up_config.up_command`)."""
     return [
         sys.executable,
         "-m",

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import tomli_w
 
-from risnoma.deploy.up import up_command
+from risnoma.deploy.up_config import up_command
 
 DEPLOY = Path(__file__).resolve().parents[1] / "deploy" / "local.toml"
 

@@ -35,7 +35,7 @@ from risnoma.bus.role.options import read_status
 from risnoma.bus.testing import free_port, small_system_config, transition_batch
 from risnoma.bus.wire.codec import encode
 from risnoma.bus.wire.messages import Ack, Demand, Endpoints, PriorityUpdate, RunDims, SampleBatch, Weights
-from risnoma.deploy.up import up_command
+from risnoma.deploy.up_config import up_command
 
 DIMS = RunDims(23, (8, 8, 8, 8, 5, 5, 5, 4, 4, 4))
 CONFIG = small_system_config(connect_timeout_s=120.0)

@@ -158,7 +158,7 @@ def run_point(mode: str, seed: int, k: int, minutes: float, args: argparse.Names
     print(f"{name}: training {minutes:g} min ...", flush=True)
     with open(log_path, "w") as log:
         if mode == "up":
-            from risnoma.deploy.up import up_command
+            from risnoma.deploy.up_config import up_command
 
             cmd = up_command(
                 config, f"lq-{name}-{os.getpid()}", folder, "--actors", "2", "--minutes", str(minutes), "--no-view"

@@ -27,7 +27,7 @@ DEPLOY = ROOT / "deploy" / "local.toml"
 
 
 def one_run(fork: bool, seconds: float, actors: int, out: Path) -> dict:
-    from risnoma.deploy.up import up_command
+    from risnoma.deploy.up_config import up_command
 
     name = f"{'fork' if fork else 'nofork'}-{int(time.time() * 1000)}"
     folder = out / name

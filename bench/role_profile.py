@@ -285,7 +285,7 @@ def main() -> int:
     args.py_spy = shutil.which("py-spy", path=f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}")
     if args.py_spy is None:
         raise SystemExit("py-spy not found: pip install -e '.[profile]' (or pip install py-spy)")
-    from risnoma.deploy.up import up_command
+    from risnoma.deploy.up_config import up_command
 
     stamp = time.strftime("%Y%m%d-%H%M%S")
     up_folder = args.out / f"up-{stamp}"

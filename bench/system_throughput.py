@@ -50,7 +50,7 @@ def single_process(seconds: float, out: Path) -> dict[str, float]:
 
 def distributed(actors: int, seconds: float, out: Path) -> dict[str, float]:
     run = f"bench{actors}-{int(time.time())}"
-    from risnoma.deploy.up import up_command
+    from risnoma.deploy.up_config import up_command
 
     cmd = up_command(
         DEPLOY, run, out / run, "--actors", str(actors), "--minutes", str(seconds / 60), "--no-predictor", "--no-view"

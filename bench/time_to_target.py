@@ -78,7 +78,7 @@ def run_one(kind: str, seed: int, actors: int, args: argparse.Namespace, out: Pa
     if kind == "single":
         cmd = train_command(config, seed, 140_000, folder, "--snapshot-every-s", str(args.snapshot_every_s))
     else:
-        from risnoma.deploy.up import up_command
+        from risnoma.deploy.up_config import up_command
 
         cmd = up_command(
             config,

@@ -14,16 +14,12 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import shlex
-import shutil
-import subprocess
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Any
 
 import tyro
 
@@ -36,118 +32,15 @@ from risnoma.bus.role.process import STOP_DEADLINE_S, STOP_GRACE_S, setup_proces
 from risnoma.deploy.cli import COMMANDS
 from risnoma.deploy.fleet import Fleet
 from risnoma.deploy.forkserver import ForkServer
+from risnoma.deploy.run_files import rank_candidates, write_run_record
 from risnoma.deploy.snapshot import ChildState, Guest, RunSnapshot
 from risnoma.deploy.summary import build_summary, print_summary
 from risnoma.deploy.supervisor import Child, Supervisor
+from risnoma.deploy.up_config import UpConfig, check_tables
 from risnoma.deploy.view import LiveView
-from risnoma.learner.optimal import describe
 
 log = logging.getLogger("risnoma.up")
-DEFAULT_CONFIG = Path(__file__).with_name("local.toml")
 FORKED_ROLES = ("replay", "learner", "actor", "predictor")  # the roles that import torch
-
-
-def up_command(config: Path, run: str, out: Path, *flags: str, port: int = 0) -> list[str]:
-    """The command line of `risnoma up` on `config` with this interpreter, its run folder `out`, on
-    a free port unless `port` (what benchmarks and system tests launch)."""
-    return [
-        sys.executable,
-        "-m",
-        "risnoma.deploy.cli",
-        "up",
-        "--config",
-        str(config),
-        "--run",
-        run,
-        "--out",
-        str(out),
-        "--port",
-        str(port),
-        *flags,
-    ]
-
-
-@dataclass
-class UpConfig:
-    """Start the whole system on this machine (router, replay, learner, predictor, actors, recorder).
-    Example: risnoma up --actors 2 --minutes 5 --capture run.mcap"""
-
-    config: Path = DEFAULT_CONFIG
-    """System configuration TOML given to every role ([bus], [room], [actor], [replay], [learner], ...)."""
-    actors: int = 2
-    """Number of actor processes."""
-    updates: int = 0
-    """Budget in learner updates, counted from when every actor is producing (0: use --minutes)."""
-    minutes: float = 3.0
-    """Budget in wall-clock minutes from when every actor is producing (when --updates is 0)."""
-    capture: Path | None = None
-    """Record every message of the run to this MCAP file."""
-    capture_exclude: list[str] = field(default_factory=list)
-    """Keys the capture leaves out, under the run's prefix: e.g. replay/batches/** (the replay's
-    sample batches, most of a capture's bytes)."""
-    out: Annotated[Path | None, tyro.conf.arg(help_behavior_hint="(default: runs/<run name>)")] = None
-    """Run folder."""
-    run: Annotated[str, tyro.conf.arg(help_behavior_hint="(default: up-<date>-<time>)")] = ""
-    """Run name, the key prefix risnoma/<run>/."""
-    port: int = 7447
-    """TCP port of the router on 127.0.0.1 (0: any free port)."""
-    predictor: bool = True
-    """Start the LSTM-ARIMA predictor (actors draw endpoints uniformly until it publishes)."""
-    predictor_flags: str = ""
-    """Extra flags for `risnoma predictor`, e.g. "--n 30 --epochs 20" (a quicker fit)."""
-    envs: int = 0
-    """Rooms per actor (0: the [actor] table's value)."""
-    actor_nice: int = 10
-    """CPU niceness of actors: the learner and replay get the cores first, actors use the rest."""
-    actor_idle: bool = True
-    """Run actors under SCHED_IDLE as well: only on CPU time no other process wants, so the learner
-    keeps its core (niceness alone still lets actors preempt it)."""
-    startup_timeout_s: float = 120.0
-    """How long each role may take to come up (torch imports are slow on a busy machine)."""
-    fork: bool = True
-    """Fork replay, learner, actors and predictor from one process that imported torch and their
-    modules once (shared pages: less memory per role, bench/results/role_memory.txt; no imports at each
-    start); --no-fork: each role starts its own interpreter."""
-    view: bool = True
-    """Show the live view (a line every few seconds when the output is not a terminal)."""
-    ray: str | None = None
-    """Place replay, learner, predictor and actors on a Ray cluster: its address (host:port) or
-    auto (a running cluster, else a local one); router and recorder stay here. Needs pip install
-    'risnoma[ray]' (deploy/ray_placement.py)."""
-    ray_actor_resource: str | None = None
-    """With --ray: place actors only on nodes offering this custom resource (one unit each), e.g.
-    the nodes started with ray start --resources '{"actor_host": 8}'."""
-    router_host: Annotated[
-        str, tyro.conf.arg(help_behavior_hint="(default: 127.0.0.1; with --ray, this node's address in the cluster)")
-    ] = ""
-    """Address the router listens on and every role connects to."""
-    secure: Path | None = None
-    """A folder made by `risnoma secure init`: the router runs with mutual TLS and its access rules,
-    every role with its own certificate (tls/ endpoints)."""
-
-
-def check_tables(path: Path) -> None:
-    """Build every role's settings from their tables in the configuration file at `path` ([room],
-    [actor], [learner], [replay]: what the roles would refuse at their start, one after another);
-    a bad value raises ConfigFileError naming the file, the table and the field. No torch."""
-    from risnoma.actors.config import ActorConfig
-    from risnoma.bus.role.options import ConfigFileError, from_table
-    from risnoma.policy.config import LearnerConfig
-    from risnoma.policy.room_config import RoomConfig
-    from risnoma.replay.config import ReplayConfig
-
-    data = read_toml(path)
-    tables: dict[str, type] = {
-        "room": RoomConfig,
-        "actor": ActorConfig,
-        "learner": LearnerConfig,
-        "replay": ReplayConfig,
-    }
-    for section, cls in tables.items():
-        try:
-            from_table(cls, data.get(section, {}), section)
-        except ValueError as exc:  # RoomConfig's ConfigError names room.<field>; from_table's, [section]
-            raise ConfigFileError(f"{path}: {exc}") from None
 
 
 def _free_port() -> int:
@@ -439,83 +332,8 @@ class Up:
         self.sup.stop(roles, timeout_s=max(STOP_DEADLINE_S[r] for r in roles) + STOP_GRACE_S)
 
     def write_run_record(self) -> None:
-        """`run.json`: what made this run (the system configuration as read, `up`'s own settings,
-        the package versions and the git commit), so a figure can be traced back to it."""
-        import dataclasses
-
-        from risnoma.deploy.versions import versions
-
-        flags = {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(self.cfg).items()}
-        record = {
-            "run": self.run,
-            "config_file": str(self.cfg.config),
-            "config": read_toml(self.cfg.config),
-            "up": flags,
-            "router": self.endpoint,
-            "versions": versions(),
-        }
-        if self.launcher is not None:
-            record["ray"] = {
-                "nodes": self.launcher.nodes,
-                "gpus": self.launcher.gpus,
-                "connect_s": round(self.launcher.connect_s, 2),
-            }
-        (self.out / "run.json").write_text(json.dumps(record, indent=1, default=str))
-
-    def find_optimal_pair(self) -> dict[str, Any]:
-        """Algorithm 2's last line, after training: the learned policy on every candidate set the
-        predictor proposed, ranked (`risnoma evaluate --endpoints`, a child process: this launcher
-        imports no torch). Returns what the summary says about it."""
-        candidates, checkpoint = self.out / "endpoints.json", self.out / "checkpoint"
-        if not self.cfg.predictor:
-            return {"skipped": "no predictor (--no-predictor): no candidate sets to rank"}
-        if not candidates.exists():
-            return {"skipped": f"the predictor wrote no candidate sets (see {self.out / 'logs' / 'predictor-0.log'})"}
-        if not checkpoint.is_dir():
-            return {"skipped": "the learner left no checkpoint"}
-        out, log_path = self.out / "optimal", self.out / "logs" / "optimal.log"
-        cmd = [
-            sys.executable,
-            "-m",
-            "risnoma.deploy.cli",
-            "evaluate",
-            "--checkpoint",
-            str(checkpoint),
-            "--endpoints",
-            str(candidates),
-            "--out",
-            str(out),
-            "--policy",
-            "learned",
-        ]
-        print(
-            "ranking the predictor's candidate sets with the learned policy (Algorithm 2's optimal pair) ...",
-            flush=True,
-        )
-        with open(log_path, "w") as log_file:
-            try:
-                code = subprocess.run(
-                    cmd,
-                    stdout=log_file,
-                    stderr=subprocess.STDOUT,
-                    timeout=900,
-                    env=dict(os.environ, OMP_NUM_THREADS="2"),
-                ).returncode
-            except subprocess.TimeoutExpired:
-                return {"failed": f"the ranking took over 900 s (see {log_path})"}
-        if code != 0 or not (out / "optimal_endpoints.json").exists():
-            return {"failed": f"`risnoma evaluate --endpoints` exited with {code} (see {log_path})"}
-        shutil.copy(out / "optimal_endpoints.json", self.out / "optimal_endpoints.json")
-        doc = json.loads((out / "optimal_endpoints.json").read_text())
-        return {
-            "file": str(self.out / "optimal_endpoints.json"),
-            "figure": doc.get("figure"),
-            "line": describe(doc),
-            "chosen": doc["chosen"],
-            "candidates": doc["candidates"],
-            "arrived_count": doc["arrived_count"],
-            "rule": doc["rule"],
-        }
+        """`run.json` in the run folder (`deploy.run_files.write_run_record`)."""
+        write_run_record(self.out, self.run, self.cfg, self.endpoint, self.launcher)
 
     def main(self, stop) -> int:
         self.interrupted = stop
@@ -597,7 +415,7 @@ class Up:
                 self.launcher.close()
             if self.forks is not None:
                 self.forks.close()
-        optimal = self.find_optimal_pair() if code == 0 else None
+        optimal = rank_candidates(self.out, self.cfg.predictor) if code == 0 else None
         summary = build_summary(self.snapshot(), failed_start=code != 0, optimal=optimal)
         (self.out / "summary.json").write_text(json.dumps(summary, indent=2))
         print_summary(summary, self.out)

@@ -210,7 +210,7 @@ def _up_config(p: dict[str, Any], path: Path) -> Path:
     """The system configuration of `risnoma up` for this point: deploy/local.toml with [room] set."""
     import tomli_w
 
-    from risnoma.deploy.up import DEFAULT_CONFIG
+    from risnoma.deploy.up_config import DEFAULT_CONFIG
 
     with open(DEFAULT_CONFIG, "rb") as f:
         config = tomllib.load(f)
@@ -223,7 +223,7 @@ def run_up(p: dict[str, Any], out: Path, log: Path) -> dict[str, Any]:
     """D3QN trained by `risnoma up` (every role its own process), then evaluated."""
     folder = _fresh(out / "runs" / p["_id"])
     config = _up_config(p, folder.parent / f"{p['_id']}.toml")
-    from risnoma.deploy.up import up_command
+    from risnoma.deploy.up_config import up_command
 
     run = "repro-" + p["_id"].replace("=", "").replace("_", "-").replace(".", "")
     cmd = up_command(config, run, folder, "--actors", str(p["actors"]), "--no-view", *p["budget"])

@@ -152,7 +152,7 @@ def settings_digest(kind: str) -> str:
     import tomllib
 
     if kind == "up":
-        from risnoma.deploy.up import DEFAULT_CONFIG
+        from risnoma.deploy.up_config import DEFAULT_CONFIG
 
         with open(DEFAULT_CONFIG, "rb") as f:
             config = tomllib.load(f)

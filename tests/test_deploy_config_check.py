@@ -12,7 +12,7 @@ import pytest
 import tomli_w
 
 from risnoma.bus.role.options import ConfigFileError
-from risnoma.deploy.up import check_tables
+from risnoma.deploy.up_config import check_tables
 
 DEPLOY = Path(__file__).parents[1] / "deploy" / "local.toml"
 
@@ -68,7 +68,7 @@ def test_up_refuses_it_before_starting_anything(tmp_path: Path) -> None:
 
 def test_the_check_needs_no_torch() -> None:
     code = (
-        "import sys; from risnoma.deploy.up import check_tables; "
+        "import sys; from risnoma.deploy.up_config import check_tables; "
         f"check_tables({str(DEPLOY)!r}); print('torch' in sys.modules)"
     )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)

@@ -185,7 +185,7 @@ def test_a_training_point_run_again_starts_its_curve_afresh(tmp_path) -> None:
 def test_a_learned_point_is_not_read_back_under_other_default_settings(tmp_path, monkeypatch) -> None:
     """`up` and `train` points carry a digest of the defaults they learn under (deploy/local.toml's
     role tables, the trainer's defaults): a point stored under other defaults is run again."""
-    import risnoma.deploy.up as up_module
+    import risnoma.deploy.up_config as up_module
 
     points = plan_points(PROFILES["smoke"])
     up = next(p for p in points if p.kind == "up")

@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 
 from risnoma.bus.testing import free_port, small_system_config
-from risnoma.deploy.up import up_command
+from risnoma.deploy.up_config import up_command
 
 pytest.importorskip("ray", reason="Ray is not installed (pip install 'risnoma[ray]')")
 pytestmark = [pytest.mark.timeout(900), pytest.mark.xdist_group("processes")]

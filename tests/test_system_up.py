@@ -21,7 +21,7 @@ from risnoma.bus.role.options import read_status
 from risnoma.bus.testing import free_port, small_system_config, transition_batch
 from risnoma.bus.wire.codec import encode
 from risnoma.bus.wire.messages import RunDims
-from risnoma.deploy.up import up_command
+from risnoma.deploy.up_config import up_command
 
 pytestmark = [pytest.mark.timeout(600), pytest.mark.xdist_group("processes")]
 

@@ -21,6 +21,8 @@ pytestmark = pytest.mark.xdist_group("processes")  # starts processes: all such 
         "risnoma.bus.wire.envelope",
         "risnoma.bus.wire.control",
         "risnoma.deploy.up",
+        "risnoma.deploy.up_config",
+        "risnoma.deploy.run_files",
         "risnoma.deploy.fleet",
         "risnoma.deploy.actor_host",
     ],
