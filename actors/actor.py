@@ -40,10 +40,11 @@ import tyro
 import zenoh
 from tensordict import TensorDictBase
 
-from risnoma.actors.actor_core import EpisodeStats, Outbox, TransitionAccumulator
+from risnoma.actors.actor_core import EpisodeStats, Outbox
 from risnoma.actors.config import ActorConfig
 from risnoma.actors.room import RoomEnv
 from risnoma.actors.room.demos import DemoRooms
+from risnoma.actors.transitions import Transitions
 from risnoma.bus.net.claim import IdTaken, claim_id
 from risnoma.bus.net.keys import Keys
 from risnoma.bus.net.session import open_session_or_log
@@ -52,12 +53,10 @@ from risnoma.bus.role.options import ConfigFileError, RoleOptions, from_table, p
 from risnoma.bus.role.process import STOP_DEADLINE_S, setup_process
 from risnoma.bus.wire.codec import BusDecodeError, decode, encode
 from risnoma.bus.wire.messages import Ack, Endpoints, TransitionBatch, Weights
-from risnoma.bus.wire.transition import DEMO_KEY, STEP_FIELDS, STEPS_KEY, as_transitions
 from risnoma.policy.config import LearnerConfig
 from risnoma.policy.device import resolve_device
 from risnoma.policy.network import BranchingQNet, make_explore_policy, make_q_policy
-from risnoma.policy.nstep import NStepReturns
-from risnoma.policy.priorities import apex_epsilon, initial_priorities
+from risnoma.policy.priorities import apex_epsilon
 from risnoma.policy.room_config import ConfigError, RoomConfig
 
 log = logging.getLogger("risnoma.actor")
@@ -92,10 +91,6 @@ class Actor:
         self.keys = Keys(args.bus.run)
         self.nvec = tuple(room.nvec)
         self.gamma = lcfg.gamma if self.cfg.gamma is None else self.cfg.gamma
-        self.demo_priority = lcfg.demo_priority  # DQfD's bonus on the demonstrations' initial priorities
-        # n-step returns (`[learner] n_steps`): each room's steps wait n steps for their return
-        self.nstep = NStepReturns(lcfg.n_steps, self.gamma)
-        self.demo_nstep = NStepReturns(lcfg.n_steps, self.gamma)
         torch.manual_seed(self.cfg.seed + index)
         self.device = resolve_device(self.cfg.device)
         self.net = BranchingQNet(room.obs_dim, self.nvec, lcfg.hidden, dueling=lcfg.dueling).to(self.device)
@@ -112,8 +107,7 @@ class Actor:
             make_q_policy(self.net), self.env.action_spec, self.epsilon, self.epsilon, 1, mode=self.cfg.explore
         )
         self.version = -1
-        self.versions: set[int] = set()
-        self.acc = TransitionAccumulator(self.cfg.batch)
+        self.made = Transitions(self.net, lcfg, self.gamma, self.cfg.batch)  # n-step, priorities, batches
         # Batches are numbered from the start time in microseconds: a restarted actor's seqs lie past
         # its last incarnation's, so the replay tells re-sent batches from new ones by (id, seq).
         self.seq0 = time.time_ns() // 1000
@@ -132,10 +126,10 @@ class Actor:
             "outbox_waits": 0,
             "refused_batches": 0,
             "refused_transitions": 0,
-            "demo_transitions": 0,
         }
         self._acks_seen = False
-        self.outbox_wait_s = 0.0
+        self.outbox_wait_s = 0.0  # seconds held by a full outbox (backpressure), the wait under way included
+        self._waiting_since: float | None = None
         self.endpoints_source = "uniform"
         self.steps_per_s = 0.0
         self.rejects = Rejects(log, loud=_LOUD_REJECTS, every_s=10.0)
@@ -247,9 +241,13 @@ class Actor:
         """Backpressure: hold the actor while its outbox is full, until acknowledgements free it."""
         self.counts["outbox_waits"] += 1
         started = time.monotonic()
+        self._waiting_since = started
+        self.role.write_status(self.counters(), force=True)  # a stall shows at once (status file, view)
         while self.outbox.full and not self.stop.is_set():
             self._poll()  # acks, re-sends, and the other channels too, so that none of them fills up
+            self.role.write_status(self.counters())  # the seconds waited so far, as often as status is written
             self.stop.wait(0.01)
+        self._waiting_since = None
         self.outbox_wait_s += time.monotonic() - started
 
     def _poll(self) -> None:
@@ -293,19 +291,23 @@ class Actor:
             "endpoints_rejected": self.rejects.by_what["endpoints"],
             "episodes": self.episodes.episodes,
             "weights_version": self.version,
-            "weights_versions": sorted(self.versions),
+            "weights_versions": sorted(self.made.versions),
+            "demo_transitions": self.made.demos,
             "recent_sum_rate": None if math.isnan(rate) else rate,
             "steps_per_s": self.steps_per_s,
             "epsilon": self.epsilon,
             "endpoints_source": self.endpoints_source,
             "acks_rejected": self.rejects.by_what["acks"],
             "outbox": len(self.outbox),
-            "outbox_wait_s": round(self.outbox_wait_s, 3),
+            "outbox_wait_s": round(self.outbox_wait_s + self._waited_now(), 3),
         }
+
+    def _waited_now(self) -> float:
+        return 0.0 if self._waiting_since is None else time.monotonic() - self._waiting_since
 
     def _metrics(self) -> None:
         values = self.counters()
-        values["weights_versions"] = ",".join(str(v) for v in sorted(self.versions))
+        values["weights_versions"] = ",".join(str(v) for v in sorted(self.made.versions))
         self.role.publish_metrics(values)
 
     def _publish(self, data: TensorDictBase) -> None:
@@ -326,48 +328,12 @@ class Actor:
         out, td = self.env.step_and_maybe_reset(td)
         self.counts["env_steps"] += self.cfg.envs
         self.episodes.update(out["next", "sum_rate"], out["next", "done"])
-        # The step's TensorDict, cut to a transition's keys (bus.wire.transition), is what travels.
-        step = as_transitions(out, STEP_FIELDS)
-        step.set("action_value", out["action_value"])
-        self._add(self.nstep(self._versioned(step)), demo=False)
+        self.made.add(out, self.version)  # the step's TensorDict, cut to a transition's keys, is what travels
         if self.demos is not None:
-            self._demo_step(self.demos)
-        for fields in self.acc.pop_ready():
+            self.made.add(self.demos.step(), self.version, demo=True)
+        for fields in self.made.ready():
             self._publish(fields)
         return td
-
-    def _demo_step(self, demos: DemoRooms) -> None:
-        """One step of the demonstration rooms; their transitions (flagged `demo`, priorities under
-        the acting network plus `[learner] demo_priority`) join the accumulator."""
-        out = demos.step()
-        step = as_transitions(out, STEP_FIELDS).to(self.device)
-        step.set("action_value", self.net(step["observation"], step["action_mask"]))
-        self._add(self.demo_nstep(self._versioned(step)), demo=True)
-
-    def _versioned(self, step: TensorDictBase) -> TensorDictBase:
-        """`step` with the weights version that chose its actions (kept through the n-step window)."""
-        b = int(step.batch_size[0])
-        step.set("weights_version", torch.full((b,), self.version, dtype=torch.int64, device=step.device))
-        self.versions.add(self.version)
-        return step
-
-    def _add(self, ready: TensorDictBase | None, demo: bool) -> None:
-        """Ready (n-step) transitions [B] into the accumulator: their Ape-X initial priorities
-        under the acting network (gamma ** k bootstraps) and the `demo` flag."""
-        if ready is None:  # the n-step window is still filling
-            return
-        nxt = ready["next"]
-        next_values = self.net(nxt["observation"], nxt["action_mask"])
-        gamma = self.gamma ** ready[STEPS_KEY].to(torch.float32)
-        priority = initial_priorities(
-            ready.pop("action_value"), ready["action"], nxt["reward"], nxt["terminated"], next_values, self.nvec, gamma
-        )
-        b = int(ready.batch_size[0])
-        ready.set("priority", priority + self.demo_priority if demo else priority)
-        ready.set(DEMO_KEY, torch.full((b,), demo, dtype=torch.bool, device=ready.device))
-        self.acc.add(ready.to("cpu"))  # what travels is encoded from host memory (a no-op on the CPU)
-        if demo:
-            self.counts["demo_transitions"] += b
 
     def run(self) -> int:
         """Declare everything, act until stopped or `max_steps`, shut down cleanly; returns 0."""
@@ -416,9 +382,7 @@ class Actor:
                     last_steps = self.counts["env_steps"]
                     self._metrics()
                     role.write_status(self.counters())
-            # Unsent at a stop: the unfinished batch, and the steps still in the n-step windows.
-            unfinished = self.nstep.pending * cfg.envs + self.demo_nstep.pending * cfg.demo_envs
-            self.counts["dropped_transitions"] = self.acc.pending + unfinished
+            self.counts["dropped_transitions"] = self.made.unsent(cfg.envs, cfg.demo_envs)  # batch and windows
             # What is published is acknowledged before we go (when a replay acknowledges at all).
             self._deliver_until(lambda: not (len(self.outbox) and self._acks_seen), cfg.ack_wait_s, interruptible=False)
             if len(self.outbox):
@@ -433,7 +397,7 @@ class Actor:
                 self.counts["sent_batches"],
                 self.counts["dropped_transitions"],
                 self.episodes.episodes,
-                sorted(self.versions),
+                sorted(self.made.versions),
                 self.episodes.recent_mean(),
             )
             self._metrics()

@@ -44,6 +44,9 @@ def build_summary(
             # acknowledged by the replay (on disk there); re-sent to a restarted replay (batches)
             "acknowledged": sum(d["counters"].get("acked_transitions", 0) for d in docs),
             "resent_batches": sum(d["counters"].get("resent_batches", 0) for d in docs),
+            # held by a full outbox (the replay unreachable or slow to acknowledge): a stall, not a fault
+            "outbox_waits": sum(d["counters"].get("outbox_waits", 0) for d in docs),
+            "outbox_wait_s": round(sum(d["counters"].get("outbox_wait_s", 0.0) for d in docs), 3),
             "env_steps": sum(d["counters"].get("env_steps", 0) for d in docs),
             "episodes": sum(d["counters"].get("episodes", 0) for d in docs),
             "weights_versions": versions,

@@ -28,6 +28,11 @@ def _ip(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run(["ip", *args], capture_output=True, text=True, timeout=30)
 
 
+def _veth(ns: str) -> str:
+    """The name of the link end inside host `ns` (made by `two_hosts`)."""
+    return f"{'va' if '-a-' in ns else 'vb'}{os.getpid() % 10000}"
+
+
 @pytest.fixture
 def two_hosts():
     if shutil.which("ip") is None or os.geteuid() != 0:
@@ -145,6 +150,74 @@ def test_an_actor_host_forks_its_actors_and_each_fills_the_replay(two_hosts, tmp
         replay = _replay_once_it_has(tmp_path, 320)
         assert replay["accepted_by_actor"] == {"0": 160, "1": 160}
         assert replay["rejected"] == 0
+    finally:
+        for p in reversed(procs):
+            stop_process(p, timeout=30)
+
+
+def _counters(path: Path) -> dict:
+    return json.loads(path.read_text())["counters"] if path.exists() else {}
+
+
+def _wait(cond, timeout: float, what: str) -> None:  # type: ignore[no-untyped-def]
+    deadline = time.monotonic() + timeout
+    while not cond():
+        assert time.monotonic() < deadline, f"no {what} within {timeout:.0f} s"
+        time.sleep(0.3)
+
+
+PARTITION_S = 30.0
+
+
+def test_an_actor_host_cut_off_for_30_s_waits_and_loses_nothing(two_hosts, tmp_path):
+    """The actor host's link down for 30 s mid-run, then up again: the actor's outbox fills and it
+    waits (counted, with the seconds), its Zenoh session comes back by itself, it re-sends what
+    was never acknowledged, and at its clean stop every batch it sent is acknowledged and stored
+    exactly once (duplicates dropped by the replay, never stored twice)."""
+    host_a, host_b = two_hosts
+    procs = []
+    actor_status, replay_status = tmp_path / "actor.json", tmp_path / "replay.json"
+    try:
+        _router_and_replay(host_a, tmp_path, procs)
+        actor = _start(
+            host_b,
+            "actor",
+            *COMMON,
+            "--envs",
+            "4",
+            "--batch",
+            "32",
+            "--outbox-batches",
+            "4",
+            "--weights-timeout-s",
+            "0",
+            "--status-file",
+            str(actor_status),
+            log=tmp_path / "actor.log",
+        )
+        procs.append(actor)
+        _wait(lambda: _counters(replay_status).get("inserts", 0) >= 320, 120, "transitions before the cut")
+        assert _ip("-n", host_b, "link", "set", _veth(host_b), "down").returncode == 0
+        time.sleep(PARTITION_S)
+        during = _counters(actor_status)
+        assert _ip("-n", host_b, "link", "set", _veth(host_b), "up").returncode == 0
+        assert actor.poll() is None, (tmp_path / "actor.log").read_text()[-3000:]
+        assert during["outbox_waits"] >= 1, during  # its outbox full of unacknowledged batches, it waited
+        assert during["outbox_wait_s"] >= PARTITION_S / 2, during  # and the status file says for how long
+        stored_during = _counters(replay_status)["inserts"]
+        _wait(
+            lambda: _counters(replay_status)["inserts"] >= stored_during + 640,
+            120,
+            "transitions after the link returned",
+        )
+        actor.send_signal(2)  # SIGINT: a clean stop, which waits for the last acknowledgements
+        assert actor.wait(60) == 0, (tmp_path / "actor.log").read_text()[-3000:]
+        sent = _counters(actor_status)
+        replay = _replay_once_it_has(tmp_path, sent["sent_transitions"])
+        assert sent["acked_transitions"] == sent["sent_transitions"], sent
+        assert replay["accepted_by_actor"] == {"0": sent["sent_transitions"]}, (replay, sent)
+        assert replay["rejected"] == 0
+        assert sent["outbox_wait_s"] >= during["outbox_wait_s"], sent  # the stall, in seconds
     finally:
         for p in reversed(procs):
             stop_process(p, timeout=30)

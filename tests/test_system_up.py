@@ -173,6 +173,12 @@ def _counter(status: Path, name: str, counter: str) -> int:
     return int(doc.get("counters", {}).get(counter, 0))
 
 
+def _accepted(status: Path, name: str, actor: str) -> int:
+    """What the replay `name` stored from actor id `actor` (its status file's accepted_by_actor)."""
+    doc = read_status(status / f"{name}.json") or {}
+    return int(doc.get("counters", {}).get("accepted_by_actor", {}).get(actor, 0))
+
+
 def _wait_for(proc: subprocess.Popen, what: str, cond, timeout: float = 240) -> None:  # type: ignore[no-untyped-def]
     deadline = time.monotonic() + timeout
     while not cond():
@@ -282,13 +288,10 @@ def test_an_actor_joins_a_running_system_with_a_free_id(tmp_path):
         assert joiner.returncode == 0, joiner.stdout[-3000:] + joiner.stderr[-3000:]
         joined = read_status(joiner_status)["counters"]  # type: ignore[index]
         assert joined["epsilon"] == pytest.approx(0.4**2)  # id 1 of the planned 8, whatever else runs
-        _wait_for(
+        _wait_for(  # the replay's count of what it stored from id 1 (not a race with actor 0's sending)
             proc,
             "the joiner's transitions in the replay",
-            lambda: (
-                _counter(status, "replay-0.1", "inserts")
-                >= _counter(status, "actor-0.1", "sent_transitions") + joined["sent_transitions"]
-            ),
+            lambda: _accepted(status, "replay-0.1", "1") >= joined["sent_transitions"],
         )
         return joined
 
