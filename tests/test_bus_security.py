@@ -103,11 +103,13 @@ def tls_router(tmp_path):  # type: ignore[no-untyped-def]
     stop_process(proc, timeout=20)
 
 
-def _client(endpoint: str, timeout: float = 3.0, password: str | None = None, **security: str) -> BusConfig:
+def _client(
+    endpoint: str, timeout: float = 3.0, password: str | None = None, folder: Path | None = None, **security: str
+) -> BusConfig:
     """A client's options; a password goes through a file, as users give it (never a flag), written
-    beside the run's CA (the test's own temporary folder)."""
+    into `folder` (else beside the run's CA: the test's own temporary folder)."""
     if password is not None:
-        fd, path = tempfile.mkstemp(prefix="password-", dir=Path(security["root_ca"]).parent)
+        fd, path = tempfile.mkstemp(prefix="password-", dir=folder or Path(security["root_ca"]).parent)
         os.write(fd, f"{password}\n".encode())
         os.close(fd)
         security["password_file"] = path
@@ -148,7 +150,7 @@ def test_router_refuses_what_it_should(tls_router, security) -> None:
     open_session(_client(endpoint, 60.0, root_ca=ca, user="alice", password="secret")).close()  # the router is up
     security = {k: (ca if v == "CA" else v) for k, v in security.items()}
     with pytest.raises(BusConnectError, match="refuse this session's TLS certificate or credentials"):
-        open_session(_client(endpoint, **security))
+        open_session(_client(endpoint, folder=Path(ca).parent, **security))
 
 
 def test_bad_security_options_name_what_is_wrong(tmp_path) -> None:

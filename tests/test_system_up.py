@@ -1,8 +1,11 @@
 """`risnoma up` as a user runs it: real processes on two cores, real Zenoh, no mocks.
 
-Two runs: one that must account for every transition (with capture and the predictor), and one
-that is attacked (an actor SIGKILLed, a stranger publishing garbage), goes on, and stops
-cleanly on Ctrl-C.
+Five runs, each checking several things of one `up` (a run costs ~10 s of start-up and a final
+evaluation): one that must account for every transition (capture, predictor, the run folder);
+one joined by an actor started by hand; one under mutual TLS and access rules, attacked with an
+actor's certificate; one whose computing roles are killed one after another while a stranger
+publishes garbage; one whose replay (twice) and router are killed. Each fault run must go on, lose
+nothing acknowledged, name every restart and stop cleanly on Ctrl-C.
 """
 
 from __future__ import annotations
@@ -187,71 +190,6 @@ def _wait_for(proc: subprocess.Popen, what: str, cond, timeout: float = 240) -> 
         time.sleep(0.5)
 
 
-def test_up_survives_a_killed_actor_and_a_stranger(tmp_path):
-    """An actor SIGKILLed and a stranger's garbage: the run goes on, then stops cleanly on Ctrl-C,
-    leaving a sound capture; the restart makes it a failed run (exit 1, named in the summary)."""
-    import zenoh
-
-    run = f"chaos{os.getpid()}"
-    port = free_port()
-    capture = tmp_path / "chaos.mcap"
-    proc = _up(
-        tmp_path,
-        run,
-        "--actors",
-        "2",
-        "--minutes",
-        "8",
-        "--no-predictor",
-        "--no-view",
-        "--capture",
-        str(capture),
-        "--capture-exclude",
-        "replay/batches/**",
-        port=port,
-    )
-    status = tmp_path / run / "status"
-
-    def script() -> int:
-        _wait_for(proc, "batch from actor 1", lambda: _counter(status, "actor-1.1", "sent_batches") > 0)
-        os.kill(read_status(status / "actor-1.1.json")["pid"], signal.SIGKILL)
-        updates_at_kill = _counter(status, "learner-0.1", "updates")
-        # A stranger on the bus publishes garbage and a wrongly shaped batch on a transitions key.
-        conf = zenoh.Config()
-        conf.insert_json5("mode", '"client"')
-        conf.insert_json5("connect/endpoints", f'["tcp/127.0.0.1:{port}"]')
-        conf.insert_json5("scouting/multicast/enabled", "false")
-        with zenoh.open(conf) as session:
-            key = f"risnoma/{run}/transitions/stranger"
-            session.put(key, b"\x00garbage\xff" * 10)
-            session.put(key, encode(transition_batch(8, RunDims(obs_dim=5, nvec=(8, 5)))))
-            _wait_for(
-                proc, "rejection of the stranger's messages", lambda: _counter(status, "replay-0.1", "rejected") >= 2
-            )
-        _wait_for(proc, "batch from the restarted actor 1", lambda: _counter(status, "actor-1.2", "sent_batches") > 0)
-        _wait_for(
-            proc, "updates after the kill", lambda: _counter(status, "learner-0.1", "updates") >= updates_at_kill + 50
-        )
-        return updates_at_kill
-
-    out, summary, updates_at_kill = _drive(proc, run, tmp_path, script)
-    # A restarted role makes a failed run: exit 1, and the summary says which and why.
-    assert proc.returncode == 1, out
-    assert "FAILED RUN" in out and "actor-1 crashed (killed by SIGKILL)" in out, out
-    assert not summary["ok"]
-    assert summary["problems"] and all(
-        p.startswith("actor-1 crashed (killed by SIGKILL)") for p in summary["problems"]
-    ), summary["problems"]
-    _assert_stopped_cleanly(summary)  # Ctrl-C stopped every role cleanly
-    _assert_capture_sound(capture)
-    assert summary["actors"]["1"]["restarts"] >= 1
-    assert summary["transitions"]["rejected_messages"] >= 2
-    assert summary["learner"]["updates"] >= updates_at_kill + 50  # the replay kept serving
-    assert summary["transitions"]["stored"] == min(summary["transitions"]["received"], 20000)
-    assert summary["final_evaluation"] is not None
-    assert not _processes_with(run), "processes left behind"
-
-
 def test_an_actor_joins_a_running_system_with_a_free_id(tmp_path):
     """`risnoma actor` started by hand against a running `up` (as from another host): it takes the
     free id 1 through liveliness, its Ape-X epsilon is id 1's, the replay takes all it sends, the
@@ -362,14 +300,127 @@ def test_the_system_runs_under_secure_and_an_actor_certificate_cannot_send_weigh
     assert not _processes_with(run), "processes left behind"
 
 
-def test_a_replay_killed_twice_loses_no_acknowledged_transition(tmp_path):
-    """At least once through the whole system: the replay SIGKILLed twice mid-run (no checkpoint
-    since the start), restarted by `up` each time from its log; the actors re-send what it had not
-    acknowledged. Every transition sent is stored exactly once, none acknowledged is lost, and the
-    learner trains on; the restarts make it a failed run (exit 1, named)."""
-    run = f"alo{os.getpid()}"
-    proc = _up(tmp_path, run, "--actors", "2", "--minutes", "8", "--no-predictor", "--no-view")
+def _command_pids(run: str, command: bytes) -> list[int]:
+    """Processes of `run` whose command is `command` (recorder and predictor keep no status file)."""
+    return [
+        pid
+        for pid in _processes_with(run)
+        if command in Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").split()[2:4]
+    ]
+
+
+def test_roles_killed_and_a_stranger_the_run_goes_on(tmp_path):
+    """One run, the roles that compute killed one after another and a stranger on the bus:
+    - actor 1 SIGKILLed: `up` restarts it and it sends again; the replay keeps serving;
+    - a stranger publishes garbage and a wrongly shaped batch on a transitions key: rejected, counted;
+    - the recorder, the predictor and the learner SIGKILLed: each restarted, the learner resumes
+      from its checkpoint and trains on, the cut capture part keeps a readable prefix and the next
+      part is a complete file;
+    then Ctrl-C stops every role cleanly; every restart is named and makes it a failed run (exit 1)."""
+    import zenoh
+
+    from risnoma.bus.capture.reading import Capture
+
+    run, port = f"roles{os.getpid()}", free_port()
+    capture = tmp_path / "k.mcap"
+    proc = _up(
+        tmp_path,
+        run,
+        "--actors",
+        "2",
+        "--minutes",
+        "8",
+        "--capture",
+        str(capture),
+        "--capture-exclude",
+        "replay/batches/**",
+        "--predictor-flags=--n 20 --p 1 --d 0 --q 0 --epochs 10",
+        "--no-view",
+        port=port,
+    )
     status = tmp_path / run / "status"
+
+    def script() -> int:
+        # An actor killed, a stranger's garbage.
+        _wait_for(proc, "batch from actor 1", lambda: _counter(status, "actor-1.1", "sent_batches") > 0)
+        os.kill(read_status(status / "actor-1.1.json")["pid"], signal.SIGKILL)
+        updates_at_kill = _counter(status, "learner-0.1", "updates")
+        conf = zenoh.Config()
+        conf.insert_json5("mode", '"client"')
+        conf.insert_json5("connect/endpoints", f'["tcp/127.0.0.1:{port}"]')
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        with zenoh.open(conf) as session:
+            key = f"risnoma/{run}/transitions/stranger"
+            session.put(key, b"\x00garbage\xff" * 10)
+            session.put(key, encode(transition_batch(8, RunDims(obs_dim=5, nvec=(8, 5)))))
+            _wait_for(
+                proc, "rejection of the stranger's messages", lambda: _counter(status, "replay-0.1", "rejected") >= 2
+            )
+        _wait_for(proc, "batch from the restarted actor 1", lambda: _counter(status, "actor-1.2", "sent_batches") > 0)
+        _wait_for(
+            proc, "updates after the kill", lambda: _counter(status, "learner-0.1", "updates") >= updates_at_kill + 50
+        )
+        # The recorder, the predictor and the learner killed.
+        _wait_for(proc, "learner updates", lambda: _counter(status, "learner-0.1", "updates") > 100)
+        _wait_for(proc, "a capture of some size", lambda: capture.exists() and capture.stat().st_size > 1_000_000)
+        for pid in _command_pids(run, b"record") + _command_pids(run, b"predictor"):
+            os.kill(pid, signal.SIGKILL)
+        os.kill(read_status(status / "learner-0.1.json")["pid"], signal.SIGKILL)
+        _wait_for(
+            proc,
+            "the restarted learner training",
+            lambda: _counter(status, "learner-0.2", "updates") > _counter(status, "learner-0.1", "updates") + 50,
+        )
+        _wait_for(
+            proc,
+            "the second capture part",
+            lambda: capture.with_name("k.2.mcap").exists() and capture.with_name("k.2.mcap").stat().st_size > 100_000,
+        )
+        return updates_at_kill
+
+    out, summary, updates_at_kill = _drive(proc, run, tmp_path, script)
+    # Restarted roles make a failed run: exit 1, and the summary says which and why.
+    assert proc.returncode == 1, out
+    assert "FAILED RUN" in out and "actor-1 crashed (killed by SIGKILL)" in out, out
+    assert not summary["ok"]
+    crashed = {p.split(" crashed")[0] for p in summary["problems"]}
+    assert crashed == {"actor-1", "recorder-0", "learner-0", "predictor-0"}, summary["problems"]
+    assert all("crashed (killed by SIGKILL)" in p for p in summary["problems"]), summary["problems"]
+    _assert_stopped_cleanly(summary)  # Ctrl-C stopped every role cleanly
+    assert summary["actors"]["1"]["restarts"] >= 1
+    assert summary["transitions"]["rejected_messages"] >= 2
+    assert summary["learner"]["updates"] >= updates_at_kill + 50  # the replay kept serving
+    assert summary["transitions"]["stored"] == min(summary["transitions"]["received"], 20000)
+    assert summary["transitions"]["adds_up"] and summary["transitions"]["lost"] == 0
+    assert summary["final_evaluation"] is not None
+    cut = Capture(capture)
+    assert sum(1 for _ in cut.records()) > 10 and cut.truncated  # all but its last chunk
+    _assert_capture_sound(capture.with_name("k.2.mcap"))
+    assert not _processes_with(run), "processes left behind"
+
+
+def test_replay_and_router_killed_nothing_acknowledged_is_lost(tmp_path):
+    """At least once through the whole system, one run:
+    - the replay SIGKILLed twice (no checkpoint since the start), restarted by `up` each time from
+      its log; the actors re-send what it had not acknowledged;
+    - then the router SIGKILLed (every byte goes through it): `up` restarts it on the same
+      endpoint, every role's client session reconnects by itself, the learner trains on.
+    Every transition sent is stored exactly once, none acknowledged is lost, no actor restarts; the
+    run reports exactly those crashes (exit 1)."""
+    run, port = f"alo{os.getpid()}", free_port()
+    proc = _up(tmp_path, run, "--actors", "2", "--minutes", "8", "--no-predictor", "--no-view", port=port)
+    status = tmp_path / run / "status"
+
+    def router_pids() -> list[int]:  # the router's command line names its endpoint after --listen, not the run
+        listen = f"--listen tcp/127.0.0.1:{port}".encode()
+        found = []
+        for pid in _processes_with(f"127.0.0.1:{port}"):
+            try:
+                if listen in Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" "):
+                    found.append(pid)
+            except OSError:
+                pass
+        return found
 
     def script() -> None:
         for k in (1, 2):
@@ -387,101 +438,7 @@ def test_a_replay_killed_twice_loses_no_acknowledged_transition(tmp_path):
         )
         updates = _counter(status, "learner-0.1", "updates")
         _wait_for(proc, "updates after the kills", lambda: _counter(status, "learner-0.1", "updates") >= updates + 30)
-
-    out, summary, _ = _drive(proc, run, tmp_path, script)
-    assert proc.returncode == 1 and "replay-0 crashed (killed by SIGKILL)" in out, out
-    assert all(p.startswith("replay-0 crashed") for p in summary["problems"]), summary["problems"]
-    for ident, actor in summary["actors"].items():
-        assert actor["sent"] > 0 and actor["sent"] == actor["received"] == actor["acknowledged"], (ident, actor)
-        assert actor["lost"] == 0 and actor["restarts"] == 0, (ident, actor)
-    assert summary["transitions"]["lost"] == 0 and summary["transitions"]["adds_up"]
-    assert sum(a["resent_batches"] for a in summary["actors"].values()) > 0
-    _assert_stopped_cleanly(summary)
-    assert not _processes_with(run), "processes left behind"
-
-
-def test_the_run_goes_on_when_the_learner_predictor_and_recorder_are_killed(tmp_path):
-    """SIGKILL the recorder, the learner and the predictor mid-run: `up` restarts each, the learner
-    resumes from its checkpoint and trains on, the cut capture part keeps a readable prefix and
-    the next part is a complete file; the restarts make it a failed run (exit 1, each named)."""
-    from risnoma.bus.capture.reading import Capture
-
-    run = f"kill3{os.getpid()}"
-    capture = tmp_path / "k.mcap"
-    proc = _up(
-        tmp_path,
-        run,
-        "--actors",
-        "1",
-        "--minutes",
-        "8",
-        "--capture",
-        str(capture),
-        "--capture-exclude",
-        "replay/batches/**",
-        "--predictor-flags=--n 20 --p 1 --d 0 --q 0 --epochs 10",
-        "--no-view",
-    )
-    status = tmp_path / run / "status"
-
-    def script() -> None:
-        _wait_for(proc, "learner updates", lambda: _counter(status, "learner-0.1", "updates") > 100)
-        _wait_for(proc, "a capture of some size", lambda: capture.exists() and capture.stat().st_size > 1_000_000)
-
-        def command_pids(command: bytes) -> list[int]:  # recorder and predictor keep no status file
-            return [
-                pid
-                for pid in _processes_with(run)
-                if command in Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").split()[2:4]
-            ]
-
-        for pid in command_pids(b"record") + command_pids(b"predictor"):
-            os.kill(pid, signal.SIGKILL)
-        os.kill(read_status(status / "learner-0.1.json")["pid"], signal.SIGKILL)
-        _wait_for(
-            proc,
-            "the restarted learner training",
-            lambda: _counter(status, "learner-0.2", "updates") > _counter(status, "learner-0.1", "updates") + 50,
-        )
-        _wait_for(
-            proc,
-            "the second capture part",
-            lambda: capture.with_name("k.2.mcap").exists() and capture.with_name("k.2.mcap").stat().st_size > 100_000,
-        )
-
-    out, summary, _ = _drive(proc, run, tmp_path, script)
-    assert proc.returncode == 1, out
-    crashed = {p.split(" crashed")[0] for p in summary["problems"]}
-    assert crashed == {"recorder-0", "learner-0", "predictor-0"}, summary["problems"]
-    cut = Capture(capture)
-    assert sum(1 for _ in cut.records()) > 10 and cut.truncated  # all but its last chunk
-    _assert_capture_sound(capture.with_name("k.2.mcap"))
-    assert summary["transitions"]["adds_up"] and summary["transitions"]["lost"] == 0
-    assert not _processes_with(run), "processes left behind"
-
-
-def test_a_killed_router_is_restarted_and_every_role_reconnects(tmp_path):
-    """The router SIGKILLed mid-run (every byte goes through it): `up` restarts it on the same
-    endpoint, every role's client session reconnects by itself, the actors re-send what the replay
-    had not acknowledged, the learner trains on; every transition sent is stored once, none
-    acknowledged is lost, and the run reports exactly that crash (exit 1)."""
-    run, port = f"rtr{os.getpid()}", free_port()
-    proc = _up(tmp_path, run, "--actors", "2", "--minutes", "8", "--no-predictor", "--no-view", port=port)
-    status = tmp_path / run / "status"
-
-    def router_pids() -> list[int]:  # the router's command line names its endpoint after --listen, not the run
-        listen = f"--listen tcp/127.0.0.1:{port}".encode()
-        found = []
-        for pid in _processes_with(f"127.0.0.1:{port}"):
-            try:
-                if listen in Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" "):
-                    found.append(pid)
-            except OSError:
-                pass
-        return found
-
-    def script() -> None:
-        _wait_for(proc, "learner updates", lambda: _counter(status, "learner-0.1", "updates") > 50)
+        # The router.
         pids = router_pids()
         assert len(pids) == 1, pids
         os.kill(pids[0], signal.SIGKILL)
@@ -497,12 +454,17 @@ def test_a_killed_router_is_restarted_and_every_role_reconnects(tmp_path):
         _wait_for(proc, "updates after the restart", lambda: _counter(status, "learner-0.1", "updates") >= updates + 50)
 
     out, summary, _ = _drive(proc, run, tmp_path, script)
-    assert proc.returncode == 1 and "router-0 crashed (killed by SIGKILL)" in out, out
-    assert all(p.startswith("router-0 crashed") for p in summary["problems"]), summary["problems"]
-    assert not any(n for role, n in summary["restarts"].items() if role != "router-0"), summary["restarts"]
+    assert proc.returncode == 1, out
+    assert "replay-0 crashed (killed by SIGKILL)" in out and "router-0 crashed (killed by SIGKILL)" in out, out
+    crashed = [p.split(" crashed")[0] for p in summary["problems"]]
+    assert sorted(set(crashed)) == ["replay-0", "router-0"], summary["problems"]
+    assert all("crashed (killed by SIGKILL)" in p for p in summary["problems"]), summary["problems"]
+    restarted = {role for role, n in summary["restarts"].items() if n}
+    assert restarted == {"replay-0", "router-0"}, summary["restarts"]
     for ident, actor in summary["actors"].items():
         assert actor["sent"] > 0 and actor["sent"] == actor["received"] == actor["acknowledged"], (ident, actor)
-        assert actor["lost"] == 0, (ident, actor)
+        assert actor["lost"] == 0 and actor["restarts"] == 0, (ident, actor)
     assert summary["transitions"]["lost"] == 0 and summary["transitions"]["adds_up"]
+    assert sum(a["resent_batches"] for a in summary["actors"].values()) > 0
     _assert_stopped_cleanly(summary)
     assert not _processes_with(run), "processes left behind"
