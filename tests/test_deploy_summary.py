@@ -77,3 +77,55 @@ def test_off_a_terminal_no_header_or_cell_is_cut(tmp_path: Path) -> None:
 def test_rich_at_80_columns_would_cut_the_same_table(tmp_path: Path) -> None:
     """What the console above avoids: rich's default width off a terminal cuts the headers."""
     assert "…" in _render(Console(file=io.StringIO(), width=80), tmp_path)
+
+
+def _child(name: str, docs: list[dict], restarts: int = 0, tmp: Path = Path(".")) -> Any:
+    from risnoma.deploy.snapshot import ChildState
+
+    role, _, ident = name.partition("-")
+    return ChildState(
+        name,
+        role,
+        ident,
+        1,
+        False,
+        0,
+        None,
+        restarts,
+        (),
+        tmp / f"{name}.log",
+        None,
+        tuple({"counters": d} for d in docs),
+    )
+
+
+def test_an_actors_incarnations_are_summed_and_a_loss_is_a_problem(tmp_path: Path) -> None:
+    """The summary sums each actor's status files over its restarts (sent, acknowledged, outbox
+    stalls), takes what the replay stored from it, and names acknowledged transitions the replay
+    never stored as a problem; duplicates dropped are counted, not lost."""
+    from risnoma.deploy.snapshot import RunSnapshot
+    from risnoma.deploy.summary import build_summary
+
+    actor = [
+        {"sent_transitions": 100, "acked_transitions": 100, "outbox_waits": 1, "outbox_wait_s": 3.5},
+        {"sent_transitions": 50, "acked_transitions": 40, "outbox_waits": 2, "outbox_wait_s": 1.0},
+    ]
+    replay = [{"inserts": 130, "accepted_by_actor": {"0": 130}, "duplicates_by_actor": {"0": 2}}]
+    snap = RunSnapshot(
+        run="r",
+        out=tmp_path,
+        capture=None,
+        budget="3 min",
+        elapsed_s=1.0,
+        children=(_child("actor-0", actor, restarts=1, tmp=tmp_path), _child("replay-0", replay, tmp=tmp_path)),
+        events=(),
+        problems=(),
+    )
+    summary = build_summary(snap)
+    a = summary["actors"]["0"]
+    assert (a["sent"], a["acknowledged"], a["received"], a["lost"]) == (150, 140, 130, 10)
+    assert (a["outbox_waits"], a["outbox_wait_s"], a["duplicates_dropped"], a["restarts"]) == (3, 4.5, 2, 1)
+    assert not summary["ok"] and summary["problems"] == [
+        "actor-0 lost 10 acknowledged transitions (the replay never stored them)"
+    ]
+    assert summary["transitions"]["lost"] == 10 and not summary["transitions"]["adds_up"]

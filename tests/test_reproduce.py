@@ -20,7 +20,7 @@ from risnoma.experiments.report import convergence_episode
 from risnoma.experiments.reproduce import PROFILES, plan_points, settings_digest
 from risnoma.experiments.store import Store
 
-pytestmark = pytest.mark.xdist_group("processes")  # starts processes: all such tests share one worker
+pytestmark = pytest.mark.xdist_group("system")  # starts `up` and trainers: see pyproject.toml
 
 ROOT = Path(__file__).resolve().parents[1]
 

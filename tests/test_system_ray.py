@@ -21,7 +21,7 @@ from risnoma.bus.testing import free_port, small_system_config
 from risnoma.deploy.up_config import up_command
 
 pytest.importorskip("ray", reason="Ray is not installed (pip install 'risnoma[ray]')")
-pytestmark = [pytest.mark.timeout(900), pytest.mark.xdist_group("processes")]
+pytestmark = [pytest.mark.timeout(900), pytest.mark.xdist_group("system")]
 
 HEAD_IP, NODE_IP = "10.232.0.1", "10.232.0.2"
 CONFIG = small_system_config(connect_timeout_s=120.0, shared_memory=False)

@@ -26,7 +26,7 @@ from risnoma.bus.wire.codec import encode
 from risnoma.bus.wire.messages import RunDims
 from risnoma.deploy.up_config import up_command
 
-pytestmark = [pytest.mark.timeout(600), pytest.mark.xdist_group("processes")]
+pytestmark = [pytest.mark.timeout(600), pytest.mark.xdist_group("system")]
 
 TEST_CONFIG = small_system_config()
 
