@@ -22,6 +22,7 @@ class Transitions:
 
     def __init__(self, net: BranchingQNet, lcfg: LearnerConfig, gamma: float, batch: int) -> None:
         self.net, self.gamma = net, gamma
+        self.device = next(net.parameters()).device  # the acting network stays where it was made
         self.nvec = tuple(net.nvec)
         self.demo_priority = lcfg.demo_priority  # DQfD's bonus on the demonstrations' initial priorities
         self.windows = {False: NStepReturns(lcfg.n_steps, gamma), True: NStepReturns(lcfg.n_steps, gamma)}
@@ -33,7 +34,7 @@ class Transitions:
     def add(self, out: TensorDictBase, version: int, demo: bool = False) -> None:
         """One env step [B] (`step_and_maybe_reset`'s first output, with the policy's
         "action_value" or, for the planner's rooms, without) acted with weights `version`."""
-        step = as_transitions(out, STEP_FIELDS).to(self.net_device)
+        step = as_transitions(out, STEP_FIELDS).to(self.device)
         values = None if demo else out.get("action_value", None)  # the planner's rooms: the acting network's
         step.set("action_value", self.net(step["observation"], step["action_mask"]) if values is None else values)
         step.set("weights_version", torch.full(step.batch_size, version, dtype=torch.int64, device=step.device))
@@ -52,10 +53,6 @@ class Transitions:
         self.acc.add(ready.to("cpu"))  # what travels is encoded from host memory (a no-op on the CPU)
         if demo:
             self.demos += int(ready.batch_size[0])
-
-    @property
-    def net_device(self) -> torch.device:
-        return next(self.net.parameters()).device
 
     def ready(self) -> list[TensorDictBase]:
         """Every full batch made so far (`batch` transitions each)."""

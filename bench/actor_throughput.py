@@ -30,14 +30,11 @@ def raw_rate(rooms: int, seconds: float) -> float:
 def actor_rate(rooms: int, seconds: float) -> float:
     from risnoma.actors.actor import Actor, Args
     from risnoma.actors.config import ActorConfig
+    from risnoma.bus.testing import plain_zenoh_config
     from risnoma.policy.config import LearnerConfig
     from risnoma.policy.room_config import RoomConfig
 
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("listen/endpoints", "[]")
-    with zenoh.open(conf) as session:
+    with zenoh.open(plain_zenoh_config()) as session:
         args = Args(id="0", actor=ActorConfig(envs=rooms, outbox_batches=10**6))
         actor = Actor(args, RoomConfig(), LearnerConfig(), 0, session, threading.Event())
         actor.publisher = session.declare_publisher(actor.keys.transitions("0"))

@@ -44,7 +44,7 @@ from typing import Any
 from _harness import stop_on_signals
 
 from risnoma.bus.role.options import read_status
-from risnoma.bus.testing import free_port, small_system_config
+from risnoma.bus.testing import free_port, plain_zenoh_config, small_system_config
 from risnoma.deploy.up_config import up_command
 
 ROLES = ("router-0", "replay-0", "learner-0", "actor-0", "actor-1", "recorder-0", "predictor-0")
@@ -223,10 +223,7 @@ class Chaos:
         import zenoh
 
         rejected, updates = counter(self.status, "replay-0", "rejected"), self.updates()
-        conf = zenoh.Config()
-        conf.insert_json5("mode", '"client"')
-        conf.insert_json5("connect/endpoints", json.dumps([self.endpoint]))
-        conf.insert_json5("scouting/multicast/enabled", "false")
+        conf = plain_zenoh_config(self.endpoint)
         junk = [bytes(rng.getrandbits(8) for _ in range(rng.randint(1, 512))) for _ in range(64)]
         with zenoh.open(conf) as session:
             pub = session.declare_publisher(

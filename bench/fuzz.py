@@ -32,7 +32,7 @@ import zenoh
 
 from risnoma.bus.net.keys import Keys
 from risnoma.bus.role.options import read_status
-from risnoma.bus.testing import free_port, small_system_config, transition_batch
+from risnoma.bus.testing import free_port, plain_zenoh_config, small_system_config, transition_batch
 from risnoma.bus.wire.codec import encode
 from risnoma.bus.wire.messages import Ack, Demand, Endpoints, PriorityUpdate, RunDims, SampleBatch, Weights
 from risnoma.deploy.up_config import up_command
@@ -212,10 +212,7 @@ def main() -> None:
                 raise SystemExit(f"the system did not start training; see {out / 'up.log'}")
             time.sleep(1)
         before = counters(status)
-        conf = zenoh.Config()
-        conf.insert_json5("mode", '"client"')
-        conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-        conf.insert_json5("scouting/multicast/enabled", "false")
+        conf = plain_zenoh_config(f"tcp/127.0.0.1:{port}")
         sent: dict[str, int] = {}
         started = time.monotonic()
         with zenoh.open(conf) as session:

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import socket
 import subprocess
 
 import torch
+import zenoh
 from tensordict import TensorDict, TensorDictBase
 
 from risnoma.bus.wire.messages import (
@@ -33,6 +35,21 @@ def stop_process(proc: subprocess.Popen, timeout: float = 15.0) -> None:
     except subprocess.TimeoutExpired:
         proc.kill()
         proc.wait()
+
+
+def plain_zenoh_config(endpoint: str | None = None) -> zenoh.Config:
+    """A Zenoh configuration with none of risnoma's settings: a client of `endpoint` (an outsider
+    attacking the bus, as the fuzz and chaos benches and the stranger tests do), or with no endpoint
+    a peer that scouts and listens nowhere (a session of its own, for in-process tests)."""
+    conf = zenoh.Config()
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    if endpoint is None:
+        conf.insert_json5("mode", '"peer"')
+        conf.insert_json5("listen/endpoints", "[]")
+    else:
+        conf.insert_json5("mode", '"client"')
+        conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    return conf
 
 
 def free_port() -> int:

@@ -31,6 +31,7 @@ from typing import Any
 
 log = logging.getLogger("risnoma.up")
 SYNC_EVERY_S = 1.0
+LOOPBACK = "127.0.0.1"  # where `--ray auto` starts a cluster when none runs
 
 
 def _ray() -> Any:
@@ -39,6 +40,18 @@ def _ray() -> Any:
     except ModuleNotFoundError:
         raise RuntimeError("--ray needs Ray: pip install 'risnoma[ray]'") from None
     return ray
+
+
+def _local_cluster_on_loopback() -> None:
+    """Make the local cluster `ray.init` is about to start bind 127.0.0.1, not the machine's network
+    address. Ray (2.61) takes the network address for a local cluster and rewrites 127.0.0.1 to it
+    (`ray._private.services.resolve_ip_for_localhost`) unless `RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0`,
+    an environment variable Ray reads once, when it is imported (`ray_constants.ENABLE_RAY_CLUSTER`):
+    set here for the processes the cluster starts, and on the constant for this one."""
+    os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"
+    from ray._private import ray_constants
+
+    ray_constants.ENABLE_RAY_CLUSTER = False
 
 
 class _RoleProcess:
@@ -188,8 +201,14 @@ class RayLauncher:
         if address == "auto":  # a running cluster, else a local one started here
             try:
                 ray.init(address="auto", include_dashboard=False, log_to_driver=False, logging_level=logging.WARNING)
-            except ConnectionError:
-                ray.init(include_dashboard=False, log_to_driver=False, logging_level=logging.WARNING)
+            except ConnectionError:  # no cluster running: one of this host alone, on loopback
+                _local_cluster_on_loopback()
+                ray.init(
+                    _node_ip_address=LOOPBACK,
+                    include_dashboard=False,
+                    log_to_driver=False,
+                    logging_level=logging.WARNING,
+                )
         else:
             ray.init(address=address, include_dashboard=False, log_to_driver=False, logging_level=logging.WARNING)
         self.connect_s = time.monotonic() - started

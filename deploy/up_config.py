@@ -81,7 +81,7 @@ class UpConfig:
     """Show the live view (a line every few seconds when the output is not a terminal)."""
     ray: str | None = None
     """Place replay, learner, predictor and actors on a Ray cluster: its address (host:port) or
-    auto (a running cluster, else a local one); router and recorder stay here. Needs pip install
+    auto (a running cluster, else a local one on 127.0.0.1); router and recorder stay here. Needs pip install
     'risnoma[ray]' (deploy/ray_placement.py)."""
     ray_actor_resource: str | None = None
     """With --ray: place actors only on nodes offering this custom resource (one unit each), e.g.

@@ -37,6 +37,7 @@ class NStepReturns:
             raise ValueError(f"n_steps must be >= 1, got {n}")
         self.n, self.gamma = n, gamma
         self._transform = MultiStepTransform(n, gamma) if n > 1 else None
+        self._calls = 0  # steps taken: the window holds the last min(calls, n) of them
 
     def __call__(self, step: TensorDictBase) -> TensorDictBase | None:
         """The n-step transitions [B] of the step n calls before `step` (None while the first n
@@ -44,6 +45,7 @@ class NStepReturns:
         if self._transform is None:
             step.set(STEPS_KEY, torch.ones(step.batch_size, dtype=torch.int64, device=step.device))
             return step
+        self._calls += 1
         window = step.unsqueeze(-1)  # [B, 1]: torchrl's time dimension last
         nxt = window.get("next")
         for key, carried in _CARRIED:
@@ -63,10 +65,9 @@ class NStepReturns:
 
     @property
     def pending(self) -> int:
-        """Steps per room taken but not yet given back (n - 1 or n once the window is full; 0 for
-        n = 1): what a stop leaves unsent."""
-        buffered = self._transform._buffer if self._transform is not None else None
-        return 0 if buffered is None else int(buffered.shape[-1])
+        """Steps per room taken but not yet given back (min(steps taken, n): torchrl's window holds
+        the last n; 0 for n = 1): what a stop leaves unsent."""
+        return 0 if self._transform is None else min(self._calls, self.n)
 
 
 __all__ = ["NStepReturns"]

@@ -12,6 +12,7 @@ import zenoh
 
 from risnoma.bus.net.keys import KEY_TABLE, Keys, start_order, waited_for
 from risnoma.bus.role.core import Every, Rejects, Role, WiringError
+from risnoma.bus.testing import plain_zenoh_config
 from risnoma.deploy.snapshot import ChildState, RunSnapshot
 from risnoma.deploy.summary import build_summary
 from risnoma.deploy.view import LiveView
@@ -23,11 +24,7 @@ KEYS = Keys("wiring")
 
 @pytest.fixture
 def session():
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("listen/endpoints", "[]")
-    with zenoh.open(conf) as s:
+    with zenoh.open(plain_zenoh_config()) as s:
         yield s
 
 

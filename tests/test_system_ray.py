@@ -1,8 +1,8 @@
 """`risnoma up --ray`: the roles placed by Ray on a two-node cluster, the second node in a network
 namespace joined by a veth pair (as the two-host test does). Actors land on the second node, replay
 and learner on the first; every transition sent arrives, the learner trains, every actor follows
-its weights, and nothing (Ray included) is left running. Skipped where Ray is not installed or
-namespaces are not allowed."""
+its weights, and nothing (Ray included) is left running. `--ray auto` with no cluster starts a
+local one on loopback. Skipped where Ray is not installed or namespaces are not allowed."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ import json
 import os
 import secrets
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -184,3 +185,37 @@ def test_up_places_actors_on_the_second_node_and_leaves_nothing_running(two_node
     assert not left, "role processes left running"
     record = json.loads((out / "run.json").read_text())
     assert sorted(record["ray"]["nodes"]) == [HEAD_IP, NODE_IP]
+
+
+def test_ray_auto_without_a_cluster_starts_one_on_loopback(tmp_path):
+    """`up --ray auto` with no cluster running starts a local one bound to 127.0.0.1 (not the
+    machine's network address), and `up`'s node, where the router goes, is that address."""
+    if _ray_processes():
+        pytest.skip("a Ray cluster is already running on this machine")
+    probe = (
+        "import json, ray\n"
+        "from risnoma.deploy.ray_placement import RayLauncher\n"
+        "launcher = RayLauncher('auto', 'loopback')\n"
+        "print(json.dumps({'home': launcher.node_ip, 'nodes': [n['NodeManagerAddress'] for n in ray.nodes()]}))\n"
+        "ray.shutdown()\n"
+    )
+    env = {k: v for k, v in os.environ.items() if not k.startswith("RAY_")}
+    try:
+        done = subprocess.run(
+            [sys.executable, "-c", probe],
+            capture_output=True,
+            text=True,
+            timeout=240,
+            cwd=tmp_path,
+            env={**env, "RAY_USAGE_STATS_ENABLED": "0"},
+        )
+        assert done.returncode == 0, done.stderr[-3000:]
+        seen = json.loads(done.stdout.strip().splitlines()[-1])
+        assert seen == {"home": "127.0.0.1", "nodes": ["127.0.0.1"]}, seen
+    finally:
+        deadline = time.monotonic() + 30
+        while _ray_processes() and time.monotonic() < deadline:
+            time.sleep(1)
+        for pid in _ray_processes():
+            os.kill(pid, signal.SIGKILL)
+    assert not _ray_processes(), "Ray processes left running"

@@ -21,7 +21,7 @@ from pathlib import Path
 import pytest
 
 from risnoma.bus.role.options import read_status
-from risnoma.bus.testing import free_port, small_system_config, transition_batch
+from risnoma.bus.testing import free_port, plain_zenoh_config, small_system_config, transition_batch
 from risnoma.bus.wire.codec import encode
 from risnoma.bus.wire.messages import RunDims
 from risnoma.deploy.up_config import up_command
@@ -345,11 +345,7 @@ def test_roles_killed_and_a_stranger_the_run_goes_on(tmp_path):
         _wait_for(proc, "batch from actor 1", lambda: _counter(status, "actor-1.1", "sent_batches") > 0)
         os.kill(read_status(status / "actor-1.1.json")["pid"], signal.SIGKILL)
         updates_at_kill = _counter(status, "learner-0.1", "updates")
-        conf = zenoh.Config()
-        conf.insert_json5("mode", '"client"')
-        conf.insert_json5("connect/endpoints", f'["tcp/127.0.0.1:{port}"]')
-        conf.insert_json5("scouting/multicast/enabled", "false")
-        with zenoh.open(conf) as session:
+        with zenoh.open(plain_zenoh_config(f"tcp/127.0.0.1:{port}")) as session:
             key = f"risnoma/{run}/transitions/stranger"
             session.put(key, b"\x00garbage\xff" * 10)
             session.put(key, encode(transition_batch(8, RunDims(obs_dim=5, nvec=(8, 5)))))
