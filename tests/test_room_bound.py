@@ -8,8 +8,9 @@ import pytest
 import torch
 
 from risnoma.actors.room import endpoint_sets, run_episodes
-from risnoma.actors.room.bound import best_single_capacity, trajectory_upper_bound
+from risnoma.actors.room.bound import trajectory_upper_bound
 from risnoma.actors.room.env import RoomEnv
+from risnoma.actors.room.model import best_single_capacity
 from risnoma.actors.room.policies import POLICIES
 from risnoma.learner.evaluate import learned_policy
 from risnoma.learner.loss import Learner

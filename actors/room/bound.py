@@ -19,20 +19,9 @@ The argument (mean fading, `RoomConfig.fading == "mean"`):
 from __future__ import annotations
 
 import numpy as np
-import torch
 
+from risnoma.actors.room.model import best_single_capacity
 from risnoma.policy.room_config import RoomConfig
-
-
-def best_single_capacity(config: RoomConfig) -> np.ndarray:
-    """C(c) of step 1 for every cell (n_cells,), bit/s/Hz; -inf in obstacles."""
-    from risnoma.actors.room.model import RoomModel
-
-    model = RoomModel(config, dtype=torch.float64)
-    aligned = model.direct.abs() + model.cascade.abs().sum(1)
-    gains = aligned**2 + model.nlos
-    capacity = torch.log2(1 + config.power_w * gains / config.noise_w).numpy()
-    return np.where(model.geometry.free.reshape(-1), capacity, -np.inf)
 
 
 def walk_values(capacity: np.ndarray, neighbours: np.ndarray, free: np.ndarray, steps: int) -> np.ndarray:

@@ -360,7 +360,7 @@ class RoomEnv(EnvBase):
         RIS's share of the LOS amplitude sum_m |h_m| / (|h_d| + sum_m |h_m|), and cos, sin of the
         phase that aligns each sub-surface's cascade with the direct path (the best phase for a
         robot alone there is the codebook entry nearest it). Zero in obstacles."""
-        from risnoma.actors.room.bound import best_single_capacity
+        from risnoma.actors.room.model import best_single_capacity
 
         model = self.model
         cascade, direct = model.cascade.cpu(), model.direct.cpu()

@@ -115,6 +115,17 @@ class RoomModel:
         return gains, rates, used
 
 
+def best_single_capacity(config: RoomConfig) -> np.ndarray:
+    """C(c) = log2(1 + P g*(c) / sigma^2) for every cell (n_cells,), bit/s/Hz, -inf in obstacles:
+    the rate of one robot alone at c with all the power and every path aligned, g*(c) =
+    (|h_d(c)| + sum_m |h_m(c)|)^2 + nlos(c) (step 1 of `bound`'s argument; the planners' rate map)."""
+    model = RoomModel(config, dtype=torch.float64)
+    aligned = model.direct.abs() + model.cascade.abs().sum(1)
+    gains = aligned**2 + model.nlos
+    capacity = torch.log2(1 + config.power_w * gains / config.noise_w).numpy()
+    return np.where(model.geometry.free.reshape(-1), capacity, -np.inf)
+
+
 def _cn(
     shape: tuple[int, ...], generator: torch.Generator | None, dtype: torch.dtype, device: torch.device
 ) -> torch.Tensor:

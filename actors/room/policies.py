@@ -192,7 +192,7 @@ class ShortestPolicy(_Planner):
 
 class RateAwarePolicy(_Planner):
     """Paths planned for rate: each robot's by dynamic programming over (cell, time) on its own
-    single-robot rate map (`bound.best_single_capacity`: all the power, phases aligned for it
+    single-robot rate map (`model.best_single_capacity`: all the power, phases aligned for it
     alone) within its horizon less the masks' `reserve_steps`, arriving at its goal on time and
     avoiding obstacles; conflicts resolved as `shortest` does (robots in index order, none enters
     a cell an earlier one enters this step); each step's phases and powers searched as `shortest`
@@ -209,7 +209,7 @@ class RateAwarePolicy(_Planner):
 
     def bind(self, env: RoomEnv) -> RateAwarePolicy:
         super().bind(env)
-        from risnoma.actors.room.bound import best_single_capacity
+        from risnoma.actors.room.model import best_single_capacity
 
         geo = env.geometry
         self.capacity = torch.as_tensor(best_single_capacity(self.config), dtype=torch.float32)
