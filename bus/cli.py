@@ -56,6 +56,9 @@ class RecordArgs:
     exclude: list[str] = dataclasses.field(default_factory=list)
     """Key expressions under the run's prefix to leave out, e.g. replay/batches/** (the replay's
     sample batches: most of a capture's bytes)."""
+    min_free_mib: int = 64
+    """Keep this much free on the capture's disk: below it the part is finished (a sound file) and
+    recording pauses, dropping and counting, until space returns."""
 
 
 def record_main(argv: list[str]) -> int:
@@ -83,6 +86,7 @@ def record_main(argv: list[str]) -> int:
                 max_queue_bytes=args.max_queue_mib << 20,
                 exclude=tuple(args.exclude),
                 split_bytes=args.split_mib << 20,
+                min_free_bytes=args.min_free_mib << 20,
             )
             recorder.start(subscribe=role.subscribe_everything, unsubscribe=role.undeclare)
         except ValueError as exc:

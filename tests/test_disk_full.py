@@ -2,7 +2,9 @@
 filled up). The replay says so once, acknowledges nothing it cannot make durable (the actors hold
 those batches), keeps serving samples from memory and acknowledges everything once space returns;
 nothing acknowledged is lost. The learner's checkpoint fails with a clear error, leaves no partial
-folder and keeps the previous checkpoint whole."""
+folder and keeps the previous checkpoint whole. The recorder finishes its part while it still fits
+(a sound file), pauses, counts what it drops and goes on in the next part once space returns; a
+write that fails outright leaves the part cut at its last whole chunk and the recorder running."""
 
 from __future__ import annotations
 
@@ -131,3 +133,85 @@ def test_a_learner_checkpoint_on_a_full_disk_fails_cleanly_and_keeps_the_last_on
     filler.unlink()
     save_checkpoint(path, learner, {"updates": 3})
     assert load_checkpoint(path)[1]["counters"]["updates"] == 3
+
+
+def _leave_free(folder: Path, free: int) -> Path:
+    """A file that leaves about `free` bytes of `folder`'s disk free; returns it (to delete)."""
+    import shutil
+
+    filler = folder / "filler"
+    with open(filler, "wb") as f:
+        f.write(b"\0" * max(0, shutil.disk_usage(folder).free - free))
+    return filler
+
+
+def _record_until(recorder, session: zenoh.Session, done, what: str, timeout: float = 60.0) -> None:  # type: ignore[no-untyped-def]
+    """Put incompressible 32-KiB messages under the run's prefix until `done()`."""
+    import os
+    import time
+
+    deadline, i = time.monotonic() + timeout, 0
+    while not done():
+        assert time.monotonic() < deadline, f"no {what} within {timeout:.0f} s"
+        session.put(f"{KEYS.prefix}/junk/{i % 4}", os.urandom(32 << 10))
+        i += 1
+        time.sleep(0.002)
+
+
+def _summary_loads(path: Path) -> int:
+    """Messages in the summary that mcap's seeking reader loads (a cut file raises here)."""
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None and summary.statistics is not None, f"{path} has no summary"
+    return int(summary.statistics.message_count)
+
+
+def test_the_recorder_finishes_its_part_before_the_disk_is_full_and_goes_on_when_space_returns(
+    disk: Path, session: zenoh.Session, caplog: pytest.LogCaptureFixture
+) -> None:
+    from risnoma.bus.capture.record import Recorder
+
+    filler = _leave_free(disk, 8 << 20)
+    recorder = Recorder(session, KEYS, disk / "run.mcap", chunk_bytes=64 << 10, min_free_bytes=4 << 20)
+    with caplog.at_level(logging.ERROR, logger="risnoma.bus.capture.record"):
+        recorder.start()
+        try:
+            _record_until(recorder, session, lambda: recorder.disk_full, "pause for the full disk")
+            _record_until(recorder, session, lambda: recorder.dropped_no_space >= 20, "messages dropped while full")
+            said = [r.getMessage() for r in caplog.records if "recording is paused" in r.getMessage()]
+            assert len(said) == 1 and str(disk) in said[0] and "MiB free" in said[0], said
+            assert _summary_loads(disk / "run.mcap") > 0  # finished while it fitted: sound
+            filler.unlink()
+            _record_until(recorder, session, lambda: not recorder.disk_full, "the next part once space returned")
+            _record_until(recorder, session, lambda: recorder.written_bytes > (6 << 20), "messages in the next part")
+        finally:
+            recorder.stop()
+    assert recorder.parts == [disk / "run.mcap", disk / "run.2.mcap"] and not recorder.cut_parts
+    assert all(_summary_loads(p) > 0 for p in recorder.parts)
+    assert recorder.dropped_no_space >= 20
+
+
+def test_a_recorder_write_that_fails_cuts_the_part_and_the_recorder_keeps_running(
+    disk: Path, session: zenoh.Session
+) -> None:
+    from risnoma.bus.capture.reading import Capture
+    from risnoma.bus.capture.record import Recorder
+
+    recorder = Recorder(session, KEYS, disk / "run.mcap", chunk_bytes=64 << 10, min_free_bytes=0)
+    recorder._room_left = lambda _bytes: True  # type: ignore[method-assign]  # the disk fills between two looks
+    recorder.start()
+    try:
+        _record_until(recorder, session, lambda: recorder.written >= 40, "messages written")
+        filler = _fill(disk)  # full at once: the next chunk's write fails
+        _record_until(recorder, session, lambda: recorder.disk_full, "the failed write noticed")
+        assert recorder.cut_parts == [disk / "run.mcap"] and recorder._thread is not None
+        assert recorder._thread.is_alive()  # no crash
+        filler.unlink()
+        _record_until(recorder, session, lambda: not recorder.disk_full, "the next part once space returned")
+        _record_until(recorder, session, lambda: len(recorder.parts) == 2 and recorder.written >= 80, "more messages")
+    finally:
+        recorder.stop()  # finishes the second part; the first stays cut
+    assert _summary_loads(disk / "run.2.mcap") > 0
+    assert len(list(Capture(disk / "run.mcap").records())) >= 1  # the cut part's prefix reads back

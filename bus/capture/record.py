@@ -15,12 +15,21 @@ Long runs: mcap's Writer keeps one chunk index per chunk in memory until the fil
 (about 1 KB each, some 20 chunks a second at the default system's traffic), so a capture is split
 into parts of at most ``split_bytes`` (1 GiB by default): ``run.mcap``, ``run.2.mcap``, ... Each
 part is a complete MCAP file with its own channels and schemas; ``parts`` lists them.
+
+A full disk: the writer keeps ``min_free_bytes`` (64 MiB by default) free on the capture's file
+system. Below that (and the chunk in progress) it finishes the part while it still fits (a sound
+file: its summary loads), says so once (path, free bytes), and drops and counts what arrives
+(``dropped_no_space``) until space returns; then it goes on in the next part. Should a write fail
+all the same (something else filled the disk between two looks), the part is left cut at its
+last whole chunk (``bus.capture.reading`` reads such a prefix), recording pauses the same way,
+and the process keeps running: a full disk is no reason to crash, and no crash loop follows.
 """
 
 from __future__ import annotations
 
 import collections
 import logging
+import shutil
 import threading
 import time
 from collections.abc import Callable
@@ -59,6 +68,7 @@ class Recorder:
         max_queue_bytes: int = 256 << 20,
         exclude: tuple[str, ...] = (),
         split_bytes: int = 1 << 30,
+        min_free_bytes: int = 64 << 20,
     ) -> None:
         """`exclude`: key expressions under the run's prefix (e.g. ``replay/batches/**``) to leave out.
 
@@ -69,7 +79,7 @@ class Recorder:
             raise ValueError(f"split size must be positive, got {split_bytes} bytes")
         self.session, self.keys, self.path = session, keys, Path(path)
         self.exclude = [_pattern(keys, p) for p in exclude]
-        self.split_bytes = split_bytes
+        self.split_bytes, self.min_free_bytes = split_bytes, min_free_bytes
         self.parts: list[Path] = []
         self.chunk_bytes, self.chunk_age_s, self.max_queue_bytes = chunk_bytes, chunk_age_s, max_queue_bytes
         self._queue: collections.deque[tuple[str, bytes, int | None, int]] = collections.deque()
@@ -78,6 +88,8 @@ class Recorder:
         self._wake = threading.Event()
         self._stopping = threading.Event()
         self._thread: threading.Thread | None = None
+        self._writer: Writer | None = None  # None: paused, the disk full
+        self._space_checked_at, self._written_since_check = 0.0, 0
         self._subscriber: zenoh.Subscriber | None = None
         self._channels: dict[str, int] = {}
         self._schemas: dict[str, int] = {}
@@ -87,6 +99,9 @@ class Recorder:
         self.dropped = 0
         self.excluded = 0
         self.untimed = 0
+        self.dropped_no_space = 0  # arrived while the disk was full
+        self.disk_full = False
+        self.cut_parts: list[Path] = []  # parts a failed write left without their summary
 
     # Runs on a Zenoh thread: copy, enqueue, return. No Zenoh calls, no blocking.
     def _on_sample(self, sample: zenoh.Sample) -> None:
@@ -143,13 +158,18 @@ class Recorder:
         if self._thread is not None:
             self._thread.join()
             self._thread = None
-            self._finish_part()
+            if self._writer is not None:
+                try:
+                    self._finish_part()
+                except OSError as exc:
+                    self._cut(exc)
             log.info(
-                "wrote %d messages (%.1f MB) to %s; dropped %d, excluded %d",
+                "wrote %d messages (%.1f MB) to %s; dropped %d (+%d while the disk was full), excluded %d",
                 self.written,
                 self.written_bytes / 1e6,
                 ", ".join(str(p) for p in self.parts),
                 self.dropped,
+                self.dropped_no_space,
                 self.excluded,
             )
 
@@ -173,18 +193,92 @@ class Recorder:
         self.parts.append(path)
 
     def _finish_part(self) -> None:
+        assert self._writer is not None
         self._writer.add_metadata(
             "recorder",
             {
                 "dropped": str(self.dropped),
                 "untimed": str(self.untimed),
                 "excluded": str(self.excluded),
+                "dropped_no_space": str(self.dropped_no_space),
                 "exclude": " ".join(str(p) for p in self.exclude),
                 "part": str(len(self.parts)),
             },
         )
         self._writer.finish()
+        self._writer = None
         self._file.close()
+
+    # ---- a full disk ----------------------------------------------------------------
+    def _free(self) -> int:
+        return shutil.disk_usage(self.path.parent).free
+
+    def _room_left(self, item_bytes: int) -> bool:
+        """Whether the part may take `item_bytes` more: enough free beside ``min_free_bytes`` for
+        the chunk in progress, this item and the summary. Looked at every quarter chunk."""
+        self._written_since_check += item_bytes
+        if self._written_since_check < self.chunk_bytes // 4 and item_bytes < self.chunk_bytes // 4:
+            return True
+        self._written_since_check = 0
+        return self._free() >= self.min_free_bytes + 2 * self.chunk_bytes + item_bytes
+
+    def _pause(self, free: int) -> None:
+        """The disk is nearly full: finish the part while it fits, then drop until space returns."""
+        part = self.parts[-1]
+        try:
+            self._finish_part()
+        except OSError as exc:
+            self._cut(exc)
+            return
+        self.disk_full = True
+        log.error(
+            "capture: %s has %.1f MiB free, under the %.0f MiB kept free: %s is finished (sound); "
+            "recording is paused, messages are dropped and counted until space returns",
+            self.path.parent,
+            free / 2**20,
+            self.min_free_bytes / 2**20,
+            part,
+        )
+
+    def _cut(self, exc: OSError) -> None:
+        """A write failed: the part keeps what reached the disk (its last whole chunks); pause."""
+        part, cut = self.parts[-1], self._writer is not None  # not cut: finished, the next one did not start
+        self._writer = None
+        try:
+            self._file.close()
+        except OSError:
+            pass
+        if cut:
+            self.cut_parts.append(part)
+        self.disk_full = True
+        log.error(
+            "capture: writing %s failed (%s; %.1f MiB free): the part is cut at its last whole chunk "
+            "and recording is paused, messages are dropped and counted until space returns",
+            part,
+            exc,
+            self._free() / 2**20,
+        )
+
+    def _resume_if_room(self) -> None:
+        """While paused: look at the free space every 2 s; with room for a few chunks, go on."""
+        now = time.monotonic()
+        if now - self._space_checked_at < 2.0:
+            return
+        self._space_checked_at = now
+        free = self._free()
+        if free >= self.min_free_bytes + 8 * self.chunk_bytes:
+            try:
+                self._open_part()
+            except OSError as exc:
+                log.error("capture: cannot start the next part (%s): still paused", exc)
+                return
+            self.disk_full = False
+            log.warning(
+                "capture: %.1f MiB free again: continues in %s (%d messages dropped meanwhile)",
+                free / 2**20,
+                self.parts[-1],
+                self.dropped_no_space,
+            )
 
     def __enter__(self) -> Recorder:
         return self.start()
@@ -192,7 +286,7 @@ class Recorder:
     def __exit__(self, *_exc: object) -> None:
         self.stop()
 
-    def _channel(self, key: str, data: bytes) -> int:
+    def _channel(self, writer: Writer, key: str, data: bytes) -> int:
         channel = self._channels.get(key)
         if channel is not None:
             return channel
@@ -208,20 +302,22 @@ class Recorder:
         else:
             schema_encoding, encoding, schema_data = schema_record(name)
             if name not in self._schemas:
-                self._schemas[name] = self._writer.register_schema(name, schema_encoding, schema_data)
+                self._schemas[name] = writer.register_schema(name, schema_encoding, schema_data)
             schema_id = self._schemas[name]
         metadata = {"key_kind": kind or "", "qos": repr(KEY_SPECS[kind]) if kind else ""}
-        channel = self._writer.register_channel(key, encoding, schema_id, metadata)
+        channel = writer.register_channel(key, encoding, schema_id, metadata)
         self._channels[key] = channel
         return channel
 
     def _write(self, key: str, data: bytes, published: int | None, arrival: int) -> None:
-        channel = self._channel(key, data)
+        writer = self._writer
+        assert writer is not None
+        channel = self._channel(writer, key, data)
         if published is None:
             self.untimed += 1
         seq = self._sequence.get(key, 0)  # per key, continued across parts
         self._sequence[key] = seq + 1
-        self._writer.add_message(
+        writer.add_message(
             channel, log_time=arrival, data=data, publish_time=arrival if published is None else published, sequence=seq
         )
         self.written += 1
@@ -239,24 +335,43 @@ class Recorder:
         while True:
             self._wake.wait(timeout=self.chunk_age_s / 4)
             self._wake.clear()
+            if self._writer is None:
+                self._resume_if_room()
             while True:
                 with self._lock:
                     if not self._queue:
                         break
                     item = self._queue.popleft()
                     self._queued_bytes -= len(item[1])
-                before = self._file.tell()
-                self._write(*item)
-                if chunk_opened is None:
-                    chunk_opened = time.monotonic()
-                if self._file.tell() != before:  # the writer closed a chunk by size
+                if self._writer is not None and not self._room_left(len(item[1])):
+                    self._pause(self._free())
                     chunk_opened = None
-                    self._file.flush()
+                if self._writer is None:
+                    self.dropped_no_space += 1
+                    continue
+                try:
+                    before = self._file.tell()
+                    self._write(*item)
+                    if chunk_opened is None:
+                        chunk_opened = time.monotonic()
+                    if self._file.tell() != before:  # the writer closed a chunk by size
+                        chunk_opened = None
+                        self._file.flush()
+                        self._chunk_closed()
+                except OSError as exc:
+                    self._cut(exc)
+                    chunk_opened = None
+            if (
+                self._writer is not None
+                and chunk_opened is not None
+                and time.monotonic() - chunk_opened >= self.chunk_age_s
+            ):
+                try:
+                    self._writer.flush()  # closes the open chunk early, so a crash loses little
                     self._chunk_closed()
-            if chunk_opened is not None and time.monotonic() - chunk_opened >= self.chunk_age_s:
-                self._writer.flush()  # closes the open chunk early, so a crash loses little
+                except OSError as exc:
+                    self._cut(exc)
                 chunk_opened = None
-                self._chunk_closed()
             if self._stopping.is_set():
                 with self._lock:
                     if not self._queue:
