@@ -5,8 +5,10 @@
 Starts `risnoma up --actors 2` (router, replay, learner, predictor, recorder with capture on, two
 actors) on the small test configuration, plus one actor on a second "host": a network namespace
 joined to this one by a veth pair, reaching the router at its end of the link (root and
-`ip netns` needed; without them the partition fault is left out). Then, every 30-120 s (seeded),
-one fault, at random among:
+`ip netns` needed; without them the partition fault is left out). Then, every 30-120 s (seeded;
+from one fault's start to the next, never before the last one is recovered from or given up on),
+one fault, its kind from shuffled rounds (each kind once per round, so an hour meets every kind
+about as often as the others):
 
   kill       SIGKILL of a random role (router, replay, learner, an actor, recorder, predictor)
   hang       SIGSTOP of a random role for 10-30 s, then SIGCONT (a hung process)
@@ -297,11 +299,15 @@ def main() -> int:
         kinds = [k for k in KINDS if guest.ok or k != "partition"]
         print(f"chaos: {args.minutes:g} min of faults ({', '.join(kinds)}) on run {run}; folder {out}", flush=True)
         end = time.monotonic() + args.minutes * 60
-        while time.monotonic() < end:
-            time.sleep(min(rng.uniform(30, 120), max(0.0, end - time.monotonic())))
+        next_at, round_left = time.monotonic() + rng.uniform(30, 120), []
+        while True:
+            time.sleep(max(0.0, min(next_at, end) - time.monotonic()))
             if time.monotonic() >= end:
                 break
-            kind = rng.choice(kinds)
+            if not round_left:
+                round_left = rng.sample(kinds, len(kinds))
+            kind = round_left.pop()
+            next_at = time.monotonic() + rng.uniform(30, 120)
             before = chaos.updates()
             what, took = getattr(chaos, kind)(rng)
             faults.append({"kind": kind, "what": what, "recover_s": took, "updates_before": before})
