@@ -213,6 +213,17 @@ def main() -> None:
             time.sleep(1)
         before = counters(status)
         conf = plain_zenoh_config(f"tcp/127.0.0.1:{port}")
+        # A witness: a second plain client that only counts what the router delivers on each key.
+        # Where a receiver counts fewer than were sent, it tells Zenoh's side from the role's.
+        witnessed: dict[str, int] = {}
+
+        def witness(sample: zenoh.Sample) -> None:
+            key = str(sample.key_expr)
+            witnessed[key] = witnessed.get(key, 0) + 1
+
+        watcher = zenoh.open(conf)
+        for key in seeds(run, random.Random(0)):
+            watcher.declare_subscriber(key, witness)
         sent: dict[str, int] = {}
         started = time.monotonic()
         with zenoh.open(conf) as session:
@@ -255,6 +266,7 @@ def main() -> None:
             time.sleep(2)
         time.sleep(10)  # training goes on after the storm
         after = counters(status)
+        watcher.close()
     finally:
         up.send_signal(signal.SIGINT)
         up.wait(300)
@@ -263,12 +275,19 @@ def main() -> None:
         f"\n{sum(sent.values()):,} hostile messages in {fuzz_s:.0f} s "
         f"({sum(sent.values()) / fuzz_s:,.0f}/s) onto {len(sent)} keys"
     )
-    print(f"{'receiver:counter':>32} {'sent':>10} {'rejected':>10}  (~: latest-value subscriber, sees the newest only)")
+    print(
+        f"{'receiver:counter':>32} {'sent':>10} {'witnessed':>10} {'rejected':>10}"
+        "  (witnessed: what a plain client subscribed to the key received; ~: latest-value subscriber, sees the newest only)"
+    )
     ok = True
+    keys_of: dict[str, list[str]] = {}  # receiver -> the keys it counts for
+    for key, (_w, _m, rs) in seeds(run, random.Random(0)).items():
+        for r in rs:
+            keys_of.setdefault(r, []).append(key)
     for r, n in expected.items():
         got = rejected(after, r)
         ok &= got >= n if not r.startswith("~") else got >= 1
-        print(f"{r:>32} {n:>10,} {got:>10,}")
+        print(f"{r:>32} {n:>10,} {sum(witnessed.get(k, 0) for k in keys_of[r]):>10,} {got:>10,}")
     va, vb = after["actor-0"].get("weights_version", 0), before["actor-0"].get("weights_version", 0)
     ok &= va > vb
     print(f"actor weights version: {vb} before, {va} after (it kept following the learner: {va > vb})")
