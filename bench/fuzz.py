@@ -121,7 +121,7 @@ def seeds(run: str, rng: random.Random) -> dict[str, tuple[str, list, list[str]]
         keys.transitions("fuzz"): (
             "transitions",
             binary_mutations(encode(batch), rng, "observation") + [lambda: encode(wrong_dims)],
-            ["replay-0:rejected+inbox_dropped"],
+            [f"replay-0:rejected_by_source.{keys.transitions('fuzz')}+inbox_dropped_by_kind.transitions"],
         ),
         keys.batches("0"): (
             "sample batches",
@@ -136,12 +136,12 @@ def seeds(run: str, rng: random.Random) -> dict[str, tuple[str, list, list[str]]
         keys.priorities(): (
             "priorities",
             binary_mutations(encode(prio), rng, "priority") + [lambda: encode(prio)],
-            ["replay-0:rejected_control"],
+            [f"replay-0:rejected_by_source.{keys.priorities()}+inbox_dropped_by_kind.priorities"],
         ),
         keys.demand("fuzz"): (
             "demand",
             json_mutations(encode(Demand("fuzz", 2)), rng, [{"credits": -5}, {"credits": 2.5}, {"learner_id": "a/b"}]),
-            ["replay-0:rejected_control"],
+            [f"replay-0:rejected_by_source.{keys.demand('fuzz')}+inbox_dropped_by_kind.demand"],
         ),
         keys.endpoints(): (
             "endpoints",
@@ -255,8 +255,15 @@ def main() -> None:
                 expected[r] += sent[key]
 
         def rejected(snapshot: dict, receiver: str) -> int:
-            role, names = receiver.lstrip("~").split(":")  # a+b: rejected, or dropped and counted when full
-            return sum(snapshot.get(role, {}).get(c, 0) - before.get(role, {}).get(c, 0) for c in names.split("+"))
+            """a+b: rejected, or dropped and counted when full; a.b: b of the table a (by kind)."""
+            role, names = receiver.lstrip("~").split(":")
+
+            def value(counts: dict, name: str) -> int:
+                for part in name.split("."):
+                    counts = counts.get(part, 0) if isinstance(counts, dict) else 0
+                return int(counts) if isinstance(counts, int | float) else 0
+
+            return sum(value(snapshot.get(role, {}), c) - value(before.get(role, {}), c) for c in names.split("+"))
 
         deadline = time.monotonic() + 120  # let the roles work through their queues
         while time.monotonic() < deadline:
@@ -276,7 +283,7 @@ def main() -> None:
         f"({sum(sent.values()) / fuzz_s:,.0f}/s) onto {len(sent)} keys"
     )
     print(
-        f"{'receiver:counter':>32} {'sent':>10} {'witnessed':>10} {'rejected':>10}"
+        f"{'receiver:counter':>60} {'sent':>10} {'witnessed':>10} {'rejected':>10}"
         "  (witnessed: what a plain client subscribed to the key received; ~: latest-value subscriber, sees the newest only)"
     )
     ok = True
@@ -287,7 +294,8 @@ def main() -> None:
     for r, n in expected.items():
         got = rejected(after, r)
         ok &= got >= n if not r.startswith("~") else got >= 1
-        print(f"{r:>32} {n:>10,} {sum(witnessed.get(k, 0) for k in keys_of[r]):>10,} {got:>10,}")
+        shown = r.replace(f"risnoma/{run}/", "").replace("rejected_by_source.", "rejected:")
+        print(f"{shown:>60} {n:>10,} {sum(witnessed.get(k, 0) for k in keys_of[r]):>10,} {got:>10,}")
     va, vb = after["actor-0"].get("weights_version", 0), before["actor-0"].get("weights_version", 0)
     ok &= va > vb
     print(f"actor weights version: {vb} before, {va} after (it kept following the learner: {va > vb})")
