@@ -39,6 +39,7 @@ from risnoma.deploy.up_config import up_command
 
 DIMS = RunDims(23, (8, 8, 8, 8, 5, 5, 5, 4, 4, 4))
 CONFIG = small_system_config(connect_timeout_s=120.0)
+TAG = b"risnoma-fuzz"  # the attachment that tells the witness a hostile message
 
 
 def _st_parts(data: bytes) -> tuple[int, dict, bytes]:
@@ -213,13 +214,15 @@ def main() -> None:
             time.sleep(1)
         before = counters(status)
         conf = plain_zenoh_config(f"tcp/127.0.0.1:{port}")
-        # A witness: a second plain client that only counts what the router delivers on each key.
-        # Where a receiver counts fewer than were sent, it tells Zenoh's side from the role's.
+        # A witness: a second plain client that counts the hostile messages (tagged by a Zenoh
+        # attachment the roles ignore) the router delivers on each key. The storm waits on it after
+        # each key, so what a receiver did not count was delivered and not counted by the role.
         witnessed: dict[str, int] = {}
 
         def witness(sample: zenoh.Sample) -> None:
-            key = str(sample.key_expr)
-            witnessed[key] = witnessed.get(key, 0) + 1
+            if sample.attachment is not None and sample.attachment.to_bytes() == TAG:
+                key = str(sample.key_expr)
+                witnessed[key] = witnessed.get(key, 0) + 1
 
         watcher = zenoh.open(conf)
         for key in seeds(run, random.Random(0)):
@@ -232,13 +235,22 @@ def main() -> None:
                 pool = [mutations[i % len(mutations)]() for i in range(min(args.count, 4000))]  # built once
                 t0 = time.monotonic()
                 for i in range(args.count):
-                    pub.put(pool[i % len(pool)])
+                    pub.put(pool[i % len(pool)], attachment=TAG)
                 big = args.oversized if what in ("transitions", "sample batches", "weights") else 0
                 for _ in range(big):
-                    pub.put(b"\x00" * (65 << 20))
+                    pub.put(b"\x00" * (65 << 20), attachment=TAG)
                 sent[key] = args.count + big
+                # Put returns once the message is queued in this client: wait until the router has
+                # delivered it (closing the session earlier discards what is still queued).
+                deadline = time.monotonic() + 120
+                while witnessed.get(key, 0) < sent[key] and time.monotonic() < deadline:
+                    time.sleep(0.2)
                 pub.undeclare()
-                print(f"{what:>15}: {sent[key]:,} hostile messages in {time.monotonic() - t0:.0f} s", flush=True)
+                print(
+                    f"{what:>15}: {sent[key]:,} hostile messages in {time.monotonic() - t0:.0f} s, "
+                    f"{witnessed.get(key, 0):,} delivered",
+                    flush=True,
+                )
                 if args.verbose:
                     time.sleep(3)
                     now = counters(status)
@@ -283,19 +295,20 @@ def main() -> None:
         f"({sum(sent.values()) / fuzz_s:,.0f}/s) onto {len(sent)} keys"
     )
     print(
-        f"{'receiver:counter':>60} {'sent':>10} {'witnessed':>10} {'rejected':>10}"
-        "  (witnessed: what a plain client subscribed to the key received; ~: latest-value subscriber, sees the newest only)"
+        f"{'receiver:counter':>60} {'sent':>10} {'delivered':>10} {'rejected':>10}"
+        "  (delivered: the hostile ones a plain client subscribed to the key received; ~: latest-value subscriber, sees the newest only)"
     )
-    ok = True
+    ok = all(witnessed.get(k, 0) == n for k, n in sent.items())  # Zenoh delivered every one
     keys_of: dict[str, list[str]] = {}  # receiver -> the keys it counts for
     for key, (_w, _m, rs) in seeds(run, random.Random(0)).items():
         for r in rs:
             keys_of.setdefault(r, []).append(key)
     for r, n in expected.items():
         got = rejected(after, r)
-        ok &= got >= n if not r.startswith("~") else got >= 1
+        delivered = sum(witnessed.get(k, 0) for k in keys_of[r])
+        ok &= got >= delivered if not r.startswith("~") else got >= 1
         shown = r.replace(f"risnoma/{run}/", "").replace("rejected_by_source.", "rejected:")
-        print(f"{shown:>60} {n:>10,} {sum(witnessed.get(k, 0) for k in keys_of[r]):>10,} {got:>10,}")
+        print(f"{shown:>60} {n:>10,} {delivered:>10,} {got:>10,}")
     va, vb = after["actor-0"].get("weights_version", 0), before["actor-0"].get("weights_version", 0)
     ok &= va > vb
     print(f"actor weights version: {vb} before, {va} after (it kept following the learner: {va > vb})")
