@@ -9,8 +9,12 @@ messages truncated, their length prefix or header bit-flipped, a wrong schema or
 declared shapes, NaN/inf in finite fields, indices out of range, wrong dimensions, and a few
 payloads over the 64 MiB limit. Each mutation is invalid by construction (a bit flip in tensor
 data could leave a valid message: flips go to the envelope only). Then it stops the run with
-Ctrl-C and prints, per key, what was sent and what the receiving roles counted as rejected, the
-learner's updates before and after, restarts, and each role's peak memory (PSS) from the summary.
+Ctrl-C and prints, per key, what was sent, what Zenoh delivered (a second plain client, the
+witness, counts the hostile messages by their attachment; the storm waits for it after each key,
+since a client that closes its session discards what it still queues) and what the receiving
+roles counted as rejected or dropped (by key and kind: a drop of a legitimate message in the
+flood counts too), the learner's updates before and after, restarts, and each role's peak memory
+(PSS) from the summary. The verdict: every message sent delivered, every one delivered counted.
 Valid-but-hostile messages (a well-formed network with the next version) are not rejected by
 validation: that is access control's job (Zenoh mTLS + ACL).
 """
@@ -290,6 +294,9 @@ def main() -> None:
         up.send_signal(signal.SIGINT)
         up.wait(300)
     summary = json.loads((out / run / "summary.json").read_text())
+    # A latest-value subscriber reads its newest message when it next looks (the learner before an
+    # evaluation: with this configuration the final one, at the stop): its count from the end.
+    final = counters(status)
     print(
         f"\n{sum(sent.values()):,} hostile messages in {fuzz_s:.0f} s "
         f"({sum(sent.values()) / fuzz_s:,.0f}/s) onto {len(sent)} keys"
@@ -304,7 +311,7 @@ def main() -> None:
         for r in rs:
             keys_of.setdefault(r, []).append(key)
     for r, n in expected.items():
-        got = rejected(after, r)
+        got = rejected(final if r.startswith("~") else after, r)
         delivered = sum(witnessed.get(k, 0) for k in keys_of[r])
         ok &= got >= delivered if not r.startswith("~") else got >= 1
         shown = r.replace(f"risnoma/{run}/", "").replace("rejected_by_source.", "rejected:")
