@@ -19,7 +19,8 @@ Recovery is what must follow each: a killed role running again (a new incarnatio
 the replay storing, the learner updating, the actor sending, a new router with acknowledgements
 flowing, a new recorder or predictor process) and the learner updating again; after a hang or a
 partition, the learner updating and every actor's transitions acknowledged again; after a burst,
-the stranger's messages counted as rejected and the learner updating. A fault not recovered from
+every one of the stranger's messages that Zenoh delivered (a witness client counts them) counted
+by the replay as rejected or dropped, and the learner updating. A fault not recovered from
 within 120 s is "unrecovered". At the end it stops `up` with Ctrl-C and prints, per fault kind:
 injected, recovered, seconds to recover (median, max); per actor sent / acknowledged / stored /
 lost; the learner's updates before and after each fault; peak memory per role; and whether each
@@ -138,6 +139,7 @@ class Chaos:
         self.status = out / run / "status"
         self.guest_status = out / "guest-actor.json"
         self.stopped: list[int] = []  # pids held by SIGSTOP (SIGCONT at the end in any case)
+        self.delivered = 0  # hostile messages of the bursts that Zenoh delivered (the witness's count)
 
     # ---- where each role is -----------------------------------------------------------------
     def pid(self, role: str) -> int | None:
@@ -222,23 +224,47 @@ class Chaos:
         return "partition 30 s", self.wait(lambda: self.learning_and_acking(updates, acked))
 
     def burst(self, rng: random.Random) -> tuple[str, float | None]:
+        """10,000 hostile messages from a plain client. A second plain client (the witness) counts
+        what the router delivers of them: `put` returns once a message is queued in the sender,
+        and a session closed with messages still queued discards them (bench/fuzz.py found it),
+        so the sender waits for the witness before it closes, and recovery is measured against
+        what was delivered: every one of them rejected, or dropped by the full inbox, and counted."""
         import zenoh
 
-        rejected, updates = counter(self.status, "replay-0", "rejected"), self.updates()
+        key = f"risnoma/{self.run}/transitions/stranger"
+        before = newest(self.status).get("replay-0", (0, {}))
+        updates = self.updates()
+        delivered = [0]
+
+        def witness(_sample: zenoh.Sample) -> None:
+            delivered[0] += 1
+
         conf = plain_zenoh_config(self.endpoint)
         junk = [bytes(rng.getrandbits(8) for _ in range(rng.randint(1, 512))) for _ in range(64)]
-        with zenoh.open(conf) as session:
-            pub = session.declare_publisher(
-                f"risnoma/{self.run}/transitions/stranger", congestion_control=zenoh.CongestionControl.BLOCK
-            )
+        with zenoh.open(conf) as watcher, zenoh.open(conf) as session:
+            watcher.declare_subscriber(key, witness)
+            pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
             for i in range(10_000):
                 pub.put(junk[i % len(junk)])
+            deadline = time.monotonic() + 60
+            while delivered[0] < 10_000 and time.monotonic() < deadline:
+                time.sleep(0.1)
             pub.undeclare()
+        self.delivered += delivered[0]
 
         def absorbed() -> bool:
-            replay = newest(self.status).get("replay-0", (0, {}))[1]
-            counted = int(replay.get("rejected", 0)) - rejected + sum(replay.get("inbox_dropped_by_kind", {}).values())
-            return counted >= 10_000 * 0.99 and self.updates() >= updates + 20
+            incarnation, replay = newest(self.status).get("replay-0", (0, {}))
+            if incarnation != before[0]:  # the replay restarted meanwhile: its counts began again
+                base: dict = {}
+            else:
+                base = before[1]
+            counted = (
+                int(replay.get("rejected_by_source", {}).get(key, 0))
+                - int(base.get("rejected_by_source", {}).get(key, 0))
+                + int(replay.get("inbox_dropped_by_kind", {}).get("transitions", 0))
+                - int(base.get("inbox_dropped_by_kind", {}).get("transitions", 0))
+            )
+            return counted >= delivered[0] and self.updates() >= updates + 20
 
         return "burst 10,000", self.wait(absorbed)
 
@@ -345,6 +371,8 @@ def main() -> int:
         top = f"{max(times):.1f}" if times else "-"
         print(f"{kind:>10} {len(mine):>9} {len(times):>10} {med:>9} {top:>7}")
     lost = summary["transitions"]["lost"]
+    bursts = sum(f["kind"] == "burst" for f in faults)
+    print(f"bursts: {bursts * 10_000:,} hostile messages sent, {chaos.delivered:,} delivered (the witness)")
     print(f"\n{'actor':>7} {'sent':>9} {'acked':>9} {'stored':>9} {'lost':>6} {'restarts':>8}")
     for ident, a in summary["actors"].items():
         print(f"{ident:>7} {a['sent']:>9} {a['acknowledged']:>9} {a['received']:>9} {a['lost']:>6} {a['restarts']:>8}")
