@@ -115,3 +115,40 @@ def run_capped(cmd: list[str], log: IO[str], cap_s: float, grace_s: float = 180.
     else:
         _stop(proc, 0)  # it ended by itself: nothing it started may outlive it
     return proc.returncode, time.time() - launched
+
+
+class DeliveryWitness:
+    """A plain Zenoh client that counts what the router delivers on `keys`, only messages that carry
+    `tag` as their attachment (the roles ignore attachments). `put` returns once a message is queued
+    in the sender, and a session closed with messages still queued discards them: a sender of
+    hostile messages waits on this (`wait`) before it closes, and what a receiver must count is what
+    was delivered, not what was sent."""
+
+    def __init__(self, endpoint: str, keys: list[str], tag: bytes) -> None:
+        import zenoh
+
+        from risnoma.bus.testing import plain_zenoh_config
+
+        self.tag = tag
+        self.counts: dict[str, int] = {}  # key -> tagged messages delivered
+        self.session = zenoh.open(plain_zenoh_config(endpoint))
+        for key in keys:
+            self.session.declare_subscriber(key, self._count)
+
+    def _count(self, sample: Any) -> None:
+        if sample.attachment is not None and sample.attachment.to_bytes() == self.tag:
+            key = str(sample.key_expr)
+            self.counts[key] = self.counts.get(key, 0) + 1
+
+    def wait(self, key: str, n: int, timeout_s: float) -> int:
+        """Until `n` tagged messages were delivered on `key` (or `timeout_s` passed); how many were."""
+        deadline = time.monotonic() + timeout_s
+        while self.counts.get(key, 0) < n and time.monotonic() < deadline:
+            time.sleep(0.1)
+        return self.counts.get(key, 0)
+
+    def __enter__(self) -> DeliveryWitness:
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.session.close()

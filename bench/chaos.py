@@ -44,7 +44,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from _harness import stop_on_signals
+from _harness import DeliveryWitness, stop_on_signals
 
 from risnoma.bus.role.options import read_status
 from risnoma.bus.testing import free_port, plain_zenoh_config, small_system_config
@@ -234,23 +234,15 @@ class Chaos:
         key = f"risnoma/{self.run}/transitions/stranger"
         before = newest(self.status).get("replay-0", (0, {}))
         updates = self.updates()
-        delivered = [0]
-
-        def witness(_sample: zenoh.Sample) -> None:
-            delivered[0] += 1
-
-        conf = plain_zenoh_config(self.endpoint)
         junk = [bytes(rng.getrandbits(8) for _ in range(rng.randint(1, 512))) for _ in range(64)]
-        with zenoh.open(conf) as watcher, zenoh.open(conf) as session:
-            watcher.declare_subscriber(key, witness)
-            pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+        tag = b"risnoma-chaos"
+        with DeliveryWitness(self.endpoint, [key], tag) as watcher, zenoh.open(plain_zenoh_config(self.endpoint)) as s:
+            pub = s.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
             for i in range(10_000):
-                pub.put(junk[i % len(junk)])
-            deadline = time.monotonic() + 60
-            while delivered[0] < 10_000 and time.monotonic() < deadline:
-                time.sleep(0.1)
+                pub.put(junk[i % len(junk)], attachment=tag)
+            delivered = watcher.wait(key, 10_000, 60)
             pub.undeclare()
-        self.delivered += delivered[0]
+        self.delivered += delivered
 
         def absorbed() -> bool:
             incarnation, replay = newest(self.status).get("replay-0", (0, {}))
@@ -264,7 +256,7 @@ class Chaos:
                 + int(replay.get("inbox_dropped_by_kind", {}).get("transitions", 0))
                 - int(base.get("inbox_dropped_by_kind", {}).get("transitions", 0))
             )
-            return counted >= delivered[0] and self.updates() >= updates + 20
+            return counted >= delivered and self.updates() >= updates + 20
 
         return "burst 10,000", self.wait(absorbed)
 

@@ -33,6 +33,7 @@ from pathlib import Path
 
 import torch
 import zenoh
+from _harness import DeliveryWitness
 
 from risnoma.bus.net.keys import Keys
 from risnoma.bus.role.options import read_status
@@ -210,6 +211,7 @@ def main() -> None:
         stderr=subprocess.STDOUT,
     )
     status = out / run / "status"
+    watcher: DeliveryWitness | None = None
     try:
         deadline = time.monotonic() + 300
         while counters(status).get("learner-0", {}).get("updates", 0) < 50:
@@ -218,19 +220,10 @@ def main() -> None:
             time.sleep(1)
         before = counters(status)
         conf = plain_zenoh_config(f"tcp/127.0.0.1:{port}")
-        # A witness: a second plain client that counts the hostile messages (tagged by a Zenoh
-        # attachment the roles ignore) the router delivers on each key. The storm waits on it after
-        # each key, so what a receiver did not count was delivered and not counted by the role.
-        witnessed: dict[str, int] = {}
-
-        def witness(sample: zenoh.Sample) -> None:
-            if sample.attachment is not None and sample.attachment.to_bytes() == TAG:
-                key = str(sample.key_expr)
-                witnessed[key] = witnessed.get(key, 0) + 1
-
-        watcher = zenoh.open(conf)
-        for key in seeds(run, random.Random(0)):
-            watcher.declare_subscriber(key, witness)
+        # A witness (`_harness.DeliveryWitness`): the storm waits on it after each key, so what a
+        # receiver did not count was delivered and not counted by the role.
+        watcher = DeliveryWitness(f"tcp/127.0.0.1:{port}", list(seeds(run, random.Random(0))), TAG)
+        witnessed = watcher.counts
         sent: dict[str, int] = {}
         started = time.monotonic()
         with zenoh.open(conf) as session:
@@ -246,9 +239,7 @@ def main() -> None:
                 sent[key] = args.count + big
                 # Put returns once the message is queued in this client: wait until the router has
                 # delivered it (closing the session earlier discards what is still queued).
-                deadline = time.monotonic() + 120
-                while witnessed.get(key, 0) < sent[key] and time.monotonic() < deadline:
-                    time.sleep(0.2)
+                watcher.wait(key, sent[key], 120)
                 pub.undeclare()
                 print(
                     f"{what:>15}: {sent[key]:,} hostile messages in {time.monotonic() - t0:.0f} s, "
@@ -289,8 +280,9 @@ def main() -> None:
             time.sleep(2)
         time.sleep(10)  # training goes on after the storm
         after = counters(status)
-        watcher.close()
     finally:
+        if watcher is not None:
+            watcher.session.close()
         up.send_signal(signal.SIGINT)
         up.wait(300)
     summary = json.loads((out / run / "summary.json").read_text())

@@ -222,9 +222,9 @@ class Recorder:
         self._written_since_check = 0
         return self._free() >= self.min_free_bytes + 2 * self.chunk_bytes + item_bytes
 
-    def _pause(self, free: int) -> None:
+    def _pause(self) -> None:
         """The disk is nearly full: finish the part while it fits, then drop until space returns."""
-        part = self.parts[-1]
+        part, free = self.parts[-1], self._free()
         try:
             self._finish_part()
         except OSError as exc:
@@ -344,7 +344,7 @@ class Recorder:
                     item = self._queue.popleft()
                     self._queued_bytes -= len(item[1])
                 if self._writer is not None and not self._room_left(len(item[1])):
-                    self._pause(self._free())
+                    self._pause()
                     chunk_opened = None
                 if self._writer is None:
                     self.dropped_no_space += 1
