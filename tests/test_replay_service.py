@@ -288,7 +288,11 @@ def test_a_refused_batch_is_acknowledged_as_refused(bus: tuple[str, zenoh.Sessio
     seq = time.time_ns() // 1000
     pub.put(encode(transition_batch(8, DIMS, actor_id="b", seq=seq)))  # taken
     pub.put(encode(transition_batch(4, RunDims(obs_dim=5), actor_id="b", seq=seq + 1)))  # refused: wrong shapes
-    ack = _wait(lambda: next((a for a in reversed(last) if a.refused.get("b")), None), what="an ack naming the refusal")
+    # The refusal is named at once, the taken batch once the log's fsync holds it: wait for both.
+    ack = _wait(
+        lambda: next((a for a in reversed(last) if a.refused.get("b") and a.acked.get("b")), None),
+        what="an ack naming the refusal and the batch taken",
+    )
     assert ack.acked["b"] == [[seq, seq]] and ack.refused["b"] == [[seq + 1, seq + 1]]
 
 
