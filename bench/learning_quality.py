@@ -6,13 +6,15 @@ the planners and the upper bound, on endpoint sets the run trained on and on set
 
 Each point is one real command line on deploy/local.toml (with --set applied), seeded: `risnoma
 up --actors 2 --minutes M` (router, replay, learner, predictor, two actors; the actors train on
-the predictor's candidate sets once it publishes them) or `risnoma train` stopped (SIGINT, a clean
+uniform endpoints, or on the predictor's candidate sets in the share `[actor] uniform_share` leaves
+them) or `risnoma train` stopped (SIGINT, a clean
 stop that writes its checkpoint) M minutes after its launch. The checkpoint is then rolled out
 greedily on three kinds of endpoint sets:
 
-  trained   the predictor's candidate sets the run trained on (Algorithm 2's setting: `up`'s own
-            endpoints.json; `train` trains on uniform sets unless --set train.endpoints=FILE, and
-            is scored on the default predictor's sets, seed 0, which `up` trains on)
+  trained   the predictor's candidate sets `up` serves (Algorithm 2's setting: `up`'s own
+            endpoints.json, the sets its optimal pair is picked from; trained on where
+            `[actor] uniform_share` < 1; `train` trains on uniform sets unless --set
+            train.endpoints=FILE, and is scored on the default predictor's sets, seed 0)
   heldout   candidate sets of a predictor fitted with another seed (same distribution, never
             trained on)
   uniform   uniform sets drawn with a seed no run trains or evaluates on
