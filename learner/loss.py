@@ -167,11 +167,18 @@ class Learner:
         return (per_branch.sum(-1) * demo).sum() / demo.sum().clamp_min(1.0)
 
     def loss_value(self, batch: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
-        """`DQNLoss`'s loss on `batch` and the TD error [B] (chosen - target, detached); with
-        `demo_weight` > 0 and demonstrations in the batch, plus that times `margin_loss`."""
+        """`DQNLoss`'s loss on `batch` (`branch_loss = "bdq"`: BDQ's per-branch loss, which torchrl
+        lacks: its `DQNLoss` regresses the sum of the branches only) and the TD error [B] (chosen -
+        target, detached); with `demo_weight` > 0 and demonstrations in the batch, plus that times
+        `margin_loss`."""
         values, chosen, target = self._values_chosen_target(batch)
         self.last_margin = None
-        per_item = distance_loss(chosen, target, self.cfg.loss_function)
+        if self.cfg.branch_loss == "bdq":  # each branch's Q, D q_d(s, a_d), regressed on y on its own
+            branch_q = self.net.chosen_per_branch(values, batch.get("action")) * len(self.nvec)  # [B, D]
+            per_item = distance_loss(branch_q, target.unsqueeze(-1).expand_as(branch_q), self.cfg.loss_function)
+            per_item = per_item.mean(-1)
+        else:
+            per_item = distance_loss(chosen, target, self.cfg.loss_function)
         weights = batch.get("priority_weight", None)
         loss = per_item.mean() if weights is None else (per_item * weights).sum() / weights.sum()
         demo = batch.get(DEMO_KEY, None) if self.cfg.demo_weight > 0 else None

@@ -47,6 +47,12 @@ class LearnerConfig:
     actors, `risnoma train`); 1: the paper's one-step TD target"""
     loss_function: Literal["l2", "smooth_l1", "l1"] = "smooth_l1"
     """distance between the chosen joint Q and its target"""
+    branch_loss: Literal["joint", "bdq"] = "joint"
+    """what the TD loss regresses on the target y = r + gamma^k V': "joint" the joint Q, the sum of the
+    ten branches' chosen values (torchrl's `DQNLoss` on `MultiOneHot`); "bdq" each branch on its
+    own, BDQ's loss (Tavakoli et al. 2018): mean_d distance(D q_d(s, a_d), y), where D q_d =
+    V + D A_d is BDQ's branch Q and y bootstraps with their mean (the same V' as "joint"). The
+    priorities stay |y - joint Q| either way"""
     grad_clip: float = 10.0
     """clip the gradient's global norm to this (0 disables)"""
     target_update: Literal["soft", "hard"] = "soft"

@@ -99,6 +99,11 @@ class BranchingQNet(nn.Module):
             out = out @ self._centre + self.value(z) / len(self.nvec)
         return out
 
+    def chosen_per_branch(self, values: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Each branch's entry of `values` [..., sum(nvec)] at the multi one-hot `action`: [..., D]
+        (their sum is the joint Q)."""
+        return (values * action.to(values.dtype)) @ self._member
+
     def forward(self, observation: torch.Tensor, action_mask: torch.Tensor) -> torch.Tensor:
         """Per-branch values with masked entries set to `MASKED_VALUE`, below every allowed one."""
         q = self.q_values(observation)

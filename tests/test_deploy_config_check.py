@@ -40,6 +40,7 @@ def test_the_shipped_configuration_passes() -> None:
         ("learner", "demo_weight", -0.5, "demo_weight"),
         ("learner", "demo_priority", -1.0, "demo_priority"),
         ("learner", "n_steps", 0, "n_steps"),
+        ("learner", "branch_loss", "mean", "branch_loss"),
         ("actor", "epsilons", 0.1, "epsilons"),
         ("learner", "gamma", 1.5, "gamma"),
         ("learner", "algo", "rainbow", "algo"),

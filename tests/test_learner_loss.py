@@ -234,3 +234,37 @@ def test_demonstrations_priority_bonus_is_added_to_their_priorities_only() -> No
 def test_negative_demo_settings_are_refused(field: str) -> None:
     with pytest.raises(ValueError, match=field):
         LearnerConfig(**{field: -0.1})
+
+
+# ---- BDQ's per-branch loss (`[learner] branch_loss = "bdq"`) ----
+
+
+@pytest.mark.parametrize("algo", ["d3qn", "dqn"])
+def test_bdq_loss_regresses_each_branch_on_the_target(algo: str) -> None:
+    """mean_d (D q_d(s, a_d) - y)^2, weighted over the batch, y the joint loss's own target; the TD
+    errors (the priorities) stay the joint Q's."""
+    cfg = LearnerConfig(algo=algo, hidden=(6,), gamma=0.9, loss_function="l2", branch_loss="bdq")
+    learner = Learner(cfg, obs_dim=4, nvec=NVEC, seed=3)
+    joint = Learner(LearnerConfig(algo=algo, hidden=(6,), gamma=0.9, loss_function="l2"), 4, NVEC, seed=3)
+    for one in (learner, joint):
+        _perturb(one)
+    batch = _two_transitions()
+    loss, td = learner.loss_value(batch.clone())
+    _, td_joint = joint.loss_value(batch.clone())
+    _, y = joint.chosen_and_target(batch.clone())
+    online = {k: v.clone() for k, v in learner.net.state_dict().items()}
+    losses = []
+    for i in range(2):
+        q = _q(learner.net, online, batch["observation"][i])
+        taken = [int(p.argmax()) for p in batch["action"][i].split(list(NVEC))]
+        per_branch = [float(part[a]) * len(NVEC) for part, a in zip(q.split(list(NVEC)), taken, strict=True)]
+        losses.append(sum((b - float(y[i])) ** 2 for b in per_branch) / len(NVEC))
+    expected = (1.0 * losses[0] + 0.25 * losses[1]) / 1.25
+    assert float(loss) == pytest.approx(expected, rel=1e-5)
+    torch.testing.assert_close(td, td_joint)
+    assert float(loss) != pytest.approx(float(joint.loss_value(batch.clone())[0]), rel=1e-3)
+
+
+def test_an_unknown_branch_loss_is_refused() -> None:
+    with pytest.raises(ValueError, match="branch_loss"):
+        LearnerConfig(branch_loss="mean")  # type: ignore[arg-type]
