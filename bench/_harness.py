@@ -147,8 +147,11 @@ class DeliveryWitness:
             time.sleep(0.1)
         return self.counts.get(key, 0)
 
+    def close(self) -> None:
+        self.session.close()
+
     def __enter__(self) -> DeliveryWitness:
         return self
 
     def __exit__(self, *_exc: object) -> None:
-        self.session.close()
+        self.close()

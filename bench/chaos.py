@@ -246,17 +246,13 @@ class Chaos:
 
         def absorbed() -> bool:
             incarnation, replay = newest(self.status).get("replay-0", (0, {}))
-            if incarnation != before[0]:  # the replay restarted meanwhile: its counts began again
-                base: dict = {}
-            else:
-                base = before[1]
-            counted = (
-                int(replay.get("rejected_by_source", {}).get(key, 0))
-                - int(base.get("rejected_by_source", {}).get(key, 0))
-                + int(replay.get("inbox_dropped_by_kind", {}).get("transitions", 0))
-                - int(base.get("inbox_dropped_by_kind", {}).get("transitions", 0))
-            )
-            return counted >= delivered and self.updates() >= updates + 20
+            base = before[1] if incarnation == before[0] else {}  # a restarted replay counts afresh
+
+            def count(status: dict) -> int:
+                rejected = int(status.get("rejected_by_source", {}).get(key, 0))
+                return rejected + int(status.get("inbox_dropped_by_kind", {}).get("transitions", 0))
+
+            return count(replay) - count(base) >= delivered and self.updates() >= updates + 20
 
         return "burst 10,000", self.wait(absorbed)
 

@@ -282,7 +282,7 @@ def main() -> None:
         after = counters(status)
     finally:
         if watcher is not None:
-            watcher.session.close()
+            watcher.close()
         up.send_signal(signal.SIGINT)
         up.wait(300)
     summary = json.loads((out / run / "summary.json").read_text())

@@ -161,7 +161,7 @@ class Learner:
         action = action.to(values.dtype)
         margined = values + self.cfg.demo_margin * (1.0 - action)
         best = torch.stack([part.max(-1).values for part in margined.split(self.nvec, -1)], -1)  # [B, D]
-        taken = torch.stack([part.sum(-1) for part in (values * action).split(self.nvec, -1)], -1)
+        taken = self.net.chosen_per_branch(values, action)  # [B, D]
         per_branch = (best - taken).masked_fill(taken <= MASKED_VALUE / 2, 0.0)
         demo = demo.reshape(-1).to(values.dtype)
         return (per_branch.sum(-1) * demo).sum() / demo.sum().clamp_min(1.0)
