@@ -406,12 +406,17 @@ class Actor:
         return 0
 
 
+def is_plain_id(ident: str) -> bool:
+    """An actor id as `--id` takes it: a non-negative integer in ASCII digits, no sign, no leading zero."""
+    return ident.isascii() and ident.isdigit() and str(int(ident)) == ident
+
+
 def main(argv: list[str]) -> int:
     """`risnoma actor [flags]`: run one actor until stopped; 0 on a clean stop, 1 if the bus is
     unreachable, 2 on a bad configuration."""
     args = parse_role_args(Args, argv, prog="risnoma actor", section="actor")
     stop = setup_process("actor", args.id or "?", args.threads, stop_deadline_s=STOP_DEADLINE_S["actor"])
-    if args.id and not (args.id.isascii() and args.id.isdigit() and str(int(args.id)) == args.id):
+    if args.id and not is_plain_id(args.id):
         log.error(
             "actor id %r must be a non-negative integer without leading zeros (it sets the Ape-X epsilon); "
             "leave --id out to take a free one",

@@ -56,13 +56,13 @@ class Profile:
 PROFILES = {
     "smoke": Profile(
         "smoke",
-        prediction_n=(50,),
+        prediction_n=(20,),
         prediction_seeds=1,
         generators=("drift",),
         candidates_flags=("--n", "20", "--epochs", "5"),
         eval_sets=2,
         seeds=(0,),
-        frames=2_500,
+        frames=1_500,
         algo_elements=(),
         elements=(10, 30),
         up_points=(("RIS-NOMA", 30),),

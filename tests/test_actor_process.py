@@ -15,6 +15,7 @@ import pytest
 import torch
 import zenoh
 
+from risnoma.actors.actor import is_plain_id
 from risnoma.bus.net.keys import Keys, qos
 from risnoma.bus.net.session import BusConfig, open_session
 from risnoma.bus.role.options import read_status
@@ -370,10 +371,12 @@ def test_actor_refuses_an_id_another_live_actor_holds(bus: Bus, tmp_path: Path) 
     holder.undeclare()
 
 
-@pytest.mark.parametrize("ident", ["-1", "07", "²", "a"])
-def test_actor_refuses_an_id_that_is_not_a_plain_number(ident: str) -> None:
+def test_actor_refuses_an_id_that_is_not_a_plain_number() -> None:
+    """The rule, on every kind of bad id, then one actor process refusing one (exit 2, the rule named)."""
+    assert all(is_plain_id(ok) for ok in ("0", "1", "7", "12"))
+    assert not any(is_plain_id(bad) for bad in ("-1", "07", "00", "²", "٣", "a", "1.0", " 1", "+1"))
     proc = subprocess.run(
-        [sys.executable, "-m", "risnoma.deploy.cli", "actor", "--id", ident, "--connect-timeout-s", "1"],
+        [sys.executable, "-m", "risnoma.deploy.cli", "actor", "--id", "07", "--connect-timeout-s", "1"],
         capture_output=True,
         text=True,
         timeout=120,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import runpy
 import subprocess
 import sys
 from pathlib import Path
@@ -57,8 +58,13 @@ def test_elements_writes_one_row_per_curve_and_k(tmp_path) -> None:
     assert by[("RIS-NOMA, optimal order", 20)] >= by[("RIS-NOMA, fixed order", 20)]  # the optimum is an optimum
 
 
-def test_bad_flags_are_refused(tmp_path) -> None:
-    proc = _script("algorithms.py", "--frames", "0", "--out", str(tmp_path))
-    assert proc.returncode == 2 and "--frames" in proc.stderr
-    proc = _script("algorithms.py", "--algos", "ppo", "--out", str(tmp_path))
-    assert proc.returncode == 2 and "ppo" in proc.stderr
+@pytest.mark.parametrize(("flags", "named"), [(["--frames", "0"], "--frames"), (["--algos", "ppo"], "ppo")])
+def test_bad_flags_are_refused(tmp_path, monkeypatch, capsys, flags, named) -> None:
+    """The script as `python experiments/algorithms.py ...` runs it (in this process: the refusal comes
+    before any training), exit 2 naming the flag, nothing written."""
+    script = ROOT / "experiments" / "algorithms.py"
+    monkeypatch.setattr(sys, "argv", [str(script), *flags, "--out", str(tmp_path / "out")])
+    with pytest.raises(SystemExit) as exc:
+        runpy.run_path(str(script), run_name="__main__")
+    assert exc.value.code == 2 and named in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()

@@ -288,9 +288,12 @@ def test_bad_predictor_table_exits_2_naming_it(
     assert words in capsys.readouterr().err
 
 
-def test_cli_exit_codes_bad_key_bad_room_and_unreachable_bus(tmp_path: Path) -> None:
-    """Through `risnoma predictor`: 2 on a bad [predictor] key or [room] table (the message names
-    it), 1 when no router answers."""
+def test_cli_exit_codes_bad_key_bad_room_and_unreachable_bus(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Through `risnoma predictor`: 2 on a bad [predictor] key (refused while parsing, so shown in this
+    process) or [room] table (the message names it), 1 when no router answers."""
+    from risnoma.deploy.cli import main
 
     def run(config: Path) -> subprocess.CompletedProcess:
         return subprocess.run(
@@ -302,8 +305,9 @@ def test_cli_exit_codes_bad_key_bad_room_and_unreachable_bus(tmp_path: Path) -> 
             check=False,
         )
 
-    bad_key = run(_write_config(tmp_path / "key.toml", "[predictor]\nnn = 30\n"))
-    assert bad_key.returncode == 2 and "unknown field(s) nn" in bad_key.stderr
+    with pytest.raises(SystemExit) as bad_key:
+        main(["predictor", "--config", str(_write_config(tmp_path / "key.toml", "[predictor]\nnn = 30\n"))])
+    assert bad_key.value.code == 2 and "unknown field(s) nn" in capsys.readouterr().err
     bad_room = run(_write_config(tmp_path / "room.toml", "[room]\nbogus = 5\n"))
     assert bad_room.returncode == 2 and "bogus" in bad_room.stderr
     nobody = run(

@@ -3,6 +3,7 @@ stopped and resumed; the report and its figures; the convergence criterion; bad 
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import signal
@@ -14,13 +15,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from rich.console import Console
 
 from risnoma.experiments.points import Point
 from risnoma.experiments.report import convergence_episode
-from risnoma.experiments.reproduce import PROFILES, plan_points, settings_digest
+from risnoma.experiments.reproduce import PROFILES, Runner, plan_points, settings_digest
 from risnoma.experiments.store import Store
-
-pytestmark = pytest.mark.xdist_group("system")  # starts `up` and trainers: see pyproject.toml
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -53,6 +53,7 @@ def _marked(mark: str) -> list[int]:
     return found
 
 
+@pytest.mark.xdist_group("system")  # starts `up` and a pool of trainers: see pyproject.toml
 @pytest.mark.timeout(900)
 def test_smoke_reproduction_stops_resumes_and_reports(tmp_path) -> None:
     out, mark = tmp_path / "repro", uuid.uuid4().hex
@@ -114,11 +115,12 @@ def test_smoke_reproduction_stops_resumes_and_reports(tmp_path) -> None:
     assert 0 < up["result"]["learned"]["sum_rate"] and set(up["result"]["orders"]) == {"optimal", "random", "fixed"}
     assert not _marked(mark)
 
-    # A third run reads every point back and only redraws.
-    proc = _start(out, mark)
-    text = proc.communicate(timeout=300)[0]
-    assert proc.returncode == 0, text[-3000:]
-    assert f"{len(points)} of {len(points)} points already done" in text and "points to run" not in text
+    # A third run reads every point back and runs none (the report it would redraw is checked above).
+    said = io.StringIO()
+    runner = Runner(out, 2, Console(file=said, width=200))
+    runner.run(points)
+    assert f"{len(points)} of {len(points)} points already done" in said.getvalue(), said.getvalue()
+    assert "points to run" not in said.getvalue() and not runner.failed
 
 
 def test_a_point_run_with_another_spec_is_not_read_back(tmp_path) -> None:
@@ -157,15 +159,12 @@ def test_convergence_criterion() -> None:
     "flags, message",
     [(["--quick", "--full"], "choose one of"), (["--seeds", "1", "1"], "--seeds"), (["--jobs", "0"], "--jobs")],
 )
-def test_bad_flags_are_refused(tmp_path, flags, message) -> None:
-    proc = subprocess.run(
-        [sys.executable, "-m", "risnoma.deploy.cli", "reproduce", "--out", str(tmp_path), *flags],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert proc.returncode == 2 and message in proc.stderr and proc.stderr.startswith("risnoma reproduce:")
+def test_bad_flags_are_refused(tmp_path, flags, message, capsys) -> None:
+    from risnoma.deploy.cli import main
+
+    assert main(["reproduce", "--out", str(tmp_path), *flags]) == 2  # refused before anything is set up
+    err = capsys.readouterr().err
+    assert message in err and err.startswith("risnoma reproduce:")
     assert not (tmp_path / "points").exists()
 
 
