@@ -55,7 +55,7 @@ from risnoma.bus.wire.codec import BusDecodeError, decode, encode
 from risnoma.bus.wire.messages import Ack, Endpoints, TransitionBatch, Weights
 from risnoma.policy.config import LearnerConfig
 from risnoma.policy.device import resolve_device
-from risnoma.policy.network import BranchingQNet, make_explore_policy, make_q_policy
+from risnoma.policy.network import build_network, make_explore_policy, make_q_policy
 from risnoma.policy.priorities import apex_epsilon
 from risnoma.policy.room_config import ConfigError, RoomConfig
 
@@ -93,7 +93,7 @@ class Actor:
         self.gamma = lcfg.gamma if self.cfg.gamma is None else self.cfg.gamma
         torch.manual_seed(self.cfg.seed + index)
         self.device = resolve_device(self.cfg.device)
-        self.net = BranchingQNet(room.obs_dim, self.nvec, lcfg.hidden, dueling=lcfg.dueling).to(self.device)
+        self.net = build_network(lcfg, room.obs_dim, self.nvec, room.cells).to(self.device)
         self.reference = {k: v.detach().to("cpu", copy=True) for k, v in self.net.state_dict().items()}
         self.env = RoomEnv(room, batch_size=[self.cfg.envs], seed=self.cfg.seed + index, device=self.device)
         self.env.uniform_share = self.cfg.uniform_share

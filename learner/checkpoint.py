@@ -90,6 +90,7 @@ def _write(
         "version": VERSION,
         "obs_dim": learner.obs_dim,
         "nvec": list(learner.nvec),
+        "cells": list(learner.cells) if learner.cells is not None else None,
         "learner": _jsonable(learner.cfg),
         "room": _jsonable(room),
         "counters": dict(counters or {}),
@@ -134,6 +135,12 @@ def learner_config_from_state(state: dict[str, Any]) -> LearnerConfig:
     return LearnerConfig(**values)
 
 
+def _cells(state: dict[str, Any]) -> tuple[int, int, int] | None:
+    """The room's (robots, nx, ny) a checkpoint or snapshot stored (None: before cell embeddings)."""
+    cells = state.get("cells")
+    return (int(cells[0]), int(cells[1]), int(cells[2])) if cells else None
+
+
 def load_checkpoint(
     path: str | Path, cfg: LearnerConfig | None = None, device: Any = "cpu"
 ) -> tuple[Learner, dict[str, Any]]:
@@ -148,7 +155,7 @@ def load_checkpoint(
     path = Path(path)
     state = read_state(path)
     cfg = cfg if cfg is not None else learner_config_from_state(state)
-    learner = Learner(cfg, state["obs_dim"], tuple(state["nvec"]), device=device)
+    learner = Learner(cfg, state["obs_dim"], tuple(state["nvec"]), device=device, cells=_cells(state))
     tensors = load_file(str(path / TENSORS))
     learner.load_state(tensors, state["learner_state"])
     return learner, state
@@ -171,6 +178,7 @@ def write_snapshot(out: str | Path, learner: Learner, meta: dict[str, Any]) -> P
         "updates": learner.updates,
         "obs_dim": learner.obs_dim,
         "nvec": list(learner.nvec),
+        "cells": list(learner.cells) if learner.cells is not None else None,
         "learner": _jsonable(learner.cfg),
         **meta,
     }
@@ -197,6 +205,6 @@ def learner_from_snapshot(
     cfg = learner_config_from_state({"learner": meta["learner"]})
     if greedy_net is not None:
         cfg = dataclasses.replace(cfg, greedy_net=greedy_net)
-    learner = Learner(cfg, meta["obs_dim"], tuple(meta["nvec"]))
+    learner = Learner(cfg, meta["obs_dim"], tuple(meta["nvec"]), cells=_cells(meta))
     learner.load_networks(load_file(str(tensors)))
     return learner

@@ -40,7 +40,7 @@ from torchrl.objectives.value.functional import td0_return_estimate
 
 from risnoma.bus.wire.transition import DEMO_KEY, PRIORITY_KEY, STEPS_KEY
 from risnoma.policy.config import LearnerConfig
-from risnoma.policy.network import MASKED_VALUE, BranchArgmax, BranchingQNet, make_q_policy
+from risnoma.policy.network import MASKED_VALUE, BranchArgmax, build_network, make_q_policy
 
 log = logging.getLogger("risnoma.learner")
 
@@ -73,18 +73,26 @@ class Learner:
         obs_dim: observation length.
         nvec: action branch sizes in branch order.
         seed: seeds the network's initial weights.
+        cells: the room's (robots, nx, ny), `RoomConfig.cells`; needed by `cfg.cell_embedding`.
     """
 
     def __init__(
-        self, cfg: LearnerConfig, obs_dim: int, nvec: tuple[int, ...], seed: int = 0, device: torch.device | str = "cpu"
+        self,
+        cfg: LearnerConfig,
+        obs_dim: int,
+        nvec: tuple[int, ...],
+        seed: int = 0,
+        device: torch.device | str = "cpu",
+        cells: tuple[int, int, int] | None = None,
     ) -> None:
         self.cfg = cfg
         self.device = torch.device(device)
         self.obs_dim, self.nvec = int(obs_dim), tuple(int(n) for n in nvec)
+        self.cells = tuple(int(n) for n in cells) if cells is not None else None
         self.spec = MultiOneHot(self.nvec, device=self.device)
         with torch.random.fork_rng():  # built on the CPU, so a seed gives the same weights on every device
             torch.manual_seed(seed)
-            self.net = BranchingQNet(self.obs_dim, self.nvec, cfg.hidden, dueling=cfg.dueling).to(self.device)
+            self.net = build_network(cfg, self.obs_dim, self.nvec, self.cells).to(self.device)
         self.policy = make_q_policy(self.net, self.spec)
         self.loss = DQNLoss(
             self.policy,

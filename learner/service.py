@@ -165,7 +165,9 @@ class LearnerRole:
             self.version = int(state.get("counters", {}).get("weights_version", 0))
             log.info("resumed from %s at %d updates, weights version %d", resume, self.learner.updates, self.version)
         else:
-            self.learner = Learner(args.learner, self.room.obs_dim, self.nvec, seed=self.cfg.seed, device=self.device)
+            self.learner = Learner(
+                args.learner, self.room.obs_dim, self.nvec, seed=self.cfg.seed, device=self.device, cells=self.room.cells
+            )
         log.info("learner on %s", self.device)
         self.keys = Keys(args.bus.run)
         self.rejects = Rejects(log)

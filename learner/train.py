@@ -214,11 +214,15 @@ def train(cfg: TrainConfig, room: RoomConfig, stop: threading.Event | None = Non
         counters.update({k: int(v) for k, v in state["counters"].items() if k in counters})
         log.info("resumed from %s at %s", cfg.resume, counters)
     else:
-        learner = Learner(cfg.learner, room.obs_dim, room.nvec, seed=cfg.seed)
-    if learner.nvec != tuple(room.nvec) or learner.obs_dim != room.obs_dim:
+        learner = Learner(cfg.learner, room.obs_dim, room.nvec, seed=cfg.seed, cells=room.cells)
+    if (
+        learner.nvec != tuple(room.nvec)
+        or learner.obs_dim != room.obs_dim
+        or (learner.cells is not None and learner.cells != room.cells)
+    ):
         raise ValueError(
-            f"network (obs {learner.obs_dim}, nvec {learner.nvec}) does not fit the room "
-            f"(obs {room.obs_dim}, nvec {tuple(room.nvec)})"
+            f"network (obs {learner.obs_dim}, nvec {learner.nvec}, cells {learner.cells}) does not fit the room "
+            f"(obs {room.obs_dim}, nvec {tuple(room.nvec)}, cells {room.cells})"
         )
     torch.manual_seed(cfg.seed + counters["frames"])
     env = RoomEnv(room, batch_size=[cfg.envs], seed=cfg.seed + counters["episodes"])

@@ -36,6 +36,9 @@ class LearnerConfig:
     """which of the paper's algorithms: d3qn (dueling + double), double, dueling or dqn"""
     hidden: tuple[int, ...] = (256, 256)
     """widths of the shared MLP trunk"""
+    cell_embedding: int = 0
+    """width of a learned vector per floor cell, looked up at each robot's current cell and fed to
+    the trunk beside the observation (`policy.network.BranchingQNet`); 0: none, the observation alone"""
     lr: float = 5e-4
     """Adam learning rate"""
     gamma: float = 0.9
@@ -88,7 +91,7 @@ class LearnerConfig:
                 )
         if not 0.0 < self.gamma < 1.0:
             raise ValueError(f"gamma must lie in (0, 1), got {self.gamma}")
-        for name in ("demo_weight", "demo_margin", "demo_priority"):
+        for name in ("demo_weight", "demo_margin", "demo_priority", "cell_embedding"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not 1 <= self.n_steps <= MAX_STEPS:

@@ -16,6 +16,13 @@ argmax, summed. So the network writes per-branch values q_d whose sum is the joi
 Because the joint Q is a sum, the joint argmax is the per-branch argmax (what `QValueModule`'s
 mult_one_hot path takes). The centring `A - mean A` is one matmul with a fixed matrix.
 
+Cells (`[learner] cell_embedding`, off by default). With a width E > 0 and the room's cell grid,
+each robot's current cell (read back from the observation's first 2X entries, positions divided by
+the room's size) indexes one learned table of E numbers per floor cell, shared by the robots; the
+X vectors join the observation at the trunk's input. The rate a cell gives, and the phases best
+there, change faster from cell to cell than a small MLP on the coordinates follows (room.md: the
+wavelength is below the cell); a table holds one free value per cell.
+
 Masks. The network reads "action_mask" (per-branch masks concatenated in branch order) and sets
 masked entries to `MASKED_VALUE`, so greedy acting, the double-DQN target argmax (the loss runs
 the network on the "next" sub-tensordict, which carries ("next", "action_mask")) and the plain max
@@ -39,7 +46,7 @@ from torchrl.data import MultiOneHot
 from torchrl.modules import EGreedyModule, QValueModule
 
 from risnoma.policy.actions import allowed
-from risnoma.policy.config import EXPLORE_MODES, ExploreMode
+from risnoma.policy.config import EXPLORE_MODES, ExploreMode, LearnerConfig
 from risnoma.policy.explore import BranchEGreedyModule
 
 # Finite (not -inf / finfo.min) so that masked_value * 0 stays 0 and sums stay finite.
@@ -66,20 +73,37 @@ class BranchingQNet(nn.Module):
         nvec: number of choices in each action branch, in branch order.
         hidden: widths of the shared trunk layers.
         dueling: with a V head and centred advantages (else plain per-branch Q heads).
+        cells: (robots X, cells along x, cells along y) of the room, for `embed` > 0.
+        embed: width of each floor cell's learned vector (0: none, the observation alone).
     """
 
     _centre: torch.Tensor  # buffers (register_buffer)
     _member: torch.Tensor
 
     def __init__(
-        self, obs_dim: int, nvec: Sequence[int], hidden: Sequence[int] = (256, 256), dueling: bool = True
+        self,
+        obs_dim: int,
+        nvec: Sequence[int],
+        hidden: Sequence[int] = (256, 256),
+        dueling: bool = True,
+        cells: tuple[int, int, int] | None = None,
+        embed: int = 0,
     ) -> None:
         super().__init__()
         if obs_dim < 1 or not nvec or min(nvec) < 1:
             raise ValueError(f"bad network shape: obs_dim={obs_dim}, nvec={tuple(nvec)}")
         self.obs_dim, self.nvec, self.dueling = int(obs_dim), tuple(int(n) for n in nvec), bool(dueling)
-        layers: list[nn.Module] = []
         width = self.obs_dim
+        self.cells: tuple[int, int, int] | None = None
+        self.embed: nn.Embedding | None = None
+        if embed > 0:
+            if cells is None or min(cells) < 1 or 2 * cells[0] > self.obs_dim:
+                raise ValueError(f"a cell embedding needs the room's (robots, nx, ny); got {cells}")
+            self.cells = (int(cells[0]), int(cells[1]), int(cells[2]))
+            self.embed = nn.Embedding(self.cells[1] * self.cells[2], int(embed))
+            nn.init.normal_(self.embed.weight, std=0.1)
+            width += self.cells[0] * int(embed)
+        layers: list[nn.Module] = []
         for h in hidden:
             layers += [nn.Linear(width, h), nn.ReLU()]
             width = h
@@ -92,12 +116,23 @@ class BranchingQNet(nn.Module):
 
     def q_values(self, observation: torch.Tensor) -> torch.Tensor:
         """Unmasked per-branch values [..., sum(nvec)]; their per-branch picks sum to the joint Q."""
-        z = self.trunk(observation)
+        z = self.trunk(self._with_cells(observation) if self.embed is not None else observation)
         out = self.heads(z)
         if self.value is not None:
             # V/D on every entry: summing one entry per branch gives V + sum_d (A_d - mean A_d).
             out = out @ self._centre + self.value(z) / len(self.nvec)
         return out
+
+    def _with_cells(self, observation: torch.Tensor) -> torch.Tensor:
+        """The observation and each robot's cell vector: [..., obs_dim + X E]."""
+        assert self.embed is not None and self.cells is not None
+        robots, nx, ny = self.cells
+        pos = observation[..., : 2 * robots]
+        # positions are cell centres / room size: (i + 0.5) / nx; floor(x nx) is i
+        i = (pos[..., 0::2] * nx).floor().clamp(0, nx - 1).long()
+        j = (pos[..., 1::2] * ny).floor().clamp(0, ny - 1).long()
+        vectors = self.embed(i * ny + j).flatten(-2)
+        return torch.cat([observation, vectors.to(observation.dtype)], dim=-1)
 
     def chosen_per_branch(self, values: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Each branch's entry of `values` [..., sum(nvec)] at the multi one-hot `action`: [..., D]
@@ -160,6 +195,14 @@ class BranchGreedy(QValueModule):
         if getattr(self, "_argmax", None) is None:
             self._argmax = BranchArgmax(self.var_nums)
         return self._argmax(value)
+
+
+def build_network(
+    cfg: LearnerConfig, obs_dim: int, nvec: Sequence[int], cells: tuple[int, int, int] | None = None
+) -> BranchingQNet:
+    """The network `cfg` names, for a room of `obs_dim`, `nvec` and `cells` (`RoomConfig.cells`):
+    the one function the learner and the actors build it with, so their weights always fit."""
+    return BranchingQNet(obs_dim, nvec, cfg.hidden, dueling=cfg.dueling, cells=cells, embed=cfg.cell_embedding)
 
 
 def make_q_policy(net: BranchingQNet, spec: MultiOneHot | None = None) -> TensorDictSequential:

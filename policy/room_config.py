@@ -189,6 +189,11 @@ class RoomConfig:
         return round(self.room_x / self.cell), round(self.room_y / self.cell)
 
     @property
+    def cells(self) -> tuple[int, int, int]:
+        """(robots X, cells along x, cells along y): what a network's cell embedding indexes."""
+        return (self.robots, *self.grid)
+
+    @property
     def wavelength(self) -> float:
         return 299_792_458.0 / self.carrier_hz
 
