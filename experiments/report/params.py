@@ -5,6 +5,16 @@ from __future__ import annotations
 from risnoma.experiments.report.common import _table
 
 
+def _up_cell_embedding() -> int:
+    """`[learner] cell_embedding` of deploy/local.toml, what `up` trains with."""
+    import tomllib
+
+    from risnoma.deploy.up_config import DEFAULT_CONFIG
+
+    with open(DEFAULT_CONFIG, "rb") as f:
+        return int(tomllib.load(f).get("learner", {}).get("cell_embedding", 0))
+
+
 def _params_section() -> str:
     from risnoma.policy.config import LearnerConfig
     from risnoma.policy.room_config import RoomConfig
@@ -34,7 +44,13 @@ def _params_section() -> str:
             "(`up`: 0.4 and 0.16 for two actors)",
             "annealed / per actor",
         ],
-        ["network", "not stated", f"MLP {list(lc.hidden)}, dueling heads per action branch ({lc.algo})", "ours"],
+        [
+            "network",
+            "not stated",
+            f"MLP {list(lc.hidden)}, dueling heads per action branch ({lc.algo}); `up`: each robot's cell "
+            f"also looks up a learned {_up_cell_embedding()}-vector ([learner] cell_embedding)",
+            "ours",
+        ],
         [
             "reward",
             "sum-rate with QoS",
