@@ -166,11 +166,11 @@ def _wait(cond, timeout: float, what: str) -> None:  # type: ignore[no-untyped-d
         time.sleep(0.3)
 
 
-PARTITION_S = 30.0
+PARTITION_S = 15.0  # beyond Zenoh's 10 s lease: the session to the router expires and comes back
 
 
-def test_an_actor_host_cut_off_for_30_s_waits_and_loses_nothing(two_hosts, tmp_path):
-    """The actor host's link down for 30 s mid-run, then up again: the actor's outbox fills and it
+def test_an_actor_host_cut_off_for_15_s_waits_and_loses_nothing(two_hosts, tmp_path):
+    """The actor host's link down for 15 s mid-run, then up again: the actor's outbox fills and it
     waits (counted, with the seconds), its Zenoh session comes back by itself, it re-sends what
     was never acknowledged, and at its clean stop every batch it sent is acknowledged and stored
     exactly once (duplicates dropped by the replay, never stored twice)."""
