@@ -160,6 +160,7 @@ samples_per_insert = 16.0
 error_buffer = 4000.0
 [learner]
 hidden = [64, 64]
+cell_embedding = 4
 [learner_service]
 inflight = 2
 weights_every = 10

@@ -166,7 +166,12 @@ class LearnerRole:
             log.info("resumed from %s at %d updates, weights version %d", resume, self.learner.updates, self.version)
         else:
             self.learner = Learner(
-                args.learner, self.room.obs_dim, self.nvec, seed=self.cfg.seed, device=self.device, cells=self.room.cells
+                args.learner,
+                self.room.obs_dim,
+                self.nvec,
+                seed=self.cfg.seed,
+                device=self.device,
+                cells=self.room.cells,
             )
         log.info("learner on %s", self.device)
         self.keys = Keys(args.bus.run)

@@ -24,6 +24,7 @@ from risnoma.bus.wire.codec import decode, encode
 from risnoma.bus.wire.messages import Endpoints, RunDims, TransitionBatch, Weights
 from risnoma.policy.config import LearnerConfig
 from risnoma.policy.network import BranchingQNet
+from risnoma.policy.room_config import RoomConfig
 
 pytestmark = pytest.mark.xdist_group("processes")  # starts processes: all such tests share one worker
 
@@ -129,7 +130,6 @@ def _serve(session: zenoh.Session, key: str, payload: bytes, stop: threading.Eve
 def test_actor_follows_weights_rejects_garbage_and_counts_exactly(bus: Bus, tmp_path: Path) -> None:
     stop = threading.Event()
     from risnoma.actors.room import RoomEnv
-    from risnoma.policy.room_config import RoomConfig
 
     sets = RoomEnv(RoomConfig.from_dict({}), batch_size=[1]).draw_endpoint_sets(3).tolist()
     queryables = [
@@ -297,14 +297,14 @@ def test_actor_demonstration_rooms_send_flagged_planner_transitions(bus: Bus, tm
     assert "(+2 of demonstrations)" in out
 
 
-def test_actor_builds_the_network_of_the_learner_table(bus: Bus, tmp_path: Path) -> None:
+def test_actor_builds_the_network_of_the_learner_table_cell_embedding_included(bus: Bus, tmp_path: Path) -> None:
     config = tmp_path / "system.toml"
     config.write_text(
         "[actor]\nenvs = 2\nbatch = 8\nmax_steps = 20\nweights_timeout_s = 20.0\n"
-        '[learner]\nalgo = "dqn"\nhidden = [32]\n'
+        '[learner]\nalgo = "dqn"\nhidden = [32]\ncell_embedding = 4\n'
     )
     torch.manual_seed(3)
-    net = BranchingQNet(DIMS.obs_dim, DIMS.nvec, (32,), dueling=False)
+    net = BranchingQNet(DIMS.obs_dim, DIMS.nvec, (32,), dueling=False, cells=RoomConfig().cells, embed=4)
     stop = threading.Event()
     queryable = _serve(
         bus.session,

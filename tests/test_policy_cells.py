@@ -11,8 +11,13 @@ import pytest
 import torch
 
 from risnoma.actors.room import RoomEnv, random_policy
-from risnoma.learner.checkpoint import learner_from_snapshot, load_checkpoint, read_snapshots, save_checkpoint
-from risnoma.learner.checkpoint import write_snapshot
+from risnoma.learner.checkpoint import (
+    learner_from_snapshot,
+    load_checkpoint,
+    read_snapshots,
+    save_checkpoint,
+    write_snapshot,
+)
 from risnoma.learner.loss import Learner
 from risnoma.learner.synthetic import random_batch
 from risnoma.policy.config import LearnerConfig
@@ -71,7 +76,7 @@ def test_checkpoints_and_snapshots_keep_the_embedding(tmp_path: Path) -> None:
     assert back.cells == ROOM.cells
     assert torch.equal(back.net.q_values(obs).detach(), want)
     write_snapshot(tmp_path, learner, {"time_s": 1.0})
-    (meta, tensors), = read_snapshots(tmp_path)
+    ((meta, tensors),) = read_snapshots(tmp_path)
     snap = learner_from_snapshot(meta, tensors, greedy_net="online")
     assert torch.equal(snap.net.q_values(obs).detach(), want)
 
