@@ -88,7 +88,7 @@ class Learner:
         self.cfg = cfg
         self.device = torch.device(device)
         self.obs_dim, self.nvec = int(obs_dim), tuple(int(n) for n in nvec)
-        self.cells = tuple(int(n) for n in cells) if cells is not None else None
+        self.cells = (int(cells[0]), int(cells[1]), int(cells[2])) if cells is not None else None
         self.spec = MultiOneHot(self.nvec, device=self.device)
         with torch.random.fork_rng():  # built on the CPU, so a seed gives the same weights on every device
             torch.manual_seed(seed)
