@@ -112,7 +112,8 @@ class TrainConfig:
     resume: Path | None = None
     """continue from this checkpoint folder (network, optimiser, counters; the buffer starts empty)"""
     config: Path | None = None
-    """the system configuration TOML (deploy/local.toml): its [room], [learner] and [replay] tables"""
+    """the system configuration TOML: its [room], [learner] and [replay] tables (the packaged
+    deploy/local.toml is the one `risnoma up` and `make run` train with)"""
     threads: int = 1
     """torch threads of this process"""
     steps_per_batch: int = 4
@@ -381,13 +382,20 @@ def _flag_value(argv: list[str], flag: str) -> str | None:
 
 def _defaults_from_file(argv: list[str]) -> TrainConfig:
     """Learner defaults from the checkpoint of --resume, else the [learner] and [replay] tables of
-    --config (read as every role reads them, `bus.role.options`), so that flags still override them."""
-    resume, config = _flag_value(argv, "--resume"), _flag_value(argv, "--config")
-    data = read_toml(Path(config)) if config is not None else {}
+    --config (read as every role reads them, `bus.role.options`), so that flags still override them.
+    Without --config, the system's own deploy/local.toml: `risnoma train` learns with the settings
+    `risnoma up` does (the network, n-step returns...), measured side by side in bench/README.md."""
+    from risnoma.deploy.up_config import DEFAULT_CONFIG
+
+    resume, given = _flag_value(argv, "--resume"), _flag_value(argv, "--config")
+    config = Path(given) if given is not None else DEFAULT_CONFIG
+    data = read_toml(config)
     replay = from_table(ReplayConfig, data.get("replay", {}), "replay")
     if resume is not None:
-        return TrainConfig(learner=learner_config_from_state(read_state(resume)), replay=replay)
-    return TrainConfig(learner=from_table(LearnerConfig, data.get("learner", {}), "learner"), replay=replay)
+        return TrainConfig(learner=learner_config_from_state(read_state(resume)), replay=replay, config=config)
+    return TrainConfig(
+        learner=from_table(LearnerConfig, data.get("learner", {}), "learner"), replay=replay, config=config
+    )
 
 
 def load_room(config: Path | None, scheme: str | None) -> RoomConfig:
