@@ -279,3 +279,22 @@ def test_n_step_returns_reach_the_updates(room: RoomConfig, tmp_path: Path, monk
     steps = torch.cat(seen)
     assert int(steps.min()) >= 1 and int(steps.max()) == 3
     assert bool(torch.cat(demos).any()) and not bool(torch.cat(demos).all())
+
+
+def test_without_config_train_learns_with_the_system_defaults(tmp_path: Path) -> None:
+    """`risnoma train` alone reads deploy/local.toml's [learner] and [replay] (what `up` trains with);
+    --config names another file, whose tables then rule, and flags override either."""
+    import tomllib
+
+    from risnoma.deploy.up_config import DEFAULT_CONFIG
+    from risnoma.learner.train import _defaults_from_file
+
+    system = tomllib.loads(DEFAULT_CONFIG.read_text())
+    alone = _defaults_from_file([])
+    assert alone.config == DEFAULT_CONFIG
+    assert alone.learner.cell_embedding == system["learner"]["cell_embedding"] > 0
+    assert alone.learner.n_steps == system["learner"]["n_steps"]
+    assert alone.replay.batch_size == system["replay"]["batch_size"]
+    (tmp_path / "room.toml").write_text(ROOM_TOML)
+    other = _defaults_from_file(["--config", str(tmp_path / "room.toml")])
+    assert other.config == tmp_path / "room.toml" and other.learner == LearnerConfig(hidden=(32,))
