@@ -47,8 +47,12 @@ def _params_section() -> str:
         [
             "network",
             "not stated",
-            f"MLP {list(lc.hidden)}, dueling heads per action branch ({lc.algo}); `up`: each robot's cell "
-            f"also looks up a learned {_up_cell_embedding()}-vector ([learner] cell_embedding)",
+            f"MLP {list(lc.hidden)}, dueling heads per action branch ({lc.algo})"
+            + (
+                f"; `up`: each robot's cell also looks up a learned {width}-vector ([learner] cell_embedding)"
+                if (width := _up_cell_embedding())
+                else ""
+            ),
             "ours",
         ],
         [
