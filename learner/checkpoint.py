@@ -88,9 +88,7 @@ def _write(
     state = {
         "format": FORMAT,
         "version": VERSION,
-        "obs_dim": learner.obs_dim,
-        "nvec": list(learner.nvec),
-        "cells": list(learner.cells) if learner.cells is not None else None,
+        **_shape(learner),
         "learner": _jsonable(learner.cfg),
         "room": _jsonable(room),
         "counters": dict(counters or {}),
@@ -135,6 +133,12 @@ def learner_config_from_state(state: dict[str, Any]) -> LearnerConfig:
     return LearnerConfig(**values)
 
 
+def _shape(learner: Learner) -> dict[str, Any]:
+    """The network's shape, as checkpoints and snapshots store it (JSON)."""
+    cells = learner.cells
+    return {"obs_dim": learner.obs_dim, "nvec": list(learner.nvec), "cells": list(cells) if cells else None}
+
+
 def _cells(state: dict[str, Any]) -> tuple[int, int, int] | None:
     """The room's (robots, nx, ny) a checkpoint or snapshot stored (None: before cell embeddings)."""
     cells = state.get("cells")
@@ -176,9 +180,7 @@ def write_snapshot(out: str | Path, learner: Learner, meta: dict[str, Any]) -> P
     save_file(_on_host(learner.network_tensors()), str(stem.with_suffix(".safetensors")))
     doc = {
         "updates": learner.updates,
-        "obs_dim": learner.obs_dim,
-        "nvec": list(learner.nvec),
-        "cells": list(learner.cells) if learner.cells is not None else None,
+        **_shape(learner),
         "learner": _jsonable(learner.cfg),
         **meta,
     }

@@ -88,11 +88,10 @@ class Learner:
         self.cfg = cfg
         self.device = torch.device(device)
         self.obs_dim, self.nvec = int(obs_dim), tuple(int(n) for n in nvec)
-        self.cells = (int(cells[0]), int(cells[1]), int(cells[2])) if cells is not None else None
         self.spec = MultiOneHot(self.nvec, device=self.device)
         with torch.random.fork_rng():  # built on the CPU, so a seed gives the same weights on every device
             torch.manual_seed(seed)
-            self.net = build_network(cfg, self.obs_dim, self.nvec, self.cells).to(self.device)
+            self.net = build_network(cfg, self.obs_dim, self.nvec, cells).to(self.device)
         self.policy = make_q_policy(self.net, self.spec)
         self.loss = DQNLoss(
             self.policy,
@@ -120,6 +119,11 @@ class Learner:
         self._gamma = self.loss.value_estimator.gamma
         self.updates = 0
         self.last_margin: torch.Tensor | None = None  # the last update's margin loss (demo_weight > 0)
+
+    @property
+    def cells(self) -> tuple[int, int, int] | None:
+        """The room's (robots, nx, ny) the network's cell table indexes; None without one."""
+        return self.net.cells
 
     def _here(self, td: TensorDictBase) -> TensorDictBase:
         """`td` on the learner's device (pinned CPU memory moves without blocking)."""

@@ -7,12 +7,10 @@ from risnoma.experiments.report.common import _table
 
 def _up_cell_embedding() -> int:
     """`[learner] cell_embedding` of deploy/local.toml, what `up` trains with."""
-    import tomllib
-
+    from risnoma.bus.role.options import read_toml
     from risnoma.deploy.up_config import DEFAULT_CONFIG
 
-    with open(DEFAULT_CONFIG, "rb") as f:
-        return int(tomllib.load(f).get("learner", {}).get("cell_embedding", 0))
+    return int(read_toml(DEFAULT_CONFIG).get("learner", {}).get("cell_embedding", 0))
 
 
 def _params_section() -> str:
