@@ -150,12 +150,17 @@ class Learner:
         """`chosen_and_target` and the online per-branch values at s [B, sum(nvec)] it took them from."""
         nxt = batch.get("next")
         next_obs, next_mask = nxt.get("observation"), nxt.get("action_mask")
-        values = self.net(batch.get("observation"), batch.get("action_mask"))
-        chosen = (values * batch.get("action").to(values.dtype)).sum(-1)
+        action = batch.get("action")
+        values = self.net(batch.get("observation"), batch.get("action_mask"), action)  # (moves_first: at its moves)
+        chosen = (values * action.to(values.dtype)).sum(-1)
         with torch.no_grad():
-            target_values = self._target_net(next_obs, next_mask)
-            pick = self.net(next_obs, next_mask) if self.cfg.double else target_values
-            next_value = (target_values * self._argmax(pick)).sum(-1, keepdim=True)
+            if self.cfg.double:  # the online argmax, valued by the target network (at the same moves)
+                best = self._argmax(self.net(next_obs, next_mask))
+                target_values = self._target_net(next_obs, next_mask, best)
+            else:
+                target_values = self._target_net(next_obs, next_mask)
+                best = self._argmax(target_values)
+            next_value = (target_values * best).sum(-1, keepdim=True)
             reward = nxt.get("reward")
             terminated = nxt.get("terminated", None)
             if terminated is None:  # torchrl's default: "done" stands for it

@@ -16,6 +16,10 @@ import torch
 import torch.nn.functional as F
 
 
+# Moves in action order (room.md section 6): right, left, stay, up, down, as (dx, dy) in cells.
+MOVES: tuple[tuple[int, int], ...] = ((1, 0), (-1, 0), (0, 0), (0, 1), (0, -1))
+
+
 class ActionError(ValueError):
     """An action that is not one valid choice per branch."""
 
@@ -87,4 +91,4 @@ def allowed(mask: torch.Tensor, nvec: Sequence[int]) -> torch.Tensor:
     return torch.cat(parts, -1)
 
 
-__all__ = ["ActionError", "branch_names", "indices_from_one_hot", "one_hot_from_indices", "allowed"]
+__all__ = ["MOVES", "ActionError", "branch_names", "indices_from_one_hot", "one_hot_from_indices", "allowed"]

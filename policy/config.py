@@ -39,6 +39,11 @@ class LearnerConfig:
     cell_embedding: int = 0
     """width of a learned vector per floor cell, looked up at each robot's current cell and fed to
     the trunk beside the observation (`policy.network.BranchingQNet`); 0: none, the observation alone"""
+    moves_first: bool = False
+    """the phase and power heads see the moves chosen in the same step (one-hot) and, with a cell
+    table, the cells the robots enter (a table of their own): acting takes the moves first, then the
+    phases and powers at them, and the loss trains them at the moves taken
+    (`policy.network.BranchingQNet`); false: every branch reads the trunk alone (an additive Q)"""
     lr: float = 5e-4
     """Adam learning rate"""
     gamma: float = 0.9

@@ -23,6 +23,18 @@ X vectors join the observation at the trunk's input. The rate a cell gives, and 
 there, change faster from cell to cell than a small MLP on the coordinates follows (room.md: the
 wavelength is below the cell); a table holds one free value per cell.
 
+Moves first (`[learner] moves_first`, off by default). The phases act on the cells the robots
+enter this step, chosen in the same step as the moves, and an additive Q has no move-by-phase term:
+the phase heads must pick one set of phases for whatever move is taken. With `moves_first` the move
+heads read the trunk alone; the phase and power heads read the trunk, the chosen moves (one-hot)
+and, with a cell table, each robot's *entered* cell's vector (a second table: the cell a robot
+stands in and the cell its phases are for are different roles). Acting takes the moves first (the
+greedy ones under the mask), then the allocation at them; the loss takes the allocation at the
+moves of the stored action, and the target at the moves its own argmax took (the learner passes
+the action; torchrl's `DQNLoss`, which cannot, stays the definition of the additive network only).
+The joint greedy is then moves-then-allocation, not the joint argmax: BDQ's and autoregressive
+policies' usual approximation.
+
 Masks. The network reads "action_mask" (per-branch masks concatenated in branch order) and sets
 masked entries to `MASKED_VALUE`, so greedy acting, the double-DQN target argmax (the loss runs
 the network on the "next" sub-tensordict, which carries ("next", "action_mask")) and the plain max
@@ -45,7 +57,7 @@ from torch import nn
 from torchrl.data import MultiOneHot
 from torchrl.modules import EGreedyModule, QValueModule
 
-from risnoma.policy.actions import allowed
+from risnoma.policy.actions import MOVES, allowed
 from risnoma.policy.config import EXPLORE_MODES, ExploreMode, LearnerConfig
 from risnoma.policy.explore import BranchEGreedyModule
 
@@ -66,19 +78,21 @@ def _block_matrices(nvec: Sequence[int]) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 class BranchingQNet(nn.Module):
-    """Branching Q-network: `forward(observation, action_mask) -> per-branch action values`.
+    """Branching Q-network: `forward(observation, action_mask[, action]) -> per-branch action values`.
 
     Args:
         obs_dim: length of the observation vector.
         nvec: number of choices in each action branch, in branch order.
         hidden: widths of the shared trunk layers.
         dueling: with a V head and centred advantages (else plain per-branch Q heads).
-        cells: (robots X, cells along x, cells along y) of the room, for `embed` > 0.
+        cells: (robots X, cells along x, cells along y) of the room, for `embed` > 0 or `moves_first`.
         embed: width of each floor cell's learned vector (0: none, the observation alone).
+        moves_first: the phase and power heads see the chosen moves (see the module docstring).
     """
 
     _centre: torch.Tensor  # buffers (register_buffer)
     _member: torch.Tensor
+    _moves: torch.Tensor
 
     def __init__(
         self,
@@ -88,6 +102,7 @@ class BranchingQNet(nn.Module):
         dueling: bool = True,
         cells: tuple[int, int, int] | None = None,
         embed: int = 0,
+        moves_first: bool = False,
     ) -> None:
         super().__init__()
         if obs_dim < 1 or not nvec or min(nvec) < 1:
@@ -96,10 +111,12 @@ class BranchingQNet(nn.Module):
         width = self.obs_dim
         self.cells: tuple[int, int, int] | None = None
         self.embed: nn.Embedding | None = None
-        if embed > 0:
+        if embed > 0 or moves_first:
             if cells is None or min(cells) < 1 or 2 * cells[0] > self.obs_dim:
-                raise ValueError(f"a cell embedding needs the room's (robots, nx, ny); got {cells}")
+                raise ValueError(f"a cell embedding needs the room's (robots, nx, ny), and so does moves_first; got {cells}")
             self.cells = (int(cells[0]), int(cells[1]), int(cells[2]))
+        if embed > 0:
+            assert self.cells is not None
             self.embed = nn.Embedding(self.cells[1] * self.cells[2], int(embed))
             nn.init.normal_(self.embed.weight, std=0.1)
             width += self.cells[0] * int(embed)
@@ -108,40 +125,112 @@ class BranchingQNet(nn.Module):
             layers += [nn.Linear(width, h), nn.ReLU()]
             width = h
         self.trunk = nn.Sequential(*layers)
-        self.heads = nn.Linear(width, sum(self.nvec))
+        # (first, last) entry of the move branches when the allocation sees the moves
+        self.move_entries: tuple[int, int] | None = None
+        self.entered: nn.Embedding | None = None
+        self.allocation: nn.Sequential | None = None
+        if moves_first:
+            assert self.cells is not None
+            robots, d = self.cells[0], len(self.nvec)
+            if d < 2 * robots or any(n != len(MOVES) for n in self.nvec[d - 2 * robots : d - robots]):
+                raise ValueError(f"moves_first needs room.md's branches (M phase, X move, X power); got {self.nvec}")
+            lo = sum(self.nvec[: d - 2 * robots])
+            self.move_entries = (lo, lo + len(MOVES) * robots)
+            self.heads = nn.Linear(width, len(MOVES) * robots)
+            seen = width + len(MOVES) * robots  # the trunk's output and the moves' one-hots
+            if embed > 0:  # and the cell each robot enters, from a table of its own
+                self.entered = nn.Embedding(self.cells[1] * self.cells[2], int(embed))
+                nn.init.normal_(self.entered.weight, std=0.1)
+                seen += robots * int(embed)
+            self.allocation = nn.Sequential(
+                nn.Linear(seen, width), nn.ReLU(), nn.Linear(width, sum(self.nvec) - len(MOVES) * robots)
+            )
+        else:
+            self.heads = nn.Linear(width, sum(self.nvec))
         self.value = nn.Linear(width, 1) if self.dueling else None
         member, centre = _block_matrices(self.nvec)
         self.register_buffer("_centre", centre, persistent=False)
         self.register_buffer("_member", member, persistent=False)
+        self.register_buffer("_moves", torch.tensor(MOVES, dtype=torch.long), persistent=False)
 
-    def q_values(self, observation: torch.Tensor) -> torch.Tensor:
-        """Unmasked per-branch values [..., sum(nvec)]; their per-branch picks sum to the joint Q."""
+    def q_values(
+        self, observation: torch.Tensor, action_mask: torch.Tensor | None = None, action: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Unmasked per-branch values [..., sum(nvec)]; their per-branch picks sum to the joint Q.
+
+        With `moves_first`, the phase and power entries are those at the moves of `action` (a multi
+        one-hot: what the loss trains at) or, without one, at the greedy moves under `action_mask`."""
         z = self.trunk(self._with_cells(observation) if self.embed is not None else observation)
-        out = self.heads(z)
+        if self.move_entries is None:
+            out = self.heads(z)
+        else:
+            out = self._moves_then_allocation(observation, z, action_mask, action)
         if self.value is not None:
             # V/D on every entry: summing one entry per branch gives V + sum_d (A_d - mean A_d).
             out = out @ self._centre + self.value(z) / len(self.nvec)
         return out
 
-    def _with_cells(self, observation: torch.Tensor) -> torch.Tensor:
-        """The observation and each robot's cell vector: [..., obs_dim + X E]."""
-        assert self.embed is not None and self.cells is not None
+    def _cell_index(self, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Each robot's cell (i, j) [..., X], read back from the observation's positions."""
+        assert self.cells is not None
         robots, nx, ny = self.cells
         pos = observation[..., : 2 * robots]
         # positions are cell centres / room size: (i + 0.5) / nx; floor(x nx) is i
         i = (pos[..., 0::2] * nx).floor().clamp(0, nx - 1).long()
         j = (pos[..., 1::2] * ny).floor().clamp(0, ny - 1).long()
-        vectors = self.embed(i * ny + j).flatten(-2)
+        return i, j
+
+    def _with_cells(self, observation: torch.Tensor) -> torch.Tensor:
+        """The observation and each robot's cell vector: [..., obs_dim + X E]."""
+        assert self.embed is not None and self.cells is not None
+        i, j = self._cell_index(observation)
+        vectors = self.embed(i * self.cells[2] + j).flatten(-2)
         return torch.cat([observation, vectors.to(observation.dtype)], dim=-1)
+
+    def entered_cells(self, observation: torch.Tensor, moves: torch.Tensor) -> torch.Tensor:
+        """The flat cell i ny + j [..., X] each robot enters by its move index `moves` [..., X] (a move
+        off the grid stays at the edge; the env refuses it, and the mask forbids it)."""
+        assert self.cells is not None
+        _, nx, ny = self.cells
+        i, j = self._cell_index(observation)
+        step = self._moves[moves]  # [..., X, 2]
+        return (i + step[..., 0]).clamp(0, nx - 1) * ny + (j + step[..., 1]).clamp(0, ny - 1)
+
+    def _moves_then_allocation(
+        self, observation: torch.Tensor, z: torch.Tensor, mask: torch.Tensor | None, action: torch.Tensor | None
+    ) -> torch.Tensor:
+        """`moves_first`'s entries in branch order: the move heads on the trunk, then the phase and
+        power heads on the trunk, the moves (`action`'s, else the greedy ones) and the cells they enter."""
+        assert self.move_entries is not None and self.allocation is not None and self.cells is not None
+        lo, hi = self.move_entries
+        robots = self.cells[0]
+        moves = self.heads(z)  # [..., 5X]
+        if action is not None:
+            chosen = action[..., lo:hi].reshape(*moves.shape[:-1], robots, len(MOVES)).argmax(-1)
+        else:
+            grid = moves.detach().reshape(*moves.shape[:-1], robots, len(MOVES))
+            if mask is not None:  # a robot with no allowed move counts as allowed everything (`forward`)
+                ok = mask[..., lo:hi].to(torch.bool).reshape(grid.shape)
+                ok = ok | ~ok.any(-1, keepdim=True)
+                grid = grid.masked_fill(~ok, float("-inf"))
+            chosen = grid.argmax(-1)  # [..., X]: the lowest of tied moves, as `BranchArgmax`
+        seen = [z, nn.functional.one_hot(chosen, len(MOVES)).flatten(-2).to(z.dtype)]
+        if self.entered is not None:
+            seen.append(self.entered(self.entered_cells(observation, chosen)).flatten(-2).to(z.dtype))
+        rest = self.allocation(torch.cat(seen, -1))
+        return torch.cat([rest[..., :lo], moves, rest[..., lo:]], -1)
 
     def chosen_per_branch(self, values: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Each branch's entry of `values` [..., sum(nvec)] at the multi one-hot `action`: [..., D]
         (their sum is the joint Q)."""
         return (values * action.to(values.dtype)) @ self._member
 
-    def forward(self, observation: torch.Tensor, action_mask: torch.Tensor) -> torch.Tensor:
-        """Per-branch values with masked entries set to `MASKED_VALUE`, below every allowed one."""
-        q = self.q_values(observation)
+    def forward(
+        self, observation: torch.Tensor, action_mask: torch.Tensor, action: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Per-branch values with masked entries set to `MASKED_VALUE`, below every allowed one
+        (with `moves_first`, the allocation's at the moves of `action`, else at the greedy moves)."""
+        q = self.q_values(observation, action_mask, action)
         # A branch with nothing allowed would make every entry tie; allow it all instead (what
         # `policy.actions.allowed` does, here in two matmuls instead of a loop over branches).
         mask = action_mask.to(torch.bool)
@@ -202,7 +291,9 @@ def build_network(
 ) -> BranchingQNet:
     """The network `cfg` names, for a room of `obs_dim`, `nvec` and `cells` (`RoomConfig.cells`):
     the one function the learner and the actors build it with, so their weights always fit."""
-    return BranchingQNet(obs_dim, nvec, cfg.hidden, dueling=cfg.dueling, cells=cells, embed=cfg.cell_embedding)
+    return BranchingQNet(
+        obs_dim, nvec, cfg.hidden, cfg.dueling, cells=cells, embed=cfg.cell_embedding, moves_first=cfg.moves_first
+    )
 
 
 def make_q_policy(net: BranchingQNet, spec: MultiOneHot | None = None) -> TensorDictSequential:

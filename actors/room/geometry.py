@@ -6,10 +6,11 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import shortest_path
 
+from risnoma.policy import actions
 from risnoma.policy.room_config import Band, RoomConfig, in_band
 
 # Moves in action order (room.md section 6): right, left, stay, up, down.
-MOVES = np.array([(1, 0), (-1, 0), (0, 0), (0, 1), (0, -1)], dtype=np.int64)
+MOVES = np.array(actions.MOVES, dtype=np.int64)
 STAY = 2
 UNREACHABLE = 1 << 20
 

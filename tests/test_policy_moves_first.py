@@ -1,0 +1,121 @@
+"""`[learner] moves_first`: the phase and power heads see the moves chosen in the same step. The
+moves' values do not depend on the allocation, the allocation's do depend on the moves; acting is
+moves first, then the allocation at them; the cell each robot enters is the env's own next cell;
+the loss trains the allocation at the stored moves and bootstraps at the moves the online argmax
+took; the network travels through checkpoints; a room without room.md's branches is refused."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from risnoma.actors.room import RoomEnv, random_policy
+from risnoma.learner.checkpoint import load_checkpoint, save_checkpoint
+from risnoma.learner.loss import Learner
+from risnoma.learner.synthetic import random_batch
+from risnoma.policy.actions import indices_from_one_hot
+from risnoma.policy.config import LearnerConfig
+from risnoma.policy.network import BranchArgmax, BranchingQNet, build_network
+from risnoma.policy.room_config import RoomConfig
+
+ROOM = RoomConfig()
+CFG = LearnerConfig(hidden=(16,), cell_embedding=4, moves_first=True)
+X, M = ROOM.robots, ROOM.n_sub
+LO = M * ROOM.n_phases  # the first move entry
+HI = LO + 5 * X
+
+
+def _batch(n: int, seed: int):
+    batch = random_batch(n, ROOM.nvec, ROOM.obs_dim, generator=torch.Generator().manual_seed(seed))
+    for key in ("observation", ("next", "observation")):
+        batch[key] = batch[key].abs().clamp(max=0.999)  # positions inside the room
+    return batch
+
+
+def _moves(action: torch.Tensor) -> torch.Tensor:
+    return indices_from_one_hot(action, ROOM.nvec)[..., M : M + X]
+
+
+def test_the_allocation_depends_on_the_moves_and_the_moves_on_nothing_after() -> None:
+    torch.manual_seed(0)
+    net = build_network(CFG, ROOM.obs_dim, ROOM.nvec, ROOM.cells)
+    batch = _batch(32, 1)
+    obs, mask, action = batch["observation"], batch["action_mask"], batch["action"]
+    other = action.clone()
+    other[:, LO:HI] = other[:, LO:HI].reshape(32, X, 5).roll(1, -1).flatten(1)  # every robot another move
+    a, b = net(obs, mask, action), net(obs, mask, other)
+    assert torch.equal(a[:, LO:HI], b[:, LO:HI])  # the moves' values: the same
+    assert (a[:, :LO] != b[:, :LO]).any(-1).all() and (a[:, HI:] != b[:, HI:]).any(-1).all()
+    additive = build_network(LearnerConfig(hidden=(16,), cell_embedding=4), ROOM.obs_dim, ROOM.nvec, ROOM.cells)
+    assert torch.equal(additive(obs, mask, action), additive(obs, mask, other))  # the switch off: no dependence
+
+
+def test_acting_takes_the_greedy_allowed_moves_then_the_allocation_at_them() -> None:
+    torch.manual_seed(2)
+    net = build_network(CFG, ROOM.obs_dim, ROOM.nvec, ROOM.cells)
+    batch = _batch(64, 3)
+    obs, mask = batch["observation"], batch["action_mask"]
+    values = net(obs, mask)
+    greedy = BranchArgmax(ROOM.nvec)(values)
+    assert not (greedy.bool() & ~mask.bool()).any()  # every move it takes is allowed
+    assert torch.equal(net(obs, mask, greedy), values)  # the allocation it shows is the one at its moves
+    # the moves are the best allowed ones of the move heads alone, whatever the allocation would give
+    best = net(obs, mask, greedy)[:, LO:HI].reshape(64, X, 5).argmax(-1)
+    assert torch.equal(best, _moves(greedy))
+
+
+def test_the_cell_entered_is_the_cell_the_env_moves_the_robot_to() -> None:
+    net = build_network(CFG, ROOM.obs_dim, ROOM.nvec, ROOM.cells)
+    env = RoomEnv(ROOM, batch_size=[16], seed=5)
+    policy = random_policy(ROOM, seed=5)
+    td = env.reset()
+    moved = 0
+    for _ in range(12):
+        td = policy(td)
+        before, moves = env.pos.clone(), _moves(td["action"])
+        entered = net.entered_cells(td["observation"], moves)
+        td = env.step(td)["next"]
+        went = env.pos != before  # a refused move leaves the robot where it was
+        assert torch.equal(entered[went], env.pos[went])
+        assert torch.equal(entered[moves == 2], before[moves == 2])  # stay
+        moved += int(went.sum())
+    assert moved > 100
+
+
+def test_the_loss_trains_the_allocation_at_the_stored_moves_and_bootstraps_at_the_online_argmax() -> None:
+    learner = Learner(CFG, ROOM.obs_dim, ROOM.nvec, seed=1, cells=ROOM.cells)
+    batch = _batch(16, 4)
+    chosen, target = learner.chosen_and_target(batch)
+    net, target_net = learner.net, learner._target_net
+    want = (net(batch["observation"], batch["action_mask"], batch["action"]) * batch["action"]).sum(-1)
+    torch.testing.assert_close(chosen, want)
+    nxt = batch["next"]
+    best = BranchArgmax(ROOM.nvec)(net(nxt["observation"], nxt["action_mask"]))
+    v = (target_net(nxt["observation"], nxt["action_mask"], best) * best).sum(-1)
+    not_term = 1.0 - nxt["terminated"].float().squeeze(-1)
+    torch.testing.assert_close(target, nxt["reward"].squeeze(-1) + CFG.gamma * not_term * v)
+    before = {k: v.clone() for k, v in net.state_dict().items()}
+    learner.update(batch)
+    after = net.state_dict()
+    assert all((after[k] != before[k]).any() for k in ("allocation.0.weight", "heads.weight", "entered.weight"))
+
+
+def test_a_checkpoint_gives_back_the_same_network(tmp_path: Path) -> None:
+    learner = Learner(CFG, ROOM.obs_dim, ROOM.nvec, seed=6, cells=ROOM.cells)
+    batch = _batch(16, 7)
+    learner.update(batch)
+    back, _ = load_checkpoint(save_checkpoint(tmp_path / "ckpt", learner, room=ROOM))
+    assert back.cfg.moves_first and back.net.allocation is not None
+    obs, mask = batch["observation"], batch["action_mask"]
+    assert torch.equal(back.net(obs, mask), learner.net(obs, mask))
+
+
+def test_without_room_branches_or_grid_it_is_refused_by_name() -> None:
+    with pytest.raises(ValueError, match="so does moves_first"):
+        build_network(LearnerConfig(moves_first=True), ROOM.obs_dim, ROOM.nvec, None)
+    with pytest.raises(ValueError, match="moves_first needs room.md's branches"):
+        BranchingQNet(ROOM.obs_dim, (4, 4, 3, 3, 3, 2, 2, 2), (8,), cells=ROOM.cells, moves_first=True)
+    plain = build_network(LearnerConfig(hidden=(8,), moves_first=True), ROOM.obs_dim, ROOM.nvec, ROOM.cells)
+    assert plain.entered is None and plain.allocation is not None  # no table: the moves' one-hots alone
