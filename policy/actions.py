@@ -15,7 +15,6 @@ from collections.abc import Sequence
 import torch
 import torch.nn.functional as F
 
-
 # Moves in action order (room.md section 6): right, left, stay, up, down, as (dx, dy) in cells.
 MOVES: tuple[tuple[int, int], ...] = ((1, 0), (-1, 0), (0, 0), (0, 1), (0, -1))
 

@@ -113,7 +113,9 @@ class BranchingQNet(nn.Module):
         self.embed: nn.Embedding | None = None
         if embed > 0 or moves_first:
             if cells is None or min(cells) < 1 or 2 * cells[0] > self.obs_dim:
-                raise ValueError(f"a cell embedding needs the room's (robots, nx, ny), and so does moves_first; got {cells}")
+                raise ValueError(
+                    f"a cell embedding needs the room's (robots, nx, ny), and so does moves_first; got {cells}"
+                )
             self.cells = (int(cells[0]), int(cells[1]), int(cells[2]))
         if embed > 0:
             assert self.cells is not None
