@@ -436,7 +436,9 @@ def main(argv: list[str]) -> int:
         return 1
     try:
         try:  # held for the actor's whole life: the token goes with the session
-            args.id, _claim = claim_id(session, Keys(args.bus.run), "actor", args.id or None)
+            args.id, _claim = claim_id(
+                session, Keys(args.bus.run), "actor", args.id or None, wait_s=args.actor.id_wait_s
+            )
         except (IdTaken, RuntimeError) as exc:
             log.error("%s", exc)
             return 2

@@ -41,6 +41,9 @@ class ActorConfig:
     """discount for the initial priorities"""
     weights_timeout_s: float = 30.0
     """how long to wait for the first weights before acting (0: start with random weights at once)"""
+    id_wait_s: float = 10.0
+    """with --id, how long the id may stay held by another live actor before this one gives up
+    (exit 2): a crashed predecessor's claim lingers until its session's lease runs out"""
     max_version_jump: int = 100_000
     """weights more than this many versions ahead of the ones held are refused (a forged version
     of 1e9 would otherwise freeze the actor on it: every real one after it looks old)"""
@@ -79,5 +82,5 @@ class ActorConfig:
             raise ValueError("envs, batch, max_actors, sync_every_steps and outbox_batches must be >= 1")
         if self.gamma is not None and not 0.0 <= self.gamma < 1.0:
             raise ValueError(f"gamma must lie in [0, 1), got {self.gamma}")
-        if self.max_steps < 0 or self.weights_timeout_s < 0 or self.metrics_every_s <= 0:
-            raise ValueError("need max_steps >= 0, weights_timeout_s >= 0, metrics_every_s > 0")
+        if self.max_steps < 0 or self.weights_timeout_s < 0 or self.id_wait_s < 0 or self.metrics_every_s <= 0:
+            raise ValueError("need max_steps >= 0, weights_timeout_s >= 0, id_wait_s >= 0, metrics_every_s > 0")

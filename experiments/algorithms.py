@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import json
 import time
 import warnings
@@ -32,8 +33,8 @@ from rich.table import Table  # noqa: E402
 
 from risnoma.actors.room import endpoint_sets, mean_report  # noqa: E402
 from risnoma.learner.evaluate import evaluate_policy  # noqa: E402
-from risnoma.learner.train import TrainConfig, train  # noqa: E402
-from risnoma.policy.config import ALGOS, LearnerConfig  # noqa: E402
+from risnoma.learner.train import system_defaults, train  # noqa: E402
+from risnoma.policy.config import ALGOS  # noqa: E402
 from risnoma.policy.room_config import RoomConfig
 
 LABELS = {"d3qn": "D$^3$QN", "double": "Double DQN", "dueling": "Dueling DQN", "dqn": "DQN"}
@@ -72,6 +73,7 @@ def main() -> None:
         p.error("--frames, --eval-episodes and --window must be positive")
 
     room = RoomConfig()
+    defaults = system_defaults()  # deploy/local.toml's [learner] and [replay], as `risnoma train` alone
     args.out.mkdir(parents=True, exist_ok=True)
     sets = endpoint_sets(room, args.eval_episodes, seed=args.eval_seed)
     console = Console()
@@ -81,9 +83,9 @@ def main() -> None:
     for algo in args.algos:
         per_seed, evals, t0 = [], [], time.monotonic()
         for seed in args.seeds:
-            cfg = TrainConfig(
-                single_process=True,
-                learner=LearnerConfig(algo=algo),
+            cfg = dataclasses.replace(
+                defaults,
+                learner=dataclasses.replace(defaults.learner, algo=algo),
                 frames=args.frames,
                 envs=args.envs,
                 seed=seed,

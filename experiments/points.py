@@ -23,6 +23,7 @@ Every learned point keeps its evaluation (`report.json`, `trajectories.json`, fi
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import os
 import signal
@@ -172,8 +173,7 @@ def run_train(p: dict[str, Any], out: Path, log: Path) -> dict[str, Any]:
     """One algorithm trained in one process; its episode curve and its greedy evaluation."""
     import logging
 
-    from risnoma.learner.train import TrainConfig, train
-    from risnoma.policy.config import LearnerConfig
+    from risnoma.learner.train import system_defaults, train
 
     logging.basicConfig(
         filename=log, level=logging.INFO, force=True, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
@@ -181,8 +181,10 @@ def run_train(p: dict[str, Any], out: Path, log: Path) -> dict[str, Any]:
     room = _room(p["scheme"], p["elements"])
     folder = _fresh(out / "runs" / p["_id"])
     started = time.monotonic()
-    cfg = TrainConfig(
-        learner=LearnerConfig(algo=p["algo"]),
+    defaults = system_defaults()  # deploy/local.toml's [learner] and [replay], as `risnoma train` alone
+    cfg = dataclasses.replace(
+        defaults,
+        learner=dataclasses.replace(defaults.learner, algo=p["algo"]),
         frames=p["frames"],
         seed=p["seed"],
         out=folder,

@@ -59,7 +59,7 @@ PROFILES = {
         prediction_n=(20,),
         prediction_seeds=1,
         generators=("drift",),
-        candidates_flags=("--n", "20", "--epochs", "5"),
+        candidates_flags=("--n", "20", "--epochs", "5", "--p", "1", "--d", "0", "--q", "0"),  # no ARIMA order search
         eval_sets=2,
         seeds=(0,),
         frames=1_500,
@@ -145,7 +145,7 @@ class ReproduceConfig:
 def settings_digest(kind: str) -> str:
     """A short digest of the settings a learned point's result depends on beyond its params: for
     `up` the [actor], [learner], [replay] and [learner_service] tables of deploy/local.toml, for
-    `train` the single-process trainer's defaults. It is part of the point's spec, so a point
+    `train` the single-process trainer's defaults (the same file's [learner] and [replay]). It is part of the point's spec, so a point
     learned under other defaults (demonstrations switched on, say) is run again, not read back."""
     import dataclasses
     import hashlib
@@ -158,9 +158,13 @@ def settings_digest(kind: str) -> str:
             config = tomllib.load(f)
         doc: Any = {k: config.get(k, {}) for k in ("actor", "learner", "replay", "learner_service")}
     else:
-        from risnoma.learner.train import TrainConfig
+        from risnoma.learner.train import system_defaults
 
-        doc = {k: v for k, v in dataclasses.asdict(TrainConfig()).items() if k not in ("out", "frames", "seed")}
+        doc = {
+            k: v
+            for k, v in dataclasses.asdict(system_defaults()).items()
+            if k not in ("out", "frames", "seed", "config")
+        }
     return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
 

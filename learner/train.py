@@ -385,16 +385,24 @@ def _defaults_from_file(argv: list[str]) -> TrainConfig:
     --config (read as every role reads them, `bus.role.options`), so that flags still override them.
     Without --config, the system's own deploy/local.toml: `risnoma train` learns with the settings
     `risnoma up` does (the network, n-step returns...), measured side by side in bench/README.md."""
+    resume, given = _flag_value(argv, "--resume"), _flag_value(argv, "--config")
+    defaults = system_defaults(Path(given) if given is not None else None)
+    if resume is not None:
+        return dataclasses.replace(defaults, learner=learner_config_from_state(read_state(resume)))
+    return defaults
+
+
+def system_defaults(config: Path | None = None) -> TrainConfig:
+    """What `risnoma train` learns with when no flag says otherwise: the [learner] and [replay]
+    tables of `config` (default: the system's deploy/local.toml, as `risnoma up` reads them)."""
     from risnoma.deploy.up_config import DEFAULT_CONFIG
 
-    resume, given = _flag_value(argv, "--resume"), _flag_value(argv, "--config")
-    config = Path(given) if given is not None else DEFAULT_CONFIG
+    config = config if config is not None else DEFAULT_CONFIG
     data = read_toml(config)
-    replay = from_table(ReplayConfig, data.get("replay", {}), "replay")
-    if resume is not None:
-        return TrainConfig(learner=learner_config_from_state(read_state(resume)), replay=replay, config=config)
     return TrainConfig(
-        learner=from_table(LearnerConfig, data.get("learner", {}), "learner"), replay=replay, config=config
+        learner=from_table(LearnerConfig, data.get("learner", {}), "learner"),
+        replay=from_table(ReplayConfig, data.get("replay", {}), "replay"),
+        config=config,
     )
 
 

@@ -208,7 +208,8 @@ class BranchingQNet(nn.Module):
         robots = self.cells[0]
         moves = self.heads(z)  # [..., 5X]
         if action is not None:
-            chosen = action[..., lo:hi].reshape(*moves.shape[:-1], robots, len(MOVES)).argmax(-1)
+            # (the replay's batches carry it as bool, which argmax refuses)
+            chosen = action[..., lo:hi].to(torch.uint8).reshape(*moves.shape[:-1], robots, len(MOVES)).argmax(-1)
         else:
             grid = moves.detach().reshape(*moves.shape[:-1], robots, len(MOVES))
             if mask is not None:  # a robot with no allowed move counts as allowed everything (`forward`)

@@ -365,7 +365,7 @@ def test_two_actors_started_at_once_without_ids_take_distinct_ones(bus: Bus, tmp
 
 def test_actor_refuses_an_id_another_live_actor_holds(bus: Bus, tmp_path: Path) -> None:
     holder = bus.session.liveliness().declare_token(KEYS.claim("actor", "4", "someoneelse"))
-    proc, _ = bus.actor(tmp_path, "--id", "4", "--max-steps", "5", "--weights-timeout-s", "0")
+    proc, _ = bus.actor(tmp_path, "--id", "4", "--max-steps", "5", "--weights-timeout-s", "0", "--id-wait-s", "1")
     out = proc.communicate(timeout=90)[0].decode()
     assert proc.returncode == 2 and "actor id 4 is held by another live actor" in out
     holder.undeclare()

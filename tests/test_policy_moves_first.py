@@ -96,6 +96,8 @@ def test_the_loss_trains_the_allocation_at_the_stored_moves_and_bootstraps_at_th
     v = (target_net(nxt["observation"], nxt["action_mask"], best) * best).sum(-1)
     not_term = 1.0 - nxt["terminated"].float().squeeze(-1)
     torch.testing.assert_close(target, nxt["reward"].squeeze(-1) + CFG.gamma * not_term * v)
+    batch["action"] = batch["action"].bool()  # as the replay's batches carry it
+    torch.testing.assert_close(learner.chosen_and_target(batch)[0], chosen)
     before = {k: v.clone() for k, v in net.state_dict().items()}
     learner.update(batch)
     after = net.state_dict()

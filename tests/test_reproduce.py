@@ -200,3 +200,7 @@ def test_a_learned_point_is_not_read_back_under_other_default_settings(tmp_path,
     monkeypatch.setattr(up_module, "DEFAULT_CONFIG", changed)
     again = next(p for p in plan_points(PROFILES["smoke"]) if p.id == up.id)
     assert again.params["settings"] != up.params["settings"] and store.get(again) is None
+    # `train` points learn with the same file's [learner] table (the cell table, ...), as `risnoma train` does
+    assert "cell_embedding = 16" in text
+    changed.write_text(text.replace("cell_embedding = 16", "cell_embedding = 0"))
+    assert settings_digest("train") != train.params["settings"]
