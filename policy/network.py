@@ -28,7 +28,9 @@ enter this step, chosen in the same step as the moves, and an additive Q has no 
 the phase heads must pick one set of phases for whatever move is taken. With `moves_first` the move
 heads read the trunk alone; the phase and power heads read the trunk, the chosen moves (one-hot)
 and, with a cell table, each robot's *entered* cell's vector (a second table: the cell a robot
-stands in and the cell its phases are for are different roles). Acting takes the moves first (the
+stands in and the cell its phases are for are different roles); with the channel observation
+(`[room] observation = "channel"`), also its features of each robot's chosen move (the entered
+cell's capacity, the RIS's share, each sub-surface's aligning phase). Acting takes the moves first (the
 greedy ones under the mask), then the allocation at them; the loss takes the allocation at the
 moves of the stored action, and the target at the moves its own argmax took (the learner passes
 the action; torchrl's `DQNLoss`, which cannot, stays the definition of the additive network only).
@@ -60,6 +62,7 @@ from torchrl.modules import EGreedyModule, QValueModule
 from risnoma.policy.actions import MOVES, allowed
 from risnoma.policy.config import EXPLORE_MODES, ExploreMode, LearnerConfig
 from risnoma.policy.explore import BranchEGreedyModule
+from risnoma.policy.room_config import move_feature_width, observation_dim
 
 # Finite (not -inf / finfo.min) so that masked_value * 0 stays 0 and sums stay finite.
 MASKED_VALUE = -1.0e9
@@ -129,6 +132,7 @@ class BranchingQNet(nn.Module):
         self.trunk = nn.Sequential(*layers)
         # (first, last) entry of the move branches when the allocation sees the moves
         self.move_entries: tuple[int, int] | None = None
+        self.move_features = 0  # with the channel observation: its features per move
         self.entered: nn.Embedding | None = None
         self.allocation: nn.Sequential | None = None
         if moves_first:
@@ -140,6 +144,10 @@ class BranchingQNet(nn.Module):
             self.move_entries = (lo, lo + len(MOVES) * robots)
             self.heads = nn.Linear(width, len(MOVES) * robots)
             seen = width + len(MOVES) * robots  # the trunk's output and the moves' one-hots
+            n_sub = d - 2 * robots
+            if self.obs_dim == observation_dim("channel", robots, n_sub):  # and the chosen moves' channel features
+                self.move_features = move_feature_width(n_sub)
+                seen += robots * self.move_features
             if embed > 0:  # and the cell each robot enters, from a table of its own
                 self.entered = nn.Embedding(self.cells[1] * self.cells[2], int(embed))
                 nn.init.normal_(self.entered.weight, std=0.1)
@@ -198,6 +206,14 @@ class BranchingQNet(nn.Module):
         step = self._moves[moves]  # [..., X, 2]
         return (i + step[..., 0]).clamp(0, nx - 1) * ny + (j + step[..., 1]).clamp(0, ny - 1)
 
+    def chosen_move_features(self, observation: torch.Tensor, moves: torch.Tensor) -> torch.Tensor:
+        """The channel observation's features of each robot's move `moves` [..., X]: [..., X, 2M + 2]
+        (the observation ends with them, robot by robot, move by move)."""
+        robots, width = moves.shape[-1], self.move_features
+        block = observation[..., -len(MOVES) * robots * width :]
+        block = block.reshape(*block.shape[:-1], robots, len(MOVES), width)
+        return block.gather(-2, moves[..., None, None].expand(*moves.shape, 1, width)).squeeze(-2)
+
     def _moves_then_allocation(
         self, observation: torch.Tensor, z: torch.Tensor, mask: torch.Tensor | None, action: torch.Tensor | None
     ) -> torch.Tensor:
@@ -220,6 +236,8 @@ class BranchingQNet(nn.Module):
         seen = [z, nn.functional.one_hot(chosen, len(MOVES)).flatten(-2).to(z.dtype)]
         if self.entered is not None:
             seen.append(self.entered(self.entered_cells(observation, chosen)).flatten(-2).to(z.dtype))
+        if self.move_features:
+            seen.append(self.chosen_move_features(observation, chosen).flatten(-2))
         rest = self.allocation(torch.cat(seen, -1))
         return torch.cat([rest[..., :lo], moves, rest[..., lo:]], -1)
 

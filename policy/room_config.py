@@ -176,12 +176,7 @@ class RoomConfig:
     @property
     def obs_dim(self) -> int:
         """6X + M + 1 (base), + X + 1 (routing), + 5X (2M + 2) (channel)."""
-        dim = 6 * self.robots + self.n_sub + 1
-        if self.observation in ("routing", "channel"):
-            dim += self.robots + 1
-        if self.observation == "channel":
-            dim += 5 * self.robots * (2 * self.n_sub + 2)
-        return dim
+        return observation_dim(self.observation, self.robots, self.n_sub)
 
     @property
     def grid(self) -> tuple[int, int]:
@@ -324,6 +319,23 @@ def in_band(band: Band, x: float, y: float, closed_top: bool, eps: float = 1e-9)
     return y0 - eps <= y < y1 - eps
 
 
+def observation_dim(observation: str, robots: int, n_sub: int) -> int:
+    """Length of the observation `observation` names (room.md section 7): 6X + M + 1 (base),
+    + X + 1 (routing), + 5X (2M + 2) (channel: its last entries, robot by robot, move by move)."""
+    dim = 6 * robots + n_sub + 1
+    if observation in ("routing", "channel"):
+        dim += robots + 1
+    if observation == "channel":
+        dim += 5 * robots * move_feature_width(n_sub)
+    return dim
+
+
+def move_feature_width(n_sub: int) -> int:
+    """The channel observation's features of one move's entered cell: capacity, the RIS's share and
+    cos, sin of each of the M sub-surfaces' aligning phase (2M + 2)."""
+    return 2 * n_sub + 2
+
+
 def _tuplify(value: object) -> object:
     if isinstance(value, (list, tuple)):
         return tuple(_tuplify(v) for v in value)
@@ -335,4 +347,13 @@ def horizon(max_distance: int, slack: float) -> int:
     return max_distance + math.ceil(slack * max_distance)
 
 
-__all__ = ["RoomConfig", "ConfigError", "SCHEMES", "DEFAULT_OBSTACLES", "in_band", "horizon"]
+__all__ = [
+    "RoomConfig",
+    "ConfigError",
+    "SCHEMES",
+    "DEFAULT_OBSTACLES",
+    "in_band",
+    "horizon",
+    "observation_dim",
+    "move_feature_width",
+]

@@ -121,3 +121,18 @@ def test_without_room_branches_or_grid_it_is_refused_by_name() -> None:
         BranchingQNet(ROOM.obs_dim, (4, 4, 3, 3, 3, 2, 2, 2), (8,), cells=ROOM.cells, moves_first=True)
     plain = build_network(LearnerConfig(hidden=(8,), moves_first=True), ROOM.obs_dim, ROOM.nvec, ROOM.cells)
     assert plain.entered is None and plain.allocation is not None  # no table: the moves' one-hots alone
+
+
+def test_with_the_channel_observation_the_allocation_reads_the_chosen_moves_features() -> None:
+    room = ROOM.replace(observation="channel")
+    net = build_network(CFG, room.obs_dim, room.nvec, room.cells)
+    assert net.move_features == 2 * M + 2
+    assert build_network(CFG, ROOM.obs_dim, ROOM.nvec, ROOM.cells).move_features == 0  # base: none
+    env = RoomEnv(room, batch_size=[8], seed=9)
+    td = random_policy(room, seed=9)(env.reset())
+    moves = _moves(td["action"])
+    entered = env.neighbour_cells().gather(-1, moves.unsqueeze(-1)).squeeze(-1)  # (B, X)
+    want = env._cell_features[entered.clamp(min=0)]
+    torch.testing.assert_close(net.chosen_move_features(td["observation"], moves), want)
+    values = net(td["observation"], td["action_mask"], td["action"])  # and the network runs on it
+    assert values.shape == td["action_mask"].shape and torch.isfinite(values).all()
