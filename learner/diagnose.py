@@ -101,24 +101,37 @@ def _branches(room: RoomConfig) -> tuple[slice, slice, slice]:
     return slice(0, m), slice(m, m + x), slice(m + x, m + 2 * x)
 
 
-def _best_allocation(env: RoomEnv, learned: _Rollout, chunk: int = 64) -> Allocate:
-    """The allocator's phases and powers at the cells the learned rollout stands on after each
-    step (refused moves included), or the learned ones where those score more: the allocator
-    alternates phase and power searches, no joint optimum, so this keeps the gap >= 0 per step.
-    The cells are known before the replay, so every step of every episode is searched up front,
-    `chunk` at a time."""
+def _best_allocations(env: RoomEnv, learned: _Rollout, chunk: int = 64) -> tuple[Allocate, Allocate, float]:
+    """At the cells the learned rollout stands on after each step (refused moves included):
+    (1) the best allocation: the allocator's phases and powers, its phases for the learned powers,
+    or the learned ones, whichever scores most (the allocator alternates phase and power searches,
+    no joint optimum; so the gap is >= 0 per step, and >= the phases' alone);
+    (2) the best phases: the allocator's phases for the learned powers, or the learned ones;
+    and the share of (step, sub-surface) where the learned phase is the allocator's (1).
+    The cells are known before the replay, so every step is searched up front, `chunk` at a time."""
     allocator, room = Allocator(env.model), env.config
     phase, _, power = _branches(room)
-    phases, levels = learned.actions[..., phase].clone(), learned.actions[..., power].clone()  # (T, B, .)
+    phases, levels = learned.actions[..., phase], learned.actions[..., power]  # (T, B, .)
     live = learned.live
-    cells = learned.cells[1:][live]  # (N, X): after each step of each episode
-    best = [allocator.best(part) for part in cells.split(chunk)]
-    best_phases, best_levels, score = (torch.cat(parts) for parts in zip(*best, strict=True))
-    _, rates, _ = env.model.evaluate(cells, phases[live], levels[live], room.order)
-    better = (score >= rates.sum(-1))[:, None]
-    phases[live] = torch.where(better, best_phases, phases[live])
-    levels[live] = torch.where(better, best_levels, levels[live])
-    return lambda td, step: (phases[step], levels[step])
+    cells, mine, held = learned.cells[1:][live], phases[live], levels[live]  # (N, .)
+    both = [allocator.best(part) for part in cells.split(chunk)]
+    best_phases, best_levels, best_score = (torch.cat(parts) for parts in zip(*both, strict=True))
+    found = torch.cat([allocator.best_phases(c, h) for c, h in zip(cells.split(chunk), held.split(chunk), strict=True)])
+    rate = lambda p, lv: env.model.evaluate(cells, p, lv, room.order)[1].sum(-1)  # noqa: E731
+    score_mine, score_found = rate(mine, held), rate(found, held)
+    phase_only = torch.where((score_found >= score_mine)[:, None], found, mine)
+    use_both = (best_score >= torch.maximum(score_mine, score_found))[:, None]
+    alloc_phases, alloc_levels = phases.clone(), levels.clone()
+    alloc_phases[live] = torch.where(use_both, best_phases, phase_only)
+    alloc_levels[live] = torch.where(use_both, best_levels, held)
+    only_phases = phases.clone()
+    only_phases[live] = phase_only
+    agreement = float((mine == best_phases).double().mean()) if mine.numel() else 1.0
+    return (
+        lambda td, step: (alloc_phases[step], alloc_levels[step]),
+        lambda td, step: (only_phases[step], levels[step]),
+        agreement,
+    )
 
 
 def _learned_allocation(learner: Learner, room: RoomConfig) -> Allocate:
@@ -178,6 +191,10 @@ def diagnose(
     - "allocation_gap" = learned moves + best allocation - learned: rate lost to phases and powers;
       "path_gap" = rate-aware - learned moves + best allocation: rate lost to where the robots go;
       "gap" = their sum, rate-aware - learned.
+    - "learned_moves_best_phases": the learned moves and powers, the allocator's phases for those
+      powers (or the learned ones where those score more); "phase_gap" = that - learned: the part of
+      the allocation gap the phases lose, "power_gap" = the rest; "phase_agreement": the share of
+      (step, sub-surface) whose learned phase is the best allocation's (1 / 2^bits by chance).
     - "qos", "refused": per-episode means of QoS violations (robot-steps below R_bar) and refused
       moves (an all-stay step counts one), learned and rate-aware; "*_step_share": the share of
       steps in which some move was refused.
@@ -204,7 +221,9 @@ def diagnose(
     _, move, _ = _branches(room)
     learned = _rollout(env, learner.act, seed)
     rate_aware = _rollout(env, RateAwarePolicy(room).bind(env), seed)
-    best_alloc = _rollout(env, _Replay(room.nvec, learned.actions[..., move], _best_allocation(env, learned)), seed)
+    best_allocation, best_phases, agreement = _best_allocations(env, learned)
+    best_alloc = _rollout(env, _Replay(room.nvec, learned.actions[..., move], best_allocation), seed)
+    best_phase = _rollout(env, _Replay(room.nvec, learned.actions[..., move], best_phases), seed)
     learned_alloc = _rollout(
         env, _Replay(room.nvec, rate_aware.actions[..., move], _learned_allocation(learner, room)), seed
     )
@@ -216,7 +235,11 @@ def diagnose(
     }
     episodes = {name: r.per_episode("sum_rate").tolist() for name, r in rollouts.items()}
     doc: dict[str, Any] = {name: float(np.mean(v)) for name, v in episodes.items()}
+    doc["learned_moves_best_phases"] = float(best_phase.per_episode("sum_rate").mean())
     doc["allocation_gap"] = doc["learned_moves_best_allocation"] - doc["learned"]
+    doc["phase_gap"] = doc["learned_moves_best_phases"] - doc["learned"]
+    doc["power_gap"] = doc["allocation_gap"] - doc["phase_gap"]
+    doc["phase_agreement"] = agreement
     doc["path_gap"] = doc["rate_aware"] - doc["learned_moves_best_allocation"]
     doc["gap"] = doc["rate_aware"] - doc["learned"]
     pair = {"learned": learned, "rate_aware": rate_aware}
@@ -239,13 +262,15 @@ def print_diagnosis(doc: dict[str, Any], console: Console | None = None) -> None
     console = console or Console()
     rates = Table(
         title="where the rate is lost (mean trajectory sum-rate, bit/s/Hz)",
-        caption=f"allocation gap {doc['allocation_gap']:+.1f}, path gap {doc['path_gap']:+.1f}, "
-        f"rate-aware - learned {doc['gap']:+.1f}",
+        caption=f"allocation gap {doc['allocation_gap']:+.1f} (phases {doc['phase_gap']:+.1f}, powers "
+        f"{doc['power_gap']:+.1f}), path gap {doc['path_gap']:+.1f}, rate-aware - learned {doc['gap']:+.1f}; "
+        f"learned phases the best's: {100 * doc['phase_agreement']:.0f}%",
     )
     for header in ("rollout", "sum-rate", "vs learned"):
         rates.add_column(header, justify="left" if header == "rollout" else "right", no_wrap=True)
     labels = {
         "learned": "learned",
+        "learned_moves_best_phases": "learned moves and powers + best phases",
         "learned_moves_best_allocation": "learned moves + best allocation",
         "planner_moves_learned_allocation": "planner moves + learned allocation",
         "rate_aware": "rate-aware",

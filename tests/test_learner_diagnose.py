@@ -71,14 +71,17 @@ def doc(env: RoomEnv, learner: Learner, sets: np.ndarray) -> dict:
 
 
 def test_learned_moves_with_best_allocation_keep_the_cells_and_gain_rate(env: RoomEnv, learned: dg._Rollout) -> None:
-    hybrid = dg._rollout(
-        env, dg._Replay(ROOM.nvec, learned.actions[..., MOVE], dg._best_allocation(env, learned)), SEED
-    )
-    assert torch.equal(hybrid.cells, learned.cells)  # the learned moves, step by step
-    assert torch.equal(hybrid.live, learned.live) and torch.equal(hybrid.refused, learned.refused)
-    assert torch.equal(hybrid.actions[..., MOVE], learned.actions[..., MOVE])
+    allocation, phases, _ = dg._best_allocations(env, learned)
+    hybrid = dg._rollout(env, dg._Replay(ROOM.nvec, learned.actions[..., MOVE], allocation), SEED)
+    phased = dg._rollout(env, dg._Replay(ROOM.nvec, learned.actions[..., MOVE], phases), SEED)
+    for swap in (hybrid, phased):
+        assert torch.equal(swap.cells, learned.cells)  # the learned moves, step by step
+        assert torch.equal(swap.live, learned.live) and torch.equal(swap.refused, learned.refused)
+        assert torch.equal(swap.actions[..., MOVE], learned.actions[..., MOVE])
+    assert torch.equal(phased.actions[..., POWER], learned.actions[..., POWER])  # the learned powers kept
     live = learned.live
-    assert bool((hybrid.sum_rate[live] >= learned.sum_rate[live] - 1e-5).all())  # no step loses rate
+    assert bool((hybrid.sum_rate[live] >= phased.sum_rate[live] - 1e-5).all())  # no step loses rate ...
+    assert bool((phased.sum_rate[live] >= learned.sum_rate[live] - 1e-5).all())  # ... to either
     assert (hybrid.per_episode("sum_rate") > learned.per_episode("sum_rate")).all()  # an untrained allocation loses
 
 
@@ -114,6 +117,11 @@ def test_diagnosis_numbers_are_the_rollouts_differences(
     assert doc["path_gap"] == pytest.approx(doc["rate_aware"] - doc["learned_moves_best_allocation"])
     assert doc["allocation_gap"] + doc["path_gap"] == pytest.approx(doc["rate_aware"] - doc["learned"])
     assert doc["allocation_gap"] > 0
+    # the phases' part: the learned moves and powers with the best phases, between learned and best allocation
+    assert doc["learned"] <= doc["learned_moves_best_phases"] <= doc["learned_moves_best_allocation"] + 1e-6
+    assert doc["phase_gap"] == pytest.approx(doc["learned_moves_best_phases"] - doc["learned"])
+    assert doc["phase_gap"] + doc["power_gap"] == pytest.approx(doc["allocation_gap"])
+    assert 0.0 <= doc["phase_agreement"] <= 1.0
     # the learned and rate-aware rollouts are evaluate's own (its table's numbers)
     for name, key in (("learned", "learned"), ("rate-aware", "rate_aware")):
         reports = ev.evaluate_policy(ROOM, name, sets, learner, seed=SEED, env=env)
@@ -190,6 +198,9 @@ def test_evaluate_cli_diagnose(tmp_path: Path, learner: Learner, capsys: pytest.
         "planner_moves_learned_allocation",
         "rate_aware",
         "allocation_gap",
+        "phase_gap",
+        "power_gap",
+        "phase_agreement",
         "path_gap",
         "qos",
         "refused",

@@ -99,6 +99,12 @@ class Allocator:
                 levels = self._search(cells, phases, levels, self.power_book, which="levels")
         return phases, levels, self._sum(cells, phases, levels)
 
+    def best_phases(self, cells: torch.Tensor, levels: torch.Tensor) -> torch.Tensor:
+        """The best phases (C, M) for robots at `cells` (C, X) with the power levels `levels` (C, X)
+        held (an exhaustive search where the codebook is small, else coordinate ascent)."""
+        start = torch.zeros(cells.shape[0], self.model.config.n_sub, dtype=torch.long)
+        return self._best_phases(cells, start, levels) if self.learned_phases else start
+
     def _best_phases(self, cells, phases, levels, quick: bool = False) -> torch.Tensor:
         if self.phase_book is not None and not quick:  # the exhaustive search
             return self._search(cells, phases, levels, self.phase_book, which="phases")
