@@ -161,6 +161,7 @@ error_buffer = 4000.0
 [learner]
 hidden = [64, 64]
 cell_embedding = 4
+moves_first = true
 [learner_service]
 inflight = 2
 weights_every = 10

@@ -63,9 +63,11 @@ class Point:
 
 
 def _room(scheme: str, elements: int, order: str = "optimal") -> Any:
+    """The system's room (deploy/local.toml's [room]: its observation...) with this point's scheme, K and order."""
+    from risnoma.deploy.up_config import DEFAULT_CONFIG
     from risnoma.policy.room_config import RoomConfig
 
-    return RoomConfig(scheme=scheme, elements=elements).replace(order=order)
+    return RoomConfig.from_toml(DEFAULT_CONFIG).replace(scheme=scheme, elements=elements, order=order)
 
 
 def read_sets(out: Path, count: int) -> np.ndarray:

@@ -144,19 +144,20 @@ class ReproduceConfig:
 
 def settings_digest(kind: str) -> str:
     """A short digest of the settings a learned point's result depends on beyond its params: for
-    `up` the [actor], [learner], [replay] and [learner_service] tables of deploy/local.toml, for
-    `train` the single-process trainer's defaults (the same file's [learner] and [replay]). It is part of the point's spec, so a point
-    learned under other defaults (demonstrations switched on, say) is run again, not read back."""
+    `up` the [room], [actor], [learner], [replay] and [learner_service] tables of deploy/local.toml,
+    for `train` the single-process trainer's defaults (the same file's [learner] and [replay]) and
+    [room]. It is part of the point's spec, so a point learned under other defaults (demonstrations
+    switched on, another observation, say) is run again, not read back."""
     import dataclasses
     import hashlib
     import tomllib
 
-    if kind == "up":
-        from risnoma.deploy.up_config import DEFAULT_CONFIG
+    from risnoma.deploy.up_config import DEFAULT_CONFIG
 
-        with open(DEFAULT_CONFIG, "rb") as f:
-            config = tomllib.load(f)
-        doc: Any = {k: config.get(k, {}) for k in ("actor", "learner", "replay", "learner_service")}
+    with open(DEFAULT_CONFIG, "rb") as f:
+        config = tomllib.load(f)
+    if kind == "up":
+        doc: Any = {k: config.get(k, {}) for k in ("room", "actor", "learner", "replay", "learner_service")}
     else:
         from risnoma.learner.train import system_defaults
 
@@ -165,6 +166,7 @@ def settings_digest(kind: str) -> str:
             for k, v in dataclasses.asdict(system_defaults()).items()
             if k not in ("out", "frames", "seed", "config")
         }
+        doc["room"] = config.get("room", {})
     return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
 
