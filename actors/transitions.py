@@ -36,7 +36,9 @@ class Transitions:
         "action_value" or, for the planner's rooms, without) acted with weights `version`."""
         step = as_transitions(out, STEP_FIELDS).to(self.device)
         values = None if demo else out.get("action_value", None)  # the planner's rooms: the acting network's
-        step.set("action_value", self.net(step["observation"], step["action_mask"]) if values is None else values)
+        if values is None:  # (with `moves_first`, the allocation valued at the moves taken)
+            values = self.net(step["observation"], step["action_mask"], step["action"])
+        step.set("action_value", values)
         step.set("weights_version", torch.full(step.batch_size, version, dtype=torch.int64, device=step.device))
         self.versions.add(version)
         ready = self.windows[demo](step)  # the step n steps back, as an n-step transition (None: filling)

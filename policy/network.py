@@ -23,7 +23,7 @@ X vectors join the observation at the trunk's input. The rate a cell gives, and 
 there, change faster from cell to cell than a small MLP on the coordinates follows (room.md: the
 wavelength is below the cell); a table holds one free value per cell.
 
-Moves first (`[learner] moves_first`, off by default). The phases act on the cells the robots
+Moves first (`[learner] moves_first`: off in `LearnerConfig`, on in deploy/local.toml). The phases act on the cells the robots
 enter this step, chosen in the same step as the moves, and an additive Q has no move-by-phase term:
 the phase heads must pick one set of phases for whatever move is taken. With `moves_first` the move
 heads read the trunk alone; the phase and power heads read the trunk, the chosen moves (one-hot)
