@@ -150,12 +150,11 @@ def settings_digest(kind: str) -> str:
     switched on, another observation, say) is run again, not read back."""
     import dataclasses
     import hashlib
-    import tomllib
 
+    from risnoma.bus.role.options import read_toml
     from risnoma.deploy.up_config import DEFAULT_CONFIG
 
-    with open(DEFAULT_CONFIG, "rb") as f:
-        config = tomllib.load(f)
+    config = read_toml(DEFAULT_CONFIG)
     if kind == "up":
         doc: Any = {k: config.get(k, {}) for k in ("room", "actor", "learner", "replay", "learner_service")}
     else:

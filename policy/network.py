@@ -169,7 +169,8 @@ class BranchingQNet(nn.Module):
         """Unmasked per-branch values [..., sum(nvec)]; their per-branch picks sum to the joint Q.
 
         With `moves_first`, the phase and power entries are those at the moves of `action` (a multi
-        one-hot: what the loss trains at) or, without one, at the greedy moves under `action_mask`."""
+        one-hot: what the loss trains at) or, without one, at the greedy moves under `action_mask`
+        (with every fully masked branch opened, as `forward` passes it)."""
         z = self.trunk(self._with_cells(observation) if self.embed is not None else observation)
         if self.move_entries is None:
             out = self.heads(z)
@@ -228,10 +229,8 @@ class BranchingQNet(nn.Module):
             chosen = action[..., lo:hi].to(torch.uint8).reshape(*moves.shape[:-1], robots, len(MOVES)).argmax(-1)
         else:
             grid = moves.detach().reshape(*moves.shape[:-1], robots, len(MOVES))
-            if mask is not None:  # a robot with no allowed move counts as allowed everything (`forward`)
-                ok = mask[..., lo:hi].to(torch.bool).reshape(grid.shape)
-                ok = ok | ~ok.any(-1, keepdim=True)
-                grid = grid.masked_fill(~ok, float("-inf"))
+            if mask is not None:  # as `forward` opens it: a robot with no allowed move may take any
+                grid = grid.masked_fill(~mask[..., lo:hi].to(torch.bool).reshape(grid.shape), float("-inf"))
             chosen = grid.argmax(-1)  # [..., X]: the lowest of tied moves, as `BranchArgmax`
         seen = [z, nn.functional.one_hot(chosen, len(MOVES)).flatten(-2).to(z.dtype)]
         if self.entered is not None:
@@ -251,12 +250,12 @@ class BranchingQNet(nn.Module):
     ) -> torch.Tensor:
         """Per-branch values with masked entries set to `MASKED_VALUE`, below every allowed one
         (with `moves_first`, the allocation's at the moves of `action`, else at the greedy moves)."""
-        q = self.q_values(observation, action_mask, action)
         # A branch with nothing allowed would make every entry tie; allow it all instead (what
         # `policy.actions.allowed` does, here in two matmuls instead of a loop over branches).
         mask = action_mask.to(torch.bool)
-        dead = (mask.to(q.dtype) @ self._member) == 0  # [..., D]: branches with nothing allowed
-        mask = mask | ((dead.to(q.dtype) @ self._member.T) > 0)
+        dead = (mask.to(self._member.dtype) @ self._member) == 0  # [..., D]: branches with nothing allowed
+        mask = mask | ((dead.to(self._member.dtype) @ self._member.T) > 0)
+        q = self.q_values(observation, mask, action)  # (moves_first: the greedy moves under that mask)
         # Allowed values are kept above MASKED_VALUE (a network of huge weights could go below it
         # and make a masked entry the argmax); no trained network comes near -5e8.
         return torch.where(mask, q.clamp(min=MASKED_VALUE / 2), torch.full_like(q, MASKED_VALUE))

@@ -61,6 +61,13 @@ def test_acting_takes_the_greedy_allowed_moves_then_the_allocation_at_them() -> 
     greedy = BranchArgmax(ROOM.nvec)(values)
     assert not (greedy.bool() & ~mask.bool()).any()  # every move it takes is allowed
     assert torch.equal(net(obs, mask, greedy), values)  # the allocation it shows is the one at its moves
+    # a robot with no allowed move may take any (the mask `forward` opens is the one the moves obey)
+    mask = mask.clone()
+    mask[0, LO : LO + 5] = 0
+    dead = net(obs, mask)
+    assert (dead[0, LO : LO + 5] > -1e8).all()
+    assert torch.equal(net(obs, mask, BranchArgmax(ROOM.nvec)(dead)), dead)
+    mask = batch["action_mask"]
     # the moves are the best allowed ones of the move heads alone, whatever the allocation would give
     best = net(obs, mask, greedy)[:, LO:HI].reshape(64, X, 5).argmax(-1)
     assert torch.equal(best, _moves(greedy))
