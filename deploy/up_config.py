@@ -7,7 +7,7 @@ from __future__ import annotations
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import tyro
 
@@ -112,11 +112,17 @@ def check_tables(path: Path) -> None:
         "learner": LearnerConfig,
         "replay": ReplayConfig,
     }
+    built: dict[str, Any] = {}
     for section, cls in tables.items():
         try:
-            from_table(cls, data.get(section, {}), section)
+            built[section] = from_table(cls, data.get(section, {}), section)
         except ValueError as exc:  # RoomConfig's ConfigError names room.<field>; from_table's, [section]
             raise ConfigFileError(f"{path}: {exc}") from None
+    if built["learner"].phase_alignment and built["room"].observation != "channel":
+        raise ConfigFileError(
+            f'{path}: learner.phase_alignment needs room.observation = "channel" '
+            f"(its aligning phases), got {built['room'].observation!r}"
+        )
 
 
 __all__ = ["DEFAULT_CONFIG", "UpConfig", "check_tables", "up_command"]

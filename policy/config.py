@@ -44,6 +44,12 @@ class LearnerConfig:
     table, the cells the robots enter (a table of their own): acting takes the moves first, then the
     phases and powers at them, and the loss trains them at the moves taken
     (`policy.network.BranchingQNet`); false: every branch reads the trunk alone (an additive Q)"""
+    phase_alignment: bool = False
+    """with `moves_first` and the channel observation: each phase choice j of sub-surface l also
+    scores sum_r w_rl cos(theta_j - phi_rl), phi_rl the aligning phase of sub-surface l at the cell
+    robot r enters (the observation's feature), w_rl learned from the allocation's hidden layer
+    (how much robot r's alignment counts there); false: the phase heads read those features as plain
+    inputs (`policy.network.BranchingQNet`)"""
     lr: float = 5e-4
     """Adam learning rate"""
     gamma: float = 0.9
@@ -101,6 +107,8 @@ class LearnerConfig:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not 1 <= self.n_steps <= MAX_STEPS:
             raise ValueError(f"n_steps must lie in [1, {MAX_STEPS}], got {self.n_steps}")
+        if self.phase_alignment and not self.moves_first:
+            raise ValueError("phase_alignment needs moves_first = true (it scores the phases at the chosen moves)")
         if not self.hidden:
             raise ValueError("hidden must name at least one trunk layer")
 

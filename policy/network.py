@@ -37,6 +37,15 @@ the action; torchrl's `DQNLoss`, which cannot, stays the definition of the addit
 The joint greedy is then moves-then-allocation, not the joint argmax: BDQ's and autoregressive
 policies' usual approximation.
 
+Phase alignment (`[learner] phase_alignment`, with `moves_first` and the channel observation). The
+best phase of sub-surface l for robot r alone is the codebook entry nearest its aligning phase
+phi_rl at the cell r enters (room.md; the observation's cos, sin); with several robots it is a
+weighing of theirs. An MLP on (cos phi, sin phi) must learn that argmax, a product of its inputs
+with each choice's angle, from rewards alone. With the switch each phase entry (l, j) adds
+sum_r w_rl cos(theta_j - phi_rl), theta_j = 2 pi j / n_phases: a bilinear term whose weights w_rl
+(one per robot and sub-surface) the allocation's hidden layer outputs, so only how much each
+robot's alignment counts is learned.
+
 Masks. The network reads "action_mask" (per-branch masks concatenated in branch order) and sets
 masked entries to `MASKED_VALUE`, so greedy acting, the double-DQN target argmax (the loss runs
 the network on the "next" sub-tensordict, which carries ("next", "action_mask")) and the plain max
@@ -91,11 +100,14 @@ class BranchingQNet(nn.Module):
         cells: (robots X, cells along x, cells along y) of the room, for `embed` > 0 or `moves_first`.
         embed: width of each floor cell's learned vector (0: none, the observation alone).
         moves_first: the phase and power heads see the chosen moves (see the module docstring).
+        phase_alignment: with `moves_first` and the channel observation, each phase entry adds the
+            weighted alignment of its angle with the robots' aligning phases (the module docstring).
     """
 
     _centre: torch.Tensor  # buffers (register_buffer)
     _member: torch.Tensor
     _moves: torch.Tensor
+    _angles: torch.Tensor  # [2, n_phases]: cos, sin of each phase choice (with phase_alignment)
 
     def __init__(
         self,
@@ -106,6 +118,7 @@ class BranchingQNet(nn.Module):
         cells: tuple[int, int, int] | None = None,
         embed: int = 0,
         moves_first: bool = False,
+        phase_alignment: bool = False,
     ) -> None:
         super().__init__()
         if obs_dim < 1 or not nvec or min(nvec) < 1:
@@ -135,6 +148,9 @@ class BranchingQNet(nn.Module):
         self.move_features = 0  # with the channel observation: its features per move
         self.entered: nn.Embedding | None = None
         self.allocation: nn.Sequential | None = None
+        self.alignment: nn.Linear | None = None  # the weights w_rl from the allocation's hidden layer
+        if phase_alignment and not moves_first:
+            raise ValueError("phase_alignment needs moves_first")
         if moves_first:
             assert self.cells is not None
             robots, d = self.cells[0], len(self.nvec)
@@ -155,6 +171,15 @@ class BranchingQNet(nn.Module):
             self.allocation = nn.Sequential(
                 nn.Linear(seen, width), nn.ReLU(), nn.Linear(width, sum(self.nvec) - len(MOVES) * robots)
             )
+            if phase_alignment:
+                if not self.move_features:
+                    raise ValueError(
+                        f"phase_alignment needs the channel observation (length "
+                        f"{observation_dim('channel', robots, n_sub)}); got an observation of {self.obs_dim}"
+                    )
+                self.alignment = nn.Linear(width, robots * n_sub)
+                angles = 2 * torch.pi * torch.arange(self.nvec[0]) / self.nvec[0]
+                self.register_buffer("_angles", torch.stack([angles.cos(), angles.sin()]), persistent=False)
         else:
             self.heads = nn.Linear(width, sum(self.nvec))
         self.value = nn.Linear(width, 1) if self.dueling else None
@@ -237,8 +262,25 @@ class BranchingQNet(nn.Module):
             seen.append(self.entered(self.entered_cells(observation, chosen)).flatten(-2).to(z.dtype))
         if self.move_features:
             seen.append(self.chosen_move_features(observation, chosen).flatten(-2))
-        rest = self.allocation(torch.cat(seen, -1))
+        if self.alignment is None:
+            rest = self.allocation(torch.cat(seen, -1))
+        else:
+            hidden = self.allocation[1](self.allocation[0](torch.cat(seen, -1)))
+            rest = self.allocation[2](hidden)
+            features = seen[-1].reshape(*chosen.shape, self.move_features)  # [..., X, 2M + 2]
+            rest = torch.cat([rest[..., :lo] + self._aligned(features, hidden), rest[..., lo:]], -1)
         return torch.cat([rest[..., :lo], moves, rest[..., lo:]], -1)
+
+    def _aligned(self, features: torch.Tensor, hidden: torch.Tensor) -> torch.Tensor:
+        """Each phase entry's sum_r w_rl cos(theta_j - phi_rl): [..., M n_phases], sub-surface by
+        sub-surface, from the chosen moves' features [..., X, 2M + 2] (capacity, share, cos phi_rl
+        for l = 1..M, sin phi_rl for l = 1..M) and the allocation's hidden layer."""
+        assert self.alignment is not None
+        n_sub = (self.move_features - 2) // 2
+        phi = torch.stack([features[..., 2 : 2 + n_sub], features[..., 2 + n_sub :]], -1)  # [..., X, M, 2]
+        cosines = phi @ self._angles  # [..., X, M, n_phases]: cos phi cos theta_j + sin phi sin theta_j
+        weights = self.alignment(hidden).reshape(*features.shape[:-1], n_sub, 1)  # [..., X, M, 1]
+        return (weights * cosines).sum(-3).flatten(-2)
 
     def chosen_per_branch(self, values: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Each branch's entry of `values` [..., sum(nvec)] at the multi one-hot `action`: [..., D]
@@ -312,7 +354,14 @@ def build_network(
     """The network `cfg` names, for a room of `obs_dim`, `nvec` and `cells` (`RoomConfig.cells`):
     the one function the learner and the actors build it with, so their weights always fit."""
     return BranchingQNet(
-        obs_dim, nvec, cfg.hidden, cfg.dueling, cells=cells, embed=cfg.cell_embedding, moves_first=cfg.moves_first
+        obs_dim,
+        nvec,
+        cfg.hidden,
+        cfg.dueling,
+        cells=cells,
+        embed=cfg.cell_embedding,
+        moves_first=cfg.moves_first,
+        phase_alignment=cfg.phase_alignment,
     )
 
 

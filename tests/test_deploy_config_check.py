@@ -53,6 +53,21 @@ def test_a_bad_value_is_named(tmp_path: Path, section: str, key: str, value: obj
     assert str(path) in str(info.value)
 
 
+def test_phase_alignment_without_the_channel_observation_is_named(tmp_path: Path) -> None:
+    data = tomllib.loads(DEPLOY.read_text())
+    data["learner"]["phase_alignment"] = True
+    data["room"]["observation"] = "base"
+    path = tmp_path / "bad.toml"
+    path.write_bytes(tomli_w.dumps(data).encode())
+    with pytest.raises(ConfigFileError, match="learner.phase_alignment needs room.observation"):
+        check_tables(path)
+    data["room"]["observation"] = "channel"
+    data["learner"]["moves_first"] = False
+    path.write_bytes(tomli_w.dumps(data).encode())
+    with pytest.raises(ConfigFileError, match="phase_alignment needs moves_first"):
+        check_tables(path)
+
+
 def test_up_refuses_it_before_starting_anything(tmp_path: Path) -> None:
     path = _config(tmp_path, "actor", "explore", "greedy")
     out = tmp_path / "run"

@@ -2,7 +2,8 @@
 moves' values do not depend on the allocation, the allocation's do depend on the moves; acting is
 moves first, then the allocation at them; the cell each robot enters is the env's own next cell;
 the loss trains the allocation at the stored moves and bootstraps at the moves the online argmax
-took; the network travels through checkpoints; a room without room.md's branches is refused."""
+took; the network travels through checkpoints; a room without room.md's branches is refused. With
+`phase_alignment` each phase choice also scores its alignment with the entered cells' aligning phases."""
 
 from __future__ import annotations
 
@@ -143,3 +144,45 @@ def test_with_the_channel_observation_the_allocation_reads_the_chosen_moves_feat
     torch.testing.assert_close(net.chosen_move_features(td["observation"], moves), want)
     values = net(td["observation"], td["action_mask"], td["action"])  # and the network runs on it
     assert values.shape == td["action_mask"].shape and torch.isfinite(values).all()
+
+
+def test_phase_alignment_scores_each_phase_by_its_alignment_with_the_entered_cells(tmp_path: Path) -> None:
+    room = ROOM.replace(observation="channel")
+    cfg = LearnerConfig(hidden=(16,), moves_first=True, phase_alignment=True)
+    net = build_network(cfg, room.obs_dim, room.nvec, room.cells)
+    env = RoomEnv(room, batch_size=[32], seed=11)
+    td = random_policy(room, seed=11)(env.reset())
+    obs, mask, action = td["observation"], td["action_mask"], td["action"]
+    # Everything else silent, robot 1's alignment alone counting: each sub-surface's greedy phase is the
+    # codebook entry nearest robot 1's aligning phase at the cell it enters (cos(theta_j - phi) is largest).
+    assert net.allocation is not None and net.alignment is not None
+    with torch.no_grad():
+        net.allocation[2].weight.zero_()
+        net.allocation[2].bias.zero_()
+        net.alignment.weight.zero_()
+        net.alignment.bias.copy_(torch.tensor([1.0 if r == 1 else 0.0 for r in range(X) for _ in range(M)]))
+    greedy = indices_from_one_hot(BranchArgmax(room.nvec)(net(obs, mask, action)), room.nvec)[:, :M]
+    features = net.chosen_move_features(obs, _moves(action))[:, 1]  # [B, 2M + 2] of robot 1
+    phi = torch.atan2(features[:, 2 + M :], features[:, 2 : 2 + M])
+    nearest = torch.round(phi / (2 * torch.pi / room.n_phases)).long() % room.n_phases
+    inside = (features[:, 2:] != 0).any(-1)  # a cell in an obstacle has no phase to align with
+    assert inside.sum() > 16 and torch.equal(greedy[inside], nearest[inside])
+    # the weights come from the allocation's hidden layer, and a checkpoint carries them
+    learner = Learner(cfg, room.obs_dim, room.nvec, seed=3, cells=room.cells)
+    batch = random_batch(16, room.nvec, room.obs_dim, generator=torch.Generator().manual_seed(2))
+    for key in ("observation", ("next", "observation")):
+        batch[key] = batch[key].abs().clamp(max=0.999)
+    before = learner.net.alignment.weight.clone()
+    learner.update(batch)
+    assert (learner.net.alignment.weight != before).any()
+    back, _ = load_checkpoint(save_checkpoint(tmp_path / "ckpt", learner, room=room))
+    assert torch.equal(back.net(obs, mask, action), learner.net(obs, mask, action))
+
+
+def test_phase_alignment_without_the_channel_observation_or_moves_first_is_refused() -> None:
+    with pytest.raises(ValueError, match="phase_alignment needs the channel observation"):
+        build_network(
+            LearnerConfig(hidden=(8,), moves_first=True, phase_alignment=True), ROOM.obs_dim, ROOM.nvec, ROOM.cells
+        )
+    with pytest.raises(ValueError, match="phase_alignment needs moves_first"):
+        LearnerConfig(phase_alignment=True)
