@@ -77,7 +77,7 @@ class ReplayService(ReplayStore):
         self._actors_up: Any = None  # actors' liveliness tokens (a new one is acknowledged at once)
         self._ack_soon = False
         self._synced = time.monotonic()
-        self._acked_at = 0.0
+        self._acked_at = float("-inf")  # the first is due at once (0.0 is not long ago on a machine up < ack_every_s)
         self._acked: dict[str, list[list[int]]] = {}
 
     # ---- start ---------------------------------------------------------------------
