@@ -4,8 +4,6 @@ rejected, every batch decodes, and the count received equals the status file's s
 from __future__ import annotations
 
 import signal
-import subprocess
-import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -14,6 +12,7 @@ from pathlib import Path
 import pytest
 import torch
 import zenoh
+from forked import Role, run
 
 from risnoma.actors.actor import is_plain_id
 from risnoma.bus.net.keys import Keys, qos
@@ -40,15 +39,12 @@ class Bus:
         self.port = free_port()
         self.session = open_session(BusConfig(mode="router", connect=[], listen=[f"tcp/127.0.0.1:{self.port}"]))
         self.samples: list[zenoh.Sample] = []
-        self.procs: list[subprocess.Popen[bytes]] = []
+        self.procs: list[Role] = []
         self.sub = self.session.declare_subscriber(KEYS.transitions_all(), self.samples.append)
 
-    def actor(self, tmp: Path, *flags: str) -> tuple[subprocess.Popen[bytes], Path]:
+    def actor(self, tmp: Path, *flags: str) -> tuple[Role, Path]:
         status = tmp / "actor.json"
         cmd = [
-            sys.executable,
-            "-m",
-            "risnoma.deploy.cli",
             "actor",
             "--connect",
             f"tcp/127.0.0.1:{self.port}",
@@ -64,7 +60,7 @@ class Bus:
             "10",
             *flags,
         ]
-        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+        proc = Role(cmd, tmp / "actor.log")  # forked from the tests' fork server (tests/forked.py)
         self.procs.append(proc)
         return proc, status
 
@@ -81,7 +77,7 @@ def bus() -> Iterator[Bus]:
     b.session.close()
 
 
-def _wait(pred: Callable[[], bool], timeout: float, proc: subprocess.Popen[bytes] | None = None) -> bool:
+def _wait(pred: Callable[[], bool], timeout: float, proc: Role | None = None) -> bool:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if pred():
@@ -206,7 +202,7 @@ def test_actor_follows_weights_rejects_garbage_and_counts_exactly(bus: Bus, tmp_
         finally:
             token.undeclare()
         proc.send_signal(signal.SIGINT)
-        out = proc.communicate(timeout=30)[0].decode()
+        out = proc.communicate(timeout=30)[0]
     finally:
         stop.set()
         for q in queryables:
@@ -246,7 +242,7 @@ def test_actor_without_learner_or_predictor_runs_to_max_steps(bus: Bus, tmp_path
         "--endpoints-timeout-s",
         "0.2",
     )
-    out = proc.communicate(timeout=60)[0].decode()
+    out = proc.communicate(timeout=60)[0]
     assert proc.returncode == 0, out
     c = read_status(status)["counters"]  # type: ignore[index]
     assert c["env_steps"] == 200 and c["sent_transitions"] == 192 and c["dropped_transitions"] == 8
@@ -281,7 +277,7 @@ def test_actor_demonstration_rooms_send_flagged_planner_transitions(bus: Bus, tm
         "--endpoints-timeout-s",
         "0.2",
     )
-    out = proc.communicate(timeout=90)[0].decode()
+    out = proc.communicate(timeout=90)[0]
     assert proc.returncode == 0, out
     c = read_status(status)["counters"]  # type: ignore[index]
     # n_steps 3: each room's last 3 steps wait in the n-step window and are dropped at the stop
@@ -314,7 +310,7 @@ def test_actor_builds_the_network_of_the_learner_table_cell_embedding_included(b
     )
     try:
         proc, status = bus.actor(tmp_path, "--config", str(config), "--envs", "2", "--batch", "8")
-        out = proc.communicate(timeout=60)[0].decode()
+        out = proc.communicate(timeout=60)[0]
     finally:
         stop.set()
         queryable.undeclare()
@@ -328,25 +324,9 @@ def test_actor_builds_the_network_of_the_learner_table_cell_embedding_included(b
 
 def test_actor_exits_1_when_the_bus_is_unreachable(tmp_path: Path) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "risnoma.deploy.cli",
-            "actor",
-            "--connect",
-            endpoint,
-            "--connect-timeout-s",
-            "0.5",
-            "--id",
-            "1",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    proc = run(["actor", "--connect", endpoint, "--connect-timeout-s", "0.5", "--id", "1"], tmp_path / "a.log", 60)
     assert proc.returncode == 1
-    assert f"could not reach a zenoh router or peer at {endpoint}" in proc.stderr and "actor/1" in proc.stderr
+    assert f"could not reach a zenoh router or peer at {endpoint}" in proc.output() and "actor/1" in proc.output()
 
 
 def test_two_actors_started_at_once_without_ids_take_distinct_ones(bus: Bus, tmp_path: Path) -> None:
@@ -355,7 +335,7 @@ def test_two_actors_started_at_once_without_ids_take_distinct_ones(bus: Bus, tmp
         for name in ("a", "b")
         if (tmp_path / name).mkdir() is None
     ]
-    outs = [proc.communicate(timeout=90)[0].decode() for proc, _ in started]
+    outs = [proc.communicate(timeout=90)[0] for proc, _ in started]
     assert all(proc.returncode == 0 for proc, _ in started), outs
     counters = [read_status(status)["counters"] for _, status in started]  # type: ignore[index]
     assert sorted(c["epsilon"] for c in counters) == pytest.approx([0.4**2, 0.4])  # ids 0 and 1 of M = 8
@@ -366,19 +346,14 @@ def test_two_actors_started_at_once_without_ids_take_distinct_ones(bus: Bus, tmp
 def test_actor_refuses_an_id_another_live_actor_holds(bus: Bus, tmp_path: Path) -> None:
     holder = bus.session.liveliness().declare_token(KEYS.claim("actor", "4", "someoneelse"))
     proc, _ = bus.actor(tmp_path, "--id", "4", "--max-steps", "5", "--weights-timeout-s", "0", "--id-wait-s", "1")
-    out = proc.communicate(timeout=90)[0].decode()
+    out = proc.communicate(timeout=90)[0]
     assert proc.returncode == 2 and "actor id 4 is held by another live actor" in out
     holder.undeclare()
 
 
-def test_actor_refuses_an_id_that_is_not_a_plain_number() -> None:
+def test_actor_refuses_an_id_that_is_not_a_plain_number(tmp_path: Path) -> None:
     """The rule, on every kind of bad id, then one actor process refusing one (exit 2, the rule named)."""
     assert all(is_plain_id(ok) for ok in ("0", "1", "7", "12"))
     assert not any(is_plain_id(bad) for bad in ("-1", "07", "00", "²", "٣", "a", "1.0", " 1", "+1"))
-    proc = subprocess.run(
-        [sys.executable, "-m", "risnoma.deploy.cli", "actor", "--id", "07", "--connect-timeout-s", "1"],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert proc.returncode == 2 and "must be a non-negative integer" in proc.stdout + proc.stderr
+    proc = run(["actor", "--id", "07", "--connect-timeout-s", "1"], tmp_path / "a.log", 120)
+    assert proc.returncode == 2 and "must be a non-negative integer" in proc.output()

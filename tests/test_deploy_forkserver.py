@@ -15,12 +15,20 @@ import textwrap
 import time
 from pathlib import Path
 
+import forked
 import pytest
 
 from risnoma.deploy.forkserver import ForkServer
 from risnoma.deploy.supervisor import Child, Supervisor
 
 pytestmark = pytest.mark.xdist_group("processes")  # starts processes: all such tests share one worker
+
+
+@pytest.fixture(autouse=True)
+def _own_server() -> None:
+    """These tests start their own fork server: `multiprocessing` keeps one per process, and the other
+    process tests of this worker may have started theirs (tests/forked.py)."""
+    forked.close()
 
 
 def _port() -> int:

@@ -3,9 +3,9 @@ update, priorities, greedy action and checkpoint round trip are unchanged on the
 
 from __future__ import annotations
 
-import subprocess
-import sys
+from pathlib import Path
 
+import forked
 import pytest
 import torch
 from tensordict import TensorDict
@@ -61,22 +61,12 @@ def test_learner_on_an_explicit_cpu_device_matches_the_default(tmp_path) -> None
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has a GPU: the error cannot be shown")
-def test_learner_role_refuses_cuda_without_a_gpu() -> None:
-    proc = subprocess.run(
-        [sys.executable, "-m", "risnoma.deploy.cli", "learner", "--device", "cuda"],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert proc.returncode == 2 and "no CUDA device" in proc.stdout + proc.stderr
+def test_learner_role_refuses_cuda_without_a_gpu(tmp_path: Path) -> None:
+    proc = forked.run(["learner", "--device", "cuda"], tmp_path / "learner.log", timeout=120)
+    assert proc.returncode == 2 and "no CUDA device" in proc.output()
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has a GPU: the error cannot be shown")
-def test_actor_refuses_cuda_without_a_gpu_before_it_touches_the_bus() -> None:
-    proc = subprocess.run(
-        [sys.executable, "-m", "risnoma.deploy.cli", "actor", "--device", "cuda", "--connect", "tcp/127.0.0.1:9"],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert proc.returncode == 2 and "no CUDA device" in proc.stdout + proc.stderr
+def test_actor_refuses_cuda_without_a_gpu_before_it_touches_the_bus(tmp_path: Path) -> None:
+    proc = forked.run(["actor", "--device", "cuda", "--connect", "tcp/127.0.0.1:9"], tmp_path / "actor.log", 120)
+    assert proc.returncode == 2 and "no CUDA device" in proc.output()

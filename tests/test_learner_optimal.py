@@ -6,12 +6,11 @@ from __future__ import annotations
 
 import json
 import signal
-import subprocess
-import sys
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+import forked
 import numpy as np
 import pytest
 
@@ -24,7 +23,6 @@ from risnoma.policy.room_config import RoomConfig
 
 pytestmark = pytest.mark.xdist_group("processes")  # starts processes: all such tests share one worker
 
-ROOT = Path(__file__).resolve().parents[1]
 ROOM = RoomConfig(elements=10)
 
 
@@ -65,11 +63,8 @@ def test_predictor_file_then_evaluate_ranks_every_candidate(tmp_path: Path) -> N
     room_toml = tmp_path / "room.toml"
     room_toml.write_text("[room]\nelements = 10\n")
     candidates = tmp_path / "endpoints.json"
-    fit = subprocess.run(
+    fit = forked.run(
         [
-            sys.executable,
-            "-m",
-            "risnoma.deploy.cli",
             "predictor",
             "--config",
             str(room_toml),
@@ -91,12 +86,10 @@ def test_predictor_file_then_evaluate_ranks_every_candidate(tmp_path: Path) -> N
             str(candidates),
             "--no-serve",
         ],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
+        tmp_path / "predictor.log",
         timeout=300,
     )
-    assert fit.returncode == 0, fit.stderr[-2000:]
+    assert fit.returncode == 0, fit.output()[-2000:]
     sets = load_endpoint_file(candidates)
     assert sets.shape == (12, ROOM.robots, 4)
     save_checkpoint(

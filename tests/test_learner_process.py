@@ -6,8 +6,6 @@ SIGTERM."""
 from __future__ import annotations
 
 import signal
-import subprocess
-import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -15,6 +13,7 @@ from pathlib import Path
 import pytest
 import torch
 import zenoh
+from forked import Role
 
 from risnoma.bus.net.keys import Keys
 from risnoma.bus.net.session import BusConfig, open_session
@@ -43,10 +42,10 @@ def _counters(status: Path) -> dict:
     return doc["counters"] if doc else {}
 
 
-def _wait(pred, proc: subprocess.Popen[bytes], timeout: float = 60.0) -> None:  # type: ignore[no-untyped-def]
+def _wait(pred, proc: Role, timeout: float = 60.0) -> None:  # type: ignore[no-untyped-def]
     deadline = time.monotonic() + timeout
     while not pred():
-        assert proc.poll() is None, f"the learner exited with {proc.returncode}:\n{proc.stdout.read().decode()}"  # type: ignore[union-attr]
+        assert proc.poll() is None, f"the learner exited with {proc.returncode}:\n{proc.output()}"
         assert time.monotonic() < deadline, "timed out"
         time.sleep(0.05)
 
@@ -63,11 +62,8 @@ def test_the_learner_trains_on_good_batches_and_drops_the_rest(router, tmp_path:
         KEYS.priorities(), lambda s: priorities.append(decode(s.payload.to_bytes(), expected=PriorityUpdate))
     )
     status = tmp_path / "learner.json"
-    proc = subprocess.Popen(
+    proc = Role(  # forked (tests/forked.py)
         [
-            sys.executable,
-            "-m",
-            "risnoma.deploy.cli",
             "learner",
             "--connect",
             f"tcp/127.0.0.1:{port}",
@@ -80,8 +76,7 @@ def test_the_learner_trains_on_good_batches_and_drops_the_rest(router, tmp_path:
             "--eval-episodes",
             "1",
         ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
+        tmp_path / "learner.log",
     )
     try:
         _wait(lambda: any(r.ok for r in session.liveliness().get(KEYS.alive("learner", "0"), timeout=1.0)), proc)

@@ -1,6 +1,6 @@
 """The predictor service over Zenoh on localhost: a router-mode session on a free port, scouting off.
 
-The service runs as a real subprocess (`python -m risnoma.deploy.cli predictor ...`) with a tiny model;
+The service runs as a real process (`risnoma predictor ...`, forked as `up` forks it: tests/forked.py) with a tiny model;
 it must publish its Endpoints, answer a `get`, answer malformed requests with an error reply and
 keep running, declare its liveliness token and publish metrics. Like every role it reads the
 system configuration file (`--config`: [bus], [predictor], [room]) with flags overriding it, and
@@ -10,16 +10,16 @@ exits 2 on a bad configuration, 1 when the bus is unreachable.
 from __future__ import annotations
 
 import signal
-import subprocess
-import sys
 import textwrap
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
+import forked
 import numpy as np
 import pytest
 import zenoh
+from forked import Role
 
 from risnoma.bus.net.keys import Keys
 from risnoma.bus.net.session import BusConfig, open_session
@@ -31,7 +31,6 @@ from risnoma.predictor.snap import check
 
 pytestmark = pytest.mark.xdist_group("processes")  # starts processes: all such tests share one worker
 
-ROOT = Path(__file__).resolve().parents[1]
 RUN = "predtest"
 KEYS = Keys(RUN)
 N = 20
@@ -75,35 +74,25 @@ def client(router: str) -> Iterator[zenoh.Session]:
 
 
 @pytest.fixture()
-def start_service(router: str, tmp_path: Path) -> Iterator[Callable[[], subprocess.Popen]]:
-    procs: list[subprocess.Popen] = []
-    log = open(tmp_path / "predictor.log", "w")  # a file, not a pipe: a full pipe would block the service
+def start_service(router: str, tmp_path: Path) -> Iterator[Callable[..., Role]]:
+    procs: list[Role] = []
 
-    def start(*argv: str) -> subprocess.Popen:
-        """The service with `argv` (default: the router, the run and FAST_FLAGS)."""
+    def start(*argv: str) -> Role:
+        """The service with `argv` (default: the router, the run and FAST_FLAGS), forked (tests/forked.py)."""
         argv = argv or ("--connect", router, "--run", RUN, *FAST_FLAGS)
-        procs.append(
-            subprocess.Popen(
-                [sys.executable, "-m", "risnoma.deploy.cli", "predictor", *argv],
-                cwd=ROOT,
-                stdout=log,
-                stderr=subprocess.STDOUT,
-                text=True,
-            )
-        )
+        procs.append(Role(["predictor", *argv], tmp_path / "predictor.log"))
         return procs[-1]
 
     yield start
     for proc in procs:
         stop_process(proc)
-    log.close()
 
 
 def _get(session: zenoh.Session, selector: str, payload: bytes | None = None) -> list[zenoh.Reply]:
     return list(session.get(selector, payload=payload, timeout=5.0))
 
 
-def _get_ok(session: zenoh.Session, proc: subprocess.Popen, deadline_s: float = 90.0) -> Endpoints:
+def _get_ok(session: zenoh.Session, proc: Role, deadline_s: float = 90.0) -> Endpoints:
     """Ask until the service is ready (it replies with an error while it is still fitting)."""
     deadline = time.monotonic() + deadline_s
     last = "no reply"
@@ -118,7 +107,7 @@ def _get_ok(session: zenoh.Session, proc: subprocess.Popen, deadline_s: float = 
 
 
 def test_service_answers_get_and_survives_malformed_requests(
-    client: zenoh.Session, start_service: Callable[..., subprocess.Popen]
+    client: zenoh.Session, start_service: Callable[..., Role]
 ) -> None:
     published: list[bytes] = []
     metrics: list[bytes] = []
@@ -183,7 +172,7 @@ def _write_config(path: Path, text: str) -> Path:
 
 
 def test_service_reads_the_system_config_and_flags_override_it(
-    router: str, client: zenoh.Session, start_service: Callable[..., subprocess.Popen], tmp_path: Path
+    router: str, client: zenoh.Session, start_service: Callable[..., Role], tmp_path: Path
 ) -> None:
     """[bus] (endpoints, run), [predictor] (n, seed, ...), [predictor.lstm] and [predictor.arima]
     come from --config; --hidden on the command line beats the file's; --id names the process."""
@@ -295,21 +284,14 @@ def test_cli_exit_codes_bad_key_bad_room_and_unreachable_bus(
     process) or [room] table (the message names it), 1 when no router answers."""
     from risnoma.deploy.cli import main
 
-    def run(config: Path) -> subprocess.CompletedProcess:
-        return subprocess.run(
-            [sys.executable, "-m", "risnoma.deploy.cli", "predictor", "--config", str(config)],
-            cwd=ROOT,
-            capture_output=True,
-            text=True,
-            timeout=120,
-            check=False,
-        )
+    def run(config: Path) -> Role:
+        return forked.run(["predictor", "--config", str(config)], config.with_suffix(".log"), timeout=120)
 
     with pytest.raises(SystemExit) as bad_key:
         main(["predictor", "--config", str(_write_config(tmp_path / "key.toml", "[predictor]\nnn = 30\n"))])
     assert bad_key.value.code == 2 and "unknown field(s) nn" in capsys.readouterr().err
     bad_room = run(_write_config(tmp_path / "room.toml", "[room]\nbogus = 5\n"))
-    assert bad_room.returncode == 2 and "bogus" in bad_room.stderr
+    assert bad_room.returncode == 2 and "bogus" in bad_room.output()
     nobody = run(
         _write_config(
             tmp_path / "bus.toml",
@@ -320,7 +302,7 @@ def test_cli_exit_codes_bad_key_bad_room_and_unreachable_bus(
         """,
         )
     )
-    assert nobody.returncode == 1 and "could not reach" in nobody.stderr
+    assert nobody.returncode == 1 and "could not reach" in nobody.output()
 
 
 def test_report_subcommand_still_dispatches(capsys: pytest.CaptureFixture[str]) -> None:

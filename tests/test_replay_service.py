@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 import signal
 import subprocess
-import sys
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -15,6 +14,7 @@ from typing import Any
 import pytest
 import torch
 import zenoh
+from forked import Role
 
 from risnoma.bus.net.keys import Keys, qos
 from risnoma.bus.net.session import BusConfig, open_session
@@ -25,7 +25,6 @@ from risnoma.bus.wire.messages import Ack, Demand, PriorityUpdate, RunDims, Samp
 
 pytestmark = pytest.mark.xdist_group("processes")  # starts processes: all such tests share one worker
 
-ROOT = Path(__file__).resolve().parents[1]
 RUN = "rt"
 KEYS = Keys(RUN)
 DIMS = RunDims()  # the default room's dimensions (no --config)
@@ -56,16 +55,13 @@ class Replay:
 
     def __init__(self, endpoint: str, tmp: Path) -> None:
         self.endpoint, self.tmp = endpoint, tmp
-        self.procs: list[subprocess.Popen[str]] = []
+        self.procs: list[Role] = []
         self.status_file = tmp / "replay.json"
         self.ckpt = tmp / "ckpt"
 
-    def start(self, session: zenoh.Session, *flags: str) -> subprocess.Popen[str]:
+    def start(self, session: zenoh.Session, *flags: str) -> Role:
         self.status_file.unlink(missing_ok=True)
         cmd = [
-            sys.executable,
-            "-m",
-            "risnoma.deploy.cli",
             "replay",
             "--connect",
             self.endpoint,
@@ -89,8 +85,7 @@ class Replay:
             "0",
             *flags,
         ]
-        log = open(self.tmp / f"replay-{len(self.procs)}.log", "w")
-        proc = subprocess.Popen(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, text=True)
+        proc = Role(cmd, self.tmp / f"replay-{len(self.procs)}.log")  # forked (tests/forked.py)
         self.procs.append(proc)
 
         def alive() -> bool:
@@ -100,14 +95,14 @@ class Replay:
         _wait(alive, what="the replay's liveliness token")
         return proc
 
-    def log(self, proc: subprocess.Popen[str]) -> str:
-        return (self.tmp / f"replay-{self.procs.index(proc)}.log").read_text()
+    def log(self, proc: Role) -> str:
+        return proc.output()
 
     def status(self) -> dict[str, Any]:
         doc = read_status(self.status_file)
         return doc["counters"] if doc else {}
 
-    def stop(self, proc: subprocess.Popen[str]) -> int:
+    def stop(self, proc: Role) -> int:
         proc.send_signal(signal.SIGTERM)
         try:
             code = proc.wait(timeout=60)

@@ -19,7 +19,10 @@ import pytest
 
 from risnoma.bus.testing import stop_process
 
-pytestmark = [pytest.mark.timeout(300), pytest.mark.xdist_group("system")]
+pytestmark = [
+    pytest.mark.timeout(300),
+    pytest.mark.xdist_group("processes"),
+]  # beside the roles: the two groups balance (pyproject.toml)
 
 ROUTER_IP, ACTOR_IP = "10.231.0.1", "10.231.0.2"
 
