@@ -118,11 +118,10 @@ def check_tables(path: Path) -> None:
             built[section] = from_table(cls, data.get(section, {}), section)
         except ValueError as exc:  # RoomConfig's ConfigError names room.<field>; from_table's, [section]
             raise ConfigFileError(f"{path}: {exc}") from None
-    if built["learner"].phase_alignment and built["room"].observation != "channel":
-        raise ConfigFileError(
-            f'{path}: learner.phase_alignment needs room.observation = "channel" '
-            f"(its aligning phases), got {built['room'].observation!r}"
-        )
+    try:
+        built["learner"].check_room(built["room"].observation)
+    except ValueError as exc:
+        raise ConfigFileError(f"{path}: {exc}") from None
 
 
 __all__ = ["DEFAULT_CONFIG", "UpConfig", "check_tables", "up_command"]

@@ -33,9 +33,8 @@ from rich.table import Table  # noqa: E402
 
 from risnoma.actors.room import endpoint_sets, mean_report  # noqa: E402
 from risnoma.learner.evaluate import evaluate_policy  # noqa: E402
-from risnoma.learner.train import system_defaults, train  # noqa: E402
+from risnoma.learner.train import load_room, system_defaults, train  # noqa: E402
 from risnoma.policy.config import ALGOS  # noqa: E402
-from risnoma.policy.room_config import RoomConfig
 
 LABELS = {"d3qn": "D$^3$QN", "double": "Double DQN", "dueling": "Dueling DQN", "dqn": "DQN"}
 
@@ -72,8 +71,8 @@ def main() -> None:
     if args.frames <= 0 or args.eval_episodes <= 0 or args.window <= 0:
         p.error("--frames, --eval-episodes and --window must be positive")
 
-    room = RoomConfig()
     defaults = system_defaults()  # deploy/local.toml's [learner] and [replay], as `risnoma train` alone
+    room = load_room(defaults.config, None)  # and its [room] (the observation those networks read)
     args.out.mkdir(parents=True, exist_ok=True)
     sets = endpoint_sets(room, args.eval_episodes, seed=args.eval_seed)
     console = Console()

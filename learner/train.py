@@ -427,6 +427,7 @@ def main(argv: list[str]) -> int:
     stop = setup_process("train", "single", cfg.threads)
     try:
         room = load_room(cfg.config, cfg.scheme)
+        cfg.learner.check_room(room.observation)
     except ValueError as exc:
         log.error("bad room configuration: %s", exc)
         return 2

@@ -112,6 +112,14 @@ class LearnerConfig:
         if not self.hidden:
             raise ValueError("hidden must name at least one trunk layer")
 
+    def check_room(self, observation: str) -> None:
+        """Refuse a room whose observation (`[room] observation`) this network cannot read: one
+        ValueError naming both keys (`risnoma up`'s check of the file, `risnoma train`)."""
+        if self.phase_alignment and observation != "channel":
+            raise ValueError(
+                f'learner.phase_alignment needs room.observation = "channel" (its aligning phases), got {observation!r}'
+            )
+
     @property
     def dueling(self) -> bool:
         """Whether the network has a state-value head and per-branch advantage heads."""

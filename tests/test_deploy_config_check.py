@@ -8,6 +8,7 @@ import sys
 import tomllib
 from pathlib import Path
 
+import forked
 import pytest
 import tomli_w
 
@@ -61,6 +62,10 @@ def test_phase_alignment_without_the_channel_observation_is_named(tmp_path: Path
     path.write_bytes(tomli_w.dumps(data).encode())
     with pytest.raises(ConfigFileError, match="learner.phase_alignment needs room.observation"):
         check_tables(path)
+    # `risnoma train` reads the same file: one line naming both keys, exit 2, no traceback
+    train = forked.run(["train", "--config", str(path), "--frames", "100"], tmp_path / "train.log", timeout=120)
+    assert train.returncode == 2 and "learner.phase_alignment needs room.observation" in train.output()
+    assert "Traceback" not in train.output()
     data["room"]["observation"] = "channel"
     data["learner"]["moves_first"] = False
     path.write_bytes(tomli_w.dumps(data).encode())
