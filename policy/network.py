@@ -260,14 +260,14 @@ class BranchingQNet(nn.Module):
         seen = [z, nn.functional.one_hot(chosen, len(MOVES)).flatten(-2).to(z.dtype)]
         if self.entered is not None:
             seen.append(self.entered(self.entered_cells(observation, chosen)).flatten(-2).to(z.dtype))
-        if self.move_features:
-            seen.append(self.chosen_move_features(observation, chosen).flatten(-2))
-        if self.alignment is None:
+        features = self.chosen_move_features(observation, chosen) if self.move_features else None  # [..., X, 2M + 2]
+        if features is not None:
+            seen.append(features.flatten(-2))
+        if self.alignment is None or features is None:
             rest = self.allocation(torch.cat(seen, -1))
         else:
             hidden = self.allocation[1](self.allocation[0](torch.cat(seen, -1)))
             rest = self.allocation[2](hidden)
-            features = seen[-1].reshape(*chosen.shape, self.move_features)  # [..., X, 2M + 2]
             rest = torch.cat([rest[..., :lo] + self._aligned(features, hidden), rest[..., lo:]], -1)
         return torch.cat([rest[..., :lo], moves, rest[..., lo:]], -1)
 

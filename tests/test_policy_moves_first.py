@@ -28,8 +28,8 @@ LO = M * ROOM.n_phases  # the first move entry
 HI = LO + 5 * X
 
 
-def _batch(n: int, seed: int):
-    batch = random_batch(n, ROOM.nvec, ROOM.obs_dim, generator=torch.Generator().manual_seed(seed))
+def _batch(n: int, seed: int, room: RoomConfig = ROOM):
+    batch = random_batch(n, room.nvec, room.obs_dim, generator=torch.Generator().manual_seed(seed))
     for key in ("observation", ("next", "observation")):
         batch[key] = batch[key].abs().clamp(max=0.999)  # positions inside the room
     return batch
@@ -169,9 +169,7 @@ def test_phase_alignment_scores_each_phase_by_its_alignment_with_the_entered_cel
     assert inside.sum() > 16 and torch.equal(greedy[inside], nearest[inside])
     # the weights come from the allocation's hidden layer, and a checkpoint carries them
     learner = Learner(cfg, room.obs_dim, room.nvec, seed=3, cells=room.cells)
-    batch = random_batch(16, room.nvec, room.obs_dim, generator=torch.Generator().manual_seed(2))
-    for key in ("observation", ("next", "observation")):
-        batch[key] = batch[key].abs().clamp(max=0.999)
+    batch = _batch(16, 2, room)
     before = learner.net.alignment.weight.clone()
     learner.update(batch)
     assert (learner.net.alignment.weight != before).any()
