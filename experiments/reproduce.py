@@ -17,7 +17,7 @@ import sys
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 import tyro
 from rich.console import Console
@@ -114,6 +114,9 @@ PROFILES = {
 }
 
 
+PointKind = Literal["candidates", "prediction", "train", "planners", "up"]
+
+
 @dataclass
 class ReproduceConfig:
     """Reproduce every results figure of the paper from trained agents: predictor RMSE, convergence
@@ -138,6 +141,9 @@ class ReproduceConfig:
     """one-core points run at once (each `risnoma up` point runs alone: it uses every core)."""
     report_only: bool = False
     """draw the figures and REPORT.md from the points already done; run nothing."""
+    only: Annotated[tuple[PointKind, ...], tyro.conf.arg(help_behavior_hint="(default: every kind)")] = ()
+    """run only the points of these kinds (e.g. `--only up` to learn the `risnoma up` rows again first);
+    the others are read back where done, and the report lists the rest as missing."""
     plan: bool = False
     """print the points of the profile (done or not) and their time estimate; run nothing."""
 
@@ -182,7 +188,9 @@ def plan_points(profile: Profile) -> list[Point]:
                     estimate_s=8.0 * profile.prediction_seeds * n / 70,
                 )
             )
-    per_frame = 1 / 750  # seconds per room step of the single-process trainer (one core, measured here)
+    # seconds per room step of the single-process trainer with the defaults (100k frames in 5.5-7 min,
+    # two points at once on this 2-core machine, 2026-12-22)
+    per_frame = 1 / 270
     train_settings, up_settings = settings_digest("train"), settings_digest("up")
     for algo in ALGOS if profile.name != "smoke" else ("d3qn", "dqn"):
         for seed in profile.seeds:
@@ -283,11 +291,18 @@ class Runner:
         self.store = Store(out)
         self.failed: list[str] = []
 
-    def run(self, points: list[Point]) -> None:
+    def run(self, points: list[Point], only: set[str] | None = None) -> None:
+        """Run the points not yet done (of the kinds in `only`, when given; the candidates are
+        run first wherever missing: every other point reads them)."""
         todo = [p for p in points if self.store.get(p) is None]
         done = len(points) - len(todo)
         if done:
             self.console.print(f"{done} of {len(points)} points already done in {self.store.dir}: read back")
+        if only:
+            left = [p for p in todo if p.kind not in only and p.kind != "candidates"]
+            todo = [p for p in todo if p.kind in only or p.kind == "candidates"]
+            if left:
+                self.console.print(f"{len(left)} points of other kinds than {', '.join(sorted(only))} left for later")
         if not todo:
             return
         work = sum(p.estimate_s / (self.jobs if p.cores == 1 else 1) for p in todo)
@@ -402,7 +417,7 @@ def main(argv: list[str]) -> int:
     runner = Runner(out, cfg.jobs, console)
     try:
         if not cfg.report_only:
-            runner.run(points)
+            runner.run(points, only=set(cfg.only))
     except KeyboardInterrupt:
         console.print(f"stopped; the points done so far are kept in {store.dir}: run the same command to go on")
         return 130

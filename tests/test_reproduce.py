@@ -204,3 +204,25 @@ def test_a_learned_point_is_not_read_back_under_other_default_settings(tmp_path,
     assert "cell_embedding = 16" in text
     changed.write_text(text.replace("cell_embedding = 16", "cell_embedding = 0"))
     assert settings_digest("train") != train.params["settings"]
+
+
+def test_only_runs_the_points_of_the_kinds_named(tmp_path, monkeypatch) -> None:
+    """`--only up`: the `up` points run, every other kind is left (and said so); the candidates
+    are done already here, so they are read back, not run."""
+    points = plan_points(PROFILES["smoke"])
+    candidates = next(p for p in points if p.kind == "candidates")
+    Store(tmp_path).put({"id": candidates.id, **candidates.spec(), "result": {"sets": 2}, "wall_s": 1.0})
+    ran: list[str] = []
+
+    def fake(self: Runner, p: Point) -> tuple[None, str]:
+        ran.append(p.kind)
+        return None, "not run by this test"
+
+    monkeypatch.setattr(Runner, "_run_here", fake)
+    monkeypatch.setattr(Runner, "_run_pool", lambda self, pts: [self._finish(p, *fake(self, p)) for p in pts])
+    said = io.StringIO()
+    runner = Runner(tmp_path, 2, Console(file=said, width=200))
+    runner.run(points, only={"up"})
+    assert ran == ["up"] * sum(p.kind == "up" for p in points) and ran
+    others = sum(p.kind not in ("up", "candidates") for p in points)
+    assert f"{others} points of other kinds than up left for later" in said.getvalue(), said.getvalue()
