@@ -1,6 +1,7 @@
 """What `risnoma up` writes into the run folder beside its summary: `run.json` (what made the
 run) and, after training, Algorithm 2's last line: the learned policy on every candidate set the
-predictor proposed, ranked (`optimal_endpoints.json`). No torch: the ranking is a child process."""
+predictor proposed, ranked (`optimal_endpoints.json`). No torch: the ranking is a child process
+(forked from the run's fork server where there is one)."""
 
 from __future__ import annotations
 
@@ -8,12 +9,14 @@ import dataclasses
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 from pathlib import Path
 from typing import Any
 
 from risnoma.bus.role.options import read_toml
+from risnoma.deploy.forkserver import ForkedProcess, ForkServer
 from risnoma.deploy.up_config import UpConfig
 from risnoma.learner.optimal import describe
 
@@ -38,10 +41,11 @@ def write_run_record(out: Path, run: str, cfg: UpConfig, endpoint: str, launcher
     (out / "run.json").write_text(json.dumps(record, indent=1, default=str))
 
 
-def rank_candidates(out: Path, predictor: bool) -> dict[str, Any]:
+def rank_candidates(out: Path, predictor: bool, forks: ForkServer | None = None) -> dict[str, Any]:
     """Algorithm 2's last line, after training: the learned policy on every candidate set the
     predictor proposed, ranked (`risnoma evaluate --endpoints`, a child process: this launcher
-    imports no torch). Returns what the summary says about it."""
+    imports no torch; forked from the run's fork server where there is one, which has torch
+    loaded, else a fresh interpreter). Returns what the summary says about it."""
     candidates, checkpoint = out / "endpoints.json", out / "checkpoint"
     if not predictor:
         return {"skipped": "no predictor (--no-predictor): no candidate sets to rank"}
@@ -50,10 +54,7 @@ def rank_candidates(out: Path, predictor: bool) -> dict[str, Any]:
     if not checkpoint.is_dir():
         return {"skipped": "the learner left no checkpoint"}
     ranked, log_path = out / "optimal", out / "logs" / "optimal.log"
-    cmd = [
-        sys.executable,
-        "-m",
-        "risnoma.deploy.cli",
+    command_line = [
         "evaluate",
         "--checkpoint",
         str(checkpoint),
@@ -68,16 +69,26 @@ def rank_candidates(out: Path, predictor: bool) -> dict[str, Any]:
         "ranking the predictor's candidate sets with the learned policy (Algorithm 2's optimal pair) ...",
         flush=True,
     )
+    env = dict(os.environ, OMP_NUM_THREADS="2")
     with open(log_path, "w") as log_file:
-        try:
-            code = subprocess.run(
-                cmd,
+        child: ForkedProcess | subprocess.Popen[bytes]
+        if forks is not None and forks.alive():
+            child = forks.launch(command_line, log_path, env)
+        else:
+            child = subprocess.Popen(
+                [sys.executable, "-m", "risnoma.deploy.cli", *command_line],
                 stdout=log_file,
                 stderr=subprocess.STDOUT,
-                timeout=900,
-                env=dict(os.environ, OMP_NUM_THREADS="2"),
-            ).returncode
+                env=env,
+            )
+        try:
+            code = child.wait(timeout=900)
         except subprocess.TimeoutExpired:
+            if isinstance(child, subprocess.Popen):
+                child.kill()
+            else:
+                child.signal_group(signal.SIGKILL)
+            child.wait()
             return {"failed": f"the ranking took over 900 s (see {log_path})"}
     if code != 0 or not (ranked / "optimal_endpoints.json").exists():
         return {"failed": f"`risnoma evaluate --endpoints` exited with {code} (see {log_path})"}

@@ -377,7 +377,7 @@ class Up:
             print(f"risnoma up: the router did not start: {exc}", file=sys.stderr)
             router.stop(STOP_DEADLINE_S["router"] + STOP_GRACE_S)
             return 1
-        code = 0
+        code, finished = 0, False
         try:
             with session:
                 self.fleet = Fleet(session, self.keys)
@@ -403,6 +403,7 @@ class Up:
                 self.snapshot()  # the bus's last view, for the summary
                 self.fleet.close()
                 self.fleet = None
+            finished = True
         except RuntimeError as exc:
             print(f"risnoma up: {exc}", file=sys.stderr)
             code = 1
@@ -413,9 +414,13 @@ class Up:
             self._stop(["router"])
             if self.launcher is not None:
                 self.launcher.close()
+            if self.forks is not None and not finished:  # else it forks the ranking first
+                self.forks.close()
+        try:  # forked from the fork server, which has torch loaded already: then the server goes
+            optimal = rank_candidates(self.out, self.cfg.predictor, self.forks) if code == 0 else None
+        finally:
             if self.forks is not None:
                 self.forks.close()
-        optimal = rank_candidates(self.out, self.cfg.predictor) if code == 0 else None
         summary = build_summary(self.snapshot(), failed_start=code != 0, optimal=optimal)
         (self.out / "summary.json").write_text(json.dumps(summary, indent=2))
         print_summary(summary, self.out)

@@ -23,6 +23,7 @@ import tyro
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
+from risnoma.deploy.forkserver import ForkServer
 from risnoma.experiments.points import ORDERS, Point, as_dict, run_in_worker, run_point, worker_init
 from risnoma.experiments.store import ALGOS, K_DEFAULT, SCHEMES, Store
 
@@ -113,6 +114,16 @@ PROFILES = {
     ),
 }
 
+
+# What the pool's fork server imports before it forks a worker: what a training, a planners'
+# and a prediction point import (beside torch, tensordict and torchrl: risnoma.deploy.preload).
+POOL_MODULES = (
+    "risnoma.experiments.points",
+    "risnoma.learner.train",
+    "risnoma.learner.evaluate",
+    "risnoma.learner.plots",
+    "risnoma.predictor.report",
+)
 
 PointKind = Literal["candidates", "prediction", "train", "planners", "up"]
 
@@ -344,8 +355,11 @@ class Runner:
         # Workers stopped mid-training leave the semaphores their libraries made to multiprocessing's
         # resource tracker, which removes them and warns at exit; the removal is the point, not the warning.
         os.environ.setdefault("PYTHONWARNINGS", "ignore::UserWarning:multiprocessing.resource_tracker")
-        ctx = multiprocessing.get_context("spawn")
-        pool = ctx.Pool(self.jobs, initializer=worker_init)
+        # The workers are forked from one server that has imported torch and the points' modules
+        # (as `up`'s roles are): each worker skips its own ~5 s of imports.
+        forks = ForkServer()
+        forks.start(list(POOL_MODULES), title="risnoma reproduce fork-server")
+        pool = multiprocessing.get_context("forkserver").Pool(self.jobs, initializer=worker_init)
         try:
             self.progress.update(self.task, description=f"{len(points)} one-core points, {self.jobs} at a time")
             for pid, record, error in pool.imap_unordered(run_in_worker, [(as_dict(p), str(self.out)) for p in points]):
@@ -356,6 +370,7 @@ class Runner:
             raise
         finally:
             pool.join()
+            forks.close()
 
     def _finish(self, p: Point, record: dict[str, Any] | None, error: str | None) -> None:
         self.n_done += 1

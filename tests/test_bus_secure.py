@@ -72,7 +72,8 @@ def _bus(folder: Path | None, endpoint: str, timeout: float = 5.0, **security: s
 def _delivered(
     pub: zenoh.Session, sub: zenoh.Session, key: str, sub_key: str | None = None, wait_s: float = 2.0
 ) -> bool:
-    """Whether a put of `pub` on `key` reaches a subscriber of `sub` (declared on `sub_key`)."""
+    """Whether a put of `pub` on `key` reaches a subscriber of `sub` (declared on `sub_key`) within
+    `wait_s` (a delivery on loopback takes milliseconds; what must not arrive is waited for 1 s)."""
     got: list[bytes] = []
     subscriber = sub.declare_subscriber(sub_key or key, lambda s: got.append(s.payload.to_bytes()))
     try:
@@ -138,21 +139,23 @@ def test_roles_put_what_they_publish_and_nothing_else(folder, router) -> None:
         assert _delivered(actor, recorder, f"risnoma/{RUN}/transitions/0", f"risnoma/{RUN}/**")
         assert _delivered(learner, actor, f"risnoma/{RUN}/weights")
         # The attack of the issue: a client holding the actor's certificate puts weights.
-        assert not _delivered(actor, recorder, f"risnoma/{RUN}/weights", f"risnoma/{RUN}/**")
-        assert not _delivered(actor, learner, f"risnoma/{RUN}/replay/batches/0")  # the replay's key
-        assert not _delivered(actor, recorder, f"risnoma/{RUN}/metrics/learner/0", f"risnoma/{RUN}/**")
-        assert not _delivered(actor, recorder, "outside/the/prefix", "**")  # default deny
-        assert not _delivered(recorder, actor, f"risnoma/{RUN}/weights")  # the recorder puts nothing
+        assert not _delivered(actor, recorder, f"risnoma/{RUN}/weights", f"risnoma/{RUN}/**", wait_s=1.0)
+        assert not _delivered(actor, learner, f"risnoma/{RUN}/replay/batches/0", wait_s=1.0)  # the replay's key
+        assert not _delivered(actor, recorder, f"risnoma/{RUN}/metrics/learner/0", f"risnoma/{RUN}/**", wait_s=1.0)
+        assert not _delivered(actor, recorder, "outside/the/prefix", "**", wait_s=1.0)  # default deny
+        assert not _delivered(recorder, actor, f"risnoma/{RUN}/weights", wait_s=1.0)  # the recorder puts nothing
     finally:
         for s in (actor, learner, recorder):
             s.close()
 
 
 def test_a_client_without_a_certificate_or_from_another_ca_is_refused(folder, router, tmp_path) -> None:
+    # A refused client tries until its connect timeout: 1.5 s, where an accepted one on loopback
+    # is in within milliseconds (the roles' sessions above, 5 s).
     with pytest.raises(BusConnectError):  # TLS, but no client certificate
-        open_session(_bus(None, router, root_ca=str(folder / "ca.pem")))
+        open_session(_bus(None, router, timeout=1.5, root_ca=str(folder / "ca.pem")))
     with pytest.raises(BusConnectError):  # plain TCP on the TLS port
-        open_session(_bus(None, router.replace("tls/", "tcp/")))
+        open_session(_bus(None, router.replace("tls/", "tcp/"), timeout=1.5))
     other = tmp_path / "other"
     init(other)
     with pytest.raises(BusConnectError):  # a certificate of the same name from another CA
@@ -160,6 +163,7 @@ def test_a_client_without_a_certificate_or_from_another_ca_is_refused(folder, ro
             _bus(
                 None,
                 router,
+                timeout=1.5,
                 root_ca=str(folder / "ca.pem"),
                 cert=str(other / "learner.pem"),
                 key=str(other / "learner.key"),

@@ -150,7 +150,7 @@ def test_router_refuses_what_it_should(tls_router, security) -> None:
     open_session(_client(endpoint, 60.0, root_ca=ca, user="alice", password="secret")).close()  # the router is up
     security = {k: (ca if v == "CA" else v) for k, v in security.items()}
     with pytest.raises(BusConnectError, match="refuse this session's TLS certificate or credentials"):
-        open_session(_client(endpoint, folder=Path(ca).parent, **security))
+        open_session(_client(endpoint, 1.5, folder=Path(ca).parent, **security))  # refused: tries until then
 
 
 def test_bad_security_options_name_what_is_wrong(tmp_path) -> None:

@@ -11,9 +11,8 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
-import sys
 
+import forked
 import pytest
 from up_harness import (
     accepted,
@@ -122,11 +121,8 @@ def test_an_actor_joins_a_running_system_with_a_free_id(tmp_path):
 
     def script() -> dict:
         wait_for(proc, "batch from actor 0", lambda: counter(status, "actor-0.1", "sent_batches") > 0)
-        joiner = subprocess.run(
+        joiner = forked.run(  # `risnoma actor ...`, forked (tests/forked.py) rather than a fresh interpreter
             [
-                sys.executable,
-                "-m",
-                "risnoma.deploy.cli",
                 "actor",
                 "--config",
                 str(tmp_path / "system.toml"),
@@ -139,11 +135,10 @@ def test_an_actor_joins_a_running_system_with_a_free_id(tmp_path):
                 "--max-steps",
                 "40",
             ],
-            capture_output=True,
-            text=True,
+            tmp_path / "joiner.log",
             timeout=180,
         )
-        assert joiner.returncode == 0, joiner.stdout[-3000:] + joiner.stderr[-3000:]
+        assert joiner.returncode == 0, joiner.output()[-3000:]
         joined = read_status(joiner_status)["counters"]  # type: ignore[index]
         assert joined["epsilon"] == pytest.approx(0.4**2)  # id 1 of the planned 8, whatever else runs
         wait_for(  # the replay's count of what it stored from id 1 (not a race with actor 0's sending)
