@@ -226,3 +226,37 @@ def test_only_runs_the_points_of_the_kinds_named(tmp_path, monkeypatch) -> None:
     assert ran == ["up"] * sum(p.kind == "up" for p in points) and ran
     others = sum(p.kind not in ("up", "candidates") for p in points)
     assert f"{others} points of other kinds than up left for later" in said.getvalue(), said.getvalue()
+
+
+def test_the_learned_gain_of_the_ris_is_judged_at_every_k(tmp_path) -> None:
+    """REPORT.md's verdict on learned RIS-NOMA against learned Without-RIS-NOMA (one agent, trained
+    at one K: without a RIS, K changes nothing): yes only where RIS-NOMA is above it at every K."""
+    from risnoma.experiments.report.common import Report
+    from risnoma.experiments.report.rates import sum_rate_section
+    from risnoma.experiments.store import SCHEMES
+
+    def verdict(learned: dict[int, float]) -> tuple:
+        rows = [
+            {"scheme": s, "order": "optimal", "policy": "rate-aware", "elements": k, "sum_rate": 200.0 + k}
+            for s in SCHEMES
+            for k in (10, 30)
+        ]
+        rows += [
+            {"scheme": "RIS-NOMA", "order": "optimal", "policy": "learned (up)", "elements": k, "sum_rate": v}
+            for k, v in learned.items()
+        ]
+        rows.append(
+            {
+                "scheme": "Without-RIS-NOMA",
+                "order": "optimal",
+                "policy": "learned (up)",
+                "elements": 20,
+                "sum_rate": 220.0,
+            }
+        )
+        rep = Report(tmp_path, None, None, rows, ["sum_rate_vs_k.png"])  # type: ignore[arg-type]
+        sum_rate_section(rep)
+        return next(v for v in rep.verdicts if v[0].startswith("RIS-NOMA beats Without-RIS-NOMA"))[1:]
+
+    assert verdict({10: 225.0, 30: 238.0}) == ("yes", "2/2 K", True)
+    assert verdict({10: 219.0, 30: 238.0}) == ("yes", "1/2 K", False)

@@ -265,6 +265,19 @@ def sum_rate_section(rep: Report) -> None:
                         all(a > b for a, b in nm),
                     )
                 )
+        # The RIS's gain as learned: learned RIS-NOMA at each K above the learned Without-RIS-NOMA
+        # (one agent: without a RIS, K changes nothing).
+        without = value("Without-RIS-NOMA", ks[0], "learned (up)")
+        learned = [v for v in (value("RIS-NOMA", k, "learned (up)") for k in ks) if math.isfinite(v)]
+        if learned and math.isfinite(without):
+            verdicts.append(
+                (
+                    "RIS-NOMA beats Without-RIS-NOMA at every K (learned (up))",
+                    "yes",
+                    f"{sum(v > without for v in learned)}/{len(learned)} K",
+                    all(v > without for v in learned),
+                )
+            )
         ra = [value("RIS-NOMA", k, "rate-aware") for k in ks]
         verdicts.append(
             (
