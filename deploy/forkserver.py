@@ -35,6 +35,7 @@ PRELOAD = "risnoma.deploy.preload"
 # (a fork keeps only the forking thread; and each role limits its own pools again in setup_process).
 ONE_THREAD = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
 TITLE = "RISNOMA_FORK_SERVER_TITLE"  # the server's command line in `ps` (PRELOAD sets it)
+KEEP_SIGTERM = "RISNOMA_FORK_SERVER_KEEP_SIGTERM"  # "1": PRELOAD leaves SIGTERM at its default
 
 
 def _run_role(command_line: list[str], log_path: str, env: dict[str, str], nice: int, idle: bool) -> None:
@@ -128,9 +129,13 @@ class ForkServer:
     """One host's fork server: `start()` at once (its imports run while the router starts), then
     `launch()` each role; `pid` for its memory."""
 
-    def __init__(self) -> None:
+    def __init__(self, ignore_sigterm: bool = True) -> None:
+        """`ignore_sigterm`: the server (and what it forks, until it sets its own) ignores SIGTERM, as
+        `up`'s must (a stop signal to `up`'s group is `up`'s to hand on); a pool's server (`risnoma
+        reproduce`) keeps the default, so that `Pool.terminate` stops a worker at any moment."""
         self._context = multiprocessing.get_context("forkserver")
         self._title = "risnoma fork-server"
+        self._ignore_sigterm = ignore_sigterm
 
     def start(self, modules: list[str], title: str = "risnoma fork-server") -> None:
         """Spawn the server; it imports `modules` (the roles' own) and `PRELOAD` in the background
@@ -146,7 +151,7 @@ class ForkServer:
     def _ensure_running(self) -> None:
         """Start the server, or a new one where it died (`multiprocessing` would start one itself,
         without this environment)."""
-        server_env = {**ONE_THREAD, TITLE: self._title}
+        server_env = {**ONE_THREAD, TITLE: self._title, KEEP_SIGTERM: "0" if self._ignore_sigterm else "1"}
         saved = {k: os.environ.get(k) for k in server_env}
         os.environ.update(server_env)
         try:

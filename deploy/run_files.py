@@ -72,24 +72,29 @@ def rank_candidates(out: Path, predictor: bool, forks: ForkServer | None = None)
     env = dict(os.environ, OMP_NUM_THREADS="2")
     with open(log_path, "w") as log_file:
         child: ForkedProcess | subprocess.Popen[bytes]
-        if forks is not None and forks.alive():
-            child = forks.launch(command_line, log_path, env)
-        else:
-            child = subprocess.Popen(
-                [sys.executable, "-m", "risnoma.deploy.cli", *command_line],
-                stdout=log_file,
-                stderr=subprocess.STDOUT,
-                env=env,
-            )
+        try:
+            if forks is not None and forks.alive():
+                child = forks.launch(command_line, log_path, env)
+            else:
+                child = subprocess.Popen(
+                    [sys.executable, "-m", "risnoma.deploy.cli", *command_line],
+                    stdout=log_file,
+                    stderr=subprocess.STDOUT,
+                    env=env,
+                )
+        except (OSError, ValueError, EOFError) as exc:  # no process to start, a server that went
+            return {"failed": f"the ranking did not start: {exc}"}
         try:
             code = child.wait(timeout=900)
-        except subprocess.TimeoutExpired:
+        except BaseException as exc:  # past the limit, or interrupted: the ranking goes with it
             if isinstance(child, subprocess.Popen):
                 child.kill()
             else:
                 child.signal_group(signal.SIGKILL)
             child.wait()
-            return {"failed": f"the ranking took over 900 s (see {log_path})"}
+            if isinstance(exc, subprocess.TimeoutExpired):
+                return {"failed": f"the ranking took over 900 s (see {log_path})"}
+            raise
     if code != 0 or not (ranked / "optimal_endpoints.json").exists():
         return {"failed": f"`risnoma evaluate --endpoints` exited with {code} (see {log_path})"}
     shutil.copy(ranked / "optimal_endpoints.json", out / "optimal_endpoints.json")

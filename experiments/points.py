@@ -295,7 +295,7 @@ def run_point(point: Point, out: Path) -> dict[str, Any]:
 
 def worker_init() -> None:
     """A pool worker: one torch thread (two cores are shared by every worker), Ctrl-C left to the
-    parent, SIGTERM (the pool's terminate) the default (the fork server it comes from ignores it)."""
+    parent, SIGTERM (the pool's terminate) at its default whatever the process it came from set."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     import logging

@@ -357,19 +357,22 @@ class Runner:
         os.environ.setdefault("PYTHONWARNINGS", "ignore::UserWarning:multiprocessing.resource_tracker")
         # The workers are forked from one server that has imported torch and the points' modules
         # (as `up`'s roles are): each worker skips its own ~5 s of imports.
-        forks = ForkServer()
-        forks.start(list(POOL_MODULES), title="risnoma reproduce fork-server")
-        pool = multiprocessing.get_context("forkserver").Pool(self.jobs, initializer=worker_init)
+        # It keeps SIGTERM at its default: `Pool.terminate` then stops a worker at any moment.
+        forks, pool = ForkServer(ignore_sigterm=False), None
         try:
+            forks.start(list(POOL_MODULES), title="risnoma reproduce fork-server")
+            pool = multiprocessing.get_context("forkserver").Pool(self.jobs, initializer=worker_init)
             self.progress.update(self.task, description=f"{len(points)} one-core points, {self.jobs} at a time")
             for pid, record, error in pool.imap_unordered(run_in_worker, [(as_dict(p), str(self.out)) for p in points]):
                 self._finish(by_id[pid], record, error)
             pool.close()
         except BaseException:
-            pool.terminate()
+            if pool is not None:
+                pool.terminate()
             raise
         finally:
-            pool.join()
+            if pool is not None:
+                pool.join()
             forks.close()
 
     def _finish(self, p: Point, record: dict[str, Any] | None, error: str | None) -> None:

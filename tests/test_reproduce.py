@@ -226,6 +226,19 @@ def test_only_runs_the_points_of_the_kinds_named(tmp_path, monkeypatch) -> None:
     assert ran == ["up"] * sum(p.kind == "up" for p in points) and ran
     others = sum(p.kind not in ("up", "candidates") for p in points)
     assert f"{others} points of other kinds than up left for later" in said.getvalue(), said.getvalue()
+    # Where the candidates are missing, they run first, whatever `only` says: the others read them.
+    ran.clear()
+    (tmp_path / "points" / f"{candidates.id}.json").unlink()
+
+    def fake_candidates(self: Runner, p: Point) -> tuple[dict | None, str | None]:
+        if p.kind == "candidates":
+            ran.append(p.kind)
+            return {"id": p.id, **p.spec(), "result": {"sets": 2}, "wall_s": 0.0}, None
+        return fake(self, p)
+
+    monkeypatch.setattr(Runner, "_run_here", fake_candidates)
+    Runner(tmp_path, 2, Console(file=io.StringIO(), width=200)).run(points, only={"up"})
+    assert ran == ["candidates"] + ["up"] * sum(p.kind == "up" for p in points)
 
 
 def test_the_learned_gain_of_the_ris_is_judged_at_every_k(tmp_path) -> None:
