@@ -15,14 +15,20 @@ pytestmark = [pytest.mark.timeout(300), pytest.mark.xdist_group("processes")]
 
 
 def _script(name: str, *args: str) -> subprocess.CompletedProcess:
+    """`python -m risnoma.experiments.<name>`: the same script as `python experiments/<name>.py` (the path
+    form is run below), and coverage, which matches the package by module name, can tell it is measured."""
     return subprocess.run(
-        [sys.executable, str(ROOT / "experiments" / name), *args], cwd=ROOT, capture_output=True, text=True, timeout=280
+        [sys.executable, "-m", f"risnoma.experiments.{name}", *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=280,
     )
 
 
 def test_algorithms_trains_each_algorithm_and_evaluates_it(tmp_path) -> None:
     proc = _script(
-        "algorithms.py",
+        "algorithms",
         "--algos",
         "dqn",
         "d3qn",
@@ -46,9 +52,7 @@ def test_algorithms_trains_each_algorithm_and_evaluates_it(tmp_path) -> None:
 
 
 def test_elements_writes_one_row_per_curve_and_k(tmp_path) -> None:
-    proc = _script(
-        "elements.py", "--elements", "10", "20", "--episodes", "1", "--vary", "order", "--out", str(tmp_path)
-    )
+    proc = _script("elements", "--elements", "10", "20", "--episodes", "1", "--vary", "order", "--out", str(tmp_path))
     assert proc.returncode == 0, proc.stderr[-3000:]
     rows = json.loads((tmp_path / "elements-order.json").read_text())["rows"]
     assert sorted((r["curve"], r["elements"]) for r in rows) == sorted(

@@ -136,7 +136,10 @@ def two_node_cluster(tmp_path, monkeypatch):
         deadline = time.monotonic() + 30
         while _ray_processes() and time.monotonic() < deadline:
             time.sleep(1)
-        assert not _ray_processes(), "Ray processes left running"
+        left = _ray_processes()
+        for pid in left:  # `ray stop` missed them (a run interrupted while the cluster started): none may stay
+            os.kill(pid, signal.SIGKILL)
+        assert not left, "Ray processes left running"
 
 
 def test_up_places_actors_on_the_second_node_and_leaves_nothing_running(two_node_cluster, tmp_path):
