@@ -11,13 +11,12 @@ import os
 import shutil
 import signal
 import subprocess
-import sys
 from pathlib import Path
 from typing import Any
 
 from risnoma.bus.role.options import read_toml
 from risnoma.deploy.forkserver import ForkServer
-from risnoma.deploy.supervisor import ChildProcess, GroupPopen, child_setup
+from risnoma.deploy.supervisor import start_child
 from risnoma.deploy.up_config import UpConfig
 from risnoma.learner.optimal import describe
 
@@ -71,29 +70,19 @@ def rank_candidates(out: Path, predictor: bool, forks: ForkServer | None = None)
         flush=True,
     )
     env = dict(os.environ, OMP_NUM_THREADS="2")
-    with open(log_path, "w") as log_file:
-        child: ChildProcess  # either way its own process group, as every child of `up` (deploy.supervisor)
-        try:
-            if forks is not None and forks.alive():
-                child = forks.launch(command_line, log_path, env)
-            else:
-                child = GroupPopen(
-                    [sys.executable, "-m", "risnoma.deploy.cli", *command_line],
-                    stdout=log_file,
-                    stderr=subprocess.STDOUT,
-                    env=env,
-                    preexec_fn=child_setup(0),
-                )
-        except (OSError, ValueError, EOFError) as exc:  # no process to start, a server that went
-            return {"failed": f"the ranking did not start: {exc}"}
-        try:
-            code = child.wait(timeout=900)
-        except BaseException as exc:  # past the limit, or interrupted: the ranking goes with it
-            child.signal_group(signal.SIGKILL)
-            child.wait()
-            if isinstance(exc, subprocess.TimeoutExpired):
-                return {"failed": f"the ranking took over 900 s (see {log_path})"}
-            raise
+    try:  # its own process group either way, as every child of `up` (deploy.supervisor)
+        log_path.write_text("")
+        child = start_child(command_line, log_path, env, forks if forks is not None and forks.alive() else None)
+    except (OSError, ValueError, EOFError) as exc:  # no process to start, a server that went
+        return {"failed": f"the ranking did not start: {exc}"}
+    try:
+        code = child.wait(timeout=900)
+    except BaseException as exc:  # past the limit, or interrupted: the ranking goes with it
+        child.signal_group(signal.SIGKILL)
+        child.wait()
+        if isinstance(exc, subprocess.TimeoutExpired):
+            return {"failed": f"the ranking took over 900 s (see {log_path})"}
+        raise
     if code != 0 or not (ranked / "optimal_endpoints.json").exists():
         return {"failed": f"`risnoma evaluate --endpoints` exited with {code} (see {log_path})"}
     shutil.copy(ranked / "optimal_endpoints.json", out / "optimal_endpoints.json")

@@ -89,6 +89,31 @@ def child_setup(nice: int, idle: bool = False):
     return setup
 
 
+def start_child(
+    command_line: list[str],
+    log_path: Path,
+    env: dict[str, str],
+    forks: Any = None,
+    nice: int = 0,
+    idle: bool = False,
+    fresh: list[str] | None = None,
+) -> ChildProcess:
+    """`risnoma <command_line>` in its own process group (child_setup), its output appended to
+    `log_path`: forked from `forks` (a deploy.forkserver.ForkServer, torch already loaded) where
+    given, else a fresh interpreter running `fresh` (default `python -m risnoma.deploy.cli
+    <command_line>`)."""
+    if forks is not None:
+        return forks.launch(command_line, log_path, env, nice, idle)
+    with open(log_path, "ab") as out:
+        return GroupPopen(
+            fresh or [sys.executable, "-m", "risnoma.deploy.cli", *command_line],
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            env=env,
+            preexec_fn=child_setup(nice, idle),
+        )
+
+
 @dataclass
 class Child:
     """One role process and its restart history."""
@@ -153,25 +178,18 @@ class Child:
             PYTHONUNBUFFERED="1",
         )
         self.log_dir.mkdir(parents=True, exist_ok=True)
-        out = open(self.log_path, "ab")
         cmd = self.cmdline(argv)
-        out.write(f"\n=== start {self.incarnation}: {' '.join(cmd[2:] if cmd[1:2] == ['-m'] else cmd)}\n".encode())
-        out.flush()
+        with open(self.log_path, "ab") as out:
+            out.write(f"\n=== start {self.incarnation}: {' '.join(cmd[2:] if cmd[1:2] == ['-m'] else cmd)}\n".encode())
         if self.launcher is not None:
-            out.close()
             threads = {
                 k: env[k] for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "PYTHONUNBUFFERED")
             }
             self.proc = self.launcher.launch(self, cmd, threads, self.status_path(status_dir) if self.status else None)
             return
-        if self.forks is not None:
-            out.close()
-            self.proc = self.forks.launch([self.command or self.role, *argv], self.log_path, env, self.nice, self.idle)
-        else:
-            self.proc = GroupPopen(
-                cmd, stdout=out, stderr=subprocess.STDOUT, env=env, preexec_fn=child_setup(self.nice, self.idle)
-            )
-            out.close()
+        self.proc = start_child(
+            [self.command or self.role, *argv], self.log_path, env, self.forks, self.nice, self.idle, fresh=cmd
+        )
         log.info("started %s (pid %d)", self.name, self.proc.pid)
 
     def alive(self) -> bool:
