@@ -128,8 +128,9 @@ def learner_config_from_state(state: dict[str, Any]) -> LearnerConfig:
     """Rebuild the `LearnerConfig` stored in a checkpoint's state."""
     fields = {f.name for f in dataclasses.fields(LearnerConfig)}
     values = {k: v for k, v in state["learner"].items() if k in fields}
-    if "hidden" in values:
-        values["hidden"] = tuple(values["hidden"])
+    for name in ("hidden", "conv_channels"):  # JSON lists, tuples in the config
+        if name in values:
+            values[name] = tuple(values[name])
     return LearnerConfig(**values)
 
 

@@ -36,6 +36,10 @@ class LearnerConfig:
     """which of the paper's algorithms: d3qn (dueling + double), double, dueling or dqn"""
     hidden: tuple[int, ...] = (256, 256)
     """widths of the shared MLP trunk"""
+    conv_channels: tuple[int, ...] = ()
+    """the paper's network: 1-D convolutional layers (these channels, kernel 3, stride 2) over the
+    trunk's input before its dense layers (`policy.network.ConvStack`; the paper: three, then two
+    dense); (): the dense trunk alone"""
     cell_embedding: int = 0
     """width of a learned vector per floor cell, looked up at each robot's current cell and fed to
     the trunk beside the observation (`policy.network.BranchingQNet`); 0: none, the observation alone"""
@@ -111,6 +115,8 @@ class LearnerConfig:
             raise ValueError("phase_alignment needs moves_first = true (it scores the phases at the chosen moves)")
         if not self.hidden:
             raise ValueError("hidden must name at least one trunk layer")
+        if any(c < 1 for c in self.conv_channels):
+            raise ValueError(f"conv_channels must be positive, got {list(self.conv_channels)}")
 
     def check_room(self, observation: str) -> None:
         """Refuse a room whose observation (`[room] observation`) this network cannot read: one

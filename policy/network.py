@@ -89,6 +89,26 @@ def _block_matrices(nvec: Sequence[int]) -> tuple[torch.Tensor, torch.Tensor]:
     return member, torch.eye(n) - mean
 
 
+class ConvStack(nn.Module):
+    """The paper's convolutional layers before its dense ones: 1-D convolutions over the trunk's input
+    read as one channel of length `width` (kernel 3, stride 2, padding 1: each layer halves the
+    length), a ReLU after each, flattened. Any leading batch dimensions."""
+
+    def __init__(self, width: int, channels: Sequence[int]) -> None:
+        super().__init__()
+        layers: list[nn.Module] = []
+        length, before = int(width), 1
+        for c in channels:
+            layers += [nn.Conv1d(before, int(c), kernel_size=3, stride=2, padding=1), nn.ReLU()]
+            length, before = (length - 1) // 2 + 1, int(c)
+        self.layers = nn.Sequential(*layers)
+        self.out_width = length * before
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        lead = x.shape[:-1]
+        return self.layers(x.reshape(-1, 1, x.shape[-1])).reshape(*lead, self.out_width)
+
+
 class BranchingQNet(nn.Module):
     """Branching Q-network: `forward(observation, action_mask[, action]) -> per-branch action values`.
 
@@ -102,6 +122,8 @@ class BranchingQNet(nn.Module):
         moves_first: the phase and power heads see the chosen moves (see the module docstring).
         phase_alignment: with `moves_first` and the channel observation, each phase entry adds the
             weighted alignment of its angle with the robots' aligning phases (the module docstring).
+        conv: channels of the convolutional layers before the dense trunk (`ConvStack`, the paper's
+            three convolutional layers and two dense ones); empty: the dense trunk alone.
     """
 
     _centre: torch.Tensor  # buffers (register_buffer)
@@ -119,6 +141,7 @@ class BranchingQNet(nn.Module):
         embed: int = 0,
         moves_first: bool = False,
         phase_alignment: bool = False,
+        conv: Sequence[int] = (),
     ) -> None:
         super().__init__()
         if obs_dim < 1 or not nvec or min(nvec) < 1:
@@ -139,6 +162,12 @@ class BranchingQNet(nn.Module):
             nn.init.normal_(self.embed.weight, std=0.1)
             width += self.cells[0] * int(embed)
         layers: list[nn.Module] = []
+        if conv:
+            if min(conv) < 1:
+                raise ValueError(f"bad convolution channels: {tuple(conv)}")
+            stack = ConvStack(width, conv)
+            layers.append(stack)
+            width = stack.out_width
         for h in hidden:
             layers += [nn.Linear(width, h), nn.ReLU()]
             width = h
@@ -362,6 +391,7 @@ def build_network(
         embed=cfg.cell_embedding,
         moves_first=cfg.moves_first,
         phase_alignment=cfg.phase_alignment,
+        conv=cfg.conv_channels,
     )
 
 
