@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import typing
 from dataclasses import dataclass, fields
-from typing import Literal
+from typing import Annotated, Literal
+
+import tyro
 
 from risnoma.bus.wire.transition import MAX_STEPS
 
@@ -36,10 +38,12 @@ class LearnerConfig:
     """which of the paper's algorithms: d3qn (dueling + double), double, dueling or dqn"""
     hidden: tuple[int, ...] = (256, 256)
     """widths of the shared MLP trunk"""
-    conv_channels: tuple[int, ...] = ()
-    """the paper's network: 1-D convolutional layers (these channels, kernel 3, stride 2) over the
-    trunk's input before its dense layers (`policy.network.ConvStack`; the paper: three, then two
-    dense); (): the dense trunk alone"""
+    conv_channels: Annotated[
+        tuple[int, ...], tyro.conf.arg(help_behavior_hint="(default: none, the dense trunk alone)")
+    ] = ()
+    """the paper's network: 1-D convolutional layers, one per number (its channels; kernel 3, stride
+    2), over the trunk's input before its dense layers (`policy.network.ConvStack`; the paper: three,
+    then two dense, e.g. 8 8 8)"""
     cell_embedding: int = 0
     """width of a learned vector per floor cell, looked up at each robot's current cell and fed to
     the trunk beside the observation (`policy.network.BranchingQNet`); 0: none, the observation alone"""
