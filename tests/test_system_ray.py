@@ -28,6 +28,20 @@ HEAD_IP, NODE_IP = "10.232.0.1", "10.232.0.2"
 CONFIG = small_system_config(connect_timeout_s=120.0, shared_memory=False)
 
 
+@pytest.fixture(autouse=True)
+def _without_the_coverage_import_hook(monkeypatch):
+    """The Ray cluster and `up --ray` run without tests/coverage_site (coverage still measures them):
+    with it, in both whole-suite runs on a loaded machine (2026-12-23), an actor Ray placed missed
+    its 25 s stop deadline at exit (no Python frame left: the interpreter's finalization; the cause
+    was not found), while the suite without the hook passed under the same load and this test alone
+    with it passed on a lighter one. Ray's processes run as they did before the hook."""
+    kept = [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p and Path(p).name != "coverage_site"]
+    if kept:
+        monkeypatch.setenv("PYTHONPATH", os.pathsep.join(kept))
+    else:
+        monkeypatch.delenv("PYTHONPATH", raising=False)
+
+
 def _run(*cmd: str, timeout: float = 120) -> subprocess.CompletedProcess:
     return subprocess.run(
         list(cmd), capture_output=True, text=True, timeout=timeout, env={**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
