@@ -159,6 +159,12 @@ class ReproduceConfig:
     """print the points of the profile (done or not) and their time estimate; run nothing."""
 
 
+# Settings added after learned points were stored, with the value that leaves the behaviour as it
+# was: at that value they stay out of the digest, so a new switch left off does not make every
+# stored point stale (those points were learned without it, which is what its off value means).
+NEW_SETTINGS_OFF: dict[tuple[str, str], Any] = {("learner", "conv_channels"): ()}
+
+
 def settings_digest(kind: str) -> str:
     """A short digest of the settings a learned point's result depends on beyond its params: for
     `up` the [room], [actor], [learner], [replay] and [learner_service] tables of deploy/local.toml,
@@ -183,6 +189,9 @@ def settings_digest(kind: str) -> str:
             if k not in ("out", "frames", "seed", "config")
         }
         doc["room"] = config.get("room", {})
+    for (table, key), off in NEW_SETTINGS_OFF.items():
+        if key in doc.get(table, {}) and list(doc[table][key]) == list(off):
+            del doc[table][key]
     return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
 

@@ -273,3 +273,25 @@ def test_the_learned_gain_of_the_ris_is_judged_at_every_k(tmp_path) -> None:
 
     assert verdict({10: 225.0, 30: 238.0}) == ("yes", "2/2 K", True)
     assert verdict({10: 219.0, 30: 238.0}) == ("yes", "1/2 K", False)
+
+
+def test_a_setting_added_later_and_left_off_keeps_the_points_learned_before(monkeypatch) -> None:
+    """`NEW_SETTINGS_OFF`: a new [learner] switch at its off value leaves the training points'
+    digest as it was (they were learned without it); switched on, it makes them stale."""
+    import dataclasses
+
+    import risnoma.experiments.reproduce as reproduce
+    import risnoma.learner.train as train
+
+    stored = settings_digest("train")
+    real = train.system_defaults
+
+    def conv_on():  # type: ignore[no-untyped-def]
+        d = real()
+        return dataclasses.replace(d, learner=dataclasses.replace(d.learner, conv_channels=(8,)))
+
+    monkeypatch.setattr(train, "system_defaults", conv_on)
+    assert settings_digest("train") != stored
+    monkeypatch.setattr(train, "system_defaults", real)
+    monkeypatch.setattr(reproduce, "NEW_SETTINGS_OFF", {})
+    assert settings_digest("train") != stored  # without the rule the new key alone changes it
