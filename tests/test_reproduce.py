@@ -295,3 +295,13 @@ def test_a_setting_added_later_and_left_off_keeps_the_points_learned_before(monk
     monkeypatch.setattr(train, "system_defaults", real)
     monkeypatch.setattr(reproduce, "NEW_SETTINGS_OFF", {})
     assert settings_digest("train") != stored  # without the rule the new key alone changes it
+
+
+def test_an_order_inside_the_seeds_intervals_is_stated_unresolved() -> None:
+    from risnoma.experiments.report.common import UNRESOLVED, ranked_first
+
+    assert ranked_first((400.0, 10.0), [(450.0, 10.0), (500.0, 5.0)], lower_is_better=True) is True
+    assert ranked_first((407.0, 25.0), [(412.0, 16.0), (417.0, 75.0)], lower_is_better=True) == UNRESOLVED
+    assert ranked_first((500.0, 5.0), [(400.0, 10.0), (490.0, 20.0)], lower_is_better=True) is False
+    assert ranked_first((233.0, 1.5), [(220.0, 2.0)], lower_is_better=False) is True
+    assert ranked_first((233.0, float("nan")), [(220.0, float("nan"))], lower_is_better=False) == UNRESOLVED

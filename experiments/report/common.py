@@ -123,8 +123,32 @@ def _span(records: Any) -> str:
     return f"{int(minutes // 60)} h {int(minutes % 60):02d} min ({start:%Y-%m-%d %H:%M} to {end:%H:%M})"
 
 
-def _verdict(ok: bool | None) -> str:
+UNRESOLVED = "unresolved (95% intervals overlap)"
+
+
+def _verdict(ok: bool | None | str) -> str:
+    """agrees (True), differs (False), n/a (None), or the word given (`UNRESOLVED`)."""
+    if isinstance(ok, str):
+        return ok
     return "agrees" if ok else "n/a" if ok is None else "**differs**"
+
+
+def ranked_first(best: tuple[float, float], others: list[tuple[float, float]], lower_is_better: bool) -> bool | str:
+    """Whether the (mean, 95% half-width) `best` ranks first among `others`: True where its interval
+    lies apart from every other's on the better side, False where some other's lies apart on the
+    better side of it, else `UNRESOLVED` (a NaN half-width, one seed, never resolves)."""
+    sign = 1.0 if lower_is_better else -1.0
+
+    def ahead(
+        a: tuple[float, float], b: tuple[float, float]
+    ) -> bool:  # a's interval apart from b's, on the better side
+        return sign * (a[0] - b[0]) + a[1] + b[1] < 0
+
+    if others and all(ahead(best, o) for o in others):
+        return True
+    if any(ahead(o, best) for o in others):
+        return False
+    return UNRESOLVED
 
 
 class Report:
@@ -134,7 +158,7 @@ class Report:
     def __init__(self, out: Path, profile: Any, pts: Points, rows: list[dict[str, Any]], k_figs: list[str]) -> None:
         self.out, self.profile, self.pts, self.rows, self.k_figs = out, profile, pts, rows, k_figs
         self.md: list[str] = []
-        self.verdicts: list[tuple[str, str, str, bool | None]] = []
+        self.verdicts: list[tuple[str, str, str, bool | None | str]] = []
         self.ks = sorted({r["elements"] for r in rows if r["policy"] == "rate-aware"}) or sorted(
             {r["elements"] for r in rows}
         )

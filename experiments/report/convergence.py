@@ -14,7 +14,18 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from risnoma.experiments.report.common import LABELS, Points, Report, _mean_ci, _pm, _save, _t95, _table, _write_csv  # noqa: E402
+from risnoma.experiments.report.common import (  # noqa: E402
+    LABELS,
+    Points,
+    Report,
+    _mean_ci,
+    _pm,
+    _save,
+    _t95,
+    _table,
+    _write_csv,
+    ranked_first,
+)
 
 PAPER_CONVERGENCE = {"d3qn": 618, "double": 689, "dueling": 723}
 SMOOTH = 50  # episodes in the smoothing window of the convergence curves
@@ -151,26 +162,28 @@ def convergence_section(rep: Report, conv: dict[str, Any], conv_fig: str | None)
             "",
         ]
         if "d3qn" in conv and len(conv) > 1:
+            # judged on the seeds' 95% intervals: an order inside them is stated as unresolved
             others = [
-                c["convergence_mean"] for a, c in conv.items() if a != "d3qn" and math.isfinite(c["convergence_mean"])
+                (c["convergence_mean"], c["convergence_ci95"])
+                for a, c in conv.items()
+                if a != "d3qn" and math.isfinite(c["convergence_mean"])
             ]
-            d = conv["d3qn"]["convergence_mean"]
-            ok = bool(others) and math.isfinite(d) and d <= min(others)
+            d = (conv["d3qn"]["convergence_mean"], conv["d3qn"]["convergence_ci95"])
             verdicts.append(
                 (
                     "D3QN converges in fewer episodes than double and dueling DQN",
                     "618 < 689, 723",
-                    f"{d:.0f} vs " + ", ".join(f"{o:.0f}" for o in others),
-                    ok,
+                    _pm(*d, "{:.0f}") + " vs " + ", ".join(_pm(*o, "{:.0f}") for o in others),
+                    ranked_first(d, others, lower_is_better=True) if math.isfinite(d[0]) and others else False,
                 )
             )
-            evals = {a: c["eval_mean"] for a, c in conv.items()}
+            evals = {a: (c["eval_mean"], c["eval_ci95"]) for a, c in conv.items()}
             verdicts.append(
                 (
                     "D3QN reaches the highest sum-rate of the algorithms",
                     "D3QN best",
-                    ", ".join(f"{LABELS[a]} {v:.1f}" for a, v in evals.items()),
-                    evals["d3qn"] >= max(evals.values()),
+                    ", ".join(f"{LABELS[a]} " + _pm(*v, "{:.1f}") for a, v in evals.items()),
+                    ranked_first(evals["d3qn"], [v for a, v in evals.items() if a != "d3qn"], lower_is_better=False),
                 )
             )
     else:
