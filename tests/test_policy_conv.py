@@ -23,7 +23,7 @@ CFG = LearnerConfig(hidden=(16, 16), conv_channels=(4, 4, 4))
 def test_each_layer_halves_the_length_for_any_batch_shape() -> None:
     stack = ConvStack(23, (4, 4, 4))  # 23 -> 12 -> 6 -> 3
     assert stack.out_width == 3 * 4
-    for lead in ((), (5,), (2, 3)):
+    for lead in ((), (5,), (2, 3), (0,)):
         assert stack(torch.randn(*lead, 23)).shape == (*lead, 12)
     x = torch.randn(6, 23)
     assert torch.allclose(stack(x)[2], stack(x[2]))  # a row's features are its own
