@@ -59,20 +59,15 @@ class _UntracedLoader(importlib.abc.Loader):
 
     def exec_module(self, module: ModuleType) -> None:
         collector = None if _UntracedLoader.depth else _collector(module.__name__)
-        if collector is None:
-            _UntracedLoader.depth += 1
-            try:
-                self.loader.exec_module(module)
-            finally:
-                _UntracedLoader.depth -= 1
-            return
         _UntracedLoader.depth += 1
-        collector.pause()
+        if collector is not None:
+            collector.pause()
         try:
             self.loader.exec_module(module)
         finally:
             _UntracedLoader.depth -= 1
-            collector.resume()
+            if collector is not None:
+                collector.resume()
 
 
 class UntracedImports(importlib.abc.MetaPathFinder):
