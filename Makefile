@@ -10,8 +10,10 @@ $(BIN)/python:
 	$(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 
+# --no-compile: pip would byte-compile every module of torch's CUDA build, ray and the rest (62 s against
+# 141 s for the install here, 2026-12-23); Python compiles the ones a process imports, once, on first use
 $(STAMP): $(BIN)/python pyproject.toml
-	$(BIN)/python -m pip install -q -e '.[test,ray,tensorboard]'
+	$(BIN)/python -m pip install -q --no-compile -e '.[test,ray,tensorboard]'
 	touch $(STAMP)
 
 install: $(STAMP)
@@ -31,11 +33,14 @@ lint: $(STAMP) mypy-links
 	$(BIN)/ruff check . && $(BIN)/ruff format --check . && $(BIN)/mypy
 
 # Parallel (pytest-xdist, addopts); coverage of the package, least-covered files first (pyproject.toml)
+# mypy (one core, ~40 s from a cold cache) runs beside the tests, whose process tests leave a core idle
+# while they wait; its report follows theirs, and either failing fails the target.
 test: $(STAMP) mypy-links
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
-	$(BIN)/mypy
-	$(BIN)/python -m pytest -q --cov --cov-report=term
+	mkdir -p build && { $(BIN)/mypy > build/mypy.log 2>&1; echo $$? > build/mypy.rc; } & mypy=$$!; \
+	$(BIN)/python -m pytest -q --cov --cov-report=term; tests=$$?; \
+	wait $$mypy; cat build/mypy.log; exit $$(( tests || $$(cat build/mypy.rc) ))
 
 # The paper's figures from trained agents (about 1.5-2 hours here; resumable): experiments/results/REPORT.md
 figures: $(STAMP)

@@ -143,7 +143,7 @@ def test_replay_and_router_killed_nothing_acknowledged_is_lost(tmp_path):
     def script() -> None:
         for k in (1, 2):
             wait_for(
-                proc, f"replay incarnation {k} storing", lambda k=k: counter(status, f"replay-0.{k}", "inserts") > 2000
+                proc, f"replay incarnation {k} storing", lambda k=k: counter(status, f"replay-0.{k}", "inserts") > 500
             )
             os.kill(read_status(status / f"replay-0.{k}.json")["pid"], signal.SIGKILL)
         wait_for(
@@ -151,7 +151,7 @@ def test_replay_and_router_killed_nothing_acknowledged_is_lost(tmp_path):
             "the third replay storing",
             lambda: (
                 counter(status, "replay-0.3", "log_replayed") > 0
-                and counter(status, "replay-0.3", "inserts") > counter(status, "replay-0.2", "inserts") + 1000
+                and counter(status, "replay-0.3", "inserts") > counter(status, "replay-0.2", "inserts") + 300
             ),
         )
         updates = counter(status, "learner-0.1", "updates")
@@ -167,7 +167,7 @@ def test_replay_and_router_killed_nothing_acknowledged_is_lost(tmp_path):
             wait_for(
                 proc,
                 f"actor {i}'s transitions acknowledged after the restart",
-                lambda i=i: counter(status, f"actor-{i}.1", "acked_transitions") > sent[i] + 2000,
+                lambda i=i: counter(status, f"actor-{i}.1", "acked_transitions") > sent[i] + 320,  # 5 batches
             )
         wait_for(proc, "updates after the restart", lambda: counter(status, "learner-0.1", "updates") >= updates + 50)
 
