@@ -10,10 +10,13 @@ $(BIN)/python:
 	$(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 
-# --no-compile: pip would byte-compile every module of torch's CUDA build, ray and the rest (62 s against
-# 141 s for the install here, 2026-12-23); Python compiles the ones a process imports, once, on first use
+# pip byte-compiles the installed modules one at a time (79 s of its 141 s here); compileall does it on
+# every core. They are compiled at install because this machine sets PYTHONDONTWRITEBYTECODE=1: left to
+# the first import, every process the tests start would compile torch again.
 $(STAMP): $(BIN)/python pyproject.toml
 	$(BIN)/python -m pip install -q --no-compile -e '.[test,ray,tensorboard]'
+	$(BIN)/python -m compileall -qq -j 0 $$($(BIN)/python -c 'import sysconfig; print(sysconfig.get_path("purelib"))') \
+	  || true  # as pip's own step, it skips what does not compile here (a test file of torch's for Python 3.12)
 	touch $(STAMP)
 
 install: $(STAMP)

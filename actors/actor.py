@@ -117,6 +117,9 @@ class Actor:
         self.counts = {
             "sent_transitions": 0,
             "sent_batches": 0,
+            # the batch being put when this status was written (0 between batches): a killed
+            # incarnation's last status may count it, sent or not (deploy/summary.py settles it)
+            "unconfirmed_transitions": 0,
             "env_steps": 0,
             "weights_stale": 0,
             "dropped_transitions": 0,
@@ -313,13 +316,17 @@ class Actor:
     def _publish(self, data: TensorDictBase) -> None:
         if self.outbox.full:
             self._wait_for_room()
-        seq = self.seq0 + self.counts["sent_batches"]
+        seq, n = self.seq0 + self.counts["sent_batches"], int(data.batch_size[0])
         payload = encode(TransitionBatch(data, actor_id=self.ident, seq=seq))
-        self.publisher.put(payload)
-        self.outbox.add(seq, int(data.batch_size[0]), payload, time.monotonic())
+        # Counted before the put, and marked as possibly unsent: a SIGKILL between the two leaves a
+        # status that says so either way, and the run's summary settles it by what the replay got.
         self.counts["sent_batches"] += 1
-        self.counts["sent_transitions"] += int(data.batch_size[0])
+        self.counts["sent_transitions"] += n
+        self.counts["unconfirmed_transitions"] = n
         self.role.write_status(self.counters(), force=True)
+        self.publisher.put(payload)
+        self.outbox.add(seq, n, payload, time.monotonic())
+        self.counts["unconfirmed_transitions"] = 0
 
     # ---- the loop --------------------------------------------------------------------------
     @torch.no_grad()

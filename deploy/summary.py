@@ -36,8 +36,12 @@ def build_summary(
     stopped, and what (restarts, unclean stops) makes the run a failed one."""
     actors: dict[str, Any] = {}
     external: dict[str, Any] = {}
+    unconfirmed: dict[str, int] = {}  # by actor: the batches its killed incarnations were putting
     for child in snap.by_role("actor"):
         docs = child.docs
+        unconfirmed[child.ident] = sum(
+            d["counters"].get("unconfirmed_transitions", 0) for d in docs if not d.get("final")
+        )
         versions = sorted({v for d in docs for v in d["counters"].get("weights_versions", [])})
         actors[child.ident] = {
             "sent": sum(d["counters"].get("sent_transitions", 0) for d in docs),
@@ -59,6 +63,12 @@ def build_summary(
     duplicates = rc.get("duplicates_by_actor", {})
     for ident, a in actors.items():
         a["received"] = accepted.get(ident, 0)  # inserted into the buffer, each batch once
+        # An incarnation killed while it was putting a batch counted that batch in its last status
+        # (written just before the put); the replay's count says whether it got there.
+        unsent = min(unconfirmed[ident], max(0, a["sent"] - a["received"]))
+        if unsent:
+            a["sent"] -= unsent
+            a["killed_while_sending"] = unsent  # counted as sent by a killed incarnation, never stored
         a["duplicates_dropped"] = duplicates.get(ident, 0)  # batches
         # sent, acknowledged, and never inserted: must be 0 (eviction by capacity is not loss)
         a["lost"] = max(0, a["acknowledged"] - a["received"])
@@ -178,6 +188,12 @@ def print_summary(summary: dict[str, Any], out: Path, console: Console | None = 
     console.print(table)
     if len(summary.get("actors_joined", [])) > len(summary["actors"]):
         console.print(f"actors that joined the run: {', '.join(summary['actors_joined'])}")
+    for ident, a in summary["actors"].items():
+        if a.get("killed_while_sending"):
+            console.print(
+                f"actor {ident}: {a['killed_while_sending']} transitions it was putting when it was killed never "
+                "reached the replay (not counted as sent)"
+            )
     t = summary["transitions"]
     ok = "[green]add up[/green]" if t["adds_up"] else "[red]do NOT add up[/red]"
     console.print(

@@ -7,6 +7,7 @@ import io
 from pathlib import Path
 from typing import Any
 
+import pytest
 from rich.console import Console
 
 from risnoma.deploy.summary import output_console, print_summary
@@ -79,7 +80,7 @@ def test_rich_at_80_columns_would_cut_the_same_table(tmp_path: Path) -> None:
     assert "…" in _render(Console(file=io.StringIO(), width=80), tmp_path)
 
 
-def _child(name: str, docs: list[dict], restarts: int = 0, tmp: Path = Path(".")) -> Any:
+def _child(name: str, docs: list[dict], restarts: int = 0, tmp: Path = Path("."), final: bool = False) -> Any:
     from risnoma.deploy.snapshot import ChildState
 
     role, _, ident = name.partition("-")
@@ -95,7 +96,7 @@ def _child(name: str, docs: list[dict], restarts: int = 0, tmp: Path = Path(".")
         (),
         tmp / f"{name}.log",
         None,
-        tuple({"counters": d} for d in docs),
+        tuple({"counters": d, "final": final and k == len(docs) - 1} for k, d in enumerate(docs)),
     )
 
 
@@ -129,3 +130,71 @@ def test_an_actors_incarnations_are_summed_and_a_loss_is_a_problem(tmp_path: Pat
         "actor-0 lost 10 acknowledged transitions (the replay never stored them)"
     ]
     assert summary["transitions"]["lost"] == 10 and not summary["transitions"]["adds_up"]
+
+
+@pytest.mark.parametrize(("stored_of_the_killed", "sent", "killed_while_sending"), [(64, 114, 64), (128, 178, None)])
+def test_a_batch_a_killed_actor_was_putting_counts_as_sent_only_if_the_replay_stored_it(
+    tmp_path: Path, stored_of_the_killed: int, sent: int, killed_while_sending: int | None
+) -> None:
+    """An actor writes its status before each put, the batch counted and marked unconfirmed: an
+    incarnation SIGKILLed between the two leaves 128 sent, 64 of them unconfirmed. The replay's
+    count settles it: stored, it was sent; not stored, it never was (and the run still adds up)."""
+    from risnoma.deploy.snapshot import RunSnapshot
+    from risnoma.deploy.summary import build_summary
+
+    actor = [
+        {"sent_transitions": 128, "acked_transitions": 64, "unconfirmed_transitions": 64},  # killed
+        {"sent_transitions": 50, "acked_transitions": 50, "unconfirmed_transitions": 0},  # stopped
+    ]
+    stored = stored_of_the_killed + 50
+    replay = [{"inserts": stored, "accepted_by_actor": {"0": stored}}]
+    snap = RunSnapshot(
+        run="r",
+        out=tmp_path,
+        capture=None,
+        budget="3 min",
+        elapsed_s=1.0,
+        children=(
+            _child("actor-0", actor, restarts=1, tmp=tmp_path, final=True),
+            _child("replay-0", replay, tmp=tmp_path),
+        ),
+        events=(),
+        problems=(),
+    )
+    summary = build_summary(snap)
+    a = summary["actors"]["0"]
+    assert (a["sent"], a["received"], a["lost"], a.get("killed_while_sending")) == (
+        sent,
+        stored,
+        0,
+        killed_while_sending,
+    )
+    assert summary["transitions"]["adds_up"] and summary["transitions"]["sent"] == sent
+    said = io.StringIO()
+    print_summary(summary, tmp_path, console=Console(file=said, width=200))
+    assert ("64 transitions it was putting when it was killed never reached the replay" in said.getvalue()) == bool(
+        killed_while_sending
+    )
+
+
+def test_an_unconfirmed_batch_does_not_hide_more_than_itself(tmp_path: Path) -> None:
+    """Only the batch being put can be settled that way: a stopped incarnation's count stands, and a
+    shortfall beyond the unconfirmed batch still does not add up."""
+    from risnoma.deploy.snapshot import RunSnapshot
+    from risnoma.deploy.summary import build_summary
+
+    actor = [{"sent_transitions": 192, "acked_transitions": 64, "unconfirmed_transitions": 64}]
+    replay = [{"inserts": 64, "accepted_by_actor": {"0": 64}}]
+    for final, sent in ((False, 128), (True, 192)):
+        snap = RunSnapshot(
+            run="r",
+            out=tmp_path,
+            capture=None,
+            budget="3 min",
+            elapsed_s=1.0,
+            children=(_child("actor-0", actor, tmp=tmp_path, final=final), _child("replay-0", replay, tmp=tmp_path)),
+            events=(),
+            problems=(),
+        )
+        summary = build_summary(snap)
+        assert summary["actors"]["0"]["sent"] == sent and not summary["transitions"]["adds_up"], final
