@@ -36,14 +36,11 @@ lint: $(STAMP) mypy-links
 	$(BIN)/ruff check . && $(BIN)/ruff format --check . && $(BIN)/mypy
 
 # Parallel (pytest-xdist, addopts); coverage of the package, least-covered files first (pyproject.toml)
-# mypy (one core, ~40 s from a cold cache) runs beside the tests, whose process tests leave a core idle
-# while they wait; its report follows theirs, and either failing fails the target.
 test: $(STAMP) mypy-links
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
-	mkdir -p build && { $(BIN)/mypy > build/mypy.log 2>&1; echo $$? > build/mypy.rc; } & mypy=$$!; \
-	$(BIN)/python -m pytest -q --cov --cov-report=term; tests=$$?; \
-	wait $$mypy; cat build/mypy.log; exit $$(( tests || $$(cat build/mypy.rc) ))
+	$(BIN)/mypy
+	$(BIN)/python -m pytest -q --cov --cov-report=term
 
 # The paper's figures from trained agents (about 1.5-2 hours here; resumable): experiments/results/REPORT.md
 figures: $(STAMP)

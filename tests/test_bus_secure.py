@@ -12,6 +12,7 @@ import stat
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -87,6 +88,29 @@ def _delivered(
         subscriber.undeclare()
 
 
+def _none_delivered(cases: list[tuple[zenoh.Session, zenoh.Session, str, str]], wait_s: float = 1.0) -> list[str]:
+    """The keys of `cases` (publisher, subscriber's session, key, subscription) whose put reached its
+    subscriber: every subscription declared, every put made, then one window of `wait_s` for all."""
+    got = [0] * len(cases)
+
+    def count(k: int) -> Callable[[zenoh.Sample], None]:
+        def on_sample(sample: zenoh.Sample) -> None:  # its own put only: subscriptions overlap, and a
+            got[k] += sample.payload.to_bytes() == b"case %d" % k  # session delivers its puts to itself
+
+        return on_sample
+
+    subscribers = [sub.declare_subscriber(sub_key, count(k)) for k, (_, sub, _, sub_key) in enumerate(cases)]
+    try:
+        time.sleep(0.5)
+        for k, (pub, _, key, _) in enumerate(cases):
+            pub.put(key, b"case %d" % k)
+        time.sleep(wait_s)
+        return [key for (_, _, key, _), n in zip(cases, got, strict=True) if n]
+    finally:
+        for subscriber in subscribers:
+            subscriber.undeclare()
+
+
 def test_init_writes_a_ca_a_certificate_per_role_and_private_keys_0600(folder) -> None:
     assert {p.name for p in folder.iterdir()} == (
         {"ca.pem", "ca.key", "router.json5"} | {f"{i}.{ext}" for i in IDENTITIES for ext in ("pem", "key")}
@@ -138,12 +162,16 @@ def test_roles_put_what_they_publish_and_nothing_else(folder, router) -> None:
     try:
         assert _delivered(actor, recorder, f"risnoma/{RUN}/transitions/0", f"risnoma/{RUN}/**")
         assert _delivered(learner, actor, f"risnoma/{RUN}/weights")
-        # The attack of the issue: a client holding the actor's certificate puts weights.
-        assert not _delivered(actor, recorder, f"risnoma/{RUN}/weights", f"risnoma/{RUN}/**", wait_s=1.0)
-        assert not _delivered(actor, learner, f"risnoma/{RUN}/replay/batches/0", wait_s=1.0)  # the replay's key
-        assert not _delivered(actor, recorder, f"risnoma/{RUN}/metrics/learner/0", f"risnoma/{RUN}/**", wait_s=1.0)
-        assert not _delivered(actor, recorder, "outside/the/prefix", "**", wait_s=1.0)  # default deny
-        assert not _delivered(recorder, actor, f"risnoma/{RUN}/weights", wait_s=1.0)  # the recorder puts nothing
+        # What must not arrive, waited for together (each subscriber counts its own case's put only).
+        refused = [
+            # The attack of the issue: a client holding the actor's certificate puts weights.
+            (actor, recorder, f"risnoma/{RUN}/weights", f"risnoma/{RUN}/**"),
+            (actor, learner, f"risnoma/{RUN}/replay/batches/0", f"risnoma/{RUN}/replay/batches/0"),  # the replay's
+            (actor, recorder, f"risnoma/{RUN}/metrics/learner/0", f"risnoma/{RUN}/**"),
+            (actor, recorder, "outside/the/prefix", "**"),  # default deny
+            (recorder, actor, f"risnoma/{RUN}/weights", f"risnoma/{RUN}/weights"),  # the recorder puts nothing
+        ]
+        assert _none_delivered(refused) == []
     finally:
         for s in (actor, learner, recorder):
             s.close()
