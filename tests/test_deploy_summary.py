@@ -100,29 +100,29 @@ def _child(name: str, docs: list[dict], restarts: int = 0, tmp: Path = Path(".")
     )
 
 
+def _summary_of(tmp: Path, *children: Any) -> dict[str, Any]:
+    """`build_summary` of a run snapshot holding `children` (made by `_child`)."""
+    from risnoma.deploy.snapshot import RunSnapshot
+    from risnoma.deploy.summary import build_summary
+
+    snap = RunSnapshot(
+        run="r", out=tmp, capture=None, budget="3 min", elapsed_s=1.0, children=children, events=(), problems=()
+    )
+    return build_summary(snap)
+
+
 def test_an_actors_incarnations_are_summed_and_a_loss_is_a_problem(tmp_path: Path) -> None:
     """The summary sums each actor's status files over its restarts (sent, acknowledged, outbox
     stalls), takes what the replay stored from it, and names acknowledged transitions the replay
     never stored as a problem; duplicates dropped are counted, not lost."""
-    from risnoma.deploy.snapshot import RunSnapshot
-    from risnoma.deploy.summary import build_summary
-
     actor = [
         {"sent_transitions": 100, "acked_transitions": 100, "outbox_waits": 1, "outbox_wait_s": 3.5},
         {"sent_transitions": 50, "acked_transitions": 40, "outbox_waits": 2, "outbox_wait_s": 1.0},
     ]
     replay = [{"inserts": 130, "accepted_by_actor": {"0": 130}, "duplicates_by_actor": {"0": 2}}]
-    snap = RunSnapshot(
-        run="r",
-        out=tmp_path,
-        capture=None,
-        budget="3 min",
-        elapsed_s=1.0,
-        children=(_child("actor-0", actor, restarts=1, tmp=tmp_path), _child("replay-0", replay, tmp=tmp_path)),
-        events=(),
-        problems=(),
+    summary = _summary_of(
+        tmp_path, _child("actor-0", actor, restarts=1, tmp=tmp_path), _child("replay-0", replay, tmp=tmp_path)
     )
-    summary = build_summary(snap)
     a = summary["actors"]["0"]
     assert (a["sent"], a["acknowledged"], a["received"], a["lost"]) == (150, 140, 130, 10)
     assert (a["outbox_waits"], a["outbox_wait_s"], a["duplicates_dropped"], a["restarts"]) == (3, 4.5, 2, 1)
@@ -139,29 +139,17 @@ def test_a_batch_a_killed_actor_was_putting_counts_as_sent_only_if_the_replay_st
     """An actor writes its status before each put, the batch counted and marked unconfirmed: an
     incarnation SIGKILLed between the two leaves 128 sent, 64 of them unconfirmed. The replay's
     count settles it: stored, it was sent; not stored, it never was (and the run still adds up)."""
-    from risnoma.deploy.snapshot import RunSnapshot
-    from risnoma.deploy.summary import build_summary
-
     actor = [
         {"sent_transitions": 128, "acked_transitions": 64, "unconfirmed_transitions": 64},  # killed
         {"sent_transitions": 50, "acked_transitions": 50, "unconfirmed_transitions": 0},  # stopped
     ]
     stored = stored_of_the_killed + 50
     replay = [{"inserts": stored, "accepted_by_actor": {"0": stored}}]
-    snap = RunSnapshot(
-        run="r",
-        out=tmp_path,
-        capture=None,
-        budget="3 min",
-        elapsed_s=1.0,
-        children=(
-            _child("actor-0", actor, restarts=1, tmp=tmp_path, final=True),
-            _child("replay-0", replay, tmp=tmp_path),
-        ),
-        events=(),
-        problems=(),
+    summary = _summary_of(
+        tmp_path,
+        _child("actor-0", actor, restarts=1, tmp=tmp_path, final=True),
+        _child("replay-0", replay, tmp=tmp_path),
     )
-    summary = build_summary(snap)
     a = summary["actors"]["0"]
     assert (a["sent"], a["received"], a["lost"], a.get("killed_while_sending")) == (
         sent,
@@ -180,21 +168,10 @@ def test_a_batch_a_killed_actor_was_putting_counts_as_sent_only_if_the_replay_st
 def test_an_unconfirmed_batch_does_not_hide_more_than_itself(tmp_path: Path) -> None:
     """Only the batch being put can be settled that way: a stopped incarnation's count stands, and a
     shortfall beyond the unconfirmed batch still does not add up."""
-    from risnoma.deploy.snapshot import RunSnapshot
-    from risnoma.deploy.summary import build_summary
-
     actor = [{"sent_transitions": 192, "acked_transitions": 64, "unconfirmed_transitions": 64}]
     replay = [{"inserts": 64, "accepted_by_actor": {"0": 64}}]
     for final, sent in ((False, 128), (True, 192)):
-        snap = RunSnapshot(
-            run="r",
-            out=tmp_path,
-            capture=None,
-            budget="3 min",
-            elapsed_s=1.0,
-            children=(_child("actor-0", actor, tmp=tmp_path, final=final), _child("replay-0", replay, tmp=tmp_path)),
-            events=(),
-            problems=(),
+        summary = _summary_of(
+            tmp_path, _child("actor-0", actor, tmp=tmp_path, final=final), _child("replay-0", replay, tmp=tmp_path)
         )
-        summary = build_summary(snap)
         assert summary["actors"]["0"]["sent"] == sent and not summary["transitions"]["adds_up"], final
