@@ -10,9 +10,10 @@ $(BIN)/python:
 	$(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 
-# pip byte-compiles the installed modules one at a time (79 s of its 141 s here); compileall does it on
-# every core. They are compiled at install because this machine sets PYTHONDONTWRITEBYTECODE=1: left to
-# the first import, every process the tests start would compile torch again.
+# pip byte-compiles the installed modules one at a time; compileall does it on every core (the install
+# 103-105 s against 121-147 s, two of each, 2026-12-23). They are compiled at install because this
+# machine sets PYTHONDONTWRITEBYTECODE=1: left to the first import, every process the tests start would
+# compile torch again (a suite run that way took 807 s against 531).
 $(STAMP): $(BIN)/python pyproject.toml
 	$(BIN)/python -m pip install -q --no-compile -e '.[test,ray,tensorboard]'
 	$(BIN)/python -m compileall -qq -j 0 $$($(BIN)/python -c 'import sysconfig; print(sysconfig.get_path("purelib"))') \
