@@ -70,32 +70,16 @@ def _bus(folder: Path | None, endpoint: str, timeout: float = 5.0, **security: s
     )
 
 
-def _delivered(
-    pub: zenoh.Session, sub: zenoh.Session, key: str, sub_key: str | None = None, wait_s: float = 2.0
-) -> bool:
-    """Whether a put of `pub` on `key` reaches a subscriber of `sub` (declared on `sub_key`) within
-    `wait_s` (a delivery on loopback takes milliseconds; what must not arrive is waited for 1 s)."""
-    got: list[bytes] = []
-    subscriber = sub.declare_subscriber(sub_key or key, lambda s: got.append(s.payload.to_bytes()))
-    try:
-        time.sleep(0.5)
-        pub.put(key, b"x")
-        deadline = time.monotonic() + wait_s
-        while not got and time.monotonic() < deadline:
-            time.sleep(0.05)
-        return bool(got)
-    finally:
-        subscriber.undeclare()
-
-
-def _none_delivered(cases: list[tuple[zenoh.Session, zenoh.Session, str, str]], wait_s: float = 1.0) -> list[str]:
-    """The keys of `cases` (publisher, subscriber's session, key, subscription) whose put reached its
-    subscriber: every subscription declared, every put made, then one window of `wait_s` for all."""
+def _delivered(cases: list[tuple[zenoh.Session, zenoh.Session, str, str]], wait_s: float = 1.0) -> list[bool]:
+    """For each of `cases` (publisher, subscriber's session, key, subscription): whether its put
+    reached its subscriber. Every subscription is declared, every put made, then one window of
+    `wait_s` for all (a delivery on loopback takes milliseconds). Each case puts its own payload and
+    counts only that: subscriptions overlap, and a session delivers its own puts to itself."""
     got = [0] * len(cases)
 
     def count(k: int) -> Callable[[zenoh.Sample], None]:
-        def on_sample(sample: zenoh.Sample) -> None:  # its own put only: subscriptions overlap, and a
-            got[k] += sample.payload.to_bytes() == b"case %d" % k  # session delivers its puts to itself
+        def on_sample(sample: zenoh.Sample) -> None:
+            got[k] += sample.payload.to_bytes() == b"case %d" % k
 
         return on_sample
 
@@ -105,7 +89,7 @@ def _none_delivered(cases: list[tuple[zenoh.Session, zenoh.Session, str, str]], 
         for k, (pub, _, key, _) in enumerate(cases):
             pub.put(key, b"case %d" % k)
         time.sleep(wait_s)
-        return [key for (_, _, key, _), n in zip(cases, got, strict=True) if n]
+        return [n > 0 for n in got]
     finally:
         for subscriber in subscribers:
             subscriber.undeclare()
@@ -160,9 +144,10 @@ def test_roles_put_what_they_publish_and_nothing_else(folder, router) -> None:
     learner = open_session(_bus(folder, router), "learner")
     recorder = open_session(_bus(folder, router), "recorder")
     try:
-        assert _delivered(actor, recorder, f"risnoma/{RUN}/transitions/0", f"risnoma/{RUN}/**")
-        assert _delivered(learner, actor, f"risnoma/{RUN}/weights")
-        # What must not arrive, waited for together (each subscriber counts its own case's put only).
+        allowed = [
+            (actor, recorder, f"risnoma/{RUN}/transitions/0", f"risnoma/{RUN}/**"),
+            (learner, actor, f"risnoma/{RUN}/weights", f"risnoma/{RUN}/weights"),
+        ]
         refused = [
             # The attack of the issue: a client holding the actor's certificate puts weights.
             (actor, recorder, f"risnoma/{RUN}/weights", f"risnoma/{RUN}/**"),
@@ -171,7 +156,7 @@ def test_roles_put_what_they_publish_and_nothing_else(folder, router) -> None:
             (actor, recorder, "outside/the/prefix", "**"),  # default deny
             (recorder, actor, f"risnoma/{RUN}/weights", f"risnoma/{RUN}/weights"),  # the recorder puts nothing
         ]
-        assert _none_delivered(refused) == []
+        assert _delivered(allowed + refused) == [True] * len(allowed) + [False] * len(refused)
     finally:
         for s in (actor, learner, recorder):
             s.close()
