@@ -1,9 +1,9 @@
 """`risnoma up` as a user runs it: real processes on two cores, real Zenoh, no mocks.
 
-Three runs, each checking several things of one `up` (a run costs ~10 s of start-up and a final
+Two runs, each checking several things of one `up` (a run costs ~10-15 s of start-up and a final
 evaluation): one that must account for every transition (capture, predictor, the run folder);
-one joined by an actor started by hand; one under mutual TLS and access rules, attacked with an
-actor's certificate. The runs with faults are in tests/test_system_faults.py; the helpers that
+one under mutual TLS and access rules, joined by an actor started by hand with the actor's
+certificate and attacked with it. The runs with faults are in tests/test_system_faults.py; the helpers that
 drive a run in tests/up_harness.py.
 """
 
@@ -109,25 +109,60 @@ def test_up_accounts_for_every_transition(tmp_path):
     assert not processes_with(run), "processes left behind"
 
 
-def test_an_actor_joins_a_running_system_with_a_free_id(tmp_path):
-    """`risnoma actor` started by hand against a running `up` (as from another host): it takes the
-    free id 1 through liveliness, its Ape-X epsilon is id 1's, the replay takes all it sends, the
-    live view and the summary count it, and nothing else restarts."""
-    run = f"join{os.getpid()}"
-    port = free_port()
-    proc = up(tmp_path, run, "--actors", "1", "--minutes", "8", "--no-predictor", "--no-view", port=port)
+def test_under_secure_an_actor_joins_and_an_actor_certificate_cannot_send_weights(tmp_path):
+    """`up --secure DIR`: every role with its own certificate under the router's access rules, each
+    in its own interpreter (`--no-fork`; the other system tests fork them). `risnoma actor` started
+    by hand with the actor's certificate (as from another host) takes the free id 1 through
+    liveliness, its Ape-X epsilon is id 1's, the replay takes all it sends, the summary counts it and
+    nothing restarts. A client holding the actor's certificate puts garbage on the weights key (never
+    delivered: the actor rejects nothing) and on a transitions key (delivered, rejected and counted by
+    the replay)."""
+    from risnoma.bus.net.secure import init
+    from risnoma.bus.net.session import BusConfig, BusSecurity, open_session
+
+    certs = tmp_path / "certs"
+    init(certs)
+    run, port = f"secure{os.getpid()}", free_port()
+    capture = tmp_path / "secure.mcap"
+    proc = up(
+        tmp_path,
+        run,
+        "--actors",
+        "1",
+        "--minutes",
+        "8",
+        "--no-predictor",
+        "--no-view",
+        "--capture",
+        str(capture),
+        "--capture-exclude",
+        "replay/batches/**",
+        "--secure",
+        str(certs),
+        "--no-fork",
+        port=port,
+    )
     status = tmp_path / run / "status"
     joiner_status = tmp_path / "joiner.json"
 
     def script() -> dict:
         wait_for(proc, "batch from actor 0", lambda: counter(status, "actor-0.1", "sent_batches") > 0)
+        bus = BusConfig(connect=[f"tls/127.0.0.1:{port}"], run=run, security=BusSecurity(secure=str(certs)))
+        with open_session(bus, "actor") as session:
+            session.put(f"risnoma/{run}/weights", b"\x00forged weights\xff" * 10)
+            session.put(f"risnoma/{run}/transitions/stranger", b"\x00garbage\xff" * 10)
+            wait_for(
+                proc, "rejection of the transitions garbage", lambda: counter(status, "replay-0.1", "rejected") >= 1
+            )
         joiner = forked.run(  # `risnoma actor ...`, forked (tests/forked.py) rather than a fresh interpreter
             [
                 "actor",
                 "--config",
                 str(tmp_path / "system.toml"),
                 "--connect",
-                f"tcp/127.0.0.1:{port}",
+                f"tls/127.0.0.1:{port}",
+                "--secure",
+                str(certs),
                 "--run",
                 run,
                 "--status-file",
@@ -150,66 +185,18 @@ def test_an_actor_joins_a_running_system_with_a_free_id(tmp_path):
 
     out, summary, joined = drive(proc, run, tmp_path, script)
     assert proc.returncode == 0, out
-    assert summary["ok"], summary["problems"]
-    assert summary["actors_joined"] == ["0", "1"]
-    assert summary["external_actors"]["1"]["received"] == joined["sent_transitions"] > 0
-    assert summary["actors"]["0"]["sent"] == summary["actors"]["0"]["received"]
-    assert not any(summary["restarts"].values())
-    assert not processes_with(run), "processes left behind"
-
-
-def test_the_system_runs_under_secure_and_an_actor_certificate_cannot_send_weights(tmp_path):
-    """`up --secure DIR`: every role with its own certificate under the router's access rules, the
-    run accounts for every transition; a client holding the actor's certificate puts garbage on the
-    weights key (never delivered: the actor rejects nothing) and on a transitions key (delivered,
-    rejected and counted by the replay)."""
-    from risnoma.bus.net.secure import init
-    from risnoma.bus.net.session import BusConfig, BusSecurity, open_session
-
-    certs = tmp_path / "certs"
-    init(certs)
-    run, port = f"secure{os.getpid()}", free_port()
-    capture = tmp_path / "secure.mcap"
-    proc = up(
-        tmp_path,
-        run,
-        "--actors",
-        "1",
-        "--updates",
-        "150",
-        "--no-predictor",
-        "--no-view",
-        "--capture",
-        str(capture),
-        "--capture-exclude",
-        "replay/batches/**",
-        "--secure",
-        str(certs),
-        "--no-fork",
-        port=port,
-    )  # and each role its own interpreter (the other system tests fork them)
-    status = tmp_path / run / "status"
-
-    def script() -> None:
-        wait_for(proc, "batch from actor 0", lambda: counter(status, "actor-0.1", "sent_batches") > 0)
-        bus = BusConfig(connect=[f"tls/127.0.0.1:{port}"], run=run, security=BusSecurity(secure=str(certs)))
-        with open_session(bus, "actor") as session:
-            session.put(f"risnoma/{run}/weights", b"\x00forged weights\xff" * 10)
-            session.put(f"risnoma/{run}/transitions/stranger", b"\x00garbage\xff" * 10)
-            wait_for(
-                proc, "rejection of the transitions garbage", lambda: counter(status, "replay-0.1", "rejected") >= 1
-            )
-
-    out, summary, _ = drive(proc, run, tmp_path, script, interrupt=False)  # it ends at --updates 150
-    assert proc.returncode == 0, out
     assert summary["ok"] and summary["transitions"]["adds_up"], summary["problems"]
     assert json.loads((tmp_path / run / "run.json").read_text())["router"] == f"tls/127.0.0.1:{port}"
     actor = summary["actors"]["0"]
     assert actor["sent"] > 0 and actor["sent"] == actor["received"] and len(actor["weights_versions"]) >= 2, actor
+    assert summary["actors_joined"] == ["0", "1"]
+    assert summary["external_actors"]["1"]["received"] == joined["sent_transitions"] > 0
+    assert not any(summary["restarts"].values()), summary["restarts"]
     assert counter(status, "actor-0.1", "weights_rejected") == 0  # the forged put never reached it
     assert summary["transitions"]["rejected_messages"] == 1
     assert "fork-server" not in summary["pss_mb"] and summary["pss_mb"]["actor-0"] > 300  # a torch of its own
     topics = assert_capture_sound(capture)  # the recorder read everything under its certificate
-    assert f"risnoma/{run}/weights" in topics and f"risnoma/{run}/transitions/0" in topics
+    for key in ("weights", "transitions/0", "transitions/1"):
+        assert f"risnoma/{run}/{key}" in topics, (key, sorted(topics))
     assert_stopped_cleanly(summary)
     assert not processes_with(run), "processes left behind"
