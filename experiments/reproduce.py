@@ -52,6 +52,8 @@ class Profile:
     up_budget: tuple[str, ...]
     up_actors: int = 2
     up_estimate_s: float = 240.0
+    schemes: tuple[str, ...] = SCHEMES
+    """schemes of the planner tables and figures (every one but in the smoke profile)"""
 
 
 PROFILES = {
@@ -70,6 +72,8 @@ PROFILES = {
         up_budget=("--updates", "60", "--no-predictor"),
         up_actors=1,
         up_estimate_s=60,
+        # the four schemes the path-length figure and the RIS gain read (planner points 22 -> 12)
+        schemes=("RIS-NOMA", "RIS-OMA", "Without-RIS-NOMA", "Without-RIS-OMA"),
     ),
     "quick": Profile(
         "quick",
@@ -246,7 +250,7 @@ def plan_points(profile: Profile) -> list[Point]:
                         estimate_s=profile.frames * per_frame + 10,
                     )
                 )
-    for scheme in SCHEMES:
+    for scheme in profile.schemes:
         for k in profile.elements:
             pts.append(
                 Point(

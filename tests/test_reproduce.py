@@ -6,6 +6,7 @@ from __future__ import annotations
 import io
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -108,6 +109,7 @@ def test_smoke_reproduction_stops_resumes_and_reports(tmp_path) -> None:
         assert section in report, section
     assert "Missing points" not in report
     assert "6.44 dB" in report and "618" in report
+    assert re.search(r"Largest gain of RIS-NOMA over Without-RIS-OMA: rate-aware -?\d+\.\d\d dB", report)
     # The learned point went through the real system: `up` ran, stopped cleanly, and its agent was evaluated.
     up = json.loads(next((out / "points").glob("up_*.json")).read_text())
     summary = json.loads((out / "runs" / up["id"] / "summary.json").read_text())
@@ -175,10 +177,10 @@ def test_a_training_point_run_again_starts_its_curve_afresh(tmp_path) -> None:
     from risnoma.policy.room_config import RoomConfig
 
     (tmp_path / "candidates.json").write_text(json.dumps({"sets": endpoint_sets(RoomConfig(), 2, seed=1).tolist()}))
-    point = Point("train", {"algo": "dqn", "scheme": "RIS-NOMA", "elements": 10, "seed": 0, "frames": 2500, "sets": 1})
+    point = Point("train", {"algo": "dqn", "scheme": "RIS-NOMA", "elements": 10, "seed": 0, "frames": 1500, "sets": 1})
     first = run_point(point, tmp_path)["result"]["curve"]["episode"]
     again = run_point(point, tmp_path)["result"]["curve"]["episode"]
-    assert first == again == list(range(1, len(first) + 1)) and first
+    assert first == again == list(range(1, len(first) + 1)) and first  # 1,500 frames: its first episode
 
 
 def test_a_learned_point_is_not_read_back_under_other_default_settings(tmp_path, monkeypatch) -> None:
