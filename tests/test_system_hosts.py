@@ -98,7 +98,11 @@ def _replay_once_it_has(tmp_path: Path, transitions: int) -> dict:
         time.sleep(0.3)
 
 
-def test_actor_on_another_host_fills_the_replay(two_hosts, tmp_path):
+def test_an_actor_host_runs_an_actor_and_a_forked_pair_and_each_fills_the_replay(two_hosts, tmp_path):
+    """On the actor host at once: `risnoma actor` (its own interpreter) and `risnoma actors --count 2`
+    (both forked from one fork server there). Each of the three takes a free id of its own through
+    the router, every transition reaches the replay on the other host, each stops cleanly, the
+    pair's memory is reported."""
     host_a, host_b = two_hosts
     procs = []
     try:
@@ -113,24 +117,6 @@ def test_actor_on_another_host_fills_the_replay(two_hosts, tmp_path):
             log=tmp_path / "actor.log",
         )
         procs.append(actor)
-        assert actor.wait(180) == 0, (tmp_path / "actor.log").read_text()
-        sent = json.loads((tmp_path / "actor.json").read_text())["counters"]["sent_transitions"]
-        assert sent == 160
-        replay = _replay_once_it_has(tmp_path, sent)
-        assert replay["accepted_by_actor"] == {"0": sent}
-        assert replay["rejected"] == 0
-    finally:
-        for p in reversed(procs):
-            stop_process(p, timeout=30)
-
-
-def test_an_actor_host_forks_its_actors_and_each_fills_the_replay(two_hosts, tmp_path):
-    """`risnoma actors --count 2` on the actor host: both forked from one fork server there, each
-    with a free id, every transition in the replay, a clean stop, memory reported."""
-    host_a, host_b = two_hosts
-    procs = []
-    try:
-        _router_and_replay(host_a, tmp_path, procs)
         actors = _start(
             host_b,
             "actors",
@@ -143,15 +129,19 @@ def test_an_actor_host_forks_its_actors_and_each_fills_the_replay(two_hosts, tmp
             log=tmp_path / "actors.log",
         )
         procs.append(actors)
+        assert actor.wait(180) == 0, (tmp_path / "actor.log").read_text()
         assert actors.wait(240) == 0, (tmp_path / "actors.log").read_text()
+        sent = json.loads((tmp_path / "actor.json").read_text())["counters"]["sent_transitions"]
+        assert sent == 160
         summary = json.loads((tmp_path / "actors" / "summary.json").read_text())
         assert summary["ok"] and summary["problems"] == [], summary
-        assert sorted(i for row in summary["actors"] for i in row["ids"]) == ["0", "1"]  # free ids, one each
+        pair = sorted(i for row in summary["actors"] for i in row["ids"])
+        assert len(pair) == 2 and set(pair) < {"0", "1", "2"}, pair  # free ids, one each
         assert [row["sent"] for row in summary["actors"]] == [160, 160]
         assert all(row["stop"]["clean"] for row in summary["actors"]), summary["actors"]
         assert {"actor-0", "actor-1", "fork-server"} <= set(summary["pss_mb"]), summary["pss_mb"]
-        replay = _replay_once_it_has(tmp_path, 320)
-        assert replay["accepted_by_actor"] == {"0": 160, "1": 160}
+        replay = _replay_once_it_has(tmp_path, 480)
+        assert replay["accepted_by_actor"] == {"0": 160, "1": 160, "2": 160}  # the lone actor took the third id
         assert replay["rejected"] == 0
     finally:
         for p in reversed(procs):
