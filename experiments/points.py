@@ -132,18 +132,23 @@ def run_candidates(p: dict[str, Any], out: Path, log: Path) -> dict[str, Any]:
 
 
 def run_prediction(p: dict[str, Any], out: Path, log: Path) -> dict[str, Any]:
-    """RMSE of every predictor model for one generator and N, averaged over `seeds`."""
+    """RMSE of every predictor model for one generator and N, averaged over `seeds` (with `arima`: that
+    one ARIMA order instead of the search)."""
     import logging
 
     from rich.console import Console
 
+    from risnoma.predictor.arima import ARIMAConfig
+    from risnoma.predictor.model import ModelConfig
     from risnoma.predictor.report import ReportConfig, run_report
 
     logging.getLogger("predictor.model").setLevel(logging.ERROR)
-    rows = run_report(
-        ReportConfig(n=(p["n"],), generator=p["generator"], seeds=p["seeds"]), Console(file=open(os.devnull, "w"))
-    )
-    return rows[0]
+    model = ModelConfig()
+    if "arima" in p:  # one order, no search (the smoke profile)
+        a, d, q = p["arima"]
+        model = ModelConfig(arima=ARIMAConfig(p=(a,), d=(d,), q=(q,)))
+    cfg = ReportConfig(n=(p["n"],), generator=p["generator"], seeds=p["seeds"], model=model)
+    return run_report(cfg, Console(file=open(os.devnull, "w")))[0]
 
 
 def run_planners(p: dict[str, Any], out: Path, log: Path) -> dict[str, Any]:

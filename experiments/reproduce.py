@@ -53,6 +53,8 @@ class Profile:
     up_actors: int = 2
     up_estimate_s: float = 240.0
     schemes: tuple[str, ...] = SCHEMES
+    prediction_arima: tuple[int, int, int] | None = None
+    """a fixed ARIMA order (p, d, q) for the prediction points instead of the AIC search over the grid"""
     """schemes of the planner tables and figures (every one but in the smoke profile)"""
 
 
@@ -61,6 +63,7 @@ PROFILES = {
         "smoke",
         prediction_n=(20,),
         prediction_seeds=1,
+        prediction_arima=(1, 0, 0),  # no order search: 0.6 s against 9.4 s
         generators=("drift",),
         candidates_flags=("--n", "20", "--epochs", "5", "--p", "1", "--d", "0", "--q", "0"),  # no ARIMA order search
         eval_sets=2,
@@ -208,7 +211,12 @@ def plan_points(profile: Profile) -> list[Point]:
             pts.append(
                 Point(
                     "prediction",
-                    {"generator": g, "n": n, "seeds": profile.prediction_seeds},
+                    {
+                        "generator": g,
+                        "n": n,
+                        "seeds": profile.prediction_seeds,
+                        **({"arima": list(profile.prediction_arima)} if profile.prediction_arima else {}),
+                    },
                     estimate_s=8.0 * profile.prediction_seeds * n / 70,
                 )
             )
