@@ -53,9 +53,9 @@ class Profile:
     up_actors: int = 2
     up_estimate_s: float = 240.0
     schemes: tuple[str, ...] = SCHEMES
+    """schemes of the planner tables and figures (every one but in the smoke profile)"""
     prediction_arima: tuple[int, int, int] | None = None
     """a fixed ARIMA order (p, d, q) for the prediction points instead of the AIC search over the grid"""
-    """schemes of the planner tables and figures (every one but in the smoke profile)"""
 
 
 PROFILES = {
