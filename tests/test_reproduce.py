@@ -180,7 +180,7 @@ def test_a_training_point_run_again_starts_its_curve_afresh(tmp_path) -> None:
     point = Point("train", {"algo": "dqn", "scheme": "RIS-NOMA", "elements": 10, "seed": 0, "frames": 1500, "sets": 1})
     first = run_point(point, tmp_path)["result"]["curve"]["episode"]
     again = run_point(point, tmp_path)["result"]["curve"]["episode"]
-    assert first == again == list(range(1, len(first) + 1)) and first  # 1,500 frames: its first episode
+    assert first == again == list(range(1, len(first) + 1)) and first  # 1,500 frames: a short curve
 
 
 def test_a_learned_point_is_not_read_back_under_other_default_settings(tmp_path, monkeypatch) -> None:

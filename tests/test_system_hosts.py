@@ -131,17 +131,17 @@ def test_an_actor_host_runs_an_actor_and_a_forked_pair_and_each_fills_the_replay
         procs.append(actors)
         assert actor.wait(180) == 0, (tmp_path / "actor.log").read_text()
         assert actors.wait(240) == 0, (tmp_path / "actors.log").read_text()
-        sent = json.loads((tmp_path / "actor.json").read_text())["counters"]["sent_transitions"]
-        assert sent == 160
+        lone = json.loads((tmp_path / "actor.json").read_text())
+        assert lone["counters"]["sent_transitions"] == 160
         summary = json.loads((tmp_path / "actors" / "summary.json").read_text())
         assert summary["ok"] and summary["problems"] == [], summary
-        pair = sorted(i for row in summary["actors"] for i in row["ids"])
-        assert len(pair) == 2 and set(pair) < {"0", "1", "2"}, pair  # free ids, one each
+        pair = [i for row in summary["actors"] for i in row["ids"]]
+        assert sorted([*pair, lone["id"]]) == ["0", "1", "2"], (pair, lone["id"])  # a free id each, whoever won which
         assert [row["sent"] for row in summary["actors"]] == [160, 160]
         assert all(row["stop"]["clean"] for row in summary["actors"]), summary["actors"]
         assert {"actor-0", "actor-1", "fork-server"} <= set(summary["pss_mb"]), summary["pss_mb"]
         replay = _replay_once_it_has(tmp_path, 480)
-        assert replay["accepted_by_actor"] == {"0": 160, "1": 160, "2": 160}  # the lone actor took the third id
+        assert replay["accepted_by_actor"] == {"0": 160, "1": 160, "2": 160}
         assert replay["rejected"] == 0
     finally:
         for p in reversed(procs):

@@ -181,6 +181,8 @@ def test_under_secure_an_actor_joins_and_an_actor_certificate_cannot_send_weight
             "the joiner's transitions in the replay",
             lambda: accepted(status, "replay-0.1", "1") >= joined["sent_transitions"],
         )
+        # Three weights versions at least (one per 10 updates) before Ctrl-C: the actor must follow them.
+        wait_for(proc, "30 learner updates", lambda: counter(status, "learner-0.1", "updates") >= 30)
         return joined
 
     out, summary, joined = drive(proc, run, tmp_path, script)

@@ -287,15 +287,15 @@ def sum_rate_section(rep: Report) -> None:
                 all(b >= a for a, b in pairwise(ra)),
             )
         )
-        order_ok = [
+        order_ok = [  # over the schemes planned (the smoke profile plans four)
             value("RIS-NOMA", k, "rate-aware") >= value(s, k, "rate-aware")
             for k in ks
             for s in SCHEMES
-            if s != "RIS-NOMA"
+            if s != "RIS-NOMA" and math.isfinite(value(s, k, "rate-aware"))
         ]
         verdicts.append(
             (
-                "RIS-NOMA beats the seven other schemes (rate-aware)",
+                "RIS-NOMA beats the other schemes (rate-aware)",
                 "yes",
                 f"{sum(order_ok)}/{len(order_ok)} comparisons",
                 all(order_ok),
