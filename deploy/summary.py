@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from collections import Counter
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -59,6 +60,11 @@ def build_summary(
         }
     replay, learner = snap.child("replay-0"), snap.child("learner-0")
     rc = replay.counters if replay else {}
+    # What each replay incarnation rejected is its own (never logged, nothing to replay): summed over
+    # restarts, as the actors' counters are. Its inserts and buffer are rebuilt from the log instead.
+    rejected_by_source: Counter[str] = Counter()
+    for d in replay.docs if replay else ():
+        rejected_by_source.update(d.get("counters", {}).get("rejected_by_source", {}))
     accepted = rc.get("accepted_by_actor", {})
     duplicates = rc.get("duplicates_by_actor", {})
     for ident, a in actors.items():
@@ -113,8 +119,8 @@ def build_summary(
         "transitions": {
             "sent": sent,
             "received": rc.get("inserts", 0),  # from every actor, external ones too
-            "rejected_messages": rc.get("rejected", 0),
-            "rejected_by_source": rc.get("rejected_by_source", {}),
+            "rejected_messages": sum(d.get("counters", {}).get("rejected", 0) for d in replay.docs) if replay else 0,
+            "rejected_by_source": dict(rejected_by_source),
             "stored": rc.get("size", 0),
             "sampled": rc.get("samples", 0),
             "adds_up": all(a["sent"] == a["received"] for a in actors.values()),  # up's own actors

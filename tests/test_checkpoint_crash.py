@@ -111,6 +111,7 @@ def test_a_replay_killed_at_any_step_of_a_checkpoint_keeps_every_acknowledged_tr
         again.replay_log()
         assert _acknowledged(again) == acked, f"killed after {step!r}"
         assert len(again.buffer) == 10 * BATCH, f"killed after {step!r}: {len(again.buffer)} transitions"
+        assert again.counters["inserts"] == 10 * BATCH  # from the checkpoint and the log: each counted once
         _feed(again, range(10, 12))  # and it goes on: a checkpoint over what the crash left
         again.checkpoint()
         assert again.log is not None
@@ -119,6 +120,7 @@ def test_a_replay_killed_at_any_step_of_a_checkpoint_keeps_every_acknowledged_tr
         third.restore()
         third.replay_log()
         assert len(third.buffer) == 12 * BATCH and _acknowledged(third) == [[0, 11]], f"killed after {step!r}"
+        assert third.counters["inserts"] == 12 * BATCH
         assert third.log is not None
         third.log.close()
 

@@ -175,3 +175,22 @@ def test_an_unconfirmed_batch_does_not_hide_more_than_itself(tmp_path: Path) -> 
             tmp_path, _child("actor-0", actor, tmp=tmp_path, final=final), _child("replay-0", replay, tmp=tmp_path)
         )
         assert summary["actors"]["0"]["sent"] == sent and not summary["transitions"]["adds_up"], final
+
+
+def test_what_each_replay_incarnation_rejected_is_summed_and_its_buffer_is_the_newest(tmp_path: Path) -> None:
+    """A restarted replay rebuilds its buffer and inserts from its log, but what it rejected (never
+    logged) is each incarnation's own: the summary sums the rejections over restarts and takes
+    the stored and received counts from the newest incarnation alone."""
+    replay = [
+        {"inserts": 500, "size": 500, "rejected": 2, "rejected_by_source": {"risnoma/r/transitions/x": 2}},
+        {
+            "inserts": 900,  # the 500 replayed from the log, and 400 since
+            "size": 900,
+            "rejected": 3,
+            "rejected_by_source": {"risnoma/r/transitions/x": 1, "risnoma/r/replay/demand/y": 2},
+        },
+    ]
+    t = _summary_of(tmp_path, _child("replay-0", replay, restarts=1, tmp=tmp_path))["transitions"]
+    assert t["rejected_messages"] == 5
+    assert t["rejected_by_source"] == {"risnoma/r/transitions/x": 3, "risnoma/r/replay/demand/y": 2}
+    assert (t["received"], t["stored"]) == (900, 900)

@@ -1,8 +1,8 @@
 """`risnoma up` under faults: real processes on two cores, real Zenoh, no mocks.
 
-Two runs: one whose computing roles are killed one after another while a stranger publishes
-garbage; one whose replay (twice) and router are killed. Each must go on, lose nothing
-acknowledged, name every restart and stop cleanly on Ctrl-C (helpers: tests/up_harness.py).
+One run whose roles are killed one after another, every kind of role once (the replay twice), while
+a stranger publishes garbage: it must go on, lose nothing acknowledged, name every restart and stop
+cleanly on Ctrl-C (helpers: tests/up_harness.py).
 """
 
 from __future__ import annotations
@@ -31,19 +31,25 @@ from risnoma.bus.wire.messages import RunDims
 pytestmark = [pytest.mark.timeout(600), pytest.mark.xdist_group("system")]
 
 
-def test_roles_killed_and_a_stranger_the_run_goes_on(tmp_path):
-    """One run, the roles that compute killed one after another and a stranger on the bus:
-    - actor 1 SIGKILLed: `up` restarts it and it sends again; the replay keeps serving;
-    - a stranger publishes garbage and a wrongly shaped batch on a transitions key: rejected, counted;
-    - the recorder, the predictor and the learner SIGKILLed: each restarted, the learner resumes
-      from its checkpoint and trains on, the cut capture part keeps a readable prefix and the next
-      part is a complete file;
-    then Ctrl-C stops every role cleanly; every restart is named and makes it a failed run (exit 1)."""
+def test_every_role_killed_and_a_stranger_the_run_goes_on_and_loses_nothing_acknowledged(tmp_path):
+    """One run, at least once through the whole system, its roles SIGKILLed one after another:
+    - actor 1: `up` restarts it and it sends again; a stranger publishes garbage and a wrongly shaped
+      batch on a transitions key: rejected, counted;
+    - the replay twice: restarted each time from its checkpoint and log, the actors re-send what it
+      had not acknowledged;
+    - the router (every byte goes through it): restarted on the same endpoint, every role's client
+      session reconnects by itself, the learner trains on;
+    - the recorder, the predictor and the learner: each restarted, the learner resumes from its
+      checkpoint and trains on, the cut capture part keeps a readable prefix and the next part is a
+      complete file;
+    then Ctrl-C stops every role cleanly. Every transition sent is stored exactly once and none
+    acknowledged is lost (actor 0, never killed, restarted by none of the other kills: sent ==
+    received == acknowledged); every restart is named and makes it a failed run (exit 1)."""
     import zenoh
 
     from risnoma.bus.capture.reading import Capture
 
-    run, port = f"roles{os.getpid()}", free_port()
+    run, port = f"faults{os.getpid()}", free_port()
     capture = tmp_path / "k.mcap"
     proc = up(
         tmp_path,
@@ -62,6 +68,17 @@ def test_roles_killed_and_a_stranger_the_run_goes_on(tmp_path):
     )
     status = tmp_path / run / "status"
 
+    def router_pids() -> list[int]:  # the router's command line names its endpoint after --listen, not the run
+        listen = f"--listen tcp/127.0.0.1:{port}".encode()
+        found = []
+        for pid in processes_with(f"127.0.0.1:{port}"):
+            try:
+                if listen in Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" "):
+                    found.append(pid)
+            except OSError:
+                pass
+        return found
+
     def script() -> int:
         # An actor killed, a stranger's garbage.
         wait_for(proc, "batch from actor 1", lambda: counter(status, "actor-1.1", "sent_batches") > 0)
@@ -78,8 +95,41 @@ def test_roles_killed_and_a_stranger_the_run_goes_on(tmp_path):
         wait_for(
             proc, "updates after the kill", lambda: counter(status, "learner-0.1", "updates") >= updates_at_kill + 50
         )
-        # The recorder, the predictor and the learner killed.
-        wait_for(proc, "learner updates", lambda: counter(status, "learner-0.1", "updates") > 100)
+        # The replay, twice.
+        for k in (1, 2):  # the second storing what the actors sent it, beyond what it read back from the log
+            least = 500 if k == 1 else counter(status, "replay-0.1", "inserts") + 300
+            wait_for(
+                proc,
+                f"replay incarnation {k} storing",
+                lambda k=k, least=least: counter(status, f"replay-0.{k}", "inserts") > least,
+            )
+            os.kill(read_status(status / f"replay-0.{k}.json")["pid"], signal.SIGKILL)
+        wait_for(
+            proc,
+            "the third replay storing",
+            lambda: (
+                counter(status, "replay-0.3", "log_replayed") > 0
+                and counter(status, "replay-0.3", "inserts") > counter(status, "replay-0.2", "inserts") + 300
+            ),
+        )
+        updates = counter(status, "learner-0.1", "updates")
+        wait_for(proc, "updates after the kills", lambda: counter(status, "learner-0.1", "updates") >= updates + 30)
+        # The router.
+        pids = router_pids()
+        assert len(pids) == 1, pids
+        os.kill(pids[0], signal.SIGKILL)
+        actors = ("actor-0.1", "actor-1.2")
+        sent = {a: counter(status, a, "sent_transitions") for a in actors}
+        updates = counter(status, "learner-0.1", "updates")
+        wait_for(proc, "a new router", lambda: (p := router_pids()) and p[0] != pids[0], timeout=60)
+        for a in actors:
+            wait_for(
+                proc,
+                f"{a}'s transitions acknowledged after the restart",
+                lambda a=a: counter(status, a, "acked_transitions") > sent[a] + 320,  # 5 batches
+            )
+        wait_for(proc, "updates after the restart", lambda: counter(status, "learner-0.1", "updates") >= updates + 50)
+        # The recorder, the predictor and the learner.
         wait_for(proc, "a capture of some size", lambda: capture.exists() and capture.stat().st_size > 1_000_000)
         for pid in command_pids(run, b"record") + command_pids(run, b"predictor"):
             os.kill(pid, signal.SIGKILL)
@@ -100,12 +150,22 @@ def test_roles_killed_and_a_stranger_the_run_goes_on(tmp_path):
     # Restarted roles make a failed run: exit 1, and the summary says which and why.
     assert proc.returncode == 1, out
     assert "FAILED RUN" in out and "actor-1 crashed (killed by SIGKILL)" in out, out
+    assert "replay-0 crashed (killed by SIGKILL)" in out and "router-0 crashed (killed by SIGKILL)" in out, out
     assert not summary["ok"]
-    crashed = {p.split(" crashed")[0] for p in summary["problems"]}
-    assert crashed == {"actor-1", "recorder-0", "learner-0", "predictor-0"}, summary["problems"]
+    killed = {"actor-1", "replay-0", "router-0", "recorder-0", "predictor-0", "learner-0"}
+    assert {p.split(" crashed")[0] for p in summary["problems"]} == killed, summary["problems"]
     assert all("crashed (killed by SIGKILL)" in p for p in summary["problems"]), summary["problems"]
+    # Exactly the roles killed were restarted, each once for each kill.
+    assert {role: n for role, n in summary["restarts"].items() if n} == {
+        **dict.fromkeys(killed - {"replay-0"}, 1),
+        "replay-0": 2,
+    }, summary["restarts"]
     assert_stopped_cleanly(summary)  # Ctrl-C stopped every role cleanly
-    assert summary["actors"]["1"]["restarts"] >= 1
+    never_killed = summary["actors"]["0"]
+    assert never_killed["sent"] > 0 and never_killed["sent"] == never_killed["received"] == never_killed["acknowledged"]
+    assert never_killed["lost"] == 0 and never_killed["restarts"] == 0, never_killed
+    assert summary["actors"]["1"]["restarts"] == 1 and summary["actors"]["1"]["lost"] == 0, summary["actors"]["1"]
+    assert sum(a["resent_batches"] for a in summary["actors"].values()) > 0  # to the restarted replays
     assert summary["transitions"]["rejected_messages"] >= 2
     assert summary["learner"]["updates"] >= updates_at_kill + 50  # the replay kept serving
     assert summary["transitions"]["stored"] == min(summary["transitions"]["received"], 20000)
@@ -114,75 +174,4 @@ def test_roles_killed_and_a_stranger_the_run_goes_on(tmp_path):
     cut = Capture(capture)
     assert sum(1 for _ in cut.records()) > 10 and cut.truncated  # all but its last chunk
     assert_capture_sound(capture.with_name("k.2.mcap"))
-    assert not processes_with(run), "processes left behind"
-
-
-def test_replay_and_router_killed_nothing_acknowledged_is_lost(tmp_path):
-    """At least once through the whole system, one run:
-    - the replay SIGKILLed twice (no checkpoint since the start), restarted by `up` each time from
-      its log; the actors re-send what it had not acknowledged;
-    - then the router SIGKILLed (every byte goes through it): `up` restarts it on the same
-      endpoint, every role's client session reconnects by itself, the learner trains on.
-    Every transition sent is stored exactly once, none acknowledged is lost, no actor restarts; the
-    run reports exactly those crashes (exit 1)."""
-    run, port = f"alo{os.getpid()}", free_port()
-    proc = up(tmp_path, run, "--actors", "2", "--minutes", "8", "--no-predictor", "--no-view", port=port)
-    status = tmp_path / run / "status"
-
-    def router_pids() -> list[int]:  # the router's command line names its endpoint after --listen, not the run
-        listen = f"--listen tcp/127.0.0.1:{port}".encode()
-        found = []
-        for pid in processes_with(f"127.0.0.1:{port}"):
-            try:
-                if listen in Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" "):
-                    found.append(pid)
-            except OSError:
-                pass
-        return found
-
-    def script() -> None:
-        for k in (1, 2):
-            wait_for(
-                proc, f"replay incarnation {k} storing", lambda k=k: counter(status, f"replay-0.{k}", "inserts") > 500
-            )
-            os.kill(read_status(status / f"replay-0.{k}.json")["pid"], signal.SIGKILL)
-        wait_for(
-            proc,
-            "the third replay storing",
-            lambda: (
-                counter(status, "replay-0.3", "log_replayed") > 0
-                and counter(status, "replay-0.3", "inserts") > counter(status, "replay-0.2", "inserts") + 300
-            ),
-        )
-        updates = counter(status, "learner-0.1", "updates")
-        wait_for(proc, "updates after the kills", lambda: counter(status, "learner-0.1", "updates") >= updates + 30)
-        # The router.
-        pids = router_pids()
-        assert len(pids) == 1, pids
-        os.kill(pids[0], signal.SIGKILL)
-        sent = {i: counter(status, f"actor-{i}.1", "sent_transitions") for i in (0, 1)}
-        updates = counter(status, "learner-0.1", "updates")
-        wait_for(proc, "a new router", lambda: (p := router_pids()) and p[0] != pids[0], timeout=60)
-        for i in (0, 1):
-            wait_for(
-                proc,
-                f"actor {i}'s transitions acknowledged after the restart",
-                lambda i=i: counter(status, f"actor-{i}.1", "acked_transitions") > sent[i] + 320,  # 5 batches
-            )
-        wait_for(proc, "updates after the restart", lambda: counter(status, "learner-0.1", "updates") >= updates + 50)
-
-    out, summary, _ = drive(proc, run, tmp_path, script)
-    assert proc.returncode == 1, out
-    assert "replay-0 crashed (killed by SIGKILL)" in out and "router-0 crashed (killed by SIGKILL)" in out, out
-    crashed = [p.split(" crashed")[0] for p in summary["problems"]]
-    assert sorted(set(crashed)) == ["replay-0", "router-0"], summary["problems"]
-    assert all("crashed (killed by SIGKILL)" in p for p in summary["problems"]), summary["problems"]
-    restarted = {role for role, n in summary["restarts"].items() if n}
-    assert restarted == {"replay-0", "router-0"}, summary["restarts"]
-    for ident, actor in summary["actors"].items():
-        assert actor["sent"] > 0 and actor["sent"] == actor["received"] == actor["acknowledged"], (ident, actor)
-        assert actor["lost"] == 0 and actor["restarts"] == 0, (ident, actor)
-    assert summary["transitions"]["lost"] == 0 and summary["transitions"]["adds_up"]
-    assert sum(a["resent_batches"] for a in summary["actors"].values()) > 0
-    assert_stopped_cleanly(summary)
     assert not processes_with(run), "processes left behind"
