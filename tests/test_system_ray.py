@@ -174,7 +174,7 @@ def test_up_places_actors_on_the_second_node_and_leaves_nothing_running(two_node
         "--actors",
         "2",
         "--updates",
-        "150",
+        "300",  # past the replay's error buffer: the actors pace the learner, so each acts with several versions
         "--no-predictor",
         "--no-view",
         port=free_port(),
@@ -194,7 +194,7 @@ def test_up_places_actors_on_the_second_node_and_leaves_nothing_running(two_node
         assert a["sent"] == a["received"] > 0, (ident, a)
         assert len(a["weights_versions"]) >= 2, (ident, a["weights_versions"])  # it followed the learner
     assert summary["transitions"]["adds_up"]
-    assert summary["learner"]["updates"] >= 150
+    assert summary["learner"]["updates"] >= 300
     # Logs and status files came back into the run folder from the node the role ran on.
     assert "acting with weights version" in (out / "logs" / "actor-1.log").read_text()
     assert (out / "status" / "actor-1.1.json").exists()

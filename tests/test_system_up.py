@@ -41,7 +41,7 @@ def test_up_accounts_for_every_transition(tmp_path):
         "--actors",
         "2",
         "--updates",
-        "150",
+        "300",  # past the replay's error buffer (~140 updates on 320 transitions): the actors pace the learner
         "--capture",
         str(capture),
         "--predictor-flags=--n 20 --p 1 --d 0 --q 0 --epochs 10",
@@ -57,7 +57,7 @@ def test_up_accounts_for_every_transition(tmp_path):
     assert t["received"] == sum(a["sent"] for a in summary["actors"].values())
     assert t["rejected_messages"] == 0
     budget = summary["budget"]  # counted from when both actors were producing
-    assert budget["at_start"]["sent"] > 0 and budget["at_end"]["updates"] - budget["at_start"]["updates"] >= 150
+    assert budget["at_start"]["sent"] > 0 and budget["at_end"]["updates"] - budget["at_start"]["updates"] >= 300
     assert summary["final_evaluation"] is not None and summary["trajectory_figure"]
     # The run folder traces what made it, and the learner's curves survive the run.
     record = json.loads((tmp_path / run / "run.json").read_text())
