@@ -95,10 +95,11 @@ class ReplayStore:
         if limiter:
             self.limiter.load_state(limiter)
         self.held.load(extra.get("held", {}))
-        self.accepted_by_actor.update({str(k): int(v) for k, v in extra.get("accepted_by_actor", {}).items()})
+        accepted = {str(k): int(v) for k, v in extra.get("accepted_by_actor", {}).items()}
+        self.accepted_by_actor.update(accepted)
         self.duplicates.update({str(k): int(v) for k, v in extra.get("duplicates", {}).items()})
         # what the checkpoint holds was inserted before: counted, as the log's records replayed are
-        self.counters["inserts"] += sum(self.accepted_by_actor.values())
+        self.counters["inserts"] += sum(accepted.values())
         self.restored = len(self.buffer)
         log.info(
             "restored %d transitions from %s (limiter: %d inserted, %d sampled; %d batches sampled)",

@@ -28,7 +28,7 @@ from risnoma.bus.testing import free_port, plain_zenoh_config, transition_batch
 from risnoma.bus.wire.codec import encode
 from risnoma.bus.wire.messages import RunDims
 
-pytestmark = [pytest.mark.timeout(600), pytest.mark.xdist_group("system")]
+pytestmark = [pytest.mark.timeout(900), pytest.mark.xdist_group("system")]
 
 
 def test_every_role_killed_and_a_stranger_the_run_goes_on_and_loses_nothing_acknowledged(tmp_path):
@@ -57,7 +57,7 @@ def test_every_role_killed_and_a_stranger_the_run_goes_on_and_loses_nothing_ackn
         "--actors",
         "2",
         "--minutes",
-        "8",
+        "15",  # a cap only: the script's waits end the run (Ctrl-C), in 40-110 s here
         "--capture",
         str(capture),
         "--capture-exclude",

@@ -102,8 +102,11 @@ def wait_for(proc: subprocess.Popen, what: str, cond, timeout: float = 240) -> N
 
 def command_pids(run: str, command: bytes) -> list[int]:
     """Processes of `run` whose command is `command` (recorder and predictor keep no status file)."""
-    return [
-        pid
-        for pid in processes_with(run)
-        if command in Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").split()[2:4]
-    ]
+    found = []
+    for pid in processes_with(run):
+        try:  # it may have exited since it was listed
+            if command in Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").split()[2:4]:
+                found.append(pid)
+        except OSError:
+            pass
+    return found
