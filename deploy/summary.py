@@ -62,9 +62,10 @@ def build_summary(
     rc = replay.counters if replay else {}
     # What each replay incarnation rejected is its own (never logged, nothing to replay): summed over
     # restarts, as the actors' counters are. Its inserts and buffer are rebuilt from the log instead.
+    replay_counters = [d.get("counters", {}) for d in replay.docs] if replay else []
     rejected_by_source: Counter[str] = Counter()
-    for d in replay.docs if replay else ():
-        rejected_by_source.update(d.get("counters", {}).get("rejected_by_source", {}))
+    for c in replay_counters:
+        rejected_by_source.update(c.get("rejected_by_source", {}))
     accepted = rc.get("accepted_by_actor", {})
     duplicates = rc.get("duplicates_by_actor", {})
     for ident, a in actors.items():
@@ -119,7 +120,7 @@ def build_summary(
         "transitions": {
             "sent": sent,
             "received": rc.get("inserts", 0),  # from every actor, external ones too
-            "rejected_messages": sum(d.get("counters", {}).get("rejected", 0) for d in replay.docs) if replay else 0,
+            "rejected_messages": sum(c.get("rejected", 0) for c in replay_counters),
             "rejected_by_source": dict(rejected_by_source),
             "stored": rc.get("size", 0),
             "sampled": rc.get("samples", 0),

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import os
 import signal
-from pathlib import Path
 
 import pytest
 from up_harness import (
@@ -69,15 +68,7 @@ def test_every_role_killed_and_a_stranger_the_run_goes_on_and_loses_nothing_ackn
     status = tmp_path / run / "status"
 
     def router_pids() -> list[int]:  # the router's command line names its endpoint after --listen, not the run
-        listen = f"--listen tcp/127.0.0.1:{port}".encode()
-        found = []
-        for pid in processes_with(f"127.0.0.1:{port}"):
-            try:
-                if listen in Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" "):
-                    found.append(pid)
-            except OSError:
-                pass
-        return found
+        return processes_with(f"--listen tcp/127.0.0.1:{port}")
 
     def script() -> int:
         # An actor killed, a stranger's garbage.

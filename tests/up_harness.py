@@ -18,16 +18,22 @@ from risnoma.deploy.up_config import up_command
 TEST_CONFIG = small_system_config()
 
 
+def _cmdline(pid: int) -> bytes:
+    """A process's command line, its arguments joined by spaces (b"" once it has exited)."""
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ")
+    except OSError:
+        return b""
+
+
 def processes_with(marker: str) -> list[int]:
-    pids = []
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit() and int(entry.name) != os.getpid():
-            try:
-                if marker.encode() in (entry / "cmdline").read_bytes():
-                    pids.append(int(entry.name))
-            except OSError:
-                pass
-    return pids
+    """Processes (this one aside) whose command line holds `marker`."""
+    me = os.getpid()
+    return [
+        int(e.name)
+        for e in Path("/proc").iterdir()
+        if e.name.isdigit() and int(e.name) != me and marker.encode() in _cmdline(int(e.name))
+    ]
 
 
 def up(tmp_path: Path, run: str, *flags: str, port: int = 0) -> subprocess.Popen:
@@ -102,11 +108,4 @@ def wait_for(proc: subprocess.Popen, what: str, cond, timeout: float = 240) -> N
 
 def command_pids(run: str, command: bytes) -> list[int]:
     """Processes of `run` whose command is `command` (recorder and predictor keep no status file)."""
-    found = []
-    for pid in processes_with(run):
-        try:  # it may have exited since it was listed
-            if command in Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").split()[2:4]:
-                found.append(pid)
-        except OSError:
-            pass
-    return found
+    return [pid for pid in processes_with(run) if command in _cmdline(pid).split()[2:4]]
