@@ -307,3 +307,13 @@ def test_an_order_inside_the_seeds_intervals_is_stated_unresolved() -> None:
     assert ranked_first((500.0, 5.0), [(400.0, 10.0), (490.0, 20.0)], lower_is_better=True) is False
     assert ranked_first((233.0, 1.5), [(220.0, 2.0)], lower_is_better=False) is True
     assert ranked_first((233.0, float("nan")), [(220.0, float("nan"))], lower_is_better=False) == UNRESOLVED
+
+
+def test_the_wall_time_span_names_the_end_day_when_the_points_ran_on_several() -> None:
+    from risnoma.experiments.report.common import _span
+
+    one_day = [{"finished": "2026-12-15T04:49:00", "wall_s": 600.0}, {"finished": "2026-12-15T03:32:00", "wall_s": 600}]
+    assert _span(one_day) == "1 h 27 min (2026-12-15 03:22 to 04:49)"
+    resumed = [*one_day, {"finished": "2026-12-24T05:52:00", "wall_s": 60.0}]
+    assert _span(resumed) == "218 h 30 min (2026-12-15 03:22 to 2026-12-24 05:52)"
+    assert _span([{"wall_s": 5.0}]) == "-"

@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 
 import pytest
+from up_harness import processes_with
 
 from risnoma.bus.testing import free_port, small_system_config
 from risnoma.deploy.up_config import up_command
@@ -49,22 +50,7 @@ def _run(*cmd: str, timeout: float = 120) -> subprocess.CompletedProcess:
 
 
 def _ray_processes() -> list[int]:
-    found = []
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                if b"raylet" in (entry / "cmdline").read_bytes() or b"gcs_server" in (entry / "cmdline").read_bytes():
-                    found.append(int(entry.name))
-            except OSError:
-                pass
-    return found
-
-
-def _cmdline_has(entry: Path, marker: str) -> bool:
-    try:
-        return marker.encode() in (entry / "cmdline").read_bytes() and int(entry.name) != os.getpid()
-    except OSError:
-        return False
+    return sorted(set(processes_with("raylet") + processes_with("gcs_server")))
 
 
 @pytest.fixture
@@ -198,7 +184,7 @@ def test_up_places_actors_on_the_second_node_and_leaves_nothing_running(two_node
     # Logs and status files came back into the run folder from the node the role ran on.
     assert "acting with weights version" in (out / "logs" / "actor-1.log").read_text()
     assert (out / "status" / "actor-1.1.json").exists()
-    left = [p for p in Path("/proc").iterdir() if p.name.isdigit() and _cmdline_has(p, run)]
+    left = processes_with(run)
     assert not left, "role processes left running"
     record = json.loads((out / "run.json").read_text())
     assert sorted(record["ray"]["nodes"]) == [HEAD_IP, NODE_IP]

@@ -120,7 +120,8 @@ def _span(records: Any) -> str:
     start = min(t - dt.timedelta(seconds=w) for t, w in times)
     end = max(t for t, _ in times)
     minutes = (end - start).total_seconds() / 60
-    return f"{int(minutes // 60)} h {int(minutes % 60):02d} min ({start:%Y-%m-%d %H:%M} to {end:%H:%M})"
+    until = f"{end:%H:%M}" if end.date() == start.date() else f"{end:%Y-%m-%d %H:%M}"
+    return f"{int(minutes // 60)} h {int(minutes % 60):02d} min ({start:%Y-%m-%d %H:%M} to {until})"
 
 
 UNRESOLVED = "unresolved (95% intervals overlap)"
