@@ -108,6 +108,7 @@ def test_smoke_reproduction_stops_resumes_and_reports(tmp_path) -> None:
     ):
         assert section in report, section
     assert "Missing points" not in report
+    assert "| RIS-NOMA-2bit |" not in report and "| learned d3qn |" not in report  # rows of points not planned
     assert "6.44 dB" in report and "618" in report
     assert re.search(r"Largest gain of RIS-NOMA over Without-RIS-OMA: rate-aware -?\d+\.\d\d dB", report)
     # The learned point went through the real system: `up` ran, stopped cleanly, and its agent was evaluated.
@@ -317,3 +318,25 @@ def test_the_wall_time_span_names_the_end_day_when_the_points_ran_on_several() -
     resumed = [*one_day, {"finished": "2026-12-24T05:52:00", "wall_s": 60.0}]
     assert _span(resumed) == "218 h 30 min (2026-12-15 03:22 to 2026-12-24 05:52)"
     assert _span([{"wall_s": 5.0}]) == "-"
+
+
+def test_the_tables_leave_out_the_rows_the_profile_plans_no_point_for(tmp_path) -> None:
+    from risnoma.experiments.report.common import Points, Report
+
+    plan = [
+        Point("planners", {"scheme": "RIS-NOMA", "elements": 10, "order": "optimal"}),
+        Point("planners", {"scheme": "Without-RIS-OMA", "elements": 10, "order": "optimal"}),
+        Point("up", {"scheme": "RIS-NOMA", "elements": 30}),
+        Point("up", {"scheme": "Without-RIS-NOMA", "elements": 20}),
+        Point("train", {"algo": "d3qn", "scheme": "RIS-NOMA", "elements": 20, "seed": 0}),
+        Point("train", {"algo": "dqn", "scheme": "RIS-NOMA", "elements": 10, "seed": 0}),
+    ]
+    done = [{"scheme": "RIS-NOMA", "elements": k, "order": "optimal", "policy": "rate-aware"} for k in (10, 30)]
+    rep = Report(tmp_path, None, Points(tmp_path, plan), done, [])  # none of the points done: planned is enough
+    assert rep.ks == [10, 30]
+    assert rep.planned("RIS-NOMA", "rate-aware") and rep.planned("RIS-NOMA", "bound")
+    assert rep.planned("Without-RIS-OMA", "shortest") and not rep.planned("RIS-OMA", "rate-aware")
+    assert rep.planned("RIS-NOMA", "learned (up)") and not rep.planned("RIS-OMA", "learned (up)")
+    assert rep.planned("Without-RIS-NOMA", "learned (up)")  # without a RIS, K does not matter
+    assert not rep.planned("RIS-NOMA", "learned d3qn")  # trained at K = 20, not a column here
+    assert rep.planned("RIS-NOMA", "learned dqn") and not rep.planned("RIS-NOMA", "learned double")

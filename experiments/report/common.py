@@ -164,6 +164,25 @@ class Report:
             {r["elements"] for r in rows}
         )
 
+    def planned(self, scheme: str, policy: str) -> bool:
+        """Whether the profile plans a point, done or not, that measures `policy` on `scheme` at one of
+        the report's K (learned without a RIS: at any K); the tables leave out the rows it does not
+        (the smoke profile plans four schemes of eight and trains its algorithms at another K)."""
+        kind, match = (
+            ("up", {})
+            if policy == "learned (up)"
+            else ("train", {"algo": policy.removeprefix("learned ")})
+            if policy.startswith("learned ")
+            else ("planners", {})
+        )
+        return any(
+            p.kind == kind
+            and p.params.get("scheme") == scheme
+            and all(p.params.get(k) == v for k, v in match.items())
+            and (p.params.get("elements") in self.ks or scheme.startswith("Without") and kind == "up")
+            for p in self.pts.points
+        )
+
     def value(self, scheme: str, k: int, policy: str, key: str = "sum_rate", order: str = "optimal") -> float:
         for r in self.rows:
             if (r["scheme"], r["order"], r["policy"]) == (scheme, order, policy) and (

@@ -209,9 +209,12 @@ def sum_rate_section(rep: Report) -> None:
                             if math.isfinite(value(s, k, "learned (up)"))
                         )
                         if not s.startswith("Without")
-                        else value(s, ks[0], "learned (up)"),
+                        else value(s, ks[0], "learned (up)")
+                        if rep.planned(s, "learned (up)")
+                        else "",
                     ]
                     for s in SCHEMES
+                    if rep.planned(s, "rate-aware") or rep.planned(s, "learned (up)")
                 ],
             ),
             "",
@@ -224,6 +227,7 @@ def sum_rate_section(rep: Report) -> None:
                 [
                     [p, *[value("RIS-NOMA", k, p) for k in ks]]
                     for p in ("learned (up)", *[f"learned {a}" for a in LABELS], *PLANNERS, "bound")
+                    if rep.planned("RIS-NOMA", p)
                 ],
             ),
             "",
@@ -328,6 +332,7 @@ def path_length_section(rep: Report) -> None:
                     [s, p, *[value(s, k, p, "total_path_length") for k in ks]]
                     for s in ("RIS-NOMA", "RIS-OMA", "Without-RIS-NOMA", "Without-RIS-OMA")
                     for p in ("learned (up)", "rate-aware")
+                    if rep.planned(s, p)
                 ],
             ),
             "",
