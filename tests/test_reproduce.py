@@ -340,3 +340,21 @@ def test_the_tables_leave_out_the_rows_the_profile_plans_no_point_for(tmp_path) 
     assert rep.planned("Without-RIS-NOMA", "learned (up)")  # without a RIS, K does not matter
     assert not rep.planned("RIS-NOMA", "learned d3qn")  # trained at K = 20, not a column here
     assert rep.planned("RIS-NOMA", "learned dqn") and not rep.planned("RIS-NOMA", "learned double")
+
+
+def test_a_done_point_without_its_run_folder_is_named_so_in_the_trajectories_section(tmp_path) -> None:
+    from risnoma.experiments.report.common import Points, Report
+    from risnoma.experiments.report.trajectories import K_SHOW, _fig_trajectories, trajectories_section
+
+    point = Point("up", {"scheme": "RIS-NOMA", "elements": K_SHOW})
+    Store(tmp_path).put({**point.spec(), "id": point.id, "result": {"learned": {"per_set_sum_rate": [1.0, 2.0]}}})
+    pts = Points(tmp_path, [point])
+    shown, figures = _fig_trajectories(pts, tmp_path)  # its runs/ folder (the evaluation's episodes) is not here
+    assert figures == []
+    rep = Report(tmp_path, None, pts, [], [])
+    trajectories_section(rep, shown, figures)
+    said = "\n".join(rep.md)
+    assert "is done, but its run's evaluation" in said and "no learned RIS-NOMA point" not in said
+    empty = Report(tmp_path, None, Points(tmp_path, []), [], [])
+    trajectories_section(empty, {}, [])
+    assert f"(no learned RIS-NOMA point at K = {K_SHOW})" in "\n".join(empty.md)

@@ -121,5 +121,11 @@ def trajectories_section(rep: Report, shown: dict[str, Any], traj_figs: list[str
             "17 times, robot 2 4 times.",
             "",
         ]
-    else:
+    elif rep.pts.one("up", scheme="RIS-NOMA", elements=K_SHOW) is None:
         md += [f"(no learned RIS-NOMA point at K = {K_SHOW})", ""]
+    else:  # the points keep the sum-rates; the trajectories are read from the runs' evaluations
+        md += [
+            f"(the learned RIS-NOMA point at K = {K_SHOW} is done, but its run's evaluation, "
+            f"`runs/<point>/eval/trajectories.json`, is not in {rep.out}: run its `up` point again to draw them)",
+            "",
+        ]
