@@ -326,6 +326,7 @@ def test_the_tables_leave_out_the_rows_the_profile_plans_no_point_for(tmp_path) 
     plan = [
         Point("planners", {"scheme": "RIS-NOMA", "elements": 10, "order": "optimal"}),
         Point("planners", {"scheme": "Without-RIS-OMA", "elements": 10, "order": "optimal"}),
+        Point("planners", {"scheme": "Without-RIS-NOMA", "elements": 20, "order": "optimal"}),
         Point("up", {"scheme": "RIS-NOMA", "elements": 30}),
         Point("up", {"scheme": "Without-RIS-NOMA", "elements": 20}),
         Point("train", {"algo": "d3qn", "scheme": "RIS-NOMA", "elements": 20, "seed": 0}),
@@ -337,7 +338,8 @@ def test_the_tables_leave_out_the_rows_the_profile_plans_no_point_for(tmp_path) 
     assert rep.planned("RIS-NOMA", "rate-aware") and rep.planned("RIS-NOMA", "bound")
     assert rep.planned("Without-RIS-OMA", "shortest") and not rep.planned("RIS-OMA", "rate-aware")
     assert rep.planned("RIS-NOMA", "learned (up)") and not rep.planned("RIS-OMA", "learned (up)")
-    assert rep.planned("Without-RIS-NOMA", "learned (up)")  # without a RIS, K does not matter
+    assert rep.planned("Without-RIS-NOMA", "learned (up)")  # learned without a RIS: K does not matter
+    assert not rep.planned("Without-RIS-NOMA", "rate-aware")  # its planners at K = 20 only, not a column
     assert not rep.planned("RIS-NOMA", "learned d3qn")  # trained at K = 20, not a column here
     assert rep.planned("RIS-NOMA", "learned dqn") and not rep.planned("RIS-NOMA", "learned double")
 
@@ -354,7 +356,8 @@ def test_a_done_point_without_its_run_folder_is_named_so_in_the_trajectories_sec
     rep = Report(tmp_path, None, pts, [], [])
     trajectories_section(rep, shown, figures)
     said = "\n".join(rep.md)
-    assert "is done, but its run's evaluation" in said and "no learned RIS-NOMA point" not in said
+    assert f"is done, `points/{point.id}.json`, but its run's evaluation" in said, said
+    assert "no learned RIS-NOMA point" not in said
     empty = Report(tmp_path, None, Points(tmp_path, []), [], [])
     trajectories_section(empty, {}, [])
     assert f"(no learned RIS-NOMA point at K = {K_SHOW})" in "\n".join(empty.md)

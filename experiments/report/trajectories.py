@@ -121,11 +121,13 @@ def trajectories_section(rep: Report, shown: dict[str, Any], traj_figs: list[str
             "17 times, robot 2 4 times.",
             "",
         ]
-    elif rep.pts.one("up", scheme="RIS-NOMA", elements=K_SHOW) is None:
+    elif (done := rep.pts.one("up", scheme="RIS-NOMA", elements=K_SHOW)) is None:
         md += [f"(no learned RIS-NOMA point at K = {K_SHOW})", ""]
     else:  # the points keep the sum-rates; the trajectories are read from the runs' evaluations
         md += [
-            f"(the learned RIS-NOMA point at K = {K_SHOW} is done, but its run's evaluation, "
-            f"`runs/<point>/eval/trajectories.json`, is not in {rep.out}: run its `up` point again to draw them)",
+            f"(the learned RIS-NOMA point at K = {K_SHOW} is done, `points/{done['id']}.json`, but its run's "
+            f"evaluation, `runs/{done['id']}/eval/` (trajectories.json, report.json), is not in {rep.out}: the "
+            "trajectories are drawn from it. To draw them, remove the point's file and run `risnoma reproduce "
+            "--only up` with this profile and --out again: it learns that point anew)",
             "",
         ]
