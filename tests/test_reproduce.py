@@ -247,7 +247,7 @@ def test_only_runs_the_points_of_the_kinds_named(tmp_path, monkeypatch) -> None:
 def test_the_learned_gain_of_the_ris_is_judged_at_every_k(tmp_path) -> None:
     """REPORT.md's verdict on learned RIS-NOMA against learned Without-RIS-NOMA (one agent, trained
     at one K: without a RIS, K changes nothing): yes only where RIS-NOMA is above it at every K."""
-    from risnoma.experiments.report.common import Report
+    from risnoma.experiments.report.common import Points, Report
     from risnoma.experiments.report.rates import sum_rate_section
     from risnoma.experiments.store import SCHEMES
 
@@ -270,7 +270,13 @@ def test_the_learned_gain_of_the_ris_is_judged_at_every_k(tmp_path) -> None:
                 "sum_rate": 220.0,
             }
         )
-        rep = Report(tmp_path, None, None, rows, ["sum_rate_vs_k.png"])  # type: ignore[arg-type]
+        plan = [  # what the rows measured (the tables show the rows of planned points)
+            Point(
+                "planners" if r["policy"] == "rate-aware" else "up", {"scheme": r["scheme"], "elements": r["elements"]}
+            )
+            for r in rows
+        ]
+        rep = Report(tmp_path, None, Points(tmp_path, plan), rows, ["sum_rate_vs_k.png"])
         sum_rate_section(rep)
         return next(v for v in rep.verdicts if v[0].startswith("RIS-NOMA beats Without-RIS-NOMA"))[1:]
 
