@@ -71,14 +71,13 @@ class Points:
         self.missing = [p.id for p in points if p.id not in self.records]
         self.points = points
 
+    def planned(self, kind: str, **match: Any) -> list[Point]:
+        """The profile's points of `kind` whose params match, done or not."""
+        return [p for p in self.points if p.kind == kind and all(p.params.get(k) == v for k, v in match.items())]
+
     def of(self, kind: str, **match: Any) -> list[dict[str, Any]]:
-        return [
-            r
-            for p in self.points
-            if p.kind == kind
-            and (r := self.records.get(p.id)) is not None
-            and all(p.params.get(k) == v for k, v in match.items())
-        ]
+        """The records of the points done among `planned(kind, **match)`."""
+        return [r for p in self.planned(kind, **match) if (r := self.records.get(p.id)) is not None]
 
     def one(self, kind: str, **match: Any) -> dict[str, Any] | None:
         found = self.of(kind, **match)
@@ -168,20 +167,15 @@ class Report:
         """Whether the profile plans a point, done or not, that measures `policy` on `scheme` at one of
         the report's K (learned without a RIS: at any K); the tables leave out the rows it does not
         (the smoke profile plans four schemes of eight and trains its algorithms at another K)."""
-        kind, match = (
-            ("up", {})
-            if policy == "learned (up)"
-            else ("train", {"algo": policy.removeprefix("learned ")})
-            if policy.startswith("learned ")
-            else ("planners", {})
-        )
-        return any(
-            p.kind == kind
-            and p.params.get("scheme") == scheme
-            and all(p.params.get(k) == v for k, v in match.items())
-            and (p.params.get("elements") in self.ks or scheme.startswith("Without") and kind == "up")
-            for p in self.pts.points
-        )
+        if policy == "learned (up)":
+            points = self.pts.planned("up", scheme=scheme)
+            if scheme.startswith("Without"):
+                return bool(points)
+        elif policy.startswith("learned "):
+            points = self.pts.planned("train", scheme=scheme, algo=policy.removeprefix("learned "))
+        else:
+            points = self.pts.planned("planners", scheme=scheme)
+        return any(p.params.get("elements") in self.ks for p in points)
 
     def value(self, scheme: str, k: int, policy: str, key: str = "sum_rate", order: str = "optimal") -> float:
         for r in self.rows:
