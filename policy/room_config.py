@@ -114,6 +114,9 @@ class RoomConfig:
     """N = D + ceil(slack * D), D the largest geodesic start-goal distance in cells."""
     reserve_steps: int = 2
     """Move masks keep this many spare steps while any move can (0: exactly room.md's rule)."""
+    make_way: bool = True
+    """A robot within `reserve_steps` of being late whose every way closer to its goal is held by
+    another robot makes the holder move off (the holder's stay is masked); False: per-robot masks."""
     reward: Literal["sum_rate", "paper"] = "sum_rate"
     """Reward: the step's sum-rate with penalties, or the paper's eq. (17) difference."""
     refused_penalty: float = 10.0
@@ -223,6 +226,8 @@ class RoomConfig:
         for name in ("qos", "horizon_slack", "reserve_steps", "blockage_loss_db", "refused_penalty", "qos_penalty"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"room.{name} must be >= 0, got {getattr(self, name)!r}")
+        if not isinstance(self.make_way, bool):
+            raise ConfigError(f"room.make_way must be true or false, got {self.make_way!r}")
         if self.elements % self.sub_elements:
             raise ConfigError(
                 f"room.elements ({self.elements}) must be a multiple of room.sub_elements ({self.sub_elements})"

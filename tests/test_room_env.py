@@ -231,6 +231,7 @@ def test_evaluation_reports_arrival_and_path():
         ("endpoints", dict(endpoints=((1.05, 2.45, 2.05, 0.55),) * 3)),
         ("scheme", dict(scheme="RIS-QUANTUM")),
         ("observation", dict(observation="everything")),
+        ("make_way", dict(make_way="yes")),
     ],
 )
 def test_bad_configuration_names_the_field(field, change):
@@ -382,3 +383,72 @@ def test_default_room_geodesics_match_the_per_goal_search():
         np.testing.assert_array_equal(maps[k], _bfs(geo.free, goal))
         np.testing.assert_array_equal(geo.geodesic(goal), maps[k])
     assert (maps[:, ~geo.free.reshape(-1)] == UNREACHABLE).all()
+
+
+# A room where the per-robot masks alone let two robots park across a third's only way out: uniform
+# endpoint set 15 of bench/learning_quality.py's 20 (robot 0 from (1.05, 5.15) to (6.15, 0.05)).
+CORNER_SET = [[1.05, 5.15, 6.15, 0.05], [1.15, 5.45, 4.55, 0.55], [1.25, 5.25, 4.85, 0.15]]
+
+
+def _placed(config: RoomConfig, sets, cells, t: int) -> RoomEnv:
+    """A room of `sets` whose robots stand on `cells` ((x, y) each, m) at step t."""
+    env = RoomEnv(config, batch_size=[1], seed=0)
+    env.assign_endpoints(np.asarray([sets]))
+    env.reset()
+    env.pos[0] = torch.tensor([env.geometry.cell_of(x, y) for x, y in cells])
+    env.t[0] = t
+    return env
+
+
+def _moves(env: RoomEnv) -> torch.Tensor:
+    """The move masks (X, 5) of room 0 (right, left, stay, up, down)."""
+    c = env.config
+    return env._mask()[0, c.n_sub * c.n_phases :][: 5 * c.robots].view(c.robots, 5)
+
+
+@pytest.mark.parametrize("make_way", [True, False])
+def test_a_robot_out_of_slack_makes_the_holder_of_its_way_move_off(make_way):
+    # Robot 0 in the corner (0.15, 0.05), its goal 60 cells east, 2 steps of slack left (its
+    # reserve): its only way closer, (0.25, 0.05), is robot 2's cell; robot 1 holds (0.15, 0.15).
+    config = RoomConfig(make_way=make_way)
+    env = _placed(config, CORNER_SET, [(0.15, 0.05), (0.15, 0.15), (0.25, 0.05)], t=128 - 60 - 2)
+    assert int(env.horizon[0]) == 128 and int(env.distance_to_goal()[0, 0]) == 60
+    moves = _moves(env)
+    assert moves[0].tolist() == [False, False, True, False, False]  # robot 0 can only wait
+    if make_way:
+        # robot 2 must leave robot 0's way: no stay; east or up, both still on time for it
+        assert not moves[2, STAY] and moves[2].any()
+    else:
+        assert moves[2, STAY]
+    assert moves[1, STAY]  # robot 1 holds no cell robot 0 needs: its masks are its own
+
+
+def test_a_robot_with_slack_to_spare_is_not_made_way_for():
+    env = _placed(RoomConfig(), CORNER_SET, [(0.15, 0.05), (0.15, 0.15), (0.25, 0.05)], t=128 - 60 - 3)
+    assert _moves(env)[2, STAY]  # robot 0 may still wait a step without spending its reserve
+
+
+def test_in_a_head_on_meeting_the_robot_with_more_slack_steps_aside():
+    # Robots 0 and 1 meet head on at y = 0.55, each holding the other's only way closer to its
+    # goal; robot 0 has 1 step of slack, robot 1 has 2: robot 1 steps aside (up or down),
+    # spending its reserve, not back along robot 0's way (where they would meet again); robot 0 waits.
+    sets = [[2.95, 5.45, 3.85, 0.55], [3.05, 5.15, 2.25, 0.55], [6.05, 5.45, 6.05, 0.55]]
+    cells = [(2.95, 0.55), (3.05, 0.55), (6.05, 3.05)]
+    env = _placed(RoomConfig(), sets, cells, t=0)
+    assert env.distance_to_goal()[0, :2].tolist() == [9, 8]
+    env.t[0] = int(env.horizon[0]) - 9 - 1
+    assert (env.horizon[0] - env.t[0] - env.distance_to_goal()[0, :2]).tolist() == [1, 2]
+    moves = _moves(env)
+    assert moves[0].tolist() == [False, False, True, False, False]
+    assert moves[1].tolist() == [False, False, False, True, True]
+    off = _moves(_placed(RoomConfig(make_way=False), sets, cells, t=int(env.t[0])))
+    assert off[1].tolist() == [False, False, True, False, False]  # per-robot masks: both wait, both late
+
+
+def test_rate_aware_arrives_where_robots_parked_across_a_third_s_way():
+    from risnoma.actors.room.policies import RateAwarePolicy
+
+    for make_way, arrives in ((False, False), (True, True)):
+        config = RoomConfig(make_way=make_way)
+        report = run_episodes(config, RateAwarePolicy(config, quick=True), np.asarray([CORNER_SET]))[0]
+        assert report.arrived is arrives, (make_way, report.steps, report.refused)

@@ -348,11 +348,54 @@ class RoomEnv(EnvBase):
         # the way then costs a reserve step, not the arrival.
         best = torch.where(valid, margin, -(1 << 30)).amax(-1, keepdim=True)
         moves = valid & (margin >= best.clamp(0, c.reserve_steps))
+        if c.make_way:
+            moves = self._make_way(moves, valid & (margin >= 0), target, held, horizon - t, slot, pos)
         # A robot with nothing allowed (boxed in by others) may stay; the step may then be refused.
         moves[..., STAY] |= ~moves.any(-1)
         mask = torch.ones(len(pos), sum(c.nvec), dtype=torch.bool, **self._d)
         mask[:, self._move_slice] = moves.flatten(1)
         return mask
+
+    def _make_way(
+        self,
+        moves: torch.Tensor,
+        on_time: torch.Tensor,
+        target: torch.Tensor,
+        held: torch.Tensor,
+        left: torch.Tensor,
+        slot: torch.Tensor,
+        pos: torch.Tensor,
+    ) -> torch.Tensor:
+        """`moves` (B, X, 5) with the way made for robots that cannot wait (`[room] make_way`).
+
+        Robot i is stuck when every move that brings it a cell closer to its goal enters a cell
+        another robot holds, with no more than `reserve_steps` of slack left (waiting now spends
+        its reserve). The holder then moves off: its stay and its moves into i's way are masked,
+        where it has another move, and where it ranks after i by the env's rule (more slack
+        goes later; ties: higher index). The holder keeps to its own reserve where it can, and
+        spends it where it must (`on_time`: the moves that still arrive, stepping aside in a
+        head-on meeting). Per-robot masks alone let two robots park across a third's only way out,
+        or meet head on, until one's slack is gone (README: where it departs from the spec)."""
+        n = self.geometry.n_cells
+        free = (target >= 0) & self._free[target.clamp(min=0)]
+        dist = self._dist_flat[slot.unsqueeze(-1) * n + target.clamp(min=0)]  # (B, X, 5)
+        slack = left.unsqueeze(-1) - self._dist_flat[slot * n + pos]  # (B, X)
+        forward = free & (dist == (dist[..., STAY] - 1).unsqueeze(-1))
+        held_by = held & self._others[:, None, :]  # (B, X, 5, X): robot j holds robot i's target
+        stuck = forward.any(-1) & ~(forward & ~held_by.any(-1)).any(-1) & (slack <= self.config.reserve_steps)
+        rank = slack * (len(self._robot_index) + 1) + self._robot_index
+        kick = (forward.unsqueeze(-1) & held_by).any(2) & stuck.unsqueeze(-1)  # (B, i, j)
+        kick &= rank[:, None, :] > rank[:, :, None]
+        way = torch.where(forward, target, -2)  # (B, i, 5): the cells robot i needs
+        blocks = (target[:, None, :, :, None] == way[:, :, None, None, :]).any(-1)  # (B, i, j, 5)
+        # ... and backing away along i's way (closer to i's goal, no closer to its own) only meets
+        # i again a step later
+        to_goal_of_i = self._dist_flat[slot[:, :, None, None] * n + target[:, None].clamp(min=0)]  # (B, i, j, 5)
+        backs = (to_goal_of_i < dist[..., STAY][:, :, None, None]) & (dist >= dist[..., STAY, None])[:, None]
+        banned = ((blocks | backs) & kick.unsqueeze(-1)).any(1)  # (B, j, 5)
+        keep, spend = moves & ~banned, on_time & ~banned  # within its reserve, or spending it
+        spend = torch.where(spend.any(-1, keepdim=True), spend, moves)
+        return torch.where(keep.any(-1, keepdim=True), keep, spend)
 
     def _channel_features(self) -> torch.Tensor:
         """Per cell (n_cells, 2M + 2), from the mean channel (geometry only, no fading draw): the
