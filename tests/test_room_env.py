@@ -423,9 +423,12 @@ def test_a_robot_out_of_slack_makes_the_holder_of_its_way_move_off(make_way):
     assert moves[1, STAY]  # robot 1 holds no cell robot 0 needs: its masks are its own
 
 
-def test_a_robot_with_slack_to_spare_is_not_made_way_for():
-    env = _placed(RoomConfig(), CORNER_SET, [(0.15, 0.05), (0.15, 0.15), (0.25, 0.05)], t=128 - 60 - 3)
-    assert _moves(env)[2, STAY]  # robot 0 may still wait a step without spending its reserve
+@pytest.mark.parametrize("slack", [3, 0, -4])
+def test_a_robot_with_slack_to_spare_or_none_left_is_not_made_way_for(slack):
+    # 3: robot 0 may still wait a step without spending its reserve; 0 or less: waiting for the
+    # holder to leave would make it late anyway, so the holder keeps its own masks
+    env = _placed(RoomConfig(), CORNER_SET, [(0.15, 0.05), (0.15, 0.15), (0.25, 0.05)], t=128 - 60 - slack)
+    assert _moves(env)[2, STAY]
 
 
 def test_in_a_head_on_meeting_the_robot_with_more_slack_steps_aside():

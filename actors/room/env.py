@@ -370,7 +370,7 @@ class RoomEnv(EnvBase):
 
         Robot i is stuck when every move that brings it a cell closer to its goal enters a cell
         another robot holds, with no more than `reserve_steps` of slack left (waiting now spends
-        its reserve). The holder then moves off: its stay and its moves into i's way are masked,
+        its reserve) and at least one (it can still arrive after waiting this step). The holder then moves off: its stay and its moves into i's way are masked,
         where it has another move, and where it ranks after i by the env's rule (more slack
         goes later; ties: higher index). The holder keeps to its own reserve where it can, and
         spends it where it must (`on_time`: the moves that still arrive, stepping aside in a
@@ -382,7 +382,9 @@ class RoomEnv(EnvBase):
         slack = left.unsqueeze(-1) - self._dist_flat[slot * n + pos]  # (B, X)
         forward = free & (dist == (dist[..., STAY] - 1).unsqueeze(-1))
         held_by = held & self._others[:, None, :]  # (B, X, 5, X): robot j holds robot i's target
-        stuck = forward.any(-1) & ~(forward & ~held_by.any(-1)).any(-1) & (slack <= self.config.reserve_steps)
+        # (with no slack left waiting for the holder is already too late: nothing is made way for)
+        stuck = forward.any(-1) & ~(forward & ~held_by.any(-1)).any(-1)
+        stuck &= (slack >= 1) & (slack <= self.config.reserve_steps)
         rank = slack * (len(self._robot_index) + 1) + self._robot_index
         kick = (forward.unsqueeze(-1) & held_by).any(2) & stuck.unsqueeze(-1)  # (B, i, j)
         kick &= rank[:, None, :] > rank[:, :, None]
