@@ -115,8 +115,9 @@ class RoomConfig:
     reserve_steps: int = 2
     """Move masks keep this many spare steps while any move can (0: exactly room.md's rule)."""
     make_way: bool = True
-    """A robot within `reserve_steps` of being late whose every way closer to its goal is held by
-    another robot makes the holder move off (the holder's stay is masked); False: per-robot masks."""
+    """A robot within `reserve_steps` of being late (and still able to arrive after waiting a step)
+    whose every way closer to its goal is held by another robot makes the holder move off (the
+    holder's stay is masked); False: per-robot masks."""
     reward: Literal["sum_rate", "paper"] = "sum_rate"
     """Reward: the step's sum-rate with penalties, or the paper's eq. (17) difference."""
     refused_penalty: float = 10.0

@@ -402,8 +402,7 @@ def _placed(config: RoomConfig, sets, cells, t: int) -> RoomEnv:
 
 def _moves(env: RoomEnv) -> torch.Tensor:
     """The move masks (X, 5) of room 0 (right, left, stay, up, down)."""
-    c = env.config
-    return env._mask()[0, c.n_sub * c.n_phases :][: 5 * c.robots].view(c.robots, 5)
+    return env._mask()[0, env._move_slice].view(env.config.robots, 5)
 
 
 @pytest.mark.parametrize("make_way", [True, False])

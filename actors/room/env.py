@@ -335,21 +335,18 @@ class RoomEnv(EnvBase):
         pick = (lambda v: v) if rows is None else (lambda v: v[rows])  # noqa: E731
         pos, t, horizon, slot = pick(self.pos), pick(self.t), pick(self.horizon), pick(self.goal_slot)
         target = self._neighbours[pos]  # (B, X, 5)
-        valid = (target >= 0) & self._free[target.clamp(min=0)]
+        free = (target >= 0) & self._free[target.clamp(min=0)]
         held = target.unsqueeze(-1) == pos[:, None, None, :]  # (B, X, 5, X)
-        valid &= ~(held & self._others[:, None, :]).any(-1)
+        valid = free & ~(held & self._others[:, None, :]).any(-1)
         # margin: steps to spare after this move; a move needs margin >= 0 (arrival by step N).
-        left_after = (horizon - t - 1).clamp(min=0)
-        margin = (
-            left_after[:, None, None]
-            - self._dist_flat[slot.unsqueeze(-1) * self.geometry.n_cells + target.clamp(min=0)]
-        )
+        to_goal = self._dist_flat[slot.unsqueeze(-1) * self.geometry.n_cells + target.clamp(min=0)]  # (B, X, 5)
+        margin = (horizon - t - 1).clamp(min=0)[:, None, None] - to_goal
         # Keep `reserve_steps` of that slack while any move can: a refused move or a robot in
         # the way then costs a reserve step, not the arrival.
         best = torch.where(valid, margin, -(1 << 30)).amax(-1, keepdim=True)
         moves = valid & (margin >= best.clamp(0, c.reserve_steps))
         if c.make_way:
-            moves = self._make_way(moves, valid & (margin >= 0), target, held, horizon - t, slot, pos)
+            moves = self._make_way(moves, valid & (margin >= 0), target, free, held, to_goal, horizon - t, slot)
         # A robot with nothing allowed (boxed in by others) may stay; the step may then be refused.
         moves[..., STAY] |= ~moves.any(-1)
         mask = torch.ones(len(pos), sum(c.nvec), dtype=torch.bool, **self._d)
@@ -361,30 +358,34 @@ class RoomEnv(EnvBase):
         moves: torch.Tensor,
         on_time: torch.Tensor,
         target: torch.Tensor,
+        free: torch.Tensor,
         held: torch.Tensor,
+        to_goal: torch.Tensor,
         left: torch.Tensor,
         slot: torch.Tensor,
-        pos: torch.Tensor,
     ) -> torch.Tensor:
-        """`moves` (B, X, 5) with the way made for robots that cannot wait (`[room] make_way`).
+        """`moves` (B, X, 5) with the way made for robots that cannot wait (`[room] make_way`);
+        the rest are `_mask`'s own: the moves' cells (B, X, 5), which are free of obstacles, which
+        robot holds each (B, X, 5, X), their distances to the robot's goal, the steps left (B).
 
         Robot i is stuck when every move that brings it a cell closer to its goal enters a cell
         another robot holds, with no more than `reserve_steps` of slack left (waiting now spends
-        its reserve) and at least one (it can still arrive after waiting this step). The holder then moves off: its stay and its moves into i's way are masked,
-        where it has another move, and where it ranks after i by the env's rule (more slack
-        goes later; ties: higher index). The holder keeps to its own reserve where it can, and
-        spends it where it must (`on_time`: the moves that still arrive, stepping aside in a
-        head-on meeting). Per-robot masks alone let two robots park across a third's only way out,
-        or meet head on, until one's slack is gone (README: where it departs from the spec)."""
-        n = self.geometry.n_cells
-        free = (target >= 0) & self._free[target.clamp(min=0)]
-        dist = self._dist_flat[slot.unsqueeze(-1) * n + target.clamp(min=0)]  # (B, X, 5)
-        slack = left.unsqueeze(-1) - self._dist_flat[slot * n + pos]  # (B, X)
-        forward = free & (dist == (dist[..., STAY] - 1).unsqueeze(-1))
+        its reserve) and at least one (it can still arrive after waiting this step). The holder
+        then moves off: its stay and its moves into i's way are masked, where it has another
+        move, and where it ranks after i by the env's rule (more slack goes later; ties: higher
+        index). The holder keeps to its own reserve where it can, and spends it where it must
+        (`on_time`: the moves that still arrive, stepping aside in a head-on meeting). Per-robot
+        masks alone let two robots park across a third's only way out, or meet head on, until one's
+        slack is gone (README: where it departs from the spec)."""
+        here = to_goal[..., STAY]  # (B, X): each robot's distance from its cell
+        slack = left.unsqueeze(-1) - here
+        forward = free & (to_goal == (here - 1).unsqueeze(-1))
         held_by = held & self._others[:, None, :]  # (B, X, 5, X): robot j holds robot i's target
-        # (with no slack left waiting for the holder is already too late: nothing is made way for)
+        # (with no slack left, waiting for the holder is already too late: nothing is made way for)
         stuck = forward.any(-1) & ~(forward & ~held_by.any(-1)).any(-1)
         stuck &= (slack >= 1) & (slack <= self.config.reserve_steps)
+        if not bool(stuck.any()):  # most steps of most rooms: the rest is not worth its cost
+            return moves
         rank = slack * (len(self._robot_index) + 1) + self._robot_index
         kick = (forward.unsqueeze(-1) & held_by).any(2) & stuck.unsqueeze(-1)  # (B, i, j)
         kick &= rank[:, None, :] > rank[:, :, None]
@@ -392,8 +393,9 @@ class RoomEnv(EnvBase):
         blocks = (target[:, None, :, :, None] == way[:, :, None, None, :]).any(-1)  # (B, i, j, 5)
         # ... and backing away along i's way (closer to i's goal, no closer to its own) only meets
         # i again a step later
+        n = self.geometry.n_cells
         to_goal_of_i = self._dist_flat[slot[:, :, None, None] * n + target[:, None].clamp(min=0)]  # (B, i, j, 5)
-        backs = (to_goal_of_i < dist[..., STAY][:, :, None, None]) & (dist >= dist[..., STAY, None])[:, None]
+        backs = (to_goal_of_i < here[:, :, None, None]) & (to_goal >= here.unsqueeze(-1))[:, None]
         banned = ((blocks | backs) & kick.unsqueeze(-1)).any(1)  # (B, j, 5)
         keep, spend = moves & ~banned, on_time & ~banned  # within its reserve, or spending it
         spend = torch.where(spend.any(-1, keepdim=True), spend, moves)
