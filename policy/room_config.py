@@ -118,6 +118,9 @@ class RoomConfig:
     """A robot within `reserve_steps` of being late (and still able to arrive after waiting a step)
     whose every way closer to its goal is held by another robot makes the holder move off (the
     holder's stay is masked); False: per-robot masks."""
+    late_heads_home: bool = True
+    """A robot that can no longer arrive by step N takes the moves that bring it closest to its goal;
+    False: room.md's rule alone, under which no move is allowed and it stays where it is to the end."""
     reward: Literal["sum_rate", "paper"] = "sum_rate"
     """Reward: the step's sum-rate with penalties, or the paper's eq. (17) difference."""
     refused_penalty: float = 10.0
@@ -227,8 +230,9 @@ class RoomConfig:
         for name in ("qos", "horizon_slack", "reserve_steps", "blockage_loss_db", "refused_penalty", "qos_penalty"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"room.{name} must be >= 0, got {getattr(self, name)!r}")
-        if not isinstance(self.make_way, bool):
-            raise ConfigError(f"room.make_way must be true or false, got {self.make_way!r}")
+        for name in ("make_way", "late_heads_home"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"room.{name} must be true or false, got {getattr(self, name)!r}")
         if self.elements % self.sub_elements:
             raise ConfigError(
                 f"room.elements ({self.elements}) must be a multiple of room.sub_elements ({self.sub_elements})"

@@ -198,8 +198,8 @@ def test_a_learned_point_is_not_read_back_under_other_default_settings(tmp_path,
     assert store.get(up) is not None
     changed = tmp_path / "local.toml"
     text = up_module.DEFAULT_CONFIG.read_text()
-    assert "demo_envs = 8" in text
-    changed.write_text(text.replace("demo_envs = 8", "demo_envs = 0"))
+    assert "demo_envs = 16" in text
+    changed.write_text(text.replace("demo_envs = 16", "demo_envs = 0"))
     monkeypatch.setattr(up_module, "DEFAULT_CONFIG", changed)
     again = next(p for p in plan_points(PROFILES["smoke"]) if p.id == up.id)
     assert again.params["settings"] != up.params["settings"] and store.get(again) is None

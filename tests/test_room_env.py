@@ -232,6 +232,7 @@ def test_evaluation_reports_arrival_and_path():
         ("scheme", dict(scheme="RIS-QUANTUM")),
         ("observation", dict(observation="everything")),
         ("make_way", dict(make_way="yes")),
+        ("late_heads_home", dict(late_heads_home=1)),
     ],
 )
 def test_bad_configuration_names_the_field(field, change):
@@ -428,6 +429,21 @@ def test_a_robot_with_slack_to_spare_or_none_left_is_not_made_way_for(slack):
     # holder to leave would make it late anyway, so the holder keeps its own masks
     env = _placed(RoomConfig(), CORNER_SET, [(0.15, 0.05), (0.15, 0.15), (0.25, 0.05)], t=128 - 60 - slack)
     assert _moves(env)[2, STAY]
+
+
+@pytest.mark.parametrize("late_heads_home", [True, False])
+def test_a_robot_that_can_no_longer_arrive_heads_home(late_heads_home):
+    # Robot 0 in the corner, 60 cells from its goal with 56 steps left, its way east free: with the
+    # switch it takes the move that brings it closest (east; it cannot arrive any more); by room.md's
+    # rule alone no move is on time and it may only stay, to the end of the episode.
+    cells = [(0.15, 0.05), (4.55, 1.05), (4.85, 0.35)]
+    env = _placed(RoomConfig(late_heads_home=late_heads_home), CORNER_SET, cells, t=128 - 56)
+    assert int(env.horizon[0] - env.t[0] - env.distance_to_goal()[0, 0]) == -4
+    expected = [True, False, False, False, False] if late_heads_home else [False, False, True, False, False]
+    assert _moves(env)[0].tolist() == expected
+    # the robots still on time keep their own masks
+    other = _placed(RoomConfig(late_heads_home=not late_heads_home), CORNER_SET, cells, t=128 - 56)
+    assert torch.equal(_moves(env)[1:], _moves(other)[1:])
 
 
 def test_in_a_head_on_meeting_the_robot_with_more_slack_steps_aside():
