@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -102,21 +103,25 @@ def test_an_actor_host_runs_an_actor_and_a_forked_pair_and_each_fills_the_replay
     """On the actor host at once: `risnoma actor` (its own interpreter) and `risnoma actors --count 2`
     (both forked from one fork server there). Each of the three takes a free id of its own through
     the router, every transition reaches the replay on the other host, each stops cleanly, the
-    pair's memory is reported."""
+    pair's memory is reported. The lone actor holds its id while it waits for weights (there is no
+    learner), so the three are alive together whatever the pair's start-up takes: a lone actor that
+    had finished before the pair claimed would leave its id free for one of them (a CI run saw that)."""
     host_a, host_b = two_hosts
     procs = []
     try:
         _router_and_replay(host_a, tmp_path, procs)
+        waiting = [*SMALL_ACTOR[:-2], "--weights-timeout-s", "600"]  # no learner: it waits, holding its id
         actor = _start(
             host_b,
             "actor",
             *COMMON,
-            *SMALL_ACTOR,
+            *waiting,
             "--status-file",
             str(tmp_path / "actor.json"),
             log=tmp_path / "actor.log",
         )
         procs.append(actor)
+        _wait(lambda: b"actor 0: " in (tmp_path / "actor.log").read_bytes(), 120, "id claimed by the lone actor")
         actors = _start(
             host_b,
             "actors",
@@ -129,10 +134,12 @@ def test_an_actor_host_runs_an_actor_and_a_forked_pair_and_each_fills_the_replay
             log=tmp_path / "actors.log",
         )
         procs.append(actors)
-        assert actor.wait(180) == 0, (tmp_path / "actor.log").read_text()
         assert actors.wait(240) == 0, (tmp_path / "actors.log").read_text()
+        assert actor.poll() is None, (tmp_path / "actor.log").read_text()  # still waiting for weights
+        actor.send_signal(signal.SIGINT)
+        assert actor.wait(60) == 0, (tmp_path / "actor.log").read_text()
         lone = json.loads((tmp_path / "actor.json").read_text())
-        assert lone["counters"]["sent_transitions"] == 160
+        assert lone["counters"]["sent_transitions"] == 0 and lone["id"] == "0", lone
         summary = json.loads((tmp_path / "actors" / "summary.json").read_text())
         assert summary["ok"] and summary["problems"] == [], summary
         pair = [i for row in summary["actors"] for i in row["ids"]]
@@ -140,8 +147,8 @@ def test_an_actor_host_runs_an_actor_and_a_forked_pair_and_each_fills_the_replay
         assert [row["sent"] for row in summary["actors"]] == [160, 160]
         assert all(row["stop"]["clean"] for row in summary["actors"]), summary["actors"]
         assert {"actor-0", "actor-1", "fork-server"} <= set(summary["pss_mb"]), summary["pss_mb"]
-        replay = _replay_once_it_has(tmp_path, 480)
-        assert replay["accepted_by_actor"] == {"0": 160, "1": 160, "2": 160}
+        replay = _replay_once_it_has(tmp_path, 320)
+        assert replay["accepted_by_actor"] == {"1": 160, "2": 160}
         assert replay["rejected"] == 0
     finally:
         for p in reversed(procs):
