@@ -76,7 +76,8 @@ def _start(ns: str, *args: str, log: Path) -> subprocess.Popen:
 
 ENDPOINT = f"tcp/{ROUTER_IP}:7447"
 COMMON = ["--connect", ENDPOINT, "--run", "hosts", "--no-shared-memory", "--connect-timeout-s", "60"]
-SMALL_ACTOR = ["--envs", "4", "--batch", "32", "--max-steps", "40", "--weights-timeout-s", "0"]  # 160 transitions
+ACTOR_BUDGET = ["--envs", "4", "--batch", "32", "--max-steps", "40"]  # 160 transitions
+SMALL_ACTOR = [*ACTOR_BUDGET, "--weights-timeout-s", "0"]  # acts at once, with its own initial weights
 
 
 def _router_and_replay(host: str, tmp_path: Path, procs: list) -> None:
@@ -110,7 +111,7 @@ def test_an_actor_host_runs_an_actor_and_a_forked_pair_and_each_fills_the_replay
     procs = []
     try:
         _router_and_replay(host_a, tmp_path, procs)
-        waiting = [*SMALL_ACTOR[:-2], "--weights-timeout-s", "600"]  # no learner: it waits, holding its id
+        waiting = [*ACTOR_BUDGET, "--weights-timeout-s", "600"]  # no learner: it waits, holding its id
         actor = _start(
             host_b,
             "actor",

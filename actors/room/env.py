@@ -346,8 +346,7 @@ class RoomEnv(EnvBase):
         best = torch.where(valid, margin, -(1 << 30)).amax(-1, keepdim=True)
         # A robot that can no longer arrive (no move on time) takes the moves that bring it closest
         # to its goal (`late_heads_home`); by room.md's rule alone it has none and may only stay.
-        floor = best.clamp(max=c.reserve_steps) if c.late_heads_home else best.clamp(0, c.reserve_steps)
-        moves = valid & (margin >= floor)
+        moves = valid & (margin >= best.clamp(None if c.late_heads_home else 0, c.reserve_steps))
         if c.make_way:
             moves = self._make_way(moves, valid & (margin >= 0), target, free, held, to_goal, horizon - t, slot)
         # A robot with nothing allowed (boxed in by others) may stay; the step may then be refused.
