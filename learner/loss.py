@@ -103,6 +103,11 @@ class Learner:
         self.loss.make_value_estimator(ValueEstimators.TD0, gamma=cfg.gamma)
         # fused: one kernel over every parameter (the for-loop default costs 0.4 ms more per step here)
         self.optimizer = torch.optim.Adam(self.loss.parameters(), lr=cfg.lr, fused=True)
+        self.scheduler: torch.optim.lr_scheduler.LinearLR | None = None
+        if cfg.lr_decay_updates > 0:
+            self.scheduler = torch.optim.lr_scheduler.LinearLR(
+                self.optimizer, start_factor=1.0, end_factor=cfg.lr_final, total_iters=cfg.lr_decay_updates
+            )
         self.target_updater: SoftUpdate | HardUpdate
         if cfg.target_update == "soft":
             self.target_updater = FlatSoftUpdate(self.loss, tau=cfg.tau)
@@ -234,6 +239,8 @@ class Learner:
         else:
             grad_norm = torch.zeros(())
         self.optimizer.step()
+        if self.scheduler is not None:
+            self.scheduler.step()
         self.target_updater.step()
         self.updates += 1
         td_abs = td.abs()
@@ -295,5 +302,7 @@ class Learner:
                 state.setdefault(int(index), {})[field] = value.clone() if field == "step" else value.to(self.device)
         self.optimizer.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
         self.updates = int(meta.get("updates", 0))
+        if self.scheduler is not None:  # its chained step goes on from the restored lr at this update
+            self.scheduler.last_epoch = self.updates
         if meta.get("hard_counter") is not None and hasattr(self.target_updater, "counter"):
             self.target_updater.counter = int(meta["hard_counter"])

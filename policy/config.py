@@ -59,7 +59,12 @@ class LearnerConfig:
     (how much robot r's alignment counts there); false: the phase heads read those features as plain
     inputs (`policy.network.BranchingQNet`)"""
     lr: float = 5e-4
-    """Adam learning rate"""
+    """Adam learning rate (the first update's, with `lr_decay_updates`)"""
+    lr_decay_updates: int = 0
+    """decay the learning rate linearly from `lr` to `lr * lr_final` over this many updates, then
+    keep it there (torch's `LinearLR`, stepped every update); 0: a constant `lr`"""
+    lr_final: float = 0.1
+    """with `lr_decay_updates`: the learning rate it ends at, as a fraction of `lr`"""
     gamma: float = 0.9
     """discount factor of the TD target (the paper's 0.9)"""
     n_steps: int = 1
@@ -113,6 +118,10 @@ class LearnerConfig:
         for name in ("demo_weight", "demo_margin", "demo_priority", "cell_embedding"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.lr_decay_updates < 0:
+            raise ValueError(f"lr_decay_updates must be >= 0, got {self.lr_decay_updates}")
+        if not 0.0 < self.lr_final <= 1.0:
+            raise ValueError(f"lr_final must lie in (0, 1], got {self.lr_final}")
         if not 1 <= self.n_steps <= MAX_STEPS:
             raise ValueError(f"n_steps must lie in [1, {MAX_STEPS}], got {self.n_steps}")
         if self.phase_alignment and not self.moves_first:

@@ -203,3 +203,35 @@ def test_every_choice_field_is_checked_where_the_config_is_built(field: str) -> 
     """A [learner] table or code that builds the config gets the command line's check too."""
     with pytest.raises(ValueError, match=f"{field} must be one of .*; got 'average'"):
         LearnerConfig(**{field: "average"})
+
+
+def test_the_learning_rate_decays_linearly_and_a_restored_learner_goes_on_from_where_it_was() -> None:
+    """`lr_decay_updates`: lr falls from `lr` to `lr * lr_final` in that many updates, then stays;
+    a learner restored from a state taken half-way continues the schedule (not from the start)."""
+    nvec = (4, 3)
+    cfg = LearnerConfig(hidden=(16,), lr=1e-2, lr_decay_updates=10, lr_final=0.1)
+    learner = Learner(cfg, OBS, nvec, seed=0)
+
+    def lr(of: Learner) -> float:
+        return float(of.optimizer.param_groups[0]["lr"])
+
+    seen = [lr(learner)]
+    for i in range(14):
+        learner.update(_batch(nvec, 10 + i, weights=False, dead_branch=False))
+        seen.append(lr(learner))
+        if i == 4:
+            tensors, meta = learner.state_tensors(), learner.state_meta()
+    assert seen[:11] == pytest.approx([1e-2 * (1 - 0.09 * u) for u in range(11)])
+    assert seen[11:] == pytest.approx([1e-3] * 4)
+    back = Learner(cfg, OBS, nvec, seed=1)
+    back.load_state(tensors, meta)
+    assert lr(back) == pytest.approx(seen[5])
+    back.update(_batch(nvec, 99, weights=False, dead_branch=False))
+    assert lr(back) == pytest.approx(seen[6])
+    assert lr(Learner(LearnerConfig(hidden=(16,), lr=1e-2), OBS, nvec)) == 1e-2  # 0: constant
+
+
+@pytest.mark.parametrize(("key", "value"), [("lr_decay_updates", -1), ("lr_final", 0.0), ("lr_final", 1.5)])
+def test_a_bad_learning_rate_schedule_is_refused_naming_its_key(key: str, value: float) -> None:
+    with pytest.raises(ValueError, match=key):
+        LearnerConfig(**{key: value})
