@@ -169,7 +169,14 @@ class ReproduceConfig:
 # Settings added after learned points were stored, with the value that leaves the behaviour as it
 # was: at that value they stay out of the digest, so a new switch left off does not make every
 # stored point stale (those points were learned without it, which is what its off value means).
-NEW_SETTINGS_OFF: dict[tuple[str, str], Any] = {("learner", "conv_channels"): ()}
+NEW_SETTINGS_OFF: dict[tuple[str, str], Any] = {
+    ("learner", "conv_channels"): (),
+    ("learner", "lr_decay_updates"): 0,  # lr_final only acts with a decay: off with it
+    ("learner", "lr_final"): 0.1,
+}
+
+
+_ABSENT = object()
 
 
 def settings_digest(kind: str) -> str:
@@ -197,7 +204,8 @@ def settings_digest(kind: str) -> str:
         }
         doc["room"] = config.get("room", {})
     for (table, key), off in NEW_SETTINGS_OFF.items():
-        if key in doc.get(table, {}) and list(doc[table][key]) == list(off):
+        value = doc.get(table, {}).get(key, _ABSENT)
+        if value is not _ABSENT and (list(value) == list(off) if isinstance(off, tuple) else value == off):
             del doc[table][key]
     return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
