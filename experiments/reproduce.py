@@ -176,9 +176,6 @@ NEW_SETTINGS_OFF: dict[tuple[str, str], Any] = {
 }
 
 
-_ABSENT = object()
-
-
 def settings_digest(kind: str) -> str:
     """A short digest of the settings a learned point's result depends on beyond its params: for
     `up` the [room], [actor], [learner], [replay] and [learner_service] tables of deploy/local.toml,
@@ -204,8 +201,8 @@ def settings_digest(kind: str) -> str:
         }
         doc["room"] = config.get("room", {})
     for (table, key), off in NEW_SETTINGS_OFF.items():
-        value = doc.get(table, {}).get(key, _ABSENT)
-        if value is not _ABSENT and (list(value) == list(off) if isinstance(off, tuple) else value == off):
+        # compared as the digest reads them (JSON: a tuple and a list alike)
+        if key in doc.get(table, {}) and json.dumps(doc[table][key]) == json.dumps(off):
             del doc[table][key]
     return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()[:12]
 

@@ -284,7 +284,8 @@ def test_the_learned_gain_of_the_ris_is_judged_at_every_k(tmp_path) -> None:
     assert verdict({10: 219.0, 30: 238.0}) == ("yes", "1/2 K", False)
 
 
-def test_a_setting_added_later_and_left_off_keeps_the_points_learned_before(monkeypatch) -> None:
+@pytest.mark.parametrize(("field", "on"), [("conv_channels", (8,)), ("lr_decay_updates", 40_000)])
+def test_a_setting_added_later_and_left_off_keeps_the_points_learned_before(monkeypatch, field, on) -> None:
     """`NEW_SETTINGS_OFF`: a new [learner] switch at its off value leaves the training points'
     digest as it was (they were learned without it); switched on, it makes them stale."""
     import dataclasses
@@ -295,38 +296,16 @@ def test_a_setting_added_later_and_left_off_keeps_the_points_learned_before(monk
     stored = settings_digest("train")
     real = train.system_defaults
 
-    def conv_on():  # type: ignore[no-untyped-def]
+    def switched_on():  # type: ignore[no-untyped-def]
         d = real()
-        return dataclasses.replace(d, learner=dataclasses.replace(d.learner, conv_channels=(8,)))
+        return dataclasses.replace(d, learner=dataclasses.replace(d.learner, **{field: on}))
 
-    monkeypatch.setattr(train, "system_defaults", conv_on)
+    monkeypatch.setattr(train, "system_defaults", switched_on)
     assert settings_digest("train") != stored
     monkeypatch.setattr(train, "system_defaults", real)
-    monkeypatch.setattr(reproduce, "NEW_SETTINGS_OFF", {})
-    assert settings_digest("train") != stored  # without the rule the new key alone changes it
-
-
-def test_the_learning_rate_decay_left_off_keeps_the_points_and_switched_on_makes_them_stale(monkeypatch) -> None:
-    """`[learner] lr_decay_updates` / `lr_final` came after the stored points: at 0 / 0.1 they stay
-    out of the training points' digest; a decay switched on changes it."""
-    import dataclasses
-
-    import risnoma.experiments.reproduce as reproduce
-    import risnoma.learner.train as train
-
-    stored = settings_digest("train")
-    real = train.system_defaults
-
-    def decayed():  # type: ignore[no-untyped-def]
-        d = real()
-        return dataclasses.replace(d, learner=dataclasses.replace(d.learner, lr_decay_updates=40_000))
-
-    monkeypatch.setattr(train, "system_defaults", decayed)
-    assert settings_digest("train") != stored
-    monkeypatch.setattr(train, "system_defaults", real)
-    only_conv = {k: v for k, v in reproduce.NEW_SETTINGS_OFF.items() if k[1] == "conv_channels"}
-    monkeypatch.setattr(reproduce, "NEW_SETTINGS_OFF", only_conv)
-    assert settings_digest("train") != stored  # the two new keys alone would change it
+    others = {k: v for k, v in reproduce.NEW_SETTINGS_OFF.items() if k[1] != field}
+    monkeypatch.setattr(reproduce, "NEW_SETTINGS_OFF", others)
+    assert settings_digest("train") != stored  # without its rule the new key alone changes it
 
 
 def test_an_order_inside_the_seeds_intervals_is_stated_unresolved() -> None:
