@@ -58,6 +58,11 @@ class LearnerConfig:
     robot r enters (the observation's feature), w_rl learned from the allocation's hidden layer
     (how much robot r's alignment counts there); false: the phase heads read those features as plain
     inputs (`policy.network.BranchingQNet`)"""
+    move_values: bool = False
+    """with `moves_first` and the plan observation: each move entry of robot r also scores w_r v_rm,
+    v_rm the observation's value of that move (its rate-to-go below the best move's, the rate-aware
+    planner's programme), w_r learned from the trunk; false: the move heads read those values as
+    plain inputs (`policy.network.BranchingQNet`)"""
     lr: float = 5e-4
     """Adam learning rate (the first update's, with `lr_decay_updates`)"""
     lr_decay_updates: int = 0
@@ -126,6 +131,8 @@ class LearnerConfig:
             raise ValueError(f"n_steps must lie in [1, {MAX_STEPS}], got {self.n_steps}")
         if self.phase_alignment and not self.moves_first:
             raise ValueError("phase_alignment needs moves_first = true (it scores the phases at the chosen moves)")
+        if self.move_values and not self.moves_first:
+            raise ValueError("move_values needs moves_first = true (the move heads of their own)")
         if not self.hidden:
             raise ValueError("hidden must name at least one trunk layer")
         if any(c < 1 for c in self.conv_channels):
@@ -134,9 +141,14 @@ class LearnerConfig:
     def check_room(self, observation: str) -> None:
         """Refuse a room whose observation (`[room] observation`) this network cannot read: one
         ValueError naming both keys (`risnoma up`'s check of the file, `risnoma train`)."""
-        if self.phase_alignment and observation != "channel":
+        if self.phase_alignment and observation not in ("channel", "plan"):
             raise ValueError(
-                f'learner.phase_alignment needs room.observation = "channel" (its aligning phases), got {observation!r}'
+                'learner.phase_alignment needs room.observation = "channel" or "plan" (its aligning phases), '
+                f"got {observation!r}"
+            )
+        if self.move_values and observation != "plan":
+            raise ValueError(
+                f'learner.move_values needs room.observation = "plan" (its move values), got {observation!r}'
             )
 
     @property

@@ -46,6 +46,12 @@ sum_r w_rl cos(theta_j - phi_rl), theta_j = 2 pi j / n_phases: a bilinear term w
 (one per robot and sub-surface) the allocation's hidden layer outputs, so only how much each
 robot's alignment counts is learned.
 
+Move values (`[learner] move_values`, with `moves_first` and the plan observation). The plan
+observation holds, for each of every robot's moves, how far its rate-to-go on time lies below the
+best move's (the rate-aware planner's single-robot programme; room.md section 7's switch). With the
+switch each move entry (r, m) adds w_r v_rm, w_r (one per robot) from the trunk: how much the plan's
+ranking counts in this state is learned, not the mapping from 5X inputs to 5X outputs.
+
 Masks. The network reads "action_mask" (per-branch masks concatenated in branch order) and sets
 masked entries to `MASKED_VALUE`, so greedy acting, the double-DQN target argmax (the loss runs
 the network on the "next" sub-tensordict, which carries ("next", "action_mask")) and the plain max
@@ -142,6 +148,7 @@ class BranchingQNet(nn.Module):
         moves_first: bool = False,
         phase_alignment: bool = False,
         conv: Sequence[int] = (),
+        move_values: bool = False,
     ) -> None:
         super().__init__()
         if obs_dim < 1 or not nvec or min(nvec) < 1:
@@ -178,8 +185,11 @@ class BranchingQNet(nn.Module):
         self.entered: nn.Embedding | None = None
         self.allocation: nn.Sequential | None = None
         self.alignment: nn.Linear | None = None  # the weights w_rl from the allocation's hidden layer
+        self.move_weights: nn.Linear | None = None  # the weights w_r of the plan's move values, from the trunk
         if phase_alignment and not moves_first:
             raise ValueError("phase_alignment needs moves_first")
+        if move_values and not moves_first:
+            raise ValueError("move_values needs moves_first")
         if moves_first:
             assert self.cells is not None
             robots, d = self.cells[0], len(self.nvec)
@@ -190,7 +200,9 @@ class BranchingQNet(nn.Module):
             self.heads = nn.Linear(width, len(MOVES) * robots)
             seen = width + len(MOVES) * robots  # the trunk's output and the moves' one-hots
             n_sub = d - 2 * robots
-            if self.obs_dim == observation_dim("channel", robots, n_sub):  # and the chosen moves' channel features
+            if self.obs_dim in (
+                observation_dim(o, robots, n_sub) for o in ("channel", "plan")
+            ):  # and the chosen moves' channel features
                 self.move_features = move_feature_width(n_sub)
                 seen += robots * self.move_features
             if embed > 0:  # and the cell each robot enters, from a table of its own
@@ -209,6 +221,15 @@ class BranchingQNet(nn.Module):
                 self.alignment = nn.Linear(width, robots * n_sub)
                 angles = 2 * torch.pi * torch.arange(self.nvec[0]) / self.nvec[0]
                 self.register_buffer("_angles", torch.stack([angles.cos(), angles.sin()]), persistent=False)
+            if move_values:
+                if self.obs_dim != observation_dim("plan", robots, n_sub):
+                    raise ValueError(
+                        f"move_values needs the plan observation (length {observation_dim('plan', robots, n_sub)}); "
+                        f"got an observation of {self.obs_dim}"
+                    )
+                self.move_weights = nn.Linear(width, robots)
+                nn.init.zeros_(self.move_weights.weight)
+                nn.init.zeros_(self.move_weights.bias)
         else:
             self.heads = nn.Linear(width, sum(self.nvec))
         self.value = nn.Linear(width, 1) if self.dueling else None
@@ -278,6 +299,8 @@ class BranchingQNet(nn.Module):
         lo, hi = self.move_entries
         robots = self.cells[0]
         moves = self.heads(z)  # [..., 5X]
+        if self.move_weights is not None:
+            moves = moves + self._valued(observation, z)
         if action is not None:
             # (the replay's batches carry it as bool, which argmax refuses)
             chosen = action[..., lo:hi].to(torch.uint8).reshape(*moves.shape[:-1], robots, len(MOVES)).argmax(-1)
@@ -299,6 +322,15 @@ class BranchingQNet(nn.Module):
             rest = self.allocation[2](hidden)
             rest = torch.cat([rest[..., :lo] + self._aligned(features, hidden), rest[..., lo:]], -1)
         return torch.cat([rest[..., :lo], moves, rest[..., lo:]], -1)
+
+    def _valued(self, observation: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        """Each move entry's w_r v_rm [..., 5X], robot by robot: the plan observation's move values
+        (the 5X entries just before the channel block) weighed by robot r's w_r from the trunk."""
+        assert self.move_weights is not None and self.cells is not None
+        width = len(MOVES) * self.cells[0]
+        end = self.obs_dim - width * self.move_features
+        values = observation[..., end - width : end].reshape(*observation.shape[:-1], self.cells[0], len(MOVES))
+        return (values * self.move_weights(z).unsqueeze(-1)).flatten(-2)
 
     def _aligned(self, features: torch.Tensor, hidden: torch.Tensor) -> torch.Tensor:
         """Each phase entry's sum_r w_rl cos(theta_j - phi_rl): [..., M n_phases], sub-surface by
@@ -392,6 +424,7 @@ def build_network(
         moves_first=cfg.moves_first,
         phase_alignment=cfg.phase_alignment,
         conv=cfg.conv_channels,
+        move_values=cfg.move_values,
     )
 
 

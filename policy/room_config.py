@@ -39,6 +39,9 @@ SCHEMES: dict[str, tuple[bool, str, str, int | None]] = {
     "Without-RIS-OMA": (False, "fixed", "oma", None),
 }
 
+# What the agent can observe (room.md section 7; `RoomConfig.observation`).
+OBSERVATIONS = ("base", "routing", "channel", "plan")
+
 Band = tuple[tuple[float, float], tuple[float, float]]
 
 
@@ -127,12 +130,15 @@ class RoomConfig:
     """Penalty per refused move (and for a refused all-stay step)."""
     qos_penalty: float = 10.0
     """Weight of sum_i max(0, R_bar - R_i) in the reward."""
-    observation: Literal["base", "routing", "channel"] = "base"
+    observation: Literal["base", "routing", "channel", "plan"] = "base"
     """What the agent observes (room.md section 7): base (positions, goals, steps left / N, phases,
     powers, rates: 6X + M + 1), routing (base + each robot's slack and the absolute steps left:
     + X + 1), channel (routing + for every robot's 5 moves the entered cell's single-robot
     capacity, the RIS's share of its LOS amplitude and the cos, sin of each sub-surface's aligning
-    phase: + 5X (2M + 2))."""
+    phase: + 5X (2M + 2)), plan (channel + for every robot's 5 moves how far its rate-to-go is below
+    its best move's: the entered cell's single-robot capacity plus the most such rate it can still
+    collect from there and arrive on time, the rate-aware planner's programme, minus the best
+    move's, / 10, floored at -1: + 5X, before the channel block)."""
 
     def __post_init__(self) -> None:
         # floats of whatever numbers a file gave; validate() checks each row's length next
@@ -245,7 +251,7 @@ class RoomConfig:
             ("fading", ("mean", "sampled")),
             ("order", ("optimal", "fixed", "random")),
             ("reward", ("sum_rate", "paper")),
-            ("observation", ("base", "routing", "channel")),
+            ("observation", OBSERVATIONS),
         ):
             if getattr(self, name) not in allowed:
                 raise ConfigError(f"room.{name} must be one of {allowed}, got {getattr(self, name)!r}")
@@ -331,12 +337,15 @@ def in_band(band: Band, x: float, y: float, closed_top: bool, eps: float = 1e-9)
 
 def observation_dim(observation: str, robots: int, n_sub: int) -> int:
     """Length of the observation `observation` names (room.md section 7): 6X + M + 1 (base),
-    + X + 1 (routing), + 5X (2M + 2) (channel: its last entries, robot by robot, move by move)."""
+    + X + 1 (routing), + 5X (2M + 2) (channel: its last entries, robot by robot, move by move),
+    + 5X (plan: each move's rate-to-go below the best move's, just before the channel block)."""
     dim = 6 * robots + n_sub + 1
-    if observation in ("routing", "channel"):
+    if observation != "base":
         dim += robots + 1
-    if observation == "channel":
+    if observation in ("channel", "plan"):
         dim += 5 * robots * move_feature_width(n_sub)
+    if observation == "plan":
+        dim += 5 * robots
     return dim
 
 
@@ -366,4 +375,5 @@ __all__ = [
     "horizon",
     "observation_dim",
     "move_feature_width",
+    "OBSERVATIONS",
 ]

@@ -131,8 +131,9 @@ def test_without_room_branches_or_grid_it_is_refused_by_name() -> None:
     assert plain.entered is None and plain.allocation is not None  # no table: the moves' one-hots alone
 
 
-def test_with_the_channel_observation_the_allocation_reads_the_chosen_moves_features() -> None:
-    room = ROOM.replace(observation="channel")
+@pytest.mark.parametrize("observation", ["channel", "plan"])  # plan: its move values sit before the channel block
+def test_with_the_channel_observation_the_allocation_reads_the_chosen_moves_features(observation: str) -> None:
+    room = ROOM.replace(observation=observation)
     net = build_network(CFG, room.obs_dim, room.nvec, room.cells)
     assert net.move_features == 2 * M + 2
     assert build_network(CFG, ROOM.obs_dim, ROOM.nvec, ROOM.cells).move_features == 0  # base: none
@@ -184,3 +185,31 @@ def test_phase_alignment_without_the_channel_observation_or_moves_first_is_refus
         )
     with pytest.raises(ValueError, match="phase_alignment needs moves_first"):
         LearnerConfig(phase_alignment=True)
+
+
+def test_move_values_rank_the_moves_as_the_plan_observation_does() -> None:
+    room = ROOM.replace(observation="plan")
+    cfg = LearnerConfig(hidden=(16,), moves_first=True, move_values=True)
+    net = build_network(cfg, room.obs_dim, room.nvec, room.cells)
+    env = RoomEnv(room, batch_size=[16], seed=4)
+    td = env.reset()
+    obs, mask = td["observation"], td["action_mask"]
+    assert net.move_weights is not None
+    # Everything else silent, the weights 1: each robot's greedy move is its best allowed move by the
+    # plan's values (the planner's own ranking).
+    with torch.no_grad():
+        net.heads.weight.zero_()
+        net.heads.bias.zero_()
+        net.value.weight.zero_()
+        net.move_weights.bias.fill_(1.0)
+    greedy = _moves(BranchArgmax(room.nvec)(net(obs, mask)))
+    values = env._move_values().view(16, X, 5)
+    allowed = mask[:, env._move_slice].view(16, X, 5)
+    best = values.masked_fill(~allowed, -torch.inf).argmax(-1)
+    assert torch.equal(values.gather(-1, greedy.unsqueeze(-1)), values.gather(-1, best.unsqueeze(-1)))
+    with pytest.raises(ValueError, match="move_values needs the plan observation"):
+        build_network(cfg, ROOM.replace(observation="channel").obs_dim, room.nvec, room.cells)
+    with pytest.raises(ValueError, match="move_values needs moves_first"):
+        LearnerConfig(move_values=True)
+    with pytest.raises(ValueError, match='learner.move_values needs room.observation = "plan"'):
+        cfg.check_room("channel")

@@ -7,11 +7,19 @@ import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 
 from risnoma.actors.room import RoomEnv, endpoint_sets, run_episodes
 from risnoma.actors.room.geometry import STAY, UNREACHABLE, Geometry, _wavefront
-from risnoma.actors.room.policies import RandomPolicy, greedy_policy, masked_uniform, one_hot_action, shortest_policy
+from risnoma.actors.room.policies import (
+    RandomPolicy,
+    RateAwarePolicy,
+    greedy_policy,
+    masked_uniform,
+    one_hot_action,
+    shortest_policy,
+)
 from risnoma.policy.room_config import ConfigError, RoomConfig
 
 
@@ -99,7 +107,7 @@ def test_auto_reset_observations_match_the_state():
     assert resets > 0
 
 
-@pytest.mark.parametrize("observation", ["routing", "channel"])
+@pytest.mark.parametrize("observation", ["routing", "channel", "plan"])
 def test_extended_observations_match_the_state_and_the_specs(observation):
     config = RoomConfig(observation=observation)
     env = RoomEnv(config, batch_size=[8], seed=5)
@@ -118,8 +126,64 @@ def test_extended_observations_match_the_state_and_the_specs(observation):
     assert torch.allclose(obs[:, base : base + config.robots], slack)
     assert torch.allclose(obs[:, base + config.robots], left / 100.0)
     assert RoomConfig(observation=observation).obs_dim == base + config.robots + 1 + (
-        5 * config.robots * (2 * config.n_sub + 2) if observation == "channel" else 0
-    )
+        5 * config.robots * (2 * config.n_sub + 2) if observation in ("channel", "plan") else 0
+    ) + (5 * config.robots if observation == "plan" else 0)
+
+
+def _planner_move_scores(planner: RateAwarePolicy, env: RoomEnv) -> torch.Tensor:
+    """The rate-aware planner's own score of every robot's 5 moves (B, X, 5): the entered cell's
+    capacity plus its programme's value there a step later (-inf off the room)."""
+    planner._replan()
+    targets = env.neighbour_cells()
+    score = torch.full(targets.shape, -torch.inf)
+    for r in range(targets.shape[0]):
+        for i in range(targets.shape[1]):
+            plan = planner._plans[r, i]
+            row = plan[min(int(env.t[r]) + 1, plan.shape[0] - 1)]
+            inside = targets[r, i] >= 0
+            cells = targets[r, i].clamp(min=0)
+            score[r, i] = torch.where(inside, planner.capacity[cells] + row[cells], torch.tensor(-torch.inf))
+    return score
+
+
+def test_plan_observation_is_the_rate_aware_planners_move_scores():
+    # Each move's entry: (its score - the best move's) / 10, floored at -1, where the score is what the
+    # rate-aware planner ranks moves by; checked along the planner's own rollouts, across resets.
+    config = RoomConfig(observation="plan")
+    env = RoomEnv(config, batch_size=[4], seed=3)
+    planner = RateAwarePolicy(config).bind(env)
+    td = env.reset()
+    start = 6 * config.robots + config.n_sub + 1 + config.robots + 1
+    resets = 0
+    for _ in range(140):
+        score = _planner_move_scores(planner, env)
+        best = score.max(-1, keepdim=True).values
+        expected = torch.where(torch.isfinite(best), ((score - best) / 10).clamp(min=-1), torch.tensor(-1.0))
+        block = td["observation"][:, start : start + 5 * config.robots].view(4, config.robots, 5)
+        assert torch.allclose(block, expected, atol=1e-4)
+        assert (block.max(-1).values == 0)[torch.isfinite(best.squeeze(-1))].all()  # the best move: 0
+        out, td = env.step_and_maybe_reset(planner(td))
+        resets += int(out["next", "done"].sum())
+    assert resets >= 2  # the tables of rooms reset mid-run are checked too
+
+
+def test_plan_tables_survive_other_rooms_resets_and_longer_horizons():
+    config = RoomConfig(observation="plan")
+    env = RoomEnv(config, batch_size=[3], seed=1)
+    env.reset()
+    steps = env._steps(slice(None))
+    short = int(steps.argmin())
+    before = env._observation()
+    kept = env._togo[short, :, : int(steps[short]) + 1].clone()
+    # reset every other room with far endpoints (a longer horizon than any before: the table grows)
+    far = [[1.05, 5.95, 6.85, 0.15], [6.95, 5.95, 1.15, 0.15], [4.05, 5.05, 4.05, 0.95]]
+    env.set_endpoints(torch.tensor([far]))
+    which = torch.ones(3, dtype=torch.bool)
+    which[short] = False
+    env._reset(TensorDict(_reset=which.unsqueeze(1), batch_size=[3]))
+    assert env._togo.shape[2] > int(steps.max()) + 1
+    assert torch.equal(env._togo[short, :, : int(steps[short]) + 1], kept)
+    assert torch.equal(env._observation()[short], before[short])
 
 
 def test_channel_features_give_each_sub_surface_its_aligning_phase():

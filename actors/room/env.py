@@ -93,7 +93,15 @@ class RoomEnv(EnvBase):
         self.order = torch.zeros(b, x, dtype=torch.long, **d)
         n_phase = config.n_sub * config.n_phases
         self._move_slice = slice(n_phase, n_phase + 5 * x)
-        self._cell_features = self._channel_features() if config.observation == "channel" else None
+        self._cell_features = self._channel_features() if config.observation in ("channel", "plan") else None
+        if config.observation == "plan":
+            from risnoma.actors.room.model import best_single_capacity
+
+            self._capacity = torch.as_tensor(
+                best_single_capacity(config), dtype=torch.float32, **d
+            )  # -inf in obstacles
+            # V[b, i, s, c]: the most rate robot i of room b can collect in s steps from cell c and be at its goal
+            self._togo = torch.zeros(b, x, 1, geo.n_cells, **d)
         self._make_specs()
 
     # ---- specs ------------------------------------------------------------------------
@@ -246,6 +254,8 @@ class RoomEnv(EnvBase):
                 self.pos[which], self.phases[which], self.levels[which], self.config.order, self._rng
             )
             self.rates[which], self.order[which] = rates, order
+            if self.config.observation == "plan":
+                self._plan_tables(which)
         if n == b:
             obs, mask = self._observation(), self._mask()
         else:  # partial reset: torchrl keeps the other rooms' entries from its input, so only
@@ -420,6 +430,53 @@ class RoomEnv(EnvBase):
         table = torch.cat([capacity.unsqueeze(1), share.unsqueeze(1), align.cos(), align.sin()], 1).float()
         return (table * self._free.cpu().unsqueeze(1)).to(self.device)
 
+    def _steps(self, rows: torch.Tensor | slice) -> torch.Tensor:
+        """The steps the rate-aware planner plans each room's robots for: N less `reserve_steps`."""
+        return (self.horizon[rows] - self.config.reserve_steps).clamp(min=1)
+
+    def _plan_tables(self, which: torch.Tensor) -> None:
+        """The rate-to-go tables of the rooms `which` (B,) resets (`_togo`): the rate-aware planner's
+        dynamic programme on the single-robot rate map, by steps left s, for each robot's goal:
+        V_0 = 0 at the goal (-inf elsewhere), V_s(c) = max over c's moves to c' of C(c') + V_{s-1}(c'),
+        on the grid by shifted slices (an off-room or obstacle c' is -inf)."""
+        rows = which.nonzero().squeeze(1)
+        goals = self.goal[rows].reshape(-1)  # (R X,)
+        steps = int(self._steps(rows).max())
+        b, x, have, n = self._togo.shape
+        if have < steps + 1:  # a longer horizon than any before: grow the table (the others keep theirs)
+            grown = torch.zeros(b, x, steps + 1, n, **self._d)
+            grown[:, :, :have] = self._togo
+            self._togo = grown
+        nx, ny = self.geometry.nx, self.geometry.ny
+        table = torch.full((steps + 1, len(goals), n), -torch.inf, **self._d)
+        table[0, torch.arange(len(goals), **self._d), goals] = 0.0
+        pad = torch.full((len(goals), nx + 2, ny + 2), -torch.inf, **self._d)  # a ring of -inf: off the room
+        inner = pad[:, 1:-1, 1:-1]
+        capacity = self._capacity.reshape(nx, ny)
+        for s in range(1, steps + 1):
+            inner.copy_(table[s - 1].reshape(-1, nx, ny) + capacity)  # what entering each cell is worth
+            best = table[s].view(-1, nx, ny)
+            for dx, dy in MOVES.tolist():
+                torch.maximum(best, pad[:, 1 + dx : 1 + dx + nx, 1 + dy : 1 + dy + ny], out=best)
+        self._togo[rows, :, : steps + 1] = table.reshape(steps + 1, len(rows), x, n).permute(1, 2, 0, 3)
+
+    def _move_values(self, rows: torch.Tensor | None = None) -> torch.Tensor:
+        """The plan observation's block (B, 5X): for every robot's 5 moves, how far the entered cell's
+        capacity plus its rate-to-go on time lies below the best move's, / 10, floored at -1 (also
+        where a move cannot arrive on time, or leaves the room)."""
+        rows = torch.arange(self.batch_size[0], **self._d) if rows is None else rows.nonzero().squeeze(1)
+        target = self._neighbours[self.pos[rows]]  # (R, X, 5), -1 outside the room
+        left = (self._steps(rows) - self.t[rows] - 1).clamp(min=0)  # steps left after this one
+        togo = self._togo[
+            rows[:, None, None], self._robot_index[None, :, None], left[:, None, None], target.clamp(min=0)
+        ]
+        score = torch.where(target >= 0, self._capacity[target.clamp(min=0)] + togo, -torch.inf)
+        best = score.max(-1, keepdim=True).values
+        below = torch.where(
+            torch.isfinite(score) & torch.isfinite(best), score - best, torch.tensor(-torch.inf, **self._d)
+        )
+        return (below / 10.0).clamp(min=-1.0).flatten(1)
+
     def _observation(self, rows: torch.Tensor | None = None) -> torch.Tensor:
         c = self.config
         pick = (lambda v: v) if rows is None else (lambda v: v[rows])  # noqa: E731
@@ -431,12 +488,14 @@ class RoomEnv(EnvBase):
         levels = pick(self.levels).float() / max(c.power_levels - 1, 1)
         rates = pick(self.rates).float() / 10.0
         parts = [pos, goal, left, phases, levels, rates]
-        if c.observation in ("routing", "channel"):
+        if c.observation != "base":
             # Markov for routing: the horizon N is not observed after the start, steps left / N alone
             # does not say how many steps are left; slack = steps left - geodesic distance to goal.
             steps_left = (horizon - pick(self.t).float()).unsqueeze(1)
             dist = self._dist_flat[pick(self.goal_slot) * self.geometry.n_cells + pick(self.pos)].float()
             parts += [(steps_left - dist) / 50.0, steps_left / 100.0]
+        if c.observation == "plan":
+            parts.append(self._move_values(rows))
         if self._cell_features is not None:
             target = self._neighbours[pick(self.pos)]  # (B, X, 5), -1 outside the room
             feats = self._cell_features[target.clamp(min=0)] * (target >= 0).unsqueeze(-1)
