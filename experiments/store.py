@@ -32,7 +32,10 @@ class Store:
         self.dir = out / "points"
         self.dir.mkdir(parents=True, exist_ok=True)
 
-    def get(self, point: Point) -> dict[str, Any] | None:
+    def get(self, point: Point, earlier_settings: bool = False) -> dict[str, Any] | None:
+        """The record of `point` when its spec matches; with `earlier_settings`, also one learned
+        under other defaults (its params alike but for the `settings` digest): what the report shows,
+        flagged, where the point was not learned again."""
         path = self.dir / f"{point.id}.json"
         if not path.exists():
             return None
@@ -40,7 +43,17 @@ class Store:
             record = json.loads(path.read_text())
         except json.JSONDecodeError:
             return None  # a torn file: the point is run again
-        return record if {"kind": record.get("kind"), "params": record.get("params")} == point.spec() else None
+        if {"kind": record.get("kind"), "params": record.get("params")} == point.spec():
+            return record
+        params = record.get("params")
+        alike = (
+            earlier_settings
+            and "settings" in point.params
+            and record.get("kind") == point.kind
+            and isinstance(params, dict)
+            and {**params, "settings": None} == {**point.params, "settings": None}
+        )
+        return record if alike else None
 
     def put(self, record: dict[str, Any]) -> None:
         path = self.dir / f"{record['id']}.json"

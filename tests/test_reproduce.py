@@ -209,6 +209,24 @@ def test_a_learned_point_is_not_read_back_under_other_default_settings(tmp_path,
     assert settings_digest("train") != train.params["settings"]
 
 
+def test_the_report_shows_a_point_learned_under_earlier_defaults_and_says_so(tmp_path) -> None:
+    """Not read back for running (it is learned again), but the report's figures keep it, flagged,
+    rather than dropping a section; another measurement (another seed, budget) is never taken for it."""
+    from risnoma.experiments.report.common import Points
+
+    points = plan_points(PROFILES["smoke"])
+    train = next(p for p in points if p.kind == "train")
+    store = Store(tmp_path)
+    earlier = {**train.spec()["params"], "settings": "0123456789ab"}
+    store.put({"id": train.id, "kind": "train", "params": earlier, "result": {}})
+    assert store.get(train) is None and store.get(train, earlier_settings=True) is not None
+    pts = Points(tmp_path, points)
+    assert list(pts.earlier) == [train.id] and train.id in pts.records and train.id not in pts.missing
+    store.put({"id": train.id, "kind": "train", "params": {**earlier, "seed": 99}, "result": {}})
+    assert store.get(train, earlier_settings=True) is None
+    assert train.id in Points(tmp_path, points).missing
+
+
 def test_only_runs_the_points_of_the_kinds_named(tmp_path, monkeypatch) -> None:
     """`--only up`: the `up` points run, every other kind is left (and said so); the candidates
     are done already here, so they are read back, not run."""

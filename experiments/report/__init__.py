@@ -3,7 +3,8 @@
 Each figure is a PNG with the CSV of its points beside it; REPORT.md shows every figure, our
 numbers beside the paper's, and a verdict for each claim of the paper that the points can check.
 Figures whose points are missing (a smaller profile, a failed point) are left out and REPORT.md
-says which.
+says which; a learned point stored under earlier defaults (another settings digest) and not learned
+again is shown, and REPORT.md lists it as such.
 
 Parts: `common` (the records, the report being written, table and file writers), `prediction`,
 `convergence`, `rates` (the figures against K), `trajectories` and `params`; each figure's table
@@ -66,6 +67,15 @@ def write_report(out: Path, profile: Any, points: list[Point], console: Console 
             + ", ".join(f"`{m}`" for m in pts.missing[:20])
             + (" ..." if len(pts.missing) > 20 else "")
             + "; the figures leave them out.",
+            "",
+        ]
+    if pts.earlier:
+        md += [
+            f"Learned under earlier defaults ({len(pts.earlier)}): "
+            + ", ".join(f"`{m}`" for m in list(pts.earlier)[:20])
+            + (" ..." if len(pts.earlier) > 20 else "")
+            + "; their settings digest is not the current defaults' (deploy/local.toml), so "
+            f"`risnoma reproduce --{profile.name}` learns them again; shown as they were learned.",
             "",
         ]
     wall = sum(r.get("wall_s", 0) for r in pts.records.values())

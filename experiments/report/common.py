@@ -68,6 +68,9 @@ class Points:
         store = Store(out)
         self.out = out
         self.records = {p.id: r for p in points if (r := store.get(p)) is not None}
+        # learned under other defaults and not learned again: shown, and listed as such
+        self.earlier = {p.id: r for p in points if p.id not in self.records and (r := store.get(p, True)) is not None}
+        self.records.update(self.earlier)
         self.missing = [p.id for p in points if p.id not in self.records]
         self.points = points
 
