@@ -167,6 +167,24 @@ def test_plan_observation_is_the_rate_aware_planners_move_scores():
     assert resets >= 2  # the tables of rooms reset mid-run are checked too
 
 
+def test_the_planner_reading_the_envs_tables_acts_as_with_its_own():
+    # With the plan observation the rate-aware planner ranks moves by the env's tables (the demonstration
+    # rooms' env has them anyway); the same rooms under the channel observation: the same actions.
+    runs = []
+    for observation in ("channel", "plan"):
+        config = RoomConfig(observation=observation)
+        env = RoomEnv(config, batch_size=[3], seed=8)
+        planner = RateAwarePolicy(config, quick=True).bind(env)
+        td, actions = env.reset(), []
+        for _ in range(100):
+            out, td = env.step_and_maybe_reset(planner(td))
+            actions.append(out["action"])
+        runs.append(torch.stack(actions))
+    assert torch.equal(runs[0], runs[1])
+    with pytest.raises(ValueError, match='move_scores needs room.observation = "plan"'):
+        RoomEnv(RoomConfig(), batch_size=[1]).move_scores()
+
+
 def test_plan_tables_survive_other_rooms_resets_and_longer_horizons():
     config = RoomConfig(observation="plan")
     env = RoomEnv(config, batch_size=[3], seed=1)

@@ -460,17 +460,24 @@ class RoomEnv(EnvBase):
                 torch.maximum(best, pad[:, 1 + dx : 1 + dx + nx, 1 + dy : 1 + dy + ny], out=best)
         self._togo[rows, :, : steps + 1] = table.reshape(steps + 1, len(rows), x, n).permute(1, 2, 0, 3)
 
-    def _move_values(self, rows: torch.Tensor | None = None) -> torch.Tensor:
-        """The plan observation's block (B, 5X): for every robot's 5 moves, how far the entered cell's
-        capacity plus its rate-to-go on time lies below the best move's, / 10, floored at -1 (also
-        where a move cannot arrive on time, or leaves the room)."""
+    def move_scores(self, rows: torch.Tensor | None = None) -> torch.Tensor:
+        """With the plan observation: what the rate-aware planner ranks every robot's 5 moves by
+        (B, X, 5) (or of the rooms `rows`, a (B,) mask): the entered cell's capacity plus the most
+        rate it can still collect from there and arrive on time (-inf where it cannot, or off the room)."""
+        if self.config.observation != "plan":
+            raise ValueError(f'move_scores needs room.observation = "plan", got {self.config.observation!r}')
         rows = torch.arange(self.batch_size[0], **self._d) if rows is None else rows.nonzero().squeeze(1)
         target = self._neighbours[self.pos[rows]]  # (R, X, 5), -1 outside the room
         left = (self._steps(rows) - self.t[rows] - 1).clamp(min=0)  # steps left after this one
         togo = self._togo[
             rows[:, None, None], self._robot_index[None, :, None], left[:, None, None], target.clamp(min=0)
         ]
-        score = torch.where(target >= 0, self._capacity[target.clamp(min=0)] + togo, -torch.inf)
+        return torch.where(target >= 0, self._capacity[target.clamp(min=0)] + togo, -torch.inf)
+
+    def _move_values(self, rows: torch.Tensor | None = None) -> torch.Tensor:
+        """The plan observation's block (B, 5X): for every robot's 5 moves, how far its score
+        (`move_scores`) lies below the best move's, / 10, floored at -1 (also where it cannot arrive)."""
+        score = self.move_scores(rows)
         best = score.max(-1, keepdim=True).values
         below = torch.where(
             torch.isfinite(score) & torch.isfinite(best), score - best, torch.tensor(-torch.inf, **self._d)

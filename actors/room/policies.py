@@ -202,7 +202,8 @@ class RateAwarePolicy(_Planner):
     alone) within its horizon less the masks' `reserve_steps`, arriving at its goal on time and
     avoiding obstacles; conflicts resolved as `shortest` does (robots in index order, none enters
     a cell an earlier one enters this step); each step's phases and powers searched as `shortest`
-    does. The value table is kept per room and robot (float32, horizon x cells) for its episode.
+    does. The value table is kept per room and robot (float32, horizon x cells) for its episode;
+    with the plan observation the env keeps the same programme's tables, and the planner reads them.
 
     `quick`: the phases by coordinate ascent over sub-surfaces instead of the exhaustive codebook
     (7.5x the steps per second here, the same sum-rate within 0.2%: what the actors' demonstration
@@ -248,20 +249,28 @@ class RateAwarePolicy(_Planner):
                 self._plans[b, i] = self._values(int(env.goal[b, i]), steps)
             self._planned_for[b] = key
 
-    def __call__(self, td: TensorDictBase) -> TensorDictBase:
+    def _scores(self) -> torch.Tensor:
+        """Each robot's 5 moves' capacity plus programme value a step later (B, X, 5); the env's own
+        tables of the same programme where it keeps them (the plan observation)."""
         env, c = self.env, self.config
+        if env.config.observation == "plan":
+            return env.move_scores()
         self._replan()
-        allowed = self._move_mask(td)
         targets = self._targets()  # (B, X, 5)
-        b = targets.shape[0]
-        score = torch.full((b, c.robots, 5), -torch.inf)
-        for r in range(b):
+        score = torch.full((targets.shape[0], c.robots, 5), -torch.inf)
+        for r in range(targets.shape[0]):
             t = int(env.t[r])
             for i in range(c.robots):
                 plan = self._plans[r, i]
                 row = plan[min(t + 1, plan.shape[0] - 1)]
                 score[r, i] = self.capacity[targets[r, i]] + row[targets[r, i]]
-        score = torch.where(allowed, score, torch.tensor(-torch.inf))
+        return score
+
+    def __call__(self, td: TensorDictBase) -> TensorDictBase:
+        env = self.env
+        allowed = self._move_mask(td)
+        targets = self._targets()  # (B, X, 5)
+        score = torch.where(allowed, self._scores(), torch.tensor(-torch.inf))
         # Off the plan (refused or waited too long): head for the goal as `shortest` does.
         dist = env.distance_to_goal(targets).float()
         fallback = -torch.where(allowed, dist + 0.5 * (torch.arange(5) == STAY), torch.tensor(torch.inf))
