@@ -29,7 +29,7 @@ the phase heads must pick one set of phases for whatever move is taken. With `mo
 heads read the trunk alone; the phase and power heads read the trunk, the chosen moves (one-hot)
 and, with a cell table, each robot's *entered* cell's vector (a second table: the cell a robot
 stands in and the cell its phases are for are different roles); with the channel observation
-(`[room] observation = "channel"`), also its features of each robot's chosen move (the entered
+(`[room] observation = "channel"`, or `"plan"`, which holds it), also its features of each robot's chosen move (the entered
 cell's capacity, the RIS's share, each sub-surface's aligning phase). Acting takes the moves first (the
 greedy ones under the mask), then the allocation at them; the loss takes the allocation at the
 moves of the stored action, and the target at the moves its own argmax took (the learner passes
@@ -130,6 +130,8 @@ class BranchingQNet(nn.Module):
             weighted alignment of its angle with the robots' aligning phases (the module docstring).
         conv: channels of the convolutional layers before the dense trunk (`ConvStack`, the paper's
             three convolutional layers and two dense ones); empty: the dense trunk alone.
+        move_values: with `moves_first` and the plan observation, each move entry adds w_r times
+            the observation's value of that move (the module docstring).
     """
 
     _centre: torch.Tensor  # buffers (register_buffer)

@@ -137,8 +137,8 @@ class RoomConfig:
     capacity, the RIS's share of its LOS amplitude and the cos, sin of each sub-surface's aligning
     phase: + 5X (2M + 2)), plan (channel + for every robot's 5 moves how far its rate-to-go is below
     its best move's: the entered cell's single-robot capacity plus the most such rate it can still
-    collect from there and arrive on time, the rate-aware planner's programme, minus the best
-    move's, / 10, floored at -1: + 5X, before the channel block)."""
+    collect from there and be at its goal by step N less `reserve_steps`, the rate-aware planner's
+    programme, minus the best move's, / 10, floored at -1: + 5X, before the channel block)."""
 
     def __post_init__(self) -> None:
         # floats of whatever numbers a file gave; validate() checks each row's length next

@@ -131,8 +131,9 @@ def test_extended_observations_match_the_state_and_the_specs(observation):
 
 
 def _planner_move_scores(planner: RateAwarePolicy, env: RoomEnv) -> torch.Tensor:
-    """The rate-aware planner's own score of every robot's 5 moves (B, X, 5): the entered cell's
-    capacity plus its programme's value there a step later (-inf off the room)."""
+    """The rate-aware planner's score of every robot's 5 moves (B, X, 5) from its own tables (not the
+    env's): the entered cell's capacity plus its programme's value there a step later (-inf off the
+    room, which the planner's mask removes)."""
     planner._replan()
     targets = env.neighbour_cells()
     score = torch.full(targets.shape, -torch.inf)
@@ -175,11 +176,13 @@ def test_the_planner_reading_the_envs_tables_acts_as_with_its_own():
         config = RoomConfig(observation=observation)
         env = RoomEnv(config, batch_size=[3], seed=8)
         planner = RateAwarePolicy(config, quick=True).bind(env)
-        td, actions = env.reset(), []
-        for _ in range(100):
+        td, actions, resets = env.reset(), [], 0
+        for _ in range(130):
             out, td = env.step_and_maybe_reset(planner(td))
             actions.append(out["action"])
+            resets += int(out["next", "done"].sum())
         runs.append(torch.stack(actions))
+        assert resets >= 1  # and on the tables of a room reset mid-run
     assert torch.equal(runs[0], runs[1])
     with pytest.raises(ValueError, match='move_scores needs room.observation = "plan"'):
         RoomEnv(RoomConfig(), batch_size=[1]).move_scores()
@@ -202,6 +205,9 @@ def test_plan_tables_survive_other_rooms_resets_and_longer_horizons():
     assert env._togo.shape[2] > int(steps.max()) + 1
     assert torch.equal(env._togo[short, :, : int(steps[short]) + 1], kept)
     assert torch.equal(env._observation()[short], before[short])
+    # and the rooms just reset score their moves as the planner's own tables do
+    score = _planner_move_scores(RateAwarePolicy(config).bind(env), env)
+    torch.testing.assert_close(env.move_scores()[which], score[which])
 
 
 def test_channel_features_give_each_sub_surface_its_aligning_phase():

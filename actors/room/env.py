@@ -30,7 +30,7 @@ class _OnDevice(TypedDict):
 class RoomEnv(EnvBase):
     """B rooms of `config`, stepped together.
 
-    Observation "observation" (B, 6X + M + 1), per-branch mask "action_mask" (B, sum(nvec)),
+    Observation "observation" (B, `config.obs_dim`: 6X + M + 1 for the paper's), per-branch mask "action_mask" (B, sum(nvec)),
     action "action" MultiOneHot(nvec), and per-step info "sum_rate", "refused", "qos_violations".
     Endpoints are `config.endpoints` when given, else one of the candidate sets passed to
     `set_endpoints`, else drawn uniformly in the bands with the separation rule.
@@ -100,8 +100,9 @@ class RoomEnv(EnvBase):
             self._capacity = torch.as_tensor(
                 best_single_capacity(config), dtype=torch.float32, **d
             )  # -inf in obstacles
-            # V[b, i, s, c]: the most rate robot i of room b can collect in s steps from cell c and be at its goal
-            self._togo = torch.zeros(b, x, 1, geo.n_cells, **d)
+            # V[b, i, s, c]: the most rate robot i of room b can collect in s steps from cell c and be at its
+            # goal (-inf until the room's first reset)
+            self._togo = torch.full((b, x, 1, geo.n_cells), -torch.inf, **d)
         self._make_specs()
 
     # ---- specs ------------------------------------------------------------------------
@@ -444,7 +445,7 @@ class RoomEnv(EnvBase):
         steps = int(self._steps(rows).max())
         b, x, have, n = self._togo.shape
         if have < steps + 1:  # a longer horizon than any before: grow the table (the others keep theirs)
-            grown = torch.zeros(b, x, steps + 1, n, **self._d)
+            grown = torch.full((b, x, steps + 1, n), -torch.inf, **self._d)
             grown[:, :, :have] = self._togo
             self._togo = grown
         nx, ny = self.geometry.nx, self.geometry.ny
@@ -463,7 +464,9 @@ class RoomEnv(EnvBase):
     def move_scores(self, rows: torch.Tensor | None = None) -> torch.Tensor:
         """With the plan observation: what the rate-aware planner ranks every robot's 5 moves by
         (B, X, 5) (or of the rooms `rows`, a (B,) mask): the entered cell's capacity plus the most
-        rate it can still collect from there and arrive on time (-inf where it cannot, or off the room)."""
+        rate it can still collect from there and be at its goal by step N less `reserve_steps`, the
+        planner's own deadline (-inf where it cannot, or off the room: a robot whose refused moves spent
+        that reserve sees every move at -inf, and the planner walks it home as `shortest` does)."""
         if self.config.observation != "plan":
             raise ValueError(f'move_scores needs room.observation = "plan", got {self.config.observation!r}')
         rows = torch.arange(self.batch_size[0], **self._d) if rows is None else rows.nonzero().squeeze(1)

@@ -54,7 +54,9 @@ def write_report(out: Path, profile: Any, points: list[Point], console: Console 
         f"# risnoma reproduce: {profile.name}",
         "",
         f"Written {time.strftime('%Y-%m-%d %H:%M')} by `risnoma reproduce --{profile.name}` from "
-        f"{len(pts.records)} of {len(points)} points (each in `points/`, with its spec and wall time).",
+        f"{len(pts.records)} of {len(points)} points (each in `points/`, with its spec and wall time"
+        + (f"; {len(pts.earlier)} of them learned under earlier defaults, listed below" if pts.earlier else "")
+        + ").",
         f"Every learned and planner number is the mean over the same {profile.eval_sets} evaluation endpoint "
         "sets: the first candidates of the LSTM-ARIMA predictor (`candidates.json`), as in the paper's pipeline. "
         "Sum-rates are trajectory sum-rates (sum over steps and robots, bit/s/Hz); `learned (up)` is D3QN "
