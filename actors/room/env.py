@@ -449,17 +449,20 @@ class RoomEnv(EnvBase):
             grown[:, :, :have] = self._togo
             self._togo = grown
         nx, ny = self.geometry.nx, self.geometry.ny
-        table = torch.full((steps + 1, len(goals), n), -torch.inf, **self._d)
-        table[0, torch.arange(len(goals), **self._d), goals] = 0.0
+        # one row at a time straight into the table (a whole-table buffer doubled the peak of a large reset)
+        value = torch.full((len(goals), n), -torch.inf, **self._d)
+        value[torch.arange(len(goals), **self._d), goals] = 0.0
+        self._togo[rows, :, 0] = value.view(len(rows), x, n)
         pad = torch.full((len(goals), nx + 2, ny + 2), -torch.inf, **self._d)  # a ring of -inf: off the room
         inner = pad[:, 1:-1, 1:-1]
         capacity = self._capacity.reshape(nx, ny)
         for s in range(1, steps + 1):
-            inner.copy_(table[s - 1].reshape(-1, nx, ny) + capacity)  # what entering each cell is worth
-            best = table[s].view(-1, nx, ny)
+            inner.copy_(value.view(-1, nx, ny) + capacity)  # what entering each cell is worth
+            best = value.view(-1, nx, ny)
+            best.fill_(-torch.inf)
             for dx, dy in MOVES.tolist():
                 torch.maximum(best, pad[:, 1 + dx : 1 + dx + nx, 1 + dy : 1 + dy + ny], out=best)
-        self._togo[rows, :, : steps + 1] = table.reshape(steps + 1, len(rows), x, n).permute(1, 2, 0, 3)
+            self._togo[rows, :, s] = value.view(len(rows), x, n)
 
     def move_scores(self, rows: torch.Tensor | None = None) -> torch.Tensor:
         """With the plan observation: what the rate-aware planner ranks every robot's 5 moves by
