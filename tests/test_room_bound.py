@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
 
 from risnoma.actors.room import endpoint_sets, run_episodes
 from risnoma.actors.room.bound import trajectory_upper_bound
@@ -42,17 +41,6 @@ def test_no_rollout_exceeds_the_bound(scheme: str) -> None:
 def test_sampled_fading_is_refused() -> None:
     with pytest.raises(ValueError, match="mean fading"):
         trajectory_upper_bound(RoomConfig(elements=10, fading="sampled"), np.zeros((1, 3, 4)))
-
-
-def test_walk_values_on_a_line() -> None:
-    from risnoma.actors.room.bound import walk_values
-
-    # three cells in a row: 0 - 1 - 2; moves: stay, left, right (as neighbour indices), 2 steps
-    neighbours = np.array([[0, -1, 1], [1, 0, 2], [2, 1, -1]])
-    capacity = np.array([1.0, 0.0, 5.0])
-    values = walk_values(capacity, neighbours, np.ones(3, dtype=bool), 2)
-    assert values.tolist() == [5.0, 10.0, 10.0]  # from 0: 1 then 2 (0 + 5); from 1 and 2: 2, 2
-    assert torch.isfinite(torch.tensor(values)).all()
 
 
 def test_rate_aware_arrives_and_collects_more_rate_than_shortest() -> None:

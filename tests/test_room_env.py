@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import pytest
 import torch
@@ -12,6 +14,7 @@ from torchrl.envs.utils import check_env_specs
 
 from risnoma.actors.room import RoomEnv, endpoint_sets, run_episodes
 from risnoma.actors.room.geometry import STAY, UNREACHABLE, Geometry, _wavefront
+from risnoma.actors.room.model import best_single_capacity
 from risnoma.actors.room.policies import (
     RandomPolicy,
     RateAwarePolicy,
@@ -130,20 +133,38 @@ def test_extended_observations_match_the_state_and_the_specs(observation):
     ) + (5 * config.robots if observation == "plan" else 0)
 
 
-def _planner_move_scores(planner: RateAwarePolicy, env: RoomEnv) -> torch.Tensor:
-    """The rate-aware planner's score of every robot's 5 moves (B, X, 5) from its own tables (not the
-    env's): the entered cell's capacity plus its programme's value there a step later (-inf off the
-    room, which the planner's mask removes)."""
-    planner._replan()
+@functools.lru_cache(maxsize=24)  # the tables of the rooms in play (4 rooms x 3 robots), not every episode's
+def _reference_values(env: RoomEnv, goal: int, steps: int) -> torch.Tensor:
+    """The rate-aware planner's programme written out on the neighbour table, by time (not the env's
+    or the planner's `rate_to_go`): V[t, c], the most rate a robot at c after t steps can still
+    collect and be at `goal` after `steps` steps (-inf where it cannot)."""
+    nb = torch.as_tensor(env.geometry.neighbours)
+    valid = (nb >= 0) & torch.as_tensor(env.geometry.free.reshape(-1))[nb.clamp(min=0)]
+    nxt = nb.clamp(min=0)  # (n_cells, 5)
+    capacity = torch.as_tensor(best_single_capacity(env.config), dtype=torch.float32)
+    values = torch.full((steps + 1, len(capacity)), -torch.inf)
+    values[steps, goal] = 0.0
+    gain = torch.where(valid, capacity[nxt], torch.tensor(-torch.inf))
+    for t in range(steps - 1, -1, -1):
+        values[t] = (gain + values[t + 1][nxt]).masked_fill(~valid, -torch.inf).max(1).values
+    return values
+
+
+def _planner_move_scores(env: RoomEnv) -> torch.Tensor:
+    """The rate-aware planner's score of every robot's 5 moves (B, X, 5) from the reference programme:
+    the entered cell's capacity plus its value there a step later, on the planner's deadline N less
+    `reserve_steps` (-inf off the room, which the planner's mask removes)."""
+    capacity = torch.as_tensor(best_single_capacity(env.config), dtype=torch.float32)
     targets = env.neighbour_cells()
     score = torch.full(targets.shape, -torch.inf)
     for r in range(targets.shape[0]):
+        steps = max(int(env.horizon[r]) - env.config.reserve_steps, 1)
         for i in range(targets.shape[1]):
-            plan = planner._plans[r, i]
+            plan = _reference_values(env, int(env.goal[r, i]), steps)
             row = plan[min(int(env.t[r]) + 1, plan.shape[0] - 1)]
             inside = targets[r, i] >= 0
             cells = targets[r, i].clamp(min=0)
-            score[r, i] = torch.where(inside, planner.capacity[cells] + row[cells], torch.tensor(-torch.inf))
+            score[r, i] = torch.where(inside, capacity[cells] + row[cells], torch.tensor(-torch.inf))
     return score
 
 
@@ -157,7 +178,7 @@ def test_plan_observation_is_the_rate_aware_planners_move_scores():
     start = 6 * config.robots + config.n_sub + 1 + config.robots + 1
     resets = 0
     for _ in range(140):
-        score = _planner_move_scores(planner, env)
+        score = _planner_move_scores(env)
         best = score.max(-1, keepdim=True).values
         expected = torch.where(torch.isfinite(best), ((score - best) / 10).clamp(min=-1), torch.tensor(-1.0))
         block = td["observation"][:, start : start + 5 * config.robots].view(4, config.robots, 5)
@@ -206,7 +227,7 @@ def test_plan_tables_survive_other_rooms_resets_and_longer_horizons():
     assert torch.equal(env._togo[short, :, : int(steps[short]) + 1], kept)
     assert torch.equal(env._observation()[short], before[short])
     # and the rooms just reset score their moves as the planner's own tables do
-    score = _planner_move_scores(RateAwarePolicy(config).bind(env), env)
+    score = _planner_move_scores(env)
     torch.testing.assert_close(env.move_scores()[which], score[which])
 
 

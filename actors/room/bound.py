@@ -12,28 +12,19 @@ The argument (mean fading, `RoomConfig.fading == "mean"`):
 3. An episode lasts at most its horizon H steps, and each robot's positions form a walk from its
    start over free cells, one move (or a stay) per step. So the trajectory sum-rate is at most
    sum_i max over such walks w of sum_{t=1..H} C(w_t): a dynamic programme per robot, backwards
-   over t on the room's move graph (no arrival constraint: a bound must hold for any rollout).
+   over t on the room's move graph (`programme.rate_to_go` from V_0 = 0: no arrival constraint, a
+   bound must hold for any rollout).
 `tests/test_room_bound.py` checks that no rollout of any policy exceeds it.
 """
 
 from __future__ import annotations
 
 import numpy as np
+import torch
 
 from risnoma.actors.room.model import best_single_capacity
+from risnoma.actors.room.programme import rate_to_go
 from risnoma.policy.room_config import RoomConfig
-
-
-def walk_values(capacity: np.ndarray, neighbours: np.ndarray, free: np.ndarray, steps: int) -> np.ndarray:
-    """V(c) = max over walks of `steps` moves from c of the sum of `capacity` at the cells reached
-    (the start not counted), for every cell; moves to -1 (outside) or obstacles are not walks."""
-    stay_or_move = np.where(neighbours >= 0, neighbours, np.arange(len(capacity))[:, None])  # (n, 5)
-    valid = (neighbours >= 0) & free[np.clip(neighbours, 0, None)]
-    value = np.zeros(len(capacity))
-    for _ in range(steps):
-        gain = np.where(valid, capacity[stay_or_move] + value[stay_or_move], -np.inf)
-        value = gain.max(1)
-    return value
 
 
 def trajectory_upper_bound(config: RoomConfig, sets: np.ndarray, seed: int = 0) -> np.ndarray:
@@ -47,15 +38,14 @@ def trajectory_upper_bound(config: RoomConfig, sets: np.ndarray, seed: int = 0) 
     env.assign_endpoints(sets)
     env.reset()
     geo = env.geometry
-    capacity = best_single_capacity(config)
-    free = geo.free.reshape(-1)
+    capacity = torch.as_tensor(best_single_capacity(config))  # float64
     starts, horizons = env.pos.numpy(), env.horizon.numpy()
     bound = np.zeros(len(sets))
-    for h in np.unique(horizons):
-        value = walk_values(capacity, geo.neighbours, free, int(h))
+    walks = rate_to_go(capacity, geo.nx, geo.ny, torch.zeros(1, geo.n_cells, dtype=torch.float64), int(horizons.max()))
+    for h, value in enumerate(walks, 1):  # V_h: the most rate of any walk of h moves from each cell
         rows = horizons == h
-        bound[rows] = value[starts[rows]].sum(1)
+        bound[rows] = value[0].numpy()[starts[rows]].sum(1)
     return bound
 
 
-__all__ = ["best_single_capacity", "walk_values", "trajectory_upper_bound"]
+__all__ = ["best_single_capacity", "trajectory_upper_bound"]

@@ -17,6 +17,7 @@ from torchrl.envs import EnvBase
 
 from risnoma.actors.room.geometry import MOVES, STAY
 from risnoma.actors.room.model import RoomModel
+from risnoma.actors.room.programme import rate_to_go
 from risnoma.policy.actions import branch_names, indices_from_one_hot
 from risnoma.policy.room_config import RoomConfig
 
@@ -93,13 +94,14 @@ class RoomEnv(EnvBase):
         self.order = torch.zeros(b, x, dtype=torch.long, **d)
         n_phase = config.n_sub * config.n_phases
         self._move_slice = slice(n_phase, n_phase + 5 * x)
-        self._cell_features = self._channel_features() if config.observation in ("channel", "plan") else None
-        if config.observation == "plan":
+        self._cell_features: torch.Tensor | None = None
+        if config.observation in ("channel", "plan"):
             from risnoma.actors.room.model import best_single_capacity
 
-            self._capacity = torch.as_tensor(
-                best_single_capacity(config), dtype=torch.float32, **d
-            )  # -inf in obstacles
+            capacity = torch.as_tensor(best_single_capacity(config))  # float64, -inf in obstacles
+            self._cell_features = self._channel_features(capacity)
+        if config.observation == "plan":
+            self._capacity = capacity.to(torch.float32).to(d["device"])
             # V[b, i, s, c]: the most rate robot i of room b can collect in s steps from cell c and be at its
             # goal (-inf until the room's first reset)
             self._togo = torch.full((b, x, 1, geo.n_cells), -torch.inf, **d)
@@ -414,17 +416,16 @@ class RoomEnv(EnvBase):
         spend = torch.where(spend.any(-1, keepdim=True), spend, moves)
         return torch.where(keep.any(-1, keepdim=True), keep, spend)
 
-    def _channel_features(self) -> torch.Tensor:
+    def _channel_features(self, capacity: torch.Tensor) -> torch.Tensor:
         """Per cell (n_cells, 2M + 2), from the mean channel (geometry only, no fading draw): the
-        single-robot capacity with all the power and aligned phases / 10 (`bound`'s C(c)), the
+        single-robot capacity with all the power and aligned phases / 10 (`capacity`, float64 on the
+        CPU: `best_single_capacity`, the bound's and the planner's C(c)), the
         RIS's share of the LOS amplitude sum_m |h_m| / (|h_d| + sum_m |h_m|), and cos, sin of the
         phase that aligns each sub-surface's cascade with the direct path (the best phase for a
         robot alone there is the codebook entry nearest it). Zero in obstacles."""
-        from risnoma.actors.room.model import best_single_capacity
-
         model = self.model
         cascade, direct = model.cascade.cpu(), model.direct.cpu()
-        capacity = torch.as_tensor(best_single_capacity(self.config)).clamp(min=0.0) / 10.0
+        capacity = capacity.clamp(min=0.0) / 10.0
         ris = cascade.abs().sum(1)
         share = ris / (ris + direct.abs()).clamp(min=1e-30)
         align = direct.angle().unsqueeze(1) - cascade.angle()  # (n_cells, M)
@@ -437,9 +438,8 @@ class RoomEnv(EnvBase):
 
     def _plan_tables(self, which: torch.Tensor) -> None:
         """The rate-to-go tables of the rooms `which` (B,) resets (`_togo`): the rate-aware planner's
-        dynamic programme on the single-robot rate map, by steps left s, for each robot's goal:
-        V_0 = 0 at the goal (-inf elsewhere), V_s(c) = max over c's moves to c' of C(c') + V_{s-1}(c'),
-        on the grid by shifted slices (an off-room or obstacle c' is -inf)."""
+        programme (`programme.rate_to_go`) for each robot's goal, V_0 = 0 there and -inf elsewhere,
+        by steps left up to N less `reserve_steps`."""
         rows = which.nonzero().squeeze(1)
         goals = self.goal[rows].reshape(-1)  # (R X,)
         steps = int(self._steps(rows).max())
@@ -448,20 +448,11 @@ class RoomEnv(EnvBase):
             grown = torch.full((b, x, steps + 1, n), -torch.inf, **self._d)
             grown[:, :, :have] = self._togo
             self._togo = grown
-        nx, ny = self.geometry.nx, self.geometry.ny
+        first = torch.full((len(goals), n), -torch.inf, **self._d)
+        first[torch.arange(len(goals), **self._d), goals] = 0.0
+        self._togo[rows, :, 0] = first.view(len(rows), x, n)
         # one row at a time straight into the table (a whole-table buffer doubled the peak of a large reset)
-        value = torch.full((len(goals), n), -torch.inf, **self._d)
-        value[torch.arange(len(goals), **self._d), goals] = 0.0
-        self._togo[rows, :, 0] = value.view(len(rows), x, n)
-        pad = torch.full((len(goals), nx + 2, ny + 2), -torch.inf, **self._d)  # a ring of -inf: off the room
-        inner = pad[:, 1:-1, 1:-1]
-        capacity = self._capacity.reshape(nx, ny)
-        for s in range(1, steps + 1):
-            inner.copy_(value.view(-1, nx, ny) + capacity)  # what entering each cell is worth
-            best = value.view(-1, nx, ny)
-            best.fill_(-torch.inf)
-            for dx, dy in MOVES.tolist():
-                torch.maximum(best, pad[:, 1 + dx : 1 + dx + nx, 1 + dy : 1 + dy + ny], out=best)
+        for s, value in enumerate(rate_to_go(self._capacity, self.geometry.nx, self.geometry.ny, first, steps), 1):
             self._togo[rows, :, s] = value.view(len(rows), x, n)
 
     def move_scores(self, rows: torch.Tensor | None = None) -> torch.Tensor:

@@ -16,7 +16,8 @@ import torch
 from tensordict import TensorDictBase
 
 from risnoma.actors.room.geometry import STAY
-from risnoma.actors.room.model import RoomModel
+from risnoma.actors.room.model import RoomModel, best_single_capacity
+from risnoma.actors.room.programme import rate_to_go
 from risnoma.policy.actions import allowed, one_hot_from_indices
 from risnoma.policy.room_config import RoomConfig
 
@@ -216,27 +217,20 @@ class RateAwarePolicy(_Planner):
 
     def bind(self, env: RoomEnv) -> RateAwarePolicy:
         super().bind(env)
-        from risnoma.actors.room.model import best_single_capacity
-
-        geo = env.geometry
-        self.capacity = torch.as_tensor(best_single_capacity(self.config), dtype=torch.float32)
-        nb = torch.as_tensor(geo.neighbours)
-        self._valid = (nb >= 0) & torch.as_tensor(geo.free.reshape(-1))[nb.clamp(min=0)]
-        self._next = nb.clamp(min=0)  # (n_cells, 5)
         self._plans: dict[tuple[int, int], torch.Tensor] = {}
         self._planned_for: dict[int, tuple] = {}
+        if env.config.observation != "plan":  # else the env keeps the programme's tables (`_scores`)
+            self.capacity = torch.as_tensor(best_single_capacity(self.config), dtype=torch.float32)
         return self
 
     def _values(self, goal: int, steps: int) -> torch.Tensor:
         """V[t, c]: the most rate a robot at c after t steps can still collect and be at `goal`
-        after `steps` steps (-inf where it cannot)."""
-        n = self.capacity.shape[0]
-        values = torch.full((steps + 1, n), -torch.inf)
-        values[steps, goal] = 0.0
-        gain = torch.where(self._valid, self.capacity[self._next], torch.tensor(-torch.inf))  # (n, 5)
-        for t in range(steps - 1, -1, -1):
-            values[t] = (gain + values[t + 1][self._next]).masked_fill(~self._valid, -torch.inf).max(1).values
-        return values
+        after `steps` steps (-inf where it cannot): `rate_to_go` by steps left, turned round."""
+        geo = self.env.geometry
+        first = torch.full((1, geo.n_cells), -torch.inf)
+        first[0, goal] = 0.0
+        rows = [first[0]] + [v[0].clone() for v in rate_to_go(self.capacity, geo.nx, geo.ny, first, steps)]
+        return torch.stack(rows[::-1])
 
     def _replan(self) -> None:
         env = self.env
