@@ -93,6 +93,7 @@ def transition_batch(
         },
         batch_size=[batch],
     )
+    data["next", "original_reward"] = data["next", "reward"].clone()  # a one-step transition's r_t
     return TransitionBatch(data, actor_id=actor_id, seq=seq)
 
 

@@ -38,7 +38,7 @@ from torchrl.objectives import DQNLoss, HardUpdate, SoftUpdate, ValueEstimators
 from torchrl.objectives.utils import distance_loss
 from torchrl.objectives.value.functional import td0_return_estimate
 
-from risnoma.bus.wire.transition import DEMO_KEY, PRIORITY_KEY, STEPS_KEY
+from risnoma.bus.wire.transition import DEMO_KEY, PRIORITY_KEY, STEP_REWARD_KEY, STEPS_KEY
 from risnoma.policy.config import LearnerConfig
 from risnoma.policy.network import MASKED_VALUE, BranchArgmax, build_network, make_q_policy
 
@@ -124,6 +124,7 @@ class Learner:
         self._gamma = self.loss.value_estimator.gamma
         self.updates = 0
         self.last_margin: torch.Tensor | None = None  # the last update's margin loss (demo_weight > 0)
+        self.last_reward_loss: torch.Tensor | None = None  # and its step-reward loss (allocation_reward > 0)
 
     @property
     def cells(self) -> tuple[int, int, int] | None:
@@ -148,15 +149,24 @@ class Learner:
         its gradient) and its TD target [B] (without): r + gamma^k (1 - terminated) V', V' the
         target network's value at the online (double) or its own (plain) per-branch argmax, k the
         transition's "steps_to_next_obs" (n-step returns; 1 when absent)."""
-        _, chosen, target = self._values_chosen_target(batch)
+        _, chosen, target, _ = self._values_chosen_target(batch)
         return chosen, target
 
-    def _values_chosen_target(self, batch: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """`chosen_and_target` and the online per-branch values at s [B, sum(nvec)] it took them from."""
+    def _values_chosen_target(
+        self, batch: TensorDictBase, step_reward: bool = False
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """`chosen_and_target`, the online per-branch values at s [B, sum(nvec)] it took them from
+        and, with `step_reward`, the step's reward [B] they predict (`values_and_step_reward`)."""
         nxt = batch.get("next")
         next_obs, next_mask = nxt.get("observation"), nxt.get("action_mask")
         action = batch.get("action")
-        values = self.net(batch.get("observation"), batch.get("action_mask"), action)  # (moves_first: at its moves)
+        predicted = None
+        if step_reward:
+            values, predicted = self.net.values_and_step_reward(
+                batch.get("observation"), batch.get("action_mask"), action
+            )
+        else:
+            values = self.net(batch.get("observation"), batch.get("action_mask"), action)  # (moves_first: at its moves)
         chosen = (values * action.to(values.dtype)).sum(-1)
         with torch.no_grad():
             if self.cfg.double:  # the online argmax, valued by the target network (at the same moves)
@@ -173,7 +183,7 @@ class Learner:
             steps = batch.get(STEPS_KEY, None)  # n-step transitions bootstrap with gamma ** k
             gamma = self._gamma if steps is None else self._gamma ** steps.reshape(reward.shape).to(reward.dtype)
             target = td0_return_estimate(gamma, next_value, reward, terminated).squeeze(-1)
-        return values, chosen, target
+        return values, chosen, target, predicted
 
     def margin_loss(self, values: torch.Tensor, action: torch.Tensor, demo: torch.Tensor) -> torch.Tensor:
         """DQfD's large-margin loss, per branch and summed over branches, averaged over the
@@ -192,9 +202,10 @@ class Learner:
         """`DQNLoss`'s loss on `batch` (`branch_loss = "bdq"`: BDQ's per-branch loss, which torchrl
         lacks: its `DQNLoss` regresses the sum of the branches only) and the TD error [B] (chosen -
         target, detached); with `demo_weight` > 0 and demonstrations in the batch, plus that times
-        `margin_loss`."""
-        values, chosen, target = self._values_chosen_target(batch)
-        self.last_margin = None
+        `margin_loss`; with `allocation_reward` > 0, plus that times the distance of the predicted
+        step reward to the transition's own r_t (next.original_reward), weighted as the TD loss."""
+        values, chosen, target, predicted = self._values_chosen_target(batch, self.cfg.allocation_reward > 0)
+        self.last_margin = self.last_reward_loss = None
         if self.cfg.branch_loss == "bdq":  # each branch's Q, D q_d(s, a_d), regressed on y on its own
             branch_q = self.net.chosen_per_branch(values, batch.get("action")) * len(self.nvec)  # [B, D]
             per_item = distance_loss(branch_q, target.unsqueeze(-1).expand_as(branch_q), self.cfg.loss_function)
@@ -202,7 +213,12 @@ class Learner:
         else:
             per_item = distance_loss(chosen, target, self.cfg.loss_function)
         weights = batch.get("priority_weight", None)
-        loss = per_item.mean() if weights is None else (per_item * weights).sum() / weights.sum()
+        mean = (lambda v: v.mean()) if weights is None else (lambda v: (v * weights).sum() / weights.sum())  # noqa: E731
+        loss = mean(per_item)
+        if predicted is not None:
+            step_reward = batch.get(STEP_REWARD_KEY).reshape(predicted.shape)
+            self.last_reward_loss = mean(distance_loss(predicted, step_reward, self.cfg.loss_function))
+            loss = loss + self.cfg.allocation_reward * self.last_reward_loss
         demo = batch.get(DEMO_KEY, None) if self.cfg.demo_weight > 0 else None
         if demo is not None:
             self.last_margin = self.margin_loss(values, batch.get("action"), demo)
@@ -251,6 +267,8 @@ class Learner:
         out = {"loss": float(loss.detach()), "td_abs": float(td_abs.mean()), "grad_norm": float(grad_norm)}
         if self.last_margin is not None:
             out["margin_loss"] = float(self.last_margin.detach())
+        if self.last_reward_loss is not None:
+            out["reward_loss"] = float(self.last_reward_loss.detach())
         return out
 
     # --- state for checkpoints (tensors only; see learner.checkpoint) ---

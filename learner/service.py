@@ -255,8 +255,9 @@ class LearnerRole:
         self._priorities.put(encode(PriorityUpdate(msg.index, priority, self.ident)))
         self.counters["updates"] = self.learner.updates
         self.counters["loss"] = out["loss"]
-        if "margin_loss" in out:
-            self.counters["margin_loss"] = out["margin_loss"]
+        for extra in ("margin_loss", "reward_loss"):  # with demo_weight, allocation_reward
+            if extra in out:
+                self.counters[extra] = out[extra]
         self.counters["demo_sampled"] += int(batch["demo"].sum())
         self._recent.append((time.monotonic(), self.learner.updates))
         if self.learner.updates % self.cfg.weights_every == 0:

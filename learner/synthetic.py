@@ -44,7 +44,7 @@ def random_batch(
     """A transition batch with the keys `Learner.update` reads."""
     mask = random_mask(batch, nvec, generator=generator)
     done = torch.rand(batch, 1, generator=generator) < p_done
-    return TensorDict(
+    out = TensorDict(
         {
             "observation": torch.randn(batch, obs_dim, generator=generator),
             "action_mask": mask,
@@ -59,3 +59,5 @@ def random_batch(
         },
         batch_size=[batch],
     )
+    out["next", "original_reward"] = out["next", "reward"].clone()  # one-step transitions: r_t is the reward
+    return out

@@ -63,6 +63,13 @@ class LearnerConfig:
     v_rm the observation's value of that move (its rate-to-go below the best move's, the rate-aware
     planner's programme), w_r learned from the trunk; false: the move heads read those values as
     plain inputs (`policy.network.BranchingQNet`)"""
+    allocation_reward: float = 0.0
+    """with `moves_first`: weight of a second loss on the phase and power heads, regressing the step's
+    own reward r_t (the transition's next.original_reward) on a baseline b(s, m) from the
+    allocation's hidden layer plus the chosen phase and power entries (their advantages, centred per
+    branch as the dueling heads are). Phases and powers act on this step's rate alone, never on where
+    the robots go next, so their Q advantages are exactly r_t's: this target has no bootstrap noise.
+    0: off, the TD loss alone trains them (`policy.network.BranchingQNet.step_reward`)"""
     lr: float = 5e-4
     """Adam learning rate (the first update's, with `lr_decay_updates`)"""
     lr_decay_updates: int = 0
@@ -120,7 +127,7 @@ class LearnerConfig:
                 )
         if not 0.0 < self.gamma < 1.0:
             raise ValueError(f"gamma must lie in (0, 1), got {self.gamma}")
-        for name in ("demo_weight", "demo_margin", "demo_priority", "cell_embedding"):
+        for name in ("demo_weight", "demo_margin", "demo_priority", "cell_embedding", "allocation_reward"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.lr_decay_updates < 0:
@@ -131,6 +138,8 @@ class LearnerConfig:
             raise ValueError(f"n_steps must lie in [1, {MAX_STEPS}], got {self.n_steps}")
         if self.phase_alignment and not self.moves_first:
             raise ValueError("phase_alignment needs moves_first = true (it scores the phases at the chosen moves)")
+        if self.allocation_reward > 0 and not self.moves_first:
+            raise ValueError("allocation_reward needs moves_first = true (the phases' reward depends on the moves)")
         if self.move_values and not self.moves_first:
             raise ValueError("move_values needs moves_first = true (the move heads of their own)")
         if not self.hidden:

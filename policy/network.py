@@ -52,6 +52,13 @@ best move's (the rate-aware planner's single-robot programme; room.md section 7'
 switch each move entry (r, m) adds w_r v_rm, w_r (one per robot) from the trunk: how much the plan's
 ranking counts in this state is learned, not the mapping from 5X inputs to 5X outputs.
 
+The step's reward (`[learner] allocation_reward`, with `moves_first`). The phases and powers act on
+the rate of the step they are chosen in and on nothing after it (the next cells are the moves'), so
+the advantage of one allocation over another at the same state and moves is exactly the difference
+of their step rewards, without the bootstrap's noise. With the switch a baseline head b(s, m) on the
+allocation's hidden layer and the chosen phase and power advantages (centred per branch) predict
+r_t, and the learner regresses that on the transition's own r_t beside the TD loss.
+
 Masks. The network reads "action_mask" (per-branch masks concatenated in branch order) and sets
 masked entries to `MASKED_VALUE`, so greedy acting, the double-DQN target argmax (the loss runs
 the network on the "next" sub-tensordict, which carries ("next", "action_mask")) and the plain max
@@ -132,12 +139,15 @@ class BranchingQNet(nn.Module):
             three convolutional layers and two dense ones); empty: the dense trunk alone.
         move_values: with `moves_first` and the plan observation, each move entry adds w_r times
             the observation's value of that move (the module docstring).
+        step_reward: with `moves_first`, a baseline head b(s, m) on the allocation's hidden layer,
+            so that `values_and_step_reward` predicts the step's reward (the module docstring).
     """
 
     _centre: torch.Tensor  # buffers (register_buffer)
     _member: torch.Tensor
     _moves: torch.Tensor
     _angles: torch.Tensor  # [2, n_phases]: cos, sin of each phase choice (with phase_alignment)
+    _allocation: torch.Tensor  # [sum(nvec)]: 1 on the phase and power entries
 
     def __init__(
         self,
@@ -151,6 +161,7 @@ class BranchingQNet(nn.Module):
         phase_alignment: bool = False,
         conv: Sequence[int] = (),
         move_values: bool = False,
+        step_reward: bool = False,
     ) -> None:
         super().__init__()
         if obs_dim < 1 or not nvec or min(nvec) < 1:
@@ -192,6 +203,9 @@ class BranchingQNet(nn.Module):
             raise ValueError("phase_alignment needs moves_first")
         if move_values and not moves_first:
             raise ValueError("move_values needs moves_first")
+        if step_reward and not moves_first:
+            raise ValueError("step_reward needs moves_first")
+        self.reward_base: nn.Linear | None = None  # b(s, m), from the allocation's hidden layer
         if moves_first:
             assert self.cells is not None
             robots, d = self.cells[0], len(self.nvec)
@@ -223,6 +237,8 @@ class BranchingQNet(nn.Module):
                 self.alignment = nn.Linear(width, robots * n_sub)
                 angles = 2 * torch.pi * torch.arange(self.nvec[0]) / self.nvec[0]
                 self.register_buffer("_angles", torch.stack([angles.cos(), angles.sin()]), persistent=False)
+            if step_reward:
+                self.reward_base = nn.Linear(width, 1)
             if move_values:
                 if self.obs_dim != observation_dim("plan", robots, n_sub):
                     raise ValueError(
@@ -239,6 +255,10 @@ class BranchingQNet(nn.Module):
         self.register_buffer("_centre", centre, persistent=False)
         self.register_buffer("_member", member, persistent=False)
         self.register_buffer("_moves", torch.tensor(MOVES, dtype=torch.long), persistent=False)
+        allocation = torch.ones(sum(self.nvec))  # 1 on the phase and power entries, 0 on the moves'
+        if self.move_entries is not None:
+            allocation[self.move_entries[0] : self.move_entries[1]] = 0.0
+        self.register_buffer("_allocation", allocation, persistent=False)
 
     def q_values(
         self, observation: torch.Tensor, action_mask: torch.Tensor | None = None, action: torch.Tensor | None = None
@@ -248,15 +268,24 @@ class BranchingQNet(nn.Module):
         With `moves_first`, the phase and power entries are those at the moves of `action` (a multi
         one-hot: what the loss trains at) or, without one, at the greedy moves under `action_mask`
         (with every fully masked branch opened, as `forward` passes it)."""
+        return self._q_values(observation, action_mask, action)[0]
+
+    def _q_values(
+        self, observation: torch.Tensor, action_mask: torch.Tensor | None, action: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """`q_values`, the advantages in it (centred per branch; without dueling, the entries) and
+        the allocation's hidden layer (with `moves_first`, else None)."""
         z = self.trunk(self._with_cells(observation) if self.embed is not None else observation)
+        hidden = None
         if self.move_entries is None:
             out = self.heads(z)
         else:
-            out = self._moves_then_allocation(observation, z, action_mask, action)
-        if self.value is not None:
-            # V/D on every entry: summing one entry per branch gives V + sum_d (A_d - mean A_d).
-            out = out @ self._centre + self.value(z) / len(self.nvec)
-        return out
+            out, hidden = self._moves_then_allocation(observation, z, action_mask, action)
+        if self.value is None:
+            return out, out, hidden
+        # V/D on every entry: summing one entry per branch gives V + sum_d (A_d - mean A_d).
+        advantages = out @ self._centre
+        return advantages + self.value(z) / len(self.nvec), advantages, hidden
 
     def _cell_index(self, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Each robot's cell (i, j) [..., X], read back from the observation's positions."""
@@ -294,9 +323,10 @@ class BranchingQNet(nn.Module):
 
     def _moves_then_allocation(
         self, observation: torch.Tensor, z: torch.Tensor, mask: torch.Tensor | None, action: torch.Tensor | None
-    ) -> torch.Tensor:
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """`moves_first`'s entries in branch order: the move heads on the trunk, then the phase and
-        power heads on the trunk, the moves (`action`'s, else the greedy ones) and the cells they enter."""
+        power heads on the trunk, the moves (`action`'s, else the greedy ones) and the cells they enter;
+        and the allocation's hidden layer."""
         assert self.move_entries is not None and self.allocation is not None and self.cells is not None
         lo, hi = self.move_entries
         robots = self.cells[0]
@@ -317,13 +347,11 @@ class BranchingQNet(nn.Module):
         features = self.chosen_move_features(observation, chosen) if self.move_features else None  # [..., X, 2M + 2]
         if features is not None:
             seen.append(features.flatten(-2))
-        if self.alignment is None or features is None:
-            rest = self.allocation(torch.cat(seen, -1))
-        else:
-            hidden = self.allocation[1](self.allocation[0](torch.cat(seen, -1)))
-            rest = self.allocation[2](hidden)
+        hidden = self.allocation[1](self.allocation[0](torch.cat(seen, -1)))
+        rest = self.allocation[2](hidden)
+        if self.alignment is not None and features is not None:
             rest = torch.cat([rest[..., :lo] + self._aligned(features, hidden), rest[..., lo:]], -1)
-        return torch.cat([rest[..., :lo], moves, rest[..., lo:]], -1)
+        return torch.cat([rest[..., :lo], moves, rest[..., lo:]], -1), hidden
 
     def _valued(self, observation: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
         """Each move entry's w_r v_rm [..., 5X], robot by robot: the plan observation's move values
@@ -355,14 +383,33 @@ class BranchingQNet(nn.Module):
     ) -> torch.Tensor:
         """Per-branch values with masked entries set to `MASKED_VALUE`, below every allowed one
         (with `moves_first`, the allocation's at the moves of `action`, else at the greedy moves)."""
-        # A branch with nothing allowed would make every entry tie; allow it all instead (what
-        # `policy.actions.allowed` does, here in two matmuls instead of a loop over branches).
+        mask = self._opened(action_mask)
+        return self._masked(self.q_values(observation, mask, action), mask)  # (moves_first: greedy moves under it)
+
+    def values_and_step_reward(
+        self, observation: torch.Tensor, action_mask: torch.Tensor, action: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """`forward`'s values at `action`'s moves, and the step's own reward they predict [...]:
+        b(s, m) + the chosen phase and power entries' advantages (`step_reward`; the module docstring)."""
+        if self.reward_base is None:
+            raise RuntimeError("values_and_step_reward needs a network built with step_reward")
+        mask = self._opened(action_mask)
+        q, advantages, hidden = self._q_values(observation, mask, action)
+        assert hidden is not None
+        chosen = (advantages * action.to(advantages.dtype) * self._allocation).sum(-1)
+        return self._masked(q, mask), self.reward_base(hidden).squeeze(-1) + chosen
+
+    def _opened(self, action_mask: torch.Tensor) -> torch.Tensor:
+        """The mask as bool, a branch with nothing allowed opened whole: it would make every entry tie
+        (what `policy.actions.allowed` does, here in two matmuls instead of a loop over branches)."""
         mask = action_mask.to(torch.bool)
         dead = (mask.to(self._member.dtype) @ self._member) == 0  # [..., D]: branches with nothing allowed
-        mask = mask | ((dead.to(self._member.dtype) @ self._member.T) > 0)
-        q = self.q_values(observation, mask, action)  # (moves_first: the greedy moves under that mask)
-        # Allowed values are kept above MASKED_VALUE (a network of huge weights could go below it
-        # and make a masked entry the argmax); no trained network comes near -5e8.
+        return mask | ((dead.to(self._member.dtype) @ self._member.T) > 0)
+
+    @staticmethod
+    def _masked(q: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """Masked entries at `MASKED_VALUE`; allowed values kept above it (a network of huge weights
+        could go below it and make a masked entry the argmax; no trained network comes near -5e8)."""
         return torch.where(mask, q.clamp(min=MASKED_VALUE / 2), torch.full_like(q, MASKED_VALUE))
 
 
@@ -427,6 +474,7 @@ def build_network(
         phase_alignment=cfg.phase_alignment,
         conv=cfg.conv_channels,
         move_values=cfg.move_values,
+        step_reward=cfg.allocation_reward > 0,
     )
 
 

@@ -9,6 +9,7 @@ one. For each room and step t it writes
     next.reward          sum_{j<k} gamma^j r_{t+j}, k = min(n, steps to the episode's end)
     next.*               the state after step t+k-1 (observation, action mask, done, terminated)
     steps_to_next_obs    k: the target bootstraps with gamma ** k
+    next.original_reward r_t alone (torchrl keeps it under this name)
 
 Root keys (observation, action, the actor's action values) stay those of step t. torchrl leaves the
 done keys of step t in place (they mark where a window stops); the transition needs those of step
@@ -22,11 +23,11 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.envs.transforms import MultiStepTransform
 
-from risnoma.bus.wire.transition import STEPS_KEY, NestedKey
+from risnoma.bus.wire.transition import STEP_REWARD_KEY, STEPS_KEY, NestedKey
 
 _CARRIED = (("done", "window_done"), ("terminated", "window_terminated"))  # next.<done key> -> next.<carried>
 # written by torchrl, not a transition's
-_TORCHRL_EXTRAS: tuple[NestedKey, ...] = ("gamma", "nonterminal", ("next", "original_reward"))
+_TORCHRL_EXTRAS: tuple[NestedKey, ...] = ("gamma", "nonterminal")
 
 
 class NStepReturns:
@@ -44,6 +45,7 @@ class NStepReturns:
         steps fill the window); with n = 1, `step` itself with k = 1."""
         if self._transform is None:
             step.set(STEPS_KEY, torch.ones(step.batch_size, dtype=torch.int64, device=step.device))
+            step.set(STEP_REWARD_KEY, step.get(("next", "reward")).clone())
             return step
         self._calls += 1
         window = step.unsqueeze(-1)  # [B, 1]: torchrl's time dimension last

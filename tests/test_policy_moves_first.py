@@ -3,7 +3,8 @@ moves' values do not depend on the allocation, the allocation's do depend on the
 moves first, then the allocation at them; the cell each robot enters is the env's own next cell;
 the loss trains the allocation at the stored moves and bootstraps at the moves the online argmax
 took; the network travels through checkpoints; a room without room.md's branches is refused. With
-`phase_alignment` each phase choice also scores its alignment with the entered cells' aligning phases."""
+`phase_alignment` each phase choice also scores its alignment with the entered cells' aligning phases;
+with `allocation_reward` the allocation's advantages are also the step reward's, and learnt from it."""
 
 from __future__ import annotations
 
@@ -213,3 +214,58 @@ def test_move_values_rank_the_moves_as_the_plan_observation_does() -> None:
         LearnerConfig(move_values=True)
     with pytest.raises(ValueError, match='learner.move_values needs room.observation = "plan"'):
         cfg.check_room("channel")
+
+
+def test_an_allocations_q_advantage_is_its_predicted_step_rewards() -> None:
+    # Phases and powers act on this step's rate alone: two actions that differ only in their allocation
+    # differ in joint Q exactly as in the step reward the network predicts for them.
+    torch.manual_seed(5)
+    cfg = LearnerConfig(hidden=(16,), cell_embedding=4, moves_first=True, phase_alignment=False, allocation_reward=1.0)
+    net = build_network(cfg, ROOM.obs_dim, ROOM.nvec, ROOM.cells)
+    batch = _batch(32, 6)
+    obs, action = batch["observation"], batch["action"]
+    mask = torch.ones_like(batch["action_mask"])  # every choice allowed: no masked value in the sums
+    values, reward = net.values_and_step_reward(obs, mask, action)
+    assert torch.equal(values, net(obs, mask, action)) and reward.shape == (32,)
+    other = action.clone()
+    other[:, :LO] = other[:, :LO].reshape(32, M, ROOM.n_phases).roll(1, -1).flatten(1)  # other phases
+    other[:, HI:] = other[:, HI:].reshape(32, X, -1).roll(1, -1).flatten(1)  # and powers, the same moves
+    values_other, reward_other = net.values_and_step_reward(obs, mask, other)
+    q, q_other = (values * action).sum(-1), (values_other * other).sum(-1)
+    torch.testing.assert_close(q - q_other, reward - reward_other)
+    assert (reward != reward_other).all()
+    other[:, LO:HI] = other[:, LO:HI].reshape(32, X, 5).roll(1, -1).flatten(1)  # other moves: another baseline
+    assert (net.values_and_step_reward(obs, mask, other)[1] != reward_other).all()
+    with pytest.raises(ValueError, match="allocation_reward needs moves_first"):
+        LearnerConfig(allocation_reward=1.0)
+    with pytest.raises(ValueError, match="allocation_reward must be >= 0"):
+        LearnerConfig(moves_first=True, allocation_reward=-1.0)
+    with pytest.raises(RuntimeError, match="needs a network built with step_reward"):
+        build_network(CFG, ROOM.obs_dim, ROOM.nvec, ROOM.cells).values_and_step_reward(obs, mask, action)
+
+
+def _greedy_phase_share(allocation_reward: float) -> tuple[float, dict[str, float]]:
+    """Train on batches whose step reward r_t pays 1 for phase 3 of sub-surface 0 alone, inside
+    n-step returns drowned in noise 30 times that; the share of probe states whose greedy phase is 3."""
+    torch.manual_seed(7)
+    cfg = LearnerConfig(hidden=(32,), moves_first=True, allocation_reward=allocation_reward, lr=3e-3, gamma=0.5)
+    learner = Learner(cfg, ROOM.obs_dim, ROOM.nvec, seed=0, cells=ROOM.cells)
+    g = torch.Generator().manual_seed(8)
+    for _ in range(100):
+        batch = _batch(64, int(torch.randint(0, 10**6, (1,), generator=g)))
+        batch["action_mask"][:] = True
+        step = (indices_from_one_hot(batch["action"], ROOM.nvec)[:, 0] == 3).float().unsqueeze(-1)
+        batch["next", "original_reward"] = step
+        batch["next", "reward"] = step + 30.0 * torch.randn(64, 1, generator=g)
+        metrics = learner.update(batch)
+    probe = _batch(16, 99)
+    probe["action_mask"][:] = True
+    greedy = BranchArgmax(ROOM.nvec)(learner.net(probe["observation"], probe["action_mask"]))
+    return float((indices_from_one_hot(greedy, ROOM.nvec)[:, 0] == 3).float().mean()), metrics
+
+
+def test_the_step_reward_loss_finds_the_best_phase_where_the_returns_noise_hides_it() -> None:
+    share, metrics = _greedy_phase_share(1.0)
+    assert share >= 0.9 and metrics["reward_loss"] < 0.1
+    share, metrics = _greedy_phase_share(0.0)  # the TD loss alone, on the same batches: not yet
+    assert share <= 0.5 and "reward_loss" not in metrics

@@ -79,7 +79,10 @@ def test_three_step_returns_by_hand() -> None:
         ("next", "reward"),
         ("next", "done"),
         ("next", "terminated"),
-    }  # torchrl's own extras (gamma, nonterminal, original_reward) do not travel
+        ("next", "original_reward"),
+    }  # torchrl's own extras (gamma, nonterminal) do not travel; original_reward, r_t alone, does
+    assert first["next", "original_reward"].flatten().tolist() == [1.0, 10.0]
+    assert second["next", "original_reward"].flatten().tolist() == [2.0, 20.0]
 
 
 def test_one_step_passes_through_at_once() -> None:
@@ -87,6 +90,7 @@ def test_one_step_passes_through_at_once() -> None:
     out = ns(_step(0, [1.0, 2.0], [False, True], [False, True]))
     assert out is not None and out["steps_to_next_obs"].tolist() == [1, 1] and ns.pending == 0
     assert out["next", "reward"].flatten().tolist() == [1.0, 2.0]
+    assert out["next", "original_reward"].flatten().tolist() == [1.0, 2.0]
 
 
 def test_n_below_one_is_refused() -> None:
@@ -117,5 +121,6 @@ def test_n_step_transitions_match_the_reference(n: int, t_len: int, rooms: int, 
             assert out["observation"][room, 0] == float(t)
             assert out["steps_to_next_obs"][room] == k
             assert float(out["next", "reward"][room, 0]) == pytest.approx(ret, abs=1e-4)
+            assert float(out["next", "original_reward"][room, 0]) == pytest.approx(rewards[t][room], abs=1e-6)
             assert float(out["next", "observation"][room, 0]) == next_obs
             assert bool(out["next", "done"][room, 0]) == done and bool(out["next", "terminated"][room, 0]) == term

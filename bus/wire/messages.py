@@ -63,7 +63,7 @@ class TransitionBatch:
     """
 
     SCHEMA: ClassVar[str] = "risnoma.TransitionBatch"
-    VERSION: ClassVar[int] = 4  # 3: the "demo" flag; 4: "steps_to_next_obs" (n-step returns)
+    VERSION: ClassVar[int] = 5  # 3: the "demo" flag; 4: "steps_to_next_obs" (n-step returns); 5: "next.original_reward"
 
     data: TensorDictBase
     actor_id: str
@@ -88,7 +88,9 @@ class SampleBatch:
     """
 
     SCHEMA: ClassVar[str] = "risnoma.SampleBatch"
-    VERSION: ClassVar[int] = 4  # 3: the transitions' "demo" flag; 4: their "steps_to_next_obs"
+    VERSION: ClassVar[int] = (
+        5  # 3: the transitions' "demo" flag; 4: their "steps_to_next_obs"; 5: "next.original_reward"
+    )
 
     batch: TransitionBatch
     index: Tensor

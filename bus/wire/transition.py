@@ -19,13 +19,16 @@ checkpoint, the MCAP schema description, the single-process trainer's buffer) re
     weights_version           int64    []                            actor: weights that chose the action
     demo                      bool     []                            actor: chosen by the planner (a demonstration)
     steps_to_next_obs         int64    []                            actor: k, the steps the return spans (n-step)
+    next.original_reward      float32  [1]                           actor: r_t, the first step's own reward (n-step)
 
 With n-step returns (`[learner] n_steps` = n > 1) a transition spans k <= n env steps (k < n where
 the episode ended inside the window): next.reward is the discounted sum of their k rewards,
 next.* the state after the k-th step, and the target bootstraps with gamma ** k
-(`policy.nstep`, torchrl's `MultiStepTransform`; its key names the field). With n = 1, k = 1.
+(`policy.nstep`, torchrl's `MultiStepTransform`; its key names the field), and
+next.original_reward keeps the first step's reward alone (torchrl's name for it; what the phase and
+power heads can regress on, `[learner] allocation_reward`). With n = 1, k = 1 and it is next.reward.
 
-`STEP_KEYS` are the first eight (what one env step gives); `TRANSITION_KEYS` add the four the
+`STEP_KEYS` are the first eight (what one env step gives); `TRANSITION_KEYS` add the five the
 actor computes. The action travels as bool: the env's
 `MultiOneHot` spec is int64, eight times the bytes for the same bits (`DQNLoss` casts it to float).
 A test holds this table against `RoomEnv`'s specs.
@@ -86,7 +89,9 @@ TRANSITION_FIELDS: tuple[Field, ...] = STEP_FIELDS + (
     Field("weights_version", "int64", ()),
     Field("demo", "bool", ()),
     Field("steps_to_next_obs", "int64", ()),
+    Field(("next", "original_reward"), "float32", (1,), finite=True),
 )
+STEP_REWARD_KEY = ("next", "original_reward")  # r_t of an n-step transition (torchrl's MultiStepTransform's name)
 STEPS_KEY = "steps_to_next_obs"  # k of an n-step transition (torchrl's MultiStepTransform writes this key)
 MAX_STEPS = 64  # the longest n-step window a transition may span (validation; `[learner] n_steps`)
 DEMO_KEY = (
@@ -133,6 +138,7 @@ __all__ = [
     "PRIORITY_KEY",
     "DEMO_KEY",
     "STEPS_KEY",
+    "STEP_REWARD_KEY",
     "MAX_STEPS",
     "Field",
     "STEP_FIELDS",
