@@ -58,6 +58,12 @@ class LearnerConfig:
     robot r enters (the observation's feature), w_rl learned from the allocation's hidden layer
     (how much robot r's alignment counts there); false: the phase heads read those features as plain
     inputs (`policy.network.BranchingQNet`)"""
+    strongest_alignment: bool = False
+    """with `phase_alignment`: each phase choice of sub-surface l also scores w_l cos(theta_j - phi_*l),
+    phi_*l the aligning phase at the entered cell of the robot whose cell has the most single-robot
+    capacity (the channel features' first entry), w_l from the allocation's hidden layer: phases
+    aligned for the strongest robot reach 0.999 of the allocator's sum-rate on the planner's paths
+    (bench/README.md); false: the network weighs the robots' alignments itself"""
     move_values: bool = False
     """with `moves_first` and the plan observation: each move entry of robot r also scores w_r v_rm,
     v_rm the observation's value of that move (its rate-to-go below the best move's, the rate-aware
@@ -140,6 +146,8 @@ class LearnerConfig:
             raise ValueError("phase_alignment needs moves_first = true (it scores the phases at the chosen moves)")
         if self.allocation_reward > 0 and not self.moves_first:
             raise ValueError("allocation_reward needs moves_first = true (the phases' reward depends on the moves)")
+        if self.strongest_alignment and not self.phase_alignment:
+            raise ValueError("strongest_alignment needs phase_alignment = true (it adds to its alignment term)")
         if self.move_values and not self.moves_first:
             raise ValueError("move_values needs moves_first = true (the move heads of their own)")
         if not self.hidden:

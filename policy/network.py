@@ -44,7 +44,11 @@ weighing of theirs. An MLP on (cos phi, sin phi) must learn that argmax, a produ
 with each choice's angle, from rewards alone. With the switch each phase entry (l, j) adds
 sum_r w_rl cos(theta_j - phi_rl), theta_j = 2 pi j / n_phases: a bilinear term whose weights w_rl
 (one per robot and sub-surface) the allocation's hidden layer outputs, so only how much each
-robot's alignment counts is learned.
+robot's alignment counts is learned. With `strongest_alignment` each entry also adds
+w_l cos(theta_j - phi_*l), phi_*l robot *'s, the robot whose entered cell has the most single-robot
+capacity: on the planner's paths, phases aligned for that robot alone (and the allocator's powers)
+reach 0.999 of the allocator's sum-rate, though they agree with its phases only 55% of the time (the
+optimum is flat); w_l (one per sub-surface) from the allocation's hidden layer.
 
 Move values (`[learner] move_values`, with `moves_first` and the plan observation). The plan
 observation holds, for each of every robot's moves, how far its rate-to-go on time lies below the
@@ -141,6 +145,8 @@ class BranchingQNet(nn.Module):
             the observation's value of that move (the module docstring).
         step_reward: with `moves_first`, a baseline head b(s, m) on the allocation's hidden layer,
             so that `values_and_step_reward` predicts the step's reward (the module docstring).
+        strongest_alignment: with `phase_alignment`, each phase entry also adds w_l times its
+            alignment with the strongest entered cell's aligning phase (the module docstring).
     """
 
     _centre: torch.Tensor  # buffers (register_buffer)
@@ -162,6 +168,7 @@ class BranchingQNet(nn.Module):
         conv: Sequence[int] = (),
         move_values: bool = False,
         step_reward: bool = False,
+        strongest_alignment: bool = False,
     ) -> None:
         super().__init__()
         if obs_dim < 1 or not nvec or min(nvec) < 1:
@@ -198,6 +205,9 @@ class BranchingQNet(nn.Module):
         self.entered: nn.Embedding | None = None
         self.allocation: nn.Sequential | None = None
         self.alignment: nn.Linear | None = None  # the weights w_rl from the allocation's hidden layer
+        self.strongest: nn.Linear | None = None  # and w_l, the strongest robot's (strongest_alignment)
+        if strongest_alignment and not phase_alignment:
+            raise ValueError("strongest_alignment needs phase_alignment")
         self.move_weights: nn.Linear | None = None  # the weights w_r of the plan's move values, from the trunk
         if phase_alignment and not moves_first:
             raise ValueError("phase_alignment needs moves_first")
@@ -235,6 +245,8 @@ class BranchingQNet(nn.Module):
                         f"{observation_dim('channel', robots, n_sub)}); got an observation of {self.obs_dim}"
                     )
                 self.alignment = nn.Linear(width, robots * n_sub)
+                if strongest_alignment:
+                    self.strongest = nn.Linear(width, n_sub)
                 angles = 2 * torch.pi * torch.arange(self.nvec[0]) / self.nvec[0]
                 self.register_buffer("_angles", torch.stack([angles.cos(), angles.sin()]), persistent=False)
             if step_reward:
@@ -371,7 +383,12 @@ class BranchingQNet(nn.Module):
         phi = torch.stack([features[..., 2 : 2 + n_sub], features[..., 2 + n_sub :]], -1)  # [..., X, M, 2]
         cosines = phi @ self._angles  # [..., X, M, n_phases]: cos phi cos theta_j + sin phi sin theta_j
         weights = self.alignment(hidden).reshape(*features.shape[:-1], n_sub, 1)  # [..., X, M, 1]
-        return (weights * cosines).sum(-3).flatten(-2)
+        aligned = (weights * cosines).sum(-3)  # [..., M, n_phases]
+        if self.strongest is not None:  # and the robot whose entered cell has the most capacity
+            first = features[..., 0].argmax(-1)  # [...]: the lowest of tied robots
+            pick = first[..., None, None, None].expand(*first.shape, 1, *cosines.shape[-2:])
+            aligned = aligned + self.strongest(hidden).unsqueeze(-1) * cosines.gather(-3, pick).squeeze(-3)
+        return aligned.flatten(-2)
 
     def chosen_per_branch(self, values: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Each branch's entry of `values` [..., sum(nvec)] at the multi one-hot `action`: [..., D]
@@ -475,6 +492,7 @@ def build_network(
         conv=cfg.conv_channels,
         move_values=cfg.move_values,
         step_reward=cfg.allocation_reward > 0,
+        strongest_alignment=cfg.strongest_alignment,
     )
 
 

@@ -269,3 +269,32 @@ def test_the_step_reward_loss_finds_the_best_phase_where_the_returns_noise_hides
     assert share >= 0.9 and metrics["reward_loss"] < 0.1
     share, metrics = _greedy_phase_share(0.0)  # the TD loss alone, on the same batches: not yet
     assert share <= 0.5 and "reward_loss" not in metrics
+
+
+def test_strongest_alignment_aligns_the_phases_for_the_robot_entering_the_most_capacity() -> None:
+    room = ROOM.replace(observation="plan")
+    cfg = LearnerConfig(hidden=(16,), moves_first=True, phase_alignment=True, strongest_alignment=True)
+    net = build_network(cfg, room.obs_dim, room.nvec, room.cells)
+    env = RoomEnv(room, batch_size=[32], seed=12)
+    td = random_policy(room, seed=12)(env.reset())
+    obs, mask, action = td["observation"], td["action_mask"], td["action"]
+    # Everything else silent, the strongest robot's term alone: each sub-surface's greedy phase is the
+    # codebook entry nearest the aligning phase at the cell entered by the robot entering the most capacity.
+    assert net.allocation is not None and net.alignment is not None and net.strongest is not None
+    with torch.no_grad():
+        net.allocation[2].weight.zero_()
+        net.allocation[2].bias.zero_()
+        net.alignment.weight.zero_()
+        net.alignment.bias.zero_()
+        net.strongest.weight.zero_()
+        net.strongest.bias.fill_(1.0)
+    greedy = indices_from_one_hot(BranchArgmax(room.nvec)(net(obs, mask, action)), room.nvec)[:, :M]
+    features = net.chosen_move_features(obs, _moves(action))  # [B, X, 2M + 2]
+    strongest = features[..., 0].argmax(-1)
+    assert len(set(strongest.tolist())) > 1  # not always the same robot
+    own = features[torch.arange(32), strongest]
+    phi = torch.atan2(own[:, 2 + M :], own[:, 2 : 2 + M])
+    nearest = torch.round(phi / (2 * torch.pi / room.n_phases)).long() % room.n_phases
+    assert torch.equal(greedy, nearest)
+    with pytest.raises(ValueError, match="strongest_alignment needs phase_alignment"):
+        LearnerConfig(moves_first=True, strongest_alignment=True)
