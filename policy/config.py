@@ -64,6 +64,12 @@ class LearnerConfig:
     capacity (the channel features' first entry), w_l from the allocation's hidden layer: phases
     aligned for the strongest robot reach 0.999 of the allocator's sum-rate on the planner's paths
     (bench/README.md); false: the network weighs the robots' alignments itself"""
+    strongest_power: bool = False
+    """with `moves_first` and the channel observation: each power level k of the robot whose entered
+    cell has the most single-robot capacity also scores u_k, u (one per level) from the allocation's
+    hidden layer: all the top level to that robot and the lowest to the others, with its phases
+    aligned for it, reaches 0.998 of the allocator's sum-rate on the learned paths (bench/README.md);
+    false: the power heads find that robot themselves"""
     move_values: bool = False
     """with `moves_first` and the plan observation: each move entry of robot r also scores w_r v_rm,
     v_rm the observation's value of that move (its rate-to-go below the best move's, the rate-aware
@@ -148,6 +154,8 @@ class LearnerConfig:
             raise ValueError("allocation_reward needs moves_first = true (the phases' reward depends on the moves)")
         if self.strongest_alignment and not self.phase_alignment:
             raise ValueError("strongest_alignment needs phase_alignment = true (it adds to its alignment term)")
+        if self.strongest_power and not self.moves_first:
+            raise ValueError("strongest_power needs moves_first = true (the cells the moves enter)")
         if self.move_values and not self.moves_first:
             raise ValueError("move_values needs moves_first = true (the move heads of their own)")
         if not self.hidden:
@@ -161,6 +169,11 @@ class LearnerConfig:
         if self.phase_alignment and observation not in ("channel", "plan"):
             raise ValueError(
                 'learner.phase_alignment needs room.observation = "channel" or "plan" (its aligning phases), '
+                f"got {observation!r}"
+            )
+        if self.strongest_power and observation not in ("channel", "plan"):
+            raise ValueError(
+                'learner.strongest_power needs room.observation = "channel" or "plan" (its capacities), '
                 f"got {observation!r}"
             )
         if self.move_values and observation != "plan":

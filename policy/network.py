@@ -48,7 +48,11 @@ robot's alignment counts is learned. With `strongest_alignment` each entry also 
 w_l cos(theta_j - phi_*l), phi_*l robot *'s, the robot whose entered cell has the most single-robot
 capacity: on the planner's paths, phases aligned for that robot alone (and the allocator's powers)
 reach 0.999 of the allocator's sum-rate, though they agree with its phases only 55% of the time (the
-optimum is flat); w_l (one per sub-surface) from the allocation's hidden layer.
+optimum is flat); w_l (one per sub-surface) from the allocation's hidden layer. With
+`strongest_power` (and the channel observation) the power entries of that robot add u_k per level k,
+from the same layer: the top level to it and the lowest to the others, with its phases aligned for
+it, reach 0.998 of the allocator's sum-rate on a learned policy's own paths, where the learned powers
+gave the strongest robot the lowest level in 20% of the steps (bench/README.md).
 
 Move values (`[learner] move_values`, with `moves_first` and the plan observation). The plan
 observation holds, for each of every robot's moves, how far its rate-to-go on time lies below the
@@ -126,6 +130,12 @@ class ConvStack(nn.Module):
         return self.layers(x.reshape(-1, 1, x.shape[-1])).reshape(*lead, self.out_width)
 
 
+def _strongest(features: torch.Tensor) -> torch.Tensor:
+    """The robot [...] whose chosen move's features [..., X, 2M + 2] hold the most single-robot
+    capacity (their first entry; the lowest of tied robots)."""
+    return features[..., 0].argmax(-1)
+
+
 class BranchingQNet(nn.Module):
     """Branching Q-network: `forward(observation, action_mask[, action]) -> per-branch action values`.
 
@@ -147,6 +157,8 @@ class BranchingQNet(nn.Module):
             so that `values_and_step_reward` predicts the step's reward (the module docstring).
         strongest_alignment: with `phase_alignment`, each phase entry also adds w_l times its
             alignment with the strongest entered cell's aligning phase (the module docstring).
+        strongest_power: with `moves_first` and the channel observation, the power entries of the
+            robot entering the most capacity also add u_k per level k (the module docstring).
     """
 
     _centre: torch.Tensor  # buffers (register_buffer)
@@ -169,6 +181,7 @@ class BranchingQNet(nn.Module):
         move_values: bool = False,
         step_reward: bool = False,
         strongest_alignment: bool = False,
+        strongest_power: bool = False,
     ) -> None:
         super().__init__()
         if obs_dim < 1 or not nvec or min(nvec) < 1:
@@ -208,6 +221,9 @@ class BranchingQNet(nn.Module):
         self.strongest: nn.Linear | None = None  # and w_l, the strongest robot's (strongest_alignment)
         if strongest_alignment and not phase_alignment:
             raise ValueError("strongest_alignment needs phase_alignment")
+        if strongest_power and not moves_first:
+            raise ValueError("strongest_power needs moves_first")
+        self.power_bonus: nn.Linear | None = None  # u_k, the strongest robot's levels (strongest_power)
         self.move_weights: nn.Linear | None = None  # the weights w_r of the plan's move values, from the trunk
         if phase_alignment and not moves_first:
             raise ValueError("phase_alignment needs moves_first")
@@ -251,6 +267,13 @@ class BranchingQNet(nn.Module):
                 self.register_buffer("_angles", torch.stack([angles.cos(), angles.sin()]), persistent=False)
             if step_reward:
                 self.reward_base = nn.Linear(width, 1)
+            if strongest_power:
+                if not self.move_features:
+                    raise ValueError(
+                        f"strongest_power needs the channel observation (length "
+                        f"{observation_dim('channel', robots, n_sub)}); got an observation of {self.obs_dim}"
+                    )
+                self.power_bonus = nn.Linear(width, self.nvec[-1])
             if move_values:
                 if self.obs_dim != observation_dim("plan", robots, n_sub):
                     raise ValueError(
@@ -363,6 +386,10 @@ class BranchingQNet(nn.Module):
         rest = self.allocation[2](hidden)
         if self.alignment is not None and features is not None:
             rest = torch.cat([rest[..., :lo] + self._aligned(features, hidden), rest[..., lo:]], -1)
+        if self.power_bonus is not None and features is not None:  # u_k on the strongest robot's levels
+            first = nn.functional.one_hot(_strongest(features), robots).to(hidden.dtype)  # [..., X]
+            bonus = first.unsqueeze(-1) * self.power_bonus(hidden).unsqueeze(-2)  # [..., X, L]
+            rest = torch.cat([rest[..., :lo], rest[..., lo:] + bonus.flatten(-2)], -1)
         return torch.cat([rest[..., :lo], moves, rest[..., lo:]], -1), hidden
 
     def _valued(self, observation: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
@@ -385,7 +412,7 @@ class BranchingQNet(nn.Module):
         weights = self.alignment(hidden).reshape(*features.shape[:-1], n_sub, 1)  # [..., X, M, 1]
         aligned = (weights * cosines).sum(-3)  # [..., M, n_phases]
         if self.strongest is not None:  # and the robot whose entered cell has the most capacity
-            first = features[..., 0].argmax(-1)  # [...]: the lowest of tied robots
+            first = _strongest(features)
             pick = first[..., None, None, None].expand(*first.shape, 1, *cosines.shape[-2:])
             aligned = aligned + self.strongest(hidden).unsqueeze(-1) * cosines.gather(-3, pick).squeeze(-3)
         return aligned.flatten(-2)
@@ -493,6 +520,7 @@ def build_network(
         move_values=cfg.move_values,
         step_reward=cfg.allocation_reward > 0,
         strongest_alignment=cfg.strongest_alignment,
+        strongest_power=cfg.strongest_power,
     )
 
 

@@ -298,3 +298,33 @@ def test_strongest_alignment_aligns_the_phases_for_the_robot_entering_the_most_c
     assert torch.equal(greedy, nearest)
     with pytest.raises(ValueError, match="strongest_alignment needs phase_alignment"):
         LearnerConfig(moves_first=True, strongest_alignment=True)
+
+
+def test_strongest_power_gives_the_top_level_to_the_robot_entering_the_most_capacity() -> None:
+    room = ROOM.replace(observation="channel")
+    cfg = LearnerConfig(hidden=(16,), moves_first=True, strongest_power=True)
+    net = build_network(cfg, room.obs_dim, room.nvec, room.cells)
+    env = RoomEnv(room, batch_size=[32], seed=13)
+    td = random_policy(room, seed=13)(env.reset())
+    obs, mask, action = td["observation"], td["action_mask"], td["action"]
+    mask = torch.ones_like(mask)
+    # Everything else silent, the bonus on the top level alone: the strongest robot takes the top level,
+    # the others the lowest of their tied levels.
+    assert net.allocation is not None and net.power_bonus is not None
+    with torch.no_grad():
+        net.allocation[2].weight.zero_()
+        net.allocation[2].bias.zero_()
+        net.power_bonus.weight.zero_()
+        net.power_bonus.bias.copy_(torch.tensor([0.0] * (room.power_levels - 1) + [1.0]))
+    levels = indices_from_one_hot(BranchArgmax(room.nvec)(net(obs, mask, action)), room.nvec)[:, M + X :]
+    strongest = net.chosen_move_features(obs, _moves(action))[..., 0].argmax(-1)
+    assert len(set(strongest.tolist())) > 1
+    expected = torch.zeros(32, X, dtype=torch.long)
+    expected[torch.arange(32), strongest] = room.power_levels - 1
+    assert torch.equal(levels, expected)
+    with pytest.raises(ValueError, match="strongest_power needs the channel observation"):
+        build_network(cfg, ROOM.obs_dim, ROOM.nvec, ROOM.cells)
+    with pytest.raises(ValueError, match="strongest_power needs moves_first"):
+        LearnerConfig(strongest_power=True)
+    with pytest.raises(ValueError, match='learner.strongest_power needs room.observation = "channel" or "plan"'):
+        cfg.check_room("base")
