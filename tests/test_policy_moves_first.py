@@ -40,6 +40,13 @@ def _moves(action: torch.Tensor) -> torch.Tensor:
     return indices_from_one_hot(action, ROOM.nvec)[..., M : M + X]
 
 
+def _random_step(room: RoomConfig, cfg: LearnerConfig, seed: int):  # type: ignore[no-untyped-def]
+    """A network of `cfg` for `room` and 32 rooms' first observations, masks and random actions."""
+    net = build_network(cfg, room.obs_dim, room.nvec, room.cells)
+    td = random_policy(room, seed=seed)(RoomEnv(room, batch_size=[32], seed=seed).reset())
+    return net, td["observation"], td["action_mask"], td["action"]
+
+
 def test_the_allocation_depends_on_the_moves_and_the_moves_on_nothing_after() -> None:
     torch.manual_seed(0)
     net = build_network(CFG, ROOM.obs_dim, ROOM.nvec, ROOM.cells)
@@ -151,10 +158,7 @@ def test_with_the_channel_observation_the_allocation_reads_the_chosen_moves_feat
 def test_phase_alignment_scores_each_phase_by_its_alignment_with_the_entered_cells(tmp_path: Path) -> None:
     room = ROOM.replace(observation="channel")
     cfg = LearnerConfig(hidden=(16,), moves_first=True, phase_alignment=True)
-    net = build_network(cfg, room.obs_dim, room.nvec, room.cells)
-    env = RoomEnv(room, batch_size=[32], seed=11)
-    td = random_policy(room, seed=11)(env.reset())
-    obs, mask, action = td["observation"], td["action_mask"], td["action"]
+    net, obs, mask, action = _random_step(room, cfg, 11)
     # Everything else silent, robot 1's alignment alone counting: each sub-surface's greedy phase is the
     # codebook entry nearest robot 1's aligning phase at the cell it enters (cos(theta_j - phi) is largest).
     assert net.allocation is not None and net.alignment is not None
@@ -274,10 +278,7 @@ def test_the_step_reward_loss_finds_the_best_phase_where_the_returns_noise_hides
 def test_strongest_alignment_aligns_the_phases_for_the_robot_entering_the_most_capacity() -> None:
     room = ROOM.replace(observation="plan")
     cfg = LearnerConfig(hidden=(16,), moves_first=True, phase_alignment=True, strongest_alignment=True)
-    net = build_network(cfg, room.obs_dim, room.nvec, room.cells)
-    env = RoomEnv(room, batch_size=[32], seed=12)
-    td = random_policy(room, seed=12)(env.reset())
-    obs, mask, action = td["observation"], td["action_mask"], td["action"]
+    net, obs, mask, action = _random_step(room, cfg, 12)
     # Everything else silent, the strongest robot's term alone: each sub-surface's greedy phase is the
     # codebook entry nearest the aligning phase at the cell entered by the robot entering the most capacity.
     assert net.allocation is not None and net.alignment is not None and net.strongest is not None
@@ -303,10 +304,7 @@ def test_strongest_alignment_aligns_the_phases_for_the_robot_entering_the_most_c
 def test_strongest_power_gives_the_top_level_to_the_robot_entering_the_most_capacity() -> None:
     room = ROOM.replace(observation="channel")
     cfg = LearnerConfig(hidden=(16,), moves_first=True, strongest_power=True)
-    net = build_network(cfg, room.obs_dim, room.nvec, room.cells)
-    env = RoomEnv(room, batch_size=[32], seed=13)
-    td = random_policy(room, seed=13)(env.reset())
-    obs, mask, action = td["observation"], td["action_mask"], td["action"]
+    net, obs, mask, action = _random_step(room, cfg, 13)
     mask = torch.ones_like(mask)
     # Everything else silent, the bonus on the top level alone: the strongest robot takes the top level,
     # the others the lowest of their tied levels.
