@@ -384,10 +384,12 @@ class BranchingQNet(nn.Module):
             seen.append(features.flatten(-2))
         hidden = self.allocation[1](self.allocation[0](torch.cat(seen, -1)))
         rest = self.allocation[2](hidden)
+        first = None  # [..., X]: one-hot of the robot entering the most capacity (both rules read it)
+        if features is not None and (self.strongest is not None or self.power_bonus is not None):
+            first = nn.functional.one_hot(_strongest(features), robots).to(hidden.dtype)
         if self.alignment is not None and features is not None:
-            rest = torch.cat([rest[..., :lo] + self._aligned(features, hidden), rest[..., lo:]], -1)
-        if self.power_bonus is not None and features is not None:  # u_k on the strongest robot's levels
-            first = nn.functional.one_hot(_strongest(features), robots).to(hidden.dtype)  # [..., X]
+            rest = torch.cat([rest[..., :lo] + self._aligned(features, hidden, first), rest[..., lo:]], -1)
+        if self.power_bonus is not None and first is not None:  # u_k on the strongest robot's levels
             bonus = first.unsqueeze(-1) * self.power_bonus(hidden).unsqueeze(-2)  # [..., X, L]
             rest = torch.cat([rest[..., :lo], rest[..., lo:] + bonus.flatten(-2)], -1)
         return torch.cat([rest[..., :lo], moves, rest[..., lo:]], -1), hidden
@@ -401,20 +403,20 @@ class BranchingQNet(nn.Module):
         values = observation[..., end - width : end].reshape(*observation.shape[:-1], self.cells[0], len(MOVES))
         return (values * self.move_weights(z).unsqueeze(-1)).flatten(-2)
 
-    def _aligned(self, features: torch.Tensor, hidden: torch.Tensor) -> torch.Tensor:
+    def _aligned(self, features: torch.Tensor, hidden: torch.Tensor, first: torch.Tensor | None) -> torch.Tensor:
         """Each phase entry's sum_r w_rl cos(theta_j - phi_rl): [..., M n_phases], sub-surface by
         sub-surface, from the chosen moves' features [..., X, 2M + 2] (capacity, share, cos phi_rl
-        for l = 1..M, sin phi_rl for l = 1..M) and the allocation's hidden layer."""
+        for l = 1..M, sin phi_rl for l = 1..M) and the allocation's hidden layer; with
+        `strongest_alignment`, plus w_l cos(theta_j - phi_*l), * the robot `first` [..., X] marks."""
         assert self.alignment is not None
         n_sub = (self.move_features - 2) // 2
         phi = torch.stack([features[..., 2 : 2 + n_sub], features[..., 2 + n_sub :]], -1)  # [..., X, M, 2]
         cosines = phi @ self._angles  # [..., X, M, n_phases]: cos phi cos theta_j + sin phi sin theta_j
         weights = self.alignment(hidden).reshape(*features.shape[:-1], n_sub, 1)  # [..., X, M, 1]
         aligned = (weights * cosines).sum(-3)  # [..., M, n_phases]
-        if self.strongest is not None:  # and the robot whose entered cell has the most capacity
-            first = _strongest(features)
-            pick = first[..., None, None, None].expand(*first.shape, 1, *cosines.shape[-2:])
-            aligned = aligned + self.strongest(hidden).unsqueeze(-1) * cosines.gather(-3, pick).squeeze(-3)
+        if self.strongest is not None and first is not None:  # and the robot entering the most capacity
+            own = (first[..., None, None] * cosines).sum(-3)  # [..., M, n_phases]
+            aligned = aligned + self.strongest(hidden).unsqueeze(-1) * own
         return aligned.flatten(-2)
 
     def chosen_per_branch(self, values: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
