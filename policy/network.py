@@ -159,6 +159,8 @@ class BranchingQNet(nn.Module):
             alignment with the strongest entered cell's aligning phase (the module docstring).
         strongest_power: with `moves_first` and the channel observation, the power entries of the
             robot entering the most capacity also add u_k per level k (the module docstring).
+        rule_init: with either rule, the biases w_l and u_k start at: w_l = rule_init, u_k rising
+            evenly from -rule_init (level 0) to rule_init (the top level); 0: torch's initialisation.
     """
 
     _centre: torch.Tensor  # buffers (register_buffer)
@@ -182,6 +184,7 @@ class BranchingQNet(nn.Module):
         step_reward: bool = False,
         strongest_alignment: bool = False,
         strongest_power: bool = False,
+        rule_init: float = 0.0,
     ) -> None:
         super().__init__()
         if obs_dim < 1 or not nvec or min(nvec) < 1:
@@ -274,6 +277,14 @@ class BranchingQNet(nn.Module):
                         f"{observation_dim('channel', robots, n_sub)}); got an observation of {self.obs_dim}"
                     )
                 self.power_bonus = nn.Linear(width, self.nvec[-1])
+            if rule_init > 0:  # start at the rule: the strongest robot's phases and its top power level
+                if self.strongest is None and self.power_bonus is None:
+                    raise ValueError("rule_init needs strongest_alignment or strongest_power")
+                with torch.no_grad():
+                    if self.strongest is not None:
+                        self.strongest.bias.fill_(rule_init)
+                    if self.power_bonus is not None:
+                        self.power_bonus.bias.copy_(torch.linspace(-rule_init, rule_init, self.nvec[-1]))
             if move_values:
                 if self.obs_dim != observation_dim("plan", robots, n_sub):
                     raise ValueError(
@@ -523,6 +534,7 @@ def build_network(
         step_reward=cfg.allocation_reward > 0,
         strongest_alignment=cfg.strongest_alignment,
         strongest_power=cfg.strongest_power,
+        rule_init=cfg.rule_init,
     )
 
 

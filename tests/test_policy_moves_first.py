@@ -326,3 +326,44 @@ def test_strongest_power_gives_the_top_level_to_the_robot_entering_the_most_capa
         LearnerConfig(strongest_power=True)
     with pytest.raises(ValueError, match='learner.strongest_power needs room.observation = "channel" or "plan"'):
         cfg.check_room("base")
+
+
+def test_rule_init_starts_both_rules_at_the_strongest_robots_phases_and_top_level() -> None:
+    room = ROOM.replace(observation="plan")
+    cfg = LearnerConfig(
+        hidden=(16,),
+        moves_first=True,
+        phase_alignment=True,
+        strongest_alignment=True,
+        strongest_power=True,
+        rule_init=1.0,
+    )
+    net, obs, mask, action = _random_step(room, cfg, 14)
+    mask = torch.ones_like(mask)
+    # The init alone (its biases untouched), every other allocation weight silent: the strongest robot's
+    # aligning phases and the top level for it, the lowest level for the others.
+    assert net.allocation is not None and net.alignment is not None
+    assert net.strongest is not None and net.power_bonus is not None
+    with torch.no_grad():
+        for layer in (net.allocation[2], net.alignment):
+            layer.weight.zero_()
+            layer.bias.zero_()
+        net.strongest.weight.zero_()
+        net.power_bonus.weight.zero_()
+    chosen = indices_from_one_hot(BranchArgmax(room.nvec)(net(obs, mask, action)), room.nvec)
+    features = net.chosen_move_features(obs, _moves(action))
+    strongest = features[..., 0].argmax(-1)
+    assert len(set(strongest.tolist())) > 1
+    own = features[torch.arange(32), strongest]
+    phi = torch.atan2(own[:, 2 + M :], own[:, 2 : 2 + M])
+    assert torch.equal(chosen[:, :M], torch.round(phi / (2 * torch.pi / room.n_phases)).long() % room.n_phases)
+    expected = torch.zeros(32, X, dtype=torch.long)
+    expected[torch.arange(32), strongest] = room.power_levels - 1
+    assert torch.equal(chosen[:, M + X :], expected)
+    # off: torch's initialisation, not the rule's
+    plain = build_network(LearnerConfig(**{**cfg.__dict__, "rule_init": 0.0}), room.obs_dim, room.nvec, room.cells)
+    assert plain.strongest is not None and not torch.allclose(plain.strongest.bias, torch.ones(M))
+    with pytest.raises(ValueError, match="rule_init needs strongest_alignment or strongest_power"):
+        LearnerConfig(moves_first=True, rule_init=0.5)
+    with pytest.raises(ValueError, match="rule_init must be >= 0"):
+        LearnerConfig(rule_init=-1.0)
