@@ -64,6 +64,12 @@ class LearnerConfig:
     capacity (the channel features' first entry), w_l from the allocation's hidden layer: phases
     aligned for the strongest robot reach 0.999 of the allocator's sum-rate on the planner's paths
     (bench/README.md); false: the network weighs the robots' alignments itself"""
+    free_phases: bool = True
+    """with `phase_alignment`: each phase entry also holds a free output of the allocation's hidden
+    layer beside its alignment terms; false: the alignment terms alone, so each sub-surface's greedy
+    phase is the codebook angle nearest the weighted sum of the robots' aligning phasors (sum_r w_rl
+    e^(i phi_rl), plus w_l e^(i phi_*l) with `strongest_alignment`): the form of the best phases, with
+    no free values for the TD noise to move (`policy.network.BranchingQNet`)"""
     strongest_power: bool = False
     """with `moves_first` and the channel observation: each power level k of the robot whose entered
     cell has the most single-robot capacity also scores u_k, u (one per level) from the allocation's
@@ -160,6 +166,8 @@ class LearnerConfig:
             raise ValueError("allocation_reward needs moves_first = true (the phases' reward depends on the moves)")
         if self.strongest_alignment and not self.phase_alignment:
             raise ValueError("strongest_alignment needs phase_alignment = true (it adds to its alignment term)")
+        if not self.free_phases and not self.phase_alignment:
+            raise ValueError("free_phases = false needs phase_alignment = true (the terms left)")
         if self.strongest_power and not self.moves_first:
             raise ValueError("strongest_power needs moves_first = true (the cells the moves enter)")
         if self.rule_init > 0 and not (self.strongest_alignment or self.strongest_power):

@@ -367,3 +367,32 @@ def test_rule_init_starts_both_rules_at_the_strongest_robots_phases_and_top_leve
         LearnerConfig(moves_first=True, rule_init=0.5)
     with pytest.raises(ValueError, match="rule_init must be >= 0"):
         LearnerConfig(rule_init=-1.0)
+
+
+def test_without_free_phases_each_greedy_phase_is_nearest_the_weighted_phasor_sum() -> None:
+    room = ROOM.replace(observation="plan")
+    cfg = LearnerConfig(
+        hidden=(16,), moves_first=True, phase_alignment=True, strongest_alignment=True, free_phases=False
+    )
+    net, obs, mask, action = _random_step(room, cfg, 15)
+    assert net.allocation is not None and net.alignment is not None and net.strongest is not None
+    with torch.no_grad():  # the free outputs, loud: they must not move a phase
+        net.allocation[2].weight.normal_(std=10.0)
+    greedy = indices_from_one_hot(BranchArgmax(room.nvec)(net(obs, mask, action)), room.nvec)[:, :M]
+    # sum_r w_rl e^(i phi_rl) + w_l e^(i phi_*l): the weights from the allocation's hidden layer
+    moves = _moves(action)
+    features = net.chosen_move_features(obs, moves)
+    hidden = net.allocation[1](
+        net.allocation[0](
+            torch.cat(
+                [net.trunk(obs), torch.nn.functional.one_hot(moves, 5).flatten(-2).float(), features.flatten(-2)], -1
+            )
+        )
+    )
+    w = net.alignment(hidden).reshape(32, X, M)
+    w = w + torch.nn.functional.one_hot(features[..., 0].argmax(-1), X)[..., None] * net.strongest(hidden)[:, None]
+    phasor = (w[..., None] * torch.stack([features[..., 2 : 2 + M], features[..., 2 + M :]], -1)).sum(1)  # [B, M, 2]
+    nearest = torch.round(torch.atan2(phasor[..., 1], phasor[..., 0]) / (2 * torch.pi / room.n_phases)).long()
+    assert torch.equal(greedy, nearest % room.n_phases)
+    with pytest.raises(ValueError, match="free_phases = false needs phase_alignment"):
+        LearnerConfig(moves_first=True, free_phases=False)
