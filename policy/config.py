@@ -70,6 +70,12 @@ class LearnerConfig:
     phase is the codebook angle nearest the weighted sum of the robots' aligning phasors (sum_r w_rl
     e^(i phi_rl), plus w_l e^(i phi_*l) with `strongest_alignment`): the form of the best phases, with
     no free values for the TD noise to move (`policy.network.BranchingQNet`)"""
+    free_powers: bool = True
+    """with `moves_first` and the channel observation: each robot's power entries are free outputs of
+    the allocation's hidden layer; false: they are the values of its rank by entered-cell capacity
+    (X x levels outputs, ranks 1..X, the strongest first), so the robots trade places in the power
+    split as their cells' capacities do, with nothing tied to a robot's index
+    (`policy.network.BranchingQNet`)"""
     strongest_power: bool = False
     """with `moves_first` and the channel observation: each power level k of the robot whose entered
     cell has the most single-robot capacity also scores u_k, u (one per level) from the allocation's
@@ -168,6 +174,8 @@ class LearnerConfig:
             raise ValueError("strongest_alignment needs phase_alignment = true (it adds to its alignment term)")
         if not self.free_phases and not self.phase_alignment:
             raise ValueError("free_phases = false needs phase_alignment = true (the terms left)")
+        if not self.free_powers and not self.moves_first:
+            raise ValueError("free_powers = false needs moves_first = true (the cells the moves enter)")
         if self.strongest_power and not self.moves_first:
             raise ValueError("strongest_power needs moves_first = true (the cells the moves enter)")
         if self.rule_init > 0 and not (self.strongest_alignment or self.strongest_power):
@@ -187,11 +195,11 @@ class LearnerConfig:
                 'learner.phase_alignment needs room.observation = "channel" or "plan" (its aligning phases), '
                 f"got {observation!r}"
             )
-        if self.strongest_power and observation not in ("channel", "plan"):
-            raise ValueError(
-                'learner.strongest_power needs room.observation = "channel" or "plan" (its capacities), '
-                f"got {observation!r}"
-            )
+        for name, on in (("strongest_power", self.strongest_power), ("free_powers = false", not self.free_powers)):
+            if on and observation not in ("channel", "plan"):
+                raise ValueError(
+                    f'learner.{name} needs room.observation = "channel" or "plan" (its capacities), got {observation!r}'
+                )
         if self.move_values and observation != "plan":
             raise ValueError(
                 f'learner.move_values needs room.observation = "plan" (its move values), got {observation!r}'

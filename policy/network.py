@@ -55,7 +55,11 @@ optimum is flat); w_l (one per sub-surface) from the allocation's hidden layer. 
 `strongest_power` (and the channel observation) the power entries of that robot add u_k per level k,
 from the same layer: the top level to it and the lowest to the others, with its phases aligned for
 it, reach 0.998 of the allocator's sum-rate on a learned policy's own paths, where the learned powers
-gave the strongest robot the lowest level in 20% of the steps (bench/README.md).
+gave the strongest robot the lowest level in 20% of the steps (bench/README.md). With
+`free_powers = false` (and the channel observation) a robot's power entries are the values of its
+rank by entered-cell capacity (ranks 1..X from the allocation's hidden layer, no free output per
+robot): the best split follows the capacities' order, which changes from cell to cell, not the
+robots' indices.
 
 Move values (`[learner] move_values`, with `moves_first` and the plan observation). The plan
 observation holds, for each of every robot's moves, how far its rate-to-go on time lies below the
@@ -164,6 +168,8 @@ class BranchingQNet(nn.Module):
             robot entering the most capacity also add u_k per level k (the module docstring).
         free_phases: with `phase_alignment`, the phase entries also hold a free output of the
             allocation's layer; false: their alignment terms alone (the module docstring).
+        free_powers: with `moves_first` and the channel observation, each robot's power entries are
+            free outputs; false: the values of its capacity rank (the module docstring).
         rule_init: with either rule, the biases w_l and u_k start at: w_l = rule_init, u_k rising
             evenly from -rule_init (level 0) to rule_init (the top level); 0: torch's initialisation.
     """
@@ -191,6 +197,7 @@ class BranchingQNet(nn.Module):
         strongest_power: bool = False,
         rule_init: float = 0.0,
         free_phases: bool = True,
+        free_powers: bool = True,
     ) -> None:
         super().__init__()
         if obs_dim < 1 or not nvec or min(nvec) < 1:
@@ -233,6 +240,9 @@ class BranchingQNet(nn.Module):
         if strongest_power and not moves_first:
             raise ValueError("strongest_power needs moves_first")
         self.power_bonus: nn.Linear | None = None  # u_k, the strongest robot's levels (strongest_power)
+        self.ranked: nn.Linear | None = None  # the power levels' values of each capacity rank (free_powers = false)
+        if not free_powers and not moves_first:
+            raise ValueError("free_powers = false needs moves_first")
         self.move_weights: nn.Linear | None = None  # the weights w_r of the plan's move values, from the trunk
         if phase_alignment and not moves_first:
             raise ValueError("phase_alignment needs moves_first")
@@ -286,6 +296,13 @@ class BranchingQNet(nn.Module):
                         f"{observation_dim('channel', robots, n_sub)}); got an observation of {self.obs_dim}"
                     )
                 self.power_bonus = nn.Linear(width, self.nvec[-1])
+            if not free_powers:
+                if not self.move_features:
+                    raise ValueError(
+                        f"free_powers = false needs the channel observation (length "
+                        f"{observation_dim('channel', robots, n_sub)}); got an observation of {self.obs_dim}"
+                    )
+                self.ranked = nn.Linear(width, robots * self.nvec[-1])
             if rule_init > 0:  # start at the rule: the strongest robot's phases and its top power level
                 if self.strongest is None and self.power_bonus is None:
                     raise ValueError("rule_init needs strongest_alignment or strongest_power")
@@ -410,6 +427,13 @@ class BranchingQNet(nn.Module):
         if self.alignment is not None and features is not None:
             aligned = self._aligned(features, hidden, first)
             rest = torch.cat([rest[..., :lo] + aligned if self.free_phases else aligned, rest[..., lo:]], -1)
+        if self.ranked is not None and features is not None:  # each robot's levels: its rank's values
+            rank = torch.argsort(features[..., 0], dim=-1, descending=True, stable=True).argsort(
+                -1
+            )  # [..., X], 0: strongest
+            values = self.ranked(hidden).reshape(*rank.shape, self.nvec[-1])  # [..., rank, L]
+            mine = values.gather(-2, rank.unsqueeze(-1).expand(*rank.shape, self.nvec[-1]))
+            rest = torch.cat([rest[..., :lo], mine.flatten(-2)], -1)
         if self.power_bonus is not None and first is not None:  # u_k on the strongest robot's levels
             bonus = first.unsqueeze(-1) * self.power_bonus(hidden).unsqueeze(-2)  # [..., X, L]
             rest = torch.cat([rest[..., :lo], rest[..., lo:] + bonus.flatten(-2)], -1)
@@ -546,6 +570,7 @@ def build_network(
         strongest_power=cfg.strongest_power,
         rule_init=cfg.rule_init,
         free_phases=cfg.free_phases,
+        free_powers=cfg.free_powers,
     )
 
 
