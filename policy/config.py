@@ -64,12 +64,6 @@ class LearnerConfig:
     capacity (the channel features' first entry), w_l from the allocation's hidden layer: phases
     aligned for the strongest robot reach 0.999 of the allocator's sum-rate on the planner's paths
     (bench/README.md); false: the network weighs the robots' alignments itself"""
-    free_phases: bool = True
-    """with `phase_alignment`: each phase entry also holds a free output of the allocation's hidden
-    layer beside its alignment terms; false: the alignment terms alone, so each sub-surface's greedy
-    phase is the codebook angle nearest the weighted sum of the robots' aligning phasors (sum_r w_rl
-    e^(i phi_rl), plus w_l e^(i phi_*l) with `strongest_alignment`): the form of the best phases, with
-    no free values for the TD noise to move (`policy.network.BranchingQNet`)"""
     free_powers: bool = True
     """with `moves_first` and the channel observation: each robot's power entries are free outputs of
     the allocation's hidden layer; false: they are the values of its rank by entered-cell capacity
@@ -82,12 +76,6 @@ class LearnerConfig:
     hidden layer: all the top level to that robot and the lowest to the others, with its phases
     aligned for it, reaches 0.998 of the allocator's sum-rate on the learned paths (bench/README.md);
     false: the power heads find that robot themselves"""
-    rule_init: float = 0.0
-    """with `strongest_alignment` or `strongest_power`: start their learned weights at the rule they
-    stand for, by the output biases: w_l at this value, u_k rising evenly from minus it (the lowest
-    level) to it (the top), so that the first greedy phases and powers already favour the strongest
-    robot (a trained network's w_l is about 0.7, its u about -0.4 .. 0.6; bench/README.md); 0: the
-    default initialisation, the rules learned from near zero"""
     move_values: bool = False
     """with `moves_first` and the plan observation: each move entry of robot r also scores w_r v_rm,
     v_rm the observation's value of that move (its rate-to-go below the best move's, the rate-aware
@@ -157,7 +145,7 @@ class LearnerConfig:
                 )
         if not 0.0 < self.gamma < 1.0:
             raise ValueError(f"gamma must lie in (0, 1), got {self.gamma}")
-        for name in ("demo_weight", "demo_margin", "demo_priority", "cell_embedding", "allocation_reward", "rule_init"):
+        for name in ("demo_weight", "demo_margin", "demo_priority", "cell_embedding", "allocation_reward"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.lr_decay_updates < 0:
@@ -172,14 +160,10 @@ class LearnerConfig:
             raise ValueError("allocation_reward needs moves_first = true (the phases' reward depends on the moves)")
         if self.strongest_alignment and not self.phase_alignment:
             raise ValueError("strongest_alignment needs phase_alignment = true (it adds to its alignment term)")
-        if not self.free_phases and not self.phase_alignment:
-            raise ValueError("free_phases = false needs phase_alignment = true (the terms left)")
         if not self.free_powers and not self.moves_first:
             raise ValueError("free_powers = false needs moves_first = true (the cells the moves enter)")
         if self.strongest_power and not self.moves_first:
             raise ValueError("strongest_power needs moves_first = true (the cells the moves enter)")
-        if self.rule_init > 0 and not (self.strongest_alignment or self.strongest_power):
-            raise ValueError("rule_init needs strongest_alignment or strongest_power = true (the weights it starts)")
         if self.move_values and not self.moves_first:
             raise ValueError("move_values needs moves_first = true (the move heads of their own)")
         if not self.hidden:

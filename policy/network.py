@@ -44,10 +44,7 @@ weighing of theirs. An MLP on (cos phi, sin phi) must learn that argmax, a produ
 with each choice's angle, from rewards alone. With the switch each phase entry (l, j) adds
 sum_r w_rl cos(theta_j - phi_rl), theta_j = 2 pi j / n_phases: a bilinear term whose weights w_rl
 (one per robot and sub-surface) the allocation's hidden layer outputs, so only how much each
-robot's alignment counts is learned. With `free_phases = false` the phase entries are these terms
-alone (no free output beside them): each sub-surface's greedy phase is then the codebook angle
-nearest the weighted phasor sum sum_r w_rl e^(i phi_rl), the form the best phases take, and the TD
-noise can move only the weights. With `strongest_alignment` each entry also adds
+robot's alignment counts is learned. With `strongest_alignment` each entry also adds
 w_l cos(theta_j - phi_*l), phi_*l robot *'s, the robot whose entered cell has the most single-robot
 capacity: on the planner's paths, phases aligned for that robot alone (and the allocator's powers)
 reach 0.999 of the allocator's sum-rate, though they agree with its phases only 55% of the time (the
@@ -166,12 +163,8 @@ class BranchingQNet(nn.Module):
             alignment with the strongest entered cell's aligning phase (the module docstring).
         strongest_power: with `moves_first` and the channel observation, the power entries of the
             robot entering the most capacity also add u_k per level k (the module docstring).
-        free_phases: with `phase_alignment`, the phase entries also hold a free output of the
-            allocation's layer; false: their alignment terms alone (the module docstring).
         free_powers: with `moves_first` and the channel observation, each robot's power entries are
             free outputs; false: the values of its capacity rank (the module docstring).
-        rule_init: with either rule, the biases w_l and u_k start at: w_l = rule_init, u_k rising
-            evenly from -rule_init (level 0) to rule_init (the top level); 0: torch's initialisation.
     """
 
     _centre: torch.Tensor  # buffers (register_buffer)
@@ -195,8 +188,6 @@ class BranchingQNet(nn.Module):
         step_reward: bool = False,
         strongest_alignment: bool = False,
         strongest_power: bool = False,
-        rule_init: float = 0.0,
-        free_phases: bool = True,
         free_powers: bool = True,
     ) -> None:
         super().__init__()
@@ -246,9 +237,6 @@ class BranchingQNet(nn.Module):
         self.move_weights: nn.Linear | None = None  # the weights w_r of the plan's move values, from the trunk
         if phase_alignment and not moves_first:
             raise ValueError("phase_alignment needs moves_first")
-        if not free_phases and not phase_alignment:
-            raise ValueError("free_phases = false needs phase_alignment")
-        self.free_phases = bool(free_phases)
         if move_values and not moves_first:
             raise ValueError("move_values needs moves_first")
         if step_reward and not moves_first:
@@ -303,14 +291,6 @@ class BranchingQNet(nn.Module):
                         f"{observation_dim('channel', robots, n_sub)}); got an observation of {self.obs_dim}"
                     )
                 self.ranked = nn.Linear(width, robots * self.nvec[-1])
-            if rule_init > 0:  # start at the rule: the strongest robot's phases and its top power level
-                if self.strongest is None and self.power_bonus is None:
-                    raise ValueError("rule_init needs strongest_alignment or strongest_power")
-                with torch.no_grad():
-                    if self.strongest is not None:
-                        self.strongest.bias.fill_(rule_init)
-                    if self.power_bonus is not None:
-                        self.power_bonus.bias.copy_(torch.linspace(-rule_init, rule_init, self.nvec[-1]))
             if move_values:
                 if self.obs_dim != observation_dim("plan", robots, n_sub):
                     raise ValueError(
@@ -425,12 +405,10 @@ class BranchingQNet(nn.Module):
         if features is not None and (self.strongest is not None or self.power_bonus is not None):
             first = nn.functional.one_hot(_strongest(features), robots).to(hidden.dtype)
         if self.alignment is not None and features is not None:
-            aligned = self._aligned(features, hidden, first)
-            rest = torch.cat([rest[..., :lo] + aligned if self.free_phases else aligned, rest[..., lo:]], -1)
+            rest = torch.cat([rest[..., :lo] + self._aligned(features, hidden, first), rest[..., lo:]], -1)
         if self.ranked is not None and features is not None:  # each robot's levels: its rank's values
-            rank = torch.argsort(features[..., 0], dim=-1, descending=True, stable=True).argsort(
-                -1
-            )  # [..., X], 0: strongest
+            order = torch.argsort(features[..., 0], dim=-1, descending=True, stable=True)
+            rank = order.argsort(-1)  # [..., X]: each robot's place, 0 the strongest
             values = self.ranked(hidden).reshape(*rank.shape, self.nvec[-1])  # [..., rank, L]
             mine = values.gather(-2, rank.unsqueeze(-1).expand(*rank.shape, self.nvec[-1]))
             rest = torch.cat([rest[..., :lo], mine.flatten(-2)], -1)
@@ -568,8 +546,6 @@ def build_network(
         step_reward=cfg.allocation_reward > 0,
         strongest_alignment=cfg.strongest_alignment,
         strongest_power=cfg.strongest_power,
-        rule_init=cfg.rule_init,
-        free_phases=cfg.free_phases,
         free_powers=cfg.free_powers,
     )
 
