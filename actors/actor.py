@@ -100,7 +100,11 @@ class Actor:
         self.demos: DemoRooms | None = None  # the planner reads the room's state on the CPU
         if self.cfg.demo_envs:
             self.demos = DemoRooms(
-                room, self.cfg.demo_envs, self.cfg.seed + index, uniform_share=self.cfg.uniform_share
+                room,
+                self.cfg.demo_envs,
+                self.cfg.seed + index,
+                uniform_share=self.cfg.uniform_share,
+                allocation=self.cfg.demo_allocation,
             )
         self.epsilon = apex_epsilon(self.cfg.epsilon, index, self.cfg.max_actors, self.cfg.alpha_eps)
         self.policy, _ = make_explore_policy(

@@ -8,7 +8,7 @@ from typing import Annotated
 
 import tyro
 
-from risnoma.policy.config import EXPLORE_MODES, ExploreMode
+from risnoma.policy.config import DEMO_ALLOCATIONS, EXPLORE_MODES, DemoAllocation, ExploreMode
 
 
 @dataclasses.dataclass
@@ -33,6 +33,11 @@ class ActorConfig:
     """rooms beside `envs` that the rate-aware planner steps (quick phase search), their transitions
     flagged `demo` (demonstrations, for the learner's DQfD margin loss: `[learner] demo_weight`);
     0: none. They draw endpoints as the other rooms do and are left out of the actor's sum-rate"""
+    demo_allocation: DemoAllocation = "search"
+    """how the demonstrating planner picks each step's phases and powers: "search" the allocator's
+    best (coordinate ascent); "strongest" the phases aligned for the robot entering the most capacity
+    and the best powers for them (`RateAwarePolicy`): one consistent answer to imitate where the
+    search's optimum is flat"""
     batch: int = 256
     """transitions per published TransitionBatch"""
     gamma: Annotated[
@@ -78,6 +83,9 @@ class ActorConfig:
             raise ValueError(f"explore must be one of {', '.join(map(repr, EXPLORE_MODES))}; got {self.explore!r}")
         if self.demo_envs < 0:
             raise ValueError(f"demo_envs must be >= 0, got {self.demo_envs}")
+        if self.demo_allocation not in DEMO_ALLOCATIONS:
+            choices = ", ".join(map(repr, DEMO_ALLOCATIONS))
+            raise ValueError(f"demo_allocation must be one of {choices}; got {self.demo_allocation!r}")
         if min(self.envs, self.batch, self.max_actors, self.sync_every_steps, self.outbox_batches) < 1:
             raise ValueError("envs, batch, max_actors, sync_every_steps and outbox_batches must be >= 1")
         if self.gamma is not None and not 0.0 <= self.gamma < 1.0:

@@ -36,7 +36,7 @@ from risnoma.learner.checkpoint import (
 from risnoma.learner.loss import Learner
 from risnoma.learner.metrics import CsvLog, EpisodeTracker, close_loggers, log_scalars, tensorboard_logger
 from risnoma.learner.progress import TrainProgress
-from risnoma.policy.config import ExploreMode, LearnerConfig
+from risnoma.policy.config import DEMO_ALLOCATIONS, DemoAllocation, ExploreMode, LearnerConfig
 from risnoma.policy.network import make_explore_policy
 from risnoma.policy.nstep import NStepReturns
 from risnoma.replay.buffer import make_buffer
@@ -142,6 +142,8 @@ class TrainConfig:
     demo_envs: int = 4
     """rooms beside --envs that the rate-aware planner steps, their transitions flagged as
     demonstrations (for --demo-weight, DQfD's margin loss), as the actors' `demo_envs`; 0: none"""
+    demo_allocation: DemoAllocation = "search"
+    """how the demonstrating planner picks phases and powers, as the actors' `demo_allocation`"""
     checkpoint_minutes: float = 3.0
     """minutes between checkpoints (one is always written at the end)"""
     snapshot_every_s: float = 0.0
@@ -158,6 +160,9 @@ class TrainConfig:
             raise ValueError(f"uniform_share must lie in [0, 1], got {self.uniform_share}")
         if self.demo_envs < 0:
             raise ValueError(f"demo_envs must be >= 0, got {self.demo_envs}")
+        if self.demo_allocation not in DEMO_ALLOCATIONS:
+            choices = ", ".join(map(repr, DEMO_ALLOCATIONS))
+            raise ValueError(f"demo_allocation must be one of {choices}; got {self.demo_allocation!r}")
 
 
 class EndpointsFileError(ValueError):
@@ -240,7 +245,9 @@ def train(cfg: TrainConfig, room: RoomConfig, stop: threading.Event | None = Non
     if cfg.demo_envs:
         from risnoma.actors.room.demos import DemoRooms
 
-        demos = DemoRooms(room, cfg.demo_envs, cfg.seed + counters["episodes"], sets, cfg.uniform_share)
+        demos = DemoRooms(
+            room, cfg.demo_envs, cfg.seed + counters["episodes"], sets, cfg.uniform_share, cfg.demo_allocation
+        )
     explore, egreedy = make_explore_policy(
         learner.policy, env.action_spec, cfg.eps_start, cfg.eps_end, anneal, mode=cfg.explore
     )

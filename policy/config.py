@@ -20,6 +20,9 @@ Algo = Literal["d3qn", "double", "dueling", "dqn"]
 # how actors and the single-process trainer explore (`policy.network.make_explore_policy`)
 ExploreMode = Literal["joint", "branch"]
 EXPLORE_MODES: tuple[str, ...] = typing.get_args(ExploreMode)
+# how the demonstrating planner picks each step's phases and powers (`actors.room.policies.RateAwarePolicy`)
+DemoAllocation = Literal["search", "strongest"]
+DEMO_ALLOCATIONS: tuple[str, ...] = typing.get_args(DemoAllocation)
 
 # algo -> (dueling heads, double-DQN target)
 ALGOS: dict[str, tuple[bool, bool]] = {

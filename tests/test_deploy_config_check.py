@@ -38,6 +38,7 @@ def test_the_shipped_configuration_passes() -> None:
         ("actor", "explore", "greedy", "explore"),
         ("actor", "uniform_share", 1.5, "uniform_share"),
         ("actor", "demo_envs", -1, "demo_envs"),
+        ("actor", "demo_allocation", "best", "demo_allocation"),
         ("learner", "demo_weight", -0.5, "demo_weight"),
         ("learner", "demo_priority", -1.0, "demo_priority"),
         ("learner", "n_steps", 0, "n_steps"),

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import itertools
 
 import numpy as np
 import pytest
@@ -23,6 +24,7 @@ from risnoma.actors.room.policies import (
     one_hot_action,
     shortest_policy,
 )
+from risnoma.policy.actions import indices_from_one_hot
 from risnoma.policy.room_config import ConfigError, RoomConfig
 
 
@@ -207,6 +209,38 @@ def test_the_planner_reading_the_envs_tables_acts_as_with_its_own():
     assert torch.equal(runs[0], runs[1])
     with pytest.raises(ValueError, match='move_scores needs room.observation = "plan"'):
         RoomEnv(RoomConfig(), batch_size=[1]).move_scores()
+
+
+def test_the_strongest_allocation_aligns_for_the_robot_entering_the_most_capacity():
+    # `allocation = "strongest"`: every sub-surface at the codebook phase nearest the one that aligns
+    # its cascade with the direct path of the robot whose cell has the most single-robot capacity, and
+    # the powers the best for those phases; the planner's moves stay the search's.
+    config = RoomConfig(observation="plan")
+    capacity = torch.as_tensor(best_single_capacity(config))
+    runs = {}
+    for allocation in ("search", "strongest"):
+        env = RoomEnv(config, batch_size=[4], seed=9)
+        planner = RateAwarePolicy(config, quick=True, allocation=allocation).bind(env)
+        td, steps = env.reset(), []
+        for _ in range(12):
+            out, td = env.step_and_maybe_reset(planner(td))
+            steps.append((env.pos.clone(), out["action"]))
+        runs[allocation] = steps
+    m, x, book = config.n_sub, config.robots, 2 * np.pi / config.n_phases
+    model = env.model
+    for (cells, action), (same_cells, _) in zip(runs["strongest"], runs["search"], strict=True):
+        assert torch.equal(cells, same_cells)  # the same moves
+        chosen = indices_from_one_hot(action, config.nvec)
+        first = cells.gather(1, capacity[cells].argmax(1, keepdim=True)).squeeze(1)
+        align = model.direct[first].angle().unsqueeze(1) - model.cascade[first].angle()
+        assert torch.equal(chosen[:, :m], torch.remainder(torch.round(align / book), config.n_phases).long())
+        levels = chosen[:, m + x :]
+        rate = model.evaluate(cells, chosen[:, :m], levels, config.order)[1].sum(-1)
+        for other in itertools.product(range(config.power_levels), repeat=x):  # no levels do better
+            tried = torch.tensor(other).expand_as(levels)
+            assert (model.evaluate(cells, chosen[:, :m], tried, config.order)[1].sum(-1) <= rate + 1e-9).all()
+    with pytest.raises(ValueError, match="allocation must be one of 'search', 'strongest'; got 'best'"):
+        RateAwarePolicy(config, allocation="best")
 
 
 def test_plan_tables_survive_other_rooms_resets_and_longer_horizons():

@@ -21,17 +21,24 @@ SEED_OFFSET = 7919  # their rooms' seed, apart from the agent's rooms of the sam
 
 class DemoRooms:
     """`n` rooms stepped by the planner, on the candidate `sets` when given (else uniform
-    endpoints), with `uniform_share` of the episodes on uniform endpoints all the same."""
+    endpoints), with `uniform_share` of the episodes on uniform endpoints all the same; the
+    planner's phases and powers by `allocation` (`RateAwarePolicy`: "search" or "strongest")."""
 
     def __init__(
-        self, room: RoomConfig, n: int, seed: int, sets: np.ndarray | None = None, uniform_share: float = 0.0
+        self,
+        room: RoomConfig,
+        n: int,
+        seed: int,
+        sets: np.ndarray | None = None,
+        uniform_share: float = 0.0,
+        allocation: str = "search",
     ) -> None:
         self.n = n
         self.env = RoomEnv(room, batch_size=[n], seed=seed + SEED_OFFSET)
         if sets is not None:
             self.env.set_endpoints(sets)
         self.env.uniform_share = uniform_share
-        self.policy = RateAwarePolicy(room, quick=True).bind(self.env)
+        self.policy = RateAwarePolicy(room, quick=True, allocation=allocation).bind(self.env)
         self._td = self.env.reset()
 
     def set_endpoints(self, sets: np.ndarray | list) -> None:

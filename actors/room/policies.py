@@ -19,10 +19,15 @@ from risnoma.actors.room.geometry import STAY
 from risnoma.actors.room.model import RoomModel, best_single_capacity
 from risnoma.actors.room.programme import rate_to_go
 from risnoma.policy.actions import allowed, one_hot_from_indices
+from risnoma.policy.config import DEMO_ALLOCATIONS
 from risnoma.policy.room_config import RoomConfig
 
 if TYPE_CHECKING:  # annotations only (the env module imports torchrl)
     from risnoma.actors.room.env import RoomEnv
+
+
+# how the rate-aware planner picks each step's phases and powers (`RateAwarePolicy`; `[actor] demo_allocation`)
+ALLOCATIONS: tuple[str, ...] = DEMO_ALLOCATIONS
 
 
 def one_hot_action(choice: torch.Tensor, nvec: tuple[int, ...]) -> torch.Tensor:
@@ -98,6 +103,26 @@ class Allocator:
                 phases = self._best_phases(cells, phases, levels, quick)
             if c.access == "noma" and powers:
                 levels = self._search(cells, phases, levels, self.power_book, which="levels")
+        return phases, levels, self._sum(cells, phases, levels)
+
+    def strongest(self, cells: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """For C position sets (C, X): the phases (C, M) aligned for the strongest robot alone (the one
+        whose cell has the most single-robot capacity, the lowest of tied ones: each sub-surface at the
+        codebook entry nearest the phase that aligns its cascade with that robot's direct path), the best
+        levels (C, X) for them, and the sum-rate (C,). On the planner's paths it reaches 0.999 of `best`
+        (bench/README.md), and it is one consistent choice where `best`'s optimum is flat. Without
+        learned phases (no RIS, or fixed ones): `best`."""
+        c = self.model.config
+        if not self.learned_phases:
+            return self.best(cells)
+        model = self.model
+        strength = (model.direct.abs() + model.cascade.abs().sum(-1))[cells] ** 2 + model.nlos[cells]  # (C, X)
+        first = cells.gather(1, strength.argmax(1, keepdim=True)).squeeze(1)  # (C,)
+        align = model.direct[first].angle().unsqueeze(1) - model.cascade[first].angle()  # (C, M)
+        phases = torch.remainder(torch.round(align / (2 * torch.pi / c.n_phases)), c.n_phases).long().cpu()
+        levels = torch.zeros(cells.shape[0], c.robots, dtype=torch.long)
+        if c.access == "noma":
+            levels = self._search(cells, phases, levels, self.power_book, which="levels")
         return phases, levels, self._sum(cells, phases, levels)
 
     def best_phases(self, cells: torch.Tensor, levels: torch.Tensor) -> torch.Tensor:
@@ -208,12 +233,18 @@ class RateAwarePolicy(_Planner):
 
     `quick`: the phases by coordinate ascent over sub-surfaces instead of the exhaustive codebook
     (7.5x the steps per second here, the same sum-rate within 0.2%: what the actors' demonstration
-    rooms use, `[actor] demo_envs`).
+    rooms use, `[actor] demo_envs`). `allocation = "strongest"`: each step's phases aligned for the
+    robot entering the most single-robot capacity and the best powers for them (`Allocator.strongest`)
+    instead of the search: one consistent answer where the search's optimum is flat (`[actor]
+    demo_allocation`).
     """
 
-    def __init__(self, config: RoomConfig, quick: bool = False) -> None:
+    def __init__(self, config: RoomConfig, quick: bool = False, allocation: str = "search") -> None:
         super().__init__(config)
+        if allocation not in ALLOCATIONS:
+            raise ValueError(f"allocation must be one of {', '.join(map(repr, ALLOCATIONS))}; got {allocation!r}")
         self.quick = quick
+        self.allocation = allocation
 
     def bind(self, env: RoomEnv) -> RateAwarePolicy:
         super().bind(env)
@@ -271,7 +302,10 @@ class RateAwarePolicy(_Planner):
         score = torch.where(torch.isinf(score).all(-1, keepdim=True), fallback, score)
         moves, chosen = self._resolve(-score, targets)
         assert self.allocator is not None
-        phases, levels, _ = self.allocator.best(chosen, quick=self.quick)
+        if self.allocation == "strongest":
+            phases, levels, _ = self.allocator.strongest(chosen)
+        else:
+            phases, levels, _ = self.allocator.best(chosen, quick=self.quick)
         td["action"] = self._action(phases, moves, levels)
         return td
 
