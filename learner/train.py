@@ -142,8 +142,9 @@ class TrainConfig:
     demo_envs: int = 4
     """rooms beside --envs that the rate-aware planner steps, their transitions flagged as
     demonstrations (for --demo-weight, DQfD's margin loss), as the actors' `demo_envs`; 0: none"""
-    demo_allocation: DemoAllocation = "search"
-    """how the demonstrating planner picks phases and powers, as the actors' `demo_allocation`"""
+    demo_allocation: DemoAllocation = "strongest"
+    """how the demonstrating planner picks phases and powers, as the actors' `demo_allocation`
+    (deploy/local.toml's; "search": the allocator's best)"""
     checkpoint_minutes: float = 3.0
     """minutes between checkpoints (one is always written at the end)"""
     snapshot_every_s: float = 0.0
