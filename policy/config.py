@@ -67,12 +67,6 @@ class LearnerConfig:
     capacity (the channel features' first entry), w_l from the allocation's hidden layer: phases
     aligned for the strongest robot reach 0.999 of the allocator's sum-rate on the planner's paths
     (bench/README.md); false: the network weighs the robots' alignments itself"""
-    free_powers: bool = True
-    """with `moves_first` and the channel observation: each robot's power entries are free outputs of
-    the allocation's hidden layer; false: they are the values of its rank by entered-cell capacity
-    (X x levels outputs, ranks 1..X, the strongest first), so the robots trade places in the power
-    split as their cells' capacities do, with nothing tied to a robot's index
-    (`policy.network.BranchingQNet`)"""
     strongest_power: bool = False
     """with `moves_first` and the channel observation: each power level k of the robot whose entered
     cell has the most single-robot capacity also scores u_k, u (one per level) from the allocation's
@@ -163,8 +157,6 @@ class LearnerConfig:
             raise ValueError("allocation_reward needs moves_first = true (the phases' reward depends on the moves)")
         if self.strongest_alignment and not self.phase_alignment:
             raise ValueError("strongest_alignment needs phase_alignment = true (it adds to its alignment term)")
-        if not self.free_powers and not self.moves_first:
-            raise ValueError("free_powers = false needs moves_first = true (the cells the moves enter)")
         if self.strongest_power and not self.moves_first:
             raise ValueError("strongest_power needs moves_first = true (the cells the moves enter)")
         if self.move_values and not self.moves_first:
@@ -182,11 +174,11 @@ class LearnerConfig:
                 'learner.phase_alignment needs room.observation = "channel" or "plan" (its aligning phases), '
                 f"got {observation!r}"
             )
-        for name, on in (("strongest_power", self.strongest_power), ("free_powers = false", not self.free_powers)):
-            if on and observation not in ("channel", "plan"):
-                raise ValueError(
-                    f'learner.{name} needs room.observation = "channel" or "plan" (its capacities), got {observation!r}'
-                )
+        if self.strongest_power and observation not in ("channel", "plan"):
+            raise ValueError(
+                'learner.strongest_power needs room.observation = "channel" or "plan" (its capacities), '
+                f"got {observation!r}"
+            )
         if self.move_values and observation != "plan":
             raise ValueError(
                 f'learner.move_values needs room.observation = "plan" (its move values), got {observation!r}'

@@ -52,11 +52,7 @@ optimum is flat); w_l (one per sub-surface) from the allocation's hidden layer. 
 `strongest_power` (and the channel observation) the power entries of that robot add u_k per level k,
 from the same layer: the top level to it and the lowest to the others, with its phases aligned for
 it, reach 0.998 of the allocator's sum-rate on a learned policy's own paths, where the learned powers
-gave the strongest robot the lowest level in 20% of the steps (bench/README.md). With
-`free_powers = false` (and the channel observation) a robot's power entries are the values of its
-rank by entered-cell capacity (ranks 1..X from the allocation's hidden layer, no free output per
-robot): the best split follows the capacities' order, which changes from cell to cell, not the
-robots' indices.
+gave the strongest robot the lowest level in 20% of the steps (bench/README.md).
 
 Move values (`[learner] move_values`, with `moves_first` and the plan observation). The plan
 observation holds, for each of every robot's moves, how far its rate-to-go on time lies below the
@@ -163,8 +159,6 @@ class BranchingQNet(nn.Module):
             alignment with the strongest entered cell's aligning phase (the module docstring).
         strongest_power: with `moves_first` and the channel observation, the power entries of the
             robot entering the most capacity also add u_k per level k (the module docstring).
-        free_powers: with `moves_first` and the channel observation, each robot's power entries are
-            free outputs; false: the values of its capacity rank (the module docstring).
     """
 
     _centre: torch.Tensor  # buffers (register_buffer)
@@ -188,7 +182,6 @@ class BranchingQNet(nn.Module):
         step_reward: bool = False,
         strongest_alignment: bool = False,
         strongest_power: bool = False,
-        free_powers: bool = True,
     ) -> None:
         super().__init__()
         if obs_dim < 1 or not nvec or min(nvec) < 1:
@@ -231,9 +224,6 @@ class BranchingQNet(nn.Module):
         if strongest_power and not moves_first:
             raise ValueError("strongest_power needs moves_first")
         self.power_bonus: nn.Linear | None = None  # u_k, the strongest robot's levels (strongest_power)
-        self.ranked: nn.Linear | None = None  # the power levels' values of each capacity rank (free_powers = false)
-        if not free_powers and not moves_first:
-            raise ValueError("free_powers = false needs moves_first")
         self.move_weights: nn.Linear | None = None  # the weights w_r of the plan's move values, from the trunk
         if phase_alignment and not moves_first:
             raise ValueError("phase_alignment needs moves_first")
@@ -284,13 +274,6 @@ class BranchingQNet(nn.Module):
                         f"{observation_dim('channel', robots, n_sub)}); got an observation of {self.obs_dim}"
                     )
                 self.power_bonus = nn.Linear(width, self.nvec[-1])
-            if not free_powers:
-                if not self.move_features:
-                    raise ValueError(
-                        f"free_powers = false needs the channel observation (length "
-                        f"{observation_dim('channel', robots, n_sub)}); got an observation of {self.obs_dim}"
-                    )
-                self.ranked = nn.Linear(width, robots * self.nvec[-1])
             if move_values:
                 if self.obs_dim != observation_dim("plan", robots, n_sub):
                     raise ValueError(
@@ -406,12 +389,6 @@ class BranchingQNet(nn.Module):
             first = nn.functional.one_hot(_strongest(features), robots).to(hidden.dtype)
         if self.alignment is not None and features is not None:
             rest = torch.cat([rest[..., :lo] + self._aligned(features, hidden, first), rest[..., lo:]], -1)
-        if self.ranked is not None and features is not None:  # each robot's levels: its rank's values
-            order = torch.argsort(features[..., 0], dim=-1, descending=True, stable=True)
-            rank = order.argsort(-1)  # [..., X]: each robot's place, 0 the strongest
-            values = self.ranked(hidden).reshape(*rank.shape, self.nvec[-1])  # [..., rank, L]
-            mine = values.gather(-2, rank.unsqueeze(-1).expand(*rank.shape, self.nvec[-1]))
-            rest = torch.cat([rest[..., :lo], mine.flatten(-2)], -1)
         if self.power_bonus is not None and first is not None:  # u_k on the strongest robot's levels
             bonus = first.unsqueeze(-1) * self.power_bonus(hidden).unsqueeze(-2)  # [..., X, L]
             rest = torch.cat([rest[..., :lo], rest[..., lo:] + bonus.flatten(-2)], -1)
@@ -546,7 +523,6 @@ def build_network(
         step_reward=cfg.allocation_reward > 0,
         strongest_alignment=cfg.strongest_alignment,
         strongest_power=cfg.strongest_power,
-        free_powers=cfg.free_powers,
     )
 
 

@@ -326,27 +326,3 @@ def test_strongest_power_gives_the_top_level_to_the_robot_entering_the_most_capa
         LearnerConfig(strongest_power=True)
     with pytest.raises(ValueError, match='learner.strongest_power needs room.observation = "channel" or "plan"'):
         cfg.check_room("base")
-
-
-def test_without_free_powers_each_robots_levels_are_its_capacity_ranks() -> None:
-    room = ROOM.replace(observation="channel")
-    cfg = LearnerConfig(hidden=(16,), moves_first=True, free_powers=False)
-    net, obs, mask, action = _random_step(room, cfg, 16)
-    assert net.allocation is not None and net.ranked is not None
-    levels = room.power_levels
-    with torch.no_grad():  # the free outputs, loud: they must not move a level
-        net.allocation[2].weight.normal_(std=10.0)
-        net.ranked.weight.zero_()  # rank 1: the top level; rank 2: level 1; rank 3: level 0
-        net.ranked.bias.copy_(torch.eye(levels)[[levels - 1, 1, 0]].flatten())
-    values = net(obs, torch.ones_like(mask), action)
-    chosen = indices_from_one_hot(BranchArgmax(room.nvec)(values), room.nvec)[:, M + X :]
-    capacity = net.chosen_move_features(obs, _moves(action))[..., 0]
-    rank = torch.argsort(capacity, dim=-1, descending=True, stable=True).argsort(-1)
-    assert len(set(capacity.argmax(-1).tolist())) > 1  # the strongest is not always the same robot
-    assert torch.equal(chosen, torch.tensor([levels - 1, 1, 0])[rank])
-    with pytest.raises(ValueError, match="free_powers = false needs the channel observation"):
-        build_network(cfg, ROOM.obs_dim, ROOM.nvec, ROOM.cells)
-    with pytest.raises(ValueError, match="free_powers = false needs moves_first"):
-        LearnerConfig(free_powers=False)
-    with pytest.raises(ValueError, match='learner.free_powers = false needs room.observation = "channel" or "plan"'):
-        cfg.check_room("base")
