@@ -8,7 +8,7 @@ from typing import Annotated
 
 import tyro
 
-from risnoma.policy.config import DEMO_ALLOCATIONS, EXPLORE_MODES, DemoAllocation, ExploreMode
+from risnoma.policy.config import DEMO_ALLOCATIONS, EXPLORE_MODES, DemoAllocation, ExploreMode, check_choice
 
 
 @dataclasses.dataclass
@@ -83,9 +83,7 @@ class ActorConfig:
             raise ValueError(f"explore must be one of {', '.join(map(repr, EXPLORE_MODES))}; got {self.explore!r}")
         if self.demo_envs < 0:
             raise ValueError(f"demo_envs must be >= 0, got {self.demo_envs}")
-        if self.demo_allocation not in DEMO_ALLOCATIONS:
-            choices = ", ".join(map(repr, DEMO_ALLOCATIONS))
-            raise ValueError(f"demo_allocation must be one of {choices}; got {self.demo_allocation!r}")
+        check_choice("demo_allocation", self.demo_allocation, DEMO_ALLOCATIONS)
         if min(self.envs, self.batch, self.max_actors, self.sync_every_steps, self.outbox_batches) < 1:
             raise ValueError("envs, batch, max_actors, sync_every_steps and outbox_batches must be >= 1")
         if self.gamma is not None and not 0.0 <= self.gamma < 1.0:

@@ -36,7 +36,7 @@ from risnoma.learner.checkpoint import (
 from risnoma.learner.loss import Learner
 from risnoma.learner.metrics import CsvLog, EpisodeTracker, close_loggers, log_scalars, tensorboard_logger
 from risnoma.learner.progress import TrainProgress
-from risnoma.policy.config import DEMO_ALLOCATIONS, DemoAllocation, ExploreMode, LearnerConfig
+from risnoma.policy.config import DEMO_ALLOCATIONS, DemoAllocation, ExploreMode, LearnerConfig, check_choice
 from risnoma.policy.network import make_explore_policy
 from risnoma.policy.nstep import NStepReturns
 from risnoma.replay.buffer import make_buffer
@@ -161,9 +161,7 @@ class TrainConfig:
             raise ValueError(f"uniform_share must lie in [0, 1], got {self.uniform_share}")
         if self.demo_envs < 0:
             raise ValueError(f"demo_envs must be >= 0, got {self.demo_envs}")
-        if self.demo_allocation not in DEMO_ALLOCATIONS:
-            choices = ", ".join(map(repr, DEMO_ALLOCATIONS))
-            raise ValueError(f"demo_allocation must be one of {choices}; got {self.demo_allocation!r}")
+        check_choice("demo_allocation", self.demo_allocation, DEMO_ALLOCATIONS)
 
 
 class EndpointsFileError(ValueError):

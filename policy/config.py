@@ -24,6 +24,13 @@ EXPLORE_MODES: tuple[str, ...] = typing.get_args(ExploreMode)
 DemoAllocation = Literal["search", "strongest"]
 DEMO_ALLOCATIONS: tuple[str, ...] = typing.get_args(DemoAllocation)
 
+
+def check_choice(name: str, value: object, choices: tuple[str, ...]) -> None:
+    """Refuse a `value` of `name` that is not one of `choices`: one ValueError naming them."""
+    if value not in choices:
+        raise ValueError(f"{name} must be one of {', '.join(map(repr, choices))}; got {value!r}")
+
+
 # algo -> (dueling heads, double-DQN target)
 ALGOS: dict[str, tuple[bool, bool]] = {
     "dqn": (False, False),

@@ -19,15 +19,11 @@ from risnoma.actors.room.geometry import STAY
 from risnoma.actors.room.model import RoomModel, best_single_capacity
 from risnoma.actors.room.programme import rate_to_go
 from risnoma.policy.actions import allowed, one_hot_from_indices
-from risnoma.policy.config import DEMO_ALLOCATIONS
+from risnoma.policy.config import DEMO_ALLOCATIONS, check_choice
 from risnoma.policy.room_config import RoomConfig
 
 if TYPE_CHECKING:  # annotations only (the env module imports torchrl)
     from risnoma.actors.room.env import RoomEnv
-
-
-# how the rate-aware planner picks each step's phases and powers (`RateAwarePolicy`; `[actor] demo_allocation`)
-ALLOCATIONS: tuple[str, ...] = DEMO_ALLOCATIONS
 
 
 def one_hot_action(choice: torch.Tensor, nvec: tuple[int, ...]) -> torch.Tensor:
@@ -76,6 +72,11 @@ class Allocator:
         self.phase_book = codebook(c.n_phases, c.n_sub) if self.exhaustive else None
         self.power_book = codebook(c.power_levels, c.robots)
         self.learned_phases = c.ris_enabled and c.phase_mode == "learned"
+        # per cell, for `strongest`: the single-robot gain with every path aligned (best_single_capacity's
+        # g*), and each sub-surface's codebook phase nearest the one aligning its cascade with the direct path
+        self._single_gain = (model.direct.abs() + model.cascade.abs().sum(-1)) ** 2 + model.nlos
+        align = model.direct.angle().unsqueeze(1) - model.cascade.angle()  # (n_cells, M)
+        self._aligned = torch.remainder(torch.round(align / (2 * torch.pi / c.n_phases)), c.n_phases).long().cpu()
 
     def _sum(self, cells: torch.Tensor, phases: torch.Tensor, levels: torch.Tensor) -> torch.Tensor:
         _, rates, _ = self.model.evaluate(cells, phases, levels, self.model.config.order)
@@ -115,11 +116,8 @@ class Allocator:
         c = self.model.config
         if not self.learned_phases:
             return self.best(cells)
-        model = self.model
-        strength = (model.direct.abs() + model.cascade.abs().sum(-1))[cells] ** 2 + model.nlos[cells]  # (C, X)
-        first = cells.gather(1, strength.argmax(1, keepdim=True)).squeeze(1)  # (C,)
-        align = model.direct[first].angle().unsqueeze(1) - model.cascade[first].angle()  # (C, M)
-        phases = torch.remainder(torch.round(align / (2 * torch.pi / c.n_phases)), c.n_phases).long().cpu()
+        first = cells.gather(1, self._single_gain[cells].argmax(1, keepdim=True)).squeeze(1)  # (C,)
+        phases = self._aligned[first.cpu()]  # (C, M)
         levels = torch.zeros(cells.shape[0], c.robots, dtype=torch.long)
         if c.access == "noma":
             levels = self._search(cells, phases, levels, self.power_book, which="levels")
@@ -241,8 +239,7 @@ class RateAwarePolicy(_Planner):
 
     def __init__(self, config: RoomConfig, quick: bool = False, allocation: str = "search") -> None:
         super().__init__(config)
-        if allocation not in ALLOCATIONS:
-            raise ValueError(f"allocation must be one of {', '.join(map(repr, ALLOCATIONS))}; got {allocation!r}")
+        check_choice("allocation", allocation, DEMO_ALLOCATIONS)
         self.quick = quick
         self.allocation = allocation
 
