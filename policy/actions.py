@@ -17,6 +17,7 @@ import torch.nn.functional as F
 
 # Moves in action order (room.md section 6): right, left, stay, up, down, as (dx, dy) in cells.
 MOVES: tuple[tuple[int, int], ...] = ((1, 0), (-1, 0), (0, 0), (0, 1), (0, -1))
+STAY = MOVES.index((0, 0))
 
 
 class ActionError(ValueError):

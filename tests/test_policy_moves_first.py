@@ -326,3 +326,59 @@ def test_strongest_power_gives_the_top_level_to_the_robot_entering_the_most_capa
         LearnerConfig(strongest_power=True)
     with pytest.raises(ValueError, match='learner.strongest_power needs room.observation = "channel" or "plan"'):
         cfg.check_room("base")
+
+
+def _around_one_cell(cfg: LearnerConfig, values: list[list[float]]) -> tuple[BranchingQNet, torch.Tensor]:
+    """A network of `cfg` whose move values are `values` (robot by robot: right, left, stay, up,
+    down) in every state, and an observation with robots 0-2 at cells (5, 5), (6, 6), (7, 5): robot
+    0's right, robot 1's down and robot 2's left all enter cell (6, 5)."""
+    net = build_network(cfg, ROOM.obs_dim, ROOM.nvec, ROOM.cells)
+    _, nx, ny = ROOM.cells
+    obs = torch.zeros(1, ROOM.obs_dim)
+    for r, (i, j) in enumerate([(5, 5), (6, 6), (7, 5)]):
+        obs[0, 2 * r], obs[0, 2 * r + 1] = (i + 0.5) / nx, (j + 0.5) / ny
+    with torch.no_grad():
+        net.heads.weight.zero_()
+        net.heads.bias.copy_(torch.tensor(values).flatten())
+    return net, obs
+
+
+def test_joint_moves_send_no_two_robots_into_one_cell_and_not_every_robot_stays() -> None:
+    cfg = LearnerConfig(hidden=(16,), moves_first=True, joint_moves=True)
+    mask = torch.ones(1, sum(ROOM.nvec))
+    # Each robot's best move on its own enters (6, 5): the best joint move without a clash is robot 0's
+    # right (3) with the others' stays (1.5 + 0.9), above robot 1's down (1 + 2 + 0.9).
+    clash = [[3.0, 0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.5, 0.0, 2.0], [0.0, 1.0, 0.9, 0.0, 0.0]]
+    net, obs = _around_one_cell(cfg, clash)
+    values = net(obs, mask)
+    assert _moves(BranchArgmax(ROOM.nvec)(values)).tolist() == [[0, 2, 2]]
+    at_them = net(obs, mask, BranchArgmax(ROOM.nvec)(values))  # the allocation at those moves
+    assert torch.equal(at_them[:, :LO], values[:, :LO]) and torch.equal(at_them[:, HI:], values[:, HI:])
+    plain = build_network(LearnerConfig(hidden=(16,), moves_first=True), ROOM.obs_dim, ROOM.nvec, ROOM.cells)
+    plain.load_state_dict(net.state_dict())
+    assert _moves(BranchArgmax(ROOM.nvec)(plain(obs, mask))).tolist() == [[0, 4, 1]]  # the switch off: the clash
+    # Every robot's best is to stay: one must move, the one that loses least (robot 2's left, 0.2).
+    net, obs = _around_one_cell(cfg, [[0.5, 0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0, 0.6], [0.0, 0.8, 1.0, 0.0, 0.0]])
+    assert _moves(BranchArgmax(ROOM.nvec)(net(obs, mask))).tolist() == [[2, 2, 1]]
+    # The masks still rule: robot 0's right masked, robot 1 takes its down.
+    net, obs = _around_one_cell(cfg, clash)
+    mask[0, LO + 0] = 0
+    assert _moves(BranchArgmax(ROOM.nvec)(net(obs, mask))).tolist() == [[2, 4, 2]]
+    with pytest.raises(ValueError, match="joint_moves needs moves_first"):
+        LearnerConfig(joint_moves=True)
+
+
+def test_with_joint_moves_the_env_refuses_none_of_the_greedy_moves() -> None:
+    refused = {}
+    for joint in (False, True):
+        torch.manual_seed(7)
+        net = build_network(
+            LearnerConfig(hidden=(16,), moves_first=True, joint_moves=joint), ROOM.obs_dim, ROOM.nvec, ROOM.cells
+        )
+        env = RoomEnv(ROOM, batch_size=[64], seed=3)
+        td, refused[joint] = env.reset(), 0
+        for _ in range(40):
+            td["action"] = BranchArgmax(ROOM.nvec)(net(td["observation"], td["action_mask"]))
+            td = env.step(td)["next"]
+            refused[joint] += int(td["refused"].sum())
+    assert refused[False] > 0 and refused[True] == 0

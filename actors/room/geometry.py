@@ -11,7 +11,7 @@ from risnoma.policy.room_config import Band, RoomConfig, in_band
 
 # Moves in action order (room.md section 6): right, left, stay, up, down.
 MOVES = np.array(actions.MOVES, dtype=np.int64)
-STAY = 2
+STAY = actions.STAY
 UNREACHABLE = 1 << 20
 
 
