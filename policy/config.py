@@ -85,13 +85,6 @@ class LearnerConfig:
     v_rm the observation's value of that move (its rate-to-go below the best move's, the rate-aware
     planner's programme), w_r learned from the trunk; false: the move heads read those values as
     plain inputs (`policy.network.BranchingQNet`)"""
-    joint_moves: bool = False
-    """with `moves_first`: the greedy moves are the best joint move the simulator carries out as
-    chosen: the highest sum of the robots' move values over the 5^X joint moves allowed by the
-    per-branch masks, leaving out those in which two robots enter one cell or every robot stays
-    (room.md section 6: the joint rules the simulator enforces only after the fact, by refusing a
-    move); acting, the allocation's moves and the double-DQN target's argmax all take it. false:
-    each robot's best move on its own, colliding or not (`policy.network.BranchingQNet`)"""
     allocation_reward: float = 0.0
     """with `moves_first`: weight of a second loss on the phase and power heads, regressing the step's
     own reward r_t (the transition's next.original_reward) on a baseline b(s, m) from the
@@ -175,8 +168,6 @@ class LearnerConfig:
             raise ValueError("strongest_power needs moves_first = true (the cells the moves enter)")
         if self.move_values and not self.moves_first:
             raise ValueError("move_values needs moves_first = true (the move heads of their own)")
-        if self.joint_moves and not self.moves_first:
-            raise ValueError("joint_moves needs moves_first = true (the moves are chosen before the allocation)")
         if not self.hidden:
             raise ValueError("hidden must name at least one trunk layer")
         if any(c < 1 for c in self.conv_channels):

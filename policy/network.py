@@ -60,17 +60,6 @@ best move's (the rate-aware planner's single-robot programme; room.md section 7'
 switch each move entry (r, m) adds w_r v_rm, w_r (one per robot) from the trunk: how much the plan's
 ranking counts in this state is learned, not the mapping from 5X inputs to 5X outputs.
 
-Joint moves (`[learner] joint_moves`, with `moves_first`). Each robot's best move on its own may
-enter the cell another robot's best move enters; the env then refuses one of them (room.md section
-6: the robot with less slack goes), the refused one stays, and the step pays -10. The masks are per
-branch and cannot say so. With the switch the greedy moves are the joint move of the highest summed
-move values among the 5^X the masks allow in which no two moving robots enter one cell and not every
-robot stays (the env's other after-the-fact rule); acting and the double-DQN target's argmax take
-it, and `forward` without an action leaves each robot only its joint-greedy move entry allowed, so
-that the per-branch argmax downstream (`BranchGreedy`, the loss's `BranchArgmax`, the actors'
-initial priorities) reads the joint choice. Where the per-branch choices neither collide nor all
-stay, the joint choice is theirs (the first of tied joint moves is each robot's lowest tied move).
-
 The step's reward (`[learner] allocation_reward`, with `moves_first`). The phases and powers act on
 the rate of the step they are chosen in and on nothing after it (the next cells are the moves'), so
 the advantage of one allocation over another at the same state and moves is exactly the difference
@@ -91,7 +80,6 @@ tied ones; the explore policy (joint or per-branch, `make_explore_policy`) draws
 
 from __future__ import annotations
 
-import itertools
 from collections.abc import Sequence
 from typing import Any
 
@@ -101,14 +89,13 @@ from torch import nn
 from torchrl.data import MultiOneHot
 from torchrl.modules import EGreedyModule, QValueModule
 
-from risnoma.policy.actions import MOVES, STAY, allowed
+from risnoma.policy.actions import MOVES, allowed
 from risnoma.policy.config import EXPLORE_MODES, ExploreMode, LearnerConfig
 from risnoma.policy.explore import BranchEGreedyModule
 from risnoma.policy.room_config import move_feature_width, observation_dim
 
 # Finite (not -inf / finfo.min) so that masked_value * 0 stays 0 and sums stay finite.
 MASKED_VALUE = -1.0e9
-MAX_JOINT_ROBOTS = 5  # `joint_moves` scores 5^X joint moves a state: 3,125 at 5 robots
 
 
 def _block_matrices(nvec: Sequence[int]) -> tuple[torch.Tensor, torch.Tensor]:
@@ -195,7 +182,6 @@ class BranchingQNet(nn.Module):
         step_reward: bool = False,
         strongest_alignment: bool = False,
         strongest_power: bool = False,
-        joint_moves: bool = False,
     ) -> None:
         super().__init__()
         if obs_dim < 1 or not nvec or min(nvec) < 1:
@@ -245,9 +231,6 @@ class BranchingQNet(nn.Module):
             raise ValueError("move_values needs moves_first")
         if step_reward and not moves_first:
             raise ValueError("step_reward needs moves_first")
-        if joint_moves and not moves_first:
-            raise ValueError("joint_moves needs moves_first")
-        self.joint_moves = bool(joint_moves)
         self.reward_base: nn.Linear | None = None  # b(s, m), from the allocation's hidden layer
         if moves_first:
             assert self.cells is not None
@@ -307,14 +290,6 @@ class BranchingQNet(nn.Module):
         self.register_buffer("_centre", centre, persistent=False)
         self.register_buffer("_member", member, persistent=False)
         self.register_buffer("_moves", torch.tensor(MOVES, dtype=torch.long), persistent=False)
-        if self.joint_moves:  # every joint move [5^X, X], robot 0's slowest: the first of tied ones is
-            assert self.cells is not None  # each robot's lowest, as the per-branch argmax takes
-            if self.cells[0] > MAX_JOINT_ROBOTS:
-                raise ValueError(
-                    f"joint_moves searches 5^X joint moves: at most {MAX_JOINT_ROBOTS} robots, got {self.cells[0]}"
-                )
-            # (a plain tensor, not a buffer: the target network's parameters, which checkpoints hold, list buffers)
-            self._combos = torch.tensor(list(itertools.product(range(len(MOVES)), repeat=self.cells[0])))
         allocation = torch.ones(sum(self.nvec))  # 1 on the phase and power entries, 0 on the moves'
         if self.move_entries is not None:
             allocation[self.move_entries[0] : self.move_entries[1]] = 0.0
@@ -332,21 +307,20 @@ class BranchingQNet(nn.Module):
 
     def _q_values(
         self, observation: torch.Tensor, action_mask: torch.Tensor | None, action: torch.Tensor | None
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
-        """`q_values`, the advantages in it (centred per branch; without dueling, the entries), the
-        allocation's hidden layer and the moves [..., X] it was computed at (with `moves_first`, else
-        None)."""
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """`q_values`, the advantages in it (centred per branch; without dueling, the entries) and
+        the allocation's hidden layer (with `moves_first`, else None)."""
         z = self.trunk(self._with_cells(observation) if self.embed is not None else observation)
-        hidden = chosen = None
+        hidden = None
         if self.move_entries is None:
             out = self.heads(z)
         else:
-            out, hidden, chosen = self._moves_then_allocation(observation, z, action_mask, action)
+            out, hidden = self._moves_then_allocation(observation, z, action_mask, action)
         if self.value is None:
-            return out, out, hidden, chosen
+            return out, out, hidden
         # V/D on every entry: summing one entry per branch gives V + sum_d (A_d - mean A_d).
         advantages = out @ self._centre
-        return advantages + self.value(z) / len(self.nvec), advantages, hidden, chosen
+        return advantages + self.value(z) / len(self.nvec), advantages, hidden
 
     def _cell_index(self, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Each robot's cell (i, j) [..., X], read back from the observation's positions."""
@@ -384,10 +358,10 @@ class BranchingQNet(nn.Module):
 
     def _moves_then_allocation(
         self, observation: torch.Tensor, z: torch.Tensor, mask: torch.Tensor | None, action: torch.Tensor | None
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """`moves_first`'s entries in branch order: the move heads on the trunk, then the phase and
         power heads on the trunk, the moves (`action`'s, else the greedy ones) and the cells they enter;
-        the allocation's hidden layer; and those moves [..., X]."""
+        and the allocation's hidden layer."""
         assert self.move_entries is not None and self.allocation is not None and self.cells is not None
         lo, hi = self.move_entries
         robots = self.cells[0]
@@ -400,13 +374,8 @@ class BranchingQNet(nn.Module):
         else:
             grid = moves.detach().reshape(*moves.shape[:-1], robots, len(MOVES))
             if mask is not None:  # as `forward` opens it: a robot with no allowed move may take any
-                allowed = mask[..., lo:hi].to(torch.bool).reshape(grid.shape)
-            else:
-                allowed = torch.ones_like(grid, dtype=torch.bool)
-            if self.joint_moves:
-                chosen = self._joint_greedy(observation, grid, allowed)
-            else:  # [..., X]: the lowest of tied moves, as `BranchArgmax`
-                chosen = grid.masked_fill(~allowed, float("-inf")).argmax(-1)
+                grid = grid.masked_fill(~mask[..., lo:hi].to(torch.bool).reshape(grid.shape), float("-inf"))
+            chosen = grid.argmax(-1)  # [..., X]: the lowest of tied moves, as `BranchArgmax`
         seen = [z, nn.functional.one_hot(chosen, len(MOVES)).flatten(-2).to(z.dtype)]
         if self.entered is not None:
             seen.append(self.entered(self.entered_cells(observation, chosen)).flatten(-2).to(z.dtype))
@@ -423,34 +392,7 @@ class BranchingQNet(nn.Module):
         if self.power_bonus is not None and first is not None:  # u_k on the strongest robot's levels
             bonus = first.unsqueeze(-1) * self.power_bonus(hidden).unsqueeze(-2)  # [..., X, L]
             rest = torch.cat([rest[..., :lo], rest[..., lo:] + bonus.flatten(-2)], -1)
-        return torch.cat([rest[..., :lo], moves, rest[..., lo:]], -1), hidden, chosen
-
-    def _joint_greedy(self, observation: torch.Tensor, values: torch.Tensor, allowed: torch.Tensor) -> torch.Tensor:
-        """`joint_moves`: the joint move [..., X] of the highest summed move values `values` [..., X, 5]
-        among those `allowed` [..., X, 5] per robot in which no two moving robots enter one cell and
-        not every robot stays (what the env refuses after the fact, room.md section 6); where the
-        masks leave none such, the best allowed one (the env then refuses a move)."""
-        assert self.cells is not None
-        _, nx, ny = self.cells
-        combos = self._combos.to(values.device)  # [C, X]
-        index = combos.T.expand(*values.shape[:-1], combos.shape[0])  # [..., X, C]
-        total = values.gather(-1, index).sum(-2)  # [..., C]
-        ok = allowed.gather(-1, index).all(-2)
-        i, j = self._cell_index(observation)  # [..., X]
-        step = self._moves[combos]  # [C, X, 2]
-        cells = (i.unsqueeze(-2) + step[..., 0]).clamp(0, nx - 1) * ny + (j.unsqueeze(-2) + step[..., 1]).clamp(
-            0, ny - 1
-        )
-        moving = combos != STAY  # [C, X]
-        pairs = (
-            moving[:, :, None]
-            & moving[:, None, :]
-            & ~torch.eye(combos.shape[1], dtype=torch.bool, device=combos.device)
-        )
-        clash = ((cells.unsqueeze(-1) == cells.unsqueeze(-2)) & pairs).flatten(-2).any(-1)  # [..., C]
-        feasible = ok & ~clash & moving.any(-1)
-        feasible = torch.where(feasible.any(-1, keepdim=True), feasible, ok)
-        return combos[total.masked_fill(~feasible, float("-inf")).argmax(-1)]
+        return torch.cat([rest[..., :lo], moves, rest[..., lo:]], -1), hidden
 
     def _valued(self, observation: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
         """Each move entry's w_r v_rm [..., 5X], robot by robot: the plan observation's move values
@@ -488,13 +430,7 @@ class BranchingQNet(nn.Module):
         """Per-branch values with masked entries set to `MASKED_VALUE`, below every allowed one
         (with `moves_first`, the allocation's at the moves of `action`, else at the greedy moves)."""
         mask = self._opened(action_mask)
-        q, _, _, chosen = self._q_values(observation, mask, action)  # (moves_first: greedy moves under it)
-        if self.joint_moves and action is None:  # the joint greedy's moves: each robot's only entry left
-            assert self.move_entries is not None and chosen is not None
-            lo, hi = self.move_entries
-            picked = nn.functional.one_hot(chosen, len(MOVES)).flatten(-2).to(torch.bool)
-            mask = torch.cat([mask[..., :lo], mask[..., lo:hi] & picked, mask[..., hi:]], -1)
-        return self._masked(q, mask)
+        return self._masked(self.q_values(observation, mask, action), mask)  # (moves_first: greedy moves under it)
 
     def values_and_step_reward(
         self, observation: torch.Tensor, action_mask: torch.Tensor, action: torch.Tensor
@@ -504,7 +440,7 @@ class BranchingQNet(nn.Module):
         if self.reward_base is None:
             raise RuntimeError("values_and_step_reward needs a network built with step_reward")
         mask = self._opened(action_mask)
-        q, advantages, hidden, _ = self._q_values(observation, mask, action)
+        q, advantages, hidden = self._q_values(observation, mask, action)
         assert hidden is not None
         chosen = (advantages * action.to(advantages.dtype) * self._allocation).sum(-1)
         return self._masked(q, mask), self.reward_base(hidden).squeeze(-1) + chosen
@@ -587,7 +523,6 @@ def build_network(
         step_reward=cfg.allocation_reward > 0,
         strongest_alignment=cfg.strongest_alignment,
         strongest_power=cfg.strongest_power,
-        joint_moves=cfg.joint_moves,
     )
 
 
