@@ -255,7 +255,7 @@ def report(records: list[dict]) -> float | None:
     headline = None
     print(
         f"\n{'trainer':>7} {'K':>3} {'min':>4} {'sets':>8} {'n':>2} {'learned':>14} {'rate-aware':>10} {'shortest':>8} "
-        f"{'greedy':>7} {'random':>7} {'bound':>6} {'/rate-aware':>11} {'/shortest':>9} {'arrived':>7} {'QoS':>6}"
+        f"{'greedy':>7} {'random':>7} {'bound':>6} {'/rate-aware':>12} {'/shortest':>9} {'arrived':>7} {'QoS':>6}"
     )
     groups: dict[tuple, list[dict]] = {}
     for r in records:
@@ -274,7 +274,7 @@ def report(records: list[dict]) -> float | None:
             print(
                 f"{mode:>7} {k:>3} {minutes:>4g} {kind:>8} {len(rows):>2} {_fmt(learned):>14} {base['rate-aware']:>10.1f} "
                 f"{base['shortest']:>8.1f} {base['greedy']:>7.1f} {base['random']:>7.1f} {base['upper bound']:>6.0f} "
-                f"{_fmt(ratio, 2):>11} {statistics.fmean(short):>9.2f} {arrived:>7.2f} {qos:>6.1f}"
+                f"{_fmt(ratio, 3):>12} {statistics.fmean(short):>9.2f} {arrived:>7.2f} {qos:>6.1f}"
             )
             if mode == "up" and k == 20 and kind == "heldout" and (headline is None or minutes >= headline[0]):
                 headline = (minutes, statistics.fmean(ratio))
@@ -372,7 +372,7 @@ def main() -> int:
         return 130
     ratio = report(records)
     if ratio is not None:
-        print(f"learned / rate-aware: {ratio:.2f}")
+        print(f"learned / rate-aware: {ratio:.3f}")
     return 0
 
 

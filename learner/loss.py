@@ -170,10 +170,10 @@ class Learner:
         chosen = (values * action.to(values.dtype)).sum(-1)
         with torch.no_grad():
             if self.cfg.double:  # the online argmax, valued by the target network (at the same moves)
-                best = self._argmax(self.net(next_obs, next_mask))
+                best = self._argmax(self.net.greedy_values(next_obs, next_mask))
                 target_values = self._target_net(next_obs, next_mask, best)
             else:
-                target_values = self._target_net(next_obs, next_mask)
+                target_values = self._target_net.greedy_values(next_obs, next_mask)
                 best = self._argmax(target_values)
             next_value = (target_values * best).sum(-1, keepdim=True)
             reward = nxt.get("reward")

@@ -85,6 +85,12 @@ class LearnerConfig:
     v_rm the observation's value of that move (its rate-to-go below the best move's, the rate-aware
     planner's programme), w_r learned from the trunk; false: the move heads read those values as
     plain inputs (`policy.network.BranchingQNet`)"""
+    resolve_moves: bool = False
+    """with `moves_first`: the greedy moves are resolved as the rate-aware planner (the demonstrator)
+    resolves its own: robots in index order, each taking its best allowed move whose cell no earlier
+    robot's chosen move enters this step, so that no greedy move is refused for entering the cell of
+    another's (room.md section 6); acting and the double-DQN target's argmax take them. false: each
+    robot's best move on its own, colliding or not (`policy.network.BranchingQNet`)"""
     allocation_reward: float = 0.0
     """with `moves_first`: weight of a second loss on the phase and power heads, regressing the step's
     own reward r_t (the transition's next.original_reward) on a baseline b(s, m) from the
@@ -168,6 +174,8 @@ class LearnerConfig:
             raise ValueError("strongest_power needs moves_first = true (the cells the moves enter)")
         if self.move_values and not self.moves_first:
             raise ValueError("move_values needs moves_first = true (the move heads of their own)")
+        if self.resolve_moves and not self.moves_first:
+            raise ValueError("resolve_moves needs moves_first = true (the moves are chosen before the allocation)")
         if not self.hidden:
             raise ValueError("hidden must name at least one trunk layer")
         if any(c < 1 for c in self.conv_channels):

@@ -60,6 +60,20 @@ best move's (the rate-aware planner's single-robot programme; room.md section 7'
 switch each move entry (r, m) adds w_r v_rm, w_r (one per robot) from the trunk: how much the plan's
 ranking counts in this state is learned, not the mapping from 5X inputs to 5X outputs.
 
+Resolved moves (`[learner] resolve_moves`, with `moves_first`). Each robot's best move on its own
+may enter the cell another robot's best move enters; the env then refuses one of them (room.md
+section 6: the robot with less slack goes), the refused robot stays, and the step pays -10. The
+masks are per branch and cannot say so, while the rate-aware planner, whose moves the demonstrations
+are, resolves its conflicts before it moves: robots in index order, none entering a cell an earlier
+one enters this step. With the switch the greedy moves are resolved the same way (robot i takes its
+best allowed move whose cell no earlier robot's chosen move enters; with none left, its best allowed
+one, which the env refuses); the allocation is computed at them, and the greedy action's per-branch
+argmax obeys `greedy_mask` (each robot's resolved move alone among its moves): `make_q_policy`'s
+`BranchGreedy` and the double-DQN target's argmax are taken on `greedy_values`.
+`forward`'s values stay each allowed entry's own, so an explored move is valued as it is (its
+initial priority, its margin), not as a masked entry. Where no two greedy moves meet, the resolved
+moves are the per-robot argmax's.
+
 The step's reward (`[learner] allocation_reward`, with `moves_first`). The phases and powers act on
 the rate of the step they are chosen in and on nothing after it (the next cells are the moves'), so
 the advantage of one allocation over another at the same state and moves is exactly the difference
@@ -182,6 +196,7 @@ class BranchingQNet(nn.Module):
         step_reward: bool = False,
         strongest_alignment: bool = False,
         strongest_power: bool = False,
+        resolve_moves: bool = False,
     ) -> None:
         super().__init__()
         if obs_dim < 1 or not nvec or min(nvec) < 1:
@@ -231,6 +246,9 @@ class BranchingQNet(nn.Module):
             raise ValueError("move_values needs moves_first")
         if step_reward and not moves_first:
             raise ValueError("step_reward needs moves_first")
+        if resolve_moves and not moves_first:
+            raise ValueError("resolve_moves needs moves_first")
+        self.resolve_moves = bool(resolve_moves)
         self.reward_base: nn.Linear | None = None  # b(s, m), from the allocation's hidden layer
         if moves_first:
             assert self.cells is not None
@@ -307,20 +325,21 @@ class BranchingQNet(nn.Module):
 
     def _q_values(
         self, observation: torch.Tensor, action_mask: torch.Tensor | None, action: torch.Tensor | None
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
-        """`q_values`, the advantages in it (centred per branch; without dueling, the entries) and
-        the allocation's hidden layer (with `moves_first`, else None)."""
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+        """`q_values`, the advantages in it (centred per branch; without dueling, the entries), the
+        allocation's hidden layer and the moves [..., X] it was computed at (with `moves_first`, else
+        None)."""
         z = self.trunk(self._with_cells(observation) if self.embed is not None else observation)
-        hidden = None
+        hidden = chosen = None
         if self.move_entries is None:
             out = self.heads(z)
         else:
-            out, hidden = self._moves_then_allocation(observation, z, action_mask, action)
+            out, hidden, chosen = self._moves_then_allocation(observation, z, action_mask, action)
         if self.value is None:
-            return out, out, hidden
+            return out, out, hidden, chosen
         # V/D on every entry: summing one entry per branch gives V + sum_d (A_d - mean A_d).
         advantages = out @ self._centre
-        return advantages + self.value(z) / len(self.nvec), advantages, hidden
+        return advantages + self.value(z) / len(self.nvec), advantages, hidden, chosen
 
     def _cell_index(self, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Each robot's cell (i, j) [..., X], read back from the observation's positions."""
@@ -358,10 +377,10 @@ class BranchingQNet(nn.Module):
 
     def _moves_then_allocation(
         self, observation: torch.Tensor, z: torch.Tensor, mask: torch.Tensor | None, action: torch.Tensor | None
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """`moves_first`'s entries in branch order: the move heads on the trunk, then the phase and
         power heads on the trunk, the moves (`action`'s, else the greedy ones) and the cells they enter;
-        and the allocation's hidden layer."""
+        the allocation's hidden layer; and those moves [..., X]."""
         assert self.move_entries is not None and self.allocation is not None and self.cells is not None
         lo, hi = self.move_entries
         robots = self.cells[0]
@@ -374,8 +393,12 @@ class BranchingQNet(nn.Module):
         else:
             grid = moves.detach().reshape(*moves.shape[:-1], robots, len(MOVES))
             if mask is not None:  # as `forward` opens it: a robot with no allowed move may take any
-                grid = grid.masked_fill(~mask[..., lo:hi].to(torch.bool).reshape(grid.shape), float("-inf"))
-            chosen = grid.argmax(-1)  # [..., X]: the lowest of tied moves, as `BranchArgmax`
+                allowed = mask[..., lo:hi].to(torch.bool).reshape(grid.shape)
+            else:
+                allowed = torch.ones_like(grid, dtype=torch.bool)
+            grid = grid.masked_fill(~allowed, float("-inf"))
+            # [..., X]: the lowest of tied moves, as `BranchArgmax`
+            chosen = self._resolved_greedy(observation, grid) if self.resolve_moves else grid.argmax(-1)
         seen = [z, nn.functional.one_hot(chosen, len(MOVES)).flatten(-2).to(z.dtype)]
         if self.entered is not None:
             seen.append(self.entered(self.entered_cells(observation, chosen)).flatten(-2).to(z.dtype))
@@ -392,7 +415,30 @@ class BranchingQNet(nn.Module):
         if self.power_bonus is not None and first is not None:  # u_k on the strongest robot's levels
             bonus = first.unsqueeze(-1) * self.power_bonus(hidden).unsqueeze(-2)  # [..., X, L]
             rest = torch.cat([rest[..., :lo], rest[..., lo:] + bonus.flatten(-2)], -1)
-        return torch.cat([rest[..., :lo], moves, rest[..., lo:]], -1), hidden
+        return torch.cat([rest[..., :lo], moves, rest[..., lo:]], -1), hidden, chosen
+
+    def _resolved_greedy(self, observation: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
+        """`resolve_moves`: the greedy moves [..., X] by the move values `values` [..., X, 5] (masked
+        ones -inf), resolved as the rate-aware planner resolves its own (`policies._resolve`): robots
+        in index order, each taking its best move whose cell no earlier robot's chosen move enters
+        (the lowest of tied ones), or, with none left, its best one (the env refuses it)."""
+        assert self.cells is not None
+        _, nx, ny = self.cells
+        i, j = self._cell_index(observation)  # [..., X]
+        cells = (i.unsqueeze(-1) + self._moves[:, 0]).clamp(0, nx - 1) * ny + (
+            j.unsqueeze(-1) + self._moves[:, 1]
+        ).clamp(0, ny - 1)  # [..., X, 5]: the cell each move enters
+        chosen: list[torch.Tensor] = []
+        entered: list[torch.Tensor] = []
+        for r in range(values.shape[-2]):
+            own = values[..., r, :]
+            free = own
+            for taken in entered:
+                free = free.masked_fill(cells[..., r, :] == taken.unsqueeze(-1), float("-inf"))
+            pick = torch.where(torch.isinf(free).all(-1), own.argmax(-1), free.argmax(-1))
+            chosen.append(pick)
+            entered.append(cells[..., r, :].gather(-1, pick.unsqueeze(-1)).squeeze(-1))
+        return torch.stack(chosen, -1)
 
     def _valued(self, observation: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
         """Each move entry's w_r v_rm [..., 5X], robot by robot: the plan observation's move values
@@ -432,6 +478,31 @@ class BranchingQNet(nn.Module):
         mask = self._opened(action_mask)
         return self._masked(self.q_values(observation, mask, action), mask)  # (moves_first: greedy moves under it)
 
+    def greedy_mask(self, observation: torch.Tensor, action_mask: torch.Tensor) -> torch.Tensor:
+        """What the greedy action may choose [..., sum(nvec)] (bool): `action_mask` as `forward` opens
+        it and, with `resolve_moves`, each robot's resolved move alone among its moves (the values
+        `forward` gives stay every allowed entry's own: an explored move is valued, not masked)."""
+        mask = self._opened(action_mask)
+        if not self.resolve_moves:
+            return mask
+        _, _, _, chosen = self._q_values(observation, mask, None)
+        assert self.move_entries is not None and chosen is not None
+        lo, hi = self.move_entries
+        picked = nn.functional.one_hot(chosen, len(MOVES)).flatten(-2).to(torch.bool)
+        return torch.cat([mask[..., :lo], mask[..., lo:hi] & picked, mask[..., hi:]], -1)
+
+    def greedy_values(
+        self, observation: torch.Tensor, action_mask: torch.Tensor, values: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """`forward`'s values (`values`, where the caller has them) with every entry outside
+        `greedy_mask` at `MASKED_VALUE`: what the per-branch argmax of the greedy action (the policy's,
+        the double-DQN target's) is taken on."""
+        if values is None:
+            values = self(observation, action_mask)
+        if not self.resolve_moves:
+            return values
+        return torch.where(self.greedy_mask(observation, action_mask), values, torch.full_like(values, MASKED_VALUE))
+
     def values_and_step_reward(
         self, observation: torch.Tensor, action_mask: torch.Tensor, action: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -440,7 +511,7 @@ class BranchingQNet(nn.Module):
         if self.reward_base is None:
             raise RuntimeError("values_and_step_reward needs a network built with step_reward")
         mask = self._opened(action_mask)
-        q, advantages, hidden = self._q_values(observation, mask, action)
+        q, advantages, hidden, _ = self._q_values(observation, mask, action)
         assert hidden is not None
         chosen = (advantages * action.to(advantages.dtype) * self._allocation).sum(-1)
         return self._masked(q, mask), self.reward_base(hidden).squeeze(-1) + chosen
@@ -523,6 +594,7 @@ def build_network(
         step_reward=cfg.allocation_reward > 0,
         strongest_alignment=cfg.strongest_alignment,
         strongest_power=cfg.strongest_power,
+        resolve_moves=cfg.resolve_moves,
     )
 
 
@@ -531,8 +603,22 @@ def make_q_policy(net: BranchingQNet, spec: MultiOneHot | None = None) -> Tensor
     (multi one-hot, long) and "chosen_action_value". This is the value network `DQNLoss` trains."""
     spec = spec if spec is not None else MultiOneHot(net.nvec)
     values = TensorDictModule(net, in_keys=["observation", "action_mask"], out_keys=["action_value"])
-    qvalue = BranchGreedy(action_space="mult_one_hot", var_nums=list(net.nvec), spec=spec)
-    return TensorDictSequential(values, qvalue)
+    if not net.resolve_moves:
+        return TensorDictSequential(
+            values, BranchGreedy(action_space="mult_one_hot", var_nums=list(net.nvec), spec=spec)
+        )
+    # The resolved moves: the argmax is taken on "greedy_value" (a method, not a module: the value
+    # network's parameters, which the loss and checkpoints name, stay those of `values`); "action_value"
+    # keeps every allowed entry's own value (torchrl's `action_mask_key` would write the masked ones there)
+    greedy = TensorDictModule(
+        lambda values, observation, mask: net.greedy_values(observation, mask, values),
+        in_keys=["action_value", "observation", "action_mask"],
+        out_keys=["greedy_value"],
+    )
+    qvalue = BranchGreedy(
+        action_space="mult_one_hot", var_nums=list(net.nvec), spec=spec, action_value_key="greedy_value"
+    )
+    return TensorDictSequential(values, greedy, qvalue)
 
 
 def make_explore_policy(

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from tensordict import TensorDict
 
 from risnoma.actors.room import RoomEnv, random_policy
 from risnoma.learner.checkpoint import load_checkpoint, save_checkpoint
@@ -19,7 +20,8 @@ from risnoma.learner.loss import Learner
 from risnoma.learner.synthetic import random_batch
 from risnoma.policy.actions import indices_from_one_hot
 from risnoma.policy.config import LearnerConfig
-from risnoma.policy.network import BranchArgmax, BranchingQNet, build_network
+from risnoma.policy.network import BranchArgmax, BranchingQNet, build_network, make_q_policy
+from risnoma.policy.priorities import initial_priorities
 from risnoma.policy.room_config import RoomConfig
 
 ROOM = RoomConfig()
@@ -326,3 +328,67 @@ def test_strongest_power_gives_the_top_level_to_the_robot_entering_the_most_capa
         LearnerConfig(strongest_power=True)
     with pytest.raises(ValueError, match='learner.strongest_power needs room.observation = "channel" or "plan"'):
         cfg.check_room("base")
+
+
+def _around_one_cell(cfg: LearnerConfig, values: list[list[float]]) -> tuple[BranchingQNet, torch.Tensor]:
+    """A network of `cfg` whose move values are `values` (robot by robot: right, left, stay, up,
+    down) in every state, and an observation with robots 0-2 at cells (5, 5), (6, 6), (7, 5): robot
+    0's right, robot 1's down and robot 2's left all enter cell (6, 5)."""
+    net = build_network(cfg, ROOM.obs_dim, ROOM.nvec, ROOM.cells)
+    _, nx, ny = ROOM.cells
+    obs = torch.zeros(1, ROOM.obs_dim)
+    for r, (i, j) in enumerate([(5, 5), (6, 6), (7, 5)]):
+        obs[0, 2 * r], obs[0, 2 * r + 1] = (i + 0.5) / nx, (j + 0.5) / ny
+    with torch.no_grad():
+        net.heads.weight.zero_()
+        net.heads.bias.copy_(torch.tensor(values).flatten())
+    return net, obs
+
+
+def test_resolved_moves_send_no_two_robots_into_one_cell_robots_in_index_order() -> None:
+    cfg = LearnerConfig(hidden=(16,), moves_first=True, resolve_moves=True)
+    mask = torch.ones(1, sum(ROOM.nvec))
+    # Each robot's best move on its own enters (6, 5): robot 0 takes it, robots 1 and 2 their next best.
+    clash = [[3.0, 0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.5, 0.0, 2.0], [0.0, 1.0, 0.9, 0.0, 0.0]]
+    net, obs = _around_one_cell(cfg, clash)
+    greedy = BranchArgmax(ROOM.nvec)(net.greedy_values(obs, mask))
+    assert _moves(greedy).tolist() == [[0, 2, 2]]
+    acted = make_q_policy(net)(TensorDict(observation=obs, action_mask=mask.bool()))
+    assert _moves(acted["action"]).tolist() == [[0, 2, 2]]
+    values = net(obs, mask)
+    assert torch.equal(acted["action_value"], values)  # what the actors' priorities read: every move's own
+    assert torch.equal(net(obs, mask, greedy), values)  # the allocation at those moves
+    assert (values[:, LO:HI] > -1e8).all()  # and every move valued as it is (an explored one too):
+    explored = greedy.clone()  # robot 1 re-drawn to "up", as the actors' per-branch exploration may
+    explored[0, LO + 5 : LO + 10] = torch.tensor([0, 0, 0, 1, 0])
+    priority = initial_priorities(values, explored, torch.zeros(1), torch.zeros(1), values, ROOM.nvec, 0.9)
+    assert priority.item() < 100.0  # (with the explored move's entry masked it read about 1e9)
+    plain = build_network(LearnerConfig(hidden=(16,), moves_first=True), ROOM.obs_dim, ROOM.nvec, ROOM.cells)
+    plain.load_state_dict(net.state_dict())
+    assert _moves(BranchArgmax(ROOM.nvec)(plain(obs, mask))).tolist() == [[0, 4, 1]]  # the switch off: the clash
+    # Robot 0 stays: robot 1 enters (6, 5) before robot 2, whose value for it is the higher one.
+    net, obs = _around_one_cell(cfg, [[0.0, 0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.5, 0.0, 2.0], [0.0, 5.0, 0.9, 0.0, 0.0]])
+    assert _moves(BranchArgmax(ROOM.nvec)(net.greedy_values(obs, mask))).tolist() == [[2, 4, 2]]
+    # The masks still rule: robot 0's right masked, robot 1 takes its down.
+    net, obs = _around_one_cell(cfg, clash)
+    mask[0, LO + 0] = 0
+    assert _moves(BranchArgmax(ROOM.nvec)(net.greedy_values(obs, mask))).tolist() == [[2, 4, 2]]
+    with pytest.raises(ValueError, match="resolve_moves needs moves_first"):
+        LearnerConfig(resolve_moves=True)
+
+
+def test_with_resolved_moves_the_env_refuses_no_greedy_move_for_another_robots_cell() -> None:
+    refused = {}
+    for resolve in (False, True):
+        torch.manual_seed(7)
+        net = build_network(
+            LearnerConfig(hidden=(16,), moves_first=True, resolve_moves=resolve), ROOM.obs_dim, ROOM.nvec, ROOM.cells
+        )
+        env = RoomEnv(ROOM, batch_size=[64], seed=3)
+        td, refused[resolve] = env.reset(), 0
+        for _ in range(40):
+            td = make_q_policy(net)(td)
+            all_stay = (_moves(td["action"]) == 2).all(-1)  # a refused step, not a refused move
+            td = env.step(td)["next"]
+            refused[resolve] += int((td["refused"].squeeze(-1) - all_stay.long()).sum())
+    assert refused[False] > 0 and refused[True] == 0
