@@ -600,14 +600,15 @@ def build_network(
 
 def make_q_policy(net: BranchingQNet, spec: MultiOneHot | None = None) -> TensorDictSequential:
     """Greedy masked policy: reads "observation", "action_mask"; writes "action_value", "action"
-    (multi one-hot, long) and "chosen_action_value". This is the value network `DQNLoss` trains."""
+    (multi one-hot, long) and "chosen_action_value" (with `resolve_moves`, also "greedy_value", the
+    values its argmax is taken on). This is the value network `DQNLoss` trains."""
     spec = spec if spec is not None else MultiOneHot(net.nvec)
     values = TensorDictModule(net, in_keys=["observation", "action_mask"], out_keys=["action_value"])
     if not net.resolve_moves:
         return TensorDictSequential(
             values, BranchGreedy(action_space="mult_one_hot", var_nums=list(net.nvec), spec=spec)
         )
-    # The resolved moves: the argmax is taken on "greedy_value" (a method, not a module: the value
+    # The resolved moves: the argmax is taken on "greedy_value" (a function, not a module: the value
     # network's parameters, which the loss and checkpoints name, stay those of `values`); "action_value"
     # keeps every allowed entry's own value (torchrl's `action_mask_key` would write the masked ones there)
     greedy = TensorDictModule(

@@ -392,3 +392,23 @@ def test_with_resolved_moves_the_env_refuses_no_greedy_move_for_another_robots_c
             td = env.step(td)["next"]
             refused[resolve] += int((td["refused"].squeeze(-1) - all_stay.long()).sum())
     assert refused[False] > 0 and refused[True] == 0
+
+
+def test_with_resolved_moves_the_target_bootstraps_at_the_resolved_moves() -> None:
+    cfg = LearnerConfig(hidden=(16,), moves_first=True, resolve_moves=True)
+    learner = Learner(cfg, ROOM.obs_dim, ROOM.nvec, seed=1, cells=ROOM.cells)
+    clash = [[3.0, 0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.5, 0.0, 2.0], [0.0, 1.0, 0.9, 0.0, 0.0]]
+    _, obs = _around_one_cell(cfg, clash)  # every next state: three robots around cell (6, 5)
+    batch = _batch(4, 5)
+    batch["next", "observation"] = obs.expand(4, -1).clone()
+    batch["next", "action_mask"] = torch.ones_like(batch["next", "action_mask"])
+    with torch.no_grad():  # the online network's moves clash as `_around_one_cell`'s do
+        learner.net.heads.weight.zero_()
+        learner.net.heads.bias.copy_(torch.tensor(clash).flatten())
+    _, target = learner.chosen_and_target(batch)
+    nxt = batch["next"]
+    best = BranchArgmax(ROOM.nvec)(learner.net.greedy_values(nxt["observation"], nxt["action_mask"]))
+    assert _moves(best).tolist() == [[0, 2, 2]] * 4  # the resolved moves, not each robot's own best
+    v = (learner._target_net(nxt["observation"], nxt["action_mask"], best) * best).sum(-1)
+    not_term = 1.0 - nxt["terminated"].float().squeeze(-1)
+    torch.testing.assert_close(target, nxt["reward"].squeeze(-1) + cfg.gamma * not_term * v)

@@ -241,6 +241,17 @@ def test_the_strongest_allocation_aligns_for_the_robot_entering_the_most_capacit
             assert (model.evaluate(cells, chosen[:, :m], tried, config.order)[1].sum(-1) <= rate + 1e-9).all()
     with pytest.raises(ValueError, match="allocation must be one of 'search', 'strongest'; got 'best'"):
         RateAwarePolicy(config, allocation="best")
+    # Under OMA every robot's rate counts: the rule is not the demonstrator's there, the search is.
+    oma = RoomConfig(scheme="RIS-OMA", observation="plan")
+    actions = {}
+    for allocation in ("search", "strongest"):
+        env = RoomEnv(oma, batch_size=[4], seed=9)
+        planner = RateAwarePolicy(oma, quick=True, allocation=allocation).bind(env)
+        td, actions[allocation] = env.reset(), []
+        for _ in range(6):
+            out, td = env.step_and_maybe_reset(planner(td))
+            actions[allocation].append(out["action"])
+    assert all(torch.equal(a, b) for a, b in zip(actions["search"], actions["strongest"], strict=True))
 
 
 def test_plan_tables_survive_other_rooms_resets_and_longer_horizons():

@@ -106,21 +106,22 @@ class Allocator:
                 levels = self._search(cells, phases, levels, self.power_book, which="levels")
         return phases, levels, self._sum(cells, phases, levels)
 
-    def strongest(self, cells: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def strongest(self, cells: torch.Tensor, quick: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """For C position sets (C, X): the phases (C, M) aligned for the strongest robot alone (the one
         whose cell has the most single-robot capacity, the lowest of tied ones: each sub-surface at the
         codebook entry nearest the phase that aligns its cascade with that robot's direct path), the best
         levels (C, X) for them, and the sum-rate (C,). On the planner's paths it reaches 0.999 of `best`
         (bench/README.md), and it is one consistent choice where `best`'s optimum is flat. Without
-        learned phases (no RIS, or fixed ones): `best`."""
+        learned phases (no RIS, or fixed ones), and under OMA, whose orthogonal shares make every
+        robot's rate count (the rule loses 5-8% there: 189.8 against 199.9 at K = 30 and 203.4
+        against 220.6 at K = 50 on the report's 30 sets), `best` (`quick` as there)."""
         c = self.model.config
-        if not self.learned_phases:
-            return self.best(cells)
+        if not self.learned_phases or c.access != "noma":
+            return self.best(cells, quick=quick)
         first = cells.gather(1, self._single_gain[cells].argmax(1, keepdim=True)).squeeze(1)  # (C,)
         phases = self._aligned[first.cpu()]  # (C, M)
         levels = torch.zeros(cells.shape[0], c.robots, dtype=torch.long)
-        if c.access == "noma":
-            levels = self._search(cells, phases, levels, self.power_book, which="levels")
+        levels = self._search(cells, phases, levels, self.power_book, which="levels")
         return phases, levels, self._sum(cells, phases, levels)
 
     def best_phases(self, cells: torch.Tensor, levels: torch.Tensor) -> torch.Tensor:
@@ -300,7 +301,7 @@ class RateAwarePolicy(_Planner):
         moves, chosen = self._resolve(-score, targets)
         assert self.allocator is not None
         if self.allocation == "strongest":
-            phases, levels, _ = self.allocator.strongest(chosen)
+            phases, levels, _ = self.allocator.strongest(chosen, quick=self.quick)
         else:
             phases, levels, _ = self.allocator.best(chosen, quick=self.quick)
         td["action"] = self._action(phases, moves, levels)
