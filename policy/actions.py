@@ -20,6 +20,25 @@ MOVES: tuple[tuple[int, int], ...] = ((1, 0), (-1, 0), (0, 0), (0, 1), (0, -1))
 STAY = MOVES.index((0, 0))
 
 
+def resolved_moves(values: torch.Tensor, targets: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Moves [..., X] by each robot's move values `values` [..., X, 5] (-inf: not allowed) and the
+    cells `targets` [..., X, 5] they enter, conflicts resolved as the rate-aware planner resolves its
+    own: robots in index order, each taking its best move (the lowest of tied ones) whose cell no
+    earlier robot's chosen move enters this step, or, with none left, its best one (the env refuses
+    it); and the cells [..., X] the chosen moves enter."""
+    moves: list[torch.Tensor] = []
+    entered: list[torch.Tensor] = []
+    for i in range(values.shape[-2]):
+        own, cells = values[..., i, :], targets[..., i, :]
+        free = own
+        for taken in entered:
+            free = free.masked_fill(cells == taken.unsqueeze(-1), float("-inf"))
+        pick = torch.where(torch.isinf(free).all(-1), own.argmax(-1), free.argmax(-1))
+        moves.append(pick)
+        entered.append(cells.gather(-1, pick.unsqueeze(-1)).squeeze(-1))
+    return torch.stack(moves, -1), torch.stack(entered, -1)
+
+
 class ActionError(ValueError):
     """An action that is not one valid choice per branch."""
 

@@ -67,9 +67,9 @@ masks are per branch and cannot say so, while the rate-aware planner, whose move
 are, resolves its conflicts before it moves: robots in index order, none entering a cell an earlier
 one enters this step. With the switch the greedy moves are resolved the same way (robot i takes its
 best allowed move whose cell no earlier robot's chosen move enters; with none left, its best allowed
-one, which the env refuses); the allocation is computed at them, and the greedy action's per-branch
-argmax obeys `greedy_mask` (each robot's resolved move alone among its moves): `make_q_policy`'s
-`BranchGreedy` and the double-DQN target's argmax are taken on `greedy_values`.
+one, which the env refuses; `policy.actions.resolved_moves`, the planner's own rule); the allocation
+is computed at them, and `make_q_policy`'s `BranchGreedy` and the double-DQN target's argmax are
+taken on `greedy_values` (each robot's resolved move alone left among its moves).
 `forward`'s values stay each allowed entry's own, so an explored move is valued as it is (its
 initial priority, its margin), not as a masked entry. Where no two greedy moves meet, the resolved
 moves are the per-robot argmax's.
@@ -103,7 +103,7 @@ from torch import nn
 from torchrl.data import MultiOneHot
 from torchrl.modules import EGreedyModule, QValueModule
 
-from risnoma.policy.actions import MOVES, allowed
+from risnoma.policy.actions import MOVES, allowed, resolved_moves
 from risnoma.policy.config import EXPLORE_MODES, ExploreMode, LearnerConfig
 from risnoma.policy.explore import BranchEGreedyModule
 from risnoma.policy.room_config import move_feature_width, observation_dim
@@ -358,14 +358,18 @@ class BranchingQNet(nn.Module):
         vectors = self.embed(i * self.cells[2] + j).flatten(-2)
         return torch.cat([observation, vectors.to(observation.dtype)], dim=-1)
 
-    def entered_cells(self, observation: torch.Tensor, moves: torch.Tensor) -> torch.Tensor:
-        """The flat cell i ny + j [..., X] each robot enters by its move index `moves` [..., X] (a move
-        off the grid stays at the edge; the env refuses it, and the mask forbids it)."""
+    def move_cells(self, observation: torch.Tensor) -> torch.Tensor:
+        """The flat cell i ny + j [..., X, 5] each robot enters by each of its moves (a move off the
+        grid stays at the edge; the env refuses it, and the mask forbids it)."""
         assert self.cells is not None
         _, nx, ny = self.cells
         i, j = self._cell_index(observation)
-        step = self._moves[moves]  # [..., X, 2]
-        return (i + step[..., 0]).clamp(0, nx - 1) * ny + (j + step[..., 1]).clamp(0, ny - 1)
+        i = (i.unsqueeze(-1) + self._moves[:, 0]).clamp(0, nx - 1)
+        return i * ny + (j.unsqueeze(-1) + self._moves[:, 1]).clamp(0, ny - 1)
+
+    def entered_cells(self, observation: torch.Tensor, moves: torch.Tensor) -> torch.Tensor:
+        """The flat cell [..., X] each robot enters by its move index `moves` [..., X] (`move_cells`)."""
+        return self.move_cells(observation).gather(-1, moves.unsqueeze(-1)).squeeze(-1)
 
     def chosen_move_features(self, observation: torch.Tensor, moves: torch.Tensor) -> torch.Tensor:
         """The channel observation's features of each robot's move `moves` [..., X]: [..., X, 2M + 2]
@@ -398,7 +402,7 @@ class BranchingQNet(nn.Module):
                 allowed = torch.ones_like(grid, dtype=torch.bool)
             grid = grid.masked_fill(~allowed, float("-inf"))
             # [..., X]: the lowest of tied moves, as `BranchArgmax`
-            chosen = self._resolved_greedy(observation, grid) if self.resolve_moves else grid.argmax(-1)
+            chosen = resolved_moves(grid, self.move_cells(observation))[0] if self.resolve_moves else grid.argmax(-1)
         seen = [z, nn.functional.one_hot(chosen, len(MOVES)).flatten(-2).to(z.dtype)]
         if self.entered is not None:
             seen.append(self.entered(self.entered_cells(observation, chosen)).flatten(-2).to(z.dtype))
@@ -416,29 +420,6 @@ class BranchingQNet(nn.Module):
             bonus = first.unsqueeze(-1) * self.power_bonus(hidden).unsqueeze(-2)  # [..., X, L]
             rest = torch.cat([rest[..., :lo], rest[..., lo:] + bonus.flatten(-2)], -1)
         return torch.cat([rest[..., :lo], moves, rest[..., lo:]], -1), hidden, chosen
-
-    def _resolved_greedy(self, observation: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
-        """`resolve_moves`: the greedy moves [..., X] by the move values `values` [..., X, 5] (masked
-        ones -inf), resolved as the rate-aware planner resolves its own (`policies._resolve`): robots
-        in index order, each taking its best move whose cell no earlier robot's chosen move enters
-        (the lowest of tied ones), or, with none left, its best one (the env refuses it)."""
-        assert self.cells is not None
-        _, nx, ny = self.cells
-        i, j = self._cell_index(observation)  # [..., X]
-        cells = (i.unsqueeze(-1) + self._moves[:, 0]).clamp(0, nx - 1) * ny + (
-            j.unsqueeze(-1) + self._moves[:, 1]
-        ).clamp(0, ny - 1)  # [..., X, 5]: the cell each move enters
-        chosen: list[torch.Tensor] = []
-        entered: list[torch.Tensor] = []
-        for r in range(values.shape[-2]):
-            own = values[..., r, :]
-            free = own
-            for taken in entered:
-                free = free.masked_fill(cells[..., r, :] == taken.unsqueeze(-1), float("-inf"))
-            pick = torch.where(torch.isinf(free).all(-1), own.argmax(-1), free.argmax(-1))
-            chosen.append(pick)
-            entered.append(cells[..., r, :].gather(-1, pick.unsqueeze(-1)).squeeze(-1))
-        return torch.stack(chosen, -1)
 
     def _valued(self, observation: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
         """Each move entry's w_r v_rm [..., 5X], robot by robot: the plan observation's move values
@@ -478,30 +459,26 @@ class BranchingQNet(nn.Module):
         mask = self._opened(action_mask)
         return self._masked(self.q_values(observation, mask, action), mask)  # (moves_first: greedy moves under it)
 
-    def greedy_mask(self, observation: torch.Tensor, action_mask: torch.Tensor) -> torch.Tensor:
-        """What the greedy action may choose [..., sum(nvec)] (bool): `action_mask` as `forward` opens
-        it and, with `resolve_moves`, each robot's resolved move alone among its moves (the values
-        `forward` gives stay every allowed entry's own: an explored move is valued, not masked)."""
-        mask = self._opened(action_mask)
-        if not self.resolve_moves:
-            return mask
-        _, _, _, chosen = self._q_values(observation, mask, None)
-        assert self.move_entries is not None and chosen is not None
-        lo, hi = self.move_entries
-        picked = nn.functional.one_hot(chosen, len(MOVES)).flatten(-2).to(torch.bool)
-        return torch.cat([mask[..., :lo], mask[..., lo:hi] & picked, mask[..., hi:]], -1)
-
     def greedy_values(
         self, observation: torch.Tensor, action_mask: torch.Tensor, values: torch.Tensor | None = None
     ) -> torch.Tensor:
-        """`forward`'s values (`values`, where the caller has them) with every entry outside
-        `greedy_mask` at `MASKED_VALUE`: what the per-branch argmax of the greedy action (the policy's,
-        the double-DQN target's) is taken on."""
+        """`forward`'s values (`values`, where the caller has them) and, with `resolve_moves`, each
+        robot's move entries other than its resolved move at `MASKED_VALUE`: what the per-branch argmax
+        of the greedy action (the policy's, the double-DQN target's) is taken on. The resolved moves
+        are read off the values' own move entries (a robot's entries differ from its move heads' by
+        one constant), so no second pass of the network is made."""
         if values is None:
             values = self(observation, action_mask)
         if not self.resolve_moves:
             return values
-        return torch.where(self.greedy_mask(observation, action_mask), values, torch.full_like(values, MASKED_VALUE))
+        assert self.move_entries is not None and self.cells is not None
+        lo, hi = self.move_entries
+        moves = values[..., lo:hi].reshape(*values.shape[:-1], self.cells[0], len(MOVES))
+        moves = moves.masked_fill(moves <= MASKED_VALUE / 2, float("-inf"))
+        chosen = resolved_moves(moves, self.move_cells(observation))[0]
+        picked = nn.functional.one_hot(chosen, len(MOVES)).flatten(-2).to(torch.bool)
+        resolved = values[..., lo:hi].masked_fill(~picked, MASKED_VALUE)
+        return torch.cat([values[..., :lo], resolved, values[..., hi:]], -1)
 
     def values_and_step_reward(
         self, observation: torch.Tensor, action_mask: torch.Tensor, action: torch.Tensor

@@ -18,7 +18,7 @@ from tensordict import TensorDictBase
 from risnoma.actors.room.geometry import STAY
 from risnoma.actors.room.model import RoomModel, best_single_capacity
 from risnoma.actors.room.programme import rate_to_go
-from risnoma.policy.actions import allowed, one_hot_from_indices
+from risnoma.policy.actions import allowed, one_hot_from_indices, resolved_moves
 from risnoma.policy.config import DEMO_ALLOCATIONS, check_choice
 from risnoma.policy.room_config import RoomConfig
 
@@ -187,22 +187,6 @@ class _Planner:
     def _targets(self) -> torch.Tensor:
         return self.env.neighbour_cells().clamp(min=0)  # (B, X, 5)
 
-    @staticmethod
-    def _resolve(cost: torch.Tensor, targets: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Moves (B, X) and the cells they enter: each robot's cheapest move by `cost` (B, X, 5),
-        robots in index order, none entering a cell an earlier one enters this step (it takes its
-        next cheapest instead, or, with nothing left, its cheapest: the env will refuse it)."""
-        b, x = cost.shape[:2]
-        moves = torch.zeros(b, x, dtype=torch.long)
-        chosen = torch.zeros(b, x, dtype=torch.long)
-        for i in range(x):
-            d = cost[:, i].clone()
-            for j in range(i):
-                d[targets[:, i] == chosen[:, j : j + 1]] = torch.inf
-            moves[:, i] = torch.where(torch.isinf(d).all(1), cost[:, i].argmin(1), d.argmin(1))
-            chosen[:, i] = targets[torch.arange(b), i, moves[:, i]]
-        return moves, chosen
-
 
 class ShortestPolicy(_Planner):
     """Geodesic shortest paths, waiting in place to avoid conflicts; best phases and powers."""
@@ -214,7 +198,7 @@ class ShortestPolicy(_Planner):
         dist = env.distance_to_goal(targets).float()
         dist = torch.where(allowed, dist, torch.inf)
         dist[..., STAY] += 0.5  # wait only when no allowed move gets closer
-        moves, chosen = self._resolve(dist, targets)
+        moves, chosen = resolved_moves(-dist, targets)  # robots in index order, none entering an earlier one's cell
         assert self.allocator is not None
         phases, levels, _ = self.allocator.best(chosen)
         td["action"] = self._action(phases, moves, levels)
@@ -298,7 +282,7 @@ class RateAwarePolicy(_Planner):
         dist = env.distance_to_goal(targets).float()
         fallback = -torch.where(allowed, dist + 0.5 * (torch.arange(5) == STAY), torch.tensor(torch.inf))
         score = torch.where(torch.isinf(score).all(-1, keepdim=True), fallback, score)
-        moves, chosen = self._resolve(-score, targets)
+        moves, chosen = resolved_moves(score, targets)
         assert self.allocator is not None
         if self.allocation == "strongest":
             phases, levels, _ = self.allocator.strongest(chosen, quick=self.quick)
