@@ -22,6 +22,7 @@ from up_harness import (
     drive,
     processes_with,
     up,
+    versions,
     wait_for,
 )
 
@@ -181,8 +182,10 @@ def test_under_secure_an_actor_joins_and_an_actor_certificate_cannot_send_weight
             "the joiner's transitions in the replay",
             lambda: accepted(status, "replay-0.1", "1") >= joined["sent_transitions"],
         )
-        # Three weights versions at least (one per 10 updates) before Ctrl-C: the actor must follow them.
-        wait_for(proc, "30 learner updates", lambda: counter(status, "learner-0.1", "updates") >= 30)
+        # Actor 0 acts with a second weights version before Ctrl-C. Waiting for learner updates alone
+        # is a race: the replay paces the actors, so within its error buffer (~140 updates) the learner
+        # can publish several versions while actor 0 makes nothing (CI of 2026-12-25: 320 sent, [1]).
+        wait_for(proc, "actor 0 acting with a second weights version", lambda: len(versions(status, "actor-0.1")) >= 2)
         return joined
 
     out, summary, joined = drive(proc, run, tmp_path, script)

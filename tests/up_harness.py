@@ -92,6 +92,12 @@ def counter(status: Path, name: str, counter: str) -> int:
     return int(doc.get("counters", {}).get(counter, 0))
 
 
+def versions(status: Path, name: str) -> list[int]:
+    """The weights versions the actor `name`'s transitions were made with (its status file's)."""
+    doc = read_status(status / f"{name}.json") or {}
+    return list(doc.get("counters", {}).get("weights_versions", []))
+
+
 def accepted(status: Path, name: str, actor: str) -> int:
     """What the replay `name` stored from actor id `actor` (its status file's accepted_by_actor)."""
     doc = read_status(status / f"{name}.json") or {}
