@@ -325,21 +325,20 @@ class BranchingQNet(nn.Module):
 
     def _q_values(
         self, observation: torch.Tensor, action_mask: torch.Tensor | None, action: torch.Tensor | None
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
-        """`q_values`, the advantages in it (centred per branch; without dueling, the entries), the
-        allocation's hidden layer and the moves [..., X] it was computed at (with `moves_first`, else
-        None)."""
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """`q_values`, the advantages in it (centred per branch; without dueling, the entries) and
+        the allocation's hidden layer (with `moves_first`, else None)."""
         z = self.trunk(self._with_cells(observation) if self.embed is not None else observation)
-        hidden = chosen = None
+        hidden = None
         if self.move_entries is None:
             out = self.heads(z)
         else:
-            out, hidden, chosen = self._moves_then_allocation(observation, z, action_mask, action)
+            out, hidden = self._moves_then_allocation(observation, z, action_mask, action)
         if self.value is None:
-            return out, out, hidden, chosen
+            return out, out, hidden
         # V/D on every entry: summing one entry per branch gives V + sum_d (A_d - mean A_d).
         advantages = out @ self._centre
-        return advantages + self.value(z) / len(self.nvec), advantages, hidden, chosen
+        return advantages + self.value(z) / len(self.nvec), advantages, hidden
 
     def _cell_index(self, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Each robot's cell (i, j) [..., X], read back from the observation's positions."""
@@ -381,10 +380,10 @@ class BranchingQNet(nn.Module):
 
     def _moves_then_allocation(
         self, observation: torch.Tensor, z: torch.Tensor, mask: torch.Tensor | None, action: torch.Tensor | None
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """`moves_first`'s entries in branch order: the move heads on the trunk, then the phase and
         power heads on the trunk, the moves (`action`'s, else the greedy ones) and the cells they enter;
-        the allocation's hidden layer; and those moves [..., X]."""
+        and the allocation's hidden layer."""
         assert self.move_entries is not None and self.allocation is not None and self.cells is not None
         lo, hi = self.move_entries
         robots = self.cells[0]
@@ -397,10 +396,7 @@ class BranchingQNet(nn.Module):
         else:
             grid = moves.detach().reshape(*moves.shape[:-1], robots, len(MOVES))
             if mask is not None:  # as `forward` opens it: a robot with no allowed move may take any
-                allowed = mask[..., lo:hi].to(torch.bool).reshape(grid.shape)
-            else:
-                allowed = torch.ones_like(grid, dtype=torch.bool)
-            grid = grid.masked_fill(~allowed, float("-inf"))
+                grid = grid.masked_fill(~mask[..., lo:hi].to(torch.bool).reshape(grid.shape), float("-inf"))
             # [..., X]: the lowest of tied moves, as `BranchArgmax`
             chosen = resolved_moves(grid, self.move_cells(observation))[0] if self.resolve_moves else grid.argmax(-1)
         seen = [z, nn.functional.one_hot(chosen, len(MOVES)).flatten(-2).to(z.dtype)]
@@ -419,7 +415,7 @@ class BranchingQNet(nn.Module):
         if self.power_bonus is not None and first is not None:  # u_k on the strongest robot's levels
             bonus = first.unsqueeze(-1) * self.power_bonus(hidden).unsqueeze(-2)  # [..., X, L]
             rest = torch.cat([rest[..., :lo], rest[..., lo:] + bonus.flatten(-2)], -1)
-        return torch.cat([rest[..., :lo], moves, rest[..., lo:]], -1), hidden, chosen
+        return torch.cat([rest[..., :lo], moves, rest[..., lo:]], -1), hidden
 
     def _valued(self, observation: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
         """Each move entry's w_r v_rm [..., 5X], robot by robot: the plan observation's move values
@@ -488,7 +484,7 @@ class BranchingQNet(nn.Module):
         if self.reward_base is None:
             raise RuntimeError("values_and_step_reward needs a network built with step_reward")
         mask = self._opened(action_mask)
-        q, advantages, hidden, _ = self._q_values(observation, mask, action)
+        q, advantages, hidden = self._q_values(observation, mask, action)
         assert hidden is not None
         chosen = (advantages * action.to(advantages.dtype) * self._allocation).sum(-1)
         return self._masked(q, mask), self.reward_base(hidden).squeeze(-1) + chosen
